@@ -1,0 +1,1 @@
+//! The simulated swab cell. (Being written: see issue 4.)

@@ -1,0 +1,22 @@
+//! Swabfleet's maths and wire, with no I/O.
+//!
+//! Layout:
+//! - [`koopman`]: observables (lifting), EDMD-with-control identification with additive, mergeable
+//!   statistics, the observables study (Fourier, GMM, SINDy), prediction metrics.
+//! - [`control`]: a residual-checked DARE solver, discrete LQR with integral action, the state-adaptive
+//!   Koopman LQR (SA-KLQR, the paper's Algorithm 1) and the PID / sliding-mode baselines.
+//! - [`contact`]: the pad's force centroid and its error, Fuzzy Entropy, the regulation of the paper's
+//!   Algorithm 2, and the coverage a swab achieved.
+//! - [`plan`]: zigzag (boustrophedon) sampling plans, sampled at the control rate.
+//! - [`linalg`]: the serialisable dense matrix shared by models, bundles and the wire.
+//!
+//! Every module has its own precise error enum; [`Error`] gathers them for callers that mix modules.
+
+pub mod contact;
+pub mod control;
+pub mod error;
+pub mod koopman;
+pub mod linalg;
+pub mod plan;
+
+pub use error::Error;

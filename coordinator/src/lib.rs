@@ -1,0 +1,1 @@
+//! The fleet coordinator. (Being written: see issue 6.)

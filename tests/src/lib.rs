@@ -1,0 +1,1 @@
+//! Harness for end-to-end fleet tests. (Being written: see issue 6.)
