@@ -1,4 +1,6 @@
-//! One robot cell: hardware traits ([`hal`]), the simulated cell ([`sim`]), the control loop, task execution.
+//! One robot cell: hardware traits ([`hal`]), the simulated cell ([`sim`]), hardware drivers
+//! ([`drivers`]), the control loop, task execution.
 
+pub mod drivers;
 pub mod hal;
 pub mod sim;

@@ -1,0 +1,5 @@
+//! Criterion benchmarks for common::control (filled in with the module).
+use criterion::{criterion_group, criterion_main, Criterion};
+fn placeholder(_c: &mut Criterion) {}
+criterion_group!(benches, placeholder);
+criterion_main!(benches);
