@@ -1,6 +1,7 @@
 //! One robot cell: hardware traits ([`hal`]), the simulated cell ([`sim`]), hardware drivers
 //! ([`drivers`]), the control loop, task execution.
 
+pub mod cell;
 pub mod drivers;
 pub mod hal;
 pub mod sim;

@@ -1,0 +1,3 @@
+//! The cell loop: the 500 Hz SA-KLQR force loop with its safety envelope, swab phases and task execution.
+
+pub mod safety;
