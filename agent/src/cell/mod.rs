@@ -1,3 +1,4 @@
 //! The cell loop: the 500 Hz SA-KLQR force loop with its safety envelope, swab phases and task execution.
 
+pub mod rt;
 pub mod safety;
