@@ -1,1 +1,174 @@
-//! Hardware drivers: UR e-Series over RTDE, the embedded FSR and the pad over serial. (Being written: issue 8.)
+//! Hardware drivers for a real swab cell, implementing the [`crate::hal`] traits:
+//!
+//! - [`rtde`]: the UR e-Series over RTDE protocol version 2 (TCP port 30004): the client [`rtde::RtdeArm`]
+//!   (an [`Arm`](crate::hal::Arm)), the wire codec, and a loopback server simulator [`rtde::RtdeSimServer`]
+//!   driven by any [`Arm`](crate::hal::Arm) standing for the robot's physics. The URScript program the robot
+//!   runs is `agent/urscript/swab_servo.script`.
+//! - [`serial`]: the embedded FSR (ADC samples, ~1 kHz) and the 16x16 pad (12-bit frames, >= 100 Hz) over
+//!   framed serial links (sync, sequence number, CRC-16/CCITT-FALSE; see `docs/protocols.md`), their reader
+//!   threads, and pseudo-terminal simulators of both devices.
+//! - [`calibration`]: ADC counts to newtons (monotone interpolation of a characterisation table) and the
+//!   pad's per-cell gain and offset.
+//! - [`doctor`]: probes the configured hardware and returns a printable commissioning report.
+//!
+//! Every driver runs its I/O on its own thread and publishes the latest sample through [`Latest`], so the
+//! trait reads never block, never allocate and never wait on a lock held across I/O.
+
+pub mod calibration;
+pub mod doctor;
+pub mod rtde;
+pub mod serial;
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, TryLockError};
+use std::time::Instant;
+
+use crate::hal::{Clock, Nanos};
+
+/// What went wrong setting up or running a driver (the per-cycle trait errors stay the small
+/// [`crate::hal::ArmError`] / [`crate::hal::SensorError`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DriverError {
+    #[error("{context}: I/O error {kind:?}: {message}")]
+    Io { context: &'static str, kind: std::io::ErrorKind, message: String },
+    #[error("{context}: timed out after {millis} ms")]
+    Timeout { context: &'static str, millis: u64 },
+    #[error("RTDE: the controller refused protocol version {version}")]
+    VersionRefused { version: u16 },
+    #[error("RTDE: expected a '{expected}' package, got type {got:#04x}")]
+    UnexpectedPackage { expected: char, got: u8 },
+    #[error("RTDE: '{package}' package payload is {len} bytes, needs at least {need}")]
+    ShortPayload { package: char, len: usize, need: usize },
+    #[error("RTDE: package size field {size} is invalid (must be 3..=65535 and fit the buffer)")]
+    BadPackageSize { size: usize },
+    #[error("RTDE: recipe variable #{index} '{name}' is not known to the controller")]
+    VariableNotFound { index: usize, name: String },
+    #[error("RTDE: input variable #{index} '{name}' is already in use by another client")]
+    InputInUse { index: usize, name: String },
+    #[error("RTDE: recipe variable #{index} '{name}' has type {got}, the driver expects {expected}")]
+    TypeMismatch { index: usize, name: String, expected: &'static str, got: String },
+    #[error("RTDE: recipe reply lists {got} types for {expected} variables")]
+    RecipeLength { expected: usize, got: usize },
+    #[error("RTDE: the controller refused to {what}")]
+    Refused { what: &'static str },
+    #[error("RTDE: data package for recipe {got}, expected recipe {expected}")]
+    WrongRecipe { expected: u8, got: u8 },
+    #[error("invalid configuration: {field}: {reason}")]
+    InvalidConfig { field: &'static str, reason: String },
+    #[error("calibration table: {reason} (at point {index})")]
+    BadCalibrationTable { index: usize, reason: &'static str },
+    #[error("pad calibration: cell [{row}][{col}]: {reason}")]
+    BadPadCalibration { row: usize, col: usize, reason: &'static str },
+    #[error("serial device {path}: {reason}")]
+    Serial { path: String, reason: String },
+}
+
+impl DriverError {
+    pub(crate) fn io(context: &'static str, e: &std::io::Error) -> Self {
+        if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) {
+            return DriverError::Timeout { context, millis: 0 };
+        }
+        DriverError::Io { context, kind: e.kind(), message: e.to_string() }
+    }
+}
+
+/// A copyable monotonic clock for drivers: every driver and the cell loop can hold a copy of the same
+/// origin, so sample stamps and the loop's `now` are on one time base (`hal::WallClock` is not `Copy`).
+#[derive(Debug, Clone, Copy)]
+pub struct MonotonicClock {
+    origin: Instant,
+}
+
+impl Default for MonotonicClock {
+    fn default() -> Self {
+        Self { origin: Instant::now() }
+    }
+}
+
+impl Clock for MonotonicClock {
+    fn now(&self) -> Nanos {
+        self.origin.elapsed().as_nanos() as Nanos
+    }
+    fn sleep_until(&mut self, t: Nanos) {
+        let now = self.now();
+        if t > now {
+            std::thread::sleep(std::time::Duration::from_nanos(t - now));
+        }
+    }
+}
+
+/// The latest value published by an I/O thread, read without blocking.
+///
+/// The writer holds the lock only for a copy. The reader uses `try_lock`; when the writer holds it at that
+/// instant the reader gets the previous value it saw (at most one publication old), so it never waits.
+pub struct Latest<T: Copy> {
+    slot: Mutex<Option<T>>,
+    version: AtomicU64,
+}
+
+impl<T: Copy> Default for Latest<T> {
+    fn default() -> Self {
+        Self { slot: Mutex::new(None), version: AtomicU64::new(0) }
+    }
+}
+
+impl<T: Copy> Latest<T> {
+    /// Publishes a new value (I/O thread side).
+    pub fn publish(&self, value: T) {
+        let mut guard = self.slot.lock().unwrap_or_else(|p| p.into_inner());
+        *guard = Some(value);
+        self.version.fetch_add(1, Ordering::Release);
+    }
+
+    /// Forgets the value (e.g. on reconnection).
+    pub fn clear(&self) {
+        let mut guard = self.slot.lock().unwrap_or_else(|p| p.into_inner());
+        *guard = None;
+        self.version.fetch_add(1, Ordering::Release);
+    }
+
+    /// Number of publications so far.
+    pub fn version(&self) -> u64 {
+        self.version.load(Ordering::Acquire)
+    }
+
+    /// Reads the latest value into `cache` without blocking; returns the value (possibly `cache`'s previous
+    /// content when the writer is mid-copy).
+    pub fn read(&self, cache: &mut Option<T>) -> Option<T> {
+        match self.slot.try_lock() {
+            Ok(guard) => *cache = *guard,
+            Err(TryLockError::Poisoned(p)) => *cache = *p.into_inner(),
+            Err(TryLockError::WouldBlock) => {}
+        }
+        *cache
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latest_reads_what_was_published_and_forgets_on_clear() {
+        let l = Latest::<u32>::default();
+        let mut cache = None;
+        assert_eq!(l.read(&mut cache), None);
+        l.publish(7);
+        l.publish(9);
+        assert_eq!(l.read(&mut cache), Some(9));
+        assert_eq!(l.version(), 2);
+        l.clear();
+        assert_eq!(l.read(&mut cache), None);
+    }
+
+    #[test]
+    fn latest_falls_back_to_cache_while_writer_holds_lock() {
+        let l = Latest::<u32>::default();
+        let mut cache = None;
+        l.publish(1);
+        assert_eq!(l.read(&mut cache), Some(1));
+        let _held = l.slot.lock().unwrap();
+        // The writer "holds" the slot: the read must not block and must return the cached value.
+        assert_eq!(l.read(&mut cache), Some(1));
+    }
+}
