@@ -1,0 +1,233 @@
+//! The RTDE client against the loopback controller simulator, over a real 127.0.0.1 socket.
+//! Every wait is bounded by a generous deadline; assertions are on values, counters and orderings.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{UnitQuaternion, Vector3};
+use swab_agent::drivers::rtde::{RtdeArm, RtdeConfig, RtdeSimConfig, RtdeSimServer};
+use swab_agent::drivers::MonotonicClock;
+use swab_agent::hal::{Arm, ArmError, ArmState, Pose, RobotMode, SafetyMode};
+
+/// A kinematic arm: the TCP tracks the last servo target with a first-order lag (tau = 20 ms) on wall
+/// time; protective stops latch until `clear_stop`.
+struct KinematicArm {
+    origin: Instant,
+    last: Instant,
+    pose: Pose,
+    target: Pose,
+    safety: SafetyMode,
+    servo_calls: u64,
+}
+
+impl KinematicArm {
+    fn new(start: Pose) -> Self {
+        let now = Instant::now();
+        Self { origin: now, last: now, pose: start, target: start, safety: SafetyMode::Normal, servo_calls: 0 }
+    }
+}
+
+impl Arm for KinematicArm {
+    fn read_state(&mut self) -> Result<ArmState, ArmError> {
+        let now = Instant::now();
+        let dt = now.duration_since(self.last).as_secs_f64();
+        self.last = now;
+        if self.safety.allows_motion() {
+            let a = (dt / 0.020).min(1.0);
+            self.pose.position += (self.target.position - self.pose.position) * a;
+            self.pose.orientation = self.pose.orientation.slerp(&self.target.orientation, a);
+        }
+        Ok(ArmState {
+            stamp: now.duration_since(self.origin).as_nanos() as u64,
+            tcp: self.pose,
+            joints: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
+            robot_mode: RobotMode::Running,
+            safety_mode: self.safety,
+        })
+    }
+    fn servo(&mut self, target: &Pose) -> Result<(), ArmError> {
+        if !self.safety.allows_motion() {
+            return Err(ArmError::Stopped);
+        }
+        self.servo_calls += 1;
+        self.target = *target;
+        Ok(())
+    }
+    fn protective_stop(&mut self) -> Result<(), ArmError> {
+        self.safety = SafetyMode::ProtectiveStop;
+        Ok(())
+    }
+    fn clear_stop(&mut self) -> Result<(), ArmError> {
+        self.safety = SafetyMode::Normal;
+        Ok(())
+    }
+}
+
+fn home() -> Pose {
+    Pose::new(Vector3::new(0.40, -0.10, 0.30), UnitQuaternion::from_euler_angles(3.1, 0.05, 0.0))
+}
+
+fn sim(window_ms: u64) -> RtdeSimServer<KinematicArm> {
+    let mut cfg = RtdeSimConfig::default();
+    cfg.watchdog_window = Duration::from_millis(window_ms);
+    RtdeSimServer::spawn(KinematicArm::new(home()), cfg).expect("bind the loopback simulator")
+}
+
+fn client(server: &RtdeSimServer<KinematicArm>) -> RtdeArm {
+    let mut cfg = RtdeConfig::new(server.addr());
+    // Generous staleness for a loaded 2-core CI machine; the stall test below shortens it.
+    cfg.stale_after = Duration::from_millis(200);
+    RtdeArm::connect(cfg, MonotonicClock::default()).expect("handshake with the simulator")
+}
+
+/// Polls `f` every millisecond until it returns Some, or panics after `secs` seconds.
+fn wait_for<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+#[test]
+fn handshake_reports_controller_version_and_streams_state() {
+    let server = sim(1000);
+    let mut arm = client(&server);
+    let v = arm.controller_version().expect("version from the handshake");
+    assert_eq!((v.major, v.minor), (5, 15));
+    let s = wait_for(5, "a first state", || arm.read_state().ok());
+    // The pose went through the rotation-vector encoding both ways: equal to rounding (1e-9 m / rad).
+    assert!((s.tcp.position - home().position).norm() < 1e-9);
+    assert!(s.tcp.orientation.angle_to(&home().orientation) < 1e-9);
+    assert_eq!(s.robot_mode, RobotMode::Running);
+    assert_eq!(s.safety_mode, SafetyMode::Normal);
+    // Stamps are monotonic over many packages.
+    let mut last = s.stamp;
+    let first_count = arm.stats().packages;
+    wait_for(5, "50 more packages", || (arm.stats().packages >= first_count + 50).then_some(()));
+    for _ in 0..20 {
+        let s = arm.read_state().expect("fresh state");
+        assert!(s.stamp >= last, "stamp went back: {} < {last}", s.stamp);
+        last = s.stamp;
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert_eq!(arm.stats().bad_packages, 0);
+}
+
+#[test]
+fn servo_target_in_pose_out() {
+    let server = sim(1000);
+    let mut arm = client(&server);
+    wait_for(5, "a first state", || arm.read_state().ok());
+    let target = Pose::new(
+        Vector3::new(0.45, -0.05, 0.25),
+        UnitQuaternion::from_euler_angles(3.1, 0.05, 0.0),
+    )
+    .with_roll_increment(&Vector3::y_axis(), 0.1);
+    // Stream the target as the loop would; the kinematic arm converges with tau = 20 ms.
+    let reached = wait_for(5, "the TCP to reach the target", || {
+        arm.servo(&target).ok()?;
+        let s = arm.read_state().ok()?;
+        let close = (s.tcp.position - target.position).norm() < 1e-4
+            && s.tcp.orientation.angle_to(&target.orientation) < 1e-4;
+        std::thread::sleep(Duration::from_millis(2));
+        close.then_some(s)
+    });
+    assert!((reached.tcp.position - target.position).norm() < 1e-4);
+    assert!(server.with_arm(|a| a.servo_calls) > 0);
+    let snap = arm.snapshot().unwrap();
+    assert!(snap.script_applied > 0, "the script echoes the applied counter");
+    assert!(arm.stats().servo_packages >= server.stats().inputs_applied);
+    // Non-finite targets never leave the driver.
+    let mut bad = target;
+    bad.position.x = f64::NAN;
+    assert_eq!(arm.servo(&bad), Err(ArmError::Rejected));
+}
+
+#[test]
+fn dropped_connection_reconnects_and_resumes() {
+    let server = sim(5000);
+    let mut arm = client(&server);
+    wait_for(5, "a first state", || arm.read_state().ok());
+    assert_eq!(server.stats().clients, 1);
+    server.drop_client();
+    // The driver notices the loss (Disconnected or a stale Timeout), then comes back on a new connection.
+    wait_for(5, "the loss to be seen", || arm.read_state().err());
+    let s = wait_for(5, "a state on the second connection", || {
+        let s = arm.read_state().ok()?;
+        (arm.snapshot()?.connection >= 2).then_some(s)
+    });
+    assert_eq!(s.safety_mode, SafetyMode::Normal);
+    assert!(arm.stats().connections >= 2);
+    assert!(server.stats().clients >= 2);
+    wait_for(5, "servo accepted after reconnection", || arm.servo(&home()).ok());
+}
+
+#[test]
+fn stalled_stream_is_visible_as_timeout_and_frozen_stamps() {
+    let server = sim(5000);
+    let mut cfg = RtdeConfig::new(server.addr());
+    cfg.stale_after = Duration::from_millis(30);
+    cfg.reconnect_after_silence = Duration::from_secs(30);
+    let mut arm = RtdeArm::connect(cfg, MonotonicClock::default()).unwrap();
+    wait_for(5, "a first state", || arm.read_state().ok());
+    server.set_stalled(true);
+    let err = wait_for(5, "the stall to be reported", || arm.read_state().err());
+    assert_eq!(err, ArmError::Timeout);
+    // The last snapshot's stamp no longer advances while stalled.
+    let frozen = arm.snapshot().unwrap().state.stamp;
+    std::thread::sleep(Duration::from_millis(20));
+    assert_eq!(arm.snapshot().unwrap().state.stamp, frozen);
+    assert_eq!(arm.read_state(), Err(ArmError::Timeout));
+    server.set_stalled(false);
+    let s = wait_for(5, "the stream to resume", || arm.read_state().ok());
+    assert!(s.stamp > frozen);
+    assert_eq!(arm.stats().connections, 1, "a stall shorter than reconnect_after_silence keeps the link");
+}
+
+#[test]
+fn protective_stop_is_reported_as_safety_mode_and_latches() {
+    let server = sim(5000);
+    let mut arm = client(&server);
+    wait_for(5, "a first state", || arm.read_state().ok());
+    wait_for(5, "a servo accepted", || arm.servo(&home()).ok());
+    arm.protective_stop().expect("stop request sent");
+    let s = wait_for(5, "the stop to be reported", || {
+        arm.read_state().ok().filter(|s| s.safety_mode == SafetyMode::ProtectiveStop)
+    });
+    assert!(!s.safety_mode.allows_motion());
+    assert_eq!(server.stats().stops_requested, 1);
+    assert_eq!(arm.servo(&home()), Err(ArmError::Stopped));
+    // The operator has not cleared it yet: the driver refuses to clear its latch.
+    assert_eq!(arm.clear_stop(), Err(ArmError::Stopped));
+    server.with_arm(|a| a.clear_stop()).unwrap();
+    wait_for(5, "the driver to release its latch", || arm.clear_stop().ok());
+    wait_for(5, "servo accepted again", || arm.servo(&home()).ok());
+}
+
+#[test]
+fn dead_agent_trips_the_watchdog_into_a_protective_stop() {
+    let server = sim(100);
+    let mut arm = client(&server);
+    wait_for(5, "a first state", || arm.read_state().ok());
+    // A few updates arm the watchdog, then the agent goes silent.
+    wait_for(5, "a servo accepted", || arm.servo(&home()).ok());
+    let s = wait_for(5, "the watchdog to trip", || {
+        arm.read_state().ok().filter(|s| s.safety_mode == SafetyMode::ProtectiveStop)
+    });
+    assert_eq!(s.safety_mode, SafetyMode::ProtectiveStop);
+    assert_eq!(server.stats().watchdog_trips, 1);
+    assert_eq!(arm.servo(&home()), Err(ArmError::Stopped));
+    assert_eq!(arm.snapshot().unwrap().runtime_state, 1, "the program is stopped");
+}
+
+#[test]
+fn connecting_to_a_closed_port_fails_with_a_typed_error() {
+    // Bind then drop a listener to get a loopback port nobody serves.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let cfg = RtdeConfig::new(format!("127.0.0.1:{port}").parse().unwrap());
+    let err = RtdeArm::connect(cfg, MonotonicClock::default()).err().expect("no server");
+    assert!(matches!(err, swab_agent::drivers::DriverError::Io { .. }), "{err:?}");
+}
