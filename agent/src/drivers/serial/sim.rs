@@ -1,0 +1,235 @@
+//! Simulators of the FSR microcontroller (~1 kHz ADC samples) and the pad (100 Hz 16x16 scans), writing
+//! the real framing to a pseudo-terminal, with fault injection for tests: corrupt and truncated frames,
+//! sequence gaps, line noise, out-of-range values, and silence.
+
+use std::collections::VecDeque;
+use std::io::Write;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use super::frame::{self, PAD_PAYLOAD};
+use super::port::Pty;
+use crate::drivers::DriverError;
+use crate::hal::PAD_CELLS;
+
+/// A fault applied to the next frame the simulator sends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Injection {
+    /// Flip a payload bit after the CRC was computed.
+    Corrupt,
+    /// Send only the first half of the frame.
+    Truncate,
+    /// Skip this many sequence numbers (frames "lost" by the device).
+    SkipSeq(u32),
+    /// Send this many noise bytes (never containing a sync byte) before the frame.
+    Noise(usize),
+    /// A frame with a valid CRC but an impossible value (FSR: ADC count 4096; pad: unknown kind).
+    OutOfRange,
+}
+
+/// Simulator counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SimStats {
+    /// Intact frames written.
+    pub sent: u64,
+    /// Frames written with an injected fault.
+    pub injected: u64,
+    /// Frames not written because nobody drained the pty.
+    pub overflowed: u64,
+}
+
+#[derive(Default)]
+struct Shared {
+    queue: Mutex<VecDeque<Injection>>,
+    paused: AtomicBool,
+    shutdown: AtomicBool,
+    sent: AtomicU64,
+    injected: AtomicU64,
+    overflowed: AtomicU64,
+}
+
+type PayloadFn = Box<dyn FnMut(u32, &mut Vec<u8>) + Send>;
+
+/// A device simulator thread writing frames of one kind to a pty.
+pub struct DeviceSim {
+    path: String,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl DeviceSim {
+    fn spawn(kind: u8, period: Duration, payload: PayloadFn) -> Result<Self, DriverError> {
+        if period.is_zero() {
+            return Err(DriverError::InvalidConfig { field: "period", reason: "must be > 0".into() });
+        }
+        let pty = Pty::open()?;
+        let path = pty.path().to_string();
+        let shared = Arc::new(Shared::default());
+        let s2 = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("serial-sim".into())
+            .spawn(move || run(pty, kind, period, payload, s2))
+            .map_err(|e| DriverError::io("spawning a device simulator", &e))?;
+        Ok(Self { path, shared, thread: Some(thread) })
+    }
+
+    /// The pty slave path a driver opens.
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// Queues a fault for the next frame.
+    pub fn inject(&self, i: Injection) {
+        self.shared.queue.lock().unwrap_or_else(|p| p.into_inner()).push_back(i);
+    }
+
+    /// True once every queued fault has been sent.
+    pub fn injections_done(&self) -> bool {
+        self.shared.queue.lock().unwrap_or_else(|p| p.into_inner()).is_empty()
+    }
+
+    /// Silences (true) or resumes (false) the device; the sequence keeps counting while silent only by
+    /// the frames actually sent (a paused device sends nothing and skips nothing).
+    pub fn set_paused(&self, paused: bool) {
+        self.shared.paused.store(paused, Ordering::Release);
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> SimStats {
+        SimStats {
+            sent: self.shared.sent.load(Ordering::Relaxed),
+            injected: self.shared.injected.load(Ordering::Relaxed),
+            overflowed: self.shared.overflowed.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl Drop for DeviceSim {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The FSR microcontroller: one 12-bit ADC sample per period (default 1 ms).
+pub struct FsrSimulator;
+
+impl FsrSimulator {
+    /// Spawns the device; `adc(seq)` gives the count for each sequence number (masked to 12 bits).
+    pub fn spawn(period: Duration, adc: impl Fn(u32) -> u16 + Send + 'static) -> Result<DeviceSim, DriverError> {
+        DeviceSim::spawn(
+            frame::KIND_FSR,
+            period,
+            Box::new(move |seq, out| out.extend_from_slice(&(adc(seq) & 0x0FFF).to_le_bytes())),
+        )
+    }
+}
+
+/// The pad: one 16x16 scan of 12-bit values per period (default 10 ms).
+pub struct PadSimulator;
+
+impl PadSimulator {
+    /// Spawns the device; `scan(seq, cells)` fills each frame (values masked to 12 bits).
+    pub fn spawn(
+        period: Duration,
+        scan: impl Fn(u32, &mut [[u16; PAD_CELLS]; PAD_CELLS]) + Send + 'static,
+    ) -> Result<DeviceSim, DriverError> {
+        let mut cells = [[0u16; PAD_CELLS]; PAD_CELLS];
+        let mut packed = [0u8; PAD_PAYLOAD];
+        DeviceSim::spawn(
+            frame::KIND_PAD,
+            period,
+            Box::new(move |seq, out| {
+                scan(seq, &mut cells);
+                frame::pack12(&cells, &mut packed);
+                out.extend_from_slice(&packed);
+            }),
+        )
+    }
+}
+
+/// Writes all of `buf` to the non-blocking master. `Ok(false)`: the pty was full before the first byte
+/// (the frame is dropped, as a device's full USB buffer would); a started frame is always finished.
+fn write_frame(w: &mut std::fs::File, mut buf: &[u8], shared: &Shared) -> bool {
+    let mut started = false;
+    let deadline = Instant::now() + Duration::from_millis(200);
+    while !buf.is_empty() {
+        match w.write(buf) {
+            Ok(n) => {
+                started = true;
+                buf = &buf[n..];
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                if !started || Instant::now() > deadline || shared.shutdown.load(Ordering::Acquire) {
+                    return started;
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            Err(_) => return started,
+        }
+    }
+    true
+}
+
+fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared: Arc<Shared>) {
+    let mut seq: u32 = 0;
+    let mut body = Vec::with_capacity(PAD_PAYLOAD);
+    let mut out = Vec::with_capacity(PAD_PAYLOAD + 16);
+    let mut next = Instant::now();
+    while !shared.shutdown.load(Ordering::Acquire) {
+        let now = Instant::now();
+        if now < next {
+            std::thread::sleep((next - now).min(Duration::from_millis(2)));
+            continue;
+        }
+        next += period;
+        if now > next + period * 20 {
+            // Far behind on a loaded machine: resume the cadence rather than bursting.
+            next = now + period;
+        }
+        if shared.paused.load(Ordering::Acquire) {
+            continue;
+        }
+        let inj = shared.queue.lock().unwrap_or_else(|p| p.into_inner()).pop_front();
+        if let Some(Injection::SkipSeq(n)) = inj {
+            seq = seq.wrapping_add(n);
+        }
+        body.clear();
+        payload(seq, &mut body);
+        let mut frame_kind = kind;
+        if inj == Some(Injection::OutOfRange) {
+            if kind == frame::KIND_FSR {
+                body.clear();
+                body.extend_from_slice(&4096u16.to_le_bytes());
+            } else {
+                frame_kind = 0x7E;
+            }
+        }
+        frame::encode_frame(&mut out, frame_kind, seq, &body);
+        match inj {
+            Some(Injection::Corrupt) => out[frame::HEADER_LEN] ^= 0x10,
+            Some(Injection::Truncate) => out.truncate(out.len() / 2),
+            Some(Injection::Noise(n)) => {
+                // 0x00..: never the sync byte 0xA5.
+                let noise: Vec<u8> = (0..n).map(|i| (i % 0x80) as u8).collect();
+                out.splice(0..0, noise);
+            }
+            _ => {}
+        }
+        if write_frame(&mut pty.master, &out, &shared) {
+            match inj {
+                Some(Injection::Corrupt | Injection::Truncate | Injection::OutOfRange) => {
+                    shared.injected.fetch_add(1, Ordering::Relaxed)
+                }
+                _ => shared.sent.fetch_add(1, Ordering::Relaxed),
+            };
+        } else {
+            shared.overflowed.fetch_add(1, Ordering::Relaxed);
+        }
+        seq = seq.wrapping_add(1);
+    }
+}
