@@ -314,7 +314,8 @@ fn read_loop<T: Sample>(
         };
         let lost = match port::wait_readable(f.as_raw_fd(), Duration::from_millis(2)) {
             Ok(true) => match f.read(dec.spare()) {
-                Ok(0) => false,
+                // Readable yet nothing to read: the line hung up (a tty's end of file).
+                Ok(0) => true,
                 Ok(n) => {
                     dec.commit(n);
                     last_byte = Instant::now();

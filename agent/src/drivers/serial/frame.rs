@@ -108,6 +108,27 @@ fn find_sync(buf: &[u8]) -> Option<usize> {
     buf.windows(2).position(|w| w == SYNC)
 }
 
+/// The first position at or after `from` where a sync begins with a plausible header (known kind and its
+/// length), or with too few bytes yet to tell. Payload bytes can mimic the sync pattern; requiring a
+/// plausible header keeps such false syncs from being taken for the next frame.
+/// Only syncs starting before `limit - 1` (both bytes before `limit`) count.
+fn find_frame_start(f: &[u8], from: usize, limit: usize) -> Option<usize> {
+    let limit = limit.min(f.len());
+    let mut p = from;
+    while p + 1 < limit {
+        let q = p + find_sync(&f[p..limit])?;
+        if q + HEADER_LEN > f.len() {
+            return Some(q);
+        }
+        let len = u16::from_le_bytes([f[q + 7], f[q + 8]]) as usize;
+        if payload_len(f[q + 2]) == Some(len) {
+            return Some(q);
+        }
+        p = q + 1;
+    }
+    None
+}
+
 impl FrameDecoder {
     /// A decoder buffering up to `capacity` bytes (at least two largest frames).
     pub fn with_capacity(capacity: usize) -> Self {
@@ -207,7 +228,7 @@ impl FrameDecoder {
         let total = HEADER_LEN + len + CRC_LEN;
         if f.len() < total {
             // A sync inside the awaited bytes means this frame was cut short.
-            if find_sync(&f[2..]).is_some() {
+            if find_frame_start(f, 2, f.len()).is_some() {
                 return Some(self.reject(f.len()));
             }
             return None;
@@ -228,8 +249,8 @@ impl FrameDecoder {
         let extent = extent.min(f.len());
         // A sync straddling the claimed end (starting at its last byte) also means "cut short".
         let upto = (extent + 1).min(f.len());
-        if let Some(p) = find_sync(&f[2..upto]) {
-            self.start += 2 + p;
+        if let Some(p) = find_frame_start(f, 2, upto) {
+            self.start += p;
             Decoded::Truncated
         } else if upto > extent {
             self.start += extent;
@@ -317,6 +338,24 @@ mod tests {
         assert_eq!(d.next_event(), None);
         assert_eq!(d.flush_partial(), Some(Decoded::Truncated));
         assert!(!d.has_partial());
+    }
+
+    #[test]
+    fn a_sync_pattern_inside_a_truncated_payload_is_not_taken_for_a_frame() {
+        let mut d = FrameDecoder::default();
+        let mut cells = [[0u16; 16]; 16];
+        // Cells 0 and 1 pack to bytes A5 5A ..: a false sync at payload offset 0.
+        cells[0][0] = 0xAA5;
+        cells[0][1] = 0x005;
+        let mut packed = [0u8; PAD_PAYLOAD];
+        pack12(&cells, &mut packed);
+        assert_eq!(&packed[..2], &SYNC);
+        let mut a = Vec::new();
+        encode_frame(&mut a, KIND_PAD, 1, &packed);
+        let mut b = Vec::new();
+        encode_frame(&mut b, KIND_PAD, 2, &packed);
+        d.push(&[&a[..100], &b[..]].concat());
+        assert_eq!(drain(&mut d), vec![Decoded::Truncated, Decoded::Frame { kind: KIND_PAD, seq: 2 }]);
     }
 
     #[test]

@@ -25,7 +25,7 @@ pub enum Injection {
     SkipSeq(u32),
     /// Send this many noise bytes (never containing a sync byte) before the frame.
     Noise(usize),
-    /// A frame with a valid CRC but an impossible value (FSR: ADC count 4096; pad: unknown kind).
+    /// A frame with a valid CRC but impossible content (FSR: ADC count 4096; pad: an FSR frame).
     OutOfRange,
 }
 
@@ -206,7 +206,10 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
                 body.clear();
                 body.extend_from_slice(&4096u16.to_le_bytes());
             } else {
-                frame_kind = 0x7E;
+                // A well-formed frame of the other device's kind: valid CRC, wrong device.
+                frame_kind = frame::KIND_FSR;
+                body.clear();
+                body.extend_from_slice(&100u16.to_le_bytes());
             }
         }
         frame::encode_frame(&mut out, frame_kind, seq, &body);
