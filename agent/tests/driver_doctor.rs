@@ -82,9 +82,12 @@ fn doctor_reports_modes_rates_counters_and_calibration() {
 
     let problems = report.problems();
     assert!(problems.iter().any(|p| p.contains("ProtectiveStop")), "{problems:?}");
-    assert!(problems.iter().any(|p| p.contains("fsr: 4 frames lost or damaged")), "2 corrupt + 2 sequence gaps: {problems:?}");
+    assert!(
+        problems.iter().any(|p| p.contains("fsr: 4 frames lost or damaged")),
+        "2 corrupt + 2 sequence gaps: {problems:?}"
+    );
     assert!(problems.iter().any(|p| p.contains("pad: no calibration")), "{problems:?}");
-    assert!(text.contains("robot mode Some(Running), safety Some(ProtectiveStop)"), "{text}");
+    assert!(text.contains("robot mode Running, safety ProtectiveStop"), "{text}");
     assert!(text.contains("calibration: 2-point table"), "{text}");
     assert!(text.contains("verdict:"), "{text}");
 }

@@ -22,7 +22,14 @@ struct KinematicArm {
 impl KinematicArm {
     fn new(start: Pose) -> Self {
         let now = Instant::now();
-        Self { origin: now, last: now, pose: start, target: start, safety: SafetyMode::Normal, servo_calls: 0 }
+        Self {
+            origin: now,
+            last: now,
+            pose: start,
+            target: start,
+            safety: SafetyMode::Normal,
+            servo_calls: 0,
+        }
     }
 }
 
@@ -121,11 +128,9 @@ fn servo_target_in_pose_out() {
     let server = sim(1000);
     let mut arm = client(&server);
     wait_for(5, "a first state", || arm.read_state().ok());
-    let target = Pose::new(
-        Vector3::new(0.45, -0.05, 0.25),
-        UnitQuaternion::from_euler_angles(3.1, 0.05, 0.0),
-    )
-    .with_roll_increment(&Vector3::y_axis(), 0.1);
+    let target =
+        Pose::new(Vector3::new(0.45, -0.05, 0.25), UnitQuaternion::from_euler_angles(3.1, 0.05, 0.0))
+            .with_roll_increment(&Vector3::y_axis(), 0.1);
     // Stream the target as the loop would; the kinematic arm converges with tau = 20 ms.
     let reached = wait_for(5, "the TCP to reach the target", || {
         arm.servo(&target).ok()?;

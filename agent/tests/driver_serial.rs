@@ -3,7 +3,9 @@
 
 use std::time::{Duration, Instant};
 
-use swab_agent::drivers::serial::{FsrSerial, FsrSimulator, Injection, PadSerial, PadSimulator, SerialConfig};
+use swab_agent::drivers::serial::{
+    FsrSerial, FsrSimulator, Injection, PadSerial, PadSimulator, SerialConfig,
+};
 use swab_agent::drivers::MonotonicClock;
 use swab_agent::hal::{Clock, ForceCell, PressurePad, SensorError, PAD_CELLS};
 
@@ -170,7 +172,8 @@ fn pad_frames_arrive_intact_and_faults_are_skipped() {
 
 #[test]
 fn pad_staleness_window_covers_one_frame_period_plus_three_cycles() {
-    let sim = PadSimulator::spawn(Duration::from_millis(10), |_, cells| cells[0][0] = 1).expect("pty simulator");
+    let sim =
+        PadSimulator::spawn(Duration::from_millis(10), |_, cells| cells[0][0] = 1).expect("pty simulator");
     let cfg = SerialConfig::pad(sim.path());
     assert_eq!(cfg.stale_after, Duration::from_millis(16));
     let mut pad = PadSerial::open(cfg, MonotonicClock::default()).expect("open the pty slave");
@@ -182,6 +185,9 @@ fn pad_staleness_window_covers_one_frame_period_plus_three_cycles() {
 
 #[test]
 fn opening_a_missing_device_is_a_typed_error() {
-    let err = FsrSerial::open(SerialConfig::fsr("/nonexistent/ttyFSR"), MonotonicClock::default()).err().unwrap();
-    assert!(matches!(err, swab_agent::drivers::DriverError::Serial { ref path, .. } if path == "/nonexistent/ttyFSR"));
+    let err =
+        FsrSerial::open(SerialConfig::fsr("/nonexistent/ttyFSR"), MonotonicClock::default()).err().unwrap();
+    assert!(
+        matches!(err, swab_agent::drivers::DriverError::Serial { ref path, .. } if path == "/nonexistent/ttyFSR")
+    );
 }

@@ -24,7 +24,10 @@ impl ForceCalibration {
     /// forces non-decreasing.
     pub fn new(points: &[(f64, f64)]) -> Result<Self, DriverError> {
         if points.len() < 2 {
-            return Err(DriverError::BadCalibrationTable { index: points.len(), reason: "needs at least two points" });
+            return Err(DriverError::BadCalibrationTable {
+                index: points.len(),
+                reason: "needs at least two points",
+            });
         }
         for (i, &(x, y)) in points.iter().enumerate() {
             if !x.is_finite() || !y.is_finite() {
@@ -33,10 +36,16 @@ impl ForceCalibration {
             if i > 0 {
                 let (px, py) = points[i - 1];
                 if x <= px {
-                    return Err(DriverError::BadCalibrationTable { index: i, reason: "ADC counts must strictly increase" });
+                    return Err(DriverError::BadCalibrationTable {
+                        index: i,
+                        reason: "ADC counts must strictly increase",
+                    });
                 }
                 if y < py {
-                    return Err(DriverError::BadCalibrationTable { index: i, reason: "force decreases as the count rises" });
+                    return Err(DriverError::BadCalibrationTable {
+                        index: i,
+                        reason: "force decreases as the count rises",
+                    });
                 }
             }
         }
@@ -48,14 +57,21 @@ impl ForceCalibration {
 
     /// Parses a CSV table with a header and columns `adc,newtons`.
     pub fn from_csv(text: &str) -> Result<Self, DriverError> {
-        let mut rd = csv::ReaderBuilder::new().has_headers(true).trim(csv::Trim::All).from_reader(text.as_bytes());
+        let mut rd =
+            csv::ReaderBuilder::new().has_headers(true).trim(csv::Trim::All).from_reader(text.as_bytes());
         let mut pts = Vec::new();
         for (i, rec) in rd.records().enumerate() {
-            let rec = rec.map_err(|_| DriverError::BadCalibrationTable { index: i, reason: "unreadable CSV row" })?;
+            let rec =
+                rec.map_err(|_| DriverError::BadCalibrationTable { index: i, reason: "unreadable CSV row" })?;
             let field = |k: usize| rec.get(k).and_then(|s| s.parse::<f64>().ok());
             match (field(0), field(1)) {
                 (Some(a), Some(n)) => pts.push((a, n)),
-                _ => return Err(DriverError::BadCalibrationTable { index: i, reason: "row is not `adc,newtons` numbers" }),
+                _ => {
+                    return Err(DriverError::BadCalibrationTable {
+                        index: i,
+                        reason: "row is not `adc,newtons` numbers",
+                    })
+                }
             }
         }
         Self::new(&pts)
@@ -74,7 +90,10 @@ impl ForceCalibration {
         let h10 = t3 - 2.0 * t2 + t;
         let h01 = -2.0 * t3 + 3.0 * t2;
         let h11 = t3 - t2;
-        h00 * self.newtons[k] + h10 * h * self.slopes[k] + h01 * self.newtons[k + 1] + h11 * h * self.slopes[k + 1]
+        h00 * self.newtons[k]
+            + h10 * h * self.slopes[k]
+            + h01 * self.newtons[k + 1]
+            + h11 * h * self.slopes[k + 1]
     }
 
     /// True when `adc` lies inside the characterised range.
@@ -149,14 +168,25 @@ impl PadCalibration {
     }
 
     /// Validates: gains finite and >= 0, offsets finite within the 12-bit range.
-    pub fn new(gain: [[f64; PAD_CELLS]; PAD_CELLS], offset: [[f64; PAD_CELLS]; PAD_CELLS]) -> Result<Self, DriverError> {
+    pub fn new(
+        gain: [[f64; PAD_CELLS]; PAD_CELLS],
+        offset: [[f64; PAD_CELLS]; PAD_CELLS],
+    ) -> Result<Self, DriverError> {
         for r in 0..PAD_CELLS {
             for c in 0..PAD_CELLS {
                 if !(gain[r][c].is_finite() && gain[r][c] >= 0.0) {
-                    return Err(DriverError::BadPadCalibration { row: r, col: c, reason: "gain must be finite and >= 0" });
+                    return Err(DriverError::BadPadCalibration {
+                        row: r,
+                        col: c,
+                        reason: "gain must be finite and >= 0",
+                    });
                 }
                 if !(offset[r][c].is_finite() && (0.0..=4095.0).contains(&offset[r][c])) {
-                    return Err(DriverError::BadPadCalibration { row: r, col: c, reason: "offset must be within 0..=4095" });
+                    return Err(DriverError::BadPadCalibration {
+                        row: r,
+                        col: c,
+                        reason: "offset must be within 0..=4095",
+                    });
                 }
             }
         }
@@ -167,10 +197,18 @@ impl PadCalibration {
     /// of `load_per_cell` (gain = load / (loaded - offset)). A cell that does not respond is an error.
     pub fn fit(unloaded: &[PadFrame], loaded: &[PadFrame], load_per_cell: f64) -> Result<Self, DriverError> {
         if unloaded.is_empty() || loaded.is_empty() {
-            return Err(DriverError::BadPadCalibration { row: 0, col: 0, reason: "needs unloaded and loaded frames" });
+            return Err(DriverError::BadPadCalibration {
+                row: 0,
+                col: 0,
+                reason: "needs unloaded and loaded frames",
+            });
         }
         if !(load_per_cell.is_finite() && load_per_cell > 0.0) {
-            return Err(DriverError::BadPadCalibration { row: 0, col: 0, reason: "reference load must be finite and > 0" });
+            return Err(DriverError::BadPadCalibration {
+                row: 0,
+                col: 0,
+                reason: "reference load must be finite and > 0",
+            });
         }
         let mean = |frames: &[PadFrame], r: usize, c: usize| {
             frames.iter().map(|f| f64::from(f.cells[r][c])).sum::<f64>() / frames.len() as f64
@@ -182,7 +220,11 @@ impl PadCalibration {
                 let (z, l) = (mean(unloaded, r, c), mean(loaded, r, c));
                 // Under one count of response the cell is dead or disconnected, not just insensitive.
                 if l - z < 1.0 {
-                    return Err(DriverError::BadPadCalibration { row: r, col: c, reason: "cell does not respond to the load" });
+                    return Err(DriverError::BadPadCalibration {
+                        row: r,
+                        col: c,
+                        reason: "cell does not respond to the load",
+                    });
                 }
                 offset[r][c] = z;
                 gain[r][c] = load_per_cell / (l - z);
@@ -193,9 +235,9 @@ impl PadCalibration {
 
     /// Calibrated cell values into `out` (no allocation).
     pub fn apply(&self, frame: &PadFrame, out: &mut [[f64; PAD_CELLS]; PAD_CELLS]) {
-        for r in 0..PAD_CELLS {
-            for c in 0..PAD_CELLS {
-                out[r][c] = self.gain[r][c] * (f64::from(frame.cells[r][c]) - self.offset[r][c]).max(0.0);
+        for (r, row) in out.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = self.gain[r][c] * (f64::from(frame.cells[r][c]) - self.offset[r][c]).max(0.0);
             }
         }
     }
@@ -215,8 +257,15 @@ mod tests {
 
     /// A sponge-like curve: flat start (under-registration), steep end (over-registration).
     fn sponge() -> ForceCalibration {
-        ForceCalibration::new(&[(0.0, 0.0), (400.0, 0.5), (1200.0, 2.0), (2500.0, 6.0), (3500.0, 9.0), (4095.0, 10.0)])
-            .unwrap()
+        ForceCalibration::new(&[
+            (0.0, 0.0),
+            (400.0, 0.5),
+            (1200.0, 2.0),
+            (2500.0, 6.0),
+            (3500.0, 9.0),
+            (4095.0, 10.0),
+        ])
+        .unwrap()
     }
 
     #[test]
@@ -256,9 +305,15 @@ mod tests {
     #[test]
     fn bad_tables_name_the_point() {
         let e = ForceCalibration::new(&[(0.0, 0.0), (10.0, 1.0), (10.0, 2.0)]).unwrap_err();
-        assert_eq!(e, DriverError::BadCalibrationTable { index: 2, reason: "ADC counts must strictly increase" });
+        assert_eq!(
+            e,
+            DriverError::BadCalibrationTable { index: 2, reason: "ADC counts must strictly increase" }
+        );
         let e = ForceCalibration::new(&[(0.0, 1.0), (10.0, 0.5)]).unwrap_err();
-        assert_eq!(e, DriverError::BadCalibrationTable { index: 1, reason: "force decreases as the count rises" });
+        assert_eq!(
+            e,
+            DriverError::BadCalibrationTable { index: 1, reason: "force decreases as the count rises" }
+        );
         let e = ForceCalibration::new(&[(0.0, f64::NAN), (10.0, 0.5)]).unwrap_err();
         assert!(matches!(e, DriverError::BadCalibrationTable { index: 0, .. }));
         assert!(ForceCalibration::new(&[(0.0, 0.0)]).is_err());

@@ -101,13 +101,16 @@ impl DoctorReport {
             Probe::Failed(e) => p.push(format!("arm: {e}")),
             Probe::Seen(a) => {
                 if a.robot_mode != Some(RobotMode::Running) {
-                    p.push(format!("arm: robot mode {:?}, needs Running", a.robot_mode));
+                    p.push(format!("arm: robot mode {}, needs Running", opt(a.robot_mode)));
                 }
                 if !a.safety_mode.is_some_and(|s| s.allows_motion()) {
-                    p.push(format!("arm: safety status {:?} does not allow motion", a.safety_mode));
+                    p.push(format!("arm: safety status {} does not allow motion", opt(a.safety_mode)));
                 }
                 if a.runtime_state != Some(super::rtde::proto::RUNTIME_PLAYING) {
-                    p.push(format!("arm: swab_servo.script not playing (runtime_state {:?})", a.runtime_state));
+                    p.push(format!(
+                        "arm: swab_servo.script not playing (runtime_state {})",
+                        opt(a.runtime_state)
+                    ));
                 }
                 if a.rate_hz < MIN_ARM_HZ {
                     p.push(format!("arm: {:.0} Hz RTDE rate, below {MIN_ARM_HZ:.0} Hz", a.rate_hz));
@@ -142,6 +145,10 @@ impl DoctorReport {
     }
 }
 
+fn opt<T: fmt::Debug>(v: Option<T>) -> String {
+    v.map_or_else(|| "unknown".into(), |x| format!("{x:?}"))
+}
+
 fn fmt_gap(d: Duration) -> String {
     format!("{:.1} ms", d.as_secs_f64() * 1e3)
 }
@@ -153,12 +160,17 @@ impl fmt::Display for DoctorReport {
             Probe::NotConfigured => writeln!(f, "arm:  not configured")?,
             Probe::Failed(e) => writeln!(f, "arm:  FAILED: {e}")?,
             Probe::Seen(a) => {
-                let v = a.controller.map_or("unknown".into(), |v| format!("{}.{}.{}.{}", v.major, v.minor, v.bugfix, v.build));
+                let v = a.controller.map_or("unknown".into(), |v| {
+                    format!("{}.{}.{}.{}", v.major, v.minor, v.bugfix, v.build)
+                });
                 writeln!(f, "arm:  UR controller {v}")?;
                 writeln!(
                     f,
-                    "      robot mode {:?}, safety {:?}, runtime state {:?}, script state {:?}",
-                    a.robot_mode, a.safety_mode, a.runtime_state, a.script_state
+                    "      robot mode {}, safety {}, runtime state {}, script state {}",
+                    opt(a.robot_mode),
+                    opt(a.safety_mode),
+                    opt(a.runtime_state),
+                    opt(a.script_state)
                 )?;
                 writeln!(
                     f,
@@ -180,7 +192,13 @@ impl fmt::Display for DoctorReport {
                 Probe::Failed(e) => writeln!(f, "{name}:  FAILED: {e}")?,
                 Probe::Seen(s) => {
                     let st = &s.stats;
-                    writeln!(f, "{name}:  {:.0} Hz, max gap {}, last {}", s.rate_hz, fmt_gap(s.max_gap), s.last_value)?;
+                    writeln!(
+                        f,
+                        "{name}:  {:.0} Hz, max gap {}, last {}",
+                        s.rate_hz,
+                        fmt_gap(s.max_gap),
+                        s.last_value
+                    )?;
                     writeln!(
                         f,
                         "      frames ok {}, corrupt {}, truncated {}, dropped {}, rejected {}, stale faults {}, failed reads {}",

@@ -258,7 +258,8 @@ impl RtdeArm {
                 Ok(())
             }
             Err(e) => {
-                let timed_out = matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut);
+                let timed_out =
+                    matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut);
                 // A partial write desynchronises the stream: hand the connection back to the supervisor.
                 let _ = conn.stream.shutdown(Shutdown::Both);
                 *guard = None;
@@ -381,7 +382,8 @@ fn handshake(
     send(&mut stream, &out, "requesting the controller version")?;
     let r = ps.expect(&mut stream, proto::GET_URCONTROL_VERSION, t, "controller version reply")?;
     let mut rd = Reader::new(&ps.bytes()[r], b'v');
-    let version = ControllerVersion { major: rd.u32()?, minor: rd.u32()?, bugfix: rd.u32()?, build: rd.u32()? };
+    let version =
+        ControllerVersion { major: rd.u32()?, minor: rd.u32()?, bugfix: rd.u32()?, build: rd.u32()? };
     shared.version.publish(version);
 
     // 'O': output recipe at the configured frequency.

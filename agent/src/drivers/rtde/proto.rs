@@ -302,62 +302,6 @@ pub fn pose_to_ur(p: &crate::hal::Pose) -> [f64; 6] {
     [p.position.x, p.position.y, p.position.z, r.x, r.y, r.z]
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn package_header_is_big_endian_and_counts_itself() {
-        let mut buf = Vec::new();
-        encode_package(&mut buf, REQUEST_PROTOCOL_VERSION, |b| b.extend_from_slice(&2u16.to_be_bytes()));
-        assert_eq!(buf, vec![0x00, 0x05, b'V', 0x00, 0x02]);
-        let (kind, payload, total) = split_package(&buf).unwrap().unwrap();
-        assert_eq!((kind, payload, total), (b'V', 3..5, 5));
-        assert_eq!(split_package(&buf[..4]).unwrap(), None);
-        assert_eq!(split_package(&[0, 2, b'V']), Err(DriverError::BadPackageSize { size: 2 }));
-    }
-
-    #[test]
-    fn recipe_reply_errors_name_the_variable() {
-        let names = ["timestamp", "actual_q", "bogus"];
-        let err = parse_recipe_types(&names, b"DOUBLE,VECTOR6D,NOT_FOUND").unwrap_err();
-        assert_eq!(err, DriverError::VariableNotFound { index: 2, name: "bogus".into() });
-        let err = parse_recipe_types(&names[..1], b"DOUBLE,INT32").unwrap_err();
-        assert_eq!(err, DriverError::RecipeLength { expected: 1, got: 2 });
-        let ok = parse_recipe_types(&names[..2], b"DOUBLE,VECTOR6D").unwrap();
-        assert_eq!(ok, vec![FieldType::Double, FieldType::Vector6d]);
-    }
-
-    #[test]
-    fn short_payload_names_package_and_length() {
-        let mut r = Reader::new(&[1, 2, 3], b'v');
-        assert_eq!(r.u32(), Err(DriverError::ShortPayload { package: 'v', len: 3, need: 4 }));
-    }
-
-    #[test]
-    fn pose_round_trips_through_rotation_vector() {
-        let v = [0.4, -0.1, 0.3, 0.2, -2.9, 0.4];
-        let back = pose_to_ur(&pose_from_ur(&v));
-        // Rotation vector of angle < pi is unique, so the round trip is exact to rounding (1e-12).
-        for (a, b) in v.iter().zip(back.iter()) {
-            assert!((a - b).abs() < 1e-12, "{v:?} vs {back:?}");
-        }
-    }
-
-    #[test]
-    fn mode_codes_round_trip() {
-        use crate::hal::{RobotMode, SafetyMode};
-        for m in [RobotMode::Running, RobotMode::Idle, RobotMode::PowerOff, RobotMode::Booting] {
-            assert_eq!(robot_mode_from_code(robot_mode_code(m)), m);
-        }
-        for s in [SafetyMode::Normal, SafetyMode::ProtectiveStop, SafetyMode::RobotEmergencyStop] {
-            assert_eq!(safety_mode_from_code(safety_mode_code(s)), s);
-        }
-        assert_eq!(robot_mode_from_code(-1), RobotMode::Disconnected);
-        assert_eq!(safety_mode_from_code(11), SafetyMode::Fault);
-    }
-}
-
 /// Incremental package reader over a byte stream: buffers partial reads, yields whole packages.
 /// The buffer is allocated once; payload ranges index into [`PackageStream::bytes`] and stay valid until
 /// the next [`PackageStream::fill`].
@@ -450,5 +394,61 @@ impl PackageStream {
                 Err(e) => return Err(DriverError::io(context, &e)),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn package_header_is_big_endian_and_counts_itself() {
+        let mut buf = Vec::new();
+        encode_package(&mut buf, REQUEST_PROTOCOL_VERSION, |b| b.extend_from_slice(&2u16.to_be_bytes()));
+        assert_eq!(buf, vec![0x00, 0x05, b'V', 0x00, 0x02]);
+        let (kind, payload, total) = split_package(&buf).unwrap().unwrap();
+        assert_eq!((kind, payload, total), (b'V', 3..5, 5));
+        assert_eq!(split_package(&buf[..4]).unwrap(), None);
+        assert_eq!(split_package(&[0, 2, b'V']), Err(DriverError::BadPackageSize { size: 2 }));
+    }
+
+    #[test]
+    fn recipe_reply_errors_name_the_variable() {
+        let names = ["timestamp", "actual_q", "bogus"];
+        let err = parse_recipe_types(&names, b"DOUBLE,VECTOR6D,NOT_FOUND").unwrap_err();
+        assert_eq!(err, DriverError::VariableNotFound { index: 2, name: "bogus".into() });
+        let err = parse_recipe_types(&names[..1], b"DOUBLE,INT32").unwrap_err();
+        assert_eq!(err, DriverError::RecipeLength { expected: 1, got: 2 });
+        let ok = parse_recipe_types(&names[..2], b"DOUBLE,VECTOR6D").unwrap();
+        assert_eq!(ok, vec![FieldType::Double, FieldType::Vector6d]);
+    }
+
+    #[test]
+    fn short_payload_names_package_and_length() {
+        let mut r = Reader::new(&[1, 2, 3], b'v');
+        assert_eq!(r.u32(), Err(DriverError::ShortPayload { package: 'v', len: 3, need: 4 }));
+    }
+
+    #[test]
+    fn pose_round_trips_through_rotation_vector() {
+        let v = [0.4, -0.1, 0.3, 0.2, -2.9, 0.4];
+        let back = pose_to_ur(&pose_from_ur(&v));
+        // Rotation vector of angle < pi is unique, so the round trip is exact to rounding (1e-12).
+        for (a, b) in v.iter().zip(back.iter()) {
+            assert!((a - b).abs() < 1e-12, "{v:?} vs {back:?}");
+        }
+    }
+
+    #[test]
+    fn mode_codes_round_trip() {
+        use crate::hal::{RobotMode, SafetyMode};
+        for m in [RobotMode::Running, RobotMode::Idle, RobotMode::PowerOff, RobotMode::Booting] {
+            assert_eq!(robot_mode_from_code(robot_mode_code(m)), m);
+        }
+        for s in [SafetyMode::Normal, SafetyMode::ProtectiveStop, SafetyMode::RobotEmergencyStop] {
+            assert_eq!(safety_mode_from_code(safety_mode_code(s)), s);
+        }
+        assert_eq!(robot_mode_from_code(-1), RobotMode::Disconnected);
+        assert_eq!(safety_mode_from_code(11), SafetyMode::Fault);
     }
 }

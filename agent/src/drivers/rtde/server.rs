@@ -81,9 +81,16 @@ impl<A: Arm + Send + 'static> RtdeSimServer<A> {
     }
 
     /// As [`spawn`](Self::spawn), with a physics hook run every output period.
-    pub fn spawn_with_tick(arm: A, cfg: RtdeSimConfig, tick: Option<TickHook<A>>) -> Result<Self, DriverError> {
+    pub fn spawn_with_tick(
+        arm: A,
+        cfg: RtdeSimConfig,
+        tick: Option<TickHook<A>>,
+    ) -> Result<Self, DriverError> {
         if cfg.watchdog_window.is_zero() {
-            return Err(DriverError::InvalidConfig { field: "watchdog_window", reason: "must be > 0".into() });
+            return Err(DriverError::InvalidConfig {
+                field: "watchdog_window",
+                reason: "must be > 0".into(),
+            });
         }
         // Loopback only, by construction.
         let listener = TcpListener::bind(("127.0.0.1", cfg.port))
@@ -161,7 +168,9 @@ enum OutVar {
 
 impl OutVar {
     fn parse(name: &str) -> Option<(Self, FieldType)> {
-        let reg = |prefix: &str| name.strip_prefix(prefix).and_then(|n| n.parse::<usize>().ok()).filter(|n| *n < 48);
+        let reg = |prefix: &str| {
+            name.strip_prefix(prefix).and_then(|n| n.parse::<usize>().ok()).filter(|n| *n < 48)
+        };
         Some(match name {
             "timestamp" => (OutVar::Timestamp, FieldType::Double),
             "actual_TCP_pose" => (OutVar::TcpPose, FieldType::Vector6d),
@@ -325,7 +334,9 @@ fn serve_client<A: Arm + Send>(
         match ps.fill(&mut stream) {
             Ok(0) => break,
             Ok(_) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock || e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e)
+                if e.kind() == std::io::ErrorKind::WouldBlock
+                    || e.kind() == std::io::ErrorKind::Interrupted => {}
             Err(_) => break,
         }
         let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
@@ -377,7 +388,9 @@ fn serve_client<A: Arm + Send>(
                         .split(',')
                         .map(|n| {
                             let n = n.trim();
-                            let reg = |p: &str| n.strip_prefix(p).and_then(|s| s.parse::<usize>().ok()).filter(|i| *i < 48);
+                            let reg = |p: &str| {
+                                n.strip_prefix(p).and_then(|s| s.parse::<usize>().ok()).filter(|i| *i < 48)
+                            };
                             if let Some(i) = reg("input_int_register_") {
                                 Some((InVar::Int(i), FieldType::Int32))
                             } else {
@@ -483,7 +496,14 @@ fn stream_write(stream: &mut TcpStream, mut buf: &[u8]) -> std::io::Result<()> {
     Ok(())
 }
 
-fn encode_outputs(out: &mut Vec<u8>, recipe: u8, vars: &[(OutVar, FieldType)], s: &ArmState, t: f64, script: &Script) {
+fn encode_outputs(
+    out: &mut Vec<u8>,
+    recipe: u8,
+    vars: &[(OutVar, FieldType)],
+    s: &ArmState,
+    t: f64,
+    script: &Script,
+) {
     let runtime = if script.tripped {
         proto::RUNTIME_STOPPED
     } else if !s.safety_mode.allows_motion() {
@@ -507,7 +527,9 @@ fn encode_outputs(out: &mut Vec<u8>, recipe: u8, vars: &[(OutVar, FieldType)], s
                     }
                 }
                 OutVar::RobotMode => b.extend_from_slice(&proto::robot_mode_code(s.robot_mode).to_be_bytes()),
-                OutVar::SafetyStatus => b.extend_from_slice(&proto::safety_mode_code(s.safety_mode).to_be_bytes()),
+                OutVar::SafetyStatus => {
+                    b.extend_from_slice(&proto::safety_mode_code(s.safety_mode).to_be_bytes())
+                }
                 OutVar::RuntimeState => b.extend_from_slice(&runtime.to_be_bytes()),
                 OutVar::IntReg(OUT_REG_APPLIED) => b.extend_from_slice(&script.last_counter.to_be_bytes()),
                 OutVar::IntReg(OUT_REG_STATE) => b.extend_from_slice(&script.state.to_be_bytes()),

@@ -48,9 +48,11 @@ impl SerialConfig {
     }
 
     fn validate(&self) -> Result<(), DriverError> {
-        for (field, d) in
-            [("stale_after", self.stale_after), ("idle_flush", self.idle_flush), ("reopen_every", self.reopen_every)]
-        {
+        for (field, d) in [
+            ("stale_after", self.stale_after),
+            ("idle_flush", self.idle_flush),
+            ("reopen_every", self.reopen_every),
+        ] {
             if d.is_zero() {
                 return Err(DriverError::InvalidConfig { field, reason: "must be > 0".into() });
             }
@@ -324,7 +326,9 @@ fn read_loop<T: Sample>(
                     }
                     false
                 }
-                Err(e) => !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted),
+                Err(e) => {
+                    !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted)
+                }
             },
             Ok(false) => {
                 if dec.has_partial() && last_byte.elapsed() > cfg.idle_flush {
@@ -359,7 +363,10 @@ mod tests {
 
     #[test]
     fn fsr_decode_rejects_impossible_counts() {
-        assert_eq!(ForceSample::decode(&4095u16.to_le_bytes(), 3, 9), Some(ForceSample { stamp: 9, adc: 4095, seq: 3 }));
+        assert_eq!(
+            ForceSample::decode(&4095u16.to_le_bytes(), 3, 9),
+            Some(ForceSample { stamp: 9, adc: 4095, seq: 3 })
+        );
         assert_eq!(ForceSample::decode(&4096u16.to_le_bytes(), 3, 9), None);
     }
 

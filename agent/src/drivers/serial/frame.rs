@@ -306,7 +306,10 @@ mod tests {
             d.push(chunk);
         }
         let ev = drain(&mut d);
-        assert_eq!(ev, vec![Decoded::Frame { kind: KIND_FSR, seq: 1 }, Decoded::Frame { kind: KIND_FSR, seq: 2 }]);
+        assert_eq!(
+            ev,
+            vec![Decoded::Frame { kind: KIND_FSR, seq: 1 }, Decoded::Frame { kind: KIND_FSR, seq: 2 }]
+        );
     }
 
     #[test]
@@ -327,7 +330,11 @@ mod tests {
             let first = fsr(1, 100);
             d.push(&[&first[..cut], &fsr(2, 200)[..]].concat());
             let ev = drain(&mut d);
-            assert_eq!(ev, vec![Decoded::Truncated, Decoded::Frame { kind: KIND_FSR, seq: 2 }], "cut at {cut}");
+            assert_eq!(
+                ev,
+                vec![Decoded::Truncated, Decoded::Frame { kind: KIND_FSR, seq: 2 }],
+                "cut at {cut}"
+            );
         }
     }
 

@@ -9,7 +9,10 @@ use std::time::Duration;
 use crate::drivers::DriverError;
 
 fn serial_err(path: &str, what: &str) -> DriverError {
-    DriverError::Serial { path: path.to_string(), reason: format!("{what}: {}", std::io::Error::last_os_error()) }
+    DriverError::Serial {
+        path: path.to_string(),
+        reason: format!("{what}: {}", std::io::Error::last_os_error()),
+    }
 }
 
 fn baud_constant(baud: u32) -> Option<libc::speed_t> {
@@ -103,7 +106,9 @@ impl Pty {
     pub fn open() -> Result<Self, DriverError> {
         let (mut m, mut s): (libc::c_int, libc::c_int) = (-1, -1);
         // SAFETY: out-pointers to two ints; null name/termios/winsize are allowed.
-        let r = unsafe { libc::openpty(&mut m, &mut s, std::ptr::null_mut(), std::ptr::null(), std::ptr::null()) };
+        let r = unsafe {
+            libc::openpty(&mut m, &mut s, std::ptr::null_mut(), std::ptr::null(), std::ptr::null())
+        };
         if r != 0 {
             return Err(serial_err("/dev/ptmx", "openpty failed"));
         }

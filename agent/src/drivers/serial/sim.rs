@@ -120,7 +120,10 @@ pub struct FsrSimulator;
 
 impl FsrSimulator {
     /// Spawns the device; `adc(seq)` gives the count for each sequence number (masked to 12 bits).
-    pub fn spawn(period: Duration, adc: impl Fn(u32) -> u16 + Send + 'static) -> Result<DeviceSim, DriverError> {
+    pub fn spawn(
+        period: Duration,
+        adc: impl Fn(u32) -> u16 + Send + 'static,
+    ) -> Result<DeviceSim, DriverError> {
         DeviceSim::spawn(
             frame::KIND_FSR,
             period,
