@@ -236,3 +236,72 @@ fn connecting_to_a_closed_port_fails_with_a_typed_error() {
     let err = RtdeArm::connect(cfg, MonotonicClock::default()).err().expect("no server");
     assert!(matches!(err, swab_agent::drivers::DriverError::Io { .. }), "{err:?}");
 }
+
+/// A scripted controller that answers the handshake with `reply(type) -> payload` and then closes.
+fn scripted_controller(reply: fn(u8) -> Vec<u8>) -> std::net::SocketAddr {
+    use std::io::{Read, Write};
+    use swab_agent::drivers::rtde::proto;
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    std::thread::spawn(move || {
+        let Ok((mut s, _)) = listener.accept() else { return };
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut out = Vec::new();
+        loop {
+            let mut head = [0u8; 3];
+            if s.read_exact(&mut head).is_err() {
+                return;
+            }
+            let size = u16::from_be_bytes([head[0], head[1]]) as usize;
+            let mut body = vec![0u8; size.saturating_sub(3)];
+            if s.read_exact(&mut body).is_err() {
+                return;
+            }
+            let payload = reply(head[2]);
+            proto::encode_package(&mut out, head[2], |b| b.extend_from_slice(&payload));
+            if s.write_all(&out).is_err() {
+                return;
+            }
+        }
+    });
+    addr
+}
+
+#[test]
+fn refused_protocol_version_is_a_typed_error() {
+    let addr = scripted_controller(|kind| if kind == b'V' { vec![0] } else { vec![] });
+    let err = RtdeArm::connect(RtdeConfig::new(addr), MonotonicClock::default()).err().unwrap();
+    assert_eq!(err, swab_agent::drivers::DriverError::VersionRefused { version: 2 });
+}
+
+#[test]
+fn missing_output_variable_is_named() {
+    let addr = scripted_controller(|kind| match kind {
+        b'V' => vec![1],
+        b'v' => [5u32, 4, 0, 0].iter().flat_map(|x| x.to_be_bytes()).collect(),
+        // An older controller without safety_status (index 4).
+        b'O' => [&[1u8][..], b"DOUBLE,VECTOR6D,VECTOR6D,INT32,NOT_FOUND,UINT32,INT32,INT32"].concat(),
+        _ => vec![],
+    });
+    let err = RtdeArm::connect(RtdeConfig::new(addr), MonotonicClock::default()).err().unwrap();
+    assert_eq!(
+        err,
+        swab_agent::drivers::DriverError::VariableNotFound { index: 4, name: "safety_status".into() }
+    );
+}
+
+#[test]
+fn input_registers_held_by_another_client_are_named() {
+    let addr = scripted_controller(|kind| match kind {
+        b'V' => vec![1],
+        b'v' => [5u32, 15, 0, 0].iter().flat_map(|x| x.to_be_bytes()).collect(),
+        b'O' => [&[1u8][..], b"DOUBLE,VECTOR6D,VECTOR6D,INT32,INT32,UINT32,INT32,INT32"].concat(),
+        b'I' => [&[0u8][..], b"IN_USE,INT32,DOUBLE,DOUBLE,DOUBLE,DOUBLE,DOUBLE,DOUBLE"].concat(),
+        _ => vec![],
+    });
+    let err = RtdeArm::connect(RtdeConfig::new(addr), MonotonicClock::default()).err().unwrap();
+    assert_eq!(
+        err,
+        swab_agent::drivers::DriverError::InputInUse { index: 0, name: "input_int_register_24".into() }
+    );
+}

@@ -111,14 +111,20 @@ fn find_sync(buf: &[u8]) -> Option<usize> {
 /// The first position at or after `from` where a sync begins with a plausible header (known kind and its
 /// length), or with too few bytes yet to tell. Payload bytes can mimic the sync pattern; requiring a
 /// plausible header keeps such false syncs from being taken for the next frame.
-/// Only syncs starting before `limit - 1` (both bytes before `limit`) count.
-fn find_frame_start(f: &[u8], from: usize, limit: usize) -> Option<usize> {
+/// Only syncs starting before `limit - 1` (both bytes before `limit`) count. `undecided` says whether a
+/// sync whose header has not fully arrived counts (yes once the current frame is known bad; no while
+/// still waiting for it, or a sync-like pair near the end of a partial payload would cut a good frame).
+fn find_frame_start(f: &[u8], from: usize, limit: usize, undecided: bool) -> Option<usize> {
     let limit = limit.min(f.len());
     let mut p = from;
     while p + 1 < limit {
         let q = p + find_sync(&f[p..limit])?;
         if q + HEADER_LEN > f.len() {
-            return Some(q);
+            if undecided {
+                return Some(q);
+            }
+            p = q + 1;
+            continue;
         }
         let len = u16::from_le_bytes([f[q + 7], f[q + 8]]) as usize;
         if payload_len(f[q + 2]) == Some(len) {
@@ -228,7 +234,7 @@ impl FrameDecoder {
         let total = HEADER_LEN + len + CRC_LEN;
         if f.len() < total {
             // A sync inside the awaited bytes means this frame was cut short.
-            if find_frame_start(f, 2, f.len()).is_some() {
+            if find_frame_start(f, 2, f.len(), false).is_some() {
                 return Some(self.reject(f.len()));
             }
             return None;
@@ -249,7 +255,7 @@ impl FrameDecoder {
         let extent = extent.min(f.len());
         // A sync straddling the claimed end (starting at its last byte) also means "cut short".
         let upto = (extent + 1).min(f.len());
-        if let Some(p) = find_frame_start(f, 2, upto) {
+        if let Some(p) = find_frame_start(f, 2, upto, true) {
             self.start += p;
             Decoded::Truncated
         } else if upto > extent {
@@ -363,6 +369,61 @@ mod tests {
         encode_frame(&mut b, KIND_PAD, 2, &packed);
         d.push(&[&a[..100], &b[..]].concat());
         assert_eq!(drain(&mut d), vec![Decoded::Truncated, Decoded::Frame { kind: KIND_PAD, seq: 2 }]);
+    }
+
+    /// Seeded random damage over many streams: no damaged frame is ever passed on, and every intact frame
+    /// is recovered whatever damage precedes it and however the bytes are chunked.
+    #[test]
+    fn random_damage_never_passes_and_never_costs_an_intact_frame() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5AB5);
+        for trial in 0..200 {
+            let mut stream = Vec::new();
+            let mut intact = std::collections::BTreeMap::new();
+            for seq in 0..40u32 {
+                let kind = if rng.random_bool(0.3) { KIND_PAD } else { KIND_FSR };
+                let payload: Vec<u8> = (0..payload_len(kind).unwrap()).map(|_| rng.random()).collect();
+                let mut f = Vec::new();
+                encode_frame(&mut f, kind, seq, &payload);
+                let roll: f64 = rng.random();
+                if roll < 0.1 {
+                    let i = rng.random_range(0..f.len());
+                    f[i] ^= rng.random_range(1..=255u8);
+                } else if roll < 0.2 {
+                    let n = rng.random_range(0..f.len());
+                    f.truncate(n);
+                } else if roll < 0.25 {
+                    let noise: Vec<u8> = (0..rng.random_range(1..20)).map(|_| rng.random()).collect();
+                    stream.extend_from_slice(&noise);
+                    intact.insert(seq, (kind, payload));
+                } else {
+                    intact.insert(seq, (kind, payload));
+                }
+                stream.extend_from_slice(&f);
+            }
+            let mut d = FrameDecoder::default();
+            let mut got = std::collections::BTreeMap::new();
+            let mut pos = 0;
+            while pos < stream.len() {
+                let n = rng.random_range(1..=64).min(stream.len() - pos);
+                d.push(&stream[pos..pos + n]);
+                pos += n;
+                while let Some(ev) = d.next_event() {
+                    if let Decoded::Frame { kind, seq } = ev {
+                        assert!(
+                            got.insert(seq, (kind, d.payload().to_vec())).is_none(),
+                            "trial {trial}: seq {seq} twice"
+                        );
+                    }
+                }
+            }
+            d.flush_partial();
+            // Compare sequence lists first: a readable message when a frame is missing or extra.
+            let g: Vec<u32> = got.keys().copied().collect();
+            let i: Vec<u32> = intact.keys().copied().collect();
+            assert_eq!(g, i, "trial {trial}");
+            assert!(got == intact, "trial {trial}: a payload differs");
+        }
     }
 
     #[test]
