@@ -65,9 +65,6 @@ pub enum DriverError {
 
 impl DriverError {
     pub(crate) fn io(context: &'static str, e: &std::io::Error) -> Self {
-        if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) {
-            return DriverError::Timeout { context, millis: 0 };
-        }
         DriverError::Io { context, kind: e.kind(), message: e.to_string() }
     }
 }
