@@ -305,3 +305,26 @@ fn input_registers_held_by_another_client_are_named() {
         swab_agent::drivers::DriverError::InputInUse { index: 0, name: "input_int_register_24".into() }
     );
 }
+
+#[test]
+fn controller_restart_is_survived_with_back_off() {
+    let server = sim(5000);
+    let port = server.addr().port();
+    let mut cfg = RtdeConfig::new(server.addr());
+    cfg.stale_after = Duration::from_millis(200);
+    cfg.backoff_initial = Duration::from_millis(10);
+    cfg.backoff_max = Duration::from_millis(80);
+    let mut arm = RtdeArm::connect(cfg, MonotonicClock::default()).unwrap();
+    wait_for(5, "a first state", || arm.read_state().ok());
+    drop(server); // the controller goes away entirely
+    assert_eq!(wait_for(5, "the loss", || arm.read_state().err()), ArmError::Disconnected);
+    wait_for(5, "failed reconnection attempts", || (arm.stats().failed_connects >= 2).then_some(()));
+    assert!(arm.last_error().is_some());
+    // The controller comes back on the same port: the driver finds it again.
+    let mut cfg = RtdeSimConfig::default();
+    cfg.port = port;
+    let _server = RtdeSimServer::spawn(KinematicArm::new(home()), cfg).expect("rebind the same port");
+    wait_for(5, "a state from the restarted controller", || arm.read_state().ok());
+    assert_eq!(arm.stats().connections, 2);
+    assert_eq!(arm.controller_version().map(|v| v.major), Some(5));
+}

@@ -13,6 +13,16 @@
 //!
 //! Every driver runs its I/O on its own thread and publishes the latest sample through [`Latest`], so the
 //! trait reads never block, never allocate and never wait on a lock held across I/O.
+//!
+//! Where this departs from the obvious reading of the HAL, and why:
+//! - Serial stamps are the host time a frame was read: the frames carry no device clock (adding one would
+//!   need drift tracking between the MCU crystal and the host), so ~1 ms of USB latency is uncompensated.
+//! - A quiet sensor reads as `SensorError::Disconnected` after `stale_after`: the HAL has no "stale"
+//!   variant, and a sample older than 3 control cycles must not reach the loop.
+//! - `Arm::clear_stop` on the real arm only releases the driver's latch once the controller reports that
+//!   motion is allowed: RTDE cannot unlock a protective stop (the operator does, on the pendant).
+//! - The RTDE simulator reports a watchdog trip as a latched protective stop, while the shipped script's
+//!   `rtde_set_watchdog(..., "stop")` stops the program: both halt the arm and need an operator.
 
 pub mod calibration;
 pub mod doctor;
