@@ -87,7 +87,7 @@ impl FitOptions {
                 reason: format!("{} is not a non-negative finite number", self.tikhonov),
             });
         }
-        if !(self.max_condition > 1.0) {
+        if self.max_condition.is_nan() || self.max_condition <= 1.0 {
             return Err(KoopmanError::InvalidParameter {
                 name: "max_condition",
                 reason: format!("{} is not above 1", self.max_condition),
@@ -162,6 +162,9 @@ impl Workspace {
         }
     }
 }
+
+/// `(G / N, H / N, S / N)`.
+type Normalised = (Mat<f64>, Mat<f64>, Mat<f64>);
 
 /// The additive sufficient statistics of EDMD with control.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -449,7 +452,7 @@ impl EdmdAccumulator {
     }
 
     /// The normalised statistics `(G / N, H / N, S / N)` after the sample-count check.
-    fn normalised(&self, opts: &FitOptions) -> Result<(Mat<f64>, Mat<f64>, Mat<f64>), KoopmanError> {
+    fn normalised(&self, opts: &FitOptions) -> Result<Normalised, KoopmanError> {
         opts.validate()?;
         let p = self.regression_dim();
         if self.count == 0 || (opts.tikhonov == 0.0 && self.count < p as u64) {
@@ -729,6 +732,7 @@ impl KoopmanModel {
         out: &mut [f64],
     ) -> Result<(), KoopmanError> {
         let (big_m, m, ny) = (self.lifted_dim(), self.input_dim(), self.output_dim());
+        check_rollout(us, m, out, ny, steps)?;
         let mut z = vec![0.0; big_m];
         let mut zn = vec![0.0; big_m];
         self.lifting.lift_checked(x0, &mut z)?;
@@ -929,17 +933,30 @@ impl Predictor for InputLiftedModel {
     /// Re-lifts `(x_{k+1}, u_{k+1})` at every step: `x_{k+1}` is the identity rows of `K_d^T Psi(x_k, u_k)`.
     fn rollout(&self, x0: &[f64], us: &[f64], steps: usize, out: &mut [f64]) -> Result<(), KoopmanError> {
         let (n, m, md) = (self.state_dim, self.control_dim, self.lifting.dim());
+        check_rollout(us, m, out, n, steps)?;
+        if x0.len() != n {
+            return Err(KoopmanError::DimensionMismatch {
+                what: "rollout start state",
+                expected: n,
+                got: x0.len(),
+            });
+        }
         let mut s = vec![0.0; n + m];
         let mut psi = vec![0.0; md];
         s[..n].copy_from_slice(x0);
         for k in 0..steps {
             s[n..].copy_from_slice(&us[k * m..(k + 1) * m]);
             self.lifting.lift_checked(&s, &mut psi)?;
-            for i in 0..n {
-                s[i] = (0..md).map(|j| self.kt[(i, j)] * psi[j]).sum();
+            for (i, si) in s[..n].iter_mut().enumerate() {
+                *si = psi.iter().enumerate().map(|(j, pj)| self.kt[(i, j)] * pj).sum();
             }
             out[k * n..(k + 1) * n].copy_from_slice(&s[..n]);
         }
         Ok(())
     }
+}
+
+fn check_rollout(us: &[f64], m: usize, out: &[f64], ny: usize, steps: usize) -> Result<(), KoopmanError> {
+    check_rows("rollout inputs", us, m, steps)?;
+    check_rows("rollout outputs", out, ny, steps)
 }
