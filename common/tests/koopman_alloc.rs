@@ -60,6 +60,6 @@ fn loop_operations_do_not_allocate() {
     assert_eq!(after - before, 0, "the loop operations allocated");
     assert!(y.iter().all(|v| v.is_finite()));
     // The counter works: a Vec allocates.
-    let v = vec![1.0f64; 3];
+    let v: Vec<f64> = std::iter::repeat_n(1.0, 3).collect();
     assert!(ALLOCS.load(Ordering::SeqCst) > after && v.len() == 3);
 }
