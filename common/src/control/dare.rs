@@ -1,0 +1,383 @@
+//! The discrete algebraic Riccati equation (DARE)
+//!
+//!   P = Q + A'PA - A'PB (R + B'PB)^-1 B'PA,      K = (R + B'PB)^-1 B'PA,
+//!
+//! solved by the structured doubling algorithm (SDA; Chu, Fan, Lin & Wang 2004, "Structure-preserving
+//! algorithms for periodic discrete-time algebraic Riccati equations", and Lin & Xu 2006), then refined by
+//! Newton–Hewer steps (Hewer 1971) whose Stein equations are solved by squared Smith iteration (Smith 1968).
+//!
+//! Honesty: the result carries its relative residual and closed-loop spectral radius, and is only returned if
+//! the residual is below [`DareOptions::residual_tolerance`] and the closed loop is stable by a margin. When the
+//! solve fails, a PBH rank test on A's modes names the cause (uncontrollable unstable mode, unobservable
+//! unit-circle mode). The PBH diagnosis runs only on failure: a successful, stable, small-residual solve is
+//! itself the proof that the pair is stabilisable, so the common path pays nothing for it.
+
+use super::{check_finite, check_shape, ControlError};
+use faer::linalg::solvers::Solve;
+use faer::{c64, Mat, MatRef, Side};
+
+/// Tolerances and iteration limits of [`solve_dare`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub struct DareOptions {
+    /// Maximum doubling steps; each squares the convergence factor, so 60 covers rho(A - BK) up to 1 - 1e-16.
+    pub max_doubling_iterations: usize,
+    /// Doubling stops when ||H_{k+1} - H_k||_F <= this * ||H_{k+1}||_F.
+    pub doubling_tolerance: f64,
+    /// Maximum Newton–Hewer refinement steps after doubling.
+    pub max_newton_steps: usize,
+    /// A solution whose relative residual (see [`relative_residual`]) exceeds this is an error, never returned.
+    pub residual_tolerance: f64,
+    /// Modes with | |lambda| - 1 | below this count as on the unit circle; the closed loop must have
+    /// spectral radius below 1 - this.
+    pub unit_circle_tolerance: f64,
+    /// PBH: a mode is uncontrollable (unobservable) when sigma_min([A - lambda I, B]) is below this times
+    /// ||[A, B]||_F.
+    pub pbh_tolerance: f64,
+    /// Relative asymmetry allowed in Q and R before they are rejected.
+    pub symmetry_tolerance: f64,
+}
+
+impl Default for DareOptions {
+    fn default() -> Self {
+        Self {
+            max_doubling_iterations: 60,
+            doubling_tolerance: 1e-14,
+            max_newton_steps: 4,
+            residual_tolerance: 1e-8,
+            unit_circle_tolerance: 1e-9,
+            pbh_tolerance: 1e-8,
+            symmetry_tolerance: 1e-10,
+        }
+    }
+}
+
+/// The stabilising solution of the DARE with its certificate.
+#[derive(Debug, Clone)]
+pub struct DareSolution {
+    /// The stabilising solution P (n x n, symmetric positive semidefinite).
+    pub p: Mat<f64>,
+    /// The optimal gain K = (R + B'PB)^-1 B'PA (m x n); u = -K x.
+    pub k: Mat<f64>,
+    /// ||DARE(P)||_F divided by the sum of the Frobenius norms of its terms (see [`relative_residual`]).
+    pub relative_residual: f64,
+    /// Spectral radius of A - BK.
+    pub spectral_radius: f64,
+    /// Doubling steps taken.
+    pub doubling_iterations: usize,
+    /// Newton–Hewer steps that were accepted (each must lower the residual).
+    pub newton_steps: usize,
+}
+
+/// Checks that `m` is symmetric (relative to its largest entry), naming the worst pair.
+pub(crate) fn check_symmetric(name: &'static str, m: MatRef<'_, f64>, tol: f64) -> Result<(), ControlError> {
+    let scale = m.norm_max().max(f64::MIN_POSITIVE);
+    let mut worst = (0.0, 0, 0);
+    for j in 0..m.ncols() {
+        for i in (j + 1)..m.nrows() {
+            let d = (m[(i, j)] - m[(j, i)]).abs();
+            if d > worst.0 {
+                worst = (d, i, j);
+            }
+        }
+    }
+    if worst.0 > tol * scale {
+        return Err(ControlError::NotSymmetric { name, row: worst.1, col: worst.2, difference: worst.0 });
+    }
+    Ok(())
+}
+
+/// Smallest eigenvalue of a symmetric matrix.
+fn min_eigenvalue(name: &'static str, m: MatRef<'_, f64>) -> Result<f64, ControlError> {
+    if m.nrows() == 0 {
+        return Ok(f64::INFINITY);
+    }
+    let ev = m.self_adjoint_eigenvalues(Side::Lower).map_err(|_| ControlError::Decomposition { what: name })?;
+    Ok(ev.iter().copied().fold(f64::INFINITY, f64::min))
+}
+
+/// Validates a state weight: finite, square n x n, symmetric, positive semidefinite (eigenvalues may dip to
+/// -n eps ||Q|| from round-off).
+pub fn validate_psd(name: &'static str, q: MatRef<'_, f64>, n: usize, sym_tol: f64) -> Result<(), ControlError> {
+    check_shape(name, q, n, n)?;
+    check_finite(name, q)?;
+    check_symmetric(name, q, sym_tol)?;
+    let lo = min_eigenvalue(name, q)?;
+    if lo < -(n.max(1) as f64) * f64::EPSILON * 10.0 * q.norm_max() {
+        return Err(ControlError::NotPositiveSemidefinite { name, min_eigenvalue: lo });
+    }
+    Ok(())
+}
+
+/// Validates an input weight: finite, square m x m, symmetric, positive definite (smallest eigenvalue above
+/// m eps ||R||, i.e. numerically invertible).
+pub fn validate_pd(name: &'static str, r: MatRef<'_, f64>, m: usize, sym_tol: f64) -> Result<(), ControlError> {
+    check_shape(name, r, m, m)?;
+    check_finite(name, r)?;
+    check_symmetric(name, r, sym_tol)?;
+    let lo = min_eigenvalue(name, r)?;
+    if lo <= (m.max(1) as f64) * f64::EPSILON * 10.0 * r.norm_max() || lo <= 0.0 {
+        return Err(ControlError::NotPositiveDefinite { name, min_eigenvalue: lo });
+    }
+    Ok(())
+}
+
+fn symmetrize(m: &mut Mat<f64>) {
+    let n = m.nrows();
+    for j in 0..n {
+        for i in (j + 1)..n {
+            let v = 0.5 * (m[(i, j)] + m[(j, i)]);
+            m[(i, j)] = v;
+            m[(j, i)] = v;
+        }
+    }
+}
+
+fn all_finite(m: &Mat<f64>) -> bool {
+    (0..m.ncols()).all(|j| m.col_as_slice(j).iter().all(|v| v.is_finite()))
+}
+
+/// Solves (R + B'PB) K = B'PA; R + B'PB is symmetric positive definite for R > 0, P >= 0.
+fn optimal_gain(a: MatRef<'_, f64>, b: MatRef<'_, f64>, r: MatRef<'_, f64>, p: &Mat<f64>) -> Mat<f64> {
+    let pb = p * b;
+    let mut s = b.transpose() * &pb;
+    s += r;
+    let rhs = pb.transpose() * a;
+    match s.llt(Side::Lower) {
+        Ok(llt) => llt.solve(&rhs),
+        Err(_) => s.partial_piv_lu().solve(&rhs),
+    }
+}
+
+/// The DARE residual Q + A'PA - A'PB (R + B'PB)^-1 B'PA - P at (P, K(P)), and the relative residual
+/// ||residual||_F / (||Q||_F + ||A'PA||_F + ||A'PB K||_F + ||P||_F): the backward-error-style normalisation
+/// of Sun (1998, "Residual bounds of approximate solutions of the algebraic Riccati equation"), invariant to
+/// scaling Q, R, P together.
+fn residual_at(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    q: MatRef<'_, f64>,
+    p: &Mat<f64>,
+    k: &Mat<f64>,
+) -> (Mat<f64>, f64) {
+    let apa = a.transpose() * (p * a);
+    let apbk = a.transpose() * (p * b) * k;
+    let mut res = &apa - &apbk;
+    res += q;
+    res -= p;
+    symmetrize(&mut res);
+    let denom = q.norm_l2() + apa.norm_l2() + apbk.norm_l2() + p.norm_l2();
+    let rel = if denom > 0.0 { res.norm_l2() / denom } else { 0.0 };
+    (res, rel)
+}
+
+/// Relative residual of a candidate solution P of the DARE (A, B, Q, R), as defined at [`DareSolution`].
+pub fn relative_residual(a: MatRef<'_, f64>, b: MatRef<'_, f64>, q: MatRef<'_, f64>, r: MatRef<'_, f64>, p: MatRef<'_, f64>) -> f64 {
+    let p = p.to_owned();
+    let k = optimal_gain(a, b, r, &p);
+    residual_at(a, b, q, &p, &k).1
+}
+
+/// Spectral radius of a square matrix (faer's real Schur based eigenvalues).
+pub fn spectral_radius(m: MatRef<'_, f64>) -> Result<f64, ControlError> {
+    if m.nrows() == 0 {
+        return Ok(0.0);
+    }
+    let ev = m.eigenvalues().map_err(|_| ControlError::Decomposition { what: "closed-loop eigenvalues" })?;
+    Ok(ev.iter().map(|z| z.norm()).fold(0.0, f64::max))
+}
+
+/// Squared Smith iteration for the Stein equation X = T' X T + M, rho(T) < 1 (Smith 1968): X_0 = M, T_0 = T,
+/// X_{j+1} = X_j + T_j' X_j T_j, T_{j+1} = T_j^2, so X_j sums the first 2^j terms of sum_k (T')^k M T^k.
+fn stein_smith(t: &Mat<f64>, m: &Mat<f64>, max_iter: usize) -> Result<Mat<f64>, ControlError> {
+    let mut x = m.clone();
+    let mut tj = t.clone();
+    let mut change = f64::INFINITY;
+    for _ in 0..max_iter {
+        let inc = tj.transpose() * (&x * &tj);
+        x += &inc;
+        change = inc.norm_l2() / x.norm_l2().max(f64::MIN_POSITIVE);
+        if !change.is_finite() {
+            break;
+        }
+        if change <= f64::EPSILON {
+            symmetrize(&mut x);
+            return Ok(x);
+        }
+        tj = &tj * &tj;
+    }
+    Err(ControlError::NotConverged { stage: "Newton-Hewer Stein solve", iterations: max_iter, change })
+}
+
+/// Solves the DARE for the stabilising P and the gain K; see the module doc for the method and guarantees.
+///
+/// Errors: shape mismatch, non-finite entries, Q not symmetric PSD, R not symmetric PD, a non-stabilisable pair
+/// or an unobservable unit-circle mode (both named by PBH), non-convergence, a residual above tolerance, or a
+/// closed loop that is not stable by the margin.
+pub fn solve_dare(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    q: MatRef<'_, f64>,
+    r: MatRef<'_, f64>,
+    opts: &DareOptions,
+) -> Result<DareSolution, ControlError> {
+    let n = a.nrows();
+    let m = b.ncols();
+    check_shape("A", a, n, n)?;
+    check_shape("B", b, n, m)?;
+    check_finite("A", a)?;
+    check_finite("B", b)?;
+    validate_psd("Q", q, n, opts.symmetry_tolerance)?;
+    validate_pd("R", r, m, opts.symmetry_tolerance)?;
+    if !(opts.residual_tolerance > 0.0 && opts.unit_circle_tolerance >= 0.0 && opts.doubling_tolerance > 0.0) {
+        return Err(ControlError::InvalidParameter {
+            name: "DareOptions tolerances",
+            value: opts.residual_tolerance,
+            reason: "tolerances must be positive",
+        });
+    }
+
+    match solve_unchecked(a, b, q, r, opts) {
+        Ok(sol) => Ok(sol),
+        // The solve failed: name the structural cause if there is one, else report the numerical failure.
+        Err(failure) => Err(diagnose(a, b, q, opts).err().unwrap_or(failure)),
+    }
+}
+
+fn solve_unchecked(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    q: MatRef<'_, f64>,
+    r: MatRef<'_, f64>,
+    opts: &DareOptions,
+) -> Result<DareSolution, ControlError> {
+    let n = a.nrows();
+    // SDA initial values (Chu et al. 2004, eq. 2.3): A_0 = A, G_0 = B R^-1 B', H_0 = Q.
+    let r_inv_bt = match r.llt(Side::Lower) {
+        Ok(llt) => llt.solve(b.transpose()),
+        Err(_) => r.partial_piv_lu().solve(b.transpose()),
+    };
+    let mut ak = a.to_owned();
+    let mut gk = b * &r_inv_bt;
+    symmetrize(&mut gk);
+    let mut hk = q.to_owned();
+    let eye = Mat::<f64>::identity(n, n);
+    let mut iterations = 0;
+    let mut change = f64::INFINITY;
+    while iterations < opts.max_doubling_iterations {
+        iterations += 1;
+        // W = I + G_k H_k is invertible for G, H >= 0 (the eigenvalues of GH are real and nonnegative).
+        let w = &eye + &gk * &hk;
+        let lu = w.partial_piv_lu();
+        let x = lu.solve(&ak); // W^-1 A_k
+        let y = lu.solve(&gk); // W^-1 G_k
+        // A_{k+1} = A_k W^-1 A_k; G_{k+1} = G_k + A_k W^-1 G_k A_k'; H_{k+1} = H_k + A_k' H_k W^-1 A_k, where
+        // H_k W^-1 = W^-T H_k (push-through identity, G and H symmetric) so the last term is (W^-1 A_k)' H_k A_k.
+        let g_inc = &ak * &y * ak.transpose();
+        let h_inc = x.transpose() * (&hk * &ak);
+        let a_next = &ak * &x;
+        gk += &g_inc;
+        hk += &h_inc;
+        symmetrize(&mut gk);
+        symmetrize(&mut hk);
+        ak = a_next;
+        if !all_finite(&hk) || !all_finite(&ak) || !all_finite(&gk) {
+            return Err(ControlError::NotConverged { stage: "structured doubling", iterations, change: f64::INFINITY });
+        }
+        change = h_inc.norm_l2() / hk.norm_l2().max(f64::MIN_POSITIVE);
+        if change <= opts.doubling_tolerance || ak.norm_l2() == 0.0 {
+            break;
+        }
+    }
+    if change > opts.doubling_tolerance.max(1e-8) && ak.norm_l2() != 0.0 {
+        return Err(ControlError::NotConverged { stage: "structured doubling", iterations, change });
+    }
+
+    // Newton–Hewer refinement in correction form: with K = K(P), A_c = A - BK, the Newton step dP solves
+    // dP = A_c' dP A_c + DARE(P) (Hewer 1971); accept it only if it lowers the residual.
+    let mut p = hk;
+    let mut k = optimal_gain(a, b, r, &p);
+    let (mut res, mut rel) = residual_at(a, b, q, &p, &k);
+    let mut newton_steps = 0;
+    for _ in 0..opts.max_newton_steps {
+        if rel <= 4.0 * f64::EPSILON {
+            break;
+        }
+        let acl = a - b * &k;
+        let Ok(dp) = stein_smith(&acl, &res, 64) else { break };
+        let p_new = &p + &dp;
+        let k_new = optimal_gain(a, b, r, &p_new);
+        let (res_new, rel_new) = residual_at(a, b, q, &p_new, &k_new);
+        if !(rel_new < rel) {
+            break;
+        }
+        (p, k, res, rel) = (p_new, k_new, res_new, rel_new);
+        newton_steps += 1;
+    }
+    let _ = res;
+    if !rel.is_finite() || rel > opts.residual_tolerance {
+        return Err(ControlError::ResidualTooLarge { residual: rel, tolerance: opts.residual_tolerance });
+    }
+    let acl = a - b * &k;
+    let rho = spectral_radius(acl.as_ref())?;
+    if !(rho < 1.0 - opts.unit_circle_tolerance) {
+        return Err(ControlError::ClosedLoopNotStable { spectral_radius: rho, tolerance: opts.unit_circle_tolerance });
+    }
+    Ok(DareSolution { p, k, relative_residual: rel, spectral_radius: rho, doubling_iterations: iterations, newton_steps })
+}
+
+/// Smallest singular value of [A - lambda I, B] (`stacked = false`) or [A - lambda I; Q] (`stacked = true`).
+fn pbh_sigma_min(a: MatRef<'_, f64>, other: MatRef<'_, f64>, lambda: c64, stacked: bool) -> Result<f64, ControlError> {
+    let n = a.nrows();
+    let k = if stacked { other.nrows() } else { other.ncols() };
+    let shift = |i: usize, j: usize| {
+        let d = if i == j { lambda } else { c64::new(0.0, 0.0) };
+        c64::new(a[(i, j)], 0.0) - d
+    };
+    let mat = if stacked {
+        Mat::<c64>::from_fn(n + k, n, |i, j| if i < n { shift(i, j) } else { c64::new(other[(i - n, j)], 0.0) })
+    } else {
+        Mat::<c64>::from_fn(n, n + k, |i, j| if j < n { shift(i, j) } else { c64::new(other[(i, j - n)], 0.0) })
+    };
+    let sv = mat.singular_values().map_err(|_| ControlError::Decomposition { what: "PBH test" })?;
+    Ok(sv.iter().copied().fold(f64::INFINITY, f64::min))
+}
+
+/// PBH diagnosis of the two structural obstructions to a stabilising solution: an uncontrollable mode with
+/// |lambda| >= 1 - tol, and a mode on the unit circle unobservable through Q.
+pub fn diagnose(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    q: MatRef<'_, f64>,
+    opts: &DareOptions,
+) -> Result<(), ControlError> {
+    let n = a.nrows();
+    if n == 0 {
+        return Ok(());
+    }
+    let ev = a.eigenvalues().map_err(|_| ControlError::Decomposition { what: "eigenvalues of A" })?;
+    let scale_b = (a.norm_l2() + b.norm_l2()).max(f64::MIN_POSITIVE);
+    let scale_q = (a.norm_l2() + q.norm_l2()).max(f64::MIN_POSITIVE);
+    for (index, &lambda) in ev.iter().enumerate() {
+        let modulus = lambda.norm();
+        if modulus >= 1.0 - opts.unit_circle_tolerance {
+            let pbh_sigma = pbh_sigma_min(a, b, lambda, false)?;
+            if pbh_sigma <= opts.pbh_tolerance * scale_b {
+                return Err(ControlError::NotStabilisable { index, re: lambda.re, im: lambda.im, modulus, pbh_sigma });
+            }
+        }
+        if (modulus - 1.0).abs() <= opts.unit_circle_tolerance.max(opts.pbh_tolerance) {
+            let pbh_sigma = pbh_sigma_min(a, q, lambda, true)?;
+            if pbh_sigma <= opts.pbh_tolerance * scale_q {
+                return Err(ControlError::UnobservableUnitCircleMode {
+                    index,
+                    re: lambda.re,
+                    im: lambda.im,
+                    modulus,
+                    pbh_sigma,
+                });
+            }
+        }
+    }
+    Ok(())
+}
