@@ -1,0 +1,76 @@
+//! The SA-KLQR step never allocates: a counting global allocator over 10,000 steps (lifted dimension 40,
+//! 16 regions, 2 inputs), with region switches and saturation happening along the way.
+
+use faer::Mat;
+use nalgebra::UnitQuaternion;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use swab_common::control::{DareOptions, Obs, RegionSpec, SaKlqrBuilder, SaKlqrConfig, TrackingWeights};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn step_never_allocates() {
+    let (n, m, regions) = (40, 2, 16);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut builder = SaKlqrBuilder::new();
+    for i in 0..regions {
+        let s = 0.9 / (n as f64).sqrt();
+        let a = Mat::<f64>::from_fn(n, n, |_, _| s * (rng.random::<f64>() * 2.0 - 1.0) * 3f64.sqrt());
+        let b = Mat::<f64>::from_fn(n, m, |_, _| rng.random::<f64>() - 0.5);
+        let c = Mat::<f64>::from_fn(1, n, |_, _| rng.random::<f64>() - 0.5);
+        builder.add_region(RegionSpec {
+            centre: vec![(i % 4) as f64 / 3.0, (i / 4) as f64 / 3.0, 0.0],
+            a,
+            b,
+            c,
+            z0: vec![0.0; n],
+            u0: vec![0.0; m],
+            weights: TrackingWeights { q: Mat::identity(n, n), q_integral: Mat::identity(1, 1), r: Mat::identity(m, m) },
+        });
+    }
+    let cfg = SaKlqrConfig {
+        scheduling_scale: vec![1.0, 1.0, 1.0],
+        u_min: vec![-0.02, -0.001],
+        u_max: vec![0.02, 0.001],
+        du_max: vec![0.005, 0.0005],
+        beta_min: 0.05,
+        beta_max: 0.5,
+        switch_ramp_steps: 25,
+        roll_input: Some(0),
+    };
+    let mut ctl = builder.build(cfg, &DareOptions::default()).unwrap();
+    let mut cmd = ctl.new_cmd();
+    let zs: Vec<Vec<f64>> = (0..64).map(|_| (0..n).map(|_| rng.random::<f64>() - 0.5).collect()).collect();
+    let mut regions_seen = [false; 16];
+    let before = ALLOCS.load(Ordering::SeqCst);
+    for k in 0..10_000 {
+        let t = k as f64 * 0.002;
+        let sched = [0.5 + 0.5 * (0.7 * t).sin(), 0.5 + 0.5 * (1.3 * t).cos(), 0.0];
+        let obs = Obs { z: &zs[k % 64], y: &[5.0 + (t).sin()], r: &[6.0], schedule: &sched, orientation: UnitQuaternion::identity() };
+        ctl.step(&obs, &mut cmd).unwrap();
+        regions_seen[cmd.region] = true;
+    }
+    let after = ALLOCS.load(Ordering::SeqCst);
+    assert_eq!(after - before, 0, "step allocated {} times in 10,000 steps", after - before);
+    // The run must exercise switching, or the proof would be weaker than it claims.
+    assert!(regions_seen.iter().filter(|&&s| s).count() >= 8);
+}
