@@ -44,7 +44,11 @@ fn step_never_allocates() {
             c,
             z0: vec![0.0; n],
             u0: vec![0.0; m],
-            weights: TrackingWeights { q: Mat::identity(n, n), q_integral: Mat::identity(1, 1), r: Mat::identity(m, m) },
+            weights: TrackingWeights {
+                q: Mat::identity(n, n),
+                q_integral: Mat::identity(1, 1),
+                r: Mat::identity(m, m),
+            },
         });
     }
     let cfg = SaKlqrConfig {
@@ -65,7 +69,13 @@ fn step_never_allocates() {
     for k in 0..10_000 {
         let t = k as f64 * 0.002;
         let sched = [0.5 + 0.5 * (0.7 * t).sin(), 0.5 + 0.5 * (1.3 * t).cos(), 0.0];
-        let obs = Obs { z: &zs[k % 64], y: &[5.0 + (t).sin()], r: &[6.0], schedule: &sched, orientation: UnitQuaternion::identity() };
+        let obs = Obs {
+            z: &zs[k % 64],
+            y: &[5.0 + (t).sin()],
+            r: &[6.0],
+            schedule: &sched,
+            orientation: UnitQuaternion::identity(),
+        };
         ctl.step(&obs, &mut cmd).unwrap();
         regions_seen[cmd.region] = true;
     }

@@ -1,7 +1,9 @@
 //! PID (filtered derivative, anti-windup, Ziegler–Nichols from a relay experiment) and the sliding-mode
 //! baseline with its boundary layer.
 
-use swab_common::control::pid::{relay_ultimate_gain, ziegler_nichols, Pid, PidConfig, PidGains, ScalarCmd, ScalarObs, ZnRule};
+use swab_common::control::pid::{
+    relay_ultimate_gain, ziegler_nichols, Pid, PidConfig, PidGains, ScalarCmd, ScalarObs, ZnRule,
+};
 use swab_common::control::smc::{Smc, SmcConfig, SmcObs};
 use swab_common::control::{ControlError, Fault};
 
@@ -44,7 +46,9 @@ fn relay_finds_ultimate_gain_of_third_order_lag() {
     assert!((g.kp - 0.6 * ug.ku).abs() < 1e-12 && (g.ki - g.kp * 2.0 / ug.tu).abs() < 1e-12);
     assert!((g.kd - g.kp * ug.tu / 8.0).abs() < 1e-12);
     let pi = ziegler_nichols(ug, ZnRule::Pi);
-    assert!((pi.kp - 0.45 * ug.ku).abs() < 1e-12 && (pi.ki - pi.kp * 1.2 / ug.tu).abs() < 1e-12 && pi.kd == 0.0);
+    assert!(
+        (pi.kp - 0.45 * ug.ku).abs() < 1e-12 && (pi.ki - pi.kp * 1.2 / ug.tu).abs() < 1e-12 && pi.kd == 0.0
+    );
 }
 
 #[test]
@@ -59,10 +63,20 @@ fn relay_on_a_plant_that_cannot_oscillate_fails() {
 #[test]
 fn pid_tracks_and_anti_windup_limits_overshoot() {
     let dt = 0.01;
-    let ug = { let mut p = ThirdOrder { x: [0.0; 3], dt }; relay_ultimate_gain(|u| p.step(u), 0.0, 0.0, 1.0, dt, 20_000).unwrap() };
+    let ug = {
+        let mut p = ThirdOrder { x: [0.0; 3], dt };
+        relay_ultimate_gain(|u| p.step(u), 0.0, 0.0, 1.0, dt, 20_000).unwrap()
+    };
     let gains = ziegler_nichols(ug, ZnRule::Pid);
     let run = |tracking_time: f64| {
-        let cfg = PidConfig { gains, dt, derivative_filter_tau: gains.kd / gains.kp / 10.0, u_min: -1.5, u_max: 1.5, tracking_time };
+        let cfg = PidConfig {
+            gains,
+            dt,
+            derivative_filter_tau: gains.kd / gains.kp / 10.0,
+            u_min: -1.5,
+            u_max: 1.5,
+            tracking_time,
+        };
         let mut pid = Pid::new(cfg).unwrap();
         let mut plant = ThirdOrder { x: [0.0; 3], dt };
         let (mut y, mut cmd, mut peak) = (0.0, ScalarCmd::default(), 0.0f64);
@@ -77,10 +91,28 @@ fn pid_tracks_and_anti_windup_limits_overshoot() {
     let (_, peak_wound) = run(1e9);
     assert!((y_aw - 1.0).abs() < 1e-4, "steady state {y_aw}");
     assert!(peak_aw < peak_wound, "anti-windup peak {peak_aw} vs wound-up {peak_wound}");
-    let mut pid = Pid::new(PidConfig { gains, dt, derivative_filter_tau: 0.01, u_min: -1.0, u_max: 1.0, tracking_time: 1.0 }).unwrap();
+    let mut pid = Pid::new(PidConfig {
+        gains,
+        dt,
+        derivative_filter_tau: 0.01,
+        u_min: -1.0,
+        u_max: 1.0,
+        tracking_time: 1.0,
+    })
+    .unwrap();
     let mut cmd = ScalarCmd::default();
-    assert!(matches!(pid.step(&ScalarObs { r: 1.0, y: f64::NAN }, &mut cmd), Err(Fault::NonFinite { field: "y", .. })));
-    let bad = PidConfig { gains: PidGains { kp: 1.0, ki: 0.0, kd: 0.0 }, dt: 0.0, derivative_filter_tau: 0.0, u_min: 0.0, u_max: 1.0, tracking_time: 1.0 };
+    assert!(matches!(
+        pid.step(&ScalarObs { r: 1.0, y: f64::NAN }, &mut cmd),
+        Err(Fault::NonFinite { field: "y", .. })
+    ));
+    let bad = PidConfig {
+        gains: PidGains { kp: 1.0, ki: 0.0, kd: 0.0 },
+        dt: 0.0,
+        derivative_filter_tau: 0.0,
+        u_min: 0.0,
+        u_max: 1.0,
+        tracking_time: 1.0,
+    };
     assert!(matches!(Pid::new(bad), Err(ControlError::InvalidParameter { name: "dt", .. })));
 }
 
@@ -88,9 +120,20 @@ fn pid_tracks_and_anti_windup_limits_overshoot() {
 fn smc_run(phi: f64) -> (f64, usize) {
     let dt = 0.002;
     let cfg = SmcConfig {
-        a0: 40.0, a1: 8.0, b0: 50.0, // nominal model; the plant below differs by 25 % in a0 and 20 % in b
-        k1: 2.0, k2: 0.1, k_s: 1.0, epsilon: 0.5, phi,
-        lambda1: 0.05, lambda2: 2.0, dt, derivative_filter_tau: 0.004, u_min: -20.0, u_max: 20.0,
+        a0: 40.0,
+        a1: 8.0,
+        b0: 50.0, // nominal model; the plant below differs by 25 % in a0 and 20 % in b
+        k1: 2.0,
+        k2: 0.1,
+        k_s: 1.0,
+        epsilon: 0.5,
+        phi,
+        lambda1: 0.05,
+        lambda2: 2.0,
+        dt,
+        derivative_filter_tau: 0.004,
+        u_min: -20.0,
+        u_max: 20.0,
     };
     let mut smc = Smc::new(cfg).unwrap();
     let (mut y, mut yd) = (0.0, 0.0);

@@ -54,7 +54,8 @@ fn darex_1_3_singular_r_is_refused() {
     let b = mat(2, 1, &[1.0, 0.0]);
     let q = mat(2, 2, &[0.0, 0.0, 0.0, 1.0]);
     let r = mat(1, 1, &[0.0]);
-    let err = solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
+    let err =
+        solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
     assert!(matches!(err, ControlError::NotPositiveDefinite { name: "R", .. }), "{err}");
 }
 
@@ -168,7 +169,8 @@ fn uncontrollable_unstable_mode_is_named() {
     let b = mat(2, 1, &[0.0, 1.0]);
     let q = Mat::<f64>::identity(2, 2);
     let r = mat(1, 1, &[1.0]);
-    let err = solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
+    let err =
+        solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
     match err {
         ControlError::NotStabilisable { re, modulus, .. } => {
             assert!((re - 2.0).abs() < 1e-12 && (modulus - 2.0).abs() < 1e-12)
@@ -184,7 +186,8 @@ fn repeated_unstable_eigenvalue_with_one_input_is_not_stabilisable() {
     let b = mat(2, 1, &[1.0, 1.0]);
     let q = Mat::<f64>::identity(2, 2);
     let r = mat(1, 1, &[1.0]);
-    let err = solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
+    let err =
+        solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
     assert!(matches!(err, ControlError::NotStabilisable { .. }), "{err}");
 }
 
@@ -196,7 +199,8 @@ fn unobservable_unit_circle_mode_is_named() {
     let b = mat(2, 1, &[1.0, 1.0]);
     let q = mat(2, 2, &[0.0, 0.0, 0.0, 1.0]);
     let r = mat(1, 1, &[1.0]);
-    let err = solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
+    let err =
+        solve_dare(a.as_ref(), b.as_ref(), q.as_ref(), r.as_ref(), &DareOptions::default()).unwrap_err();
     assert!(matches!(err, ControlError::UnobservableUnitCircleMode { .. }), "{err}");
 }
 

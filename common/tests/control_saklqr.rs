@@ -75,7 +75,11 @@ fn every_region_closed_loop_is_stable() {
         });
         let rho = acl.eigenvalues().unwrap().iter().map(|z| z.norm()).fold(0.0, f64::max);
         assert!(rho < 1.0 - 1e-6, "region {i}: rho {rho}");
-        assert!((rho - g.dare.spectral_radius).abs() < 1e-8, "region {i}: certificate {} vs {rho}", g.dare.spectral_radius);
+        assert!(
+            (rho - g.dare.spectral_radius).abs() < 1e-8,
+            "region {i}: certificate {} vs {rho}",
+            g.dare.spectral_radius
+        );
     }
 }
 
@@ -85,7 +89,16 @@ fn every_region_closed_loop_is_stable() {
 fn integral_action_removes_model_error() {
     let (n, m) = (8, 1);
     let (a, b, c) = model(n, m, 7);
-    let gains = design_tracking_lqr(a.as_ref(), b.as_ref(), c.as_ref(), &vec![0.0; n], &[0.0], &weights(n, m), &DareOptions::default()).unwrap();
+    let gains = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c.as_ref(),
+        &vec![0.0; n],
+        &[0.0],
+        &weights(n, m),
+        &DareOptions::default(),
+    )
+    .unwrap();
     let mut ctl = SaKlqr::from_gains(config(m, 1), &[&[0.0]], &[gains]).unwrap();
     let b_true = &b * 1.2;
     let mut z = vec![0.0; n];
@@ -96,7 +109,9 @@ fn integral_action_removes_model_error() {
         y[0] = (0..n).map(|j| c[(0, j)] * z[j]).sum();
         let obs = Obs { z: &z, y: &y, r: &r, schedule: &[0.0], orientation: UnitQuaternion::identity() };
         ctl.step(&obs, &mut cmd).unwrap();
-        z = (0..n).map(|i| (0..n).map(|j| a[(i, j)] * z[j]).sum::<f64>() + b_true[(i, 0)] * cmd.u[0]).collect();
+        z = (0..n)
+            .map(|i| (0..n).map(|j| a[(i, j)] * z[j]).sum::<f64>() + b_true[(i, 0)] * cmd.u[0])
+            .collect();
     }
     assert!((y[0] - r[0]).abs() < 1e-6 * r[0], "y = {}", y[0]);
 }
@@ -169,7 +184,16 @@ fn blending_is_continuous_across_a_region_switch() {
 fn limits_and_anti_windup() {
     let (n, m) = (6, 1);
     let (a, b, c) = model(n, m, 9);
-    let gains = design_tracking_lqr(a.as_ref(), b.as_ref(), c.as_ref(), &vec![0.0; n], &[0.0], &weights(n, m), &DareOptions::default()).unwrap();
+    let gains = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c.as_ref(),
+        &vec![0.0; n],
+        &[0.0],
+        &weights(n, m),
+        &DareOptions::default(),
+    )
+    .unwrap();
     let mut cfg = config(m, 1);
     cfg.u_min = vec![-0.01];
     cfg.u_max = vec![0.01];
@@ -181,7 +205,8 @@ fn limits_and_anti_windup() {
     let mut frozen_steps = 0;
     for _ in 0..50 {
         // y stuck far below r (the plant does not respond): the law wants a large input and the error persists.
-        let obs = Obs { z: &z, y: &[0.0], r: &[100.0], schedule: &[0.0], orientation: UnitQuaternion::identity() };
+        let obs =
+            Obs { z: &z, y: &[0.0], r: &[100.0], schedule: &[0.0], orientation: UnitQuaternion::identity() };
         ctl.step(&obs, &mut cmd).unwrap();
         assert!(cmd.u[0].abs() <= 0.01 + 1e-15);
         assert!((cmd.u[0] - last).abs() <= 0.004 + 1e-15);
@@ -198,7 +223,16 @@ fn limits_and_anti_windup() {
 fn roll_increment_is_a_quaternion_product() {
     let (n, m) = (4, 1);
     let (a, b, c) = model(n, m, 3);
-    let gains = design_tracking_lqr(a.as_ref(), b.as_ref(), c.as_ref(), &vec![0.0; n], &[0.0], &weights(n, m), &DareOptions::default()).unwrap();
+    let gains = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c.as_ref(),
+        &vec![0.0; n],
+        &[0.0],
+        &weights(n, m),
+        &DareOptions::default(),
+    )
+    .unwrap();
     let mut ctl = SaKlqr::from_gains(config(m, 1), &[&[0.0]], &[gains]).unwrap();
     let mut cmd = ctl.new_cmd();
     let q0 = UnitQuaternion::from_euler_angles(0.1, -0.4, 0.7);
@@ -213,7 +247,10 @@ fn roll_increment_is_a_quaternion_product() {
     // The relative rotation is a pure roll about the tool's x axis by theta.
     let rel = q0.inverse() * cmd.orientation;
     let (axis, angle) = rel.axis_angle().unwrap();
-    assert!((angle - theta.abs()).abs() < 1e-12 && (axis.into_inner() - Vector3::x() * theta.signum()).norm() < 1e-9);
+    assert!(
+        (angle - theta.abs()).abs() < 1e-12
+            && (axis.into_inner() - Vector3::x() * theta.signum()).norm() < 1e-9
+    );
 }
 
 #[test]
@@ -222,12 +259,25 @@ fn bad_observations_fault_without_a_command() {
     let mut cmd: Cmd = ctl.new_cmd();
     cmd.u[0] = 42.0;
     let z = [0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0];
-    let obs = Obs { z: &z, y: &[0.0], r: &[1.0], schedule: &[0.0, 0.0], orientation: UnitQuaternion::identity() };
+    let obs =
+        Obs { z: &z, y: &[0.0], r: &[1.0], schedule: &[0.0, 0.0], orientation: UnitQuaternion::identity() };
     assert!(matches!(ctl.step(&obs, &mut cmd), Err(Fault::NonFinite { field: "z", index: 2, .. })));
     assert_eq!(cmd.u[0], 42.0, "a faulted step must not write a command");
-    let obs = Obs { z: &[0.0; 5], y: &[0.0], r: &[1.0], schedule: &[0.0, 0.0], orientation: UnitQuaternion::identity() };
+    let obs = Obs {
+        z: &[0.0; 5],
+        y: &[0.0],
+        r: &[1.0],
+        schedule: &[0.0, 0.0],
+        orientation: UnitQuaternion::identity(),
+    };
     assert_eq!(ctl.step(&obs, &mut cmd), Err(Fault::Dimension { field: "z", got: 5, expected: 6 }));
-    let obs = Obs { z: &[0.0; 6], y: &[f64::INFINITY], r: &[1.0], schedule: &[0.0, 0.0], orientation: UnitQuaternion::identity() };
+    let obs = Obs {
+        z: &[0.0; 6],
+        y: &[f64::INFINITY],
+        r: &[1.0],
+        schedule: &[0.0, 0.0],
+        orientation: UnitQuaternion::identity(),
+    };
     assert!(matches!(ctl.step(&obs, &mut cmd), Err(Fault::NonFinite { field: "y", index: 0, .. })));
 }
 
@@ -237,17 +287,55 @@ fn bad_designs_are_typed_errors() {
     let (a, b, c) = model(n, m, 5);
     let mut w = weights(n, m);
     w.q_integral = Mat::zeros(1, 1); // the integrator mode at 1 is then unweighted
-    let err = design_tracking_lqr(a.as_ref(), b.as_ref(), c.as_ref(), &vec![0.0; n], &[0.0], &w, &DareOptions::default()).unwrap_err();
+    let err = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c.as_ref(),
+        &vec![0.0; n],
+        &[0.0],
+        &w,
+        &DareOptions::default(),
+    )
+    .unwrap_err();
     assert!(matches!(err, ControlError::UnobservableUnitCircleMode { .. }), "{err}");
     // C = 0: no steady state reaches the reference.
     let c0 = Mat::<f64>::zeros(1, n);
-    let err = design_tracking_lqr(a.as_ref(), b.as_ref(), c0.as_ref(), &vec![0.0; n], &[0.0], &weights(n, m), &DareOptions::default()).unwrap_err();
+    let err = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c0.as_ref(),
+        &vec![0.0; n],
+        &[0.0],
+        &weights(n, m),
+        &DareOptions::default(),
+    )
+    .unwrap_err();
     assert!(matches!(err, ControlError::ReferenceNotTrackable { .. }), "{err}");
-    let err = design_tracking_lqr(a.as_ref(), b.as_ref(), c.as_ref(), &vec![0.0; n + 1], &[0.0], &weights(n, m), &DareOptions::default()).unwrap_err();
+    let err = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c.as_ref(),
+        &vec![0.0; n + 1],
+        &[0.0],
+        &weights(n, m),
+        &DareOptions::default(),
+    )
+    .unwrap_err();
     assert!(matches!(err, ControlError::Dimension { name: "z0", rows: 5, expected_rows: 4, .. }), "{err}");
     let mut builder = SaKlqrBuilder::new();
-    builder.add_region(RegionSpec { centre: vec![0.0], a: a.clone(), b: b.clone(), c: c0, z0: vec![0.0; n], u0: vec![0.0], weights: weights(n, m) });
+    builder.add_region(RegionSpec {
+        centre: vec![0.0],
+        a: a.clone(),
+        b: b.clone(),
+        c: c0,
+        z0: vec![0.0; n],
+        u0: vec![0.0],
+        weights: weights(n, m),
+    });
     let err = builder.build(config(m, 1), &DareOptions::default()).unwrap_err();
     assert!(matches!(err, ControlError::Region { index: 0, .. }), "{err}");
-    assert!(matches!(SaKlqrBuilder::new().build(config(m, 1), &DareOptions::default()), Err(ControlError::NoRegions)));
+    assert!(matches!(
+        SaKlqrBuilder::new().build(config(m, 1), &DareOptions::default()),
+        Err(ControlError::NoRegions)
+    ));
 }

@@ -92,13 +92,19 @@ fn min_eigenvalue(name: &'static str, m: MatRef<'_, f64>) -> Result<f64, Control
     if m.nrows() == 0 {
         return Ok(f64::INFINITY);
     }
-    let ev = m.self_adjoint_eigenvalues(Side::Lower).map_err(|_| ControlError::Decomposition { what: name })?;
+    let ev =
+        m.self_adjoint_eigenvalues(Side::Lower).map_err(|_| ControlError::Decomposition { what: name })?;
     Ok(ev.iter().copied().fold(f64::INFINITY, f64::min))
 }
 
 /// Validates a state weight: finite, square n x n, symmetric, positive semidefinite (eigenvalues may dip to
 /// -n eps ||Q|| from round-off).
-pub fn validate_psd(name: &'static str, q: MatRef<'_, f64>, n: usize, sym_tol: f64) -> Result<(), ControlError> {
+pub fn validate_psd(
+    name: &'static str,
+    q: MatRef<'_, f64>,
+    n: usize,
+    sym_tol: f64,
+) -> Result<(), ControlError> {
     check_shape(name, q, n, n)?;
     check_finite(name, q)?;
     check_symmetric(name, q, sym_tol)?;
@@ -111,7 +117,12 @@ pub fn validate_psd(name: &'static str, q: MatRef<'_, f64>, n: usize, sym_tol: f
 
 /// Validates an input weight: finite, square m x m, symmetric, positive definite (smallest eigenvalue above
 /// m eps ||R||, i.e. numerically invertible).
-pub fn validate_pd(name: &'static str, r: MatRef<'_, f64>, m: usize, sym_tol: f64) -> Result<(), ControlError> {
+pub fn validate_pd(
+    name: &'static str,
+    r: MatRef<'_, f64>,
+    m: usize,
+    sym_tol: f64,
+) -> Result<(), ControlError> {
     check_shape(name, r, m, m)?;
     check_finite(name, r)?;
     check_symmetric(name, r, sym_tol)?;
@@ -172,7 +183,13 @@ fn residual_at(
 }
 
 /// Relative residual of a candidate solution P of the DARE (A, B, Q, R), as defined at [`DareSolution`].
-pub fn relative_residual(a: MatRef<'_, f64>, b: MatRef<'_, f64>, q: MatRef<'_, f64>, r: MatRef<'_, f64>, p: MatRef<'_, f64>) -> f64 {
+pub fn relative_residual(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    q: MatRef<'_, f64>,
+    r: MatRef<'_, f64>,
+    p: MatRef<'_, f64>,
+) -> f64 {
     let p = p.to_owned();
     let k = optimal_gain(a, b, r, &p);
     residual_at(a, b, q, &p, &k).1
@@ -229,7 +246,8 @@ pub fn solve_dare(
     check_finite("B", b)?;
     validate_psd("Q", q, n, opts.symmetry_tolerance)?;
     validate_pd("R", r, m, opts.symmetry_tolerance)?;
-    if !(opts.residual_tolerance > 0.0 && opts.unit_circle_tolerance >= 0.0 && opts.doubling_tolerance > 0.0) {
+    if !(opts.residual_tolerance > 0.0 && opts.unit_circle_tolerance >= 0.0 && opts.doubling_tolerance > 0.0)
+    {
         return Err(ControlError::InvalidParameter {
             name: "DareOptions tolerances",
             value: opts.residual_tolerance,
@@ -271,8 +289,8 @@ fn solve_unchecked(
         let lu = w.partial_piv_lu();
         let x = lu.solve(&ak); // W^-1 A_k
         let y = lu.solve(&gk); // W^-1 G_k
-        // A_{k+1} = A_k W^-1 A_k; G_{k+1} = G_k + A_k W^-1 G_k A_k'; H_{k+1} = H_k + A_k' H_k W^-1 A_k, where
-        // H_k W^-1 = W^-T H_k (push-through identity, G and H symmetric) so the last term is (W^-1 A_k)' H_k A_k.
+                               // A_{k+1} = A_k W^-1 A_k; G_{k+1} = G_k + A_k W^-1 G_k A_k'; H_{k+1} = H_k + A_k' H_k W^-1 A_k, where
+                               // H_k W^-1 = W^-T H_k (push-through identity, G and H symmetric) so the last term is (W^-1 A_k)' H_k A_k.
         let g_inc = &ak * &y * ak.transpose();
         let h_inc = x.transpose() * (&hk * &ak);
         let a_next = &ak * &x;
@@ -282,7 +300,11 @@ fn solve_unchecked(
         symmetrize(&mut hk);
         ak = a_next;
         if !all_finite(&hk) || !all_finite(&ak) || !all_finite(&gk) {
-            return Err(ControlError::NotConverged { stage: "structured doubling", iterations, change: f64::INFINITY });
+            return Err(ControlError::NotConverged {
+                stage: "structured doubling",
+                iterations,
+                change: f64::INFINITY,
+            });
         }
         change = h_inc.norm_l2() / hk.norm_l2().max(f64::MIN_POSITIVE);
         if change <= opts.doubling_tolerance || ak.norm_l2() == 0.0 {
@@ -321,13 +343,28 @@ fn solve_unchecked(
     let acl = a - b * &k;
     let rho = spectral_radius(acl.as_ref())?;
     if !(rho < 1.0 - opts.unit_circle_tolerance) {
-        return Err(ControlError::ClosedLoopNotStable { spectral_radius: rho, tolerance: opts.unit_circle_tolerance });
+        return Err(ControlError::ClosedLoopNotStable {
+            spectral_radius: rho,
+            tolerance: opts.unit_circle_tolerance,
+        });
     }
-    Ok(DareSolution { p, k, relative_residual: rel, spectral_radius: rho, doubling_iterations: iterations, newton_steps })
+    Ok(DareSolution {
+        p,
+        k,
+        relative_residual: rel,
+        spectral_radius: rho,
+        doubling_iterations: iterations,
+        newton_steps,
+    })
 }
 
 /// Smallest singular value of [A - lambda I, B] (`stacked = false`) or [A - lambda I; Q] (`stacked = true`).
-fn pbh_sigma_min(a: MatRef<'_, f64>, other: MatRef<'_, f64>, lambda: c64, stacked: bool) -> Result<f64, ControlError> {
+fn pbh_sigma_min(
+    a: MatRef<'_, f64>,
+    other: MatRef<'_, f64>,
+    lambda: c64,
+    stacked: bool,
+) -> Result<f64, ControlError> {
     let n = a.nrows();
     let k = if stacked { other.nrows() } else { other.ncols() };
     let shift = |i: usize, j: usize| {
@@ -335,9 +372,17 @@ fn pbh_sigma_min(a: MatRef<'_, f64>, other: MatRef<'_, f64>, lambda: c64, stacke
         c64::new(a[(i, j)], 0.0) - d
     };
     let mat = if stacked {
-        Mat::<c64>::from_fn(n + k, n, |i, j| if i < n { shift(i, j) } else { c64::new(other[(i - n, j)], 0.0) })
+        Mat::<c64>::from_fn(
+            n + k,
+            n,
+            |i, j| if i < n { shift(i, j) } else { c64::new(other[(i - n, j)], 0.0) },
+        )
     } else {
-        Mat::<c64>::from_fn(n, n + k, |i, j| if j < n { shift(i, j) } else { c64::new(other[(i, j - n)], 0.0) })
+        Mat::<c64>::from_fn(
+            n,
+            n + k,
+            |i, j| if j < n { shift(i, j) } else { c64::new(other[(i, j - n)], 0.0) },
+        )
     };
     let sv = mat.singular_values().map_err(|_| ControlError::Decomposition { what: "PBH test" })?;
     Ok(sv.iter().copied().fold(f64::INFINITY, f64::min))
@@ -363,7 +408,13 @@ pub fn diagnose(
         if modulus >= 1.0 - opts.unit_circle_tolerance {
             let pbh_sigma = pbh_sigma_min(a, b, lambda, false)?;
             if pbh_sigma <= opts.pbh_tolerance * scale_b {
-                return Err(ControlError::NotStabilisable { index, re: lambda.re, im: lambda.im, modulus, pbh_sigma });
+                return Err(ControlError::NotStabilisable {
+                    index,
+                    re: lambda.re,
+                    im: lambda.im,
+                    modulus,
+                    pbh_sigma,
+                });
             }
         }
         if (modulus - 1.0).abs() <= opts.unit_circle_tolerance.max(opts.pbh_tolerance) {

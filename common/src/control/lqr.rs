@@ -74,7 +74,9 @@ impl LqrGains {
     /// Evaluates the (unsaturated) law u = u0 - K (z - z0) + K_r (r - y0) + K_I xi into `u`.
     /// Slices must have lengths n, p, p, m (checked by debug assertion; run-time callers validate first).
     pub fn control(&self, z: &[f64], r: &[f64], xi: &[f64], u: &mut [f64]) {
-        debug_assert!(z.len() == self.n() && r.len() == self.p() && xi.len() == self.p() && u.len() == self.m());
+        debug_assert!(
+            z.len() == self.n() && r.len() == self.p() && xi.len() == self.p() && u.len() == self.m()
+        );
         for (i, ui) in u.iter_mut().enumerate() {
             let mut acc = self.u0[i];
             for j in 0..self.n() {
@@ -91,7 +93,8 @@ impl LqrGains {
 /// Minimum-norm solution of M X = RHS by SVD, with the rank (relative tolerance max(rows, cols) eps) and the
 /// relative residual ||M X - RHS||_F / ||RHS||_F.
 fn svd_solve(mm: &Mat<f64>, rhs: &Mat<f64>) -> Result<(Mat<f64>, usize, f64), ControlError> {
-    let svd = mm.thin_svd().map_err(|_| ControlError::Decomposition { what: "steady-state map [A-I B; C 0]" })?;
+    let svd =
+        mm.thin_svd().map_err(|_| ControlError::Decomposition { what: "steady-state map [A-I B; C 0]" })?;
     let (u, s, v) = (svd.U(), svd.S().column_vector(), svd.V());
     let smax = (0..s.nrows()).map(|i| s[i]).fold(0.0, f64::max);
     let tol = smax * f64::EPSILON * (mm.nrows().max(mm.ncols()) as f64) * 10.0;
@@ -137,7 +140,13 @@ pub fn design_tracking_lqr(
     check_finite("C", c)?;
     for (name, v, len) in [("z0", z0, n), ("u0", u0, m)] {
         if v.len() != len {
-            return Err(ControlError::Dimension { name, rows: v.len(), cols: 1, expected_rows: len, expected_cols: 1 });
+            return Err(ControlError::Dimension {
+                name,
+                rows: v.len(),
+                cols: 1,
+                expected_rows: len,
+                expected_cols: 1,
+            });
         }
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
             return Err(ControlError::NonFinite { name, row: i, col: 0, value: v[i] });
@@ -171,7 +180,13 @@ pub fn design_tracking_lqr(
         (true, true) => a[(i, j)],
         (true, false) => 0.0,
         (false, true) => -c[(i - n, j)],
-        (false, false) => if i == j { 1.0 } else { 0.0 },
+        (false, false) => {
+            if i == j {
+                1.0
+            } else {
+                0.0
+            }
+        }
     });
     let ba = Mat::<f64>::from_fn(na, m, |i, j| if i < n { b[(i, j)] } else { 0.0 });
     let qa = Mat::<f64>::from_fn(na, na, |i, j| match (i < n, j < n) {

@@ -23,7 +23,10 @@ pub mod smc;
 
 pub use dare::{solve_dare, DareOptions, DareSolution};
 pub use lqr::{design_tracking_lqr, LqrGains, TrackingWeights};
-pub use pid::{relay_ultimate_gain, ziegler_nichols, Pid, PidConfig, PidGains, ScalarCmd, ScalarObs, UltimateGain, ZnRule};
+pub use pid::{
+    relay_ultimate_gain, ziegler_nichols, Pid, PidConfig, PidGains, ScalarCmd, ScalarObs, UltimateGain,
+    ZnRule,
+};
 pub use saklqr::{Cmd, Obs, RegionSpec, SaKlqr, SaKlqrBuilder, SaKlqrConfig};
 pub use smc::{Smc, SmcConfig, SmcObs};
 

@@ -64,7 +64,12 @@ impl Pid {
         }
         let checks = [
             ("dt", cfg.dt, cfg.dt > 0.0 && cfg.dt.is_finite(), "sample period must be positive"),
-            ("derivative_filter_tau", cfg.derivative_filter_tau, cfg.derivative_filter_tau >= 0.0, "must be >= 0"),
+            (
+                "derivative_filter_tau",
+                cfg.derivative_filter_tau,
+                cfg.derivative_filter_tau >= 0.0,
+                "must be >= 0",
+            ),
             ("tracking_time", cfg.tracking_time, cfg.tracking_time > 0.0, "must be positive"),
             ("u_min", cfg.u_min, cfg.u_min < cfg.u_max, "need u_min < u_max"),
         ];
@@ -93,7 +98,8 @@ impl Pid {
         let c = &self.cfg;
         let e = obs.r - obs.y;
         let dy = obs.y - self.y_prev.unwrap_or(obs.y);
-        self.derivative = (c.derivative_filter_tau * self.derivative - c.gains.kd * dy) / (c.derivative_filter_tau + c.dt);
+        self.derivative =
+            (c.derivative_filter_tau * self.derivative - c.gains.kd * dy) / (c.derivative_filter_tau + c.dt);
         let raw = c.gains.kp * e + self.integral + self.derivative;
         let u = raw.clamp(c.u_min, c.u_max);
         self.integral += c.gains.ki * c.dt * e + c.dt / c.tracking_time * (u - raw);
@@ -151,9 +157,15 @@ pub fn relay_ultimate_gain(
     dt: f64,
     max_steps: usize,
 ) -> Result<UltimateGain, ControlError> {
-    for (name, v, ok) in [("h", h, h > 0.0), ("dt", dt, dt > 0.0), ("setpoint", setpoint, true), ("u0", u0, true)] {
+    for (name, v, ok) in
+        [("h", h, h > 0.0), ("dt", dt, dt > 0.0), ("setpoint", setpoint, true), ("u0", u0, true)]
+    {
         if !ok || !v.is_finite() {
-            return Err(ControlError::InvalidParameter { name, value: v, reason: "must be finite (and positive)" });
+            return Err(ControlError::InvalidParameter {
+                name,
+                value: v,
+                reason: "must be finite (and positive)",
+            });
         }
     }
     const CYCLES: usize = 8;
@@ -165,7 +177,9 @@ pub fn relay_ultimate_gain(
     for k in 0..max_steps {
         let y = plant(u);
         if !y.is_finite() {
-            return Err(ControlError::NoSustainedOscillation { reason: "the plant returned a non-finite output" });
+            return Err(ControlError::NoSustainedOscillation {
+                reason: "the plant returned a non-finite output",
+            });
         }
         let e = setpoint - y;
         ymax = ymax.max(y);
@@ -191,7 +205,9 @@ pub fn relay_ultimate_gain(
     let last = &periods[periods.len() - 4..];
     let tu = last.iter().sum::<f64>() / 4.0;
     if last.iter().any(|t| (t - tu).abs() > 0.02 * tu) {
-        return Err(ControlError::NoSustainedOscillation { reason: "cycle periods still vary by more than 2 %" });
+        return Err(ControlError::NoSustainedOscillation {
+            reason: "cycle periods still vary by more than 2 %",
+        });
     }
     let amps: Vec<f64> = peaks[peaks.len() - 4..].iter().map(|(hi, lo)| 0.5 * (hi - lo)).collect();
     let amplitude = amps.iter().sum::<f64>() / 4.0;

@@ -94,10 +94,16 @@ impl SaKlqrBuilder {
         let mut gains = Vec::with_capacity(self.regions.len());
         for (index, (_, src)) in self.regions.iter().enumerate() {
             let g = match src {
-                RegionSource::Model(s) => {
-                    design_tracking_lqr(s.a.as_ref(), s.b.as_ref(), s.c.as_ref(), &s.z0, &s.u0, &s.weights, opts)
-                        .map_err(|e| ControlError::Region { index, source: Box::new(e) })?
-                }
+                RegionSource::Model(s) => design_tracking_lqr(
+                    s.a.as_ref(),
+                    s.b.as_ref(),
+                    s.c.as_ref(),
+                    &s.z0,
+                    &s.u0,
+                    &s.weights,
+                    opts,
+                )
+                .map_err(|e| ControlError::Region { index, source: Box::new(e) })?,
                 RegionSource::Gains(g) => (**g).clone(),
             };
             gains.push(g);
@@ -173,7 +179,11 @@ fn param(name: &'static str, value: f64, reason: &'static str) -> ControlError {
 
 impl SaKlqr {
     /// Assembles the controller from per-region gains and centres (no DARE here).
-    pub fn from_gains(config: SaKlqrConfig, centres: &[&[f64]], gains: &[LqrGains]) -> Result<Self, ControlError> {
+    pub fn from_gains(
+        config: SaKlqrConfig,
+        centres: &[&[f64]],
+        gains: &[LqrGains],
+    ) -> Result<Self, ControlError> {
         let regions = gains.len();
         if regions == 0 || centres.len() != regions {
             return Err(ControlError::NoRegions);

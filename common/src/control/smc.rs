@@ -58,30 +58,61 @@ impl Smc {
     pub fn new(cfg: SmcConfig) -> Result<Self, ControlError> {
         let c = cfg;
         let all = [
-            ("a0", c.a0), ("a1", c.a1), ("b0", c.b0), ("k1", c.k1), ("k2", c.k2), ("k_s", c.k_s),
-            ("epsilon", c.epsilon), ("phi", c.phi), ("lambda1", c.lambda1), ("lambda2", c.lambda2),
-            ("dt", c.dt), ("derivative_filter_tau", c.derivative_filter_tau), ("u_min", c.u_min), ("u_max", c.u_max),
+            ("a0", c.a0),
+            ("a1", c.a1),
+            ("b0", c.b0),
+            ("k1", c.k1),
+            ("k2", c.k2),
+            ("k_s", c.k_s),
+            ("epsilon", c.epsilon),
+            ("phi", c.phi),
+            ("lambda1", c.lambda1),
+            ("lambda2", c.lambda2),
+            ("dt", c.dt),
+            ("derivative_filter_tau", c.derivative_filter_tau),
+            ("u_min", c.u_min),
+            ("u_max", c.u_max),
         ];
         for (name, value) in all {
             if !value.is_finite() {
                 return Err(ControlError::InvalidParameter { name, value, reason: "must be finite" });
             }
         }
-        let nonneg = [("k1", c.k1), ("k2", c.k2), ("k_s", c.k_s), ("epsilon", c.epsilon), ("phi", c.phi),
-            ("lambda1", c.lambda1), ("lambda2", c.lambda2), ("derivative_filter_tau", c.derivative_filter_tau)];
+        let nonneg = [
+            ("k1", c.k1),
+            ("k2", c.k2),
+            ("k_s", c.k_s),
+            ("epsilon", c.epsilon),
+            ("phi", c.phi),
+            ("lambda1", c.lambda1),
+            ("lambda2", c.lambda2),
+            ("derivative_filter_tau", c.derivative_filter_tau),
+        ];
         for (name, value) in nonneg {
             if value < 0.0 {
                 return Err(ControlError::InvalidParameter { name, value, reason: "must be non-negative" });
             }
         }
         if c.b0 == 0.0 {
-            return Err(ControlError::InvalidParameter { name: "b0", value: c.b0, reason: "input gain must be non-zero" });
+            return Err(ControlError::InvalidParameter {
+                name: "b0",
+                value: c.b0,
+                reason: "input gain must be non-zero",
+            });
         }
         if !(c.dt > 0.0) {
-            return Err(ControlError::InvalidParameter { name: "dt", value: c.dt, reason: "must be positive" });
+            return Err(ControlError::InvalidParameter {
+                name: "dt",
+                value: c.dt,
+                reason: "must be positive",
+            });
         }
         if !(c.u_min < c.u_max) {
-            return Err(ControlError::InvalidParameter { name: "u_min", value: c.u_min, reason: "need u_min < u_max" });
+            return Err(ControlError::InvalidParameter {
+                name: "u_min",
+                value: c.u_min,
+                reason: "need u_min < u_max",
+            });
         }
         Ok(Self { cfg, integral: 0.0, y_dot: 0.0, y_prev: None, s: 0.0 })
     }
@@ -105,7 +136,8 @@ impl Smc {
         let e = obs.r - obs.y;
         let e_dot = obs.r_dot - self.y_dot;
         let s = e + c.lambda1 * e_dot + c.lambda2 * self.integral;
-        let switching = if c.phi > 0.0 { (s / c.phi).clamp(-1.0, 1.0) } else { s.signum() * (s != 0.0) as u8 as f64 };
+        let switching =
+            if c.phi > 0.0 { (s / c.phi).clamp(-1.0, 1.0) } else { s.signum() * (s != 0.0) as u8 as f64 };
         let f0 = -c.a0 * obs.y - c.a1 * self.y_dot;
         let raw = (obs.r_ddot - f0) / c.b0 + c.k1 * e + c.k2 * e_dot + c.epsilon * switching + c.k_s * s;
         let u = raw.clamp(c.u_min, c.u_max);
