@@ -322,7 +322,8 @@ fn solve_unchecked(
     let (mut res, mut rel) = residual_at(a, b, q, &p, &k);
     let mut newton_steps = 0;
     for _ in 0..opts.max_newton_steps {
-        if rel <= 4.0 * f64::EPSILON {
+        // Doubling usually lands within 1e-13 already; a Newton step there only buys round-off.
+        if rel <= 1e-13 {
             break;
         }
         let acl = a - b * &k;

@@ -15,6 +15,11 @@
 //! Synthesis (offline) fails with a [`ControlError`]; a run-time `step` fails with a small `Copy` [`Fault`] and
 //! then writes no command.
 
+// `!(x < y)` is deliberate throughout: it is true for NaN, which must be rejected, unlike `x >= y`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Index loops mirror the matrix equations (rows i, columns j of flat row-major gains) they implement.
+#![allow(clippy::needless_range_loop)]
+
 pub mod dare;
 pub mod lqr;
 pub mod pid;
