@@ -51,8 +51,7 @@ impl Pose {
 
     /// True when every component is finite.
     pub fn is_finite(&self) -> bool {
-        self.position.iter().all(|v| v.is_finite())
-            && self.orientation.coords.iter().all(|v| v.is_finite())
+        self.position.iter().all(|v| v.is_finite()) && self.orientation.coords.iter().all(|v| v.is_finite())
     }
 
     /// Applies a roll increment about the tool's own roll axis, the paper's eq. (q):
