@@ -105,6 +105,7 @@ pub struct SimCell {
     fsr_spike: (u16, u32),
     pad_spike: (usize, usize, u16, u32),
     counters: SimCounters,
+    over_force_limit: bool,
 }
 
 fn stream(seed: u64, s: u64) -> ChaCha8Rng {
@@ -165,6 +166,7 @@ impl SimCell {
             fsr_spike: (0, 0),
             pad_spike: (0, 0, 0, 0),
             counters: SimCounters::default(),
+            over_force_limit: false,
             cfg,
         };
         // Settle the swab's state (gravity sag, footprint) at the home pose without advancing time.
@@ -327,9 +329,12 @@ impl SimCell {
         }
         self.arm.step(self.h);
         self.physics_substep_swab();
-        if self.swab.force > self.cfg.arm.protective_stop_force_n {
+        // UR's force limit trips on the crossing; after an unlock the arm may retract out of the overload.
+        let over = self.swab.force > self.cfg.arm.protective_stop_force_n;
+        if over && !self.over_force_limit {
             self.latch_stop();
         }
+        self.over_force_limit = over;
         self.substep += 1;
         let t1 = self.substep_time(self.substep);
         self.now = t1;
@@ -399,11 +404,9 @@ impl Arm for SimCell {
         Ok(())
     }
 
-    /// Clears a latched stop unless the contact force is still over the stop limit.
+    /// Clears a latched stop (the operator's "unlock"); the arm then holds its pose until the next target.
+    /// The force limit trips again only on a new crossing, so a retract target can unload the tool.
     fn clear_stop(&mut self) -> Result<(), ArmError> {
-        if self.swab.force > self.cfg.arm.protective_stop_force_n {
-            return Err(ArmError::Stopped);
-        }
         self.arm.stopped = false;
         self.arm_state.safety_mode = SafetyMode::Normal;
         Ok(())

@@ -173,7 +173,7 @@ impl Default for ToolConfig {
             absorb_rate_ml_per_s: 0.06,
             initial_wetness: 0.25,
             distortion_deflection_m: 0.04,
-            distortion_pivot_ratio: 0.8,
+            distortion_pivot_ratio: 0.7,
             yield_deflection_m: 0.06,
             distortion_set_m: 0.002,
         }

@@ -1,4 +1,4 @@
-//! A scripted zigzag swab for tests and benchmarks: approach, press to a fixed interference at a fixed
+//! A scripted zigzag swab for tests and benchmarks: approach and press to a fixed interference at a fixed
 //! roll, boustrophedon legs along base y stepping in x over the 10 cm site, lift off. Not a controller and
 //! not the planner (that is `swab_common::plan`): an open-loop trajectory that exercises the physics.
 
@@ -25,7 +25,9 @@ pub struct ZigzagScript {
     pub interference_m: f64,
     /// Roll while swabbing, radians.
     pub roll_rad: f64,
-    /// Clearance above the surface before and after, metres.
+    /// Face centre (x, y) at the start, metres (default: the site centre, under the default home pose).
+    pub start: [f64; 2],
+    /// Clearance above the surface at the start and end, metres (default home: 3 cm).
     pub clearance_m: f64,
     /// Duration of the press-down and of the lift-off, seconds.
     pub press_s: f64,
@@ -76,7 +78,8 @@ impl ZigzagScript {
             speed_m_per_s,
             interference_m,
             roll_rad,
-            clearance_m: 0.01,
+            start: [origin[0] + 0.05, origin[1] + 0.05],
+            clearance_m: 0.03,
             press_s: 2.0,
             waypoints,
             cumulative,
@@ -98,7 +101,10 @@ impl ZigzagScript {
         };
         let depth = |u: f64| -self.clearance_m + (self.interference_m + self.clearance_m) * smooth(u);
         if t < self.press_s {
-            return (self.waypoints[0], depth(t / self.press_s));
+            // Approach: glide from the start to the first waypoint while pressing down.
+            let u = smooth(t / self.press_s);
+            let (a, b) = (self.start, self.waypoints[0]);
+            return ([a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1])], depth(t / self.press_s));
         }
         let ts = t - self.press_s;
         if ts >= stroke_s {
