@@ -192,7 +192,7 @@ fn centroid_moves_against_the_direction_of_a_lateral_stroke() {
     rig.go(start, 0.026, 0.0, 1.0, |_| {});
     rig.hold(0.5, |_| {});
     // Stroke +y 4 cm at 1 cm/s, then back -y: skip the first second of each (stick phase and transition).
-    let mut stroke = |rig: &mut Rig, to: [f64; 2]| {
+    let stroke = |rig: &mut Rig, to: [f64; 2]| {
         let (mut truth, mut pad) = (Vec::new(), Vec::new());
         let mut k = 0;
         rig.go(to, 0.026, 0.0, 4.0, |cell| {

@@ -171,6 +171,7 @@ impl SimCell {
         };
         // Settle the swab's state (gravity sag, footprint) at the home pose without advancing time.
         cell.physics_substep_swab();
+        cell.fire_faults(0);
         Ok(cell)
     }
 
@@ -267,9 +268,14 @@ impl SimCell {
         }
     }
 
-    fn control_tick(&mut self, t: Nanos) {
+    /// Start of a control cycle: the due servo target becomes the arm's reference.
+    fn control_tick(&mut self) {
         let tick = self.substep / self.cfg.substeps as u64;
         self.arm.take_due(tick);
+    }
+
+    /// End of a control cycle: the controller's measurement of the arm, stamped `t`.
+    fn measure_arm(&mut self, t: Nanos) {
         let tcp = self.arm.pose();
         self.arm_state = ArmState {
             stamp: t,
@@ -322,10 +328,8 @@ impl SimCell {
     }
 
     fn substep_once(&mut self) {
-        let t0 = self.substep_time(self.substep);
         if self.substep % self.cfg.substeps as u64 == 0 {
-            self.fire_faults(t0);
-            self.control_tick(t0);
+            self.control_tick();
         }
         self.arm.step(self.h);
         self.physics_substep_swab();
@@ -338,6 +342,10 @@ impl SimCell {
         self.substep += 1;
         let t1 = self.substep_time(self.substep);
         self.now = t1;
+        self.fire_faults(t1);
+        if self.substep % self.cfg.substeps as u64 == 0 {
+            self.measure_arm(t1);
+        }
         self.sample_sensors(t1);
     }
 }
