@@ -108,11 +108,7 @@ pub fn centroid_error(c: &Centroid, target_x: f64, target_y: f64) -> (f64, [f64;
 
 fn check_threshold(name: &'static str, value: f64) -> Result<(), ContactError> {
     if !value.is_finite() || value < 0.0 {
-        return Err(ContactError::InvalidParameter {
-            name,
-            value,
-            reason: "must be finite and >= 0",
-        });
+        return Err(ContactError::InvalidParameter { name, value, reason: "must be finite and >= 0" });
     }
     Ok(())
 }

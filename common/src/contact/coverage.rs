@@ -230,7 +230,11 @@ impl CoverageGrid {
             });
         }
         if !dt.is_finite() || dt <= 0.0 {
-            return Err(ContactError::InvalidParameter { name: "dt", value: dt, reason: "must be finite and > 0" });
+            return Err(ContactError::InvalidParameter {
+                name: "dt",
+                value: dt,
+                reason: "must be finite and > 0",
+            });
         }
         // Validate the whole frame before writing so a bad frame leaves the grid untouched.
         for (row, line) in frame.iter().enumerate() {

@@ -119,13 +119,7 @@ fn chebyshev(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).fold(0.0_f64, |acc, (x, y)| acc.max((x - y).abs()))
 }
 
-fn entropy_from_sums(
-    s_m: f64,
-    s_m1: f64,
-    templates: usize,
-    m: usize,
-    r: f64,
-) -> Result<f64, ContactError> {
+fn entropy_from_sums(s_m: f64, s_m1: f64, templates: usize, m: usize, r: f64) -> Result<f64, ContactError> {
     // phi^k = 2 S_k / (M (M - 1)): each unordered pair counted for i and for j.
     let pairs = templates as f64 * (templates as f64 - 1.0) / 2.0;
     let (phi_m, phi_m1) = (s_m / pairs, s_m1 / pairs);
@@ -209,16 +203,16 @@ impl SlidingFuzzyEn {
     /// A window of `window` samples (>= m + 2); `params.r` must be [`Tolerance::Absolute`].
     pub fn new(window: usize, params: &FuzzyEnParams) -> Result<Self, ContactError> {
         params.validate()?;
-        let r = match params.r {
-            Tolerance::Absolute(r) => r,
-            Tolerance::RelativeSd(k) => {
-                return Err(ContactError::InvalidParameter {
+        let r =
+            match params.r {
+                Tolerance::Absolute(r) => r,
+                Tolerance::RelativeSd(k) => return Err(ContactError::InvalidParameter {
                     name: "r (multiple of SD)",
                     value: k,
-                    reason: "the sliding estimator needs an absolute r; freeze it with FuzzyEnParams::resolve_r",
-                })
-            }
-        };
+                    reason:
+                        "the sliding estimator needs an absolute r; freeze it with FuzzyEnParams::resolve_r",
+                }),
+            };
         let m = params.m;
         if window < m + 2 {
             return Err(ContactError::SeriesTooShort { len: window, m });

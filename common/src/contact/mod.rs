@@ -18,8 +18,7 @@ pub mod fuzzy;
 pub mod regulation;
 
 pub use centroid::{
-    centroid, centroid_error, centroid_pad, Centroid, Contact, PadFrame, PAD_CELLS, PAD_PITCH,
-    PAD_SIZE,
+    centroid, centroid_error, centroid_pad, Centroid, Contact, PadFrame, PAD_CELLS, PAD_PITCH, PAD_SIZE,
 };
 pub use coverage::{CoverageGrid, CoverageReport, GridSpec, RectFootprint};
 pub use fuzzy::{fuzzy_entropy, FuzzyEnParams, SlidingFuzzyEn, Tolerance};

@@ -129,11 +129,7 @@ impl RegulatorConfig {
             return bad("interval_unstable", 0.0, "must be >= 1 tick");
         }
         if self.interval_nominal < self.interval_unstable {
-            return bad(
-                "interval_nominal",
-                self.interval_nominal as f64,
-                "must be >= interval_unstable",
-            );
+            return bad("interval_nominal", self.interval_nominal as f64, "must be >= interval_unstable");
         }
         Ok(())
     }
@@ -186,13 +182,7 @@ pub struct Regulator {
 impl Regulator {
     pub fn new(cfg: RegulatorConfig) -> Result<Self, ContactError> {
         cfg.validate()?;
-        Ok(Self {
-            cfg,
-            misaligned: false,
-            unstable: false,
-            ticks_since_correction: 0,
-            force_factor: 1.0,
-        })
+        Ok(Self { cfg, misaligned: false, unstable: false, ticks_since_correction: 0, force_factor: 1.0 })
     }
 
     pub fn config(&self) -> &RegulatorConfig {
@@ -259,14 +249,12 @@ impl Regulator {
                         roll = (-c.roll_gain * across).clamp(-c.max_roll_step, c.max_roll_step);
                         self.ticks_since_correction = 0;
                     }
-                    factor = (1.0 - c.force_gain * (d - c.d_off).max(0.0))
-                        .clamp(c.min_force_factor, 1.0);
+                    factor = (1.0 - c.force_gain * (d - c.d_off).max(0.0)).clamp(c.min_force_factor, 1.0);
                 }
                 (Some(d), roll, factor)
             }
         };
-        let step = (factor_target - self.force_factor)
-            .clamp(-c.force_factor_rate, c.force_factor_rate);
+        let step = (factor_target - self.force_factor).clamp(-c.force_factor_rate, c.force_factor_rate);
         self.force_factor += step;
         Ok(Decision {
             in_contact: d.is_some(),
