@@ -8,6 +8,11 @@
 //! - phi^k = 1/(N-m) sum_i 1/(N-m-1) sum_{j != i} D_ij^k (self-matches excluded);
 //! - FuzzyEn(m, n, r, N) = ln phi^m - ln phi^(m+1).
 //!
+//! Units: with this membership r is in units of d^n, so the value depends on the series' unit
+//! (scaling u by c needs r scaled by c^n). `r = 0.2 x SD` (the conventional default) is therefore
+//! only meaningful for series of order one: feed the centroid error D in **millimetres** (the pad's
+//! pitch is 6.25 mm); in metres every membership is ~1 and FuzzyEn collapses towards 0.
+//!
 //! The paper's eq. fuzzyEn writes a single exponential sum with |D_i - D_j| / r and no (m+1) term;
 //! as printed it is not an entropy (it does not compare template lengths), so the standard form is
 //! used instead.

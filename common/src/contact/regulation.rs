@@ -48,7 +48,8 @@ pub struct RegulatorConfig {
     pub d_on: f64,
     /// D below which it is aligned again (m), < d_on. Default 3 mm.
     pub d_off: f64,
-    /// FuzzyEn above which the contact is unstable. Default 1.0.
+    /// FuzzyEn above which the contact is unstable. Default 1.0 (for D in mm, r = 0.2 SD of a calm
+    /// alignment phase; tune on recorded swabs).
     pub fuzzy_on: f64,
     /// FuzzyEn below which it is stable again, < fuzzy_on. Default 0.7.
     pub fuzzy_off: f64,
@@ -144,7 +145,7 @@ pub struct RegulationInput {
     pub target: [f64; 2],
     /// The roll axis angle psi from site +x (rad); see the module doc.
     pub roll_axis_angle: f64,
-    /// The latest FuzzyEn of the D series, if the window is full.
+    /// The latest FuzzyEn of the D series (D in mm, see [`super::fuzzy`]), if the window is full.
     pub fuzzy_en: Option<f64>,
 }
 
