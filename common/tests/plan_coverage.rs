@@ -59,7 +59,7 @@ fn gaps_appear_exactly_where_spacing_exceeds_footprint() {
     // rows 0-1, 18-21, 38-41, 58-61, 78-81 and 98-99 (cell centres at j + 0.5 mm) stay bare.
     let mut g = rasterise(&plan, 0.02, 0.016);
     g.finish();
-    let bare = |j: usize| j < 2 || j >= 98 || (j % 20 >= 18) || (j % 20 < 2);
+    let bare = |j: usize| !(2..18).contains(&(j % 20));
     // Between the turns (x in [20, 80] mm; the turns' across legs sit at x < 10 + 5 and x > 85 mm)
     // the bare cells are exactly those rows.
     for i in 20..80 {
