@@ -13,7 +13,7 @@ fn default_plan_layout_and_duration() {
     assert_eq!(plan.strokes_per_pass(), [5, 5]);
     assert!((plan.spacing() - 0.02).abs() < 1e-15);
     // Path: 2 x (5 strokes x 75 mm + 4 x (2 quarter arcs of 5 mm + 8.75 mm across)) plus the 90 deg
-    // turn-in-place transition (counted as 12.5 mm x pi/2). At 10 mm/s that is 88.4 s of cruise;
+    // turn-in-place transition (counted as 12.5 mm x pi/2). At 10 mm/s that is 96.5 s of cruise;
     // the rest-to-rest ramps add a little. The paper's regulated swab took 95 s.
     let path = 2.0 * (5.0 * 0.075 + 4.0 * (2.0 * 0.005 * std::f64::consts::FRAC_PI_2 + 0.00875))
         + 0.0125 * std::f64::consts::FRAC_PI_2;

@@ -59,6 +59,7 @@ pub struct CoverageReport {
 #[derive(Debug, Clone)]
 pub struct CoverageGrid {
     spec: GridSpec,
+    inv_cell: f64,
     nx: usize,
     ny: usize,
     /// Per-row 1-D difference arrays, ny x (nx + 1).
@@ -101,6 +102,7 @@ impl CoverageGrid {
         }
         Ok(Self {
             spec,
+            inv_cell: 1.0 / spec.cell,
             nx,
             ny,
             row_hits: vec![0; ny * (nx + 1)],
@@ -138,9 +140,8 @@ impl CoverageGrid {
 
     /// Index range of cells whose centres (k + 1/2) * cell lie in [lo, hi], clipped to 0..n.
     fn cell_range(&self, lo: f64, hi: f64, n: usize) -> Option<(usize, usize)> {
-        let c = self.spec.cell;
-        let first = (lo / c - 0.5 - EDGE_SLACK).ceil().max(0.0);
-        let last = (hi / c - 0.5 + EDGE_SLACK).floor().min(n as f64 - 1.0);
+        let first = (lo * self.inv_cell - 0.5 - EDGE_SLACK).ceil().max(0.0);
+        let last = (hi * self.inv_cell - 0.5 + EDGE_SLACK).floor().min(n as f64 - 1.0);
         (first <= last).then_some((first as usize, last as usize))
     }
 
@@ -190,11 +191,12 @@ impl CoverageGrid {
             return Ok(());
         };
         let w = self.nx + 1;
+        let (inv_c, inv_ns) = (1.0 / c, -1.0 / s);
         for j in j0..=j1 {
             let dy = (j as f64 + 0.5) * self.spec.cell - fp.y;
             // Slab 1: c dx in [-hl - dy s, hl - dy s]; slab 2: -s dx in [-hw - dy c, hw - dy c].
-            let (a1, b1) = sorted((-hl - dy * s) / c, (hl - dy * s) / c);
-            let (a2, b2) = sorted((-hw - dy * c) / -s, (hw - dy * c) / -s);
+            let (a1, b1) = sorted((-hl - dy * s) * inv_c, (hl - dy * s) * inv_c);
+            let (a2, b2) = sorted((-hw - dy * c) * inv_ns, (hw - dy * c) * inv_ns);
             let (lo, hi) = (fp.x + a1.max(a2), fp.x + b1.min(b2));
             if let Some((i0, i1)) = self.cell_range(lo, hi, self.nx) {
                 let row = j * w;

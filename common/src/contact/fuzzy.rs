@@ -158,11 +158,11 @@ pub fn fuzzy_entropy(series: &[f64], params: &FuzzyEnParams) -> Result<f64, Cont
     }
     let (inv_r, n) = (1.0 / r, params.n);
     let (mut s_m, mut s_m1) = (0.0, 0.0);
-    for i in 0..templates {
-        let (a, a1) = (&tm[i * m..(i + 1) * m], &tm1[i * (m + 1)..(i + 1) * (m + 1)]);
-        for j in i + 1..templates {
-            s_m += membership(chebyshev(a, &tm[j * m..(j + 1) * m]), n, inv_r);
-            s_m1 += membership(chebyshev(a1, &tm1[j * (m + 1)..(j + 1) * (m + 1)]), n, inv_r);
+    for (i, (a, a1)) in tm.chunks_exact(m).zip(tm1.chunks_exact(m + 1)).enumerate() {
+        let later = tm[(i + 1) * m..].chunks_exact(m).zip(tm1[(i + 1) * (m + 1)..].chunks_exact(m + 1));
+        for (b, b1) in later {
+            s_m += membership(chebyshev(a, b), n, inv_r);
+            s_m1 += membership(chebyshev(a1, b1), n, inv_r);
         }
     }
     entropy_from_sums(s_m, s_m1, templates, m, r)
@@ -170,12 +170,13 @@ pub fn fuzzy_entropy(series: &[f64], params: &FuzzyEnParams) -> Result<f64, Cont
 
 /// FuzzyEn over a sliding window of the last `window` samples, updated per sample without allocating.
 ///
-/// Scheme: the window holds M = window - m templates in a ring of slots. The pairwise memberships
-/// are kept in two M x M matrices (for m and m + 1) together with their pair sums S_m, S_{m+1}. A new
-/// sample creates one template and (once full) evicts the oldest: S_k loses the evicted template's
-/// row and gains the memberships of the new template against the M - 1 others, so a push costs
-/// 2 (M - 1) membership evaluations instead of M^2. Every M pushes the sums are re-added from the
-/// matrices so rounding cannot drift.
+/// Scheme: the window holds M = window - m templates in a ring of slots. For each live template i
+/// the estimator keeps acc_k\[i\] = the sum of its memberships with the templates that arrived
+/// *after* it, for k = m and m + 1; the pair sum is S_k = sum_i acc_k\[i\]. A new sample creates one
+/// template: its memberships with the M - 1 others are added to their acc (it is newer than all of
+/// them), and the evicted oldest template simply drops out with its acc, which holds exactly its
+/// pairs with the survivors. A push costs 2 (M - 1) memberships instead of M^2, and S_k is re-added
+/// from the acc each time, so there is no running subtraction and no drift.
 ///
 /// r must be absolute: with r = k x SD of each window, every pair's membership changes with every
 /// sample and no incremental scheme is exact. Freeze a relative tolerance with
@@ -197,11 +198,8 @@ pub struct SlidingFuzzyEn {
     tm1: Vec<f64>,
     scratch_m: Vec<f64>,
     scratch_m1: Vec<f64>,
-    sim_m: Vec<f64>,
-    sim_m1: Vec<f64>,
-    s_m: f64,
-    s_m1: f64,
-    since_resum: usize,
+    acc_m: Vec<f64>,
+    acc_m1: Vec<f64>,
 }
 
 impl SlidingFuzzyEn {
@@ -237,11 +235,8 @@ impl SlidingFuzzyEn {
             tm1: vec![0.0; templates * (m + 1)],
             scratch_m: vec![0.0; m],
             scratch_m1: vec![0.0; m + 1],
-            sim_m: vec![0.0; templates * templates],
-            sim_m1: vec![0.0; templates * templates],
-            s_m: 0.0,
-            s_m1: 0.0,
-            since_resum: 0,
+            acc_m: vec![0.0; templates],
+            acc_m1: vec![0.0; templates],
         })
     }
 
@@ -261,11 +256,8 @@ impl SlidingFuzzyEn {
         self.seen = 0;
         self.live = 0;
         self.next_slot = 0;
-        self.sim_m.fill(0.0);
-        self.sim_m1.fill(0.0);
-        self.s_m = 0.0;
-        self.s_m1 = 0.0;
-        self.since_resum = 0;
+        self.acc_m.fill(0.0);
+        self.acc_m1.fill(0.0);
     }
 
     /// Adds a sample. Returns the FuzzyEn of the last `window` samples once that many have been seen,
@@ -287,59 +279,36 @@ impl SlidingFuzzyEn {
         }
         let big_m = self.templates;
         let slot = self.next_slot;
-        if self.live == big_m {
-            // Evict the oldest template: its row holds its memberships with every other live slot.
-            let row = slot * big_m..(slot + 1) * big_m;
-            self.s_m -= self.sim_m[row.clone()].iter().sum::<f64>();
-            self.s_m1 -= self.sim_m1[row].iter().sum::<f64>();
-        }
         baseline_template(&self.recent[..m], &mut self.scratch_m);
         baseline_template(&self.recent, &mut self.scratch_m1);
+        // The slot's previous occupant (the oldest template) leaves with its acc.
+        self.acc_m[slot] = 0.0;
+        self.acc_m1[slot] = 0.0;
         self.tm[slot * m..(slot + 1) * m].copy_from_slice(&self.scratch_m);
         self.tm1[slot * (m + 1)..(slot + 1) * (m + 1)].copy_from_slice(&self.scratch_m1);
-        let live_after = (self.live + 1).min(big_m);
+        // Before the ring is full only slots 0..live hold templates (filled in order).
+        let others = self.live.min(big_m);
         let (n, inv_r) = (self.n, self.inv_r);
-        let (mut add_m, mut add_m1) = (0.0, 0.0);
-        for j in 0..big_m {
-            // Slots are filled in order 0, 1, ...; before the ring is full only 0..live are templates.
-            if j == slot || (self.live < big_m && j >= self.live) {
-                continue;
+        let (a, a1) = (&self.scratch_m[..], &self.scratch_m1[..]);
+        let rows = self
+            .tm
+            .chunks_exact(m)
+            .zip(self.tm1.chunks_exact(m + 1))
+            .zip(self.acc_m.iter_mut().zip(self.acc_m1.iter_mut()))
+            .take(others.max(slot + 1));
+        for (j, ((t, t1), (acc, acc1))) in rows.enumerate() {
+            if j != slot {
+                *acc += membership(chebyshev(a, t), n, inv_r);
+                *acc1 += membership(chebyshev(a1, t1), n, inv_r);
             }
-            let dm = chebyshev(&self.scratch_m, &self.tm[j * m..(j + 1) * m]);
-            let dm1 = chebyshev(&self.scratch_m1, &self.tm1[j * (m + 1)..(j + 1) * (m + 1)]);
-            let (a, b) = (membership(dm, n, inv_r), membership(dm1, n, inv_r));
-            self.sim_m[slot * big_m + j] = a;
-            self.sim_m[j * big_m + slot] = a;
-            self.sim_m1[slot * big_m + j] = b;
-            self.sim_m1[j * big_m + slot] = b;
-            add_m += a;
-            add_m1 += b;
         }
-        self.s_m += add_m;
-        self.s_m1 += add_m1;
-        self.live = live_after;
+        self.live = (self.live + 1).min(big_m);
         self.next_slot = (slot + 1) % big_m;
-        self.since_resum += 1;
-        if self.since_resum >= big_m {
-            self.resum();
-        }
         if self.live < big_m {
             return Ok(None);
         }
-        entropy_from_sums(self.s_m, self.s_m1, big_m, m, self.r).map(Some)
-    }
-
-    /// Re-adds S_m and S_{m+1} from the membership matrices (upper triangles).
-    fn resum(&mut self) {
-        let big_m = self.templates;
-        let (mut s_m, mut s_m1) = (0.0, 0.0);
-        for i in 0..big_m {
-            let row = i * big_m;
-            s_m += self.sim_m[row + i + 1..row + big_m].iter().sum::<f64>();
-            s_m1 += self.sim_m1[row + i + 1..row + big_m].iter().sum::<f64>();
-        }
-        self.s_m = s_m;
-        self.s_m1 = s_m1;
-        self.since_resum = 0;
+        let s_m: f64 = self.acc_m.iter().sum();
+        let s_m1: f64 = self.acc_m1.iter().sum();
+        entropy_from_sums(s_m, s_m1, big_m, m, self.r).map(Some)
     }
 }

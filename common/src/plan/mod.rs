@@ -128,7 +128,7 @@ pub struct ZigzagSpec {
     pub second_pass: bool,
     /// Radius of the rounded turns (m), 0 for sharp stops. Default 5 mm.
     pub turn_radius: f64,
-    /// m/s, default 0.01 (a two-pass 10 cm site takes about 95 s, as in the paper's table).
+    /// m/s, default 0.01: a two-pass 10 cm site then takes about 97 s (the paper reports 95 s).
     pub max_speed: f64,
     /// m/s^2, default 0.05.
     pub max_accel: f64,
