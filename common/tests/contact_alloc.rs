@@ -11,16 +11,27 @@ use swab_common::plan::{ZigzagPlan, ZigzagSpec};
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Only this test's thread is counted: the harness's own threads allocate concurrently.
+    static ARMED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn count() {
+    if ARMED.with(|a| a.get()) {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -36,10 +47,12 @@ fn control_tick_path_does_not_allocate() {
     let mut grid = CoverageGrid::new(GridSpec::default()).unwrap();
     let plan = ZigzagPlan::new(ZigzagSpec::default()).unwrap();
     let mut frame: PadFrame = [[0.0; 16]; 16];
+    let mut points = plan.setpoints();
+    ARMED.with(|a| a.set(true));
     let before = ALLOCS.load(Ordering::Relaxed);
     // 2000 ticks: well past the window filling and several re-summations.
     let mut decisions = 0;
-    for (k, sp) in plan.setpoints().take(2000).enumerate() {
+    for (k, sp) in points.by_ref().take(2000).enumerate() {
         let (row, col) = ((sp.y / 0.00625) as usize % 16, (sp.x / 0.00625) as usize % 16);
         frame[row][col] = 3.0 + (k % 7) as f64 * 0.1;
         let contact = centroid_pad(&frame, 0.05, 0.5).unwrap();
@@ -56,6 +69,7 @@ fn control_tick_path_does_not_allocate() {
     }
     let report = grid.finish();
     let after = ALLOCS.load(Ordering::Relaxed);
+    ARMED.with(|a| a.set(false));
     assert_eq!(after - before, 0, "allocations on the tick path");
     assert_eq!(decisions, 2000);
     assert!(report.covered_cells > 0);
