@@ -4,4 +4,5 @@
 pub mod cell;
 pub mod drivers;
 pub mod hal;
+pub mod identify;
 pub mod sim;

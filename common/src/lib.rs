@@ -17,6 +17,7 @@ pub mod control;
 pub mod error;
 pub mod koopman;
 pub mod linalg;
+pub mod models;
 pub mod plan;
 
 pub use error::Error;

@@ -2,3 +2,5 @@
 
 pub mod rt;
 pub mod safety;
+pub mod force;
+pub mod swab;

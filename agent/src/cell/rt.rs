@@ -4,7 +4,7 @@
 //! task's own step is responsible for the same). Time comes from the hardware's [`Clock`]: the wall clock on
 //! a robot, virtual time in simulation, where a 95 s swab runs in a fraction of a second.
 
-use crate::hal::{CellHardware, Clock, Nanos};
+use crate::hal::{CellHardware, Nanos};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 

@@ -1,0 +1,178 @@
+//! Force laws the cell loop can run: SA-KLQR (the paper's Algorithm 1) and the PID and sliding-mode
+//! baselines, behind one interface so experiments compare them on identical runs.
+//!
+//! Every law turns the measured FSR force into the next *commanded roll* theta (radians from the nominal
+//! orientation). SA-KLQR's input is the roll increment u_k = theta_{k+1} - theta_k (the arm's servo interface
+//! takes the roll as a quaternion increment, eq. q); the baselines are written in their textbook position
+//! form, theta = theta_0 + u_PID, so each is tuned as its literature tunes it.
+//!
+//! The Koopman state of the cell (shared with identification, `crate::identify`) is the delay vector
+//! x_k = [F_k, F_{k-1}, F_{k-2}, theta_k, theta_{k-1}, theta_{k-2}]: the paper's x = (theta, p) plus the
+//! measured force, with delays standing in for the unmeasured handle and servo dynamics. The TCP position
+//! is left out: on a flat site the force does not depend on where along the plan the sponge is, and the
+//! wetness drift it would proxy is captured by scheduling on (F, theta) — a wetter sponge needs more roll
+//! for the same force, so it falls in a different region.
+
+use super::safety::Fault;
+use swab_common::control::{self, Cmd, Obs, Pid, SaKlqr, ScalarCmd, ScalarObs, Smc, SmcConfig, SmcObs};
+use swab_common::koopman::Lifting;
+
+/// Dimension of the cell's Koopman state.
+pub const NX: usize = 6;
+/// Scheduling coordinates of SA-KLQR: (F, theta).
+pub const NS: usize = 2;
+
+/// The delay vector x_k (see the module doc), updated in place each cycle.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ForceState {
+    x: [f64; NX],
+}
+
+impl ForceState {
+    /// A state at rest at force `f` and roll `theta`.
+    pub fn at_rest(f: f64, theta: f64) -> Self {
+        Self { x: [f, f, f, theta, theta, theta] }
+    }
+    /// Shifts in a new measurement and the roll commanded for it.
+    pub fn push(&mut self, f: f64, theta: f64) {
+        self.x = [f, self.x[0], self.x[1], theta, self.x[3], self.x[4]];
+    }
+    pub fn x(&self) -> &[f64; NX] {
+        &self.x
+    }
+    pub fn force(&self) -> f64 {
+        self.x[0]
+    }
+    pub fn theta(&self) -> f64 {
+        self.x[3]
+    }
+}
+
+/// What a force law sees each cycle.
+#[derive(Debug, Clone, Copy)]
+pub struct ForceInput {
+    /// Force reference and its first two time derivatives (N, N/s, N/s^2).
+    pub r: f64,
+    pub r_dot: f64,
+    pub r_ddot: f64,
+    /// Measured (calibrated) force, N.
+    pub f: f64,
+    /// The roll commanded last cycle, rad.
+    pub theta: f64,
+    /// The tool's commanded orientation, for the SA-KLQR quaternion increment.
+    pub orientation: nalgebra::UnitQuaternion<f64>,
+}
+
+/// What a force law decided.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ForceOutput {
+    /// The next commanded roll, rad.
+    pub theta: f64,
+    pub saturated: bool,
+    /// SA-KLQR region and blending factor (0 and 1 for the baselines).
+    pub region: usize,
+    pub beta: f64,
+    /// The model's one-step force prediction for the next cycle, when the law has a model.
+    pub predicted_f: Option<f64>,
+}
+
+/// SA-KLQR with the lifting it needs, preallocated.
+pub struct SaKlqrLaw {
+    ctrl: SaKlqr,
+    lifting: Lifting,
+    cmd: Cmd,
+    state: ForceState,
+    z: Vec<f64>,
+    schedule: [f64; NS],
+    /// One-step predictor of the selected region: (A row of F, B row of F) in the lifted coordinates.
+    predict_rows: Vec<(Vec<f64>, Vec<f64>)>,
+}
+
+impl SaKlqrLaw {
+    /// `predict_rows[i]` holds region i's row of (A, B) that predicts z_0 = F (the identity observable).
+    pub fn new(ctrl: SaKlqr, lifting: Lifting, predict_rows: Vec<(Vec<f64>, Vec<f64>)>) -> Self {
+        let cmd = ctrl.new_cmd();
+        let z = vec![0.0; lifting.dim()];
+        Self { ctrl, lifting, cmd, state: ForceState::default(), z, schedule: [0.0; NS], predict_rows }
+    }
+    pub fn controller(&self) -> &SaKlqr {
+        &self.ctrl
+    }
+}
+
+/// The force laws of the experiments.
+pub enum ForceLaw {
+    SaKlqr(Box<SaKlqrLaw>),
+    Pid { pid: Pid, theta0: f64 },
+    Smc { smc: Smc, cfg: SmcConfig, theta0: f64 },
+}
+
+impl ForceLaw {
+    pub fn name(&self) -> &'static str {
+        match self {
+            ForceLaw::SaKlqr(_) => "sa-klqr",
+            ForceLaw::Pid { .. } => "pid",
+            ForceLaw::Smc { .. } => "smc",
+        }
+    }
+
+    /// Bumpless start from the current force and roll.
+    pub fn reset(&mut self, f: f64, theta: f64) {
+        match self {
+            ForceLaw::SaKlqr(l) => {
+                l.state = ForceState::at_rest(f, theta);
+                let _ = l.ctrl.reset(&[0.0]);
+            }
+            ForceLaw::Pid { pid, theta0 } => {
+                pid.reset();
+                *theta0 = theta;
+            }
+            ForceLaw::Smc { smc, cfg, theta0 } => {
+                // A fresh controller from the validated configuration: clears the integral and filters.
+                if let Ok(fresh) = Smc::new(*cfg) {
+                    *smc = fresh;
+                }
+                *theta0 = theta;
+            }
+        }
+    }
+
+    /// One cycle. Never allocates. A non-finite input is a fault, and no command is produced.
+    pub fn step(&mut self, inp: &ForceInput) -> Result<ForceOutput, Fault> {
+        if !(inp.r.is_finite() && inp.f.is_finite() && inp.theta.is_finite()) {
+            return Err(Fault::Controller);
+        }
+        match self {
+            ForceLaw::SaKlqr(l) => {
+                l.state.push(inp.f, inp.theta);
+                l.lifting.lift_into(l.state.x(), &mut l.z);
+                l.schedule = [inp.f, inp.theta];
+                let y = [inp.f];
+                let r = [inp.r];
+                let obs = Obs { z: &l.z, y: &y, r: &r, schedule: &l.schedule, orientation: inp.orientation };
+                l.ctrl.step(&obs, &mut l.cmd).map_err(|_: control::Fault| Fault::Controller)?;
+                let u = l.cmd.u[0];
+                let (a_row, b_row) = &l.predict_rows[l.cmd.region];
+                let predicted = a_row.iter().zip(&l.z).map(|(a, z)| a * z).sum::<f64>() + b_row[0] * u;
+                Ok(ForceOutput {
+                    theta: inp.theta + u,
+                    saturated: l.cmd.saturated,
+                    region: l.cmd.region,
+                    beta: l.cmd.beta,
+                    predicted_f: Some(predicted),
+                })
+            }
+            ForceLaw::Pid { pid, theta0 } => {
+                let mut c = ScalarCmd::default();
+                pid.step(&ScalarObs { r: inp.r, y: inp.f }, &mut c).map_err(|_| Fault::Controller)?;
+                Ok(ForceOutput { theta: *theta0 + c.u, saturated: c.saturated, region: 0, beta: 1.0, predicted_f: None })
+            }
+            ForceLaw::Smc { smc, theta0, .. } => {
+                let mut c = ScalarCmd::default();
+                let obs = SmcObs { r: inp.r, r_dot: inp.r_dot, r_ddot: inp.r_ddot, y: inp.f };
+                smc.step(&obs, &mut c).map_err(|_| Fault::Controller)?;
+                Ok(ForceOutput { theta: *theta0 + c.u, saturated: c.saturated, region: 0, beta: 1.0, predicted_f: None })
+            }
+        }
+    }
+}

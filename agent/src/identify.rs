@@ -1,0 +1,456 @@
+//! Identification of a cell's Koopman models and the controllers built from them (`swab-agent identify`).
+//!
+//! Procedure (on the simulated cell by default; the same code drives a real cell through the HAL):
+//! 1. FSR calibration from a characterisation of the *embedded* sensor (known forces, measured counts), so
+//!    the sponge's under- and over-registration is calibrated out.
+//! 2. For each operating point (force level x sponge wetness): approach, press to the force with a slow
+//!    integral roll loop, then excite the roll with a seeded PRBS on top of that loop (closed-loop
+//!    identification keeps the point) and log (F, theta).
+//! 3. One lifting for all regions (SA-KLQR blends gains over the same z): identity, degree-2 polynomial and
+//!    k-means++ RBFs on the delay state x (`cell::force`), with a standardising scaler.
+//! 4. Per region: EDMD with control (Korda & Mezic 2018) on the first 75 % of its run, validation on the
+//!    rest, tracking LQR with integral action at the region's operating point.
+//! 5. The baselines for the experiments: PID from a Ziegler–Nichols relay experiment on the same cell, and
+//!    the sliding-mode controller with a nominal second-order model fitted to the same data.
+
+use crate::cell::force::{ForceLaw, ForceState, SaKlqrLaw, NX};
+use crate::cell::safety::Fault;
+use crate::drivers::calibration::ForceCalibration;
+use crate::hal::{nanos_to_secs, secs_to_nanos, Arm, Clock, ForceCell, Pose};
+use crate::sim::characterize::{characterize, CharacterizeOptions};
+use crate::sim::{SimCell, SimConfig, ToolGeometry};
+use faer::Mat;
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use swab_common::control::{
+    design_tracking_lqr, relay_ultimate_gain, ziegler_nichols, DareOptions, Pid, PidConfig, Smc, SmcConfig,
+    TrackingWeights, ZnRule,
+};
+use swab_common::koopman::centres::{Placement, WidthRule};
+use swab_common::koopman::edmd::{EdmdAccumulator, EdmdConfig, FitOptions, OutputKind};
+use swab_common::koopman::metrics::evaluate;
+use swab_common::koopman::observables::{LiftingSpec, ObservableSpec, Scaler};
+use swab_common::linalg::DMat;
+use swab_common::models::{CellModelSet, RegionModel, SaKlqrSettings};
+
+/// Errors of identification.
+#[derive(Debug, thiserror::Error)]
+pub enum IdentifyError {
+    #[error("simulated cell: {0}")]
+    Sim(#[from] crate::sim::SimError),
+    #[error("koopman: {0}")]
+    Koopman(#[from] swab_common::koopman::KoopmanError),
+    #[error("control: {0}")]
+    Control(#[from] swab_common::control::ControlError),
+    #[error("model set: {0}")]
+    ModelSet(#[from] swab_common::models::ModelSetError),
+    #[error("calibration: {0}")]
+    Calibration(String),
+    #[error("operating point {force_n} N, wetness {wetness}: {fault}")]
+    Run { force_n: f64, wetness: f64, fault: Fault },
+}
+
+/// Identification settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+#[non_exhaustive]
+pub struct IdentifyConfig {
+    pub tool_type: String,
+    /// Force levels of the operating points, N.
+    pub forces_n: Vec<f64>,
+    /// Sponge wetness of the operating points (the sim's initial wetness), 0..1.
+    pub wetness: Vec<f64>,
+    /// Excitation time per operating point, s.
+    pub excitation_s: f64,
+    /// PRBS amplitude of the roll, rad, and its hold time in cycles.
+    pub prbs_amplitude_rad: f64,
+    pub prbs_hold_cycles: u32,
+    /// RBF observables in the lifting.
+    pub rbf_centres: usize,
+    /// LQR weights: force error, force-error integral, roll increment, and a small weight on all of z.
+    pub q_force: f64,
+    pub q_integral: f64,
+    pub r_roll_increment: f64,
+    pub q_lifted: f64,
+    /// Largest roll increment per cycle, rad.
+    pub max_roll_increment_rad: f64,
+    pub seed: u64,
+}
+
+impl Default for IdentifyConfig {
+    fn default() -> Self {
+        Self {
+            tool_type: "sponge-stick-3m".into(),
+            forces_n: vec![5.0, 8.0, 11.0, 14.0, 17.0],
+            wetness: vec![0.25, 0.7],
+            excitation_s: 8.0,
+            prbs_amplitude_rad: 0.006,
+            prbs_hold_cycles: 6,
+            rbf_centres: 8,
+            q_force: 1.0,
+            q_integral: 2e-3,
+            r_roll_increment: 20.0,
+            q_lifted: 1e-6,
+            max_roll_increment_rad: 0.003,
+            seed: 7,
+        }
+    }
+}
+
+/// A cell pressed into contact, driven one cycle at a time by an absolute roll (for identification and
+/// the relay experiment). The TCP height is where contact was found; the face stays over `xy`.
+pub struct ContactFixture {
+    pub cell: SimCell,
+    geometry: ToolGeometry,
+    calib: ForceCalibration,
+    xy: [f64; 2],
+    tcp_z: f64,
+    period: u64,
+    pub theta: f64,
+}
+
+impl ContactFixture {
+    /// Approaches at the pad centre, finds contact, and presses to `force_n` with a slow integral roll loop.
+    pub fn press(cfg: &SimConfig, calib: &ForceCalibration, force_n: f64) -> Result<Self, Fault> {
+        let cell = SimCell::new(cfg.clone()).map_err(|_| Fault::Controller)?;
+        let geometry = *cell.geometry();
+        let xy = [cfg.site.pad_origin_m[0] + 0.05, cfg.site.pad_origin_m[1] + 0.05];
+        let period = secs_to_nanos(cfg.control_period_s);
+        let mut fx = Self { cell, geometry, calib: calib.clone(), xy, tcp_z: 0.0, period, theta: 0.0 };
+        // Descend at 1 cm/s from 1 cm above the surface until the FSR reads contact.
+        let mut interference = -0.01;
+        let mut pose = geometry.tcp_pose_for_sponge(xy, interference, 0.0);
+        fx.move_to(&pose, 0.05)?;
+        loop {
+            interference += 0.01 * nanos_to_secs(period);
+            if interference > 0.03 {
+                return Err(Fault::NoContact);
+            }
+            pose = geometry.tcp_pose_for_sponge(xy, interference, 0.0);
+            if fx.servo_cycle(&pose)? > 0.8 {
+                break;
+            }
+        }
+        fx.tcp_z = pose.position.z;
+        // Press with an integral law on the roll (slow, well damped at every force level).
+        let mut f = fx.read_force()?;
+        for _ in 0..2500 {
+            fx.theta = (fx.theta + 2e-5 * (force_n - f)).clamp(-0.3, 0.5);
+            f = fx.step(fx.theta)?;
+        }
+        Ok(fx)
+    }
+
+    fn read_force(&mut self) -> Result<f64, Fault> {
+        let s = self.cell.read_force().map_err(|_| Fault::Controller)?;
+        Ok(self.calib.newtons(s.adc))
+    }
+
+    fn servo_cycle(&mut self, pose: &Pose) -> Result<f64, Fault> {
+        self.cell.servo(pose).map_err(|_| Fault::Controller)?;
+        let t = self.cell.now() + self.period;
+        self.cell.sleep_until(t);
+        self.read_force()
+    }
+
+    fn move_to(&mut self, goal: &Pose, speed: f64) -> Result<(), Fault> {
+        let mut p = self.cell.read_state().map_err(|_| Fault::Controller)?.tcp;
+        let step = speed * nanos_to_secs(self.period);
+        loop {
+            let d = goal.position - p.position;
+            if d.norm() <= step {
+                self.servo_cycle(goal)?;
+                return Ok(());
+            }
+            p = Pose::new(p.position + d * (step / d.norm()), goal.orientation);
+            self.servo_cycle(&p)?;
+        }
+    }
+
+    /// Commands roll `theta` (face kept over the site point, TCP height fixed) for one cycle; returns the
+    /// calibrated force measured after it.
+    pub fn step(&mut self, theta: f64) -> Result<f64, Fault> {
+        let p = self.geometry.tcp_pose_for_sponge(self.xy, 0.0, theta);
+        let pose = Pose::new(Vector3::new(p.position.x, p.position.y, self.tcp_z), p.orientation);
+        self.theta = theta;
+        self.servo_cycle(&pose)
+    }
+}
+
+/// The embedded sensor's calibration table from the characterisation test (force in, counts out),
+/// thinned to a monotone table for [`ForceCalibration`].
+pub fn embedded_calibration(cfg: &SimConfig) -> Result<(ForceCalibration, Vec<(f64, f64)>), IdentifyError> {
+    let rows = characterize(cfg, &CharacterizeOptions::default())?;
+    // Bin by force (0.5 N bins), average counts: noise-free enough to be strictly increasing above contact.
+    let mut table: Vec<(f64, f64)> = Vec::new();
+    let mut bin = 0.0;
+    while bin < 25.0 {
+        let sel: Vec<_> = rows.iter().filter(|r| r.force_n >= bin && r.force_n < bin + 0.5).collect();
+        if !sel.is_empty() {
+            let adc = sel.iter().map(|r| r.embedded_adc as f64).sum::<f64>() / sel.len() as f64;
+            let f = sel.iter().map(|r| r.force_n).sum::<f64>() / sel.len() as f64;
+            if table.last().is_none_or(|&(a, _)| adc > a + 0.5) {
+                table.push((adc, f));
+            }
+        }
+        bin += 0.5;
+    }
+    let cal = ForceCalibration::new(&table).map_err(|e| IdentifyError::Calibration(e.to_string()))?;
+    Ok((cal, table))
+}
+
+/// One operating point's logged run.
+#[derive(Debug, Clone)]
+pub struct ExcitationRun {
+    pub force_n: f64,
+    pub wetness: f64,
+    /// Measured force and the roll commanded after it, per cycle.
+    pub f: Vec<f64>,
+    pub theta: Vec<f64>,
+}
+
+impl ExcitationRun {
+    /// States x_k and inputs u_k = theta_k - theta_{k-1}, as the force law sees them (`cell::force`).
+    pub fn states_inputs(&self) -> (Vec<f64>, Vec<f64>) {
+        let n = self.f.len();
+        let mut st = ForceState::at_rest(self.f[0], self.theta[0]);
+        let mut xs = Vec::with_capacity(n * NX);
+        let mut us = Vec::with_capacity(n);
+        for k in 1..n {
+            st.push(self.f[k], self.theta[k - 1]);
+            xs.extend_from_slice(st.x());
+            us.push(self.theta[k] - self.theta[k - 1]);
+        }
+        us.pop(); // inputs between consecutive states only
+        (xs, us)
+    }
+}
+
+/// Runs the PRBS excitation at one operating point.
+pub fn excite(
+    sim: &SimConfig,
+    calib: &ForceCalibration,
+    force_n: f64,
+    wetness: f64,
+    cfg: &IdentifyConfig,
+    seed: u64,
+) -> Result<ExcitationRun, IdentifyError> {
+    let mut sc = sim.clone();
+    sc.tool.initial_wetness = wetness;
+    sc.seed = seed;
+    let run_err = |fault| IdentifyError::Run { force_n, wetness, fault };
+    let mut fx = ContactFixture::press(&sc, calib, force_n).map_err(run_err)?;
+    let cycles = (cfg.excitation_s / sc.control_period_s) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
+    let (mut f, mut theta) = (Vec::with_capacity(cycles), Vec::with_capacity(cycles));
+    let mut base = fx.theta;
+    let mut level = 0.0;
+    let mut fk = fx.step(base).map_err(run_err)?;
+    for k in 0..cycles {
+        if k % cfg.prbs_hold_cycles.max(1) as usize == 0 {
+            level = if rng.random_bool(0.5) { cfg.prbs_amplitude_rad } else { -cfg.prbs_amplitude_rad };
+        }
+        base += 1e-5 * (force_n - fk);
+        let th = base + level;
+        f.push(fk);
+        theta.push(th);
+        fk = fx.step(th).map_err(run_err)?;
+    }
+    Ok(ExcitationRun { force_n, wetness, f, theta })
+}
+
+/// Everything identification produced.
+pub struct Identified {
+    pub models: CellModelSet,
+    pub runs: Vec<ExcitationRun>,
+    pub calibration: ForceCalibration,
+    pub pid: PidConfig,
+    pub smc: SmcConfig,
+}
+
+/// The lifting shared by all regions, from all runs' states.
+pub fn cell_lifting(all_x: &[f64], cfg: &IdentifyConfig) -> Result<LiftingSpec, IdentifyError> {
+    let scaler = Scaler::fit(all_x, NX)?;
+    let scaled = scaler.apply(all_x);
+    let rbf = ObservableSpec::rbf_from_data(
+        &scaled,
+        NX,
+        cfg.rbf_centres,
+        Placement::KMeansPlusPlus { iters: 30 },
+        WidthRule::MedianCentreDistance { factor: 1.0 },
+        cfg.seed,
+    )?;
+    Ok(LiftingSpec::combined_control(NX, Some(scaler), rbf))
+}
+
+/// Full identification on the simulated cell.
+pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, IdentifyError> {
+    let (calibration, table) = embedded_calibration(sim)?;
+    let mut runs = Vec::new();
+    let mut seed = cfg.seed;
+    for &w in &cfg.wetness {
+        for &f in &cfg.forces_n {
+            seed = seed.wrapping_add(1);
+            runs.push(excite(sim, &calibration, f, w, cfg, seed)?);
+        }
+    }
+    let data: Vec<(Vec<f64>, Vec<f64>)> = runs.iter().map(|r| r.states_inputs()).collect();
+    let all_x: Vec<f64> = data.iter().flat_map(|(x, _)| x.iter().copied()).collect();
+    let spec = cell_lifting(&all_x, cfg)?;
+    let lifting = swab_common::koopman::Lifting::new(spec.clone())?;
+    let n = lifting.dim();
+    let mut regions = Vec::new();
+    for (run, (x, u)) in runs.iter().zip(&data) {
+        let t = u.len() + 1;
+        let split = t * 3 / 4;
+        let mut acc = EdmdAccumulator::new(EdmdConfig {
+            lifting: spec.clone(),
+            input_dim: 1,
+            affine: true,
+            input_scale: None,
+            output: OutputKind::State,
+        })?;
+        acc.push_trajectory(&x[..split * NX], &u[..split - 1], None)?;
+        let model = acc.fit(&FitOptions { tikhonov: 1e-8, ..FitOptions::default() })?;
+        let ev = evaluate(&model, &x[split * NX..], &u[split..], None, 10)?;
+        // C: the force is the first identity observable.
+        let c = Mat::from_fn(1, n, |_, j| if j == 0 { 1.0 } else { 0.0 });
+        let mean_x: Vec<f64> =
+            (0..NX).map(|j| x.chunks_exact(NX).map(|r| r[j]).sum::<f64>() / (t as f64)).collect();
+        let mut z0 = vec![0.0; n];
+        lifting.lift_into(&mean_x, &mut z0);
+        let q = Mat::from_fn(n, n, |i, j| cfg.q_force * c[(0, i)] * c[(0, j)] + if i == j { cfg.q_lifted } else { 0.0 });
+        let weights = TrackingWeights {
+            q,
+            q_integral: Mat::from_fn(1, 1, |_, _| cfg.q_integral),
+            r: Mat::from_fn(1, 1, |_, _| cfg.r_roll_increment),
+        };
+        let gains = design_tracking_lqr(model.a(), model.b(), c.as_ref(), &z0, &[0.0], &weights, &DareOptions::default())?;
+        let theta_mean = run.theta.iter().sum::<f64>() / run.theta.len() as f64;
+        regions.push(RegionModel {
+            centre: vec![run.force_n, theta_mean],
+            a: DMat::from_faer(model.a()),
+            b: DMat::from_faer(model.b()),
+            c: DMat::from_faer(c.as_ref()),
+            z0,
+            u0: vec![0.0],
+            q: DMat::from_faer(weights.q.as_ref()),
+            q_integral: DMat::from_faer(weights.q_integral.as_ref()),
+            r: DMat::from_faer(weights.r.as_ref()),
+            k: DMat::from_faer(gains.k.as_ref()),
+            k_r: DMat::from_faer(gains.k_r.as_ref()),
+            k_i: DMat::from_faer(gains.k_i.as_ref()),
+            validation_rmse_n: ev.one_step.rmse[0],
+            validation_r2: ev.one_step.r2[0],
+        });
+    }
+    let du = cfg.max_roll_increment_rad;
+    let models = CellModelSet {
+        tool_type: cfg.tool_type.clone(),
+        version: 1,
+        lifting: spec,
+        regions,
+        settings: SaKlqrSettings {
+            scheduling_scale: vec![3.0, 0.05],
+            u_min: vec![-du],
+            u_max: vec![du],
+            du_max: vec![f64::INFINITY],
+            beta_min: 0.02,
+            beta_max: 0.3,
+            switch_ramp_steps: 50,
+        },
+        control_period_s: sim.control_period_s,
+        fsr_calibration: table,
+        provenance: format!("swab-agent identify on the simulated cell, seed {}", cfg.seed),
+    };
+    models.validate()?;
+    let pid = tune_pid(sim, &calibration)?;
+    let smc = tune_smc(sim.control_period_s, &runs);
+    Ok(Identified { models, runs, calibration, pid, smc })
+}
+
+/// SA-KLQR force law from a validated model set.
+pub fn saklqr_law(models: &CellModelSet) -> Result<ForceLaw, IdentifyError> {
+    let (ctrl, lifting, rows) = models.build()?;
+    Ok(ForceLaw::SaKlqr(Box::new(SaKlqrLaw::new(ctrl, lifting, rows))))
+}
+
+/// PID by Ziegler–Nichols from a relay experiment at 10 N on the cell (Astrom & Hagglund 1984), output in
+/// roll (rad) about the pressed roll.
+pub fn tune_pid(sim: &SimConfig, calib: &ForceCalibration) -> Result<PidConfig, IdentifyError> {
+    let mut fx = ContactFixture::press(sim, calib, 10.0).map_err(|fault| IdentifyError::Run { force_n: 10.0, wetness: sim.tool.initial_wetness, fault })?;
+    let theta0 = fx.theta;
+    let dt = sim.control_period_s;
+    let ug = relay_ultimate_gain(|u| fx.step(theta0 + u).unwrap_or(f64::NAN), 10.0, 0.0, 0.01, dt, 20_000)?;
+    let gains = ziegler_nichols(ug, ZnRule::Pid);
+    Ok(PidConfig {
+        gains,
+        dt,
+        derivative_filter_tau: (gains.kd / gains.kp.max(1e-12)) / 10.0,
+        u_min: -0.3,
+        u_max: 0.5,
+        tracking_time: (gains.kp / gains.ki.max(1e-12)).max(dt) / 2.0,
+    })
+}
+
+/// SMC with a nominal model y'' = -a0 y - a1 y' + b0 u fitted by least squares to the excitation runs'
+/// (force, roll) data around each run's mean (the paper's f0(x, x') and b0).
+pub fn tune_smc(dt: f64, runs: &[ExcitationRun]) -> SmcConfig {
+    // Regress y_ddot on [y, y_dot, u] with centred signals.
+    let mut g = [[0.0f64; 3]; 3];
+    let mut h = [0.0f64; 3];
+    for r in runs {
+        let fm = r.f.iter().sum::<f64>() / r.f.len() as f64;
+        let tm = r.theta.iter().sum::<f64>() / r.theta.len() as f64;
+        for k in 2..r.f.len() {
+            let y = r.f[k - 1] - fm;
+            let yd = (r.f[k - 1] - r.f[k - 2]) / dt;
+            let ydd = (r.f[k] - 2.0 * r.f[k - 1] + r.f[k - 2]) / (dt * dt);
+            let u = r.theta[k - 2] - tm;
+            let phi = [y, yd, u];
+            for i in 0..3 {
+                h[i] += phi[i] * ydd;
+                for j in 0..3 {
+                    g[i][j] += phi[i] * phi[j];
+                }
+            }
+        }
+    }
+    let sol = solve3(g, h).unwrap_or([-400.0, -30.0, 40_000.0]);
+    let (a0, a1, b0) = (-sol[0], -sol[1], sol[2]);
+    let b0 = if b0.abs() < 1.0 { 40_000.0 } else { b0 };
+    SmcConfig {
+        a0,
+        a1,
+        b0,
+        k1: 0.004,
+        k2: 0.0002,
+        k_s: 0.002,
+        epsilon: 0.002,
+        phi: 2.0,
+        lambda1: 0.02,
+        lambda2: 5.0,
+        dt,
+        derivative_filter_tau: 0.01,
+        u_min: -0.3,
+        u_max: 0.5,
+    }
+}
+
+fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    let m = Mat::from_fn(3, 3, |i, j| a[i][j]);
+    let rhs = Mat::from_fn(3, 1, |i, _| b[i]);
+    let x = m.partial_piv_lu().solve(&rhs);
+    let out = [x[(0, 0)], x[(1, 0)], x[(2, 0)]];
+    out.iter().all(|v| v.is_finite()).then_some(out)
+}
+
+/// PID and SMC force laws from tuned configurations.
+pub fn baseline_laws(pid: &PidConfig, smc: &SmcConfig) -> Result<(ForceLaw, ForceLaw), IdentifyError> {
+    Ok((
+        ForceLaw::Pid { pid: Pid::new(*pid)?, theta0: 0.0 },
+        ForceLaw::Smc { smc: Smc::new(*smc)?, cfg: *smc, theta0: 0.0 },
+    ))
+}
