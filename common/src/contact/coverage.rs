@@ -140,8 +140,8 @@ impl CoverageGrid {
 
     /// Index range of cells whose centres (k + 1/2) * cell lie in [lo, hi], clipped to 0..n.
     fn cell_range(&self, lo: f64, hi: f64, n: usize) -> Option<(usize, usize)> {
-        let first = (lo * self.inv_cell - 0.5 - EDGE_SLACK).ceil().max(0.0);
-        let last = (hi * self.inv_cell - 0.5 + EDGE_SLACK).floor().min(n as f64 - 1.0);
+        let first = fast_ceil(lo * self.inv_cell - 0.5 - EDGE_SLACK).max(0.0);
+        let last = fast_floor(hi * self.inv_cell - 0.5 + EDGE_SLACK).min(n as f64 - 1.0);
         (first <= last).then_some((first as usize, last as usize))
     }
 
@@ -310,6 +310,29 @@ impl CoverageGrid {
     /// Dose per cell (ny x nx, row-major), as of the last [`CoverageGrid::finish`].
     pub fn doses(&self) -> &[f64] {
         &self.dose
+    }
+}
+
+// `f64::floor`/`ceil` are libm calls on baseline x86-64 (no SSE4.1 roundsd); this is the hot
+// operation of the rasteriser. Exact for |v| < 2^52; beyond that the saturating cast only moves
+// a far-off-grid bound further off the grid, which the clipping then discards.
+#[inline(always)]
+fn fast_floor(v: f64) -> f64 {
+    let t = v as i64 as f64;
+    if t > v {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
+#[inline(always)]
+fn fast_ceil(v: f64) -> f64 {
+    let t = v as i64 as f64;
+    if t < v {
+        t + 1.0
+    } else {
+        t
     }
 }
 
