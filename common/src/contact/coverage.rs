@@ -191,13 +191,17 @@ impl CoverageGrid {
             return Ok(());
         };
         let w = self.nx + 1;
+        // Slab 1: c dx in [-hl - dy s, hl - dy s]; slab 2: -s dx in [-hw - dy c, hw - dy c]. Both
+        // bounds are linear in dy; which end is the lower one is fixed by the signs of c and -s.
         let (inv_c, inv_ns) = (1.0 / c, -1.0 / s);
+        let (lo1, hi1) = sorted(-hl * inv_c, hl * inv_c);
+        let (lo2, hi2) = sorted(-hw * inv_ns, hw * inv_ns);
+        let (k1, k2) = (-s * inv_c, -c * inv_ns);
+        let y_first = (j0 as f64 + 0.5) * self.spec.cell - fp.y;
         for j in j0..=j1 {
-            let dy = (j as f64 + 0.5) * self.spec.cell - fp.y;
-            // Slab 1: c dx in [-hl - dy s, hl - dy s]; slab 2: -s dx in [-hw - dy c, hw - dy c].
-            let (a1, b1) = sorted((-hl - dy * s) * inv_c, (hl - dy * s) * inv_c);
-            let (a2, b2) = sorted((-hw - dy * c) * inv_ns, (hw - dy * c) * inv_ns);
-            let (lo, hi) = (fp.x + a1.max(a2), fp.x + b1.min(b2));
+            let dy = y_first + (j - j0) as f64 * self.spec.cell;
+            let lo = fp.x + (lo1 + dy * k1).max(lo2 + dy * k2);
+            let hi = fp.x + (hi1 + dy * k1).min(hi2 + dy * k2);
             if let Some((i0, i1)) = self.cell_range(lo, hi, self.nx) {
                 let row = j * w;
                 self.row_hits[row + i0] += 1;
@@ -239,9 +243,11 @@ impl CoverageGrid {
             });
         }
         // Validate the whole frame before writing so a bad frame leaves the grid untouched.
-        for (row, line) in frame.iter().enumerate() {
-            if let Some((col, &value)) = line.iter().enumerate().find(|(_, f)| !f.is_finite()) {
-                return Err(ContactError::NonFiniteForce { row, col, value });
+        if !frame.as_flattened().iter().all(|f| f.is_finite()) {
+            for (row, line) in frame.iter().enumerate() {
+                if let Some((col, &value)) = line.iter().enumerate().find(|(_, f)| !f.is_finite()) {
+                    return Err(ContactError::NonFiniteForce { row, col, value });
+                }
             }
         }
         for (row, line) in frame.iter().enumerate().take(PAD_CELLS) {
