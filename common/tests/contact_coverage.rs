@@ -104,6 +104,15 @@ fn pad_frame_cells_map_onto_the_grid() {
     ));
     // The bad frame left the grid untouched.
     assert_eq!(g.finish(), r);
+    // Frames at a second pad origin, interleaved with the first: each origin's cells add up.
+    g.add_pad_frame(&frame, [0.05, 0.05], 0.1, 0.002).unwrap();
+    g.add_pad_frame(&frame, [0.0, 0.0], 0.1, 0.002).unwrap();
+    g.add_pad_frame(&frame, [0.05, 0.05], 0.1, 0.002).unwrap();
+    let r2 = g.finish();
+    assert_eq!(r2.covered_cells, 2 * (36 + 49));
+    assert!((g.doses()[0] - 0.008).abs() < 1e-15);
+    assert!((g.doses()[50 * 100 + 50] - 0.008).abs() < 1e-15);
+    assert_eq!(g.hits()[50 * 100 + 50], 2);
 }
 
 #[test]

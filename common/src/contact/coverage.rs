@@ -73,6 +73,11 @@ pub struct CoverageGrid {
     dose: Vec<f64>,
     col_hits: Vec<i64>,
     col_dose: Vec<f64>,
+    /// Pad frames accumulate per pad cell (hits, dose) for the current pad origin and are spread
+    /// onto the grid only when the origin changes or at `finish`: O(1) per active cell per frame.
+    pad_origin: Option<[f64; 2]>,
+    pad_hits: [i64; PAD_CELLS * PAD_CELLS],
+    pad_dose: [f64; PAD_CELLS * PAD_CELLS],
 }
 
 /// Slack on cell-centre tests so that an edge placed exactly on a cell boundary is not decided by
@@ -113,6 +118,9 @@ impl CoverageGrid {
             dose: vec![0.0; nx * ny],
             col_hits: vec![0; nx + 1],
             col_dose: vec![0.0; nx + 1],
+            pad_origin: None,
+            pad_hits: [0; PAD_CELLS * PAD_CELLS],
+            pad_dose: [0.0; PAD_CELLS * PAD_CELLS],
         })
     }
 
@@ -136,6 +144,25 @@ impl CoverageGrid {
         self.box_dose.fill(0.0);
         self.hits.fill(0);
         self.dose.fill(0.0);
+        self.pad_origin = None;
+        self.pad_hits.fill(0);
+        self.pad_dose.fill(0.0);
+    }
+
+    /// Spreads the pad-cell accumulator onto the grid's difference arrays.
+    fn flush_pad(&mut self) {
+        let Some([ox, oy]) = self.pad_origin.take() else {
+            return;
+        };
+        for k in 0..PAD_CELLS * PAD_CELLS {
+            let hits = std::mem::take(&mut self.pad_hits[k]);
+            let dose = std::mem::take(&mut self.pad_dose[k]);
+            if hits > 0 {
+                let (x0, y0) =
+                    (ox + (k % PAD_CELLS) as f64 * PAD_PITCH, oy + (k / PAD_CELLS) as f64 * PAD_PITCH);
+                self.add_box(x0, x0 + PAD_PITCH, y0, y0 + PAD_PITCH, hits, dose);
+            }
+        }
     }
 
     /// Index range of cells whose centres (k + 1/2) * cell lie in [lo, hi], clipped to 0..n.
@@ -145,8 +172,8 @@ impl CoverageGrid {
         (first <= last).then_some((first as usize, last as usize))
     }
 
-    /// Adds an axis-aligned box [x0, x1] x [y0, y1] with one hit and `dose` per covered cell, O(1).
-    fn add_box(&mut self, x0: f64, x1: f64, y0: f64, y1: f64, dose: f64) {
+    /// Adds an axis-aligned box [x0, x1] x [y0, y1] with `hits` and `dose` per covered cell, O(1).
+    fn add_box(&mut self, x0: f64, x1: f64, y0: f64, y1: f64, hits: i64, dose: f64) {
         let (Some((i0, i1)), Some((j0, j1))) =
             (self.cell_range(x0, x1, self.nx), self.cell_range(y0, y1, self.ny))
         else {
@@ -156,7 +183,7 @@ impl CoverageGrid {
         for (idx, sign) in
             [(j0 * w + i0, 1), (j0 * w + i1 + 1, -1), ((j1 + 1) * w + i0, -1), ((j1 + 1) * w + i1 + 1, 1)]
         {
-            self.box_hits[idx] += sign;
+            self.box_hits[idx] += sign * hits;
             self.box_dose[idx] += sign as f64 * dose;
         }
     }
@@ -182,7 +209,7 @@ impl CoverageGrid {
         const AXIS_TOL: f64 = 1e-12;
         if s.abs() < AXIS_TOL || c.abs() < AXIS_TOL {
             let (hx, hy) = if s.abs() < AXIS_TOL { (hl, hw) } else { (hw, hl) };
-            self.add_box(fp.x - hx, fp.x + hx, fp.y - hy, fp.y + hy, dose);
+            self.add_box(fp.x - hx, fp.x + hx, fp.y - hy, fp.y + hy, 1, dose);
             return Ok(());
         }
         // Rotated: one span per grid row. Inside iff |dx c + dy s| <= hl and |-dx s + dy c| <= hw.
@@ -250,13 +277,16 @@ impl CoverageGrid {
                 }
             }
         }
-        for (row, line) in frame.iter().enumerate().take(PAD_CELLS) {
-            let y0 = pad_origin[1] + row as f64 * PAD_PITCH;
-            for (col, &f) in line.iter().enumerate() {
-                if f >= threshold && f > 0.0 {
-                    let x0 = pad_origin[0] + col as f64 * PAD_PITCH;
-                    self.add_box(x0, x0 + PAD_PITCH, y0, y0 + PAD_PITCH, f * dt);
-                }
+        if self.pad_origin != Some(pad_origin) {
+            self.flush_pad();
+            self.pad_origin = Some(pad_origin);
+        }
+        for ((&f, hits), dose) in
+            frame.as_flattened().iter().zip(self.pad_hits.iter_mut()).zip(self.pad_dose.iter_mut())
+        {
+            if f >= threshold && f > 0.0 {
+                *hits += 1;
+                *dose += f * dt;
             }
         }
         Ok(())
@@ -265,6 +295,7 @@ impl CoverageGrid {
     /// Integrates the difference arrays into the hit and dose maps and reports. Idempotent;
     /// allocation-free.
     pub fn finish(&mut self) -> CoverageReport {
+        self.flush_pad();
         let (nx, ny, w) = (self.nx, self.ny, self.nx + 1);
         self.col_hits.fill(0);
         self.col_dose.fill(0.0);
