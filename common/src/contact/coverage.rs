@@ -73,6 +73,11 @@ pub struct CoverageGrid {
     dose: Vec<f64>,
     col_hits: Vec<i64>,
     col_dose: Vec<f64>,
+    /// Pad frames accumulate per pad cell (hits, dose) for the current pad origin and are spread
+    /// onto the grid only when the origin changes or at `finish`: O(1) per active cell per frame.
+    pad_origin: Option<[f64; 2]>,
+    pad_hits: [i64; PAD_CELLS * PAD_CELLS],
+    pad_dose: [f64; PAD_CELLS * PAD_CELLS],
 }
 
 /// Slack on cell-centre tests so that an edge placed exactly on a cell boundary is not decided by
@@ -113,6 +118,9 @@ impl CoverageGrid {
             dose: vec![0.0; nx * ny],
             col_hits: vec![0; nx + 1],
             col_dose: vec![0.0; nx + 1],
+            pad_origin: None,
+            pad_hits: [0; PAD_CELLS * PAD_CELLS],
+            pad_dose: [0.0; PAD_CELLS * PAD_CELLS],
         })
     }
 
@@ -136,17 +144,36 @@ impl CoverageGrid {
         self.box_dose.fill(0.0);
         self.hits.fill(0);
         self.dose.fill(0.0);
+        self.pad_origin = None;
+        self.pad_hits.fill(0);
+        self.pad_dose.fill(0.0);
+    }
+
+    /// Spreads the pad-cell accumulator onto the grid's difference arrays.
+    fn flush_pad(&mut self) {
+        let Some([ox, oy]) = self.pad_origin.take() else {
+            return;
+        };
+        for k in 0..PAD_CELLS * PAD_CELLS {
+            let hits = std::mem::take(&mut self.pad_hits[k]);
+            let dose = std::mem::take(&mut self.pad_dose[k]);
+            if hits > 0 {
+                let (x0, y0) =
+                    (ox + (k % PAD_CELLS) as f64 * PAD_PITCH, oy + (k / PAD_CELLS) as f64 * PAD_PITCH);
+                self.add_box(x0, x0 + PAD_PITCH, y0, y0 + PAD_PITCH, hits, dose);
+            }
+        }
     }
 
     /// Index range of cells whose centres (k + 1/2) * cell lie in [lo, hi], clipped to 0..n.
     fn cell_range(&self, lo: f64, hi: f64, n: usize) -> Option<(usize, usize)> {
-        let first = (lo * self.inv_cell - 0.5 - EDGE_SLACK).ceil().max(0.0);
-        let last = (hi * self.inv_cell - 0.5 + EDGE_SLACK).floor().min(n as f64 - 1.0);
+        let first = fast_ceil(lo * self.inv_cell - 0.5 - EDGE_SLACK).max(0.0);
+        let last = fast_floor(hi * self.inv_cell - 0.5 + EDGE_SLACK).min(n as f64 - 1.0);
         (first <= last).then_some((first as usize, last as usize))
     }
 
-    /// Adds an axis-aligned box [x0, x1] x [y0, y1] with one hit and `dose` per covered cell, O(1).
-    fn add_box(&mut self, x0: f64, x1: f64, y0: f64, y1: f64, dose: f64) {
+    /// Adds an axis-aligned box [x0, x1] x [y0, y1] with `hits` and `dose` per covered cell, O(1).
+    fn add_box(&mut self, x0: f64, x1: f64, y0: f64, y1: f64, hits: i64, dose: f64) {
         let (Some((i0, i1)), Some((j0, j1))) =
             (self.cell_range(x0, x1, self.nx), self.cell_range(y0, y1, self.ny))
         else {
@@ -156,7 +183,7 @@ impl CoverageGrid {
         for (idx, sign) in
             [(j0 * w + i0, 1), (j0 * w + i1 + 1, -1), ((j1 + 1) * w + i0, -1), ((j1 + 1) * w + i1 + 1, 1)]
         {
-            self.box_hits[idx] += sign;
+            self.box_hits[idx] += sign * hits;
             self.box_dose[idx] += sign as f64 * dose;
         }
     }
@@ -182,7 +209,7 @@ impl CoverageGrid {
         const AXIS_TOL: f64 = 1e-12;
         if s.abs() < AXIS_TOL || c.abs() < AXIS_TOL {
             let (hx, hy) = if s.abs() < AXIS_TOL { (hl, hw) } else { (hw, hl) };
-            self.add_box(fp.x - hx, fp.x + hx, fp.y - hy, fp.y + hy, dose);
+            self.add_box(fp.x - hx, fp.x + hx, fp.y - hy, fp.y + hy, 1, dose);
             return Ok(());
         }
         // Rotated: one span per grid row. Inside iff |dx c + dy s| <= hl and |-dx s + dy c| <= hw.
@@ -191,13 +218,17 @@ impl CoverageGrid {
             return Ok(());
         };
         let w = self.nx + 1;
+        // Slab 1: c dx in [-hl - dy s, hl - dy s]; slab 2: -s dx in [-hw - dy c, hw - dy c]. Both
+        // bounds are linear in dy; which end is the lower one is fixed by the signs of c and -s.
         let (inv_c, inv_ns) = (1.0 / c, -1.0 / s);
+        let (lo1, hi1) = sorted(-hl * inv_c, hl * inv_c);
+        let (lo2, hi2) = sorted(-hw * inv_ns, hw * inv_ns);
+        let (k1, k2) = (-s * inv_c, -c * inv_ns);
+        let y_first = (j0 as f64 + 0.5) * self.spec.cell - fp.y;
         for j in j0..=j1 {
-            let dy = (j as f64 + 0.5) * self.spec.cell - fp.y;
-            // Slab 1: c dx in [-hl - dy s, hl - dy s]; slab 2: -s dx in [-hw - dy c, hw - dy c].
-            let (a1, b1) = sorted((-hl - dy * s) * inv_c, (hl - dy * s) * inv_c);
-            let (a2, b2) = sorted((-hw - dy * c) * inv_ns, (hw - dy * c) * inv_ns);
-            let (lo, hi) = (fp.x + a1.max(a2), fp.x + b1.min(b2));
+            let dy = y_first + (j - j0) as f64 * self.spec.cell;
+            let lo = fp.x + (lo1 + dy * k1).max(lo2 + dy * k2);
+            let hi = fp.x + (hi1 + dy * k1).min(hi2 + dy * k2);
             if let Some((i0, i1)) = self.cell_range(lo, hi, self.nx) {
                 let row = j * w;
                 self.row_hits[row + i0] += 1;
@@ -239,18 +270,23 @@ impl CoverageGrid {
             });
         }
         // Validate the whole frame before writing so a bad frame leaves the grid untouched.
-        for (row, line) in frame.iter().enumerate() {
-            if let Some((col, &value)) = line.iter().enumerate().find(|(_, f)| !f.is_finite()) {
-                return Err(ContactError::NonFiniteForce { row, col, value });
+        if !frame.as_flattened().iter().all(|f| f.is_finite()) {
+            for (row, line) in frame.iter().enumerate() {
+                if let Some((col, &value)) = line.iter().enumerate().find(|(_, f)| !f.is_finite()) {
+                    return Err(ContactError::NonFiniteForce { row, col, value });
+                }
             }
         }
-        for (row, line) in frame.iter().enumerate().take(PAD_CELLS) {
-            let y0 = pad_origin[1] + row as f64 * PAD_PITCH;
-            for (col, &f) in line.iter().enumerate() {
-                if f >= threshold && f > 0.0 {
-                    let x0 = pad_origin[0] + col as f64 * PAD_PITCH;
-                    self.add_box(x0, x0 + PAD_PITCH, y0, y0 + PAD_PITCH, f * dt);
-                }
+        if self.pad_origin != Some(pad_origin) {
+            self.flush_pad();
+            self.pad_origin = Some(pad_origin);
+        }
+        for ((&f, hits), dose) in
+            frame.as_flattened().iter().zip(self.pad_hits.iter_mut()).zip(self.pad_dose.iter_mut())
+        {
+            if f >= threshold && f > 0.0 {
+                *hits += 1;
+                *dose += f * dt;
             }
         }
         Ok(())
@@ -259,6 +295,7 @@ impl CoverageGrid {
     /// Integrates the difference arrays into the hit and dose maps and reports. Idempotent;
     /// allocation-free.
     pub fn finish(&mut self) -> CoverageReport {
+        self.flush_pad();
         let (nx, ny, w) = (self.nx, self.ny, self.nx + 1);
         self.col_hits.fill(0);
         self.col_dose.fill(0.0);
@@ -310,6 +347,29 @@ impl CoverageGrid {
     /// Dose per cell (ny x nx, row-major), as of the last [`CoverageGrid::finish`].
     pub fn doses(&self) -> &[f64] {
         &self.dose
+    }
+}
+
+// `f64::floor`/`ceil` are libm calls on baseline x86-64 (no SSE4.1 roundsd); this is the hot
+// operation of the rasteriser. Exact for |v| < 2^52; beyond that the saturating cast only moves
+// a far-off-grid bound further off the grid, which the clipping then discards.
+#[inline(always)]
+fn fast_floor(v: f64) -> f64 {
+    let t = v as i64 as f64;
+    if t > v {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
+#[inline(always)]
+fn fast_ceil(v: f64) -> f64 {
+    let t = v as i64 as f64;
+    if t < v {
+        t + 1.0
+    } else {
+        t
     }
 }
 
