@@ -440,6 +440,7 @@ pub fn tune_smc(dt: f64, runs: &[ExcitationRun]) -> SmcConfig {
 }
 
 fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    use faer::linalg::solvers::Solve;
     let m = Mat::from_fn(3, 3, |i, j| a[i][j]);
     let rhs = Mat::from_fn(3, 1, |i, _| b[i]);
     let x = m.partial_piv_lu().solve(&rhs);

@@ -3,6 +3,7 @@
 
 pub mod cell;
 pub mod drivers;
+pub mod experiments;
 pub mod hal;
 pub mod identify;
 pub mod sim;

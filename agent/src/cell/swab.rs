@@ -18,7 +18,7 @@ use crate::sim::ToolGeometry;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use swab_common::contact::coverage::{CoverageGrid, GridSpec};
-use swab_common::contact::fuzzy::{FuzzyEnParams, SlidingFuzzyEn};
+use swab_common::contact::fuzzy::{FuzzyEnParams, SlidingFuzzyEn, Tolerance};
 use swab_common::contact::regulation::{RegulationInput, Regulator, RegulatorConfig};
 use swab_common::contact::{centroid_error, centroid_pad, Contact};
 use swab_common::plan::ZigzagPlan;
@@ -52,8 +52,11 @@ pub struct SwabConfig {
     /// Run the centroid-based fuzzy force regulation (Algorithm 2) during tracking.
     pub centroid_regulation: bool,
     pub regulator: RegulatorConfig,
-    /// Fuzzy Entropy of the centroid-error series (D in mm), window in cycles.
+    /// Fuzzy Entropy of the centroid-error series (D in mm), window in pad frames.
     pub fuzzy_window: usize,
+    /// Fuzzy Entropy tolerance r, absolute (mm^n with n = 2): the sliding estimator needs a fixed r; 0.3 is
+    /// 0.2 x the ~1.5 mm SD of D seen on calm strokes of the simulated cell (Chen et al. 2007: r = 0.2 SD).
+    pub fuzzy_r: f64,
     /// Pad cells below this (calibrated units) count as zero for the centroid and coverage.
     pub pad_cell_floor: f64,
     /// Pad total below this is "no contact".
@@ -80,6 +83,7 @@ impl Default for SwabConfig {
             centroid_regulation: true,
             regulator: RegulatorConfig::default(),
             fuzzy_window: 256,
+            fuzzy_r: 0.3,
             pad_cell_floor: 0.05,
             pad_contact_threshold: 1.0,
             smoothing_slowdown: 0.5,
@@ -666,7 +670,8 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
         let nominal = ToolGeometry::nominal_orientation();
         self.safety = Some(SafetyEnvelope::new(self.safety_cfg.clone(), self.period, nominal).expect("validated at construction"));
         self.regulator = Regulator::new(self.cfg.regulator).ok();
-        self.fuzzy = SlidingFuzzyEn::new(self.cfg.fuzzy_window, &FuzzyEnParams::default()).ok();
+        let params = FuzzyEnParams { r: Tolerance::Absolute(self.cfg.fuzzy_r), ..FuzzyEnParams::default() };
+        self.fuzzy = SlidingFuzzyEn::new(self.cfg.fuzzy_window, &params).ok();
         let (origin, start) = match &self.motion {
             Motion::Zigzag(plan) => (plan.spec().site_origin, plan.at(0.0).cell_xy(plan)),
             Motion::Hold { .. } => (self.pad_origin_xy, [self.pad_origin_xy[0] + 0.05, self.pad_origin_xy[1] + 0.05]),
