@@ -13,8 +13,116 @@
 //! itself the proof that the pair is stabilisable, so the common path pays nothing for it.
 
 use super::{check_finite, check_shape, ControlError};
-use faer::linalg::solvers::Solve;
-use faer::{c64, Mat, MatRef, Side};
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt;
+use faer::linalg::evd;
+use faer::linalg::lu::partial_pivoting as plu;
+use faer::linalg::matmul::matmul;
+use faer::{c64, Accum, Mat, MatMut, MatRef, Par};
+
+/// faer's default is rayon over every core; for the small dense matrices of a Koopman model (n <= 100) the
+/// fork/join overhead exceeds the work (measured: the n = 40 DARE went from 4.2 ms to well under 1 ms
+/// sequential, see benches/control.rs), so every product, factorisation and eigensolve here runs sequentially
+/// up to this dimension and with faer's global setting above it.
+const SEQUENTIAL_MAX_DIM: usize = 100;
+
+fn par_for(n: usize) -> Par {
+    if n <= SEQUENTIAL_MAX_DIM {
+        Par::Seq
+    } else {
+        faer::get_global_parallelism()
+    }
+}
+
+/// dst = lhs * rhs (or dst += lhs * rhs with `Accum::Add`), no allocation.
+#[inline]
+fn gemm(dst: MatMut<'_, f64>, accum: Accum, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>, par: Par) {
+    matmul(dst, accum, lhs, rhs, 1.0, par);
+}
+
+/// A freshly allocated lhs * rhs (for the one-off products outside the doubling loop).
+fn mul(lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>, par: Par) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(lhs.nrows(), rhs.ncols());
+    gemm(out.as_mut(), Accum::Replace, lhs, rhs, par);
+    out
+}
+
+/// X = S^-1 rhs for a symmetric S that should be positive definite (Cholesky), falling back to partially
+/// pivoted LU when the Cholesky factorisation breaks down.
+fn solve_spd(s: &Mat<f64>, rhs: MatRef<'_, f64>) -> Mat<f64> {
+    let n = s.nrows();
+    let par = par_for(n);
+    let mut x = rhs.to_owned();
+    let mut factor = s.clone();
+    let req = StackReq::any_of(&[
+        llt::factor::cholesky_in_place_scratch::<f64>(n, par, Default::default()),
+        llt::solve::solve_in_place_scratch::<f64>(n, rhs.ncols(), par),
+    ]);
+    let mut buf = MemBuffer::new(req);
+    let spd = llt::factor::cholesky_in_place(
+        factor.as_mut(),
+        Default::default(),
+        par,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .is_ok();
+    if spd {
+        llt::solve::solve_in_place(factor.as_ref(), x.as_mut(), par, MemStack::new(&mut buf));
+    } else {
+        let mut lu = LuWorkspace::new(n, rhs.ncols());
+        lu.lu.copy_from(s);
+        lu.factor();
+        lu.solve(x.as_mut());
+    }
+    x
+}
+
+/// Workspace of an LU solve with partial pivoting (factor once, solve many right-hand sides), allocated once.
+struct LuWorkspace {
+    lu: Mat<f64>,
+    fwd: Vec<usize>,
+    bwd: Vec<usize>,
+    buf: MemBuffer,
+    par: Par,
+}
+
+impl LuWorkspace {
+    fn new(n: usize, max_rhs: usize) -> Self {
+        let par = par_for(n);
+        let req = StackReq::any_of(&[
+            plu::factor::lu_in_place_scratch::<usize, f64>(n, n, par, Default::default()),
+            plu::solve::solve_in_place_scratch::<usize, f64>(n, max_rhs, par),
+        ]);
+        Self { lu: Mat::zeros(n, n), fwd: vec![0; n], bwd: vec![0; n], buf: MemBuffer::new(req), par }
+    }
+
+    /// Factors `self.lu` (filled by the caller) in place.
+    fn factor(&mut self) {
+        let _ = plu::factor::lu_in_place(
+            self.lu.as_mut(),
+            &mut self.fwd,
+            &mut self.bwd,
+            self.par,
+            MemStack::new(&mut self.buf),
+            Default::default(),
+        );
+    }
+
+    /// Overwrites `rhs` with LU^-1 rhs (after [`Self::factor`]).
+    fn solve(&mut self, rhs: MatMut<'_, f64>) {
+        let perm = faer::perm::PermRef::new_checked(&self.fwd, &self.bwd, self.fwd.len());
+        plu::solve::solve_in_place(
+            self.lu.as_ref(),
+            self.lu.as_ref(),
+            perm,
+            rhs,
+            self.par,
+            MemStack::new(&mut self.buf),
+        );
+    }
+}
 
 /// Tolerances and iteration limits of [`solve_dare`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -92,9 +200,41 @@ fn min_eigenvalue(name: &'static str, m: MatRef<'_, f64>) -> Result<f64, Control
     if m.nrows() == 0 {
         return Ok(f64::INFINITY);
     }
-    let ev =
-        m.self_adjoint_eigenvalues(Side::Lower).map_err(|_| ControlError::Decomposition { what: name })?;
-    Ok(ev.iter().copied().fold(f64::INFINITY, f64::min))
+    let n = m.nrows();
+    let par = par_for(n);
+    let mut s = Diag::<f64>::zeros(n);
+    let req = evd::self_adjoint_evd_scratch::<f64>(n, evd::ComputeEigenvectors::No, par, Default::default());
+    evd::self_adjoint_evd(
+        m,
+        s.as_mut(),
+        None,
+        par,
+        MemStack::new(&mut MemBuffer::new(req)),
+        Default::default(),
+    )
+    .map_err(|_| ControlError::Decomposition { what: name })?;
+    Ok(s.column_vector().iter().copied().fold(f64::INFINITY, f64::min))
+}
+
+/// Whether the symmetric `m` + shift I admits a Cholesky factorisation, i.e. (up to the backward error of
+/// Cholesky, O(n eps ||m||)) lambda_min(m) > -shift. A cheap sufficient test that spares the eigensolver on
+/// the common, valid path; a failure is always re-decided by the eigenvalues.
+fn cholesky_ok_shifted(m: MatRef<'_, f64>, shift: f64) -> bool {
+    let n = m.nrows();
+    let par = par_for(n);
+    let mut f = m.to_owned();
+    for i in 0..n {
+        f[(i, i)] += shift;
+    }
+    let req = llt::factor::cholesky_in_place_scratch::<f64>(n, par, Default::default());
+    llt::factor::cholesky_in_place(
+        f.as_mut(),
+        Default::default(),
+        par,
+        MemStack::new(&mut MemBuffer::new(req)),
+        Default::default(),
+    )
+    .is_ok()
 }
 
 /// Validates a state weight: finite, square n x n, symmetric, positive semidefinite (eigenvalues may dip to
@@ -108,8 +248,14 @@ pub fn validate_psd(
     check_shape(name, q, n, n)?;
     check_finite(name, q)?;
     check_symmetric(name, q, sym_tol)?;
+    let slack = (n.max(1) as f64) * f64::EPSILON * 10.0 * q.norm_max();
+    // Fast path: Cholesky of Q + slack/2 I succeeding proves lambda_min(Q) > -slack/2 - O(n eps ||Q||) >= -slack
+    // (the halved shift absorbs Cholesky's backward error), which is exactly what the eigenvalue test accepts.
+    if n > 0 && slack > 0.0 && cholesky_ok_shifted(q, slack * 0.5) {
+        return Ok(());
+    }
     let lo = min_eigenvalue(name, q)?;
-    if lo < -(n.max(1) as f64) * f64::EPSILON * 10.0 * q.norm_max() {
+    if lo < -slack {
         return Err(ControlError::NotPositiveSemidefinite { name, min_eigenvalue: lo });
     }
     Ok(())
@@ -150,14 +296,12 @@ fn all_finite(m: &Mat<f64>) -> bool {
 
 /// Solves (R + B'PB) K = B'PA; R + B'PB is symmetric positive definite for R > 0, P >= 0.
 fn optimal_gain(a: MatRef<'_, f64>, b: MatRef<'_, f64>, r: MatRef<'_, f64>, p: &Mat<f64>) -> Mat<f64> {
-    let pb = p * b;
-    let mut s = b.transpose() * &pb;
+    let par = par_for(a.nrows());
+    let pb = mul(p.as_ref(), b, par);
+    let mut s = mul(b.transpose(), pb.as_ref(), par);
     s += r;
-    let rhs = pb.transpose() * a;
-    match s.llt(Side::Lower) {
-        Ok(llt) => llt.solve(&rhs),
-        Err(_) => s.partial_piv_lu().solve(&rhs),
-    }
+    let rhs = mul(pb.transpose(), a, par);
+    solve_spd(&s, rhs.as_ref())
 }
 
 /// The DARE residual Q + A'PA - A'PB (R + B'PB)^-1 B'PA - P at (P, K(P)), and the relative residual
@@ -171,8 +315,11 @@ fn residual_at(
     p: &Mat<f64>,
     k: &Mat<f64>,
 ) -> (Mat<f64>, f64) {
-    let apa = a.transpose() * (p * a);
-    let apbk = a.transpose() * (p * b) * k;
+    let par = par_for(a.nrows());
+    let pa = mul(p.as_ref(), a, par);
+    let apa = mul(a.transpose(), pa.as_ref(), par);
+    let bk = mul(b, k.as_ref(), par);
+    let apbk = mul(pa.transpose(), bk.as_ref(), par); // (PA)' BK = A'PBK, P symmetric
     let mut res = &apa - &apbk;
     res += q;
     res -= p;
@@ -200,18 +347,45 @@ pub fn spectral_radius(m: MatRef<'_, f64>) -> Result<f64, ControlError> {
     if m.nrows() == 0 {
         return Ok(0.0);
     }
-    let ev = m.eigenvalues().map_err(|_| ControlError::Decomposition { what: "closed-loop eigenvalues" })?;
+    let what = "closed-loop eigenvalues";
+    let ev = eigenvalues(m).map_err(|_| ControlError::Decomposition { what })?;
     Ok(ev.iter().map(|z| z.norm()).fold(0.0, f64::max))
+}
+
+/// Eigenvalues of a real square matrix (faer's real Schur QR algorithm), sequential for small n.
+fn eigenvalues(m: MatRef<'_, f64>) -> Result<Vec<c64>, evd::EvdError> {
+    let n = m.nrows();
+    let par = par_for(n);
+    let (mut re, mut im) = (Diag::<f64>::zeros(n), Diag::<f64>::zeros(n));
+    let no = evd::ComputeEigenvectors::No;
+    let req = evd::evd_scratch::<f64>(n, no, no, par, Default::default());
+    evd::evd_real(
+        m,
+        re.as_mut(),
+        im.as_mut(),
+        None,
+        None,
+        par,
+        MemStack::new(&mut MemBuffer::new(req)),
+        Default::default(),
+    )?;
+    Ok(re.column_vector().iter().zip(im.column_vector().iter()).map(|(&r, &i)| c64::new(r, i)).collect())
 }
 
 /// Squared Smith iteration for the Stein equation X = T' X T + M, rho(T) < 1 (Smith 1968): X_0 = M, T_0 = T,
 /// X_{j+1} = X_j + T_j' X_j T_j, T_{j+1} = T_j^2, so X_j sums the first 2^j terms of sum_k (T')^k M T^k.
 fn stein_smith(t: &Mat<f64>, m: &Mat<f64>, max_iter: usize) -> Result<Mat<f64>, ControlError> {
+    let n = t.nrows();
+    let par = par_for(n);
     let mut x = m.clone();
     let mut tj = t.clone();
+    let mut xt = Mat::<f64>::zeros(n, n);
+    let mut inc = Mat::<f64>::zeros(n, n);
+    let mut t2 = Mat::<f64>::zeros(n, n);
     let mut change = f64::INFINITY;
     for _ in 0..max_iter {
-        let inc = tj.transpose() * (&x * &tj);
+        gemm(xt.as_mut(), Accum::Replace, x.as_ref(), tj.as_ref(), par);
+        gemm(inc.as_mut(), Accum::Replace, tj.transpose(), xt.as_ref(), par);
         x += &inc;
         change = inc.norm_l2() / x.norm_l2().max(f64::MIN_POSITIVE);
         if !change.is_finite() {
@@ -221,7 +395,8 @@ fn stein_smith(t: &Mat<f64>, m: &Mat<f64>, max_iter: usize) -> Result<Mat<f64>, 
             symmetrize(&mut x);
             return Ok(x);
         }
-        tj = &tj * &tj;
+        gemm(t2.as_mut(), Accum::Replace, tj.as_ref(), tj.as_ref(), par);
+        std::mem::swap(&mut tj, &mut t2);
     }
     Err(ControlError::NotConverged { stage: "Newton-Hewer Stein solve", iterations: max_iter, change })
 }
@@ -270,35 +445,44 @@ fn solve_unchecked(
     opts: &DareOptions,
 ) -> Result<DareSolution, ControlError> {
     let n = a.nrows();
+    let par = par_for(n);
     // SDA initial values (Chu et al. 2004, eq. 2.3): A_0 = A, G_0 = B R^-1 B', H_0 = Q.
-    let r_inv_bt = match r.llt(Side::Lower) {
-        Ok(llt) => llt.solve(b.transpose()),
-        Err(_) => r.partial_piv_lu().solve(b.transpose()),
-    };
+    let r_inv_bt = solve_spd(&r.to_owned(), b.transpose());
     let mut ak = a.to_owned();
-    let mut gk = b * &r_inv_bt;
+    let mut gk = mul(b, r_inv_bt.as_ref(), par);
     symmetrize(&mut gk);
     let mut hk = q.to_owned();
-    let eye = Mat::<f64>::identity(n, n);
+    // Every buffer of the loop, allocated once: W's LU, the right-hand side [A_k, G_k] that the solve turns
+    // into [X, Y] = W^-1 [A_k, G_k], one product temporary and the H increment.
+    let mut lu = LuWorkspace::new(n, 2 * n);
+    let mut xy = Mat::<f64>::zeros(n, 2 * n);
+    let mut t = Mat::<f64>::zeros(n, n);
+    let mut h_inc = Mat::<f64>::zeros(n, n);
     let mut iterations = 0;
     let mut change = f64::INFINITY;
     while iterations < opts.max_doubling_iterations {
         iterations += 1;
         // W = I + G_k H_k is invertible for G, H >= 0 (the eigenvalues of GH are real and nonnegative).
-        let w = &eye + &gk * &hk;
-        let lu = w.partial_piv_lu();
-        let x = lu.solve(&ak); // W^-1 A_k
-        let y = lu.solve(&gk); // W^-1 G_k
-                               // A_{k+1} = A_k W^-1 A_k; G_{k+1} = G_k + A_k W^-1 G_k A_k'; H_{k+1} = H_k + A_k' H_k W^-1 A_k, where
-                               // H_k W^-1 = W^-T H_k (push-through identity, G and H symmetric) so the last term is (W^-1 A_k)' H_k A_k.
-        let g_inc = &ak * &y * ak.transpose();
-        let h_inc = x.transpose() * (&hk * &ak);
-        let a_next = &ak * &x;
-        gk += &g_inc;
+        gemm(lu.lu.as_mut(), Accum::Replace, gk.as_ref(), hk.as_ref(), par);
+        for i in 0..n {
+            lu.lu[(i, i)] += 1.0;
+        }
+        lu.factor();
+        xy.as_mut().subcols_mut(0, n).copy_from(&ak);
+        xy.as_mut().subcols_mut(n, n).copy_from(&gk);
+        lu.solve(xy.as_mut());
+        let (x, y) = xy.as_ref().split_at_col(n); // X = W^-1 A_k, Y = W^-1 G_k
+                                                  // A_{k+1} = A_k W^-1 A_k; G_{k+1} = G_k + A_k W^-1 G_k A_k'; H_{k+1} = H_k + A_k' H_k W^-1 A_k, where
+                                                  // H_k W^-1 = W^-T H_k (push-through identity, G and H symmetric) so the last term is (W^-1 A_k)' H_k A_k.
+        gemm(t.as_mut(), Accum::Replace, ak.as_ref(), y, par);
+        gemm(gk.as_mut(), Accum::Add, t.as_ref(), ak.transpose(), par);
+        gemm(t.as_mut(), Accum::Replace, hk.as_ref(), ak.as_ref(), par);
+        gemm(h_inc.as_mut(), Accum::Replace, x.transpose(), t.as_ref(), par);
         hk += &h_inc;
+        gemm(t.as_mut(), Accum::Replace, ak.as_ref(), x, par);
+        std::mem::swap(&mut ak, &mut t);
         symmetrize(&mut gk);
         symmetrize(&mut hk);
-        ak = a_next;
         if !all_finite(&hk) || !all_finite(&ak) || !all_finite(&gk) {
             return Err(ControlError::NotConverged {
                 stage: "structured doubling",
@@ -326,7 +510,7 @@ fn solve_unchecked(
         if rel <= 1e-13 {
             break;
         }
-        let acl = a - b * &k;
+        let acl = a - mul(b, k.as_ref(), par);
         let Ok(dp) = stein_smith(&acl, &res, 64) else { break };
         let p_new = &p + &dp;
         let k_new = optimal_gain(a, b, r, &p_new);
@@ -341,7 +525,7 @@ fn solve_unchecked(
     if !rel.is_finite() || rel > opts.residual_tolerance {
         return Err(ControlError::ResidualTooLarge { residual: rel, tolerance: opts.residual_tolerance });
     }
-    let acl = a - b * &k;
+    let acl = a - mul(b, k.as_ref(), par);
     let rho = spectral_radius(acl.as_ref())?;
     if !(rho < 1.0 - opts.unit_circle_tolerance) {
         return Err(ControlError::ClosedLoopNotStable {
@@ -385,8 +569,24 @@ fn pbh_sigma_min(
             |i, j| if j < n { shift(i, j) } else { c64::new(other[(i, j - n)], 0.0) },
         )
     };
-    let sv = mat.singular_values().map_err(|_| ControlError::Decomposition { what: "PBH test" })?;
-    Ok(sv.iter().copied().fold(f64::INFINITY, f64::min))
+    let par = par_for(mat.nrows().max(mat.ncols()));
+    let (rows, cols) = (mat.nrows(), mat.ncols());
+    let mut sv = Diag::<c64>::zeros(rows.min(cols));
+    let no = faer::linalg::svd::ComputeSvdVectors::No;
+    let req = faer::linalg::svd::svd_scratch::<c64>(rows, cols, no, no, par, Default::default());
+    let mut buf = MemBuffer::new(req);
+    faer::linalg::svd::svd(
+        mat.as_ref(),
+        sv.as_mut(),
+        None,
+        None,
+        par,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|_| ControlError::Decomposition { what: "PBH test" })?;
+    // Singular values are real; faer stores them in the complex scalar type of the matrix.
+    Ok(sv.column_vector().iter().map(|z| z.re).fold(f64::INFINITY, f64::min))
 }
 
 /// PBH diagnosis of the two structural obstructions to a stabilising solution: an uncontrollable mode with
@@ -401,7 +601,7 @@ pub fn diagnose(
     if n == 0 {
         return Ok(());
     }
-    let ev = a.eigenvalues().map_err(|_| ControlError::Decomposition { what: "eigenvalues of A" })?;
+    let ev = eigenvalues(a).map_err(|_| ControlError::Decomposition { what: "eigenvalues of A" })?;
     let scale_b = (a.norm_l2() + b.norm_l2()).max(f64::MIN_POSITIVE);
     let scale_q = (a.norm_l2() + q.norm_l2()).max(f64::MIN_POSITIVE);
     for (index, &lambda) in ev.iter().enumerate() {
