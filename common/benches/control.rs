@@ -48,6 +48,7 @@ fn controller(n: usize, m: usize, regions: usize) -> SaKlqr {
         beta_max: 0.5,
         switch_ramp_steps: 25,
         roll_input: Some(0),
+        roll_axis: SaKlqrConfig::TOOL_Y,
     };
     builder.build(cfg, &DareOptions::default()).expect("design")
 }

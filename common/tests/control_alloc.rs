@@ -60,6 +60,7 @@ fn step_never_allocates() {
         beta_max: 0.5,
         switch_ramp_steps: 25,
         roll_input: Some(0),
+        roll_axis: SaKlqrConfig::TOOL_Y,
     };
     let mut ctl = builder.build(cfg, &DareOptions::default()).unwrap();
     let mut cmd = ctl.new_cmd();

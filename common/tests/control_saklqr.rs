@@ -2,7 +2,7 @@
 //! plant, continuity of blending across a region switch, saturation/rate limits, the roll quaternion, faults.
 
 use faer::Mat;
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Unit, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use swab_common::control::{
@@ -38,6 +38,7 @@ fn config(m: usize, s: usize) -> SaKlqrConfig {
         beta_max: 0.5,
         switch_ramp_steps: 20,
         roll_input: Some(0),
+        roll_axis: SaKlqrConfig::TOOL_Y,
     }
 }
 
@@ -218,9 +219,7 @@ fn limits_and_anti_windup() {
     assert!(ctl.integrator()[0] <= 10.0 * 100.0, "xi wound up to {}", ctl.integrator()[0]);
 }
 
-// Eq. q: the orientation target is q_current * roll(theta), theta the roll input.
-#[test]
-fn roll_increment_is_a_quaternion_product() {
+fn single_region(roll_axis: Unit<Vector3<f64>>) -> Result<SaKlqr, ControlError> {
     let (n, m) = (4, 1);
     let (a, b, c) = model(n, m, 3);
     let gains = design_tracking_lqr(
@@ -233,24 +232,70 @@ fn roll_increment_is_a_quaternion_product() {
         &DareOptions::default(),
     )
     .unwrap();
-    let mut ctl = SaKlqr::from_gains(config(m, 1), &[&[0.0]], &[gains]).unwrap();
+    SaKlqr::from_gains(SaKlqrConfig { roll_axis, ..config(m, 1) }, &[&[0.0]], &[gains])
+}
+
+/// One step from orientation q0 with a nonzero roll input; returns (theta, commanded orientation).
+fn roll_once(ctl: &mut SaKlqr, q0: UnitQuaternion<f64>) -> (f64, UnitQuaternion<f64>) {
     let mut cmd = ctl.new_cmd();
-    let q0 = UnitQuaternion::from_euler_angles(0.1, -0.4, 0.7);
     let obs = Obs { z: &[0.1, -0.2, 0.3, 0.0], y: &[0.0], r: &[0.5], schedule: &[0.0], orientation: q0 };
     ctl.step(&obs, &mut cmd).unwrap();
-    let theta = cmd.u[0];
-    assert!(theta.abs() > 1e-6);
+    assert!(cmd.u[0].abs() > 1e-6, "the test needs a nonzero roll input, got {}", cmd.u[0]);
+    (cmd.u[0], cmd.orientation)
+}
+
+// Eq. q with the default axis, tool +y (the paper's "end-effector y-axis rolling angle"): the target is
+// q_current * (0, sin(theta/2), 0, cos(theta/2)) in (i, j, k, w) order. Tolerances: one quaternion product
+// and one axis-angle extraction in f64, so 1e-12 on coordinates and angle, 1e-9 on the axis (acos-sensitive).
+#[test]
+fn roll_increment_is_a_quaternion_product_about_tool_y() {
+    let mut ctl = single_region(SaKlqrConfig::TOOL_Y).unwrap();
+    assert_eq!(ctl.config().roll_axis, Vector3::y_axis());
+    let q0 = UnitQuaternion::from_euler_angles(0.1, -0.4, 0.7);
+    let (theta, q_new) = roll_once(&mut ctl, q0);
     let half = theta / 2.0;
-    // (sin(theta/2), 0, 0, cos(theta/2)) in nalgebra's (i, j, k, w) order, as in the paper.
-    let inc = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(half.cos(), half.sin(), 0.0, 0.0));
-    assert!((cmd.orientation.coords - (q0 * inc).coords).norm() < 1e-12);
-    // The relative rotation is a pure roll about the tool's x axis by theta.
-    let rel = q0.inverse() * cmd.orientation;
+    let inc = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(half.cos(), 0.0, half.sin(), 0.0));
+    assert!((q_new.coords - (q0 * inc).coords).norm() < 1e-12);
+    // The relative rotation, in the tool frame, is a pure roll about +y by theta.
+    let rel = q0.inverse() * q_new;
     let (axis, angle) = rel.axis_angle().unwrap();
-    assert!(
-        (angle - theta.abs()).abs() < 1e-12
-            && (axis.into_inner() - Vector3::x() * theta.signum()).norm() < 1e-9
-    );
+    assert!((angle - theta.abs()).abs() < 1e-12, "angle {angle} vs theta {theta}");
+    assert!((axis.into_inner() - Vector3::y() * theta.signum()).norm() < 1e-9, "axis {axis:?}");
+    // Right-multiplication means a tool-frame axis: the tool's y axis in the world is unchanged by the roll,
+    // while its x axis moves by exactly theta.
+    assert!((q_new * Vector3::y() - q0 * Vector3::y()).norm() < 1e-12);
+    let (x0, x1) = (q0 * Vector3::x(), q_new * Vector3::x());
+    assert!((x0.dot(&x1).clamp(-1.0, 1.0).acos() - theta.abs()).abs() < 1e-7);
+}
+
+// A configured axis is honoured: roll about the normalised tool axis (1, 0, 1) / sqrt(2).
+#[test]
+fn roll_axis_is_configurable() {
+    let axis = Unit::new_normalize(Vector3::new(1.0, 0.0, 1.0));
+    let mut ctl = single_region(axis).unwrap();
+    let q0 = UnitQuaternion::from_euler_angles(-0.3, 0.2, 1.1);
+    let (theta, q_new) = roll_once(&mut ctl, q0);
+    let expected = q0 * UnitQuaternion::from_axis_angle(&axis, theta);
+    assert!((q_new.coords - expected.coords).norm() < 1e-12);
+    assert!((q_new * axis.into_inner() - q0 * axis.into_inner()).norm() < 1e-12);
+}
+
+// A non-unit or non-finite axis (possible through Unit::new_unchecked) is rejected at build time, by name.
+#[test]
+fn bad_roll_axis_is_rejected() {
+    for (axis, value) in [
+        (Unit::new_unchecked(Vector3::new(0.0, 2.0, 0.0)), 2.0),
+        (Unit::new_unchecked(Vector3::new(0.0, 0.0, 0.0)), 0.0),
+    ] {
+        match single_region(axis) {
+            Err(ControlError::InvalidParameter { name: "roll_axis", value: v, .. }) => assert_eq!(v, value),
+            other => panic!("expected InvalidParameter(roll_axis), got {other:?}"),
+        }
+    }
+    match single_region(Unit::new_unchecked(Vector3::new(f64::NAN, 1.0, 0.0))) {
+        Err(ControlError::InvalidParameter { name: "roll_axis", value, .. }) => assert!(value.is_nan()),
+        other => panic!("expected InvalidParameter(roll_axis), got {other:?}"),
+    }
 }
 
 #[test]

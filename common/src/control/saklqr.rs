@@ -10,8 +10,12 @@
 //!    saturation limits;
 //! 4. conditional integration (anti-windup): xi += r - y unless an input is clamped and the error would push it
 //!    further into its limit;
-//! 5. the roll increment as a quaternion (eq. q): q_new = q_current * (sin(theta/2), 0, 0, cos(theta/2)),
-//!    a rotation by theta about the tool's x (roll) axis.
+//! 5. the roll increment as a quaternion (eq. q): q_new = q_current * q_increment, q_increment the rotation by
+//!    theta about [`SaKlqrConfig::roll_axis`], an axis of the tool frame (right-multiplication: the increment
+//!    is expressed in the current tool frame). The default is the tool's +y axis: the paper's state is "the
+//!    end-effector y-axis rolling angle" and the simulated cell rolls about tool +y, whereas eq. q as printed,
+//!    (sin(theta/2), 0, 0, cos(theta/2)), is a rotation about x; we follow the text and the cell, and keep the
+//!    axis configurable.
 //!
 //! Adaptive beta (our rule; the paper leaves it open):
 //!   beta = beta_min + (beta_max - beta_min) * depth * ramp,
@@ -24,7 +28,7 @@
 use super::lqr::{design_tracking_lqr, LqrGains, TrackingWeights};
 use super::{check_obs, ControlError, DareOptions, Fault};
 use faer::Mat;
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Unit, UnitQuaternion, Vector3};
 
 /// Run-time limits and blending rule of [`SaKlqr`].
 #[derive(Debug, Clone, PartialEq)]
@@ -43,6 +47,16 @@ pub struct SaKlqrConfig {
     pub switch_ramp_steps: u32,
     /// Which input is the roll increment (radians per step) turned into the orientation command, if any.
     pub roll_input: Option<usize>,
+    /// The tool-frame axis the roll increment turns about (eq. q): q_new = q_current * q_increment with
+    /// q_increment = (axis sin(theta/2), cos(theta/2)), theta = u[roll_input]. Use
+    /// [`SaKlqrConfig::TOOL_Y`] (the paper's and the cell's roll axis) unless the tool is mounted otherwise.
+    /// Must be a finite unit vector (checked when the controller is built).
+    pub roll_axis: Unit<Vector3<f64>>,
+}
+
+impl SaKlqrConfig {
+    /// The tool's +y axis, the default roll axis: the paper's "end-effector y-axis rolling angle".
+    pub const TOOL_Y: Unit<Vector3<f64>> = Unit::new_unchecked(Vector3::new(0.0, 1.0, 0.0));
 }
 
 /// One region for the builder: its centre in scheduling space, its local model and operating point, weights.
@@ -232,6 +246,17 @@ impl SaKlqr {
                 return Err(param("roll_input", j as f64, "index must be below the number of inputs"));
             }
         }
+        let axis = config.roll_axis.into_inner();
+        if let Some(j) = axis.iter().position(|v| !v.is_finite()) {
+            return Err(param("roll_axis", axis[j], "every component must be finite"));
+        }
+        if !((axis.norm() - 1.0).abs() <= 1e-9) {
+            return Err(param(
+                "roll_axis",
+                axis.norm(),
+                "the axis must have unit norm (build it with Unit::new_normalize)",
+            ));
+        }
         let inv_scale: Vec<f64> = config.scheduling_scale.iter().map(|v| 1.0 / v).collect();
         let mut out = Self {
             n,
@@ -414,9 +439,9 @@ impl SaKlqr {
         }
         self.u_last.copy_from_slice(&cmd.u);
 
-        // Eq. q: q_new = q_current * q_increment, q_increment a roll by theta about the tool x axis.
+        // Eq. q: q_new = q_current * q_increment, q_increment a roll by theta about the configured tool axis.
         cmd.orientation = match self.config.roll_input {
-            Some(j) => obs.orientation * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), cmd.u[j]),
+            Some(j) => obs.orientation * UnitQuaternion::from_axis_angle(&self.config.roll_axis, cmd.u[j]),
             None => obs.orientation,
         };
         cmd.region = best;
