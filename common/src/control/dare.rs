@@ -460,6 +460,7 @@ fn solve_unchecked(
     let mut h_inc = Mat::<f64>::zeros(n, n);
     let mut iterations = 0;
     let mut change = f64::INFINITY;
+    let mut predicted_converged = false;
     while iterations < opts.max_doubling_iterations {
         iterations += 1;
         // W = I + G_k H_k is invertible for G, H >= 0 (the eigenvalues of GH are real and nonnegative).
@@ -490,12 +491,25 @@ fn solve_unchecked(
                 change: f64::INFINITY,
             });
         }
+        let prev_change = change;
         change = h_inc.norm_l2() / hk.norm_l2().max(f64::MIN_POSITIVE);
         if change <= opts.doubling_tolerance || ak.norm_l2() == 0.0 {
             break;
         }
+        // SDA converges quadratically (Lin & Xu 2006, Thm 3.1: ||H_k - P|| = O(rho(A_c)^(2^k))), so once in
+        // that regime the next increment is predicted by c_{k+1} ~ c_k^2 (c_k / c_{k-1}^2) = c_k^3 / c_{k-1}^2.
+        // When that prediction is already below the tolerance, the step that would only confirm it is skipped
+        // (saves one of ~9 steps at n = 40). The regime guard c_k <= 1e-6 keeps linear (critical) convergence,
+        // where the prediction is c_k / 4, iterating; the residual check below certifies the result either way.
+        if change <= 1e-6
+            && prev_change.is_finite()
+            && change.powi(3) <= opts.doubling_tolerance * prev_change.powi(2)
+        {
+            predicted_converged = true;
+            break;
+        }
     }
-    if change > opts.doubling_tolerance.max(1e-8) && ak.norm_l2() != 0.0 {
+    if !predicted_converged && change > opts.doubling_tolerance.max(1e-8) && ak.norm_l2() != 0.0 {
         return Err(ControlError::NotConverged { stage: "structured doubling", iterations, change });
     }
 
