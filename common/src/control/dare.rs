@@ -22,9 +22,10 @@ use faer::linalg::matmul::matmul;
 use faer::{c64, Accum, Mat, MatMut, MatRef, Par};
 
 /// faer's default is rayon over every core; for the small dense matrices of a Koopman model (n <= 100) the
-/// fork/join overhead exceeds the work (measured: the n = 40 DARE went from 4.2 ms to well under 1 ms
-/// sequential, see benches/control.rs), so every product, factorisation and eigensolve here runs sequentially
-/// up to this dimension and with faer's global setting above it.
+/// fork/join overhead exceeds the work (with the preallocated workspace below, the n = 40 DARE of
+/// benches/control.rs went from 4.2 ms to 2.5 ms on the shared 2-core machine), so every product,
+/// factorisation and eigensolve here runs sequentially up to this dimension and with faer's global setting
+/// above it.
 const SEQUENTIAL_MAX_DIM: usize = 100;
 
 fn par_for(n: usize) -> Par {
