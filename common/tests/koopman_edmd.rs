@@ -147,7 +147,17 @@ fn merged_halves_equal_the_whole_and_batch_equals_samples() {
         single.push(&x[k * 3..k * 3 + 3], &u[k * 2..k * 2 + 2], &x[(k + 1) * 3..(k + 2) * 3], None).unwrap();
     }
     assert!(max_diff(single.gram(), whole.gram()) < 1e-11 * scale);
+    assert!(max_diff(single.cross(), whole.cross()) < 1e-11 * scale);
     assert!(max_diff(single.output_cross(), whole.output_cross()) < 1e-11 * scale);
+    // The block path accumulates only the lower triangle of G and mirrors it: exactly symmetric.
+    for acc in [&whole, &single, &h1] {
+        let g = acc.gram();
+        for i in 0..g.nrows() {
+            for j in 0..i {
+                assert_eq!(g[(i, j)].to_bits(), g[(j, i)].to_bits(), "G[{i}, {j}]");
+            }
+        }
+    }
 }
 
 #[test]

@@ -267,3 +267,39 @@ fn input_lifted_form_recovers_a_linear_system_and_linearises() {
     let ev = metrics::evaluate(&model, &x, &u, None, 5).unwrap();
     assert!(ev.n_step.mean_rmse() < 1e-9);
 }
+
+#[test]
+fn block_lifting_equals_per_sample_lifting_bit_for_bit() {
+    // Every block type, a scaler and delays: the batch path (one observable per column) must give exactly
+    // the bits of `lift_into`, so a model fitted in blocks and the 500 Hz loop see the same observables.
+    let data = blobs(5);
+    let rbf = ObservableSpec::rbf_from_data(
+        &data,
+        2,
+        7,
+        Placement::KMeansPlusPlus { iters: 10 },
+        WidthRule::MedianCentreDistance { factor: 1.0 },
+        3,
+    )
+    .unwrap();
+    let mut spec = LiftingSpec::polynomial(2, 3, Some(Scaler::fit(&data, 2).unwrap()));
+    spec.observables.push(rbf);
+    spec.observables.push(ObservableSpec::Monomials { terms: vec![vec![1], vec![0, 1, 1]] });
+    spec.observables.push(ObservableSpec::random_fourier(2, 5, 0.7, 9).unwrap());
+    spec.observables.push(ObservableSpec::Fourier { dims: 2, harmonics: 3, period: 4.0 });
+    spec.observables.push(ObservableSpec::Delays { lags: 2 });
+    let l = Lifting::new(spec).unwrap();
+    let x = DelayStack::stack_trajectory(&data, 2, 2).unwrap();
+    let rows = x.len() / l.input_dim();
+    assert!(rows > 40, "more rows than one 16-lane exp step, with a remainder");
+    let mut block = Mat::<f64>::zeros(rows, l.dim());
+    let mut scratch = vec![0.0; rows * l.state_dim()];
+    l.lift_rows_into(&x, block.as_mut(), &mut scratch);
+    let mut z = vec![0.0; l.dim()];
+    for r in 0..rows {
+        l.lift_into(&x[r * l.input_dim()..(r + 1) * l.input_dim()], &mut z);
+        for (j, zj) in z.iter().enumerate() {
+            assert_eq!(block[(r, j)].to_bits(), zj.to_bits(), "row {r}, observable {j}");
+        }
+    }
+}

@@ -16,12 +16,18 @@ use super::observables::{Lifting, LiftingSpec};
 use super::{check_finite, check_rows, row_count, KoopmanError};
 use crate::linalg::DMat;
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::linalg::matmul::triangular::{self, BlockStructure};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use serde::{Deserialize, Serialize};
 
 /// Samples lifted per block on the batch path: large enough for faer's matmul kernels, small enough
-/// (p x 1024 doubles, ~350 kB at p = 42) to stay in L2/L3 cache.
-const BLOCK: usize = 1024;
+/// (513 x p doubles, ~170 kB at p = 41) to stay in L2 with the packed operands. Measured on the 2-core
+/// machine (criterion `edmd_fit`): 512 beat 256, 1024 and 4096.
+const BLOCK: usize = 512;
+
+/// Parallelism of the block products: `Par::rayon(2)` measured no faster (41 x 41 x 512 products are too
+/// small to split, and the machine is shared), so sequential.
+const PAR: Par = Par::Seq;
 
 /// What the output map `y = C z` reads.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -140,26 +146,29 @@ pub(crate) fn regularised_solve(
     Ok((x, s, rank))
 }
 
+/// The batch path's buffers, one sample per *row* so that every observable is a contiguous column that
+/// [`Lifting::lift_rows_into`] fills in a vectorised loop.
 #[derive(Debug, Clone)]
 struct Workspace {
-    /// Regressors of one block, one sample per column (p x BLOCK).
-    w: Mat<f64>,
-    /// Lifted states of a trajectory block (M x (BLOCK + 1)): columns 0..b are regressors, 1..=b targets.
-    zb: Mat<f64>,
-    /// Lifted targets of a pair block (M x BLOCK).
+    /// Transposed regressors `W^T` ((BLOCK + 1) x p): columns `0..M` the lifted states, then the scaled
+    /// inputs, then the affine column of ones (written once). On a trajectory, rows `0..b` are the
+    /// regressors and rows `1..=b` of the first `M` columns the targets, so every state is lifted once.
+    wt: Mat<f64>,
+    /// Lifted targets of a pair block (BLOCK x M).
     t: Mat<f64>,
-    /// Outputs of one block (ny x BLOCK).
+    /// Outputs of one block (BLOCK x ny), when they are not the identity columns of `wt`.
     y: Mat<f64>,
+    /// Standardised states of one block, for the lifting.
+    scaled: Vec<f64>,
 }
 
 impl Workspace {
-    fn new(p: usize, m: usize, ny: usize) -> Self {
-        Self {
-            w: Mat::zeros(p, BLOCK),
-            zb: Mat::zeros(m, BLOCK + 1),
-            t: Mat::zeros(m, BLOCK),
-            y: Mat::zeros(ny, BLOCK),
+    fn new(p: usize, big_m: usize, ny: usize, n: usize, affine: bool) -> Self {
+        let mut wt = Mat::zeros(BLOCK + 1, p);
+        if affine {
+            wt.col_mut(p - 1).fill(1.0);
         }
+        Self { wt, t: Mat::zeros(BLOCK, big_m), y: Mat::zeros(BLOCK, ny), scaled: vec![0.0; (BLOCK + 1) * n] }
     }
 }
 
@@ -263,7 +272,7 @@ impl EdmdAccumulator {
         let big_m = lifting.dim();
         let p = big_m + m + usize::from(config.affine);
         Ok(Self {
-            ws: Workspace::new(p, big_m, ny),
+            ws: Workspace::new(p, big_m, ny, lifting.state_dim(), config.affine),
             g: Mat::zeros(p, p),
             h: Mat::zeros(p, big_m),
             zy: Mat::zeros(big_m, ny),
@@ -322,12 +331,52 @@ impl EdmdAccumulator {
         }
     }
 
-    fn write_tail(inv_scale: &[f64], affine: bool, big_m: usize, u: &[f64], col: &mut [f64]) {
-        for (j, (uj, s)) in u.iter().zip(inv_scale).enumerate() {
-            col[big_m + j] = uj * s;
+    /// Writes the scaled inputs of `b` samples (`u`: `b` rows of `m`) into columns `M..M + m` of `wt`.
+    fn write_inputs(wt: &mut Mat<f64>, inv_scale: &[f64], big_m: usize, u: &[f64], b: usize) {
+        let m = inv_scale.len();
+        for (j, s) in inv_scale.iter().enumerate() {
+            let c = &mut wt.col_as_slice_mut(big_m + j)[..b];
+            for (v, ur) in c.iter_mut().zip(u.chunks_exact(m)) {
+                *v = ur[j] * s;
+            }
         }
-        if affine {
-            col[big_m + u.len()] = 1.0;
+    }
+
+    /// The outputs of rows `0..b` of `wt`: the identity columns for state outputs when the lifting has an
+    /// identity block (the same bits as copying the states), else copied into `y` (rows of `ny`, or the
+    /// first `n` coordinates of the lifting input rows `x`).
+    fn outputs<'a>(
+        wt: &'a Mat<f64>,
+        ybuf: &'a mut Mat<f64>,
+        identity: Option<usize>,
+        y: Option<&[f64]>,
+        x: &[f64],
+        nin: usize,
+        b: usize,
+    ) -> MatRef<'a, f64> {
+        let ny = ybuf.ncols();
+        match (y, identity) {
+            (None, Some(off)) => wt.as_ref().submatrix(0, off, b, ny),
+            _ => {
+                for i in 0..ny {
+                    let c = &mut ybuf.col_as_slice_mut(i)[..b];
+                    match y {
+                        Some(y) => c.iter_mut().zip(y.chunks_exact(ny)).for_each(|(v, r)| *v = r[i]),
+                        None => c.iter_mut().zip(x.chunks_exact(nin)).for_each(|(v, r)| *v = r[i]),
+                    }
+                }
+                ybuf.as_ref().subrows(0, b)
+            }
+        }
+    }
+
+    /// Copies the accumulated lower triangle of `G` to its upper triangle.
+    fn mirror_gram(&mut self) {
+        let p = self.g.nrows();
+        for j in 0..p {
+            for i in j + 1..p {
+                self.g[(j, i)] = self.g[(i, j)];
+            }
         }
     }
 
@@ -361,28 +410,22 @@ impl EdmdAccumulator {
         check_finite("inputs", u, self.config.input_dim)?;
         self.check_output(y, rows)?;
         let (m, ny, big_m) = (self.config.input_dim, self.output_dim(), self.lifting.dim());
-        let n = self.lifting.state_dim();
+        let identity = self.lifting.identity_offset();
         let mut start = 0;
         while start < rows {
             let b = (rows - start).min(BLOCK);
-            for j in 0..b {
-                let k = start + j;
-                let col = self.ws.w.col_as_slice_mut(j);
-                self.lifting.lift_into(&x[k * nin..(k + 1) * nin], &mut col[..big_m]);
-                Self::write_tail(&self.inv_scale, self.config.affine, big_m, &u[k * m..(k + 1) * m], col);
-                self.lifting.lift_into(&x_next[k * nin..(k + 1) * nin], self.ws.t.col_as_slice_mut(j));
-                let yc = self.ws.y.col_as_slice_mut(j);
-                match y {
-                    Some(y) => yc.copy_from_slice(&y[k * ny..(k + 1) * ny]),
-                    None => yc.copy_from_slice(&x[k * nin..k * nin + n]),
-                }
-            }
-            let w = self.ws.w.as_ref().subcols(0, b);
-            let t = self.ws.t.as_ref().subcols(0, b);
-            let yb = self.ws.y.as_ref().subcols(0, b);
-            accumulate(&mut self.g, &mut self.h, &mut self.zy, w, t, yb, big_m);
+            let (xs, xn) = (&x[start * nin..(start + b) * nin], &x_next[start * nin..(start + b) * nin]);
+            let ws = &mut self.ws;
+            self.lifting.lift_rows_into(xs, ws.wt.as_mut().submatrix_mut(0, 0, b, big_m), &mut ws.scaled);
+            self.lifting.lift_rows_into(xn, ws.t.as_mut().subrows_mut(0, b), &mut ws.scaled);
+            Self::write_inputs(&mut ws.wt, &self.inv_scale, big_m, &u[start * m..(start + b) * m], b);
+            let ys = y.map(|y| &y[start * ny..(start + b) * ny]);
+            let yt = Self::outputs(&ws.wt, &mut ws.y, identity, ys, xs, nin, b);
+            let wt = ws.wt.as_ref().subrows(0, b);
+            accumulate(&mut self.g, &mut self.h, &mut self.zy, wt, ws.t.as_ref().subrows(0, b), yt, big_m);
             start += b;
         }
+        self.mirror_gram();
         self.count += rows as u64;
         Ok(())
     }
@@ -402,31 +445,23 @@ impl EdmdAccumulator {
         check_finite("trajectory inputs", u, self.config.input_dim)?;
         self.check_output(y, t_len)?;
         let (m, ny, big_m) = (self.config.input_dim, self.output_dim(), self.lifting.dim());
-        let n = self.lifting.state_dim();
+        let identity = self.lifting.identity_offset();
         let mut start = 0;
         while start < pairs {
             let b = (pairs - start).min(BLOCK);
-            for j in 0..=b {
-                let k = start + j;
-                self.lifting.lift_into(&x[k * nin..(k + 1) * nin], self.ws.zb.col_as_slice_mut(j));
-            }
-            for j in 0..b {
-                let k = start + j;
-                let col = self.ws.w.col_as_slice_mut(j);
-                col[..big_m].copy_from_slice(self.ws.zb.col_as_slice(j));
-                Self::write_tail(&self.inv_scale, self.config.affine, big_m, &u[k * m..(k + 1) * m], col);
-                let yc = self.ws.y.col_as_slice_mut(j);
-                match y {
-                    Some(y) => yc.copy_from_slice(&y[k * ny..(k + 1) * ny]),
-                    None => yc.copy_from_slice(&x[k * nin..k * nin + n]),
-                }
-            }
-            let w = self.ws.w.as_ref().subcols(0, b);
-            let t = self.ws.zb.as_ref().subcols(1, b);
-            let yb = self.ws.y.as_ref().subcols(0, b);
-            accumulate(&mut self.g, &mut self.h, &mut self.zy, w, t, yb, big_m);
+            // States start..=start + b: rows 0..b are regressors, rows 1..=b their successors' lifts.
+            let xs = &x[start * nin..(start + b + 1) * nin];
+            let ws = &mut self.ws;
+            self.lifting.lift_rows_into(xs, ws.wt.as_mut().submatrix_mut(0, 0, b + 1, big_m), &mut ws.scaled);
+            Self::write_inputs(&mut ws.wt, &self.inv_scale, big_m, &u[start * m..(start + b) * m], b);
+            let ys = y.map(|y| &y[start * ny..(start + b) * ny]);
+            let yt = Self::outputs(&ws.wt, &mut ws.y, identity, ys, &xs[..b * nin], nin, b);
+            let wt = ws.wt.as_ref().subrows(0, b);
+            let tt = ws.wt.as_ref().submatrix(1, 0, b, big_m);
+            accumulate(&mut self.g, &mut self.h, &mut self.zy, wt, tt, yt, big_m);
             start += b;
         }
+        self.mirror_gram();
         self.count += pairs as u64;
         Ok(())
     }
@@ -525,19 +560,31 @@ impl EdmdAccumulator {
     }
 }
 
-/// `G += W W^T`, `H += W T^T`, `S += Z Y^T` over one block (faer matmul, sequential: the machine is shared).
+/// `G += W W^T` (lower triangle only: `G` is symmetric, the caller mirrors it), `H += W T^T`,
+/// `S += Z Y^T` over one block, from the transposed blocks `W^T` (b x p), `T^T` (b x M), `Y^T` (b x ny).
 fn accumulate(
     g: &mut Mat<f64>,
     h: &mut Mat<f64>,
     zy: &mut Mat<f64>,
-    w: MatRef<'_, f64>,
-    t: MatRef<'_, f64>,
-    y: MatRef<'_, f64>,
+    wt: MatRef<'_, f64>,
+    tt: MatRef<'_, f64>,
+    yt: MatRef<'_, f64>,
     big_m: usize,
 ) {
-    matmul(g.as_mut(), Accum::Add, w, w.transpose(), 1.0, Par::Seq);
-    matmul(h.as_mut(), Accum::Add, w, t.transpose(), 1.0, Par::Seq);
-    matmul(zy.as_mut(), Accum::Add, w.subrows(0, big_m), y.transpose(), 1.0, Par::Seq);
+    let lower: MatMut<'_, f64> = g.as_mut();
+    triangular::matmul(
+        lower,
+        BlockStructure::TriangularLower,
+        Accum::Add,
+        wt.transpose(),
+        BlockStructure::Rectangular,
+        wt,
+        BlockStructure::Rectangular,
+        1.0,
+        PAR,
+    );
+    matmul(h.as_mut(), Accum::Add, wt.transpose(), tt, 1.0, PAR);
+    matmul(zy.as_mut(), Accum::Add, wt.subcols(0, big_m).transpose(), yt, 1.0, PAR);
 }
 
 /// A lifted linear model `z' = A z + B u (+ d)`, `y = C z`, `z = Psi(x)`; serialises with its lifting.

@@ -12,6 +12,7 @@
 
 pub mod centres;
 pub mod edmd;
+mod fastexp;
 pub mod metrics;
 pub mod observables;
 pub mod sindy;

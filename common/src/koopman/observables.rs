@@ -10,8 +10,9 @@
 //! read the current state `x_k` only.
 
 use super::centres::{self, Placement, WidthRule};
-use super::KoopmanError;
+use super::{fastexp, KoopmanError};
 use crate::linalg::DMat;
+use faer::MatMut;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -535,7 +536,7 @@ impl Lifting {
                             let d = s(i) - ci;
                             r2 += d * d;
                         }
-                        out[o] = (-r2 * iw).exp();
+                        out[o] = fastexp::exp(-r2 * iw);
                         o += 1;
                     }
                 }
@@ -560,6 +561,101 @@ impl Lifting {
                 Block::Delays { lags } => {
                     out[o..o + n * lags].copy_from_slice(&x[n..n * (lags + 1)]);
                     o += n * lags;
+                }
+            }
+        }
+        debug_assert_eq!(o, self.dim);
+    }
+
+    /// Lifts a block of `rows` inputs at once: `x` is row-major (`rows` rows of `input_dim()`), `out` is
+    /// `rows x dim()` with a unit row stride (a column-major view), so each observable fills one contiguous
+    /// column in a loop the compiler vectorises (the batch path of EDMD). `scaled` is scratch of at least
+    /// `rows * state_dim()` for the standardised state, computed once per block. Every entry has the same
+    /// bits as [`Lifting::lift_into`] of that row: the same operations in the same order.
+    ///
+    /// # Panics
+    /// If the shapes disagree, `out` has a non-unit row stride or `scaled` is too short.
+    pub fn lift_rows_into(&self, x: &[f64], mut out: MatMut<'_, f64>, scaled: &mut [f64]) {
+        let (n, nin, rows) = (self.spec.state_dim, self.input_dim, out.nrows());
+        assert_eq!(x.len(), rows * nin, "lifting input rows");
+        assert_eq!(out.ncols(), self.dim, "lifted output dimension");
+        assert!(scaled.len() >= rows * n, "standardised-state scratch");
+        // s_i, one contiguous column per coordinate.
+        let s = &mut scaled[..rows * n];
+        for i in 0..n {
+            let (m, is) = (self.mean[i], self.inv_std[i]);
+            for (sv, xr) in s[i * rows..(i + 1) * rows].iter_mut().zip(x.chunks_exact(nin)) {
+                *sv = (xr[i] - m) * is;
+            }
+        }
+        let s = &s[..];
+        let scol = |i: usize| &s[i * rows..(i + 1) * rows];
+        let mut o = 0;
+        for block in &self.blocks {
+            match block {
+                Block::Identity | Block::Delays { .. } => {
+                    let (first, count) = match block {
+                        Block::Identity => (0, n),
+                        Block::Delays { lags } => (n, n * lags),
+                        _ => unreachable!(),
+                    };
+                    for i in 0..count {
+                        for (v, xr) in col(out.as_mut(), o + i).iter_mut().zip(x.chunks_exact(nin)) {
+                            *v = xr[first + i];
+                        }
+                    }
+                    o += count;
+                }
+                Block::Monomials { vars, offsets } => {
+                    for w in offsets.windows(2) {
+                        let c = col(out.as_mut(), o);
+                        c.fill(1.0);
+                        for &v in &vars[w[0]..w[1]] {
+                            for (p, sv) in c.iter_mut().zip(scol(v)) {
+                                *p *= sv;
+                            }
+                        }
+                        o += 1;
+                    }
+                }
+                Block::Rbf { dims, centres, inv_w2 } => {
+                    for (cen, iw) in centres.chunks_exact(*dims).zip(inv_w2) {
+                        let c = col(out.as_mut(), o);
+                        c.fill(0.0);
+                        for (i, ci) in cen.iter().enumerate() {
+                            for (r2, sv) in c.iter_mut().zip(scol(i)) {
+                                let d = sv - ci;
+                                *r2 += d * d;
+                            }
+                        }
+                        fastexp::gaussian_in_place(c, *iw);
+                        o += 1;
+                    }
+                }
+                Block::RandomFourier { dims, omega, phase, amp } => {
+                    for (w, p) in omega.chunks_exact(*dims).zip(phase) {
+                        let c = col(out.as_mut(), o);
+                        c.fill(*p);
+                        for (i, wi) in w.iter().enumerate() {
+                            for (a, sv) in c.iter_mut().zip(scol(i)) {
+                                *a += wi * sv;
+                            }
+                        }
+                        c.iter_mut().for_each(|a| *a = amp * a.cos());
+                        o += 1;
+                    }
+                }
+                Block::Fourier { dims, freqs } => {
+                    for i in 0..*dims {
+                        for f in freqs {
+                            let (sn, cs) = out.as_mut().subcols_mut(o, 2).split_at_col_mut(1);
+                            let (sn, cs) = (col(sn, 0), col(cs, 0));
+                            for ((a, b), sv) in sn.iter_mut().zip(cs.iter_mut()).zip(scol(i)) {
+                                (*a, *b) = (f * sv).sin_cos();
+                            }
+                            o += 2;
+                        }
+                    }
                 }
             }
         }
@@ -613,7 +709,7 @@ impl Lifting {
                 Block::Rbf { dims, centres, inv_w2 } => {
                     for (c, iw) in centres.chunks_exact(*dims).zip(inv_w2) {
                         let r2: f64 = c.iter().enumerate().map(|(i, ci)| (s(i) - ci).powi(2)).sum();
-                        let phi = (-r2 * iw).exp();
+                        let phi = fastexp::exp(-r2 * iw);
                         for (i, ci) in c.iter().enumerate() {
                             out[o * p + i] = -2.0 * phi * iw * (s(i) - ci) * self.inv_std[i];
                         }
@@ -650,6 +746,11 @@ impl Lifting {
         }
         Ok(())
     }
+}
+
+/// Column `j` of `m` as a slice (`m` must have a unit row stride).
+fn col(m: MatMut<'_, f64>, j: usize) -> &mut [f64] {
+    m.col_mut(j).try_as_col_major_mut().expect("lifted block needs a unit row stride").as_slice_mut()
 }
 
 fn compile_monomials(terms: &[Vec<usize>], n: usize) -> Result<Block, KoopmanError> {
