@@ -109,6 +109,37 @@ unsafe fn gaussian_avx2(v: &mut [f64], scale: f64) {
     gaussian_generic(v, scale);
 }
 
+/// `v[j] = exp(-scales[j] * v[j])` over `min(v.len(), scales.len())` entries: the RBFs of one sample, each
+/// with its own width (the per-sample path of the 500 Hz loop). Same bits as [`gaussian_in_place`].
+pub(crate) fn gaussian_each_in_place(v: &mut [f64], scales: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { gaussian_each_avx2(v, scales) };
+        return;
+    }
+    gaussian_each_generic(v, scales);
+}
+
+#[inline(always)]
+fn gaussian_each_generic(v: &mut [f64], scales: &[f64]) {
+    let mut chunks = v.chunks_exact_mut(4);
+    let mut sc = scales.chunks_exact(4);
+    for (c, s) in (&mut chunks).zip(&mut sc) {
+        let x: [f64; 4] = std::array::from_fn(|l| -c[l] * s[l]);
+        c.copy_from_slice(&exp_lanes(x));
+    }
+    for (e, s) in chunks.into_remainder().iter_mut().zip(sc.remainder()) {
+        *e = exp(-*e * s);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn gaussian_each_avx2(v: &mut [f64], scales: &[f64]) {
+    gaussian_each_generic(v, scales);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,6 +191,12 @@ mod tests {
         gaussian_in_place(&mut v, 0.37);
         for (got, r) in v.iter().zip(&r2) {
             assert_eq!(got.to_bits(), exp(-r * 0.37).to_bits());
+        }
+        let scales: Vec<f64> = (0..1001).map(|i| 0.1 + (i % 7) as f64 * 0.05).collect();
+        let mut w = r2.clone();
+        gaussian_each_in_place(&mut w, &scales);
+        for ((got, r), sc) in w.iter().zip(&r2).zip(&scales) {
+            assert_eq!(got.to_bits(), exp(-r * sc).to_bits());
         }
     }
 }

@@ -530,15 +530,18 @@ impl Lifting {
                     }
                 }
                 Block::Rbf { dims, centres, inv_w2 } => {
-                    for (c, iw) in centres.chunks_exact(*dims).zip(inv_w2) {
-                        let mut r2 = 0.0;
+                    // Squared distances first, then all the Gaussians in one vectorised pass.
+                    let k = inv_w2.len();
+                    let r2s = &mut out[o..o + k];
+                    for (r2, c) in r2s.iter_mut().zip(centres.chunks_exact(*dims)) {
+                        *r2 = 0.0;
                         for (i, ci) in c.iter().enumerate() {
                             let d = s(i) - ci;
-                            r2 += d * d;
+                            *r2 += d * d;
                         }
-                        out[o] = fastexp::exp(-r2 * iw);
-                        o += 1;
                     }
+                    fastexp::gaussian_each_in_place(r2s, inv_w2);
+                    o += k;
                 }
                 Block::RandomFourier { dims, omega, phase, amp } => {
                     for (w, p) in omega.chunks_exact(*dims).zip(phase) {
