@@ -9,5 +9,5 @@ fn main() {
     eprintln!("pid {:?}", ident.pid.gains);
     eprintln!("smc a0 {} a1 {} b0 {}", ident.smc.a0, ident.smc.a1, ident.smc.b0);
     let rows = force_tracking(&sim, &ident).expect("tracking");
-    for r in rows { eprintln!("{:8} {:8} {:4} maxae {:.3} rmse {:.3} mae {:.3} complete {}", r.controller, r.reference, r.frequency_hz, r.max_ae_n, r.rmse_n, r.mae_n, r.complete); }
+    for r in rows { eprintln!("{:8} {:8} {:4} maxae {:.3} rmse {:.3} mae {:.3} complete {} {:?}", r.controller, r.reference, r.frequency_hz, r.max_ae_n, r.rmse_n, r.mae_n, r.complete, r.fault); }
 }

@@ -24,6 +24,7 @@ pub struct TrackingRow {
     pub rmse_n: f64,
     pub mae_n: f64,
     pub complete: bool,
+    pub fault: Option<String>,
 }
 
 /// F0 of the tracking references: F0 + 10 N (wave + 1) / 2 spans 5..15 N.
@@ -71,6 +72,7 @@ pub fn force_tracking(sim: &SimConfig, ident: &Identified) -> Result<Vec<Trackin
                     rmse_n: out.metrics.force_rmse_n,
                     mae_n: out.metrics.force_mae_n,
                     complete: out.complete(),
+                    fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
                 });
             }
         }

@@ -83,7 +83,7 @@ impl Default for IdentifyConfig {
     fn default() -> Self {
         Self {
             tool_type: "sponge-stick-3m".into(),
-            forces_n: vec![5.0, 8.0, 11.0, 14.0, 17.0],
+            forces_n: vec![4.0, 6.5, 9.0, 11.5, 14.0, 16.0],
             wetness: vec![0.25, 0.7],
             excitation_s: 8.0,
             prbs_amplitude_rad: 0.006,
@@ -136,8 +136,8 @@ impl ContactFixture {
         fx.tcp_z = pose.position.z;
         // Press with an integral law on the roll (slow, well damped at every force level).
         let mut f = fx.read_force()?;
-        for _ in 0..2500 {
-            fx.theta = (fx.theta + 2e-5 * (force_n - f)).clamp(-0.3, 0.5);
+        for _ in 0..4000 {
+            fx.theta = (fx.theta + 6e-5 * (force_n - f)).clamp(-0.3, 0.5);
             f = fx.step(fx.theta)?;
         }
         Ok(fx)
@@ -184,7 +184,8 @@ impl ContactFixture {
 pub fn embedded_calibration(cfg: &SimConfig) -> Result<(ForceCalibration, Vec<(f64, f64)>), IdentifyError> {
     let rows = characterize(cfg, &CharacterizeOptions::default())?;
     // Bin by force (0.5 N bins), average counts: noise-free enough to be strictly increasing above contact.
-    let mut table: Vec<(f64, f64)> = Vec::new();
+    // An unloaded sensor reads 0 counts (no conductance): the table starts there so "no contact" is in range.
+    let mut table: Vec<(f64, f64)> = vec![(0.0, 0.0)];
     let mut bin = 0.0;
     while bin < 25.0 {
         let sel: Vec<_> = rows.iter().filter(|r| r.force_n >= bin && r.force_n < bin + 0.5).collect();
@@ -383,7 +384,12 @@ pub fn tune_pid(sim: &SimConfig, calib: &ForceCalibration) -> Result<PidConfig, 
     let mut fx = ContactFixture::press(sim, calib, 10.0).map_err(|fault| IdentifyError::Run { force_n: 10.0, wetness: sim.tool.initial_wetness, fault })?;
     let theta0 = fx.theta;
     let dt = sim.control_period_s;
-    let ug = relay_ultimate_gain(|u| fx.step(theta0 + u).unwrap_or(f64::NAN), 10.0, 0.0, 0.01, dt, 20_000)?;
+    // The relay oscillates about the force the fixture actually holds (averaged over 50 cycles).
+    let mut held = 0.0;
+    for _ in 0..50 {
+        held += fx.step(theta0).unwrap_or(f64::NAN) / 50.0;
+    }
+    let ug = relay_ultimate_gain(|u| fx.step(theta0 + u).unwrap_or(f64::NAN), held, 0.0, 0.03, dt, 20_000)?;
     let gains = ziegler_nichols(ug, ZnRule::Pid);
     Ok(PidConfig {
         gains,

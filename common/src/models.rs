@@ -215,6 +215,7 @@ impl CellModelSet {
             beta_max: s.beta_max,
             switch_ramp_steps: s.switch_ramp_steps,
             roll_input: Some(0),
+            roll_axis: SaKlqrConfig::TOOL_Y,
         }
     }
 

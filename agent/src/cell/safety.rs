@@ -27,8 +27,11 @@ pub struct SafetyConfig {
     /// Workspace box in the base frame, metres: `[min, max]` per axis.
     pub workspace_min_m: [f64; 3],
     pub workspace_max_m: [f64; 3],
-    /// A sample older than this many control cycles is stale.
+    /// An arm or FSR sample older than this many control cycles is stale.
     pub max_staleness_cycles: u32,
+    /// A pad frame older than this many control cycles is stale: the pad scans at 100 Hz, one frame per 5
+    /// cycles, so the default allows three frame periods.
+    pub max_pad_staleness_cycles: u32,
     /// Actuator saturation tolerated for at most this many consecutive cycles.
     pub max_saturated_cycles: u32,
     /// Model-mismatch monitor: window of one-step prediction errors, cycles.
@@ -51,6 +54,7 @@ impl Default for SafetyConfig {
             workspace_min_m: [-0.8, -0.8, -0.05],
             workspace_max_m: [0.8, 0.8, 0.9],
             max_staleness_cycles: 3,
+            max_pad_staleness_cycles: 15,
             max_saturated_cycles: 250,
             mismatch_window: 250,
             max_mean_prediction_error_n: 4.0,
@@ -96,6 +100,7 @@ impl SafetyConfig {
         }
         for (field, v) in [
             ("max_staleness_cycles", self.max_staleness_cycles as usize),
+            ("max_pad_staleness_cycles", self.max_pad_staleness_cycles as usize),
             ("max_saturated_cycles", self.max_saturated_cycles as usize),
             ("mismatch_window", self.mismatch_window),
         ] {
@@ -259,7 +264,6 @@ impl SafetyEnvelope {
     }
 
     fn observation_fault(&self, obs: &Observation) -> Option<Fault> {
-        let limit = self.cfg.max_staleness_cycles;
         if !obs.tcp.is_finite() {
             return Some(Fault::NonFinite { sensor: Source::Arm });
         }
@@ -269,12 +273,13 @@ impl SafetyEnvelope {
         if !obs.force_n.is_finite() {
             return Some(Fault::NonFinite { sensor: Source::ForceCell });
         }
+        let (fast, pad) = (self.cfg.max_staleness_cycles, self.cfg.max_pad_staleness_cycles);
         let checks = [
-            (Source::Arm, Some(obs.arm_stamp)),
-            (Source::ForceCell, Some(obs.force_stamp)),
-            (Source::Pad, obs.pad_stamp),
+            (Source::Arm, Some(obs.arm_stamp), fast),
+            (Source::ForceCell, Some(obs.force_stamp), fast),
+            (Source::Pad, obs.pad_stamp, pad),
         ];
-        for (sensor, stamp) in checks {
+        for (sensor, stamp, limit) in checks {
             if let Some(stamp) = stamp {
                 let age = self.age_cycles(obs.now, stamp);
                 if age > limit {

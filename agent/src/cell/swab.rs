@@ -402,6 +402,9 @@ impl SwabTask {
     }
 }
 
+/// How long devices may stay silent at the start of a swab before it is a fault.
+const STARTUP_GRACE: Nanos = 100_000_000;
+
 /// What one cycle measured, calibrated and checked.
 struct Measured {
     tcp: Pose,
@@ -511,6 +514,14 @@ impl SwabTask {
     fn run_cycle<H: CellHardware>(&mut self, hw: &mut H, now: Nanos, abort: bool) -> Result<Option<()>, Fault> {
         if abort {
             return Err(Fault::Aborted);
+        }
+        // Devices that have produced no sample yet get a short grace period at start (100 ms); nothing is
+        // commanded meanwhile.
+        if self.last_target.is_none() && now.saturating_sub(self.t0) < STARTUP_GRACE {
+            let ready = hw.read_force().is_ok() && hw.read_frame().is_ok() && hw.read_state().is_ok();
+            if !ready {
+                return Ok(None);
+            }
         }
         let m = self.measure(hw, now)?;
         let dt = self.dt();
