@@ -3,7 +3,8 @@ use swab_agent::sim::SimConfig;
 fn main() {
     let sim = SimConfig::default();
     let t = std::time::Instant::now();
-    let ident = identify_default(&sim).expect("identify");
+    let mut ident = identify_default(&sim).expect("identify");
+    for r in tune_baselines(&sim, &mut ident).unwrap() { eprintln!("tune {:?}", r); }
     eprintln!("identify {:?}", t.elapsed());
     for r in &ident.models.regions { eprintln!("region {:?} val rmse {:.3} r2 {:.3}", r.centre, r.validation_rmse_n, r.validation_r2); }
     eprintln!("pid {:?}", ident.pid.gains);

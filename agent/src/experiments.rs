@@ -27,8 +27,9 @@ pub struct TrackingRow {
     pub fault: Option<String>,
 }
 
-/// F0 of the tracking references: F0 + 10 N (wave + 1) / 2 spans 5..15 N.
-pub const TRACKING_F0_N: f64 = 5.0;
+/// F0 of the tracking references: F0 + 10 N (wave + 1) / 2 spans 2..12 N, inside the default tool's elastic
+/// range (its handle distorts past ~14 N of contact force at default stiffness).
+pub const TRACKING_F0_N: f64 = 2.0;
 pub const TRACKING_AMP_N: f64 = 10.0;
 
 /// Runs one swab on a fresh simulated cell.
@@ -93,4 +94,64 @@ pub fn identify_default(sim: &SimConfig) -> Result<Identified, IdentifyError> {
 #[doc(hidden)]
 pub fn _nx() -> usize {
     NX
+}
+
+/// One candidate of the baseline fine-tuning.
+#[derive(Debug, Clone, Serialize)]
+pub struct TuningRow {
+    pub controller: String,
+    pub gain_scale: f64,
+    pub rmse_n: f64,
+    pub complete: bool,
+}
+
+/// The tuning reference: a 1 Hz sine over the same 2..12 N span, distinct from the test references.
+pub fn tuning_reference() -> ForceReference {
+    ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: 1.0 }
+}
+
+/// Fine-tunes the baselines after their model-free starting points (PID: Ziegler–Nichols from the relay;
+/// SMC: the nominal model fitted to the identification data), as the paper does: every gain of a controller
+/// is scaled by one factor from the same grid, on the same tuning run, and the scale with the lowest RMSE
+/// that completes is kept. Returns the tuned identification and the tuning log.
+pub fn tune_baselines(sim: &SimConfig, ident: &mut Identified) -> Result<Vec<TuningRow>, IdentifyError> {
+    const SCALES: [f64; 8] = [2.0, 1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625];
+    let mut log = Vec::new();
+    let cfg = || {
+        let mut c = SwabConfig::default();
+        c.centroid_regulation = false;
+        c
+    };
+    let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };
+    let (pid0, smc0) = (ident.pid, ident.smc);
+    let mut best_pid = (f64::INFINITY, pid0);
+    let mut best_smc = (f64::INFINITY, smc0);
+    for &s in &SCALES {
+        let mut p = pid0;
+        p.gains.kp *= s;
+        p.gains.ki *= s;
+        p.gains.kd *= s;
+        let mut m = smc0;
+        m.k1 *= s;
+        m.k2 *= s;
+        m.k_s *= s;
+        m.epsilon *= s;
+        let (pl, ml) = baseline_laws(&p, &m)?;
+        for (name, law) in [("pid", pl), ("smc", ml)] {
+            let out = run_swab(sim, ident, law, cfg(), motion.clone());
+            let rmse = out.metrics.force_rmse_n;
+            log.push(TuningRow { controller: name.into(), gain_scale: s, rmse_n: rmse, complete: out.complete() });
+            if out.complete() {
+                if name == "pid" && rmse < best_pid.0 {
+                    best_pid = (rmse, p);
+                }
+                if name == "smc" && rmse < best_smc.0 {
+                    best_smc = (rmse, m);
+                }
+            }
+        }
+    }
+    ident.pid = best_pid.1;
+    ident.smc = best_smc.1;
+    Ok(log)
 }

@@ -83,7 +83,7 @@ impl Default for IdentifyConfig {
     fn default() -> Self {
         Self {
             tool_type: "sponge-stick-3m".into(),
-            forces_n: vec![4.0, 6.5, 9.0, 11.5, 14.0, 16.0],
+            forces_n: vec![2.5, 4.5, 6.5, 8.5, 10.5, 12.5],
             wetness: vec![0.25, 0.7],
             excitation_s: 8.0,
             prbs_amplitude_rad: 0.006,
