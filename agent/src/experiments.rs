@@ -8,7 +8,7 @@ use crate::cell::rt::{run_to_completion, RtStats};
 use crate::cell::safety::SafetyConfig;
 use crate::cell::swab::{ForceReference, Motion, SwabConfig, SwabOutcome, SwabTask};
 use crate::hal::secs_to_nanos;
-use crate::identify::{baseline_laws, identify, saklqr_law, IdentifyConfig, IdentifyError, Identified};
+use crate::identify::{baseline_laws, identify, saklqr_law, Identified, IdentifyConfig, IdentifyError};
 use crate::sim::{SimCell, SimConfig};
 use serde::Serialize;
 use std::sync::atomic::AtomicBool;
@@ -33,12 +33,19 @@ pub const TRACKING_F0_N: f64 = 2.0;
 pub const TRACKING_AMP_N: f64 = 10.0;
 
 /// Runs one swab on a fresh simulated cell.
-pub fn run_swab(sim: &SimConfig, ident: &Identified, law: ForceLaw, cfg: SwabConfig, motion: Motion) -> SwabOutcome {
+pub fn run_swab(
+    sim: &SimConfig,
+    ident: &Identified,
+    law: ForceLaw,
+    cfg: SwabConfig,
+    motion: Motion,
+) -> SwabOutcome {
     let mut cell = SimCell::new(sim.clone()).expect("validated sim config");
     let period = secs_to_nanos(sim.control_period_s);
     let geometry = *cell.geometry();
-    let mut task = SwabTask::new(cfg, motion, law, ident.calibration.clone(), geometry, SafetyConfig::default(), period)
-        .with_pad_origin(sim.site.pad_origin_m);
+    let mut task =
+        SwabTask::new(cfg, motion, law, ident.calibration.clone(), geometry, SafetyConfig::default(), period)
+            .with_pad_origin(sim.site.pad_origin_m);
     run_to_completion(&mut cell, &mut task, period, &AtomicBool::new(false), &RtStats::default())
 }
 
@@ -81,9 +88,17 @@ pub fn force_tracking(sim: &SimConfig, ident: &Identified) -> Result<Vec<Trackin
     Ok(rows)
 }
 
-/// The default full-site zigzag of the experiments.
+/// The full-site zigzag of the experiments: strokes along the site's y axis, across the handle, one pass.
+///
+/// Why not the plan module's default (strokes along x plus a perpendicular second pass): the handle leaves
+/// the TCP along base -x, so strokes along x alternate between pulling and *pushing* the raked handle, and
+/// on the simulated cell a pushing stroke at 10 N buckles the handle (distortion events, force collapse,
+/// the roll runs to its limit and the envelope faults). People swab by pulling; so does this plan.
 pub fn default_plan() -> ZigzagPlan {
-    ZigzagPlan::new(ZigzagSpec::default()).expect("default plan is valid")
+    let mut spec = ZigzagSpec::default();
+    spec.stroke_axis = swab_common::plan::Axis::Y;
+    spec.second_pass = false;
+    ZigzagPlan::new(spec).expect("the experiments' plan is valid")
 }
 
 /// Quick identification with the defaults (used by tests and the experiments).
@@ -140,7 +155,12 @@ pub fn tune_baselines(sim: &SimConfig, ident: &mut Identified) -> Result<Vec<Tun
         for (name, law) in [("pid", pl), ("smc", ml)] {
             let out = run_swab(sim, ident, law, cfg(), motion.clone());
             let rmse = out.metrics.force_rmse_n;
-            log.push(TuningRow { controller: name.into(), gain_scale: s, rmse_n: rmse, complete: out.complete() });
+            log.push(TuningRow {
+                controller: name.into(),
+                gain_scale: s,
+                rmse_n: rmse,
+                complete: out.complete(),
+            });
             if out.complete() {
                 if name == "pid" && rmse < best_pid.0 {
                     best_pid = (rmse, p);

@@ -322,13 +322,23 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
             (0..NX).map(|j| x.chunks_exact(NX).map(|r| r[j]).sum::<f64>() / (t as f64)).collect();
         let mut z0 = vec![0.0; n];
         lifting.lift_into(&mean_x, &mut z0);
-        let q = Mat::from_fn(n, n, |i, j| cfg.q_force * c[(0, i)] * c[(0, j)] + if i == j { cfg.q_lifted } else { 0.0 });
+        let q = Mat::from_fn(n, n, |i, j| {
+            cfg.q_force * c[(0, i)] * c[(0, j)] + if i == j { cfg.q_lifted } else { 0.0 }
+        });
         let weights = TrackingWeights {
             q,
             q_integral: Mat::from_fn(1, 1, |_, _| cfg.q_integral),
             r: Mat::from_fn(1, 1, |_, _| cfg.r_roll_increment),
         };
-        let gains = design_tracking_lqr(model.a(), model.b(), c.as_ref(), &z0, &[0.0], &weights, &DareOptions::default())?;
+        let gains = design_tracking_lqr(
+            model.a(),
+            model.b(),
+            c.as_ref(),
+            &z0,
+            &[0.0],
+            &weights,
+            &DareOptions::default(),
+        )?;
         let theta_mean = run.theta.iter().sum::<f64>() / run.theta.len() as f64;
         regions.push(RegionModel {
             centre: vec![run.force_n, theta_mean],
@@ -381,7 +391,11 @@ pub fn saklqr_law(models: &CellModelSet) -> Result<ForceLaw, IdentifyError> {
 /// PID by Ziegler–Nichols from a relay experiment at 10 N on the cell (Astrom & Hagglund 1984), output in
 /// roll (rad) about the pressed roll.
 pub fn tune_pid(sim: &SimConfig, calib: &ForceCalibration) -> Result<PidConfig, IdentifyError> {
-    let mut fx = ContactFixture::press(sim, calib, 10.0).map_err(|fault| IdentifyError::Run { force_n: 10.0, wetness: sim.tool.initial_wetness, fault })?;
+    let mut fx = ContactFixture::press(sim, calib, 10.0).map_err(|fault| IdentifyError::Run {
+        force_n: 10.0,
+        wetness: sim.tool.initial_wetness,
+        fault,
+    })?;
     let theta0 = fx.theta;
     let dt = sim.control_period_s;
     // The relay oscillates about the force the fixture actually holds (averaged over 50 cycles).

@@ -26,7 +26,9 @@ pub enum ModelSetError {
         "region {region}: closed loop is not stable (spectral radius {spectral_radius:.6} >= {limit}); refusing the set"
     )]
     Unstable { region: usize, spectral_radius: f64, limit: f64 },
-    #[error("region {region}: shipped gains differ from the design for its model and weights by {difference:e}")]
+    #[error(
+        "region {region}: shipped gains differ from the design for its model and weights by {difference:e}"
+    )]
     GainsMismatch { region: usize, difference: f64 },
     #[error("lifting: {0}")]
     Lifting(String),
@@ -106,7 +108,8 @@ impl CellModelSet {
         if self.regions.is_empty() {
             return Err(ModelSetError::NoRegions);
         }
-        let lifting = Lifting::new(self.lifting.clone()).map_err(|e| ModelSetError::Lifting(e.to_string()))?;
+        let lifting =
+            Lifting::new(self.lifting.clone()).map_err(|e| ModelSetError::Lifting(e.to_string()))?;
         let n = lifting.dim();
         let s = self.settings.scheduling_scale.len();
         let mut gains = Vec::with_capacity(self.regions.len());
@@ -161,10 +164,15 @@ impl CellModelSet {
                     0.0
                 }
             });
-            let rho = crate::control::dare::spectral_radius(acl.as_ref())
-                .map_err(|e| ModelSetError::Matrix { region: i, what: "closed loop", detail: e.to_string() })?;
+            let rho = crate::control::dare::spectral_radius(acl.as_ref()).map_err(|e| {
+                ModelSetError::Matrix { region: i, what: "closed loop", detail: e.to_string() }
+            })?;
             if !(rho < MAX_SPECTRAL_RADIUS) {
-                return Err(ModelSetError::Unstable { region: i, spectral_radius: rho, limit: MAX_SPECTRAL_RADIUS });
+                return Err(ModelSetError::Unstable {
+                    region: i,
+                    spectral_radius: rho,
+                    limit: MAX_SPECTRAL_RADIUS,
+                });
             }
             let designed = design_tracking_lqr(
                 a.as_ref(),

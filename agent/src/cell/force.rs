@@ -165,13 +165,25 @@ impl ForceLaw {
             ForceLaw::Pid { pid, theta0 } => {
                 let mut c = ScalarCmd::default();
                 pid.step(&ScalarObs { r: inp.r, y: inp.f }, &mut c).map_err(|_| Fault::Controller)?;
-                Ok(ForceOutput { theta: *theta0 + c.u, saturated: c.saturated, region: 0, beta: 1.0, predicted_f: None })
+                Ok(ForceOutput {
+                    theta: *theta0 + c.u,
+                    saturated: c.saturated,
+                    region: 0,
+                    beta: 1.0,
+                    predicted_f: None,
+                })
             }
             ForceLaw::Smc { smc, theta0, .. } => {
                 let mut c = ScalarCmd::default();
                 let obs = SmcObs { r: inp.r, r_dot: inp.r_dot, r_ddot: inp.r_ddot, y: inp.f };
                 smc.step(&obs, &mut c).map_err(|_| Fault::Controller)?;
-                Ok(ForceOutput { theta: *theta0 + c.u, saturated: c.saturated, region: 0, beta: 1.0, predicted_f: None })
+                Ok(ForceOutput {
+                    theta: *theta0 + c.u,
+                    saturated: c.saturated,
+                    region: 0,
+                    beta: 1.0,
+                    predicted_f: None,
+                })
             }
         }
     }

@@ -105,9 +105,17 @@ pub enum Motion {
 pub enum ForceReference {
     Constant(f64),
     /// F0 + amp (sin(2 pi f t) + 1) / 2 (paper, force-tracking experiments).
-    Sine { f0: f64, amp: f64, hz: f64 },
+    Sine {
+        f0: f64,
+        amp: f64,
+        hz: f64,
+    },
     /// F0 + amp (tri(f t) + 1) / 2 with tri a unit triangle wave starting at -1... rising through 0 like sine.
-    Triangle { f0: f64, amp: f64, hz: f64 },
+    Triangle {
+        f0: f64,
+        amp: f64,
+        hz: f64,
+    },
 }
 
 impl ForceReference {
@@ -118,12 +126,17 @@ impl ForceReference {
             ForceReference::Constant(f) => (f, 0.0, 0.0),
             ForceReference::Sine { f0, amp, hz } => {
                 let w = 2.0 * PI * hz;
-                (f0 + amp * ((w * t).sin() + 1.0) / 2.0, amp * w * (w * t).cos() / 2.0, -amp * w * w * (w * t).sin() / 2.0)
+                (
+                    f0 + amp * ((w * t).sin() + 1.0) / 2.0,
+                    amp * w * (w * t).cos() / 2.0,
+                    -amp * w * w * (w * t).sin() / 2.0,
+                )
             }
             ForceReference::Triangle { f0, amp, hz } => {
                 // Phase-aligned with the sine: 0 at t = 0, +1 at a quarter period, -1 at three quarters.
                 let ph = (hz * t + 0.25).rem_euclid(1.0);
-                let (tri, slope) = if ph < 0.5 { (-1.0 + 4.0 * ph, 4.0 * hz) } else { (3.0 - 4.0 * ph, -4.0 * hz) };
+                let (tri, slope) =
+                    if ph < 0.5 { (-1.0 + 4.0 * ph, 4.0 * hz) } else { (3.0 - 4.0 * ph, -4.0 * hz) };
                 (f0 + amp * (tri + 1.0) / 2.0, amp * slope / 2.0, 0.0)
             }
         }
@@ -267,6 +280,9 @@ pub struct SwabTask {
     fault_phase: Phase,
     stopped: bool,
     pad_origin_xy: [f64; 2],
+    centre_offset: [f64; 2],
+    offset_sum: [f64; 2],
+    offset_n: u32,
 }
 
 impl SwabTask {
@@ -326,6 +342,9 @@ impl SwabTask {
             fault_phase: Phase::Transit,
             stopped: false,
             pad_origin_xy: [0.35, -0.05],
+            centre_offset: [0.0; 2],
+            offset_sum: [0.0; 2],
+            offset_n: 0,
         }
     }
 
@@ -443,12 +462,16 @@ impl SwabTask {
     }
 
     /// Centroid regulation on a new pad frame: returns (centroid, D, roll correction, force factor, smoothing).
-    fn regulate(&mut self, plan_xy: [f64; 2]) -> Result<(Option<[f64; 2]>, Option<f64>, f64, f64, f64, bool, bool), Fault> {
+    fn regulate(
+        &mut self,
+        plan_xy: [f64; 2],
+    ) -> Result<(Option<[f64; 2]>, Option<f64>, f64, f64, f64, bool, bool), Fault> {
         let contact = centroid_pad(&self.pad_forces, self.cfg.pad_cell_floor, self.cfg.pad_contact_threshold)
             .map_err(|_| Fault::NonFinite { sensor: super::safety::Source::Pad })?;
         let (centroid, d) = match contact {
             Contact::Touching(c) => {
-                let (d, _) = centroid_error(&c, plan_xy[0], plan_xy[1]);
+                let target = [plan_xy[0] + self.centre_offset[0], plan_xy[1] + self.centre_offset[1]];
+                let (d, _) = centroid_error(&c, target[0], target[1]);
                 (Some([c.x, c.y]), Some(d))
             }
             Contact::None { .. } => (None, None),
@@ -463,10 +486,37 @@ impl SwabTask {
         }
         let reg = self.regulator.as_mut().expect("started");
         // The roll axis (tool +y) lies along base -Y at nominal: psi = pi/2 from site +x.
-        let input =
-            RegulationInput { contact, target: plan_xy, roll_axis_angle: std::f64::consts::FRAC_PI_2, fuzzy_en: self.last_fuzzy };
+        let target = [plan_xy[0] + self.centre_offset[0], plan_xy[1] + self.centre_offset[1]];
+        let input = RegulationInput {
+            contact,
+            target,
+            roll_axis_angle: std::f64::consts::FRAC_PI_2,
+            fuzzy_en: self.last_fuzzy,
+        };
         let dec = reg.step(&input).map_err(|_| Fault::Controller)?;
-        Ok((centroid, d, dec.roll_correction, dec.force_factor, dec.path_smoothing, dec.misaligned, dec.unstable))
+        Ok((
+            centroid,
+            d,
+            dec.roll_correction,
+            dec.force_factor,
+            dec.path_smoothing,
+            dec.misaligned,
+            dec.unstable,
+        ))
+    }
+
+    /// The desired centroid C* (eq. D) is where the pressure centre sits when the tool is aligned and at
+    /// rest: the pad is averaged over the alignment dwell and its offset from the sponge's nominal centre is
+    /// kept for the swab. (The paper leaves C* as "the ideal centroid"; a fixed geometric centre would count
+    /// the tool's static rake and rim as error.)
+    fn accumulate_centre(&mut self, nominal: [f64; 2]) {
+        if let Ok(Contact::Touching(c)) =
+            centroid_pad(&self.pad_forces, self.cfg.pad_cell_floor, self.cfg.pad_contact_threshold)
+        {
+            self.offset_sum[0] += c.x - nominal[0];
+            self.offset_sum[1] += c.y - nominal[1];
+            self.offset_n += 1;
+        }
     }
 
     fn send<H: CellHardware>(&mut self, hw: &mut H, target: &Pose) -> Result<(), Fault> {
@@ -489,7 +539,20 @@ impl SwabTask {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn record(&mut self, now: Nanos, mode: ControlMode, f: f64, f_ref: f64, tcp: &Pose, plan_xy: [f64; 2], region: usize, beta: f64, centroid: Option<[f64; 2]>, d: Option<f64>, flags: (bool, bool)) {
+    fn record(
+        &mut self,
+        now: Nanos,
+        mode: ControlMode,
+        f: f64,
+        f_ref: f64,
+        tcp: &Pose,
+        plan_xy: [f64; 2],
+        region: usize,
+        beta: f64,
+        centroid: Option<[f64; 2]>,
+        d: Option<f64>,
+        flags: (bool, bool),
+    ) {
         if self.trace.len() < self.trace.capacity() {
             self.trace.push(TraceRow {
                 t_s: nanos_to_secs(now.saturating_sub(self.t0)),
@@ -511,7 +574,12 @@ impl SwabTask {
         }
     }
 
-    fn run_cycle<H: CellHardware>(&mut self, hw: &mut H, now: Nanos, abort: bool) -> Result<Option<()>, Fault> {
+    fn run_cycle<H: CellHardware>(
+        &mut self,
+        hw: &mut H,
+        now: Nanos,
+        abort: bool,
+    ) -> Result<Option<()>, Fault> {
         if abort {
             return Err(Fault::Aborted);
         }
@@ -529,11 +597,24 @@ impl SwabTask {
         let site_xy = |xy: [f64; 2], o: [f64; 2]| [xy[0] - o[0], xy[1] - o[1]];
         match self.phase {
             Phase::Transit => {
-                let goal = self.geometry.tcp_pose_for_sponge(self.start_xy, -self.cfg.approach_clearance_m, 0.0);
+                let goal =
+                    self.geometry.tcp_pose_for_sponge(self.start_xy, -self.cfg.approach_clearance_m, 0.0);
                 let from = self.last_target.unwrap_or(m.tcp);
                 let (t, there) = self.step_toward(&from, &goal, self.cfg.transit_speed_m_s);
                 self.send(hw, &t)?;
-                self.record(now, ControlMode::Position, m.force_n, 0.0, &m.tcp, site_xy(self.start_xy, self.site_origin), 0, 1.0, None, None, (false, false));
+                self.record(
+                    now,
+                    ControlMode::Position,
+                    m.force_n,
+                    0.0,
+                    &m.tcp,
+                    site_xy(self.start_xy, self.site_origin),
+                    0,
+                    1.0,
+                    None,
+                    None,
+                    (false, false),
+                );
                 if there {
                     self.interference = -self.cfg.approach_clearance_m;
                     self.enter(Phase::Approach, now);
@@ -554,7 +635,19 @@ impl SwabTask {
                 }
                 let t = self.geometry.tcp_pose_for_sponge(self.start_xy, self.interference, 0.0);
                 self.send(hw, &t)?;
-                self.record(now, ControlMode::Position, m.force_n, 0.0, &m.tcp, site_xy(self.start_xy, self.site_origin), 0, 1.0, None, None, (false, false));
+                self.record(
+                    now,
+                    ControlMode::Position,
+                    m.force_n,
+                    0.0,
+                    &m.tcp,
+                    site_xy(self.start_xy, self.site_origin),
+                    0,
+                    1.0,
+                    None,
+                    None,
+                    (false, false),
+                );
             }
             Phase::Align => {
                 let target = self.align_target();
@@ -563,7 +656,11 @@ impl SwabTask {
                 let w = 0.5 - 0.5 * (std::f64::consts::PI * ramp).cos();
                 let r = self.contact_f + (target - self.contact_f) * w;
                 let r_dot = if ramp < 1.0 {
-                    (target - self.contact_f) * 0.5 * std::f64::consts::PI * (std::f64::consts::PI * ramp).sin() / self.cfg.align_ramp_s
+                    (target - self.contact_f)
+                        * 0.5
+                        * std::f64::consts::PI
+                        * (std::f64::consts::PI * ramp).sin()
+                        / self.cfg.align_ramp_s
                 } else {
                     0.0
                 };
@@ -571,14 +668,33 @@ impl SwabTask {
                 let pose = self.tcp_for(self.start_xy, out.theta);
                 self.theta = out.theta;
                 self.send(hw, &pose)?;
-                self.record(now, ControlMode::Force, m.force_n, r, &m.tcp, site_xy(self.start_xy, self.site_origin), out.region, out.beta, None, None, (false, false));
+                self.record(
+                    now,
+                    ControlMode::Force,
+                    m.force_n,
+                    r,
+                    &m.tcp,
+                    site_xy(self.start_xy, self.site_origin),
+                    out.region,
+                    out.beta,
+                    None,
+                    None,
+                    (false, false),
+                );
                 if ramp >= 1.0 && (m.force_n - target).abs() <= self.cfg.align_tolerance_n {
                     self.dwell_s += dt;
+                    if m.new_pad_frame {
+                        self.accumulate_centre(site_xy(self.start_xy, self.site_origin));
+                    }
                 } else {
                     self.dwell_s = 0.0;
                 }
                 if self.dwell_s >= self.cfg.align_dwell_s {
                     self.align_s = elapsed;
+                    if self.offset_n > 0 {
+                        let n = self.offset_n as f64;
+                        self.centre_offset = [self.offset_sum[0] / n, self.offset_sum[1] / n];
+                    }
                     self.plan_t = 0.0;
                     self.smooth_xy = self.start_xy;
                     self.safety.as_mut().expect("started").reset_monitors();
@@ -614,7 +730,12 @@ impl SwabTask {
                     }
                     let pad_origin = site_xy(self.pad_origin_xy, self.site_origin);
                     if let Some(cov) = self.coverage.as_mut() {
-                        let _ = cov.add_pad_frame(&self.pad_forces, pad_origin, self.cfg.pad_cell_floor * 4.0, 0.01);
+                        let _ = cov.add_pad_frame(
+                            &self.pad_forces,
+                            pad_origin,
+                            self.cfg.pad_cell_floor * 4.0,
+                            0.01,
+                        );
                     }
                 }
                 let (r, r_dot, r_ddot) = self.reference(t_motion);
@@ -624,7 +745,12 @@ impl SwabTask {
                 self.sum_abs_e += e.abs();
                 self.sum_rel_e += e.abs() / r.abs().max(1e-9);
                 self.max_abs_e = self.max_abs_e.max(e.abs());
-                let out = self.force_step(&m, r * self.force_scale, r_dot * self.force_scale, r_ddot * self.force_scale)?;
+                let out = self.force_step(
+                    &m,
+                    r * self.force_scale,
+                    r_dot * self.force_scale,
+                    r_ddot * self.force_scale,
+                )?;
                 if roll_corr != 0.0 {
                     self.roll_corrections += 1;
                 }
@@ -637,7 +763,19 @@ impl SwabTask {
                 ];
                 let pose = self.tcp_for(self.smooth_xy, self.theta);
                 self.send(hw, &pose)?;
-                self.record(now, ControlMode::Hybrid, m.force_n, r, &m.tcp, plan_site, out.region, out.beta, centroid, d, (mis, unst));
+                self.record(
+                    now,
+                    ControlMode::Hybrid,
+                    m.force_n,
+                    r,
+                    &m.tcp,
+                    plan_site,
+                    out.region,
+                    out.beta,
+                    centroid,
+                    d,
+                    (mis, unst),
+                );
                 self.plan_t += dt * (1.0 - self.cfg.smoothing_slowdown * smoothing.clamp(0.0, 1.0));
                 self.tracking_s += dt;
                 if done {
@@ -651,7 +789,19 @@ impl SwabTask {
                 // Roll back first while lifting: the safety envelope limits the roll rate.
                 let (t, there) = self.step_toward(&from, &goal, self.cfg.retract_speed_m_s);
                 self.send(hw, &t)?;
-                self.record(now, ControlMode::Position, m.force_n, 0.0, &m.tcp, site_xy(xy, self.site_origin), 0, 1.0, None, None, (false, false));
+                self.record(
+                    now,
+                    ControlMode::Position,
+                    m.force_n,
+                    0.0,
+                    &m.tcp,
+                    site_xy(xy, self.site_origin),
+                    0,
+                    1.0,
+                    None,
+                    None,
+                    (false, false),
+                );
                 let roll_left = (from.orientation.inverse() * goal.orientation).angle();
                 if there && roll_left < 1e-6 {
                     return Ok(Some(()));
@@ -662,9 +812,16 @@ impl SwabTask {
         Ok(None)
     }
 
-    fn force_step(&mut self, m: &Measured, r: f64, r_dot: f64, r_ddot: f64) -> Result<super::force::ForceOutput, Fault> {
+    fn force_step(
+        &mut self,
+        m: &Measured,
+        r: f64,
+        r_dot: f64,
+        r_ddot: f64,
+    ) -> Result<super::force::ForceOutput, Fault> {
         let orientation = ToolGeometry::orientation(self.theta);
-        let out = self.law.step(&ForceInput { r, r_dot, r_ddot, f: m.force_n, theta: self.theta, orientation })?;
+        let out =
+            self.law.step(&ForceInput { r, r_dot, r_ddot, f: m.force_n, theta: self.theta, orientation })?;
         let safety = self.safety.as_mut().expect("started");
         safety.note_saturation(out.saturated)?;
         Ok(out)
@@ -679,13 +836,18 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
         self.phase_t0 = now;
         self.trace = Vec::with_capacity(self.expected_cycles());
         let nominal = ToolGeometry::nominal_orientation();
-        self.safety = Some(SafetyEnvelope::new(self.safety_cfg.clone(), self.period, nominal).expect("validated at construction"));
+        self.safety = Some(
+            SafetyEnvelope::new(self.safety_cfg.clone(), self.period, nominal)
+                .expect("validated at construction"),
+        );
         self.regulator = Regulator::new(self.cfg.regulator).ok();
         let params = FuzzyEnParams { r: Tolerance::Absolute(self.cfg.fuzzy_r), ..FuzzyEnParams::default() };
         self.fuzzy = SlidingFuzzyEn::new(self.cfg.fuzzy_window, &params).ok();
         let (origin, start) = match &self.motion {
             Motion::Zigzag(plan) => (plan.spec().site_origin, plan.at(0.0).cell_xy(plan)),
-            Motion::Hold { .. } => (self.pad_origin_xy, [self.pad_origin_xy[0] + 0.05, self.pad_origin_xy[1] + 0.05]),
+            Motion::Hold { .. } => {
+                (self.pad_origin_xy, [self.pad_origin_xy[0] + 0.05, self.pad_origin_xy[1] + 0.05])
+            }
         };
         self.site_origin = origin;
         self.start_xy = start;
