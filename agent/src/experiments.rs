@@ -132,11 +132,7 @@ pub fn tuning_reference() -> ForceReference {
 pub fn tune_baselines(sim: &SimConfig, ident: &mut Identified) -> Result<Vec<TuningRow>, IdentifyError> {
     const SCALES: [f64; 8] = [2.0, 1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625];
     let mut log = Vec::new();
-    let cfg = || {
-        let mut c = SwabConfig::default();
-        c.centroid_regulation = false;
-        c
-    };
+    let cfg = || SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
     let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };
     let (pid0, smc0) = (ident.pid, ident.smc);
     let mut best_pid = (f64::INFINITY, pid0);

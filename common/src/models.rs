@@ -91,6 +91,9 @@ pub struct CellModelSet {
     pub provenance: String,
 }
 
+/// Row 0 of a region's (A, B): the one-step prediction of the force, the first identity observable.
+pub type ForcePredictor = (Vec<f64>, Vec<f64>);
+
 /// Largest closed-loop spectral radius accepted.
 pub const MAX_SPECTRAL_RADIUS: f64 = 0.9999;
 
@@ -167,7 +170,7 @@ impl CellModelSet {
             let rho = crate::control::dare::spectral_radius(acl.as_ref()).map_err(|e| {
                 ModelSetError::Matrix { region: i, what: "closed loop", detail: e.to_string() }
             })?;
-            if !(rho < MAX_SPECTRAL_RADIUS) {
+            if rho.is_nan() || rho >= MAX_SPECTRAL_RADIUS {
                 return Err(ModelSetError::Unstable {
                     region: i,
                     spectral_radius: rho,
@@ -229,7 +232,7 @@ impl CellModelSet {
 
     /// Validates and builds the controller, its lifting and each region's one-step force predictor
     /// (row 0 of A and B: the force is the first identity observable).
-    pub fn build(&self) -> Result<(SaKlqr, Lifting, Vec<(Vec<f64>, Vec<f64>)>), ModelSetError> {
+    pub fn build(&self) -> Result<(SaKlqr, Lifting, Vec<ForcePredictor>), ModelSetError> {
         let (lifting, gains) = self.validate()?;
         let centres: Vec<&[f64]> = self.regions.iter().map(|r| r.centre.as_slice()).collect();
         let ctrl = SaKlqr::from_gains(self.saklqr_config(), &centres, &gains)

@@ -512,7 +512,7 @@ mod tests {
         let mut n = 0;
         while let Some(p) = e.retract_target() {
             let dz = p.position.z - last_z;
-            assert!(dz <= 0.05 * 0.002 + 1e-12 && dz >= 0.0, "dz {dz}");
+            assert!((0.0..=0.05 * 0.002 + 1e-12).contains(&dz), "dz {dz}");
             last_z = p.position.z;
             n += 1;
             assert!(n < 10_000, "retract never ends");

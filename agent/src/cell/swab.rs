@@ -421,6 +421,18 @@ impl SwabTask {
     }
 }
 
+/// What the centroid regulation made of one pad frame.
+#[derive(Debug, Clone, Copy, Default)]
+struct RegulationStep {
+    centroid: Option<[f64; 2]>,
+    d: Option<f64>,
+    roll_correction: f64,
+    force_factor: f64,
+    smoothing: f64,
+    misaligned: bool,
+    unstable: bool,
+}
+
 /// How long devices may stay silent at the start of a swab before it is a fault.
 const STARTUP_GRACE: Nanos = 100_000_000;
 
@@ -462,10 +474,7 @@ impl SwabTask {
     }
 
     /// Centroid regulation on a new pad frame: returns (centroid, D, roll correction, force factor, smoothing).
-    fn regulate(
-        &mut self,
-        plan_xy: [f64; 2],
-    ) -> Result<(Option<[f64; 2]>, Option<f64>, f64, f64, f64, bool, bool), Fault> {
+    fn regulate(&mut self, plan_xy: [f64; 2]) -> Result<RegulationStep, Fault> {
         let contact = centroid_pad(&self.pad_forces, self.cfg.pad_cell_floor, self.cfg.pad_contact_threshold)
             .map_err(|_| Fault::NonFinite { sensor: super::safety::Source::Pad })?;
         let (centroid, d) = match contact {
@@ -482,7 +491,15 @@ impl SwabTask {
             }
         }
         if !self.cfg.centroid_regulation {
-            return Ok((centroid, d, 0.0, 1.0, 0.0, false, false));
+            return Ok(RegulationStep {
+                centroid,
+                d,
+                roll_correction: 0.0,
+                force_factor: 1.0,
+                smoothing: 0.0,
+                misaligned: false,
+                unstable: false,
+            });
         }
         let reg = self.regulator.as_mut().expect("started");
         // The roll axis (tool +y) lies along base -Y at nominal: psi = pi/2 from site +x.
@@ -494,15 +511,15 @@ impl SwabTask {
             fuzzy_en: self.last_fuzzy,
         };
         let dec = reg.step(&input).map_err(|_| Fault::Controller)?;
-        Ok((
+        Ok(RegulationStep {
             centroid,
             d,
-            dec.roll_correction,
-            dec.force_factor,
-            dec.path_smoothing,
-            dec.misaligned,
-            dec.unstable,
-        ))
+            roll_correction: dec.roll_correction,
+            force_factor: dec.force_factor,
+            smoothing: dec.path_smoothing,
+            misaligned: dec.misaligned,
+            unstable: dec.unstable,
+        })
     }
 
     /// The desired centroid C* (eq. D) is where the pressure centre sits when the tool is aligned and at
@@ -713,10 +730,18 @@ impl SwabTask {
                     Motion::Hold { duration_s, .. } => (t_motion >= *duration_s, self.start_xy),
                 };
                 let plan_site = site_xy(plan_xy_cell, self.site_origin);
-                let (centroid, d, roll_corr, factor, smoothing, mis, unst) = if m.new_pad_frame {
+                let RegulationStep {
+                    centroid,
+                    d,
+                    roll_correction: roll_corr,
+                    force_factor: factor,
+                    smoothing,
+                    misaligned: mis,
+                    unstable: unst,
+                } = if m.new_pad_frame {
                     self.regulate(plan_site)?
                 } else {
-                    (None, None, 0.0, self.force_scale, 0.0, false, false)
+                    RegulationStep { force_factor: self.force_scale, ..RegulationStep::default() }
                 };
                 if m.new_pad_frame {
                     self.force_scale = factor;
