@@ -2,5 +2,6 @@
 //! ([`drivers`]), the control loop, task execution.
 
 pub mod drivers;
+pub mod fleet;
 pub mod hal;
 pub mod sim;

@@ -12,11 +12,13 @@
 //!
 //! Every module has its own precise error enum; [`Error`] gathers them for callers that mix modules.
 
+pub mod bundle;
 pub mod contact;
 pub mod control;
 pub mod error;
 pub mod koopman;
 pub mod linalg;
 pub mod plan;
+pub mod proto;
 
 pub use error::Error;
