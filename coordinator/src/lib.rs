@@ -215,8 +215,9 @@ impl Core {
                     let key = self.cfg.signing_key.as_ref().ok_or_else(|| {
                         CoordError::Request("rollback needs the coordinator's signing key (--signing-key)".into())
                     })?;
+                    let current = store.current_bundle(&tool_type)?.map(|b| b.listing.version);
                     let history = store.promotion_history(&tool_type)?;
-                    let Some(&previous) = history.get(1) else {
+                    let Some(&previous) = history.iter().find(|v| Some(**v) != current) else {
                         return Err(CoordError::Request(format!("{tool_type} has no earlier promoted bundle to roll back to")));
                     };
                     let rows = store.bundles()?;

@@ -105,6 +105,7 @@ CREATE TABLE IF NOT EXISTS results (
 CREATE TABLE IF NOT EXISTS bundles (
   tool_type TEXT NOT NULL, version INTEGER NOT NULL, payload_sha256 TEXT NOT NULL, created_unix_s INTEGER NOT NULL,
   expires_unix_s INTEGER NOT NULL, envelope BLOB NOT NULL, promoted_ms INTEGER, PRIMARY KEY (tool_type, version));
+CREATE TABLE IF NOT EXISTS bundle_runs (tool_type TEXT NOT NULL, version INTEGER NOT NULL, PRIMARY KEY (tool_type, version));
 CREATE TABLE IF NOT EXISTS bundle_current (tool_type TEXT PRIMARY KEY, version INTEGER NOT NULL);
 ";
 
@@ -371,6 +372,9 @@ impl Store {
             "INSERT INTO cells(plant, id, live, status) VALUES (?1, ?2, 0, ?3) ON CONFLICT(plant, id) DO UPDATE SET status = ?3",
             params![status.plant, status.cell, json],
         )?;
+        if let Some(b) = &status.bundle {
+            self.conn.execute("INSERT OR IGNORE INTO bundle_runs(tool_type, version) VALUES (?1, ?2)", params![b.tool_type, b.version])?;
+        }
         Ok(())
     }
 
@@ -498,10 +502,11 @@ impl Store {
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
-    /// Bundles once promoted, newest promotion first.
+    /// Bundles once promoted and reported running by at least one cell, newest promotion first.
     pub fn promotion_history(&self, tool_type: &str) -> Result<Vec<u64>, StoreError> {
         let mut st = self.conn.prepare(
-            "SELECT version FROM bundles WHERE tool_type = ?1 AND promoted_ms IS NOT NULL ORDER BY promoted_ms DESC, version DESC",
+            "SELECT b.version FROM bundles b JOIN bundle_runs r ON r.tool_type = b.tool_type AND r.version = b.version
+             WHERE b.tool_type = ?1 AND b.promoted_ms IS NOT NULL ORDER BY b.promoted_ms DESC, b.version DESC",
         )?;
         let rows = st.query_map([tool_type], |r| r.get(0))?;
         Ok(rows.collect::<Result<_, _>>()?)

@@ -1,1 +1,285 @@
-//! Harness for end-to-end fleet tests. (Being written: see issue 6.)
+//! Harness for end-to-end fleet tests: a coordinator and N simulated agents, each with its own Zenoh
+//! session on loopback (multicast scouting off), every await under a timeout.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use ed25519_dalek::SigningKey;
+use serde::{Deserialize, Serialize};
+use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, SwabOutcome};
+use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle, VerifiedBundle};
+use swab_common::proto::{
+    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint, DispatchRoundReply,
+    DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery, ResultsReply, Site, SiteSelection, SwabMetrics,
+    TaskAssignment, PROTO_VERSION,
+};
+use swab_coordinator::{net, CoordinatorConfig, Store};
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+pub const TOOL: &str = "sponge-std";
+/// Upper bound for any single await in these tests.
+pub const STEP: Duration = Duration::from_secs(10);
+
+/// Awaits `f` or fails the test after `d`.
+pub async fn within<T>(d: Duration, what: &str, f: impl std::future::IntoFuture<Output = T>) -> T {
+    match tokio::time::timeout(d, f.into_future()).await {
+        Ok(v) => v,
+        Err(_) => panic!("timed out after {d:?}: {what}"),
+    }
+}
+
+/// A free loopback port (bound then released).
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("no free port")
+}
+
+/// Test bundle payload: a 2x2 closed-loop matrix, valid when finite and Schur stable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TestModel {
+    pub a: [[f64; 2]; 2],
+}
+
+impl BundlePayload for TestModel {
+    const PAYLOAD_TYPE: &'static str = "test-model/1";
+    fn validate(&self) -> Result<(), String> {
+        if self.a.iter().flatten().any(|v| !v.is_finite()) {
+            return Err("non-finite entry".into());
+        }
+        let (t, d) = (self.a[0][0] + self.a[1][1], self.a[0][0] * self.a[1][1] - self.a[0][1] * self.a[1][0]);
+        let disc = t * t / 4.0 - d;
+        let rho = if disc >= 0.0 { (t / 2.0).abs() + disc.sqrt() } else { d.sqrt() };
+        if rho >= 1.0 {
+            return Err(format!("closed loop unstable (spectral radius {rho:.3})"));
+        }
+        Ok(())
+    }
+}
+
+/// Test double for the simulated cell: sleeps `swab_time` and returns numbers derived from the task.
+pub struct SleepExecutor {
+    pub swab_time: Duration,
+    pub executed: Arc<AtomicUsize>,
+}
+
+impl SwabExecutor<TestModel> for SleepExecutor {
+    fn execute(&mut self, task: &TaskAssignment, bundle: Option<&VerifiedBundle<TestModel>>) -> SwabOutcome {
+        std::thread::sleep(self.swab_time);
+        self.executed.fetch_add(1, Ordering::SeqCst);
+        let gain = bundle.map(|b| b.payload.a[0][0]).unwrap_or(0.0);
+        SwabOutcome {
+            outcome: Outcome::Complete,
+            metrics: Some(SwabMetrics {
+                coverage_pct: 95.0,
+                force_rmse_n: 0.1 * task.target_force_n,
+                centroid_error_mm: 2.0,
+                fuzzy_en: 0.3,
+                duration_s: self.swab_time.as_secs_f64(),
+            }),
+            learning: Some(serde_json::json!({"gain": gain})),
+            fault: None,
+        }
+    }
+}
+
+pub fn signing_key() -> SigningKey {
+    SigningKey::from_bytes(&[42; 32])
+}
+
+pub fn now_s() -> i64 {
+    (fleet::now_ms() / 1000) as i64
+}
+
+pub fn bundle(version: u64, a: [[f64; 2]; 2], key: &SigningKey) -> SignedBundle {
+    let spec = BundleSpec { tool_type: TOOL.into(), version, created_unix_s: now_s() - 10, expires_unix_s: now_s() + 3600 };
+    SignedBundle::create(&TestModel { a }, &spec, key).expect("valid test bundle")
+}
+
+pub struct Coordinator {
+    pub session: zenoh::Session,
+    stop: watch::Sender<bool>,
+    handle: JoinHandle<Result<(), swab_coordinator::CoordError>>,
+}
+
+impl Coordinator {
+    pub async fn start(port: u16, db: &Path) -> Coordinator {
+        let session = within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
+            .await
+            .expect("coordinator session");
+        let store = Store::open(db).expect("store");
+        let mut cfg = CoordinatorConfig::default();
+        cfg.dispatch_period = Duration::from_millis(200);
+        cfg.liveness_grace = Duration::from_secs(1);
+        cfg.signing_key = Some(signing_key());
+        let (stop, rx) = watch::channel(false);
+        let handle = tokio::spawn(swab_coordinator::run(session.clone(), store, cfg, rx));
+        Coordinator { session, stop, handle }
+    }
+
+    /// Stops it (as a crash: its session closes; nothing is flushed beyond what was committed).
+    pub async fn stop(self) {
+        let _ = self.stop.send(true);
+        let r = within(STEP, "coordinator stop", self.handle).await.expect("join");
+        r.expect("coordinator ran cleanly");
+        within(STEP, "coordinator close", self.session.close()).await.expect("close");
+    }
+}
+
+pub struct Agent {
+    pub cell: String,
+    pub session: zenoh::Session,
+    pub executed: Arc<AtomicUsize>,
+    stop: watch::Sender<Shutdown>,
+    handle: JoinHandle<Result<(), fleet::FleetError>>,
+}
+
+pub struct AgentSpec {
+    pub plant: String,
+    pub cell: String,
+    pub sites: Vec<String>,
+    pub state_dir: PathBuf,
+    pub swab_time: Duration,
+}
+
+impl Agent {
+    pub async fn start(port: u16, spec: &AgentSpec) -> Agent {
+        let session = within(STEP, "agent session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
+            .await
+            .expect("agent session");
+        let mut cfg = AgentConfig::new(
+            &spec.plant,
+            &spec.cell,
+            TOOL,
+            spec.sites.clone(),
+            spec.state_dir.clone(),
+            signing_key().verifying_key(),
+        );
+        cfg.status_period = Duration::from_millis(300);
+        cfg.outbox_retry = Duration::from_millis(300);
+        cfg.bundle_poll = Duration::from_secs(1);
+        cfg.reconcile_timeout = Duration::from_secs(1);
+        cfg.query_timeout = Duration::from_secs(1);
+        let executed = Arc::new(AtomicUsize::new(0));
+        let exec = SleepExecutor { swab_time: spec.swab_time, executed: executed.clone() };
+        let (stop, rx) = watch::channel(Shutdown::Run);
+        let handle = tokio::spawn(fleet::run::<TestModel, _>(session.clone(), cfg, exec, rx));
+        Agent { cell: spec.cell.clone(), session, executed, stop, handle }
+    }
+
+    /// Kills the agent: no more writes, session closed (its liveliness token vanishes).
+    pub async fn kill(self) {
+        let _ = self.stop.send(Shutdown::Abort);
+        let r = within(STEP, "agent abort", self.handle).await.expect("join");
+        r.expect("agent ran cleanly");
+        within(STEP, "agent close", self.session.close()).await.expect("close");
+    }
+
+    /// Graceful stop: the swab in flight finishes, the queue stays on disk.
+    pub async fn stop(self) {
+        let _ = self.stop.send(Shutdown::Graceful);
+        let r = within(STEP, "agent stop", self.handle).await.expect("join");
+        r.expect("agent ran cleanly");
+        within(STEP, "agent close", self.session.close()).await.expect("close");
+    }
+}
+
+/// A swabctl-like client on its own session.
+pub struct Client {
+    pub session: zenoh::Session,
+}
+
+impl Client {
+    pub async fn connect(port: u16) -> Client {
+        let session = within(STEP, "client session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
+            .await
+            .expect("client session");
+        Client { session }
+    }
+
+    async fn call<T: serde::de::DeserializeOwned>(&self, ep: CoordEndpoint, payload: Vec<u8>) -> Result<T, String> {
+        let key = proto::coord_key(ep);
+        let replies = within(STEP, "api get", self.session.get(&key).payload(payload).timeout(Duration::from_secs(3)))
+            .await
+            .map_err(|e| e.to_string())?;
+        while let Ok(r) = within(STEP, "api reply", replies.recv_async()).await {
+            if let Ok(s) = r.result() {
+                return match serde_json::from_slice::<ApiReply<T>>(&s.payload().to_bytes()).map_err(|e| e.to_string())? {
+                    ApiReply::Ok { body, .. } => Ok(body),
+                    ApiReply::Err { error, .. } => Err(error),
+                };
+            }
+        }
+        Err(format!("no reply on {key}"))
+    }
+
+    pub async fn dispatch(&self, round_id: &str, plants: Vec<(String, Vec<Site>)>) -> Result<DispatchRoundReply, String> {
+        let req = DispatchRoundRequest {
+            proto: PROTO_VERSION,
+            round_id: Some(round_id.into()),
+            plants: plants.into_iter().map(|(plant, sites)| PlantSelection { plant, selection: SiteSelection::Sites { sites } }).collect(),
+            tool_type: TOOL.into(),
+            target_force_n: 8.0,
+            plan: serde_json::json!({"kind": "zigzag", "legs": 5}),
+            min_bundle_version: None,
+        };
+        self.call(CoordEndpoint::Dispatch, proto::encode(&req)).await
+    }
+
+    pub async fn status(&self) -> Result<FleetStatus, String> {
+        self.call(CoordEndpoint::Status, Vec::new()).await
+    }
+
+    pub async fn results(&self, round: Option<&str>) -> Result<ResultsReply, String> {
+        self.call(CoordEndpoint::Results, proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round.map(String::from) }))
+            .await
+    }
+
+    pub async fn bundles(&self, command: BundleCommand) -> Result<BundleCommandReply, String> {
+        self.call(CoordEndpoint::Bundles, proto::encode(&BundleCommandRequest { proto: PROTO_VERSION, command })).await
+    }
+
+    /// Publishes and promotes a bundle.
+    pub async fn roll_out(&self, b: &SignedBundle) -> Result<(), String> {
+        let envelope = serde_json::to_value(b).map_err(|e| e.to_string())?;
+        self.bundles(BundleCommand::Publish { envelope }).await?;
+        self.bundles(BundleCommand::Promote { tool_type: b.manifest.tool_type.clone(), version: b.manifest.version }).await?;
+        Ok(())
+    }
+
+    /// Polls `f` on the fleet status every 100 ms until it holds.
+    pub async fn wait_status(&self, what: &str, d: Duration, f: impl Fn(&FleetStatus) -> bool) -> FleetStatus {
+        within(d, what, async {
+            loop {
+                if let Ok(s) = self.status().await {
+                    if f(&s) {
+                        return s;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+        .await
+    }
+
+    /// Polls until the round has `n` results.
+    pub async fn wait_results(&self, round: &str, n: usize, d: Duration) -> ResultsReply {
+        within(d, "results", async {
+            loop {
+                if let Ok(r) = self.results(Some(round)).await {
+                    if r.results.len() >= n {
+                        return r;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+        .await
+    }
+}
+
+pub fn site(id: &str) -> Site {
+    Site { id: id.into(), zone: 1 + (id.len() % 4) as u8, location: format!("line near {id}"), area_cm2: 100.0 }
+}

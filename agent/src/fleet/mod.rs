@@ -18,7 +18,7 @@ use swab_common::bundle::{BundlePayload, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
     self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleRef, BundleRefusalReport,
     CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError, ReconcileReply, ReconcileRequest, Refusal,
-    ResultAck, SwabMetrics, TaskAssignment, TaskRef, WireMessage, PROTO_VERSION,
+    ResultAck, SwabMetrics, TaskAssignment, TaskRef, PROTO_VERSION,
 };
 use tokio::sync::{mpsc, watch};
 use zenoh::bytes::Encoding;
