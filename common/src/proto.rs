@@ -64,7 +64,11 @@ pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, ProtoError> {
     let message: M = serde_json::from_slice(bytes)
         .map_err(|e| ProtoError::Malformed { message: M::NAME, detail: e.to_string() })?;
     if message.proto() != PROTO_VERSION {
-        return Err(ProtoError::Version { message: M::NAME, found: message.proto(), expected: PROTO_VERSION });
+        return Err(ProtoError::Version {
+            message: M::NAME,
+            found: message.proto(),
+            expected: PROTO_VERSION,
+        });
     }
     message.validate()?;
     Ok(message)
@@ -226,11 +230,17 @@ impl Site {
     pub fn validate(&self) -> Result<(), ProtoError> {
         validate_id("site.id", &self.id)?;
         if !(1..=4).contains(&self.zone) {
-            return Err(ProtoError::BadField { field: "site.zone", why: format!("{} is not a hygienic zone 1-4", self.zone) });
+            return Err(ProtoError::BadField {
+                field: "site.zone",
+                why: format!("{} is not a hygienic zone 1-4", self.zone),
+            });
         }
         finite("site.area_cm2", self.area_cm2)?;
         if self.area_cm2 <= 0.0 {
-            return Err(ProtoError::BadField { field: "site.area_cm2", why: format!("{} must be positive", self.area_cm2) });
+            return Err(ProtoError::BadField {
+                field: "site.area_cm2",
+                why: format!("{} must be positive", self.area_cm2),
+            });
         }
         Ok(())
     }
@@ -278,13 +288,19 @@ impl WireMessage for TaskAssignment {
         if self.idempotency_key != expected {
             return Err(ProtoError::BadField {
                 field: "idempotency_key",
-                why: format!("{:?} does not match task and attempt (expected {expected:?})", self.idempotency_key),
+                why: format!(
+                    "{:?} does not match task and attempt (expected {expected:?})",
+                    self.idempotency_key
+                ),
             });
         }
         self.site.validate()?;
         finite("target_force_n", self.target_force_n)?;
         if self.target_force_n <= 0.0 {
-            return Err(ProtoError::BadField { field: "target_force_n", why: format!("{} must be positive", self.target_force_n) });
+            return Err(ProtoError::BadField {
+                field: "target_force_n",
+                why: format!("{} must be positive", self.target_force_n),
+            });
         }
         if !self.plan.is_object() {
             return Err(ProtoError::BadField { field: "plan", why: "must be a JSON object".into() });
@@ -328,7 +344,10 @@ pub enum Refusal {
 #[serde(tag = "decision", rename_all = "snake_case")]
 pub enum AssignDecision {
     /// Durably queued (or already known: `duplicate`, the effect stays exactly-once).
-    Accepted { queue_len: usize, duplicate: bool },
+    Accepted {
+        queue_len: usize,
+        duplicate: bool,
+    },
     Refused(Refusal),
 }
 
@@ -444,10 +463,16 @@ impl SwabMetrics {
         finite("metrics.fuzzy_en", self.fuzzy_en)?;
         finite("metrics.duration_s", self.duration_s)?;
         if !(0.0..=100.0).contains(&self.coverage_pct) {
-            return Err(ProtoError::BadField { field: "metrics.coverage_pct", why: format!("{} outside 0-100", self.coverage_pct) });
+            return Err(ProtoError::BadField {
+                field: "metrics.coverage_pct",
+                why: format!("{} outside 0-100", self.coverage_pct),
+            });
         }
         if self.force_rmse_n < 0.0 || self.centroid_error_mm < 0.0 || self.duration_s < 0.0 {
-            return Err(ProtoError::BadField { field: "metrics", why: "RMSE, centroid error and duration must be >= 0".into() });
+            return Err(ProtoError::BadField {
+                field: "metrics",
+                why: "RMSE, centroid error and duration must be >= 0".into(),
+            });
         }
         Ok(())
     }
@@ -459,7 +484,9 @@ impl SwabMetrics {
 pub enum Outcome {
     Complete,
     /// Cut short (fault, agent restart mid-swab, ...): never redone silently, the manager decides.
-    Incomplete { reason: String },
+    Incomplete {
+        reason: String,
+    },
 }
 
 /// The result of one attempt: kept in the agent's outbox until the coordinator acknowledges it.
@@ -497,11 +524,17 @@ impl WireMessage for ResultReport {
         validate_id("site_id", &self.site_id)?;
         non_empty("sample_id", &self.sample_id)?;
         if self.idempotency_key != idempotency_key(&self.task_id, self.attempt) {
-            return Err(ProtoError::BadField { field: "idempotency_key", why: "does not match task and attempt".into() });
+            return Err(ProtoError::BadField {
+                field: "idempotency_key",
+                why: "does not match task and attempt".into(),
+            });
         }
         match (&self.outcome, &self.metrics) {
             (Outcome::Complete, None) => {
-                return Err(ProtoError::BadField { field: "metrics", why: "a complete swab must carry its metrics".into() })
+                return Err(ProtoError::BadField {
+                    field: "metrics",
+                    why: "a complete swab must carry its metrics".into(),
+                })
             }
             (Outcome::Incomplete { reason }, _) => non_empty("outcome.reason", reason)?,
             _ => {}
@@ -687,7 +720,10 @@ impl WireMessage for DispatchRoundRequest {
             validate_id("round_id", r)?;
         }
         if self.plants.is_empty() {
-            return Err(ProtoError::BadField { field: "plants", why: "a round needs at least one plant".into() });
+            return Err(ProtoError::BadField {
+                field: "plants",
+                why: "a round needs at least one plant".into(),
+            });
         }
         for p in &self.plants {
             validate_id("plants[].plant", &p.plant)?;
@@ -698,7 +734,10 @@ impl WireMessage for DispatchRoundRequest {
                     }
                 }
                 SiteSelection::Zone { zone } if !(1..=4).contains(zone) => {
-                    return Err(ProtoError::BadField { field: "selection.zone", why: format!("{zone} is not a hygienic zone 1-4") })
+                    return Err(ProtoError::BadField {
+                        field: "selection.zone",
+                        why: format!("{zone} is not a hygienic zone 1-4"),
+                    })
                 }
                 _ => {}
             }
@@ -786,10 +825,17 @@ pub struct ResultsReply {
 pub enum BundleCommand {
     List,
     /// Store a signed envelope (JSON of [`crate::bundle::SignedBundle`]).
-    Publish { envelope: serde_json::Value },
-    Promote { tool_type: String, version: u64 },
+    Publish {
+        envelope: serde_json::Value,
+    },
+    Promote {
+        tool_type: String,
+        version: u64,
+    },
     /// Re-issue the previously promoted payload under a new, higher version (agents refuse lower versions).
-    Rollback { tool_type: String },
+    Rollback {
+        tool_type: String,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -866,16 +912,25 @@ mod tests {
     fn malformed_tasks_are_refused_with_the_reason() {
         let mut t = task();
         t.site.zone = 5;
-        assert!(matches!(decode::<TaskAssignment>(&encode(&t)), Err(ProtoError::BadField { field: "site.zone", .. })));
+        assert!(matches!(
+            decode::<TaskAssignment>(&encode(&t)),
+            Err(ProtoError::BadField { field: "site.zone", .. })
+        ));
         let mut t = task();
         t.idempotency_key = "r1-t3#1".into();
-        assert!(matches!(decode::<TaskAssignment>(&encode(&t)), Err(ProtoError::BadField { field: "idempotency_key", .. })));
+        assert!(matches!(
+            decode::<TaskAssignment>(&encode(&t)),
+            Err(ProtoError::BadField { field: "idempotency_key", .. })
+        ));
         let mut t = task();
         t.target_force_n = f64::NAN; // serialises as null, which serde refuses for f64
         assert!(matches!(decode::<TaskAssignment>(&encode(&t)), Err(ProtoError::Malformed { .. })));
         let mut t = task();
         t.cell = "c/1".into();
-        assert!(matches!(decode::<TaskAssignment>(&encode(&t)), Err(ProtoError::BadId { field: "cell", .. })));
+        assert!(matches!(
+            decode::<TaskAssignment>(&encode(&t)),
+            Err(ProtoError::BadId { field: "cell", .. })
+        ));
         let mut t = task();
         t.proto = 9;
         assert_eq!(
@@ -884,7 +939,10 @@ mod tests {
         );
         let mut v = serde_json::to_value(task()).unwrap();
         v["surprise"] = serde_json::json!(1);
-        assert!(matches!(decode::<TaskAssignment>(v.to_string().as_bytes()), Err(ProtoError::Malformed { .. })));
+        assert!(matches!(
+            decode::<TaskAssignment>(v.to_string().as_bytes()),
+            Err(ProtoError::Malformed { .. })
+        ));
         assert!(matches!(decode::<TaskAssignment>(b"{not json"), Err(ProtoError::Malformed { .. })));
     }
 
@@ -906,10 +964,19 @@ mod tests {
             metrics: None,
             outcome: Outcome::Complete,
         };
-        assert!(matches!(decode::<ResultReport>(&encode(&r)), Err(ProtoError::BadField { field: "metrics", .. })));
+        assert!(matches!(
+            decode::<ResultReport>(&encode(&r)),
+            Err(ProtoError::BadField { field: "metrics", .. })
+        ));
         r.outcome = Outcome::Incomplete { reason: "agent restarted mid-swab".into() };
         assert_eq!(decode::<ResultReport>(&encode(&r)).unwrap(), r);
-        r.metrics = Some(SwabMetrics { coverage_pct: 101.0, force_rmse_n: 0.1, centroid_error_mm: 1.0, fuzzy_en: 0.2, duration_s: 9.0 });
+        r.metrics = Some(SwabMetrics {
+            coverage_pct: 101.0,
+            force_rmse_n: 0.1,
+            centroid_error_mm: 1.0,
+            fuzzy_en: 0.2,
+            duration_s: 9.0,
+        });
         assert!(decode::<ResultReport>(&encode(&r)).is_err());
     }
 

@@ -15,10 +15,10 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use swab_common::bundle::{BundleSpec, SignedBundle};
 use swab_common::proto::{
-    self, AgentStatus, ApiReply, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleCommand,
-    BundleCommandReply, BundleCommandRequest, CellState, CellView, Channel, CoordEndpoint, DispatchRoundReply,
-    DispatchRoundRequest, FleetStatus, ReconcileReply, ReconcileRequest, ResultAck, ResultReport, ResultsQuery, ResultsReply,
-    SiteSelection, TaskAssignment, WireMessage, PROTO_VERSION,
+    self, AgentStatus, ApiReply, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement,
+    BundleCommand, BundleCommandReply, BundleCommandRequest, CellState, CellView, Channel, CoordEndpoint,
+    DispatchRoundReply, DispatchRoundRequest, FleetStatus, ReconcileReply, ReconcileRequest, ResultAck,
+    ResultReport, ResultsQuery, ResultsReply, SiteSelection, TaskAssignment, WireMessage, PROTO_VERSION,
 };
 use tokio::sync::{watch, Notify};
 use zenoh::bytes::Encoding;
@@ -88,7 +88,13 @@ struct Core {
 }
 
 impl Core {
-    fn capable(&self, plant: &str, site: &str, tool: &str, exclude: Option<&(String, String)>) -> Vec<(String, String)> {
+    fn capable(
+        &self,
+        plant: &str,
+        site: &str,
+        tool: &str,
+        exclude: Option<&(String, String)>,
+    ) -> Vec<(String, String)> {
         let live = lock(&self.live).clone();
         lock(&self.statuses)
             .iter()
@@ -130,7 +136,8 @@ impl Core {
             store.record_started(&status.plant, &status.cell, &task.task_id, task.attempt)?;
         }
         drop(store);
-        let first = lock(&self.statuses).insert((status.plant.clone(), status.cell.clone()), status).is_none();
+        let first =
+            lock(&self.statuses).insert((status.plant.clone(), status.cell.clone()), status).is_none();
         if first {
             self.kick.notify_one();
         }
@@ -153,7 +160,10 @@ impl Core {
                 SiteSelection::All => store.sites(&p.plant, None)?,
             };
             if chosen.is_empty() {
-                return Err(CoordError::Request(format!("plant {} has no site matching {:?}", p.plant, p.selection)));
+                return Err(CoordError::Request(format!(
+                    "plant {} has no site matching {:?}",
+                    p.plant, p.selection
+                )));
             }
             sites.extend(chosen.into_iter().map(|s| (p.plant.clone(), s)));
         }
@@ -178,9 +188,19 @@ impl Core {
         let cells = store
             .cells()?
             .into_iter()
-            .map(|c| CellView { plant: c.plant, cell: c.cell, live: c.live, last_status: c.status, open_attempts: c.open_attempts })
+            .map(|c| CellView {
+                plant: c.plant,
+                cell: c.cell,
+                live: c.live,
+                last_status: c.status,
+                open_attempts: c.open_attempts,
+            })
             .collect();
-        Ok(FleetStatus { cells, pending_tasks: store.count_tasks("pending")?, current_bundles: store.current_bundles()? })
+        Ok(FleetStatus {
+            cells,
+            pending_tasks: store.count_tasks("pending")?,
+            current_bundles: store.current_bundles()?,
+        })
     }
 
     fn announce(&self, tool_type: &str) -> Result<Option<BundleAnnouncement>, CoordError> {
@@ -200,10 +220,13 @@ impl Core {
                 BundleCommand::List => {}
                 BundleCommand::Publish { envelope } => {
                     let bytes = serde_json::to_vec(&envelope).unwrap_or_default();
-                    let b = SignedBundle::from_json(&bytes).map_err(|e| CoordError::Request(e.to_string()))?;
-                    proto::validate_id("tool_type", &b.manifest.tool_type).map_err(|e| CoordError::Request(e.to_string()))?;
+                    let b =
+                        SignedBundle::from_json(&bytes).map_err(|e| CoordError::Request(e.to_string()))?;
+                    proto::validate_id("tool_type", &b.manifest.tool_type)
+                        .map_err(|e| CoordError::Request(e.to_string()))?;
                     if let Some(k) = &self.cfg.publish_key {
-                        b.check_signature(k).map_err(|e| CoordError::Request(format!("refused to publish: {e}")))?;
+                        b.check_signature(k)
+                            .map_err(|e| CoordError::Request(format!("refused to publish: {e}")))?;
                     }
                     store.add_bundle(&listing(&b), &b.to_json())?;
                 }
@@ -213,19 +236,26 @@ impl Core {
                 }
                 BundleCommand::Rollback { tool_type } => {
                     let key = self.cfg.signing_key.as_ref().ok_or_else(|| {
-                        CoordError::Request("rollback needs the coordinator's signing key (--signing-key)".into())
+                        CoordError::Request(
+                            "rollback needs the coordinator's signing key (--signing-key)".into(),
+                        )
                     })?;
                     let current = store.current_bundle(&tool_type)?.map(|b| b.listing.version);
                     let history = store.promotion_history(&tool_type)?;
                     let Some(&previous) = history.iter().find(|v| Some(**v) != current) else {
-                        return Err(CoordError::Request(format!("{tool_type} has no earlier promoted bundle to roll back to")));
+                        return Err(CoordError::Request(format!(
+                            "{tool_type} has no earlier promoted bundle to roll back to"
+                        )));
                     };
                     let rows = store.bundles()?;
                     let old = rows
                         .iter()
                         .find(|r| r.listing.tool_type == tool_type && r.listing.version == previous)
-                        .ok_or_else(|| CoordError::Request(format!("bundle {tool_type} v{previous} vanished")))?;
-                    let old = SignedBundle::from_json(&old.envelope).map_err(|e| CoordError::Request(e.to_string()))?;
+                        .ok_or_else(|| {
+                            CoordError::Request(format!("bundle {tool_type} v{previous} vanished"))
+                        })?;
+                    let old = SignedBundle::from_json(&old.envelope)
+                        .map_err(|e| CoordError::Request(e.to_string()))?;
                     // Agents refuse lower versions: a rollback re-issues the old payload under a new version.
                     let spec = BundleSpec {
                         tool_type: tool_type.clone(),
@@ -233,7 +263,8 @@ impl Core {
                         created_unix_s: (now_ms() / 1000) as i64,
                         expires_unix_s: old.manifest.expires_unix_s,
                     };
-                    let mut b = SignedBundle::from_payload_text(old.payload, &old.manifest.payload_type, &spec, "");
+                    let mut b =
+                        SignedBundle::from_payload_text(old.payload, &old.manifest.payload_type, &spec, "");
                     b.sign(key);
                     store.add_bundle(&listing(&b), &b.to_json())?;
                     store.promote(&tool_type, spec.version, now_ms())?;
@@ -280,7 +311,13 @@ async fn reply(q: &zenoh::query::Query, bytes: Vec<u8>) {
 async fn offer(session: &zenoh::Session, task: &TaskAssignment, timeout: Duration) -> Option<AssignReply> {
     let req = AssignRequest { proto: PROTO_VERSION, task: task.clone() };
     let key = proto::cell_key(&task.plant, &task.cell, Channel::Assign);
-    let replies = session.get(key).payload(proto::encode(&req)).encoding(Encoding::APPLICATION_JSON).timeout(timeout).await.ok()?;
+    let replies = session
+        .get(key)
+        .payload(proto::encode(&req))
+        .encoding(Encoding::APPLICATION_JSON)
+        .timeout(timeout)
+        .await
+        .ok()?;
     while let Ok(r) = replies.recv_async().await {
         if let Ok(sample) = r.result() {
             return proto::decode::<AssignReply>(&sample.payload().to_bytes()).ok();
@@ -305,15 +342,15 @@ async fn dispatch_pass(core: &Core, session: &zenoh::Session) -> Result<(), Coor
     for task in pending {
         let mut candidates = core.capable(&task.plant, &task.site.id, &task.tool_type, None);
         candidates.sort_by_key(|k| (load.get(k).copied().unwrap_or(0), k.clone()));
-        let mut attempt = task.next_attempt;
-        for cell in candidates {
+        // Every offer consumes an attempt number, so a refusal's key is never reused for another cell.
+        for (attempt, cell) in (task.next_attempt..).zip(candidates) {
             let mut t = task.clone();
             t.next_attempt = attempt;
             let assignment = t.assignment(&cell.1);
             lock(&core.store).record_offer(&assignment, now_ms())?;
-            attempt += 1;
             let reply = offer(session, &assignment, core.cfg.offer_timeout).await;
-            let accepted = matches!(reply.as_ref().map(|r| &r.decision), Some(AssignDecision::Accepted { .. }) | None);
+            let accepted =
+                matches!(reply.as_ref().map(|r| &r.decision), Some(AssignDecision::Accepted { .. }) | None);
             apply_offer(core, &assignment, reply)?;
             if accepted {
                 *load.entry(cell).or_default() += 1;
@@ -357,7 +394,12 @@ pub async fn run(
         cfg: config.clone(),
         kick: Notify::new(),
     });
-    let alive = session.liveliness().declare_subscriber(proto::all_cells_key(Channel::Alive)).history(true).await.map_err(zerr)?;
+    let alive = session
+        .liveliness()
+        .declare_subscriber(proto::all_cells_key(Channel::Alive))
+        .history(true)
+        .await
+        .map_err(zerr)?;
     let statuses = session.declare_subscriber(proto::all_cells_key(Channel::Status)).await.map_err(zerr)?;
     let results = session.declare_subscriber(proto::all_cells_key(Channel::Result)).await.map_err(zerr)?;
     let bundles_q = session.declare_queryable("swab/_bundles/*/current").await.map_err(zerr)?;

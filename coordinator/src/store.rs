@@ -8,8 +8,8 @@ use std::path::Path;
 
 use rusqlite::{params, Connection, OptionalExtension};
 use swab_common::proto::{
-    idempotency_key, AgentStatus, BundleListing, Outcome, Refusal, ResultReport, Site, StoredResult, TaskAssignment,
-    PROTO_VERSION,
+    idempotency_key, AgentStatus, BundleListing, Outcome, Refusal, ResultReport, Site, StoredResult,
+    TaskAssignment, PROTO_VERSION,
 };
 
 /// Store errors.
@@ -156,9 +156,11 @@ impl Store {
 
     fn site(&self, plant: &str, id: &str) -> Result<Site, StoreError> {
         self.conn
-            .query_row("SELECT id, zone, location, area_cm2 FROM sites WHERE plant = ?1 AND id = ?2", [plant, id], |r| {
-                Ok(Site { id: r.get(0)?, zone: r.get(1)?, location: r.get(2)?, area_cm2: r.get(3)? })
-            })
+            .query_row(
+                "SELECT id, zone, location, area_cm2 FROM sites WHERE plant = ?1 AND id = ?2",
+                [plant, id],
+                |r| Ok(Site { id: r.get(0)?, zone: r.get(1)?, location: r.get(2)?, area_cm2: r.get(3)? }),
+            )
             .optional()?
             .ok_or_else(|| StoreError::NotFound(format!("site {plant}/{id}")))
     }
@@ -177,11 +179,16 @@ impl Store {
         now_ms: u64,
     ) -> Result<usize, StoreError> {
         let tx = self.conn.transaction()?;
-        let exists: bool = tx.query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round_id], |r| r.get::<_, i64>(0))? > 0;
+        let exists: bool = tx
+            .query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round_id], |r| r.get::<_, i64>(0))?
+            > 0;
         if exists {
             return Err(StoreError::Invalid(format!("round {round_id} already exists")));
         }
-        tx.execute("INSERT INTO rounds(id, created_ms, request) VALUES (?1, ?2, ?3)", params![round_id, now_ms, request_json])?;
+        tx.execute(
+            "INSERT INTO rounds(id, created_ms, request) VALUES (?1, ?2, ?3)",
+            params![round_id, now_ms, request_json],
+        )?;
         for (n, (plant, site)) in sites.iter().enumerate() {
             tx.execute(
                 "INSERT INTO tasks(id, round_id, plant, site_id, tool_type, target_force_n, plan, min_bundle_version, state)
@@ -223,24 +230,39 @@ impl Store {
             })?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter()
-            .map(|(task_id, round_id, plant, site_id, tool_type, target_force_n, plan, min_bundle_version, attempts)| {
-                Ok(PendingTask {
-                    site: self.site(&plant, &site_id)?,
+            .map(
+                |(
                     task_id,
                     round_id,
                     plant,
+                    site_id,
                     tool_type,
                     target_force_n,
-                    plan: serde_json::from_str(&plan).map_err(corrupt("tasks"))?,
+                    plan,
                     min_bundle_version,
-                    next_attempt: attempts,
-                })
-            })
+                    attempts,
+                )| {
+                    Ok(PendingTask {
+                        site: self.site(&plant, &site_id)?,
+                        task_id,
+                        round_id,
+                        plant,
+                        tool_type,
+                        target_force_n,
+                        plan: serde_json::from_str(&plan).map_err(corrupt("tasks"))?,
+                        min_bundle_version,
+                        next_attempt: attempts,
+                    })
+                },
+            )
             .collect()
     }
 
     pub fn count_tasks(&self, state: &str) -> Result<usize, StoreError> {
-        Ok(self.conn.query_row("SELECT COUNT(*) FROM tasks WHERE state = ?1", [state], |r| r.get::<_, i64>(0))? as usize)
+        Ok(self
+            .conn
+            .query_row("SELECT COUNT(*) FROM tasks WHERE state = ?1", [state], |r| r.get::<_, i64>(0))?
+            as usize)
     }
 
     /// Records an offer before it is sent (the attempt number is consumed), moving the task to `assigned`.
@@ -251,13 +273,19 @@ impl Store {
              VALUES (?1, ?2, ?3, ?4, ?5, 'offered', ?6)",
             params![task.idempotency_key, task.task_id, task.attempt, task.plant, task.cell, now_ms],
         )?;
-        tx.execute("UPDATE tasks SET state = 'assigned', attempts = ?2 WHERE id = ?1", params![task.task_id, task.attempt + 1])?;
+        tx.execute(
+            "UPDATE tasks SET state = 'assigned', attempts = ?2 WHERE id = ?1",
+            params![task.task_id, task.attempt + 1],
+        )?;
         tx.commit()?;
         Ok(())
     }
 
     pub fn record_accepted(&self, key: &str) -> Result<(), StoreError> {
-        self.conn.execute("UPDATE attempts SET state = 'accepted' WHERE idempotency_key = ?1 AND state = 'offered'", [key])?;
+        self.conn.execute(
+            "UPDATE attempts SET state = 'accepted' WHERE idempotency_key = ?1 AND state = 'offered'",
+            [key],
+        )?;
         Ok(())
     }
 
@@ -279,7 +307,13 @@ impl Store {
     }
 
     /// The cell said (in its status) that this attempt is in flight.
-    pub fn record_started(&self, plant: &str, cell: &str, task_id: &str, attempt: u32) -> Result<(), StoreError> {
+    pub fn record_started(
+        &self,
+        plant: &str,
+        cell: &str,
+        task_id: &str,
+        attempt: u32,
+    ) -> Result<(), StoreError> {
         self.conn.execute(
             "UPDATE attempts SET state = 'started' WHERE idempotency_key = ?1 AND plant = ?2 AND cell = ?3
              AND state IN ('offered', 'accepted')",
@@ -291,12 +325,18 @@ impl Store {
     /// Stores a result once; returns whether it was new. Committed before it returns (ack only after this).
     pub fn ingest_result(&mut self, r: &ResultReport, now_ms: u64) -> Result<bool, StoreError> {
         let tx = self.conn.transaction()?;
-        let known: i64 = tx.query_row("SELECT COUNT(*) FROM results WHERE idempotency_key = ?1", [&r.idempotency_key], |x| x.get(0))?;
+        let known: i64 = tx.query_row(
+            "SELECT COUNT(*) FROM results WHERE idempotency_key = ?1",
+            [&r.idempotency_key],
+            |x| x.get(0),
+        )?;
         if known > 0 {
             return Ok(false);
         }
         let attempt_state: Option<String> = tx
-            .query_row("SELECT state FROM attempts WHERE idempotency_key = ?1", [&r.idempotency_key], |x| x.get(0))
+            .query_row("SELECT state FROM attempts WHERE idempotency_key = ?1", [&r.idempotency_key], |x| {
+                x.get(0)
+            })
             .optional()?;
         let Some(attempt_state) = attempt_state else {
             return Err(StoreError::NotFound(format!("no attempt {} was dispatched", r.idempotency_key)));
@@ -321,7 +361,10 @@ impl Store {
                 now_ms
             ],
         )?;
-        tx.execute("UPDATE attempts SET state = 'finished' WHERE idempotency_key = ?1", [&r.idempotency_key])?;
+        tx.execute(
+            "UPDATE attempts SET state = 'finished' WHERE idempotency_key = ?1",
+            [&r.idempotency_key],
+        )?;
         if !superseded {
             tx.execute(
                 "UPDATE tasks SET state = ?2 WHERE id = ?1",
@@ -337,7 +380,9 @@ impl Store {
             "SELECT report, superseded, received_ms FROM results WHERE (?1 IS NULL OR round_id = ?1) ORDER BY task_id, attempt",
         )?;
         let rows = st
-            .query_map(params![round_id], |r| Ok((r.get::<_, String>(0)?, r.get::<_, bool>(1)?, r.get::<_, u64>(2)?)))?
+            .query_map(params![round_id], |r| {
+                Ok((r.get::<_, String>(0)?, r.get::<_, bool>(1)?, r.get::<_, u64>(2)?))
+            })?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter()
             .map(|(json, superseded, received_at_ms)| {
@@ -373,7 +418,10 @@ impl Store {
             params![status.plant, status.cell, json],
         )?;
         if let Some(b) = &status.bundle {
-            self.conn.execute("INSERT OR IGNORE INTO bundle_runs(tool_type, version) VALUES (?1, ?2)", params![b.tool_type, b.version])?;
+            self.conn.execute(
+                "INSERT OR IGNORE INTO bundle_runs(tool_type, version) VALUES (?1, ?2)",
+                params![b.tool_type, b.version],
+            )?;
         }
         Ok(())
     }
@@ -387,7 +435,13 @@ impl Store {
         )?;
         let rows = st
             .query_map([], |r| {
-                Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, bool>(2)?, r.get::<_, Option<String>>(3)?, r.get::<_, i64>(4)?))
+                Ok((
+                    r.get::<_, String>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, bool>(2)?,
+                    r.get::<_, Option<String>>(3)?,
+                    r.get::<_, i64>(4)?,
+                ))
             })?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter()
@@ -415,7 +469,9 @@ impl Store {
     /// (plant, site id, tool type) of a task.
     pub fn task_target(&self, task_id: &str) -> Result<(String, String, String), StoreError> {
         self.conn
-            .query_row("SELECT plant, site_id, tool_type FROM tasks WHERE id = ?1", [task_id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+            .query_row("SELECT plant, site_id, tool_type FROM tasks WHERE id = ?1", [task_id], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })
             .optional()?
             .ok_or_else(|| StoreError::NotFound(format!("task {task_id}")))
     }
@@ -458,7 +514,10 @@ impl Store {
             params![listing.tool_type, listing.version, listing.payload_sha256, listing.created_unix_s, listing.expires_unix_s, envelope],
         )?;
         if n == 0 {
-            return Err(StoreError::Invalid(format!("bundle {} v{} already stored", listing.tool_type, listing.version)));
+            return Err(StoreError::Invalid(format!(
+                "bundle {} v{} already stored",
+                listing.tool_type, listing.version
+            )));
         }
         Ok(())
     }
@@ -513,9 +572,16 @@ impl Store {
     }
 
     pub fn current_bundle(&self, tool_type: &str) -> Result<Option<BundleRow>, StoreError> {
-        let v: Option<u64> =
-            self.conn.query_row("SELECT version FROM bundle_current WHERE tool_type = ?1", [tool_type], |r| r.get(0)).optional()?;
-        Ok(v.and_then(|v| self.bundles().ok()?.into_iter().find(|b| b.listing.tool_type == tool_type && b.listing.version == v)))
+        let v: Option<u64> = self
+            .conn
+            .query_row("SELECT version FROM bundle_current WHERE tool_type = ?1", [tool_type], |r| r.get(0))
+            .optional()?;
+        Ok(v.and_then(|v| {
+            self.bundles()
+                .ok()?
+                .into_iter()
+                .find(|b| b.listing.tool_type == tool_type && b.listing.version == v)
+        }))
     }
 
     pub fn current_bundles(&self) -> Result<Vec<(String, u64)>, StoreError> {
@@ -525,9 +591,11 @@ impl Store {
     }
 
     pub fn max_bundle_version(&self, tool_type: &str) -> Result<u64, StoreError> {
-        Ok(self
-            .conn
-            .query_row("SELECT COALESCE(MAX(version), 0) FROM bundles WHERE tool_type = ?1", [tool_type], |r| r.get(0))?)
+        Ok(self.conn.query_row(
+            "SELECT COALESCE(MAX(version), 0) FROM bundles WHERE tool_type = ?1",
+            [tool_type],
+            |r| r.get(0),
+        )?)
     }
 }
 
@@ -554,8 +622,18 @@ mod tests {
             bundle_version: Some(1),
             started_at_ms: Some(1),
             finished_at_ms: 2,
-            metrics: Some(SwabMetrics { coverage_pct: 97.0, force_rmse_n: 0.2, centroid_error_mm: 1.5, fuzzy_en: 0.3, duration_s: 95.0 }),
-            outcome: if complete { Outcome::Complete } else { Outcome::Incomplete { reason: "fault".into() } },
+            metrics: Some(SwabMetrics {
+                coverage_pct: 97.0,
+                force_rmse_n: 0.2,
+                centroid_error_mm: 1.5,
+                fuzzy_en: 0.3,
+                duration_s: 95.0,
+            }),
+            outcome: if complete {
+                Outcome::Complete
+            } else {
+                Outcome::Incomplete { reason: "fault".into() }
+            },
         }
     }
 
@@ -570,10 +648,15 @@ mod tests {
             s.upsert_site("p1", &site("a", 1)).unwrap();
             s.upsert_site("p1", &site("b", 3)).unwrap();
             assert_eq!(s.sites("p1", Some(3)).unwrap(), vec![site("b", 3)]);
-            let sites: Vec<_> = s.sites("p1", None).unwrap().into_iter().map(|x| ("p1".to_string(), x)).collect();
-            let n = s.create_round("r1", "{}", &sites, "sponge", 8.0, &serde_json::json!({}), None, 0).unwrap();
+            let sites: Vec<_> =
+                s.sites("p1", None).unwrap().into_iter().map(|x| ("p1".to_string(), x)).collect();
+            let n =
+                s.create_round("r1", "{}", &sites, "sponge", 8.0, &serde_json::json!({}), None, 0).unwrap();
             assert_eq!(n, 2);
-            assert!(matches!(s.create_round("r1", "{}", &sites, "sponge", 8.0, &serde_json::json!({}), None, 0), Err(StoreError::Invalid(_))));
+            assert!(matches!(
+                s.create_round("r1", "{}", &sites, "sponge", 8.0, &serde_json::json!({}), None, 0),
+                Err(StoreError::Invalid(_))
+            ));
             let pending = s.pending_tasks().unwrap();
             assert_eq!(pending.len(), 2);
             t0 = pending[0].assignment("c1");
@@ -594,7 +677,17 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut s = Store::open(&dir.path().join("c.db")).unwrap();
         s.upsert_site("p1", &site("a", 1)).unwrap();
-        s.create_round("r1", "{}", &[("p1".into(), site("a", 1))], "sponge", 8.0, &serde_json::json!({}), None, 0).unwrap();
+        s.create_round(
+            "r1",
+            "{}",
+            &[("p1".into(), site("a", 1))],
+            "sponge",
+            8.0,
+            &serde_json::json!({}),
+            None,
+            0,
+        )
+        .unwrap();
         let t = s.pending_tasks().unwrap()[0].assignment("c1");
         s.record_offer(&t, 1).unwrap();
         s.record_refused(&t.idempotency_key, &Refusal::Busy { queue_len: 4, capacity: 4 }).unwrap();
@@ -605,7 +698,10 @@ mod tests {
         s.record_accepted(&t1.idempotency_key).unwrap();
         assert_eq!(s.unstarted_attempts("p1", "c2").unwrap().len(), 1);
         assert!(s.supersede(&t1.idempotency_key).unwrap());
-        assert_eq!(s.superseded_among(&[t1.idempotency_key.clone(), "nope#0".into()]).unwrap(), vec![t1.idempotency_key.clone()]);
+        assert_eq!(
+            s.superseded_among(&[t1.idempotency_key.clone(), "nope#0".into()]).unwrap(),
+            vec![t1.idempotency_key.clone()]
+        );
         assert_eq!(s.pending_tasks().unwrap().len(), 1);
         // The superseded attempt's late result is kept, flagged, and does not close the task.
         assert!(s.ingest_result(&report(&t1, true), 3).unwrap());

@@ -12,9 +12,9 @@ use serde::{Deserialize, Serialize};
 use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, SwabOutcome};
 use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
-    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint, DispatchRoundReply,
-    DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery, ResultsReply, Site, SiteSelection, SwabMetrics,
-    TaskAssignment, PROTO_VERSION,
+    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
+    DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery,
+    ResultsReply, Site, SiteSelection, SwabMetrics, TaskAssignment, PROTO_VERSION,
 };
 use swab_coordinator::{net, CoordinatorConfig, Store};
 use tokio::sync::watch;
@@ -94,7 +94,12 @@ pub fn now_s() -> i64 {
 }
 
 pub fn bundle(version: u64, a: [[f64; 2]; 2], key: &SigningKey) -> SignedBundle {
-    let spec = BundleSpec { tool_type: TOOL.into(), version, created_unix_s: now_s() - 10, expires_unix_s: now_s() + 3600 };
+    let spec = BundleSpec {
+        tool_type: TOOL.into(),
+        version,
+        created_unix_s: now_s() - 10,
+        expires_unix_s: now_s() + 3600,
+    };
     SignedBundle::create(&TestModel { a }, &spec, key).expect("valid test bundle")
 }
 
@@ -106,9 +111,10 @@ pub struct Coordinator {
 
 impl Coordinator {
     pub async fn start(port: u16, db: &Path) -> Coordinator {
-        let session = within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
-            .await
-            .expect("coordinator session");
+        let session =
+            within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
+                .await
+                .expect("coordinator session");
         let store = Store::open(db).expect("store");
         let mut cfg = CoordinatorConfig::default();
         cfg.dispatch_period = Duration::from_millis(200);
@@ -199,14 +205,21 @@ impl Client {
         Client { session }
     }
 
-    async fn call<T: serde::de::DeserializeOwned>(&self, ep: CoordEndpoint, payload: Vec<u8>) -> Result<T, String> {
+    async fn call<T: serde::de::DeserializeOwned>(
+        &self,
+        ep: CoordEndpoint,
+        payload: Vec<u8>,
+    ) -> Result<T, String> {
         let key = proto::coord_key(ep);
-        let replies = within(STEP, "api get", self.session.get(&key).payload(payload).timeout(Duration::from_secs(3)))
-            .await
-            .map_err(|e| e.to_string())?;
+        let replies =
+            within(STEP, "api get", self.session.get(&key).payload(payload).timeout(Duration::from_secs(3)))
+                .await
+                .map_err(|e| e.to_string())?;
         while let Ok(r) = within(STEP, "api reply", replies.recv_async()).await {
             if let Ok(s) = r.result() {
-                return match serde_json::from_slice::<ApiReply<T>>(&s.payload().to_bytes()).map_err(|e| e.to_string())? {
+                return match serde_json::from_slice::<ApiReply<T>>(&s.payload().to_bytes())
+                    .map_err(|e| e.to_string())?
+                {
                     ApiReply::Ok { body, .. } => Ok(body),
                     ApiReply::Err { error, .. } => Err(error),
                 };
@@ -215,11 +228,18 @@ impl Client {
         Err(format!("no reply on {key}"))
     }
 
-    pub async fn dispatch(&self, round_id: &str, plants: Vec<(String, Vec<Site>)>) -> Result<DispatchRoundReply, String> {
+    pub async fn dispatch(
+        &self,
+        round_id: &str,
+        plants: Vec<(String, Vec<Site>)>,
+    ) -> Result<DispatchRoundReply, String> {
         let req = DispatchRoundRequest {
             proto: PROTO_VERSION,
             round_id: Some(round_id.into()),
-            plants: plants.into_iter().map(|(plant, sites)| PlantSelection { plant, selection: SiteSelection::Sites { sites } }).collect(),
+            plants: plants
+                .into_iter()
+                .map(|(plant, sites)| PlantSelection { plant, selection: SiteSelection::Sites { sites } })
+                .collect(),
             tool_type: TOOL.into(),
             target_force_n: 8.0,
             plan: serde_json::json!({"kind": "zigzag", "legs": 5}),
@@ -233,24 +253,40 @@ impl Client {
     }
 
     pub async fn results(&self, round: Option<&str>) -> Result<ResultsReply, String> {
-        self.call(CoordEndpoint::Results, proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round.map(String::from) }))
-            .await
+        self.call(
+            CoordEndpoint::Results,
+            proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round.map(String::from) }),
+        )
+        .await
     }
 
     pub async fn bundles(&self, command: BundleCommand) -> Result<BundleCommandReply, String> {
-        self.call(CoordEndpoint::Bundles, proto::encode(&BundleCommandRequest { proto: PROTO_VERSION, command })).await
+        self.call(
+            CoordEndpoint::Bundles,
+            proto::encode(&BundleCommandRequest { proto: PROTO_VERSION, command }),
+        )
+        .await
     }
 
     /// Publishes and promotes a bundle.
     pub async fn roll_out(&self, b: &SignedBundle) -> Result<(), String> {
         let envelope = serde_json::to_value(b).map_err(|e| e.to_string())?;
         self.bundles(BundleCommand::Publish { envelope }).await?;
-        self.bundles(BundleCommand::Promote { tool_type: b.manifest.tool_type.clone(), version: b.manifest.version }).await?;
+        self.bundles(BundleCommand::Promote {
+            tool_type: b.manifest.tool_type.clone(),
+            version: b.manifest.version,
+        })
+        .await?;
         Ok(())
     }
 
     /// Polls `f` on the fleet status every 100 ms until it holds.
-    pub async fn wait_status(&self, what: &str, d: Duration, f: impl Fn(&FleetStatus) -> bool) -> FleetStatus {
+    pub async fn wait_status(
+        &self,
+        what: &str,
+        d: Duration,
+        f: impl Fn(&FleetStatus) -> bool,
+    ) -> FleetStatus {
         within(d, what, async {
             loop {
                 if let Ok(s) = self.status().await {
@@ -281,5 +317,10 @@ impl Client {
 }
 
 pub fn site(id: &str) -> Site {
-    Site { id: id.into(), zone: 1 + (id.len() % 4) as u8, location: format!("line near {id}"), area_cm2: 100.0 }
+    Site {
+        id: id.into(),
+        zone: 1 + (id.len() % 4) as u8,
+        location: format!("line near {id}"),
+        area_cm2: 100.0,
+    }
 }

@@ -26,7 +26,12 @@ fn per_task(results: &[StoredResult]) -> HashMap<String, Vec<&StoredResult>> {
 }
 
 /// 2 plants x 3 cells; every cell of a plant can reach every site of its plant.
-async fn fleet(port: u16, dir: &std::path::Path, sites_per_plant: usize, swab_ms: u64) -> (Vec<Agent>, Vec<(String, Vec<String>)>) {
+async fn fleet(
+    port: u16,
+    dir: &std::path::Path,
+    sites_per_plant: usize,
+    swab_ms: u64,
+) -> (Vec<Agent>, Vec<(String, Vec<String>)>) {
     let mut agents = Vec::new();
     let mut plants = Vec::new();
     for p in ["north", "south"] {
@@ -47,7 +52,16 @@ async fn with_bundle(client: &Client, n_agents: usize) {
     client.roll_out(&bundle(1, [[0.5, 0.1], [0.0, 0.8]], &signing_key())).await.expect("roll out v1");
     client
         .wait_status("all agents run bundle v1", STEP, |s| {
-            s.cells.iter().filter(|c| c.live && c.last_status.as_ref().and_then(|x| x.bundle.as_ref()).is_some_and(|b| b.version == 1)).count()
+            s.cells
+                .iter()
+                .filter(|c| {
+                    c.live
+                        && c.last_status
+                            .as_ref()
+                            .and_then(|x| x.bundle.as_ref())
+                            .is_some_and(|b| b.version == 1)
+                })
+                .count()
                 == n_agents
         })
         .await;
@@ -87,7 +101,11 @@ async fn full_round_with_six_agents_stores_every_result_once() {
     let executed: usize = agents.iter().map(|a| a.executed.load(Ordering::SeqCst)).sum();
     assert_eq!(executed, 12, "no swab executed twice");
     // Outboxes drain once acked.
-    client.wait_status("outboxes empty", STEP, |s| s.cells.iter().all(|c| c.last_status.as_ref().is_some_and(|x| x.outbox_len == 0))).await;
+    client
+        .wait_status("outboxes empty", STEP, |s| {
+            s.cells.iter().all(|c| c.last_status.as_ref().is_some_and(|x| x.outbox_len == 0))
+        })
+        .await;
     for a in agents {
         a.stop().await;
     }
@@ -107,7 +125,11 @@ async fn killed_agent_in_flight_swab_is_incomplete_and_unstarted_tasks_move() {
     // Wait until north/c1 is mid-swab, then kill it.
     client
         .wait_status("north/c1 busy", STEP, |s| {
-            s.cells.iter().any(|c| c.cell == "c1" && c.plant == "north" && matches!(c.last_status.as_ref().map(|x| &x.state), Some(CellState::Busy { .. })))
+            s.cells.iter().any(|c| {
+                c.cell == "c1"
+                    && c.plant == "north"
+                    && matches!(c.last_status.as_ref().map(|x| &x.state), Some(CellState::Busy { .. }))
+            })
         })
         .await;
     let victim = agents.remove(0);
@@ -123,13 +145,20 @@ async fn killed_agent_in_flight_swab_is_incomplete_and_unstarted_tasks_move() {
     let revived = Agent::start(port, &spec(dir.path(), "north", "c1", &plants[0].1, 400)).await;
     let res = client.wait_results("round1", 12, Duration::from_secs(15)).await;
     tokio::time::sleep(Duration::from_millis(800)).await;
-    let res = { let again = client.results(Some("round1")).await.unwrap(); assert_eq!(again.results.len(), res.results.len()); again };
+    let res = {
+        let again = client.results(Some("round1")).await.unwrap();
+        assert_eq!(again.results.len(), res.results.len());
+        again
+    };
     let by_task = per_task(&res.results);
     assert_eq!(by_task.len(), 12, "every task has a result");
-    let incomplete: Vec<_> = res.results.iter().filter(|r| matches!(r.report.outcome, Outcome::Incomplete { .. })).collect();
+    let incomplete: Vec<_> =
+        res.results.iter().filter(|r| matches!(r.report.outcome, Outcome::Incomplete { .. })).collect();
     assert_eq!(incomplete.len(), 1, "exactly the in-flight swab is incomplete");
     assert_eq!(incomplete[0].report.cell, "c1");
-    assert!(matches!(&incomplete[0].report.outcome, Outcome::Incomplete { reason } if reason.contains("in flight")));
+    assert!(
+        matches!(&incomplete[0].report.outcome, Outcome::Incomplete { reason } if reason.contains("in flight"))
+    );
     assert_eq!(by_task[&incomplete[0].report.task_id].len(), 1, "the interrupted swab was not redone");
     assert_eq!(revived.executed.load(Ordering::SeqCst), 0, "the revived agent's queue was reconciled away");
     assert_eq!(res.results.iter().filter(|r| r.superseded).count(), 0);
@@ -151,7 +180,11 @@ async fn coordinator_restart_mid_round_loses_and_duplicates_nothing() {
     with_bundle(&client, 6).await;
     client.dispatch("round1", round_sites(&plants)).await.expect("dispatch");
     // Every task accepted (no pending), then the coordinator goes away mid-round.
-    client.wait_status("all accepted", STEP, |s| s.pending_tasks == 0 && s.cells.iter().map(|c| c.open_attempts).sum::<usize>() > 0).await;
+    client
+        .wait_status("all accepted", STEP, |s| {
+            s.pending_tasks == 0 && s.cells.iter().map(|c| c.open_attempts).sum::<usize>() > 0
+        })
+        .await;
     coord.stop().await;
     drop(client);
 
@@ -198,7 +231,11 @@ async fn agent_offline_at_round_start_runs_its_queue_and_delivers_later() {
     tokio::time::sleep(Duration::from_millis(800)).await;
     let all = client.results(None).await.unwrap();
     assert_eq!(all.results.len(), 6, "each task of both rounds once");
-    assert!(r1.results.iter().chain(&r2.results).all(|r| r.report.outcome == Outcome::Complete && r.report.cell == "solo"));
+    assert!(r1
+        .results
+        .iter()
+        .chain(&r2.results)
+        .all(|r| r.report.outcome == Outcome::Complete && r.report.cell == "solo"));
     agent.stop().await;
     coord.stop().await;
 }
@@ -219,7 +256,12 @@ async fn bad_bundles_are_refused_by_every_agent_and_reported() {
     unsigned.signature = None;
     let unstable = {
         let text = serde_json::to_string(&TestModel { a: [[1.3, 0.0], [0.0, 0.5]] }).unwrap();
-        let spec = swab_common::bundle::BundleSpec { tool_type: TOOL.into(), version: 5, created_unix_s: now_s() - 10, expires_unix_s: now_s() + 3600 };
+        let spec = swab_common::bundle::BundleSpec {
+            tool_type: TOOL.into(),
+            version: 5,
+            created_unix_s: now_s() - 10,
+            expires_unix_s: now_s() + 3600,
+        };
         let mut b = swab_common::bundle::SignedBundle::from_payload_text(text, "test-model/1", &spec, "");
         b.sign(&key);
         b
@@ -237,13 +279,19 @@ async fn bad_bundles_are_refused_by_every_agent_and_reported() {
         let envelope = serde_json::to_value(&b).unwrap();
         client.bundles(swab_common::proto::BundleCommand::Publish { envelope }).await.expect("publish");
         let v = b.manifest.version;
-        client.bundles(swab_common::proto::BundleCommand::Promote { tool_type: TOOL.into(), version: v }).await.expect("promote");
+        client
+            .bundles(swab_common::proto::BundleCommand::Promote { tool_type: TOOL.into(), version: v })
+            .await
+            .expect("promote");
         let s = client
             .wait_status(needle, STEP, |s| {
                 s.cells.iter().filter(|c| c.live).all(|c| {
                     let st = c.last_status.as_ref().unwrap();
                     st.bundle.as_ref().is_some_and(|b| b.version == 1)
-                        && st.bundle_refusal.as_ref().is_some_and(|r| r.version == Some(v) && r.reason.contains(needle))
+                        && st
+                            .bundle_refusal
+                            .as_ref()
+                            .is_some_and(|r| r.version == Some(v) && r.reason.contains(needle))
                 })
             })
             .await;
@@ -252,11 +300,28 @@ async fn bad_bundles_are_refused_by_every_agent_and_reported() {
 
     // A stale bundle: a valid v7 is accepted, then a properly signed v1-numbered one is refused.
     client.roll_out(&bundle(7, [[0.4, 0.0], [0.0, 0.4]], &key)).await.unwrap();
-    client.wait_status("v7 everywhere", STEP, |s| s.cells.iter().filter(|c| c.live).all(|c| c.last_status.as_ref().unwrap().bundle.as_ref().is_some_and(|b| b.version == 7))).await;
+    client
+        .wait_status("v7 everywhere", STEP, |s| {
+            s.cells
+                .iter()
+                .filter(|c| c.live)
+                .all(|c| c.last_status.as_ref().unwrap().bundle.as_ref().is_some_and(|b| b.version == 7))
+        })
+        .await;
     // Rollback goes to the last bundle cells actually ran (v1; v2-v6 were refused) and re-issues its payload
     // as v8 (agents never accept lower versions).
-    client.bundles(swab_common::proto::BundleCommand::Rollback { tool_type: TOOL.into() }).await.expect("rollback");
-    client.wait_status("rolled back as v8", STEP, |s| s.cells.iter().filter(|c| c.live).all(|c| c.last_status.as_ref().unwrap().bundle.as_ref().is_some_and(|b| b.version == 8))).await;
+    client
+        .bundles(swab_common::proto::BundleCommand::Rollback { tool_type: TOOL.into() })
+        .await
+        .expect("rollback");
+    client
+        .wait_status("rolled back as v8", STEP, |s| {
+            s.cells
+                .iter()
+                .filter(|c| c.live)
+                .all(|c| c.last_status.as_ref().unwrap().bundle.as_ref().is_some_and(|b| b.version == 8))
+        })
+        .await;
     // A correctly signed but stale bundle (version 4 < 8, a number still free in the store).
     let stale = bundle(4, [[0.4, 0.0], [0.0, 0.4]], &key);
     client.roll_out(&stale).await.expect("publish + promote stale");
@@ -264,7 +329,8 @@ async fn bad_bundles_are_refused_by_every_agent_and_reported() {
         .wait_status("stale refused", STEP, |s| {
             s.cells.iter().filter(|c| c.live).all(|c| {
                 let st = c.last_status.as_ref().unwrap();
-                st.bundle.as_ref().is_some_and(|b| b.version == 8) && st.bundle_refusal.as_ref().is_some_and(|r| r.reason.contains("stale"))
+                st.bundle.as_ref().is_some_and(|b| b.version == 8)
+                    && st.bundle_refusal.as_ref().is_some_and(|r| r.reason.contains("stale"))
             })
         })
         .await;

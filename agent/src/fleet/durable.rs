@@ -60,7 +60,8 @@ fn remove_durably(path: &Path) -> Result<(), FleetError> {
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, FleetError> {
     let bytes = fs::read(path).map_err(io_err(path))?;
-    serde_json::from_slice(&bytes).map_err(|e| FleetError::Corrupt { path: path.to_path_buf(), detail: e.to_string() })
+    serde_json::from_slice(&bytes)
+        .map_err(|e| FleetError::Corrupt { path: path.to_path_buf(), detail: e.to_string() })
 }
 
 fn json_files(dir: &Path) -> Result<Vec<PathBuf>, FleetError> {
@@ -107,7 +108,8 @@ impl DurableState {
             state.next_seq = state.next_seq.max(e.seq + 1);
             state.queue.insert(e.seq, e);
         }
-        let interrupted: Vec<u64> = state.queue.values().filter(|e| e.started_at_ms.is_some()).map(|e| e.seq).collect();
+        let interrupted: Vec<u64> =
+            state.queue.values().filter(|e| e.started_at_ms.is_some()).map(|e| e.seq).collect();
         for seq in interrupted {
             let e = state.queue[&seq].clone();
             let report = result_for(
@@ -137,7 +139,9 @@ impl DurableState {
 
     /// Whether this idempotency key is queued, in the outbox or already done.
     pub fn knows(&self, key: &str) -> bool {
-        self.seen.contains(key) || self.outbox.contains_key(key) || self.queue.values().any(|e| e.task.idempotency_key == key)
+        self.seen.contains(key)
+            || self.outbox.contains_key(key)
+            || self.queue.values().any(|e| e.task.idempotency_key == key)
     }
 
     pub fn queue_len(&self) -> usize {
@@ -201,7 +205,11 @@ impl DurableState {
 
     /// Drops an unstarted task the coordinator superseded; returns whether it was dropped.
     pub fn cancel(&mut self, key: &str) -> Result<bool, FleetError> {
-        let Some(seq) = self.queue.values().find(|e| e.task.idempotency_key == key && e.started_at_ms.is_none()).map(|e| e.seq)
+        let Some(seq) = self
+            .queue
+            .values()
+            .find(|e| e.task.idempotency_key == key && e.started_at_ms.is_none())
+            .map(|e| e.seq)
         else {
             return Ok(false);
         };
@@ -295,7 +303,8 @@ mod tests {
             }
             let first = s.next_unstarted().unwrap().seq;
             s.mark_started(first, 10).unwrap();
-            let done = result_for(&task(9), Some(1), 2, None, None, Outcome::Incomplete { reason: "x".into() });
+            let done =
+                result_for(&task(9), Some(1), 2, None, None, Outcome::Incomplete { reason: "x".into() });
             s.outbox.insert(done.idempotency_key.clone(), done.clone());
             atomic_write(&s.outbox_path(&done.idempotency_key), &serde_json::to_vec(&done).unwrap()).unwrap();
             // A torn write left behind by a crash.
@@ -306,7 +315,9 @@ mod tests {
         assert_eq!(s.next_unstarted().unwrap().task.task_id, "t1");
         let interrupted = s.outbox().find(|r| r.task_id == "t0").expect("in-flight swab reported");
         assert_eq!(interrupted.started_at_ms, Some(10));
-        assert!(matches!(&interrupted.outcome, Outcome::Incomplete { reason } if reason.contains("in flight")));
+        assert!(
+            matches!(&interrupted.outcome, Outcome::Incomplete { reason } if reason.contains("in flight"))
+        );
         assert_eq!(s.outbox_len(), 2);
         assert!(s.knows(&idempotency_key("t0", 0)) && s.knows(&idempotency_key("t2", 0)));
         assert!(!dir.path().join("queue").join("x.tmp").exists());
@@ -322,7 +333,11 @@ mod tests {
             s.enqueue(task(1)).unwrap();
             let seq = s.next_unstarted().unwrap().seq;
             s.mark_started(seq, 1).unwrap();
-            s.finish(seq, result_for(&task(0), Some(1), 2, Some(1), None, Outcome::Incomplete { reason: "r".into() })).unwrap();
+            s.finish(
+                seq,
+                result_for(&task(0), Some(1), 2, Some(1), None, Outcome::Incomplete { reason: "r".into() }),
+            )
+            .unwrap();
             assert!(s.acknowledge(&key0).unwrap());
             assert!(!s.acknowledge(&key0).unwrap(), "second ack is a no-op");
             assert!(s.cancel(&idempotency_key("t1", 0)).unwrap());

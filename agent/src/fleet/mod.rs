@@ -16,9 +16,10 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use ed25519_dalek::VerifyingKey;
 use swab_common::bundle::{BundlePayload, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
-    self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleRef, BundleRefusalReport,
-    CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError, ReconcileReply, ReconcileRequest, Refusal,
-    ResultAck, SwabMetrics, TaskAssignment, TaskRef, PROTO_VERSION,
+    self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleRef,
+    BundleRefusalReport, CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError,
+    ReconcileReply, ReconcileRequest, Refusal, ResultAck, SwabMetrics, TaskAssignment, TaskRef,
+    PROTO_VERSION,
 };
 use tokio::sync::{mpsc, watch};
 use zenoh::bytes::Encoding;
@@ -117,7 +118,8 @@ impl AgentConfig {
     }
 
     fn validate(&self) -> Result<(), FleetError> {
-        let id = |f, v: &str| proto::validate_id(f, v).map_err(|e: ProtoError| FleetError::Config(e.to_string()));
+        let id =
+            |f, v: &str| proto::validate_id(f, v).map_err(|e: ProtoError| FleetError::Config(e.to_string()));
         id("plant", &self.plant)?;
         id("cell", &self.cell)?;
         id("tool_type", &self.tool_type)?;
@@ -128,7 +130,9 @@ impl AgentConfig {
             return Err(FleetError::Config("queue_capacity must be at least 1".into()));
         }
         if self.status_period.is_zero() || self.outbox_retry.is_zero() || self.bundle_poll.is_zero() {
-            return Err(FleetError::Config("status_period, outbox_retry and bundle_poll must be non-zero".into()));
+            return Err(FleetError::Config(
+                "status_period, outbox_retry and bundle_poll must be non-zero".into(),
+            ));
         }
         Ok(())
     }
@@ -214,7 +218,8 @@ impl<P: BundlePayload> Shared<P> {
 
     /// The assignment queryable's decision for one request.
     fn decide(&self, bytes: &[u8]) -> AssignReply {
-        let reply = |key: String, decision| AssignReply { proto: PROTO_VERSION, idempotency_key: key, decision };
+        let reply =
+            |key: String, decision| AssignReply { proto: PROTO_VERSION, idempotency_key: key, decision };
         let req: AssignRequest = match proto::decode(bytes) {
             Ok(r) => r,
             Err(e) => {
@@ -228,7 +233,10 @@ impl<P: BundlePayload> Shared<P> {
         let task = req.task;
         let key = task.idempotency_key.clone();
         if task.plant != self.cfg.plant || task.cell != self.cfg.cell {
-            return reply(key, AssignDecision::Refused(Refusal::WrongCell { plant: task.plant, cell: task.cell }));
+            return reply(
+                key,
+                AssignDecision::Refused(Refusal::WrongCell { plant: task.plant, cell: task.cell }),
+            );
         }
         if let Some(fault) = lock(&self.fault).clone() {
             return reply(key, AssignDecision::Refused(Refusal::Faulted { fault }));
@@ -239,7 +247,8 @@ impl<P: BundlePayload> Shared<P> {
         {
             let b = lock(&self.bundles);
             let have = b.newest().map(|v| v.manifest.version);
-            let ok = task.tool_type == self.cfg.tool_type && have.is_some_and(|h| task.min_bundle_version.is_none_or(|m| h >= m));
+            let ok = task.tool_type == self.cfg.tool_type
+                && have.is_some_and(|h| task.min_bundle_version.is_none_or(|m| h >= m));
             if !ok {
                 return reply(
                     key,
@@ -257,7 +266,10 @@ impl<P: BundlePayload> Shared<P> {
         }
         if s.queue_len() >= self.cfg.queue_capacity {
             let queue_len = s.queue_len();
-            return reply(key, AssignDecision::Refused(Refusal::Busy { queue_len, capacity: self.cfg.queue_capacity }));
+            return reply(
+                key,
+                AssignDecision::Refused(Refusal::Busy { queue_len, capacity: self.cfg.queue_capacity }),
+            );
         }
         if self.abort.load(Ordering::SeqCst) {
             return reply(key, AssignDecision::Refused(Refusal::Faulted { fault: "agent stopping".into() }));
@@ -267,7 +279,10 @@ impl<P: BundlePayload> Shared<P> {
                 self.wake.notify_all();
                 reply(key, AssignDecision::Accepted { queue_len: s.queue_len(), duplicate: false })
             }
-            Err(e) => reply(key, AssignDecision::Refused(Refusal::Faulted { fault: format!("cannot persist the task: {e}") })),
+            Err(e) => reply(
+                key,
+                AssignDecision::Refused(Refusal::Faulted { fault: format!("cannot persist the task: {e}") }),
+            ),
         }
     }
 
@@ -279,13 +294,16 @@ impl<P: BundlePayload> Shared<P> {
         let parsed = SignedBundle::from_json(envelope);
         if let Ok(sb) = &parsed {
             // The bundle we already run, served again: nothing to do, nothing to refuse.
-            if Some(sb.manifest.version) == current_version && Some(&sb.manifest.payload_sha256) == current_digest.as_ref() {
+            if Some(sb.manifest.version) == current_version
+                && Some(&sb.manifest.payload_sha256) == current_digest.as_ref()
+            {
                 return false;
             }
         }
         let version = parsed.as_ref().ok().map(|sb| sb.manifest.version);
-        let verified =
-            parsed.and_then(|sb| sb.verify::<P>(&self.cfg.pinned_key, current_version, &self.cfg.tool_type, now_s()));
+        let verified = parsed.and_then(|sb| {
+            sb.verify::<P>(&self.cfg.pinned_key, current_version, &self.cfg.tool_type, now_s())
+        });
         match verified {
             Ok(v) => {
                 b.pending = Some((Arc::new(v), envelope.to_vec()));
@@ -383,7 +401,12 @@ async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>) {
 }
 
 /// Queries `key` and returns the first successful reply's payload.
-async fn get_first(session: &zenoh::Session, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Option<Vec<u8>> {
+async fn get_first(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Option<Vec<u8>>,
+    timeout: Duration,
+) -> Option<Vec<u8>> {
     let mut builder = session.get(key).timeout(timeout);
     if let Some(p) = payload {
         builder = builder.payload(p).encoding(Encoding::APPLICATION_JSON);
@@ -413,7 +436,9 @@ where
     let mut bundles = Bundles { current: None, pending: None, refusal: None };
     if let Some(envelope) = state.load_bundle(&config.tool_type)? {
         // The bundle switched in before the restart, re-verified (it may have expired meanwhile).
-        match SignedBundle::from_json(&envelope).and_then(|b| b.verify::<P>(&config.pinned_key, None, &config.tool_type, now_s())) {
+        match SignedBundle::from_json(&envelope)
+            .and_then(|b| b.verify::<P>(&config.pinned_key, None, &config.tool_type, now_s()))
+        {
             Ok(v) => bundles.current = Some((Arc::new(v), envelope)),
             Err(e) => {
                 bundles.refusal = Some(BundleRefusalReport {
@@ -447,10 +472,17 @@ where
     };
 
     let (plant, cell) = (config.plant.as_str(), config.cell.as_str());
-    let _token = session.liveliness().declare_token(proto::cell_key(plant, cell, Channel::Alive)).await.map_err(zerr)?;
-    let assign = session.declare_queryable(proto::cell_key(plant, cell, Channel::Assign)).await.map_err(zerr)?;
-    let acks = session.declare_subscriber(proto::cell_key(plant, cell, Channel::ResultAck)).await.map_err(zerr)?;
-    let announces = session.declare_subscriber(proto::bundle_announce_key(&config.tool_type)).await.map_err(zerr)?;
+    let _token = session
+        .liveliness()
+        .declare_token(proto::cell_key(plant, cell, Channel::Alive))
+        .await
+        .map_err(zerr)?;
+    let assign =
+        session.declare_queryable(proto::cell_key(plant, cell, Channel::Assign)).await.map_err(zerr)?;
+    let acks =
+        session.declare_subscriber(proto::cell_key(plant, cell, Channel::ResultAck)).await.map_err(zerr)?;
+    let announces =
+        session.declare_subscriber(proto::bundle_announce_key(&config.tool_type)).await.map_err(zerr)?;
     let status_key = proto::cell_key(plant, cell, Channel::Status);
     let result_key = proto::cell_key(plant, cell, Channel::Result);
     let learning_key = proto::cell_key(plant, cell, Channel::Learning);
@@ -461,9 +493,13 @@ where
     {
         let queued = lock(&shared.state).queued_keys();
         let req = ReconcileRequest { proto: PROTO_VERSION, plant: plant.into(), cell: cell.into(), queued };
-        let reply =
-            get_first(&session, &proto::coord_key(CoordEndpoint::Reconcile), Some(proto::encode(&req)), config.reconcile_timeout)
-                .await;
+        let reply = get_first(
+            &session,
+            &proto::coord_key(CoordEndpoint::Reconcile),
+            Some(proto::encode(&req)),
+            config.reconcile_timeout,
+        )
+        .await;
         if let Some(r) = reply.and_then(|b| proto::decode::<ReconcileReply>(&b).ok()) {
             let mut s = lock(&shared.state);
             for key in r.cancel {

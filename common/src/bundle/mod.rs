@@ -123,7 +123,11 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 impl SignedBundle {
     /// Serialises `payload` canonically and builds an unsigned envelope (see [`SignedBundle::sign`]).
-    pub fn unsigned<P: BundlePayload>(payload: &P, spec: &BundleSpec, key_id: &str) -> Result<Self, BundleError> {
+    pub fn unsigned<P: BundlePayload>(
+        payload: &P,
+        spec: &BundleSpec,
+        key_id: &str,
+    ) -> Result<Self, BundleError> {
         payload.validate().map_err(BundleError::PayloadInvalid)?;
         let text = serde_json::to_string(payload).map_err(|e| BundleError::Malformed(e.to_string()))?;
         Ok(Self::from_payload_text(text, P::PAYLOAD_TYPE, spec, key_id))
@@ -145,7 +149,11 @@ impl SignedBundle {
     }
 
     /// Validates, serialises and signs a payload.
-    pub fn create<P: BundlePayload>(payload: &P, spec: &BundleSpec, key: &SigningKey) -> Result<Self, BundleError> {
+    pub fn create<P: BundlePayload>(
+        payload: &P,
+        spec: &BundleSpec,
+        key: &SigningKey,
+    ) -> Result<Self, BundleError> {
         let mut bundle = Self::unsigned(payload, spec, &key_id(&key.verifying_key()))?;
         bundle.sign(key);
         Ok(bundle)
@@ -173,7 +181,8 @@ impl SignedBundle {
         if m.key_id != pinned_id {
             return Err(BundleError::WrongKey { found: m.key_id.clone(), pinned: pinned_id });
         }
-        let raw = hex::decode(signature_hex).map_err(|e| BundleError::BadSignature(format!("not hex: {e}")))?;
+        let raw =
+            hex::decode(signature_hex).map_err(|e| BundleError::BadSignature(format!("not hex: {e}")))?;
         let raw: [u8; 64] = raw
             .try_into()
             .map_err(|v: Vec<u8>| BundleError::BadSignature(format!("{} bytes, expected 64", v.len())))?;
@@ -202,7 +211,10 @@ impl SignedBundle {
         self.check_signature(pinned)?;
         let m = &self.manifest;
         if m.tool_type != tool_type {
-            return Err(BundleError::WrongToolType { found: m.tool_type.clone(), expected: tool_type.to_string() });
+            return Err(BundleError::WrongToolType {
+                found: m.tool_type.clone(),
+                expected: tool_type.to_string(),
+            });
         }
         if let Some(current) = current_version {
             if m.version <= current {
@@ -216,10 +228,13 @@ impl SignedBundle {
             return Err(BundleError::NotYetValid { created_unix_s: m.created_unix_s, now_unix_s });
         }
         if m.payload_type != P::PAYLOAD_TYPE {
-            return Err(BundleError::WrongPayloadType { found: m.payload_type.clone(), expected: P::PAYLOAD_TYPE.into() });
+            return Err(BundleError::WrongPayloadType {
+                found: m.payload_type.clone(),
+                expected: P::PAYLOAD_TYPE.into(),
+            });
         }
-        let payload: P =
-            serde_json::from_str(&self.payload).map_err(|e| BundleError::PayloadInvalid(format!("does not parse: {e}")))?;
+        let payload: P = serde_json::from_str(&self.payload)
+            .map_err(|e| BundleError::PayloadInvalid(format!("does not parse: {e}")))?;
         payload.validate().map_err(BundleError::PayloadInvalid)?;
         Ok(VerifiedBundle { manifest: m.clone(), payload })
     }
@@ -251,7 +266,8 @@ pub fn parse_signing_key(text: &str) -> Result<SigningKey, BundleError> {
 
 /// Parses a public-key file's text: the 32-byte ed25519 public key in hex.
 pub fn parse_verifying_key(text: &str) -> Result<VerifyingKey, BundleError> {
-    VerifyingKey::from_bytes(&key_hex(text)?).map_err(|e| BundleError::BadKey(format!("not a curve point: {e}")))
+    VerifyingKey::from_bytes(&key_hex(text)?)
+        .map_err(|e| BundleError::BadKey(format!("not a curve point: {e}")))
 }
 
 /// The text of a signing-key file for `key` (inverse of [`parse_signing_key`]).
@@ -284,7 +300,8 @@ mod tests {
                 return Err("a has a non-finite entry".into());
             }
             // Eigenvalues of a 2x2 from trace and determinant.
-            let (t, d) = (self.a[0][0] + self.a[1][1], self.a[0][0] * self.a[1][1] - self.a[0][1] * self.a[1][0]);
+            let (t, d) =
+                (self.a[0][0] + self.a[1][1], self.a[0][0] * self.a[1][1] - self.a[0][1] * self.a[1][0]);
             let disc = t * t / 4.0 - d;
             let rho = if disc >= 0.0 { (t / 2.0).abs() + disc.sqrt() } else { d.sqrt() };
             if rho >= 1.0 {
@@ -322,7 +339,9 @@ mod tests {
         let k = key(7);
         let pinned = k.verifying_key();
         let good = SignedBundle::create(&stable(), &spec(3), &k).unwrap();
-        let check = |b: &SignedBundle, cur: Option<u64>, tool: &str, now: i64| b.verify::<Closed>(&pinned, cur, tool, now);
+        let check = |b: &SignedBundle, cur: Option<u64>, tool: &str, now: i64| {
+            b.verify::<Closed>(&pinned, cur, tool, now)
+        };
 
         let mut unsigned = good.clone();
         unsigned.signature = None;
@@ -346,8 +365,14 @@ mod tests {
         tampered.payload = tampered.payload.replace("0.9", "0.8");
         assert!(matches!(check(&tampered, None, "sponge-a", 1_500), Err(BundleError::DigestMismatch { .. })));
 
-        assert_eq!(check(&good, Some(3), "sponge-a", 1_500), Err(BundleError::Stale { version: 3, current: 3 }));
-        assert_eq!(check(&good, Some(5), "sponge-a", 1_500), Err(BundleError::Stale { version: 3, current: 5 }));
+        assert_eq!(
+            check(&good, Some(3), "sponge-a", 1_500),
+            Err(BundleError::Stale { version: 3, current: 3 })
+        );
+        assert_eq!(
+            check(&good, Some(5), "sponge-a", 1_500),
+            Err(BundleError::Stale { version: 3, current: 5 })
+        );
         assert!(matches!(check(&good, None, "brush-b", 1_500), Err(BundleError::WrongToolType { .. })));
         assert_eq!(
             check(&good, None, "sponge-a", 2_000),

@@ -34,11 +34,13 @@ async fn main() -> anyhow::Result<()> {
     let mut config = CoordinatorConfig::default();
     if let Some(p) = &args.signing_key {
         let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        config.signing_key = Some(parse_signing_key(&text).with_context(|| format!("parsing {}", p.display()))?);
+        config.signing_key =
+            Some(parse_signing_key(&text).with_context(|| format!("parsing {}", p.display()))?);
     }
     if let Some(p) = &args.publish_key {
         let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        config.publish_key = Some(parse_verifying_key(&text).with_context(|| format!("parsing {}", p.display()))?);
+        config.publish_key =
+            Some(parse_verifying_key(&text).with_context(|| format!("parsing {}", p.display()))?);
     }
     let store = Store::open(&args.db).with_context(|| format!("opening {}", args.db.display()))?;
     let session = net::open_peer(&args.listen, &args.connect).await?;

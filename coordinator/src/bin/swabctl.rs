@@ -6,9 +6,9 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use swab_common::proto::{
-    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint, DispatchRoundReply,
-    DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery, ResultsReply, Site, SiteSelection,
-    PROTO_VERSION,
+    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
+    DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery,
+    ResultsReply, Site, SiteSelection, PROTO_VERSION,
 };
 use swab_coordinator::net;
 
@@ -77,9 +77,16 @@ enum RoundCmd {
 enum BundlesCmd {
     List,
     /// Store a signed envelope file.
-    Publish { file: PathBuf },
-    Promote { tool: String, version: u64 },
-    Rollback { tool: String },
+    Publish {
+        file: PathBuf,
+    },
+    Promote {
+        tool: String,
+        version: u64,
+    },
+    Rollback {
+        tool: String,
+    },
 }
 
 async fn call<T: serde::de::DeserializeOwned>(
@@ -113,17 +120,23 @@ fn read_json(path: &PathBuf) -> anyhow::Result<serde_json::Value> {
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let session = net::open_peer(&[], &[args.connect.clone()]).await?;
+    let session = net::open_peer(&[], std::slice::from_ref(&args.connect)).await?;
     match args.cmd {
-        Cmd::Round { cmd: RoundCmd::Dispatch { plant, zone, sites_file, tool, force_n, plan_file, round_id } } => {
+        Cmd::Round {
+            cmd: RoundCmd::Dispatch { plant, zone, sites_file, tool, force_n, plan_file, round_id },
+        } => {
             let selection = match (zone, sites_file) {
                 (Some(zone), _) => SiteSelection::Zone { zone },
-                (None, Some(f)) => SiteSelection::Sites { sites: serde_json::from_value::<Vec<Site>>(read_json(&f)?)? },
+                (None, Some(f)) => {
+                    SiteSelection::Sites { sites: serde_json::from_value::<Vec<Site>>(read_json(&f)?)? }
+                }
                 (None, None) => SiteSelection::All,
             };
             let plan = match plan_file {
                 Some(f) => read_json(&f)?,
-                None => serde_json::json!({"kind": "zigzag", "width_mm": 100.0, "height_mm": 100.0, "legs": 5}),
+                None => {
+                    serde_json::json!({"kind": "zigzag", "width_mm": 100.0, "height_mm": 100.0, "legs": 5})
+                }
             };
             let req = DispatchRoundRequest {
                 proto: PROTO_VERSION,
@@ -142,7 +155,10 @@ async fn main() -> anyhow::Result<()> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
-                println!("{:<12} {:<12} {:<5} {:<10} {:>5} {:>6} {:>7}  refusal", "plant", "cell", "live", "state", "queue", "outbox", "bundle");
+                println!(
+                    "{:<12} {:<12} {:<5} {:<10} {:>5} {:>6} {:>7}  refusal",
+                    "plant", "cell", "live", "state", "queue", "outbox", "bundle"
+                );
                 for c in &s.cells {
                     let st = c.last_status.as_ref();
                     let state = st.map(|s| match &s.state {
@@ -158,22 +174,45 @@ async fn main() -> anyhow::Result<()> {
                         state.unwrap_or_else(|| "-".into()),
                         st.map(|s| s.queue_len).unwrap_or(0),
                         st.map(|s| s.outbox_len).unwrap_or(0),
-                        st.and_then(|s| s.bundle.as_ref()).map(|b| format!("v{}", b.version)).unwrap_or_else(|| "-".into()),
-                        st.and_then(|s| s.bundle_refusal.as_ref()).map(|r| r.reason.clone()).unwrap_or_default()
+                        st.and_then(|s| s.bundle.as_ref())
+                            .map(|b| format!("v{}", b.version))
+                            .unwrap_or_else(|| "-".into()),
+                        st.and_then(|s| s.bundle_refusal.as_ref())
+                            .map(|r| r.reason.clone())
+                            .unwrap_or_default()
                     );
                 }
                 println!("pending tasks: {}; current bundles: {:?}", s.pending_tasks, s.current_bundles);
             }
         }
         Cmd::Results { round, csv, json } => {
-            let r: ResultsReply =
-                call(&session, CoordEndpoint::Results, proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round })).await?;
+            let r: ResultsReply = call(
+                &session,
+                CoordEndpoint::Results,
+                proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round }),
+            )
+            .await?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r.results)?);
                 return Ok(());
             }
             let sep = if csv { "," } else { " " };
-            let header = ["task", "attempt", "plant", "cell", "site", "sample", "outcome", "coverage_pct", "force_rmse_n", "centroid_mm", "fuzzy_en", "duration_s", "bundle", "superseded"];
+            let header = [
+                "task",
+                "attempt",
+                "plant",
+                "cell",
+                "site",
+                "sample",
+                "outcome",
+                "coverage_pct",
+                "force_rmse_n",
+                "centroid_mm",
+                "fuzzy_en",
+                "duration_s",
+                "bundle",
+                "superseded",
+            ];
             println!("{}", header.join(sep));
             for s in &r.results {
                 let x = &s.report;
@@ -212,7 +251,13 @@ async fn main() -> anyhow::Result<()> {
             let req = BundleCommandRequest { proto: PROTO_VERSION, command };
             let r: BundleCommandReply = call(&session, CoordEndpoint::Bundles, proto::encode(&req)).await?;
             for b in r.bundles {
-                println!("{} v{} {} {}", b.tool_type, b.version, &b.payload_sha256[..12.min(b.payload_sha256.len())], if b.current { "CURRENT" } else { "" });
+                println!(
+                    "{} v{} {} {}",
+                    b.tool_type,
+                    b.version,
+                    &b.payload_sha256[..12.min(b.payload_sha256.len())],
+                    if b.current { "CURRENT" } else { "" }
+                );
             }
         }
     }
