@@ -4,6 +4,7 @@
 pub mod cell;
 pub mod drivers;
 pub mod experiments;
+pub mod fleet;
 pub mod hal;
 pub mod identify;
 pub mod sim;

@@ -12,6 +12,7 @@
 //!
 //! Every module has its own precise error enum; [`Error`] gathers them for callers that mix modules.
 
+pub mod bundle;
 pub mod contact;
 pub mod control;
 pub mod error;
@@ -19,5 +20,6 @@ pub mod koopman;
 pub mod linalg;
 pub mod models;
 pub mod plan;
+pub mod proto;
 
 pub use error::Error;
