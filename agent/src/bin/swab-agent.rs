@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use swab_agent::experiments::{write_suite, SuiteConfig};
 use swab_agent::sim::characterize::{write_characterization, CharacterizeOptions};
 use swab_agent::sim::SimConfig;
 
@@ -21,6 +22,15 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// The paper's experiments on the simulated cell: metrics.json, tables.md and SVG plots in DIR.
+    Experiments {
+        /// Output directory (created).
+        #[arg(long)]
+        out: PathBuf,
+        /// Simulation config as JSON (defaults when omitted).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -36,19 +46,30 @@ enum SimCommand {
     },
 }
 
+fn sim_config(path: Option<PathBuf>) -> anyhow::Result<SimConfig> {
+    Ok(match path {
+        Some(path) => {
+            let text =
+                std::fs::read_to_string(&path).with_context(|| format!("reading sim config {}", path.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("parsing sim config {}", path.display()))?
+        }
+        None => SimConfig::default(),
+    })
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Experiments { out, config } => {
+            let cfg = sim_config(config)?;
+            let (result, files) = write_suite(&cfg, &SuiteConfig::default(), &out)?;
+            println!("wrote {}, {} and {} plots", files.metrics.display(), files.tables.display(), files.plots.len());
+            for t in &result.metrics.targets {
+                println!("{} {}: {}", if t.pass { "PASS" } else { "MISS" }, t.target, t.measured);
+            }
+        }
         Command::Sim { command: SimCommand::Characterize { out, config } } => {
-            let cfg: SimConfig = match config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(&path)
-                        .with_context(|| format!("reading sim config {}", path.display()))?;
-                    serde_json::from_str(&text)
-                        .with_context(|| format!("parsing sim config {}", path.display()))?
-                }
-                None => SimConfig::default(),
-            };
+            let cfg = sim_config(config)?;
             let (files, summary) = write_characterization(&cfg, &CharacterizeOptions::default(), &out)?;
             println!("wrote {}, {}, {}", files.csv.display(), files.svg.display(), files.summary.display());
             println!(

@@ -1,0 +1,157 @@
+//! The paper's experiments reproduced on the simulated cell (`swab-agent experiments --out DIR`):
+//! the observables comparison, force tracking (SA-KLQR vs PID vs SMC), centroid regulation off and on over a
+//! full zigzag, the wet-sponge prediction and the sensor characterisation. Writes `metrics.json`, Markdown
+//! tables and SVG plots. Every number is measured in the run; nothing is copied from the paper, and the
+//! paper's targets are checked against the measured numbers ([`report::targets`]).
+
+pub mod centroid;
+pub mod observables;
+pub mod plots;
+pub mod report;
+pub mod tracking;
+pub mod wet;
+
+use crate::cell::force::ForceLaw;
+use crate::cell::rt::{run_to_completion, RtStats};
+use crate::cell::safety::SafetyConfig;
+use crate::cell::swab::{Motion, SwabConfig, SwabOutcome, SwabTask};
+use crate::hal::secs_to_nanos;
+use crate::identify::{identify, IdentifyConfig, IdentifyError, Identified};
+use crate::sim::{SimCell, SimConfig, SimCounters};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use swab_common::plan::{ZigzagPlan, ZigzagSpec};
+
+pub use centroid::{centroid_regulation, CentroidRow, CentroidStudy};
+pub use observables::{observables_study, ObservableRow, ObservablesConfig};
+pub use report::{targets, Metrics, TargetCheck};
+pub use tracking::{force_tracking, law, paper_cases, tune_baselines, TrackingCase, TrackingRow, TuningRow};
+pub use wet::{wet_sponge, WetConfig, WetSponge};
+
+/// Errors of the experiments.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    #[error("identification: {0}")]
+    Identify(#[from] IdentifyError),
+    #[error("simulated cell: {0}")]
+    Sim(#[from] crate::sim::SimError),
+    #[error("koopman: {0}")]
+    Koopman(#[from] swab_common::koopman::KoopmanError),
+    #[error("zigzag plan: {0}")]
+    Plan(String),
+    #[error("invalid parameter {name}: {reason}")]
+    InvalidParameter { name: &'static str, reason: String },
+    #[error("{what} {index} has {samples} samples, too few to split into training and held-out parts")]
+    TooShort { what: &'static str, index: usize, samples: usize },
+    #[error("writing {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("serialising metrics: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("plotting {path}: {message}")]
+    Plot { path: String, message: String },
+}
+
+/// Runs one swab on a fresh simulated cell; returns the outcome and the cell's event counters (tool
+/// distortion events and the like), read after the swab.
+pub fn run_swab(
+    sim: &SimConfig,
+    ident: &Identified,
+    law: ForceLaw,
+    cfg: SwabConfig,
+    motion: Motion,
+) -> Result<(SwabOutcome, SimCounters), ExperimentError> {
+    let mut cell = SimCell::new(sim.clone())?;
+    let period = secs_to_nanos(sim.control_period_s);
+    let geometry = *cell.geometry();
+    let mut task =
+        SwabTask::new(cfg, motion, law, ident.calibration.clone(), geometry, SafetyConfig::default(), period)
+            .with_pad_origin(sim.site.pad_origin_m);
+    let out = run_to_completion(&mut cell, &mut task, period, &AtomicBool::new(false), &RtStats::default());
+    Ok((out, cell.counters()))
+}
+
+/// The default full-site zigzag of the experiments.
+pub fn default_plan() -> Result<ZigzagPlan, ExperimentError> {
+    ZigzagPlan::new(ZigzagSpec::default()).map_err(|e| ExperimentError::Plan(e.to_string()))
+}
+
+/// How much of the suite to run.
+#[derive(Debug, Clone)]
+pub struct SuiteConfig {
+    pub identify: IdentifyConfig,
+    pub observables: ObservablesConfig,
+    pub tracking_cases: Vec<TrackingCase>,
+    pub tuning_scales: Vec<f64>,
+    /// The zigzag of the centroid-regulation study.
+    pub plan: ZigzagSpec,
+    pub wet: WetConfig,
+    /// Run the sensor characterisation (writes its own files).
+    pub characterize: bool,
+}
+
+impl Default for SuiteConfig {
+    /// The full suite as the paper runs it.
+    fn default() -> Self {
+        Self {
+            identify: IdentifyConfig::default(),
+            observables: ObservablesConfig::default(),
+            tracking_cases: paper_cases(),
+            tuning_scales: tracking::TUNING_SCALES.to_vec(),
+            plan: ZigzagSpec::default(),
+            wet: WetConfig::default(),
+            characterize: true,
+        }
+    }
+}
+
+/// Everything the suite measured, before it is written.
+pub struct SuiteResult {
+    pub metrics: Metrics,
+    pub traces: Vec<tracking::TrackingTrace>,
+    pub centroid: CentroidStudy,
+}
+
+/// Runs every experiment on the simulated cell `sim`.
+pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
+    let mut ident = identify(sim, &cfg.identify)?;
+    let observables = observables_study(&ident.runs, &cfg.observables)?;
+    let tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
+    let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
+    let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
+    let centroid = centroid_regulation(sim, &ident, &plan)?;
+    let wet = wet_sponge(sim, &ident, &cfg.identify, &cfg.observables, &cfg.wet)?;
+    let metrics = Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, &centroid, wet);
+    Ok(SuiteResult { metrics, traces, centroid })
+}
+
+/// Files the suite wrote.
+#[derive(Debug, Clone)]
+pub struct SuiteFiles {
+    pub metrics: PathBuf,
+    pub tables: PathBuf,
+    pub plots: Vec<PathBuf>,
+}
+
+/// Runs the suite and writes `metrics.json`, `tables.md`, the SVG plots and (unless disabled) the sensor
+/// characterisation files into `dir` (created).
+pub fn write_suite(sim: &SimConfig, cfg: &SuiteConfig, dir: &Path) -> Result<(SuiteResult, SuiteFiles), ExperimentError> {
+    std::fs::create_dir_all(dir).map_err(|source| ExperimentError::Io { path: dir.display().to_string(), source })?;
+    let mut result = run_suite(sim, cfg)?;
+    let mut plots = Vec::new();
+    if cfg.characterize {
+        let (files, summary) =
+            crate::sim::characterize::write_characterization(sim, &Default::default(), dir)?;
+        result.metrics.characterization = Some(report::Characterization::new(summary, &files));
+        plots.push(files.svg);
+    }
+    plots.extend(plots::tracking_plots(&result.traces, dir)?);
+    plots.extend(plots::observables_plot(&result.metrics.observables, dir)?);
+    plots.extend(plots::centroid_plot(&result.centroid, dir)?);
+    let metrics = dir.join("metrics.json");
+    let json = serde_json::to_string_pretty(&result.metrics)?;
+    std::fs::write(&metrics, json).map_err(|source| ExperimentError::Io { path: metrics.display().to_string(), source })?;
+    let tables = dir.join("tables.md");
+    std::fs::write(&tables, report::tables_md(&result.metrics))
+        .map_err(|source| ExperimentError::Io { path: tables.display().to_string(), source })?;
+    Ok((result, SuiteFiles { metrics, tables, plots }))
+}

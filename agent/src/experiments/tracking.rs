@@ -1,0 +1,197 @@
+//! Experiment 2, force tracking: SA-KLQR against PID and SMC on sine and triangle references, and the
+//! fair fine-tuning of the baselines (one gain scale per controller on a separate tuning reference).
+
+use super::{run_swab, ExperimentError};
+use crate::cell::force::ForceLaw;
+use crate::cell::swab::{ForceReference, Motion, Phase, SwabConfig};
+use crate::identify::{baseline_laws, saklqr_law, Identified};
+use crate::sim::SimConfig;
+use serde::Serialize;
+
+/// One force-tracking case.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackingRow {
+    pub controller: String,
+    pub reference: String,
+    pub frequency_hz: f64,
+    pub max_ae_n: f64,
+    pub rmse_n: f64,
+    pub mae_n: f64,
+    pub complete: bool,
+    pub fault: Option<String>,
+}
+
+/// F0 of the tracking references: F0 + 10 N (wave + 1) / 2 spans 2..12 N, inside the default tool's elastic
+/// range (its handle distorts past ~14 N of contact force at default stiffness).
+pub const TRACKING_F0_N: f64 = 2.0;
+pub const TRACKING_AMP_N: f64 = 10.0;
+
+/// The controllers compared, by their metrics names.
+pub const CONTROLLERS: [&str; 3] = ["sa-klqr", "pid", "smc"];
+
+/// The force law of a controller name.
+pub fn law(ident: &Identified, controller: &str) -> Result<ForceLaw, ExperimentError> {
+    let (pid, smc) = baseline_laws(&ident.pid, &ident.smc)?;
+    match controller {
+        "sa-klqr" => Ok(saklqr_law(&ident.models)?),
+        "pid" => Ok(pid),
+        "smc" => Ok(smc),
+        other => Err(ExperimentError::InvalidParameter { name: "controller", reason: format!("unknown controller {other:?}") }),
+    }
+}
+
+/// One tracking case: a reference shape at a frequency.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TrackingCase {
+    pub shape: Shape,
+    pub hz: f64,
+}
+
+/// Reference shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Shape {
+    Sine,
+    Triangle,
+}
+
+impl Shape {
+    pub fn name(self) -> &'static str {
+        match self {
+            Shape::Sine => "sine",
+            Shape::Triangle => "triangle",
+        }
+    }
+}
+
+impl TrackingCase {
+    /// The paper's reference F0 + 10 N (wave + 1) / 2.
+    pub fn reference(&self) -> ForceReference {
+        match self.shape {
+            Shape::Sine => ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: self.hz },
+            Shape::Triangle => ForceReference::Triangle { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: self.hz },
+        }
+    }
+}
+
+/// The paper's four cases: sine and triangle at 0.5 Hz and 2 Hz.
+pub fn paper_cases() -> Vec<TrackingCase> {
+    let mut v = Vec::new();
+    for hz in [0.5, 2.0] {
+        for shape in [Shape::Sine, Shape::Triangle] {
+            v.push(TrackingCase { shape, hz });
+        }
+    }
+    v
+}
+
+/// Measured and reference force over the tracking phase of one case (for the plots).
+#[derive(Debug, Clone)]
+pub struct TrackingTrace {
+    pub controller: String,
+    pub case: TrackingCase,
+    /// (time since tracking began s, measured N, reference N).
+    pub samples: Vec<(f64, f64, f64)>,
+}
+
+/// Force tracking: two full cycles of each case's reference, after alignment to its start value, for
+/// every controller. Returns the table rows and the traces.
+pub fn force_tracking(
+    sim: &SimConfig,
+    ident: &Identified,
+    cases: &[TrackingCase],
+) -> Result<(Vec<TrackingRow>, Vec<TrackingTrace>), ExperimentError> {
+    let mut rows = Vec::new();
+    let mut traces = Vec::new();
+    for case in cases {
+        for controller in CONTROLLERS {
+            let motion = Motion::Hold { duration_s: 2.0 / case.hz, reference: case.reference() };
+            let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
+            let (out, _) = run_swab(sim, ident, law(ident, controller)?, cfg, motion)?;
+            let track: Vec<_> = out.trace.iter().filter(|r| r.phase == Phase::Track).collect();
+            let t0 = track.first().map_or(0.0, |r| r.t_s);
+            traces.push(TrackingTrace {
+                controller: controller.into(),
+                case: *case,
+                samples: track.iter().map(|r| (r.t_s - t0, r.force_n, r.force_ref_n)).collect(),
+            });
+            rows.push(TrackingRow {
+                controller: controller.into(),
+                reference: case.shape.name().into(),
+                frequency_hz: case.hz,
+                max_ae_n: out.metrics.force_max_ae_n,
+                rmse_n: out.metrics.force_rmse_n,
+                mae_n: out.metrics.force_mae_n,
+                complete: out.complete(),
+                fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
+            });
+        }
+    }
+    Ok((rows, traces))
+}
+
+/// One candidate of the baseline fine-tuning.
+#[derive(Debug, Clone, Serialize)]
+pub struct TuningRow {
+    pub controller: String,
+    pub gain_scale: f64,
+    pub rmse_n: f64,
+    pub complete: bool,
+    /// Why the run stopped, when it did not complete.
+    pub fault: Option<String>,
+}
+
+/// The tuning reference: a 1 Hz sine over the same 2..12 N span, distinct from the test references.
+pub fn tuning_reference() -> ForceReference {
+    ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: 1.0 }
+}
+
+/// The gain scales of the baseline fine-tuning (halvings from 2x the starting gains).
+pub const TUNING_SCALES: [f64; 8] = [2.0, 1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625];
+
+/// Fine-tunes the baselines after their model-free starting points (PID: Ziegler–Nichols from the relay;
+/// SMC: the nominal model fitted to the identification data), as the paper does: every gain of a controller
+/// is scaled by one factor from the same grid, on the same tuning run, and the scale with the lowest RMSE
+/// that completes is kept. Returns the tuned identification and the tuning log.
+pub fn tune_baselines(sim: &SimConfig, ident: &mut Identified, scales: &[f64]) -> Result<Vec<TuningRow>, ExperimentError> {
+    let mut log = Vec::new();
+    let cfg = || SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
+    let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };
+    let (pid0, smc0) = (ident.pid, ident.smc);
+    let mut best_pid = (f64::INFINITY, pid0);
+    let mut best_smc = (f64::INFINITY, smc0);
+    for &s in scales {
+        let mut p = pid0;
+        p.gains.kp *= s;
+        p.gains.ki *= s;
+        p.gains.kd *= s;
+        let mut m = smc0;
+        m.k1 *= s;
+        m.k2 *= s;
+        m.k_s *= s;
+        m.epsilon *= s;
+        let (pl, ml) = baseline_laws(&p, &m)?;
+        for (name, law) in [("pid", pl), ("smc", ml)] {
+            let (out, _) = run_swab(sim, ident, law, cfg(), motion.clone())?;
+            let rmse = out.metrics.force_rmse_n;
+            log.push(TuningRow {
+                controller: name.into(),
+                gain_scale: s,
+                rmse_n: rmse,
+                complete: out.complete(),
+                fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
+            });
+            if out.complete() {
+                if name == "pid" && rmse < best_pid.0 {
+                    best_pid = (rmse, p);
+                }
+                if name == "smc" && rmse < best_smc.0 {
+                    best_smc = (rmse, m);
+                }
+            }
+        }
+    }
+    ident.pid = best_pid.1;
+    ident.smc = best_smc.1;
+    Ok(log)
+}

@@ -1,0 +1,95 @@
+//! Experiment 4, the wet-sponge prediction: the combined-lifting model identified on a wet sponge predicts
+//! the FSR force on held-out wet runs it never saw — other force levels, another noise seed, and a splash
+//! (a [`FaultKind::WetnessJump`]) during the excitation.
+
+use super::observables::{fit_combined, pooled_force_metrics, split_runs, ObservablesConfig};
+use super::ExperimentError;
+use crate::identify::{excite, IdentifyConfig, Identified};
+use crate::sim::{FaultEvent, FaultKind, SimConfig};
+use serde::Serialize;
+
+/// Settings of the wet-sponge study.
+#[derive(Debug, Clone, Serialize)]
+pub struct WetConfig {
+    /// Initial wetness of the training and held-out runs (identification runs up to 0.7).
+    pub wetness: f64,
+    /// Force levels of the training runs (their first part trains; the identification split applies).
+    pub train_forces_n: Vec<f64>,
+    /// Force levels of the held-out runs (between the training levels).
+    pub test_forces_n: Vec<f64>,
+    /// The splash on the held-out runs: simulated time (s since the cell started; the press before the
+    /// excitation takes ~8.5 s, so 12 s falls inside the 8 s excitation) and wetness rise.
+    pub jump_at_s: f64,
+    pub jump_delta: f64,
+    /// Seed offset of the held-out runs (a different noise stream from training).
+    pub test_seed: u64,
+}
+
+impl Default for WetConfig {
+    fn default() -> Self {
+        Self {
+            wetness: 0.9,
+            train_forces_n: vec![2.5, 4.5, 6.5, 8.5, 10.5, 12.5],
+            test_forces_n: vec![3.5, 7.5, 11.5],
+            jump_at_s: 12.0,
+            jump_delta: 0.08,
+            test_seed: 1000,
+        }
+    }
+}
+
+/// The wet model's held-out force prediction (n-step, the observables horizon).
+#[derive(Debug, Clone, Serialize)]
+pub struct WetSponge {
+    /// Mean squared error, N^2.
+    pub mse: f64,
+    pub r2: f64,
+    /// Mean absolute error, N.
+    pub mae: f64,
+    pub horizon: usize,
+    pub samples: usize,
+    /// The same model's one-step scores.
+    pub one_step_mse: f64,
+    pub one_step_r2: f64,
+    pub one_step_mae: f64,
+}
+
+/// Identifies the combined-lifting model on wet-sponge excitation runs and scores it on held-out wet runs.
+pub fn wet_sponge(
+    sim: &SimConfig,
+    ident: &Identified,
+    icfg: &IdentifyConfig,
+    ocfg: &ObservablesConfig,
+    cfg: &WetConfig,
+) -> Result<WetSponge, ExperimentError> {
+    if !(cfg.wetness.is_finite() && (0.0..=1.0).contains(&cfg.wetness)) {
+        return Err(ExperimentError::InvalidParameter { name: "wetness", reason: format!("{} is not in [0, 1]", cfg.wetness) });
+    }
+    let mut train_runs = Vec::new();
+    for (i, &f) in cfg.train_forces_n.iter().enumerate() {
+        train_runs.push(excite(sim, &ident.calibration, f, cfg.wetness, icfg, icfg.seed.wrapping_add(100 + i as u64))?);
+    }
+    // The whole of each training run trains (a tiny held-out fraction only satisfies the splitter).
+    let (train, _) = split_runs(&train_runs, 0.01)?;
+    let model = fit_combined(&train, ocfg)?;
+    let mut wet_sim = sim.clone();
+    wet_sim.faults.push(FaultEvent::new(cfg.jump_at_s, FaultKind::WetnessJump { delta: cfg.jump_delta }));
+    let mut test = Vec::new();
+    for (i, &f) in cfg.test_forces_n.iter().enumerate() {
+        let run = excite(&wet_sim, &ident.calibration, f, cfg.wetness, icfg, cfg.test_seed.wrapping_add(i as u64))?;
+        let (x, u) = run.states_inputs();
+        test.push((x, u));
+    }
+    let n = pooled_force_metrics(&model, &test, ocfg.horizon)?;
+    let one = pooled_force_metrics(&model, &test, 1)?;
+    Ok(WetSponge {
+        mse: n.rmse[0].powi(2),
+        r2: n.r2[0],
+        mae: n.mae[0],
+        horizon: ocfg.horizon,
+        samples: n.samples,
+        one_step_mse: one.rmse[0].powi(2),
+        one_step_r2: one.r2[0],
+        one_step_mae: one.mae[0],
+    })
+}
