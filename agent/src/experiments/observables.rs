@@ -45,7 +45,7 @@ impl Default for ObservablesConfig {
             fourier_harmonics: 2,
             // Standardised data span about +-3: one period of 8 keeps the first harmonic monotone over it.
             fourier_period: 8.0,
-            sindy_threshold: 1e-4,
+            sindy_threshold: 1e-3,
             tikhonov: 1e-8,
             seed: 7,
         }
@@ -58,7 +58,7 @@ pub struct ObservableRow {
     pub method: String,
     /// Lifted dimension.
     pub dim: usize,
-    /// n-step (the config's horizon) force prediction on held-out data: RMSE and MAE in N, R^2.
+    /// n-step (the config's horizon) force prediction on held-out data: RMSE and MAE in N, within-run R^2.
     pub rmse: f64,
     pub r2: f64,
     pub mae: f64,
@@ -95,23 +95,44 @@ pub fn split_runs(runs: &[ExcitationRun], holdout_fraction: f64) -> Result<(Vec<
     Ok((train, test))
 }
 
-/// Force predicted `horizon` steps ahead from every start of every segment, pooled: (pred, truth).
+/// Held-out force scores pooled over segments.
+#[derive(Debug, Clone, Copy)]
+pub struct ForceScore {
+    pub rmse: f64,
+    pub mae: f64,
+    /// Within-run R^2: 1 - sum SS_res / sum SS_tot with each segment's SS_tot about its own mean. Pooling
+    /// SS_tot about the global mean would credit every model with the spread between operating points
+    /// (2.5..12.5 N), which a constant-per-run predictor already explains.
+    pub r2: f64,
+    pub samples: usize,
+}
+
+/// The force predicted `horizon` steps ahead from every start of every segment, scored against the truth.
 pub fn pooled_force_metrics<P: Predictor>(
     model: &P,
     segments: &[Segment],
     horizon: usize,
-) -> Result<OutputMetrics, ExperimentError> {
+) -> Result<ForceScore, ExperimentError> {
     let mut out = vec![0.0; horizon * NX];
     let (mut pred, mut truth) = (Vec::new(), Vec::new());
+    let (mut ss_res, mut ss_tot) = (0.0, 0.0);
     for (x, u) in segments {
         let t = x.len() / NX;
+        let first = truth.len();
         for k in 0..t.saturating_sub(horizon) {
             model.rollout(&x[k * NX..(k + 1) * NX], &u[k..k + horizon], horizon, &mut out)?;
             pred.push(out[(horizon - 1) * NX]);
             truth.push(x[(k + horizon) * NX]);
         }
+        let seg = &truth[first..];
+        let mean = seg.iter().sum::<f64>() / seg.len().max(1) as f64;
+        ss_tot += seg.iter().map(|v| (v - mean).powi(2)).sum::<f64>();
+        ss_res += seg.iter().zip(&pred[first..]).map(|(t, p)| (t - p).powi(2)).sum::<f64>();
     }
-    Ok(OutputMetrics::from_predictions(&pred, &truth, 1)?)
+    // Checks finiteness and sizes, and gives RMSE and MAE.
+    let m = OutputMetrics::from_predictions(&pred, &truth, 1)?;
+    let r2 = if ss_tot > 0.0 { 1.0 - ss_res / ss_tot } else { 0.0 };
+    Ok(ForceScore { rmse: m.rmse[0], mae: m.mae[0], r2, samples: m.samples })
 }
 
 fn score<P: Predictor>(method: &str, dim: usize, model: &P, test: &[Segment], horizon: usize) -> Result<ObservableRow, ExperimentError> {
@@ -120,12 +141,12 @@ fn score<P: Predictor>(method: &str, dim: usize, model: &P, test: &[Segment], ho
     Ok(ObservableRow {
         method: method.into(),
         dim,
-        rmse: n.rmse[0],
-        r2: n.r2[0],
-        mae: n.mae[0],
-        one_step_rmse: one.rmse[0],
-        one_step_r2: one.r2[0],
-        one_step_mae: one.mae[0],
+        rmse: n.rmse,
+        r2: n.r2,
+        mae: n.mae,
+        one_step_rmse: one.rmse,
+        one_step_r2: one.r2,
+        one_step_mae: one.mae,
         samples: n.samples,
     })
 }

@@ -179,7 +179,8 @@ pub fn tables_md(m: &Metrics) -> String {
     let _ = writeln!(
         s,
         "\n## 1. Observables\n\nFSR force predicted {} cycles ({} ms at 500 Hz) ahead from every held-out start (n-step), \
-         pooled over the held-out last 25 % of every identification run; one-step scores beside. RMSE and MAE in N. \
+         pooled over the held-out last 25 % of every identification run; one-step scores beside. RMSE and MAE in N; R^2 is within-run (each run's variance about its own mean, so the \
+         spread between operating points does not inflate it). \
          `dim` is the lifted dimension (for SINDy: the nonzero coefficients kept).\n",
         m.observables_horizon,
         m.observables_horizon * 2

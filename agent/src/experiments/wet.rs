@@ -43,6 +43,7 @@ impl Default for WetConfig {
 pub struct WetSponge {
     /// Mean squared error, N^2.
     pub mse: f64,
+    /// Within-run R^2 (each run's variance about its own mean).
     pub r2: f64,
     /// Mean absolute error, N.
     pub mae: f64,
@@ -83,13 +84,13 @@ pub fn wet_sponge(
     let n = pooled_force_metrics(&model, &test, ocfg.horizon)?;
     let one = pooled_force_metrics(&model, &test, 1)?;
     Ok(WetSponge {
-        mse: n.rmse[0].powi(2),
-        r2: n.r2[0],
-        mae: n.mae[0],
+        mse: n.rmse.powi(2),
+        r2: n.r2,
+        mae: n.mae,
         horizon: ocfg.horizon,
         samples: n.samples,
-        one_step_mse: one.rmse[0].powi(2),
-        one_step_r2: one.r2[0],
-        one_step_mae: one.mae[0],
+        one_step_mse: one.rmse.powi(2),
+        one_step_r2: one.r2,
+        one_step_mae: one.mae,
     })
 }

@@ -1,0 +1,69 @@
+//! A reduced run of the experiment suite: shortened identification runs, the full observables study on
+//! them, one force-tracking case and the target checks. Asserts structure and sanity bounds that a broken
+//! pipeline fails (non-finite scores, a lifting that does not fit, SA-KLQR not completing).
+
+use swab_agent::experiments::tracking::{Shape, CONTROLLERS};
+use swab_agent::experiments::{
+    force_tracking, observables::METHODS, observables_study, targets, tune_baselines, ObservablesConfig, TrackingCase,
+};
+use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimConfig;
+
+#[test]
+fn reduced_suite_has_sane_numbers() {
+    let sim = SimConfig::default();
+    let mut icfg = IdentifyConfig::default();
+    icfg.forces_n = vec![4.5, 8.5, 12.5];
+    icfg.wetness = vec![0.25];
+    icfg.excitation_s = 3.0;
+    let mut ident = identify(&sim, &icfg).expect("identification on the default cell");
+    assert_eq!(ident.runs.len(), 3);
+
+    let ocfg = ObservablesConfig { horizon: 10, ..ObservablesConfig::default() };
+    let rows = observables_study(&ident.runs, &ocfg).expect("observables study");
+    let names: Vec<&str> = rows.iter().map(|r| r.method.as_str()).collect();
+    assert_eq!(names, METHODS);
+    for r in &rows {
+        assert!(r.rmse.is_finite() && r.mae.is_finite() && r.r2.is_finite(), "{r:?}");
+        assert!(r.mae <= r.rmse + 1e-12, "MAE cannot exceed RMSE: {r:?}");
+        // One step ahead at 500 Hz every lifting must track the force to well under 0.2 N (the FSR noise is
+        // ~0.03 N after calibration) and explain most of the within-run variance; a mis-wired lifting or a
+        // shifted target (predicting x_k instead of x_{k+1}) fails this.
+        assert!(r.one_step_rmse < 0.2, "{r:?}");
+        assert!((0.5..=1.0).contains(&r.one_step_r2), "{r:?}");
+        assert!((-1.0..=1.0).contains(&r.r2), "{r:?}");
+        assert!(r.samples > 100, "{r:?}");
+    }
+
+    let log = tune_baselines(&sim, &mut ident, &[1.0, 0.5]).expect("tuning");
+    assert_eq!(log.len(), 4, "one PID and one SMC run per scale");
+    let case = TrackingCase { shape: Shape::Sine, hz: 2.0 };
+    let (tracking, traces) = force_tracking(&sim, &ident, &[case]).expect("tracking");
+    assert_eq!(tracking.len(), CONTROLLERS.len());
+    assert_eq!(traces.len(), CONTROLLERS.len());
+    let k = tracking.iter().find(|r| r.controller == "sa-klqr").expect("sa-klqr row");
+    assert!(k.complete, "SA-KLQR must complete the 2 Hz sine: {k:?}");
+    // The reference spans 2..12 N: an error as large as the span means the loop did not track at all.
+    assert!(k.rmse_n.is_finite() && k.rmse_n < 5.0 && k.max_ae_n >= k.rmse_n && k.rmse_n >= k.mae_n, "{k:?}");
+    let trace = traces.iter().find(|t| t.controller == "sa-klqr").expect("sa-klqr trace");
+    // Two cycles at 2 Hz are 1 s of tracking at 500 Hz.
+    assert!((450..=550).contains(&trace.samples.len()), "{}", trace.samples.len());
+
+    let regulated = swab_agent::experiments::CentroidRow {
+        centroid_error_cm: 0.5,
+        coverage_pct: 98.0,
+        force_error_pct: 2.0,
+        completion_s: 90.0,
+        distortion_events: 0,
+        force_rmse_n: 0.2,
+        roll_corrections: 3,
+        complete: true,
+        fault: None,
+    };
+    let checks = targets(&rows, &tracking, &regulated);
+    // One observables check, two per tracking case, three centroid checks.
+    assert_eq!(checks.len(), 1 + 2 + 3);
+    assert!(checks[3..].iter().all(|c| c.pass), "the centroid row above meets every centroid target");
+    let bad = swab_agent::experiments::CentroidRow { coverage_pct: 96.9, ..regulated };
+    assert!(!targets(&rows, &tracking, &bad)[4].pass, "96.9 % coverage misses the 97 % target");
+}
