@@ -4,7 +4,8 @@
 
 use swab_agent::experiments::tracking::{Shape, CONTROLLERS};
 use swab_agent::experiments::{
-    force_tracking, observables::METHODS, observables_study, targets, tune_baselines, ObservablesConfig, TrackingCase,
+    force_tracking, observables::METHODS, observables_study, targets, tune_baselines, ObservablesConfig,
+    TrackingCase,
 };
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimConfig;

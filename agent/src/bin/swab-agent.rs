@@ -49,8 +49,8 @@ enum SimCommand {
 fn sim_config(path: Option<PathBuf>) -> anyhow::Result<SimConfig> {
     Ok(match path {
         Some(path) => {
-            let text =
-                std::fs::read_to_string(&path).with_context(|| format!("reading sim config {}", path.display()))?;
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading sim config {}", path.display()))?;
             serde_json::from_str(&text).with_context(|| format!("parsing sim config {}", path.display()))?
         }
         None => SimConfig::default(),
@@ -63,7 +63,12 @@ fn main() -> anyhow::Result<()> {
         Command::Experiments { out, config } => {
             let cfg = sim_config(config)?;
             let (result, files) = write_suite(&cfg, &SuiteConfig::default(), &out)?;
-            println!("wrote {}, {} and {} plots", files.metrics.display(), files.tables.display(), files.plots.len());
+            println!(
+                "wrote {}, {} and {} plots",
+                files.metrics.display(),
+                files.tables.display(),
+                files.plots.len()
+            );
             for t in &result.metrics.targets {
                 println!("{} {}: {}", if t.pass { "PASS" } else { "MISS" }, t.target, t.measured);
             }

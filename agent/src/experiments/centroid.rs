@@ -37,12 +37,17 @@ pub struct CentroidStudy {
 }
 
 /// Runs the zigzag `plan` with SA-KLQR, centroid regulation off then on.
-pub fn centroid_regulation(sim: &SimConfig, ident: &Identified, plan: &ZigzagPlan) -> Result<CentroidStudy, ExperimentError> {
+pub fn centroid_regulation(
+    sim: &SimConfig,
+    ident: &Identified,
+    plan: &ZigzagPlan,
+) -> Result<CentroidStudy, ExperimentError> {
     let mut rows = Vec::with_capacity(2);
     let mut series: [Vec<(f64, f64)>; 2] = [Vec::new(), Vec::new()];
     for (i, regulate) in [false, true].into_iter().enumerate() {
         let cfg = SwabConfig { centroid_regulation: regulate, ..SwabConfig::default() };
-        let (out, counters) = run_swab(sim, ident, law(ident, "sa-klqr")?, cfg, Motion::Zigzag(plan.clone()))?;
+        let (out, counters) =
+            run_swab(sim, ident, law(ident, "sa-klqr")?, cfg, Motion::Zigzag(plan.clone()))?;
         let track = out.trace.iter().filter(|r| r.phase == Phase::Track);
         let t0 = out.trace.iter().find(|r| r.phase == Phase::Track).map_or(0.0, |r| r.t_s);
         series[i] = track.filter_map(|r| r.centroid_error_m.map(|d| (r.t_s - t0, 100.0 * d))).collect();

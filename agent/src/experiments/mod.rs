@@ -16,7 +16,7 @@ use crate::cell::rt::{run_to_completion, RtStats};
 use crate::cell::safety::SafetyConfig;
 use crate::cell::swab::{Motion, SwabConfig, SwabOutcome, SwabTask};
 use crate::hal::secs_to_nanos;
-use crate::identify::{identify, IdentifyConfig, IdentifyError, Identified};
+use crate::identify::{identify, Identified, IdentifyConfig, IdentifyError};
 use crate::sim::{SimCell, SimConfig, SimCounters};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -120,7 +120,8 @@ pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, Expe
     let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
     let centroid = centroid_regulation(sim, &ident, &plan)?;
     let wet = wet_sponge(sim, &ident, &cfg.identify, &cfg.observables, &cfg.wet)?;
-    let metrics = Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, &centroid, wet);
+    let metrics =
+        Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, &centroid, wet);
     Ok(SuiteResult { metrics, traces, centroid })
 }
 
@@ -134,8 +135,13 @@ pub struct SuiteFiles {
 
 /// Runs the suite and writes `metrics.json`, `tables.md`, the SVG plots and (unless disabled) the sensor
 /// characterisation files into `dir` (created).
-pub fn write_suite(sim: &SimConfig, cfg: &SuiteConfig, dir: &Path) -> Result<(SuiteResult, SuiteFiles), ExperimentError> {
-    std::fs::create_dir_all(dir).map_err(|source| ExperimentError::Io { path: dir.display().to_string(), source })?;
+pub fn write_suite(
+    sim: &SimConfig,
+    cfg: &SuiteConfig,
+    dir: &Path,
+) -> Result<(SuiteResult, SuiteFiles), ExperimentError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|source| ExperimentError::Io { path: dir.display().to_string(), source })?;
     let mut result = run_suite(sim, cfg)?;
     let mut plots = Vec::new();
     if cfg.characterize {
@@ -149,7 +155,8 @@ pub fn write_suite(sim: &SimConfig, cfg: &SuiteConfig, dir: &Path) -> Result<(Su
     plots.extend(plots::centroid_plot(&result.centroid, dir)?);
     let metrics = dir.join("metrics.json");
     let json = serde_json::to_string_pretty(&result.metrics)?;
-    std::fs::write(&metrics, json).map_err(|source| ExperimentError::Io { path: metrics.display().to_string(), source })?;
+    std::fs::write(&metrics, json)
+        .map_err(|source| ExperimentError::Io { path: metrics.display().to_string(), source })?;
     let tables = dir.join("tables.md");
     std::fs::write(&tables, report::tables_md(&result.metrics))
         .map_err(|source| ExperimentError::Io { path: tables.display().to_string(), source })?;

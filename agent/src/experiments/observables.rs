@@ -73,7 +73,10 @@ pub struct ObservableRow {
 pub type Segment = (Vec<f64>, Vec<f64>);
 
 /// Splits each run into its training head and held-out tail.
-pub fn split_runs(runs: &[ExcitationRun], holdout_fraction: f64) -> Result<(Vec<Segment>, Vec<Segment>), ExperimentError> {
+pub fn split_runs(
+    runs: &[ExcitationRun],
+    holdout_fraction: f64,
+) -> Result<(Vec<Segment>, Vec<Segment>), ExperimentError> {
     if !(holdout_fraction.is_finite() && holdout_fraction > 0.0 && holdout_fraction < 1.0) {
         return Err(ExperimentError::InvalidParameter {
             name: "holdout_fraction",
@@ -135,7 +138,13 @@ pub fn pooled_force_metrics<P: Predictor>(
     Ok(ForceScore { rmse: m.rmse[0], mae: m.mae[0], r2, samples: m.samples })
 }
 
-fn score<P: Predictor>(method: &str, dim: usize, model: &P, test: &[Segment], horizon: usize) -> Result<ObservableRow, ExperimentError> {
+fn score<P: Predictor>(
+    method: &str,
+    dim: usize,
+    model: &P,
+    test: &[Segment],
+    horizon: usize,
+) -> Result<ObservableRow, ExperimentError> {
     let n = pooled_force_metrics(model, test, horizon)?;
     let one = pooled_force_metrics(model, test, 1)?;
     Ok(ObservableRow {
@@ -170,9 +179,15 @@ fn accumulate(spec: &LiftingSpec, train: &[Segment]) -> Result<EdmdAccumulator, 
 pub const METHODS: [&str; 7] = ["poly-2", "poly-3", "rbf", "fourier", "gmm-rbf", "sindy", "combined"];
 
 /// Runs the study on the identification runs.
-pub fn observables_study(runs: &[ExcitationRun], cfg: &ObservablesConfig) -> Result<Vec<ObservableRow>, ExperimentError> {
+pub fn observables_study(
+    runs: &[ExcitationRun],
+    cfg: &ObservablesConfig,
+) -> Result<Vec<ObservableRow>, ExperimentError> {
     if cfg.horizon == 0 {
-        return Err(ExperimentError::InvalidParameter { name: "horizon", reason: "must be at least 1".into() });
+        return Err(ExperimentError::InvalidParameter {
+            name: "horizon",
+            reason: "must be at least 1".into(),
+        });
     }
     let (train, test) = split_runs(runs, cfg.holdout_fraction)?;
     let train_x: Vec<f64> = train.iter().flat_map(|(x, _)| x.iter().copied()).collect();
@@ -207,7 +222,11 @@ pub fn observables_study(runs: &[ExcitationRun], cfg: &ObservablesConfig) -> Res
         ("rbf", with_identity(rbf_k)),
         (
             "fourier",
-            with_identity(ObservableSpec::Fourier { dims: NX, harmonics: cfg.fourier_harmonics, period: cfg.fourier_period }),
+            with_identity(ObservableSpec::Fourier {
+                dims: NX,
+                harmonics: cfg.fourier_harmonics,
+                period: cfg.fourier_period,
+            }),
         ),
         ("gmm-rbf", with_identity(rbf_gmm)),
     ];
@@ -218,8 +237,11 @@ pub fn observables_study(runs: &[ExcitationRun], cfg: &ObservablesConfig) -> Res
     }
     // SINDy-based (Brunton et al. 2016): STLSQ over the degree-3 polynomial library.
     let acc = accumulate(&LiftingSpec::polynomial(NX, 3, Some(scaler.clone())), &train)?;
-    let (model, report) =
-        acc.fit_sindy(&SindyOptions { threshold: cfg.sindy_threshold, fit: FitOptions { allow_rank_deficient: true, ..fit }, ..SindyOptions::default() })?;
+    let (model, report) = acc.fit_sindy(&SindyOptions {
+        threshold: cfg.sindy_threshold,
+        fit: FitOptions { allow_rank_deficient: true, ..fit },
+        ..SindyOptions::default()
+    })?;
     let mut row = score("sindy", model.lifted_dim(), &model, &test, cfg.horizon)?;
     row.dim = report.nonzeros;
     rows.push(row);
@@ -235,7 +257,8 @@ pub fn fit_combined(train: &[Segment], cfg: &ObservablesConfig) -> Result<InputL
     let s_train: Vec<Vec<f64>> = train.iter().map(|(x, u)| joint(x, u)).collect();
     let s_all: Vec<f64> = s_train.iter().flatten().copied().collect();
     let s_scaler = Scaler::fit(&s_all, NX + 1)?;
-    let s_scaled_x: Vec<f64> = s_scaler.apply(&s_all).chunks_exact(NX + 1).flat_map(|r| r[..NX].to_vec()).collect();
+    let s_scaled_x: Vec<f64> =
+        s_scaler.apply(&s_all).chunks_exact(NX + 1).flat_map(|r| r[..NX].to_vec()).collect();
     let rbf = ObservableSpec::rbf_from_data(
         &s_scaled_x,
         NX,

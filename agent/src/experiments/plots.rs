@@ -13,7 +13,9 @@ fn perr(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> ExperimentError {
 }
 
 fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
     if lo.is_finite() && hi > lo {
         let pad = 0.05 * (hi - lo);
         (lo - pad, hi + pad)
@@ -47,7 +49,12 @@ pub fn tracking_plots(traces: &[TrackingTrace], dir: &Path) -> Result<Vec<PathBu
             .y_label_area_size(55)
             .build_cartesian_2d(0.0..t_max, lo..hi)
             .map_err(|e| err(&e))?;
-        chart.configure_mesh().x_desc("time in tracking (s)").y_desc("FSR force (N)").draw().map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc("time in tracking (s)")
+            .y_desc("FSR force (N)")
+            .draw()
+            .map_err(|e| err(&e))?;
         if let Some(first) = mine.first() {
             chart
                 .draw_series(LineSeries::new(first.samples.iter().map(|s| (s.0, s.2)), BLACK.stroke_width(2)))
@@ -111,7 +118,9 @@ pub fn observables_plot(rows: &[ObservableRow], dir: &Path) -> Result<Vec<PathBu
         .draw()
         .map_err(|e| err(&e))?;
     chart
-        .draw_series(rows.iter().enumerate().map(|(i, r)| Circle::new((i as f64, r.r2.max(lo)), 6, BLUE.filled())))
+        .draw_series(
+            rows.iter().enumerate().map(|(i, r)| Circle::new((i as f64, r.r2.max(lo)), 6, BLUE.filled())),
+        )
         .map_err(|e| err(&e))?;
     chart.draw_series(LineSeries::new([(-0.5, 0.96), (n as f64 - 0.5, 0.96)], RED)).map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;

@@ -20,7 +20,8 @@ pub struct Characterization {
 
 impl Characterization {
     pub fn new(summary: CharacterizeSummary, files: &CharacterizeFiles) -> Self {
-        let name = |p: &std::path::Path| p.file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned());
+        let name =
+            |p: &std::path::Path| p.file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned());
         Self { summary, csv: name(&files.csv), svg: name(&files.svg) }
     }
 }
@@ -103,7 +104,11 @@ impl Metrics {
 }
 
 /// The paper's targets checked against the measured numbers.
-pub fn targets(observables: &[ObservableRow], tracking: &[TrackingRow], regulated: &CentroidRow) -> Vec<TargetCheck> {
+pub fn targets(
+    observables: &[ObservableRow],
+    tracking: &[TrackingRow],
+    regulated: &CentroidRow,
+) -> Vec<TargetCheck> {
     let mut out = Vec::new();
     let best = observables.iter().filter(|r| r.r2.is_finite()).max_by(|a, b| a.r2.total_cmp(&b.r2));
     let combined = observables.iter().find(|r| r.method == "combined");
@@ -122,7 +127,9 @@ pub fn targets(observables: &[ObservableRow], tracking: &[TrackingRow], regulate
         }
     }
     for (shape, hz) in cases {
-        let find = |c: &str| tracking.iter().find(|r| r.controller == c && r.reference == shape && r.frequency_hz == hz);
+        let find = |c: &str| {
+            tracking.iter().find(|r| r.controller == c && r.reference == shape && r.frequency_hz == hz)
+        };
         let (Some(k), pid, smc) = (find("sa-klqr"), find("pid"), find("smc")) else { continue };
         for (name, base, factor) in [("PID", pid, 0.65), ("SMC", smc, 0.77)] {
             let Some(base) = base else { continue };
@@ -171,10 +178,14 @@ fn yes(b: bool) -> &'static str {
 pub fn tables_md(m: &Metrics) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# SA-KLQR experiments on the simulated cell\n");
-    let _ = writeln!(s, "Every number below was measured by `swab-agent experiments`; none is copied from the paper.\n");
+    let _ = writeln!(
+        s,
+        "Every number below was measured by `swab-agent experiments`; none is copied from the paper.\n"
+    );
     let _ = writeln!(s, "## Targets\n\n| target | measured | pass |\n|---|---|---|");
     for t in &m.targets {
-        let _ = writeln!(s, "| {} | {} | {} |", t.target, t.measured, if t.pass { "PASS" } else { "**MISS**" });
+        let _ =
+            writeln!(s, "| {} | {} | {} |", t.target, t.measured, if t.pass { "PASS" } else { "**MISS**" });
     }
     let _ = writeln!(
         s,
@@ -243,7 +254,9 @@ pub fn tables_md(m: &Metrics) -> String {
         s,
         "| run | centroid error (cm) | coverage (%) | force error (%) | completion (s) | distortion events | complete |\n|---|---|---|---|---|---|---|"
     );
-    for (name, r) in [("standard", &m.centroid_regulation.standard), ("regulated", &m.centroid_regulation.regulated)] {
+    for (name, r) in
+        [("standard", &m.centroid_regulation.standard), ("regulated", &m.centroid_regulation.regulated)]
+    {
         let _ = writeln!(
             s,
             "| {name} | {:.3} | {:.1} | {:.2} | {:.2} | {} | {}{} |",

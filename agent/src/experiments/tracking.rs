@@ -36,7 +36,10 @@ pub fn law(ident: &Identified, controller: &str) -> Result<ForceLaw, ExperimentE
         "sa-klqr" => Ok(saklqr_law(&ident.models)?),
         "pid" => Ok(pid),
         "smc" => Ok(smc),
-        other => Err(ExperimentError::InvalidParameter { name: "controller", reason: format!("unknown controller {other:?}") }),
+        other => Err(ExperimentError::InvalidParameter {
+            name: "controller",
+            reason: format!("unknown controller {other:?}"),
+        }),
     }
 }
 
@@ -69,7 +72,9 @@ impl TrackingCase {
     pub fn reference(&self) -> ForceReference {
         match self.shape {
             Shape::Sine => ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: self.hz },
-            Shape::Triangle => ForceReference::Triangle { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: self.hz },
+            Shape::Triangle => {
+                ForceReference::Triangle { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: self.hz }
+            }
         }
     }
 }
@@ -153,7 +158,11 @@ pub const TUNING_SCALES: [f64; 8] = [2.0, 1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125
 /// SMC: the nominal model fitted to the identification data), as the paper does: every gain of a controller
 /// is scaled by one factor from the same grid, on the same tuning run, and the scale with the lowest RMSE
 /// that completes is kept. Returns the tuned identification and the tuning log.
-pub fn tune_baselines(sim: &SimConfig, ident: &mut Identified, scales: &[f64]) -> Result<Vec<TuningRow>, ExperimentError> {
+pub fn tune_baselines(
+    sim: &SimConfig,
+    ident: &mut Identified,
+    scales: &[f64],
+) -> Result<Vec<TuningRow>, ExperimentError> {
     let mut log = Vec::new();
     let cfg = || SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
     let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };

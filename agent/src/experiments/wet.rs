@@ -4,7 +4,7 @@
 
 use super::observables::{fit_combined, pooled_force_metrics, split_runs, ObservablesConfig};
 use super::ExperimentError;
-use crate::identify::{excite, IdentifyConfig, Identified};
+use crate::identify::{excite, Identified, IdentifyConfig};
 use crate::sim::{FaultEvent, FaultKind, SimConfig};
 use serde::Serialize;
 
@@ -64,11 +64,21 @@ pub fn wet_sponge(
     cfg: &WetConfig,
 ) -> Result<WetSponge, ExperimentError> {
     if !(cfg.wetness.is_finite() && (0.0..=1.0).contains(&cfg.wetness)) {
-        return Err(ExperimentError::InvalidParameter { name: "wetness", reason: format!("{} is not in [0, 1]", cfg.wetness) });
+        return Err(ExperimentError::InvalidParameter {
+            name: "wetness",
+            reason: format!("{} is not in [0, 1]", cfg.wetness),
+        });
     }
     let mut train_runs = Vec::new();
     for (i, &f) in cfg.train_forces_n.iter().enumerate() {
-        train_runs.push(excite(sim, &ident.calibration, f, cfg.wetness, icfg, icfg.seed.wrapping_add(100 + i as u64))?);
+        train_runs.push(excite(
+            sim,
+            &ident.calibration,
+            f,
+            cfg.wetness,
+            icfg,
+            icfg.seed.wrapping_add(100 + i as u64),
+        )?);
     }
     // The whole of each training run trains (a tiny held-out fraction only satisfies the splitter).
     let (train, _) = split_runs(&train_runs, 0.01)?;
@@ -77,7 +87,8 @@ pub fn wet_sponge(
     wet_sim.faults.push(FaultEvent::new(cfg.jump_at_s, FaultKind::WetnessJump { delta: cfg.jump_delta }));
     let mut test = Vec::new();
     for (i, &f) in cfg.test_forces_n.iter().enumerate() {
-        let run = excite(&wet_sim, &ident.calibration, f, cfg.wetness, icfg, cfg.test_seed.wrapping_add(i as u64))?;
+        let run =
+            excite(&wet_sim, &ident.calibration, f, cfg.wetness, icfg, cfg.test_seed.wrapping_add(i as u64))?;
         let (x, u) = run.states_inputs();
         test.push((x, u));
     }
