@@ -8,7 +8,9 @@ use std::sync::OnceLock;
 use swab_agent::cell::rt::{Cycle, CycleTask};
 use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabTask};
-use swab_agent::experiments::{default_plan, identify_default, law, run_swab};
+use swab_agent::experiments::tracking::law;
+use swab_agent::experiments::{default_plan as plan_result, run_swab as run_swab_counted};
+use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::hal::{secs_to_nanos, Arm, Clock};
 use swab_agent::identify::Identified;
 use swab_agent::sim::{FaultEvent, FaultKind, Sensor, SimCell, SimConfig};
@@ -34,7 +36,23 @@ static GLOBAL: Counting = Counting;
 
 fn ident() -> &'static Identified {
     static ID: OnceLock<Identified> = OnceLock::new();
-    ID.get_or_init(|| identify_default(&SimConfig::default()).expect("identification on the default cell"))
+    ID.get_or_init(|| {
+        identify(&SimConfig::default(), &IdentifyConfig::default()).expect("identification on the default cell")
+    })
+}
+
+fn default_plan() -> swab_common::plan::ZigzagPlan {
+    plan_result().expect("the experiments' plan is valid")
+}
+
+fn run_swab(
+    sim: &SimConfig,
+    id: &Identified,
+    law: swab_agent::cell::force::ForceLaw,
+    cfg: SwabConfig,
+    motion: Motion,
+) -> swab_agent::cell::swab::SwabOutcome {
+    run_swab_counted(sim, id, law, cfg, motion).expect("the swab runs").0
 }
 
 fn no_regulation() -> SwabConfig {
