@@ -10,9 +10,9 @@ use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabTask};
 use swab_agent::experiments::tracking::law;
 use swab_agent::experiments::{default_plan as plan_result, run_swab as run_swab_counted};
-use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::hal::{secs_to_nanos, Arm, Clock};
 use swab_agent::identify::Identified;
+use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::{FaultEvent, FaultKind, Sensor, SimCell, SimConfig};
 
 struct Counting;
@@ -37,7 +37,8 @@ static GLOBAL: Counting = Counting;
 fn ident() -> &'static Identified {
     static ID: OnceLock<Identified> = OnceLock::new();
     ID.get_or_init(|| {
-        identify(&SimConfig::default(), &IdentifyConfig::default()).expect("identification on the default cell")
+        identify(&SimConfig::default(), &IdentifyConfig::default())
+            .expect("identification on the default cell")
     })
 }
 

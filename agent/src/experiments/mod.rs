@@ -77,10 +77,15 @@ pub fn run_swab(
 /// on the simulated cell a pushing stroke at 10 N buckles the handle (distortion events, force collapse,
 /// the roll runs to its limit and the envelope faults). People swab by pulling; so does this plan.
 pub fn default_plan() -> Result<ZigzagPlan, ExperimentError> {
+    ZigzagPlan::new(pulling_plan_spec()).map_err(|e| ExperimentError::Plan(e.to_string()))
+}
+
+/// The spec of [`default_plan`].
+pub fn pulling_plan_spec() -> ZigzagSpec {
     let mut spec = ZigzagSpec::default();
     spec.stroke_axis = swab_common::plan::Axis::Y;
     spec.second_pass = false;
-    ZigzagPlan::new(spec).map_err(|e| ExperimentError::Plan(e.to_string()))
+    spec
 }
 
 /// How much of the suite to run.
@@ -105,7 +110,7 @@ impl Default for SuiteConfig {
             observables: ObservablesConfig::default(),
             tracking_cases: paper_cases(),
             tuning_scales: tracking::TUNING_SCALES.to_vec(),
-            plan: ZigzagSpec::default(),
+            plan: pulling_plan_spec(),
             wet: WetConfig::default(),
             characterize: true,
         }
