@@ -555,6 +555,23 @@ impl SwabTask {
         }
     }
 
+    /// Records a position-controlled cycle (transit, approach, retract): no force reference, no region.
+    fn record_position(&mut self, now: Nanos, m: &Measured, plan_xy: [f64; 2]) {
+        self.record(
+            now,
+            ControlMode::Position,
+            m.force_n,
+            0.0,
+            &m.tcp,
+            plan_xy,
+            0,
+            1.0,
+            None,
+            None,
+            (false, false),
+        );
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn record(
         &mut self,
@@ -619,19 +636,7 @@ impl SwabTask {
                 let from = self.last_target.unwrap_or(m.tcp);
                 let (t, there) = self.step_toward(&from, &goal, self.cfg.transit_speed_m_s);
                 self.send(hw, &t)?;
-                self.record(
-                    now,
-                    ControlMode::Position,
-                    m.force_n,
-                    0.0,
-                    &m.tcp,
-                    site_xy(self.start_xy, self.site_origin),
-                    0,
-                    1.0,
-                    None,
-                    None,
-                    (false, false),
-                );
+                self.record_position(now, &m, site_xy(self.start_xy, self.site_origin));
                 if there {
                     self.interference = -self.cfg.approach_clearance_m;
                     self.enter(Phase::Approach, now);
@@ -652,19 +657,7 @@ impl SwabTask {
                 }
                 let t = self.geometry.tcp_pose_for_sponge(self.start_xy, self.interference, 0.0);
                 self.send(hw, &t)?;
-                self.record(
-                    now,
-                    ControlMode::Position,
-                    m.force_n,
-                    0.0,
-                    &m.tcp,
-                    site_xy(self.start_xy, self.site_origin),
-                    0,
-                    1.0,
-                    None,
-                    None,
-                    (false, false),
-                );
+                self.record_position(now, &m, site_xy(self.start_xy, self.site_origin));
             }
             Phase::Align => {
                 let target = self.align_target();
@@ -814,19 +807,7 @@ impl SwabTask {
                 // Roll back first while lifting: the safety envelope limits the roll rate.
                 let (t, there) = self.step_toward(&from, &goal, self.cfg.retract_speed_m_s);
                 self.send(hw, &t)?;
-                self.record(
-                    now,
-                    ControlMode::Position,
-                    m.force_n,
-                    0.0,
-                    &m.tcp,
-                    site_xy(xy, self.site_origin),
-                    0,
-                    1.0,
-                    None,
-                    None,
-                    (false, false),
-                );
+                self.record_position(now, &m, site_xy(xy, self.site_origin));
                 let roll_left = (from.orientation.inverse() * goal.orientation).angle();
                 if there && roll_left < 1e-6 {
                     return Ok(Some(()));
