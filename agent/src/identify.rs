@@ -271,18 +271,27 @@ pub struct Identified {
     pub smc: SmcConfig,
 }
 
+/// The cell lifting's RBF block: `k` k-means++ centres on standardised delay states, widths from the
+/// median centre distance (seeded, reproducible).
+pub fn cell_rbf(
+    scaled: &[f64],
+    k: usize,
+    seed: u64,
+) -> Result<ObservableSpec, swab_common::koopman::KoopmanError> {
+    ObservableSpec::rbf_from_data(
+        scaled,
+        NX,
+        k,
+        Placement::KMeansPlusPlus { iters: 30 },
+        WidthRule::MedianCentreDistance { factor: 1.0 },
+        seed,
+    )
+}
+
 /// The lifting shared by all regions, from all runs' states.
 pub fn cell_lifting(all_x: &[f64], cfg: &IdentifyConfig) -> Result<LiftingSpec, IdentifyError> {
     let scaler = Scaler::fit(all_x, NX)?;
-    let scaled = scaler.apply(all_x);
-    let rbf = ObservableSpec::rbf_from_data(
-        &scaled,
-        NX,
-        cfg.rbf_centres,
-        Placement::KMeansPlusPlus { iters: 30 },
-        WidthRule::MedianCentreDistance { factor: 1.0 },
-        cfg.seed,
-    )?;
+    let rbf = cell_rbf(&scaler.apply(all_x), cfg.rbf_centres, cfg.seed)?;
     Ok(LiftingSpec::combined_control(NX, Some(scaler), rbf))
 }
 

@@ -194,14 +194,7 @@ pub fn observables_study(
     let scaler = Scaler::fit(&train_x, NX)?;
     let scaled = scaler.apply(&train_x);
     let fit = FitOptions { tikhonov: cfg.tikhonov, ..FitOptions::default() };
-    let rbf_k = ObservableSpec::rbf_from_data(
-        &scaled,
-        NX,
-        cfg.rbf_centres,
-        Placement::KMeansPlusPlus { iters: 30 },
-        WidthRule::MedianCentreDistance { factor: 1.0 },
-        cfg.seed,
-    )?;
+    let rbf_k = crate::identify::cell_rbf(&scaled, cfg.rbf_centres, cfg.seed)?;
     let rbf_gmm = ObservableSpec::rbf_from_data(
         &scaled,
         NX,
