@@ -8,6 +8,7 @@
 //! - [`contact`]: the pad's force centroid and its error, Fuzzy Entropy, the regulation of the paper's
 //!   Algorithm 2, and the coverage a swab achieved.
 //! - [`plan`]: zigzag (boustrophedon) sampling plans, sampled at the control rate.
+//! - [`learning`]: fleet learning: per-region EDMD statistics from swabs, merged and refitted.
 //! - [`linalg`]: the serialisable dense matrix shared by models, bundles and the wire.
 //!
 //! Every module has its own precise error enum; [`Error`] gathers them for callers that mix modules.
@@ -17,6 +18,7 @@ pub mod contact;
 pub mod control;
 pub mod error;
 pub mod koopman;
+pub mod learning;
 pub mod linalg;
 pub mod models;
 pub mod plan;

@@ -249,3 +249,10 @@ impl CellModelSet {
         Ok((ctrl, lifting, rows))
     }
 }
+
+impl crate::bundle::BundlePayload for CellModelSet {
+    const PAYLOAD_TYPE: &'static str = "koopman-model-set/1";
+    fn validate(&self) -> Result<(), String> {
+        CellModelSet::validate(self).map(|_| ()).map_err(|e| e.to_string())
+    }
+}

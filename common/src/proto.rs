@@ -22,6 +22,8 @@
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::plan::{ZigzagPlan, ZigzagSpec};
+
 /// The wire version every message carries in its `proto` field.
 pub const PROTO_VERSION: u32 = 1;
 /// The Zenoh encoding of every payload.
@@ -88,6 +90,13 @@ pub fn validate_id(field: &'static str, value: &str) -> Result<(), ProtoError> {
         return bad("only ASCII letters, digits, '_', '-' and '.' are allowed");
     }
     Ok(())
+}
+
+/// A plan is valid when it builds: geometry, reach, speeds and rate are checked by [`ZigzagPlan::new`].
+fn validate_plan(plan: &ZigzagSpec) -> Result<(), ProtoError> {
+    ZigzagPlan::new(plan.clone())
+        .map(|_| ())
+        .map_err(|e| ProtoError::BadField { field: "plan", why: e.to_string() })
 }
 
 fn finite(field: &'static str, value: f64) -> Result<(), ProtoError> {
@@ -264,8 +273,8 @@ pub struct TaskAssignment {
     pub plant: String,
     pub cell: String,
     pub site: Site,
-    /// The zigzag plan; opaque on the wire until `common::plan` fixes its serialised type.
-    pub plan: serde_json::Value,
+    /// The zigzag plan the cell follows (built and validated by [`crate::plan::ZigzagPlan::new`]).
+    pub plan: ZigzagSpec,
     /// Target normal force in newtons.
     pub target_force_n: f64,
     pub tool_type: String,
@@ -302,9 +311,7 @@ impl WireMessage for TaskAssignment {
                 why: format!("{} must be positive", self.target_force_n),
             });
         }
-        if !self.plan.is_object() {
-            return Err(ProtoError::BadField { field: "plan", why: "must be a JSON object".into() });
-        }
+        validate_plan(&self.plan)?;
         Ok(())
     }
 }
@@ -591,15 +598,21 @@ impl WireMessage for LearningStats {
     }
 }
 
-/// A decimated telemetry sample for live views.
+/// A decimated telemetry sample for live views (about 50 Hz of the 500 Hz loop).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TelemetrySample {
     pub proto: u32,
     pub task: TaskRef,
+    /// Seconds since the swab started.
     pub t_s: f64,
+    /// transit | approach | align | track | retract | faulted
+    pub phase: String,
     pub force_n: f64,
-    pub centroid_mm: [f64; 2],
+    /// Force reference (0 outside force control).
+    pub force_ref_n: f64,
+    /// Pad centroid in the site frame, mm, when the pad sees contact.
+    pub centroid_mm: Option<[f64; 2]>,
     pub roll_rad: f64,
 }
 
@@ -611,8 +624,11 @@ impl WireMessage for TelemetrySample {
     fn validate(&self) -> Result<(), ProtoError> {
         finite("t_s", self.t_s)?;
         finite("force_n", self.force_n)?;
-        finite("centroid_mm[0]", self.centroid_mm[0])?;
-        finite("centroid_mm[1]", self.centroid_mm[1])?;
+        finite("force_ref_n", self.force_ref_n)?;
+        if let Some(c) = self.centroid_mm {
+            finite("centroid_mm[0]", c[0])?;
+            finite("centroid_mm[1]", c[1])?;
+        }
         finite("roll_rad", self.roll_rad)
     }
 }
@@ -625,6 +641,54 @@ pub struct BundleAnnouncement {
     pub tool_type: String,
     pub version: u64,
     pub payload_sha256: String,
+    /// A canary rollout: only this cell should fetch the bundle now; the others keep theirs.
+    #[serde(default)]
+    pub canary: Option<CellId>,
+}
+
+/// A cell of a plant.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CellId {
+    pub plant: String,
+    pub cell: String,
+}
+
+/// The payload of a query on [`bundle_current_key`]: who asks, so that a canary cell gets the canary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BundleQuery {
+    pub proto: u32,
+    pub plant: String,
+    pub cell: String,
+}
+
+impl WireMessage for BundleQuery {
+    const NAME: &'static str = "BundleQuery";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("plant", &self.plant)?;
+        validate_id("cell", &self.cell)
+    }
+}
+
+/// A model rollout as the coordinator runs it: canary first, then everyone, or rolled back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutView {
+    pub tool_type: String,
+    pub version: u64,
+    /// The bundle the fleet ran when the rollout began.
+    pub from_version: u64,
+    pub canary: CellId,
+    /// canary | promoted | rolled_back
+    pub state: String,
+    /// Mean force RMSE (N) of the fleet's recent results before the canary, and of the canary's results.
+    pub baseline_rmse_n: Option<f64>,
+    pub canary_rmse_n: Option<f64>,
+    pub canary_results: usize,
+    pub note: String,
 }
 
 impl WireMessage for BundleAnnouncement {
@@ -706,7 +770,7 @@ pub struct DispatchRoundRequest {
     pub plants: Vec<PlantSelection>,
     pub tool_type: String,
     pub target_force_n: f64,
-    pub plan: serde_json::Value,
+    pub plan: ZigzagSpec,
     pub min_bundle_version: Option<u64>,
 }
 
@@ -747,9 +811,7 @@ impl WireMessage for DispatchRoundRequest {
         if self.target_force_n <= 0.0 {
             return Err(ProtoError::BadField { field: "target_force_n", why: "must be positive".into() });
         }
-        if !self.plan.is_object() {
-            return Err(ProtoError::BadField { field: "plan", why: "must be a JSON object".into() });
-        }
+        validate_plan(&self.plan)?;
         Ok(())
     }
 }
@@ -786,6 +848,9 @@ pub struct FleetStatus {
     pub pending_tasks: usize,
     /// Current bundle per tool type: (tool type, version).
     pub current_bundles: Vec<(String, u64)>,
+    /// Model rollouts, newest first.
+    #[serde(default)]
+    pub rollouts: Vec<RolloutView>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -889,7 +954,7 @@ mod tests {
             plant: "p1".into(),
             cell: "c1".into(),
             site: Site { id: "s-07".into(), zone: 1, location: "slicer guard".into(), area_cm2: 100.0 },
-            plan: serde_json::json!({"kind": "zigzag", "legs": 5}),
+            plan: crate::plan::ZigzagSpec::default(),
             target_force_n: 8.0,
             tool_type: "sponge-a".into(),
             min_bundle_version: Some(3),

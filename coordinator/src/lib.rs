@@ -5,6 +5,7 @@
 //! announcement, the `swabctl` API under `swab/_coord/`), [`net`] (loopback/peer session configs).
 //! The binaries `swab-coordinator` and `swabctl` only parse arguments and call into this library.
 
+pub mod learning;
 pub mod net;
 pub mod store;
 
@@ -13,12 +14,13 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use ed25519_dalek::{SigningKey, VerifyingKey};
-use swab_common::bundle::{BundleSpec, SignedBundle};
+use swab_common::bundle::SignedBundle;
 use swab_common::proto::{
     self, AgentStatus, ApiReply, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement,
-    BundleCommand, BundleCommandReply, BundleCommandRequest, CellState, CellView, Channel, CoordEndpoint,
-    DispatchRoundReply, DispatchRoundRequest, FleetStatus, ReconcileReply, ReconcileRequest, ResultAck,
-    ResultReport, ResultsQuery, ResultsReply, SiteSelection, TaskAssignment, WireMessage, PROTO_VERSION,
+    BundleCommand, BundleCommandReply, BundleCommandRequest, BundleQuery, CellId, CellState, CellView,
+    Channel, CoordEndpoint, DispatchRoundReply, DispatchRoundRequest, FleetStatus, LearningStats,
+    ReconcileReply, ReconcileRequest, ResultAck, ResultReport, ResultsQuery, ResultsReply, SiteSelection,
+    TaskAssignment, WireMessage, PROTO_VERSION,
 };
 use tokio::sync::{watch, Notify};
 use zenoh::bytes::Encoding;
@@ -54,6 +56,8 @@ pub struct CoordinatorConfig {
     pub signing_key: Option<SigningKey>,
     /// When set, published envelopes must carry a valid signature by this key.
     pub publish_key: Option<VerifyingKey>,
+    /// Fleet learning and canary rollout (needs `signing_key`).
+    pub learning: learning::LearningConfig,
 }
 
 impl Default for CoordinatorConfig {
@@ -64,6 +68,7 @@ impl Default for CoordinatorConfig {
             liveness_grace: Duration::from_secs(2),
             signing_key: None,
             publish_key: None,
+            learning: learning::LearningConfig::default(),
         }
     }
 }
@@ -108,6 +113,54 @@ impl Core {
             })
             .map(|(k, _)| k.clone())
             .collect()
+    }
+
+    /// Live, unfaulted cells of a tool type, least loaded first: where a canary may run.
+    fn canary_candidates(&self, tool: &str) -> Result<Vec<CellId>, CoordError> {
+        let live = lock(&self.live).clone();
+        let statuses = lock(&self.statuses).clone();
+        let mut cells: Vec<(usize, CellId)> = lock(&self.store)
+            .cells()?
+            .into_iter()
+            .filter(|c| {
+                let k = (c.plant.clone(), c.cell.clone());
+                live.contains(&k)
+                    && statuses
+                        .get(&k)
+                        .is_some_and(|s| s.tool_type == tool && !matches!(s.state, CellState::Faulted { .. }))
+            })
+            .map(|c| (c.open_attempts, CellId { plant: c.plant, cell: c.cell }))
+            .collect();
+        cells.sort_by(|a, b| (a.0, &a.1.plant, &a.1.cell).cmp(&(b.0, &b.1.plant, &b.1.cell)));
+        Ok(cells.into_iter().map(|(_, c)| c).collect())
+    }
+
+    /// One swab's learning statistics: merge, then refit and start a canary when due.
+    fn on_learning(&self, stats: LearningStats) -> Result<Option<BundleAnnouncement>, CoordError> {
+        let cfg = &self.cfg.learning;
+        if !learning::ingest(&mut lock(&self.store), cfg, &stats, now_ms())? {
+            return Ok(None);
+        }
+        let candidates = self.canary_candidates(&stats.tool_type)?;
+        let outcome = learning::maybe_refit(
+            &mut lock(&self.store),
+            cfg,
+            self.cfg.signing_key.as_ref(),
+            &stats.tool_type,
+            &candidates,
+            now_ms(),
+        )?;
+        match outcome {
+            learning::RefitOutcome::Canary(a, _) => Ok(Some(a)),
+            learning::RefitOutcome::NoImprovement(regions) => {
+                tracing::info!("fleet refit of {} improved no region: {regions:?}", stats.tool_type);
+                Ok(None)
+            }
+            learning::RefitOutcome::Waiting(why) => {
+                tracing::debug!("fleet refit of {}: {why}", stats.tool_type);
+                Ok(None)
+            }
+        }
     }
 
     /// A cell's liveliness vanished: its unstarted attempts go to another capable live cell, if any.
@@ -200,6 +253,7 @@ impl Core {
             cells,
             pending_tasks: store.count_tasks("pending")?,
             current_bundles: store.current_bundles()?,
+            rollouts: learning::views(&store)?,
         })
     }
 
@@ -209,6 +263,7 @@ impl Core {
             tool_type: tool_type.into(),
             version: b.listing.version,
             payload_sha256: b.listing.payload_sha256,
+            canary: None,
         }))
     }
 
@@ -247,27 +302,7 @@ impl Core {
                             "{tool_type} has no earlier promoted bundle to roll back to"
                         )));
                     };
-                    let rows = store.bundles()?;
-                    let old = rows
-                        .iter()
-                        .find(|r| r.listing.tool_type == tool_type && r.listing.version == previous)
-                        .ok_or_else(|| {
-                            CoordError::Request(format!("bundle {tool_type} v{previous} vanished"))
-                        })?;
-                    let old = SignedBundle::from_json(&old.envelope)
-                        .map_err(|e| CoordError::Request(e.to_string()))?;
-                    // Agents refuse lower versions: a rollback re-issues the old payload under a new version.
-                    let spec = BundleSpec {
-                        tool_type: tool_type.clone(),
-                        version: store.max_bundle_version(&tool_type)? + 1,
-                        created_unix_s: (now_ms() / 1000) as i64,
-                        expires_unix_s: old.manifest.expires_unix_s,
-                    };
-                    let mut b =
-                        SignedBundle::from_payload_text(old.payload, &old.manifest.payload_type, &spec, "");
-                    b.sign(key);
-                    store.add_bundle(&listing(&b), &b.to_json())?;
-                    store.promote(&tool_type, spec.version, now_ms())?;
+                    learning::reissue(&mut store, key, &tool_type, previous, now_ms())?;
                     announce = Some(tool_type);
                 }
             }
@@ -304,6 +339,13 @@ fn decode_req<M: WireMessage>(q: &zenoh::query::Query) -> Result<M, CoordError> 
 async fn reply(q: &zenoh::query::Query, bytes: Vec<u8>) {
     if let Err(e) = q.reply(q.key_expr().clone(), bytes).encoding(Encoding::APPLICATION_JSON).await {
         tracing::debug!("reply failed: {e}");
+    }
+}
+
+async fn announce(session: &zenoh::Session, a: &BundleAnnouncement) {
+    let key = proto::bundle_announce_key(&a.tool_type);
+    if let Err(e) = session.put(key, proto::encode(a)).encoding(Encoding::APPLICATION_JSON).await {
+        tracing::warn!("bundle announcement failed: {e}");
     }
 }
 
@@ -402,6 +444,8 @@ pub async fn run(
         .map_err(zerr)?;
     let statuses = session.declare_subscriber(proto::all_cells_key(Channel::Status)).await.map_err(zerr)?;
     let results = session.declare_subscriber(proto::all_cells_key(Channel::Result)).await.map_err(zerr)?;
+    let learning_sub =
+        session.declare_subscriber(proto::all_cells_key(Channel::Learning)).await.map_err(zerr)?;
     let bundles_q = session.declare_queryable("swab/_bundles/*/current").await.map_err(zerr)?;
     let api_q = session.declare_queryable("swab/_coord/**").await.map_err(zerr)?;
 
@@ -475,16 +519,53 @@ pub async fn run(
                         if let Err(e) = session.put(key, proto::encode(&ack)).encoding(Encoding::APPLICATION_JSON).await {
                             tracing::debug!("ack put failed: {e}");
                         }
+                        if newly_stored {
+                            let decided = learning::on_result(&mut lock(&core.store), &config.learning, config.signing_key.as_ref(), &report, now_ms());
+                            match decided {
+                                Ok(Some(d)) => {
+                                    let tool = match &d {
+                                        learning::RolloutDecision::Promoted { tool_type, .. }
+                                        | learning::RolloutDecision::RolledBack { tool_type, .. } => tool_type.clone(),
+                                    };
+                                    if let Ok(Some(a)) = core.announce(&tool) {
+                                        announce(&session, &a).await;
+                                    }
+                                }
+                                Ok(None) => {}
+                                Err(e) => tracing::warn!("rollout decision failed: {e}"),
+                            }
+                        }
                     }
                     Err(e) => tracing::warn!("result {} not stored: {e}", report.idempotency_key),
+                }
+            }
+            s = learning_sub.recv_async() => {
+                let Ok(sample) = s else { break };
+                match proto::decode::<LearningStats>(&sample.payload().to_bytes()) {
+                    Ok(stats) => match core.on_learning(stats) {
+                        Ok(Some(a)) => announce(&session, &a).await,
+                        Ok(None) => {}
+                        Err(e) => tracing::warn!("learning statistics on {} refused: {e}", sample.key_expr()),
+                    },
+                    Err(e) => tracing::warn!("learning statistics on {} refused: {e}", sample.key_expr()),
                 }
             }
             q = bundles_q.recv_async() => {
                 let Ok(q) = q else { break };
                 let tool = q.key_expr().as_str().split('/').nth(2).unwrap_or_default().to_string();
-                let current = lock(&core.store).current_bundle(&tool);
-                match current {
-                    Ok(Some(b)) => reply(&q, b.envelope).await,
+                // A canary cell gets the canary; everyone else the current bundle.
+                let asker = q.payload().and_then(|p| proto::decode::<BundleQuery>(&p.to_bytes()).ok());
+                let envelope = (|| -> Result<Option<Vec<u8>>, CoordError> {
+                    let store = lock(&core.store);
+                    if let (Some(a), Some(c)) = (&asker, store.active_canary(&tool)?) {
+                        if (a.plant.as_str(), a.cell.as_str()) == (c.plant.as_str(), c.cell.as_str()) {
+                            return Ok(store.bundle_envelope(&tool, c.version)?);
+                        }
+                    }
+                    Ok(store.current_bundle(&tool)?.map(|b| b.envelope))
+                })();
+                match envelope {
+                    Ok(Some(e)) => reply(&q, e).await,
                     Ok(None) => {}
                     Err(e) => tracing::warn!("bundle lookup failed: {e}"),
                 }
@@ -511,7 +592,7 @@ pub async fn run(
                         Ok((reply, announce)) => {
                             if let Some(tool) = announce {
                                 if let Ok(Some(a)) = core.announce(&tool) {
-                                    let _ = session.put(proto::bundle_announce_key(&tool), proto::encode(&a)).encoding(Encoding::APPLICATION_JSON).await;
+                                    self::announce(&session, &a).await;
                                 }
                             }
                             Ok(reply)

@@ -34,7 +34,7 @@ pub struct PendingTask {
     pub site: Site,
     pub tool_type: String,
     pub target_force_n: f64,
-    pub plan: serde_json::Value,
+    pub plan: swab_common::plan::ZigzagSpec,
     pub min_bundle_version: Option<u64>,
     pub next_attempt: u32,
 }
@@ -107,6 +107,18 @@ CREATE TABLE IF NOT EXISTS bundles (
   expires_unix_s INTEGER NOT NULL, envelope BLOB NOT NULL, promoted_ms INTEGER, PRIMARY KEY (tool_type, version));
 CREATE TABLE IF NOT EXISTS bundle_runs (tool_type TEXT NOT NULL, version INTEGER NOT NULL, PRIMARY KEY (tool_type, version));
 CREATE TABLE IF NOT EXISTS bundle_current (tool_type TEXT PRIMARY KEY, version INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS learning_seen (idempotency_key TEXT PRIMARY KEY, received_ms INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS learning_pools (
+  tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, pool TEXT NOT NULL CHECK (pool IN ('train', 'held_out')),
+  samples INTEGER NOT NULL, stats TEXT NOT NULL, PRIMARY KEY (tool_type, lifting_sha256, pool));
+CREATE TABLE IF NOT EXISTS learning_refits (
+  tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, samples_at_refit INTEGER NOT NULL,
+  PRIMARY KEY (tool_type, lifting_sha256));
+CREATE TABLE IF NOT EXISTS rollouts (
+  tool_type TEXT NOT NULL, version INTEGER NOT NULL, from_version INTEGER NOT NULL, plant TEXT NOT NULL,
+  cell TEXT NOT NULL, state TEXT NOT NULL CHECK (state IN ('canary', 'promoted', 'rolled_back')),
+  baseline_rmse_n REAL, started_ms INTEGER NOT NULL, decided_ms INTEGER, note TEXT NOT NULL DEFAULT '',
+  PRIMARY KEY (tool_type, version));
 ";
 
 fn corrupt(table: &'static str) -> impl Fn(serde_json::Error) -> StoreError {
@@ -174,7 +186,7 @@ impl Store {
         sites: &[(String, Site)],
         tool_type: &str,
         target_force_n: f64,
-        plan: &serde_json::Value,
+        plan: &swab_common::plan::ZigzagSpec,
         min_bundle_version: Option<u64>,
         now_ms: u64,
     ) -> Result<usize, StoreError> {
@@ -200,7 +212,7 @@ impl Store {
                     site.id,
                     tool_type,
                     target_force_n,
-                    plan.to_string(),
+                    serde_json::to_string(plan).map_err(|e| StoreError::Invalid(format!("plan: {e}")))?,
                     min_bundle_version
                 ],
             )?;
@@ -599,6 +611,259 @@ impl Store {
     }
 }
 
+/// A rollout row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutRow {
+    pub tool_type: String,
+    pub version: u64,
+    pub from_version: u64,
+    pub plant: String,
+    pub cell: String,
+    pub state: String,
+    pub baseline_rmse_n: Option<f64>,
+    pub note: String,
+}
+
+/// Fleet learning and rollouts.
+impl Store {
+    /// Merges one swab's statistics into a pool, once per attempt: false when this attempt was seen before.
+    /// `merge(old, new)` returns the merged JSON and its sample count.
+    pub fn merge_learning(
+        &mut self,
+        idempotency_key: &str,
+        tool_type: &str,
+        lifting_sha256: &str,
+        pool: &str,
+        now_ms: u64,
+        merge: impl FnOnce(Option<&str>) -> Result<(String, u64), String>,
+    ) -> Result<bool, StoreError> {
+        let tx = self.conn.transaction()?;
+        let fresh = tx.execute(
+            "INSERT OR IGNORE INTO learning_seen(idempotency_key, received_ms) VALUES (?1, ?2)",
+            params![idempotency_key, now_ms],
+        )? == 1;
+        if !fresh {
+            return Ok(false);
+        }
+        let old: Option<String> = tx
+            .query_row(
+                "SELECT stats FROM learning_pools WHERE tool_type = ?1 AND lifting_sha256 = ?2 AND pool = ?3",
+                params![tool_type, lifting_sha256, pool],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let (stats, samples) = merge(old.as_deref()).map_err(StoreError::Invalid)?;
+        tx.execute(
+            "INSERT INTO learning_pools(tool_type, lifting_sha256, pool, samples, stats) VALUES (?1, ?2, ?3, ?4, ?5)
+             ON CONFLICT(tool_type, lifting_sha256, pool) DO UPDATE SET samples = ?4, stats = ?5",
+            params![tool_type, lifting_sha256, pool, samples, stats],
+        )?;
+        tx.commit()?;
+        Ok(true)
+    }
+
+    /// A pool's statistics (JSON) and sample count.
+    pub fn learning_pool(
+        &self,
+        tool_type: &str,
+        lifting_sha256: &str,
+        pool: &str,
+    ) -> Result<Option<(String, u64)>, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT stats, samples FROM learning_pools WHERE tool_type = ?1 AND lifting_sha256 = ?2 AND pool = ?3",
+                params![tool_type, lifting_sha256, pool],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()?)
+    }
+
+    /// Training samples the last refit of this pool used (0 before the first).
+    pub fn samples_at_refit(&self, tool_type: &str, lifting_sha256: &str) -> Result<u64, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT samples_at_refit FROM learning_refits WHERE tool_type = ?1 AND lifting_sha256 = ?2",
+                params![tool_type, lifting_sha256],
+                |r| r.get(0),
+            )
+            .optional()?
+            .unwrap_or(0))
+    }
+
+    pub fn set_samples_at_refit(
+        &self,
+        tool_type: &str,
+        lifting_sha256: &str,
+        samples: u64,
+    ) -> Result<(), StoreError> {
+        self.conn.execute(
+            "INSERT INTO learning_refits(tool_type, lifting_sha256, samples_at_refit) VALUES (?1, ?2, ?3)
+             ON CONFLICT(tool_type, lifting_sha256) DO UPDATE SET samples_at_refit = ?3",
+            params![tool_type, lifting_sha256, samples],
+        )?;
+        Ok(())
+    }
+
+    /// Stores a refitted bundle and starts its canary on one cell, in one transaction.
+    pub fn start_canary(
+        &mut self,
+        listing: &BundleListing,
+        envelope: &[u8],
+        from_version: u64,
+        canary: (&str, &str),
+        baseline_rmse_n: Option<f64>,
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
+        let tx = self.conn.transaction()?;
+        tx.execute(
+            "INSERT INTO bundles(tool_type, version, payload_sha256, created_unix_s, expires_unix_s, envelope)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![listing.tool_type, listing.version, listing.payload_sha256, listing.created_unix_s, listing.expires_unix_s, envelope],
+        )?;
+        tx.execute(
+            "INSERT INTO rollouts(tool_type, version, from_version, plant, cell, state, baseline_rmse_n, started_ms)
+             VALUES (?1, ?2, ?3, ?4, ?5, 'canary', ?6, ?7)",
+            params![listing.tool_type, listing.version, from_version, canary.0, canary.1, baseline_rmse_n, now_ms],
+        )?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Ends a canary: `promoted` or `rolled_back`, with the reason.
+    pub fn decide_rollout(
+        &self,
+        tool_type: &str,
+        version: u64,
+        state: &str,
+        note: &str,
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
+        self.conn.execute(
+            "UPDATE rollouts SET state = ?3, note = ?4, decided_ms = ?5 WHERE tool_type = ?1 AND version = ?2",
+            params![tool_type, version, state, note, now_ms],
+        )?;
+        Ok(())
+    }
+
+    /// The running canary of a tool type, if any.
+    pub fn active_canary(&self, tool_type: &str) -> Result<Option<RolloutRow>, StoreError> {
+        Ok(self.rollouts()?.into_iter().find(|r| r.tool_type == tool_type && r.state == "canary"))
+    }
+
+    /// Every rollout, newest first.
+    pub fn rollouts(&self) -> Result<Vec<RolloutRow>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT tool_type, version, from_version, plant, cell, state, baseline_rmse_n, note FROM rollouts
+             ORDER BY started_ms DESC, version DESC",
+        )?;
+        let rows = st.query_map([], |r| {
+            Ok(RolloutRow {
+                tool_type: r.get(0)?,
+                version: r.get(1)?,
+                from_version: r.get(2)?,
+                plant: r.get(3)?,
+                cell: r.get(4)?,
+                state: r.get(5)?,
+                baseline_rmse_n: r.get(6)?,
+                note: r.get(7)?,
+            })
+        })?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// Force RMSE of complete, non-superseded results run with `version` of a tool type, newest first
+    /// (optionally only one cell's, or every cell but one), at most `limit`.
+    pub fn recent_rmse(
+        &self,
+        tool_type: &str,
+        version: u64,
+        cell: Option<(&str, &str)>,
+        exclude: Option<(&str, &str)>,
+        limit: usize,
+    ) -> Result<Vec<f64>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT r.report, r.plant, r.cell FROM results r JOIN tasks t ON t.id = r.task_id
+             WHERE t.tool_type = ?1 AND r.complete = 1 AND r.superseded = 0 ORDER BY r.received_ms DESC",
+        )?;
+        let rows = st
+            .query_map([tool_type], |r| {
+                Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, String>(2)?))
+            })?
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut out = Vec::new();
+        for (json, plant, c) in rows {
+            if cell.is_some_and(|(p, x)| (p, x) != (plant.as_str(), c.as_str()))
+                || exclude.is_some_and(|(p, x)| (p, x) == (plant.as_str(), c.as_str()))
+            {
+                continue;
+            }
+            let report: ResultReport = serde_json::from_str(&json).map_err(corrupt("results"))?;
+            if report.bundle_version != Some(version) {
+                continue;
+            }
+            if let Some(m) = report.metrics {
+                out.push(m.force_rmse_n);
+                if out.len() >= limit {
+                    break;
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Canary results so far: (complete force RMSEs, incomplete reasons) of one cell with one version.
+    pub fn canary_results(
+        &self,
+        tool_type: &str,
+        version: u64,
+        plant: &str,
+        cell: &str,
+    ) -> Result<(Vec<f64>, Vec<String>), StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT r.report FROM results r JOIN tasks t ON t.id = r.task_id
+             WHERE t.tool_type = ?1 AND r.plant = ?2 AND r.cell = ?3 ORDER BY r.received_ms",
+        )?;
+        let rows = st
+            .query_map(params![tool_type, plant, cell], |r| r.get::<_, String>(0))?
+            .collect::<Result<Vec<_>, _>>()?;
+        let (mut ok, mut bad) = (Vec::new(), Vec::new());
+        for json in rows {
+            let report: ResultReport = serde_json::from_str(&json).map_err(corrupt("results"))?;
+            if report.bundle_version != Some(version) {
+                continue;
+            }
+            match (&report.outcome, &report.metrics) {
+                (Outcome::Complete, Some(m)) => ok.push(m.force_rmse_n),
+                (Outcome::Incomplete { reason }, _) => bad.push(reason.clone()),
+                _ => {}
+            }
+        }
+        Ok((ok, bad))
+    }
+
+    /// The tool type of a task.
+    pub fn task_tool_type(&self, task_id: &str) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .conn
+            .query_row("SELECT tool_type FROM tasks WHERE id = ?1", [task_id], |r| r.get(0))
+            .optional()?)
+    }
+
+    /// A stored bundle's envelope.
+    pub fn bundle_envelope(&self, tool_type: &str, version: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT envelope FROM bundles WHERE tool_type = ?1 AND version = ?2",
+                params![tool_type, version],
+                |r| r.get(0),
+            )
+            .optional()?)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -650,11 +915,30 @@ mod tests {
             assert_eq!(s.sites("p1", Some(3)).unwrap(), vec![site("b", 3)]);
             let sites: Vec<_> =
                 s.sites("p1", None).unwrap().into_iter().map(|x| ("p1".to_string(), x)).collect();
-            let n =
-                s.create_round("r1", "{}", &sites, "sponge", 8.0, &serde_json::json!({}), None, 0).unwrap();
+            let n = s
+                .create_round(
+                    "r1",
+                    "{}",
+                    &sites,
+                    "sponge",
+                    8.0,
+                    &swab_common::plan::ZigzagSpec::default(),
+                    None,
+                    0,
+                )
+                .unwrap();
             assert_eq!(n, 2);
             assert!(matches!(
-                s.create_round("r1", "{}", &sites, "sponge", 8.0, &serde_json::json!({}), None, 0),
+                s.create_round(
+                    "r1",
+                    "{}",
+                    &sites,
+                    "sponge",
+                    8.0,
+                    &swab_common::plan::ZigzagSpec::default(),
+                    None,
+                    0
+                ),
                 Err(StoreError::Invalid(_))
             ));
             let pending = s.pending_tasks().unwrap();
@@ -683,7 +967,7 @@ mod tests {
             &[("p1".into(), site("a", 1))],
             "sponge",
             8.0,
-            &serde_json::json!({}),
+            &swab_common::plan::ZigzagSpec::default(),
             None,
             0,
         )

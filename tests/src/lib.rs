@@ -66,7 +66,12 @@ pub struct SleepExecutor {
 }
 
 impl SwabExecutor<TestModel> for SleepExecutor {
-    fn execute(&mut self, task: &TaskAssignment, bundle: Option<&VerifiedBundle<TestModel>>) -> SwabOutcome {
+    fn execute(
+        &mut self,
+        task: &TaskAssignment,
+        bundle: Option<&VerifiedBundle<TestModel>>,
+        _live: &fleet::Live,
+    ) -> SwabOutcome {
         std::thread::sleep(self.swab_time);
         self.executed.fetch_add(1, Ordering::SeqCst);
         let gain = bundle.map(|b| b.payload.a[0][0]).unwrap_or(0.0);
@@ -242,7 +247,7 @@ impl Client {
                 .collect(),
             tool_type: TOOL.into(),
             target_force_n: 8.0,
-            plan: serde_json::json!({"kind": "zigzag", "legs": 5}),
+            plan: swab_common::plan::ZigzagSpec::default(),
             min_bundle_version: None,
         };
         self.call(CoordEndpoint::Dispatch, proto::encode(&req)).await

@@ -286,7 +286,7 @@ mod tests {
             plant: "p".into(),
             cell: "c".into(),
             site: Site { id: "s".into(), zone: 2, location: "wall".into(), area_cm2: 100.0 },
-            plan: serde_json::json!({}),
+            plan: swab_common::plan::ZigzagSpec::default(),
             target_force_n: 5.0,
             tool_type: "sponge".into(),
             min_bundle_version: None,

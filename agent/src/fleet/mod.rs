@@ -7,6 +7,7 @@
 //! and switches in bundles between swabs, keeping the old one and reporting the refusal otherwise.
 
 pub mod durable;
+pub mod executor;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -19,7 +20,7 @@ use swab_common::proto::{
     self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleRef,
     BundleRefusalReport, CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError,
     ReconcileReply, ReconcileRequest, Refusal, ResultAck, SwabMetrics, TaskAssignment, TaskRef,
-    PROTO_VERSION,
+    TelemetrySample, PROTO_VERSION,
 };
 use tokio::sync::{mpsc, watch};
 use zenoh::bytes::Encoding;
@@ -67,7 +68,37 @@ pub struct SwabOutcome {
 
 /// Runs one swab; called on the agent's blocking worker thread, never on the async runtime.
 pub trait SwabExecutor<P>: Send + 'static {
-    fn execute(&mut self, task: &TaskAssignment, bundle: Option<&VerifiedBundle<P>>) -> SwabOutcome;
+    fn execute(
+        &mut self,
+        task: &TaskAssignment,
+        bundle: Option<&VerifiedBundle<P>>,
+        live: &Live,
+    ) -> SwabOutcome;
+}
+
+/// The executor's live feed: decimated telemetry for live views, published on the cell's telemetry key.
+/// Never blocks the caller: when the publisher lags, samples are dropped (and counted).
+pub struct Live {
+    tx: Option<mpsc::Sender<TelemetrySample>>,
+    dropped: AtomicU64,
+}
+
+impl Live {
+    /// A feed that goes nowhere (tests, tools).
+    pub fn none() -> Self {
+        Self { tx: None, dropped: AtomicU64::new(0) }
+    }
+    pub fn telemetry(&self, sample: TelemetrySample) {
+        if let Some(tx) = &self.tx {
+            if tx.try_send(sample).is_err() {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+    /// Samples dropped because the publisher lagged.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
 }
 
 /// The agent's identity, capabilities and timings.
@@ -137,6 +168,10 @@ impl AgentConfig {
         Ok(())
     }
 }
+
+/// Telemetry samples buffered between the worker and the publisher (a simulated swab, whose virtual-time
+/// run hands over all its samples at once: 95 s at 50 Hz).
+const TELEMETRY_QUEUE: usize = 8192;
 
 pub fn now_ms() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
@@ -329,6 +364,7 @@ fn worker<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
     shared: Arc<Shared<P>>,
     mut executor: E,
     events: mpsc::UnboundedSender<Event>,
+    live: Live,
 ) -> Result<(), FleetError> {
     loop {
         if shared.abort.load(Ordering::SeqCst) || shared.graceful.load(Ordering::SeqCst) {
@@ -366,7 +402,7 @@ fn worker<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         let task_ref = TaskRef { task_id: next.task.task_id.clone(), attempt: next.task.attempt };
         *lock(&shared.in_flight) = Some(task_ref.clone());
         let _ = events.send(Event::StatusChanged);
-        let out = executor.execute(&next.task, bundle.as_deref());
+        let out = executor.execute(&next.task, bundle.as_deref(), &live);
         if shared.abort.load(Ordering::SeqCst) {
             return Ok(()); // died mid-swab: the queue file still says "started"
         }
@@ -463,11 +499,13 @@ where
         seq: AtomicU64::new(0),
     });
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel();
+    let (tm_tx, mut tm_rx) = mpsc::channel::<TelemetrySample>(TELEMETRY_QUEUE);
     let worker_handle = {
         let (shared, tx) = (shared.clone(), ev_tx.clone());
+        let live = Live { tx: Some(tm_tx), dropped: AtomicU64::new(0) };
         std::thread::Builder::new()
             .name(format!("swab-worker-{}", config.cell))
-            .spawn(move || worker(shared, executor, tx))
+            .spawn(move || worker(shared, executor, tx, live))
             .map_err(|e| FleetError::Config(format!("cannot spawn the worker thread: {e}")))?
     };
 
@@ -486,6 +524,7 @@ where
     let status_key = proto::cell_key(plant, cell, Channel::Status);
     let result_key = proto::cell_key(plant, cell, Channel::Result);
     let learning_key = proto::cell_key(plant, cell, Channel::Learning);
+    let telemetry_key = proto::cell_key(plant, cell, Channel::Telemetry);
     let bundle_key = proto::bundle_current_key(&config.tool_type);
 
     // Reconcile: drop queued attempts the coordinator re-dispatched while we were away; run autonomously
@@ -583,6 +622,7 @@ where
                 Some(Event::Learning(stats)) => put(&session, &learning_key, proto::encode(&stats)).await,
                 None => break,
             },
+            Some(sample) = tm_rx.recv() => put(&session, &telemetry_key, proto::encode(&sample)).await,
             _ = status_tick.tick() => publish_status = true,
             _ = outbox_tick.tick() => flush_outbox = lock(&shared.state).outbox_len() > 0,
         }

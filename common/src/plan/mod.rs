@@ -160,6 +160,17 @@ impl Default for ZigzagSpec {
     }
 }
 
+impl ZigzagSpec {
+    /// Strokes along the site's y axis, across the handle, one pass: the tool is always *pulled*.
+    ///
+    /// Why not [`ZigzagSpec::default`] (strokes along x plus a perpendicular second pass): the handle leaves
+    /// the TCP along base -x, so strokes along x alternate between pulling and pushing the raked handle, and a
+    /// pushing stroke at 10 N buckles an elastic handle. People swab by pulling; so does this plan.
+    pub fn pulling() -> Self {
+        Self { stroke_axis: Axis::Y, second_pass: false, ..Self::default() }
+    }
+}
+
 /// What a piece of the path is for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum LegKind {

@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
+use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
     self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
     DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery,
@@ -65,7 +66,8 @@ enum RoundCmd {
         tool: String,
         #[arg(long, default_value_t = 8.0)]
         force_n: f64,
-        /// The zigzag plan (JSON object); default: a 5-leg zigzag over the 100x100 mm site.
+        /// The zigzag plan spec (JSON, fields of `ZigzagSpec`, missing fields take defaults); default: pulling
+        /// strokes across the handle over the 100x100 mm site, one pass.
         #[arg(long)]
         plan_file: Option<PathBuf>,
         #[arg(long)]
@@ -133,10 +135,9 @@ async fn main() -> anyhow::Result<()> {
                 (None, None) => SiteSelection::All,
             };
             let plan = match plan_file {
-                Some(f) => read_json(&f)?,
-                None => {
-                    serde_json::json!({"kind": "zigzag", "width_mm": 100.0, "height_mm": 100.0, "legs": 5})
-                }
+                Some(f) => serde_json::from_value::<ZigzagSpec>(read_json(&f)?)
+                    .with_context(|| format!("plan file {}", f.display()))?,
+                None => ZigzagSpec::pulling(),
             };
             let req = DispatchRoundRequest {
                 proto: PROTO_VERSION,
