@@ -17,7 +17,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use ed25519_dalek::VerifyingKey;
 use swab_common::bundle::{BundlePayload, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
-    self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleRef,
+    self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleQuery, BundleRef,
     BundleRefusalReport, CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError,
     ReconcileReply, ReconcileRequest, Refusal, ResultAck, SwabMetrics, TaskAssignment, TaskRef,
     TelemetrySample, PROTO_VERSION,
@@ -526,6 +526,9 @@ where
     let learning_key = proto::cell_key(plant, cell, Channel::Learning);
     let telemetry_key = proto::cell_key(plant, cell, Channel::Telemetry);
     let bundle_key = proto::bundle_current_key(&config.tool_type);
+    // Who asks for the bundle: a canary cell is served the canary.
+    let bundle_query =
+        proto::encode(&BundleQuery { proto: PROTO_VERSION, plant: plant.into(), cell: cell.into() });
 
     // Reconcile: drop queued attempts the coordinator re-dispatched while we were away; run autonomously
     // if it does not answer in time.
@@ -548,7 +551,7 @@ where
         shared.started.store(true, Ordering::SeqCst);
         shared.wake.notify_all();
     }
-    if let Some(env) = get_first(&session, &bundle_key, None, config.query_timeout).await {
+    if let Some(env) = get_first(&session, &bundle_key, Some(bundle_query.clone()), config.query_timeout).await {
         shared.offer_bundle(&env);
     }
 
@@ -603,16 +606,20 @@ where
             s = announces.recv_async() => {
                 let Ok(sample) = s else { break };
                 if let Ok(a) = proto::decode::<BundleAnnouncement>(&sample.payload().to_bytes()) {
+                    // A canary for another cell: ours stays until the rollout reaches us.
+                    if a.canary.as_ref().is_some_and(|c| (c.plant.as_str(), c.cell.as_str()) != (plant, cell)) {
+                        continue;
+                    }
                     let known = lock(&shared.bundles).newest().map(|v| v.manifest.payload_sha256 == a.payload_sha256).unwrap_or(false);
                     if !known {
-                        if let Some(env) = get_first(&session, &bundle_key, None, config.query_timeout).await {
+                        if let Some(env) = get_first(&session, &bundle_key, Some(bundle_query.clone()), config.query_timeout).await {
                             publish_status |= shared.offer_bundle(&env);
                         }
                     }
                 }
             }
             _ = bundle_tick.tick() => {
-                if let Some(env) = get_first(&session, &bundle_key, None, config.query_timeout).await {
+                if let Some(env) = get_first(&session, &bundle_key, Some(bundle_query.clone()), config.query_timeout).await {
                     publish_status |= shared.offer_bundle(&env);
                 }
             }
