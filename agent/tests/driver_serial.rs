@@ -83,7 +83,7 @@ fn fsr_going_quiet_raises_a_staleness_fault_and_recovers() {
     let clock = MonotonicClock::default();
     let cfg = SerialConfig::fsr(sim.path());
     let stale_after = cfg.stale_after.as_nanos() as u64;
-    assert_eq!(stale_after, 6_000_000, "3 control cycles of 2 ms");
+    assert_eq!(stale_after, 20_000_000, "the backstop: 10 control cycles of 2 ms");
     let mut fsr = FsrSerial::open(cfg, clock).expect("open the pty slave");
     wait_for(5, "a fresh sample", || fsr.read_force().ok());
     sim.set_paused(true);
@@ -98,16 +98,16 @@ fn fsr_going_quiet_raises_a_staleness_fault_and_recovers() {
             Err(e) => Some((e, clock.now())),
         }
     });
-    assert_eq!(err, SensorError::Disconnected);
+    assert_eq!(err, SensorError::Stale);
     let s = fsr.stats();
     let last_rx = s.last_rx.expect("frames were received");
-    // The fault is raised only once the newest frame is older than 6 ms, and any read that still succeeded
-    // saw a frame at most 6 ms old: no stale sample is ever passed on.
+    // The fault is raised only once the newest frame is older than 20 ms, and any read that still succeeded
+    // saw a frame at most 20 ms old: nothing past the backstop is ever passed on.
     assert!(t_err - last_rx > stale_after, "fault too early");
     assert!(last_ok_read.saturating_sub(last_rx) <= stale_after, "a stale sample was passed on");
     assert_eq!(s.stale_faults, 1);
     // Repeated reads during the silence stay faulted and count one fault, not one per read.
-    assert_eq!(fsr.read_force(), Err(SensorError::Disconnected));
+    assert_eq!(fsr.read_force(), Err(SensorError::Stale));
     assert_eq!(fsr.stats().stale_faults, 1);
     sim.set_paused(false);
     let sample = wait_for(5, "fresh samples after the device resumes", || fsr.read_force().ok());
@@ -171,15 +171,15 @@ fn pad_frames_arrive_intact_and_faults_are_skipped() {
 }
 
 #[test]
-fn pad_staleness_window_covers_one_frame_period_plus_three_cycles() {
+fn pad_staleness_backstop_is_five_frame_periods() {
     let sim =
         PadSimulator::spawn(Duration::from_millis(10), |_, cells| cells[0][0] = 1).expect("pty simulator");
     let cfg = SerialConfig::pad(sim.path());
-    assert_eq!(cfg.stale_after, Duration::from_millis(16));
+    assert_eq!(cfg.stale_after, Duration::from_millis(50));
     let mut pad = PadSerial::open(cfg, MonotonicClock::default()).expect("open the pty slave");
     wait_for(5, "a first frame", || pad.read_frame().ok());
     sim.set_paused(true);
-    assert_eq!(wait_for(5, "the staleness fault", || pad.read_frame().err()), SensorError::Disconnected);
+    assert_eq!(wait_for(5, "the staleness fault", || pad.read_frame().err()), SensorError::Stale);
     assert_eq!(pad.stats().stale_faults, 1);
 }
 

@@ -10,6 +10,11 @@
 //! - [`calibration`]: ADC counts to newtons (monotone interpolation of a characterisation table) and the
 //!   pad's per-cell gain and offset.
 //! - [`doctor`]: probes the configured hardware and returns a printable commissioning report.
+//! - [`hardware`]: [`hardware::UrCell`], the three drivers on one clock as a `CellHardware`: the same cell
+//!   loop that swabs the simulated cell swabs a real one.
+//! - [`realtime`]: best-effort `SCHED_FIFO` (or nice) for the loop and the threads that feed it.
+//! - [`rig`]: [`rig::SimRig`], one simulated cell's physics on the wall clock behind the RTDE controller
+//!   simulator and both device simulators, so the whole loop is tested over a socket and two ptys.
 //!
 //! Every driver runs its I/O on its own thread and publishes the latest sample through [`Latest`], so the
 //! trait reads never block, never allocate and never wait on a lock held across I/O.
@@ -17,8 +22,12 @@
 //! Where this departs from the obvious reading of the HAL, and why:
 //! - Serial stamps are the host time a frame was read: the frames carry no device clock (adding one would
 //!   need drift tracking between the MCU crystal and the host), so ~1 ms of USB latency is uncompensated.
-//! - A quiet sensor reads as `SensorError::Disconnected` after `stale_after`: the HAL has no "stale"
-//!   variant, and a sample older than 3 control cycles must not reach the loop.
+//! - Staleness is judged twice. The cell loop's safety envelope faults (`Fault::Stale`) on the first cycle
+//!   whose newest sample is more than 3 control cycles old by its stamp, counted on the loop's clock; the
+//!   drivers keep returning the latest sample with its true stamp until then. Past a larger backstop
+//!   (`stale_after`, 10 cycles for the FSR and the arm) a driver answers `SensorError::Stale` /
+//!   `ArmError::Timeout` instead, for callers that do not read stamps; it sits above the loop's limit so
+//!   the loop's report names the staleness rather than a generic device error.
 //! - `Arm::clear_stop` on the real arm only releases the driver's latch once the controller reports that
 //!   motion is allowed: RTDE cannot unlock a protective stop (the operator does, on the pendant).
 //! - The RTDE simulator reports a watchdog trip as a latched protective stop, while the shipped script's
@@ -26,6 +35,9 @@
 
 pub mod calibration;
 pub mod doctor;
+pub mod hardware;
+pub mod realtime;
+pub mod rig;
 pub mod rtde;
 pub mod serial;
 

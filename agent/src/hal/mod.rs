@@ -176,6 +176,11 @@ pub enum SensorError {
     NoData,
     #[error("sensor sent a corrupt frame")]
     Corrupt,
+    /// The link is up but the device has gone quiet: its newest sample is older than the driver's limit.
+    /// Drivers return it instead of a sample too old for anyone to use; the control loop judges freshness
+    /// itself, in its own control cycles, from the stamps of the samples it does get.
+    #[error("sensor has gone quiet: its newest sample is older than the driver's staleness limit")]
+    Stale,
 }
 
 /// The force-sensing resistor inside the sponge: raw ADC counts, calibrated by the caller.

@@ -36,7 +36,7 @@ pub struct RtdeConfig {
     /// First reconnection delay; doubles per failure up to `backoff_max`.
     pub backoff_initial: Duration,
     pub backoff_max: Duration,
-    /// Write timeout for a servo package (the loop must not stall on a full socket).
+    /// Write timeout for handshake-time packages; servo packages never wait (non-blocking send).
     pub write_timeout: Duration,
 }
 
@@ -126,6 +126,8 @@ pub struct RtdeStats {
     pub failed_connects: u64,
     pub silence_reconnects: u64,
     pub servo_packages: u64,
+    /// Servo packages not sent because the socket buffer was full (the cycle's target was skipped).
+    pub servo_full: u64,
 }
 
 struct Conn {
@@ -146,6 +148,7 @@ struct Shared {
     failed_connects: AtomicU64,
     silence_reconnects: AtomicU64,
     servo_packages: AtomicU64,
+    servo_full: AtomicU64,
     last_error: Mutex<Option<DriverError>>,
 }
 
@@ -225,6 +228,7 @@ impl RtdeArm {
             failed_connects: s.failed_connects.load(Ordering::Relaxed),
             silence_reconnects: s.silence_reconnects.load(Ordering::Relaxed),
             servo_packages: s.servo_packages.load(Ordering::Relaxed),
+            servo_full: s.servo_full.load(Ordering::Relaxed),
         }
     }
 
@@ -252,18 +256,21 @@ impl RtdeArm {
                 b.extend_from_slice(&v.to_be_bytes());
             }
         });
-        match conn.stream.write_all(&self.out) {
-            Ok(()) => {
+        match send_now(&conn.stream, &self.out) {
+            SendOutcome::Sent => {
                 self.shared.servo_packages.fetch_add(1, Ordering::Relaxed);
                 Ok(())
             }
-            Err(e) => {
-                let timed_out =
-                    matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut);
+            // Nothing left: the stream is still in sync; this cycle's target is lost, the next one goes.
+            SendOutcome::Full => {
+                self.shared.servo_full.fetch_add(1, Ordering::Relaxed);
+                Err(ArmError::Timeout)
+            }
+            SendOutcome::Partial | SendOutcome::Failed => {
                 // A partial write desynchronises the stream: hand the connection back to the supervisor.
                 let _ = conn.stream.shutdown(Shutdown::Both);
                 *guard = None;
-                Err(if timed_out { ArmError::Timeout } else { ArmError::Disconnected })
+                Err(ArmError::Disconnected)
             }
         }
     }
@@ -336,6 +343,41 @@ impl Drop for RtdeArm {
         }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
+        }
+    }
+}
+
+enum SendOutcome {
+    Sent,
+    /// The socket buffer had no room: nothing was sent.
+    Full,
+    Partial,
+    Failed,
+}
+
+/// One non-blocking `send` (MSG_DONTWAIT): the control thread never waits on the network, even when the
+/// socket's buffer is full, and a dead peer gives an error instead of SIGPIPE (MSG_NOSIGNAL).
+fn send_now(stream: &TcpStream, buf: &[u8]) -> SendOutcome {
+    use std::os::fd::AsRawFd;
+    // SAFETY: a valid socket fd and a live buffer of `buf.len()` bytes.
+    let n = unsafe {
+        libc::send(
+            stream.as_raw_fd(),
+            buf.as_ptr().cast(),
+            buf.len(),
+            libc::MSG_DONTWAIT | libc::MSG_NOSIGNAL,
+        )
+    };
+    if n == buf.len() as isize {
+        SendOutcome::Sent
+    } else if n > 0 {
+        SendOutcome::Partial
+    } else {
+        let e = std::io::Error::last_os_error();
+        match e.kind() {
+            std::io::ErrorKind::WouldBlock => SendOutcome::Full,
+            std::io::ErrorKind::Interrupted => SendOutcome::Full,
+            _ => SendOutcome::Failed,
         }
     }
 }
@@ -510,6 +552,7 @@ fn supervise(
     mut ps: PackageStream,
     first: Session,
 ) {
+    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::DATA_THREAD_FIFO);
     let mut session = Some(first);
     let mut backoff = cfg.backoff_initial;
     let mut mapper = StampMapper { offset: None, last: 0 };

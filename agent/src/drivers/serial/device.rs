@@ -1,6 +1,8 @@
 //! Serial device drivers: one reader thread per device decodes frames, accounts for every rejected or
-//! missing one, and publishes the latest good sample; the trait reads never block and report a
-//! staleness fault once the device has been quiet for longer than `stale_after`.
+//! missing one, and publishes the latest good sample; the trait reads never block. A read returns the
+//! latest sample with the host time it arrived as its stamp (the HAL convention: the control loop judges
+//! freshness in its own cycles), and fails with [`SensorError::Stale`] once the device has been quiet for
+//! longer than `stale_after`, a backstop for callers that do not look at stamps.
 
 use std::io::Read;
 use std::os::fd::AsRawFd;
@@ -22,7 +24,9 @@ pub struct SerialConfig {
     pub path: String,
     /// Line rate (the pad needs >= 460800 on a real UART: 395-byte frames at 100 Hz).
     pub baud: u32,
-    /// Reads fail with a staleness fault once the newest good frame is older than this.
+    /// Reads fail with [`SensorError::Stale`] once the newest good frame is older than this. The cell loop
+    /// faults earlier, at 3 control cycles, from the stamps; this backstop sits above it so the loop's
+    /// report names the staleness instead of a generic device error.
     pub stale_after: Duration,
     /// A partial frame with no new byte for this long is dropped as truncated.
     pub idle_flush: Duration,
@@ -31,20 +35,20 @@ pub struct SerialConfig {
 }
 
 impl SerialConfig {
-    /// The FSR (~1 kHz): stale after 6 ms = 3 control cycles at 500 Hz.
+    /// The FSR (~1 kHz): the backstop is 20 ms, 10 control cycles at 500 Hz (the loop faults at 3).
     pub fn fsr(path: impl Into<String>) -> Self {
         Self {
             path: path.into(),
             baud: 921600,
-            stale_after: Duration::from_millis(6),
+            stale_after: Duration::from_millis(20),
             idle_flush: Duration::from_millis(50),
             reopen_every: Duration::from_millis(200),
         }
     }
 
-    /// The pad (100 Hz): stale after one 10 ms frame period plus 3 control cycles (6 ms).
+    /// The pad (100 Hz): the backstop is 50 ms, five frame periods (the loop faults at 15 cycles, 30 ms).
     pub fn pad(path: impl Into<String>) -> Self {
-        Self { stale_after: Duration::from_millis(16), ..Self::fsr(path) }
+        Self { stale_after: Duration::from_millis(50), ..Self::fsr(path) }
     }
 
     fn validate(&self) -> Result<(), DriverError> {
@@ -220,7 +224,7 @@ impl<T: Sample> SerialDevice<T> {
                 self.in_fault = true;
                 self.stale_faults += 1;
             }
-            return Err(SensorError::Disconnected);
+            return Err(SensorError::Stale);
         }
         self.in_fault = false;
         Ok(sample)
@@ -299,6 +303,7 @@ fn read_loop<T: Sample>(
     latest: Arc<Latest<T>>,
     c: Arc<Counters>,
 ) {
+    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::DATA_THREAD_FIFO);
     let mut dec = FrameDecoder::default();
     let mut last_seq = None;
     let mut file = Some(file);

@@ -50,7 +50,9 @@ struct Shared {
     overflowed: AtomicU64,
 }
 
-type PayloadFn = Box<dyn FnMut(u32, &mut Vec<u8>) + Send>;
+/// Fills one frame's payload for a sequence number; `false`: the device has nothing to send this period
+/// (its sensor is silent), and the sequence number is not used up.
+type PayloadFn = Box<dyn FnMut(u32, &mut Vec<u8>) -> bool + Send>;
 
 /// A device simulator thread writing frames of one kind to a pty.
 pub struct DeviceSim {
@@ -127,7 +129,29 @@ impl FsrSimulator {
         DeviceSim::spawn(
             frame::KIND_FSR,
             period,
-            Box::new(move |seq, out| out.extend_from_slice(&(adc(seq) & 0x0FFF).to_le_bytes())),
+            Box::new(move |seq, out| {
+                out.extend_from_slice(&(adc(seq) & 0x0FFF).to_le_bytes());
+                true
+            }),
+        )
+    }
+
+    /// Spawns the device sampling an external source once per period: `sample()` gives the ADC count
+    /// (masked to 12 bits), or `None` when the sensor has nothing to give (the device stays silent).
+    pub fn spawn_source(
+        period: Duration,
+        mut sample: impl FnMut() -> Option<u16> + Send + 'static,
+    ) -> Result<DeviceSim, DriverError> {
+        DeviceSim::spawn(
+            frame::KIND_FSR,
+            period,
+            Box::new(move |_, out| match sample() {
+                Some(adc) => {
+                    out.extend_from_slice(&(adc & 0x0FFF).to_le_bytes());
+                    true
+                }
+                None => false,
+            }),
         )
     }
 }
@@ -150,6 +174,29 @@ impl PadSimulator {
                 scan(seq, &mut cells);
                 frame::pack12(&cells, &mut packed);
                 out.extend_from_slice(&packed);
+                true
+            }),
+        )
+    }
+
+    /// Spawns the pad scanning an external source once per period: `scan(cells)` fills the frame (values
+    /// masked to 12 bits) and returns `false` when the pad has nothing to give (the device stays silent).
+    pub fn spawn_source(
+        period: Duration,
+        mut scan: impl FnMut(&mut [[u16; PAD_CELLS]; PAD_CELLS]) -> bool + Send + 'static,
+    ) -> Result<DeviceSim, DriverError> {
+        let mut cells = [[0u16; PAD_CELLS]; PAD_CELLS];
+        let mut packed = [0u8; PAD_PAYLOAD];
+        DeviceSim::spawn(
+            frame::KIND_PAD,
+            period,
+            Box::new(move |_, out| {
+                if !scan(&mut cells) {
+                    return false;
+                }
+                frame::pack12(&cells, &mut packed);
+                out.extend_from_slice(&packed);
+                true
             }),
         )
     }
@@ -179,6 +226,7 @@ fn write_frame(w: &mut std::fs::File, mut buf: &[u8], shared: &Shared) -> bool {
 }
 
 fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared: Arc<Shared>) {
+    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::DATA_THREAD_FIFO);
     let mut seq: u32 = 0;
     let mut body = Vec::with_capacity(PAD_PAYLOAD);
     let mut out = Vec::with_capacity(PAD_PAYLOAD + 16);
@@ -202,7 +250,16 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
             seq = seq.wrapping_add(n);
         }
         body.clear();
-        payload(seq, &mut body);
+        if !payload(seq, &mut body) {
+            // The sensor had nothing: a queued fault waits for the next frame that is sent.
+            if let Some(Injection::SkipSeq(n)) = inj {
+                seq = seq.wrapping_sub(n);
+            }
+            if let Some(i) = inj {
+                shared.queue.lock().unwrap_or_else(|p| p.into_inner()).push_front(i);
+            }
+            continue;
+        }
         let mut frame_kind = kind;
         if inj == Some(Injection::OutOfRange) {
             if kind == frame::KIND_FSR {

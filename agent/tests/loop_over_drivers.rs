@@ -1,0 +1,485 @@
+//! The cell loop over the real transports: the same `cell::rt::spawn` + `SwabTask` that swabs the
+//! simulated cell swabs it through the RTDE driver (a TCP socket on 127.0.0.1) and the FSR and pad drivers
+//! (two pseudo-terminals), against [`SimRig`]: one simulated cell's physics on the wall clock behind the
+//! protocol-level simulators. Faults on the wire fault the loop, retract or stop, latch, and are reported.
+//!
+//! Wall-clock tests on a shared 2-core machine: they run one at a time (a process-wide lock), wait with
+//! generous deadlines, and never assert on elapsed time. Staleness is measured in the loop's own control
+//! cycles (see [`Watch`]), so a late cycle (counted as an overrun) cannot make a bound fail.
+
+use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant};
+
+use swab_agent::cell::rt::{self, RtHandle};
+use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
+use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutcome, SwabTask};
+use swab_agent::drivers::doctor::{probe, DoctorConfig, Probe};
+use swab_agent::drivers::hardware::UrCell;
+use swab_agent::drivers::rig::{SimRig, SimRigConfig};
+use swab_agent::drivers::serial::Injection;
+use swab_agent::experiments::tracking::law;
+use swab_agent::hal::{
+    Arm, ArmError, ArmState, Clock, ForceCell, ForceSample, Nanos, PadFrame, Pose, PressurePad, RobotMode,
+    SafetyMode, SensorError,
+};
+use swab_agent::identify::{identify, Identified, IdentifyConfig};
+use swab_agent::sim::SimConfig;
+use swab_common::plan::{Axis, ZigzagPlan, ZigzagSpec};
+
+/// One wall-clock test at a time: each runs ~8 threads on 2 cores.
+fn serial_guard() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn ident() -> &'static Identified {
+    static ID: OnceLock<Identified> = OnceLock::new();
+    ID.get_or_init(|| {
+        identify(&SimConfig::default(), &IdentifyConfig::default()).expect("identification on the default cell")
+    })
+}
+
+fn wait_until(secs: f64, what: &str, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs_f64(secs);
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// Per-cycle bookkeeping around the real hardware, in loop cycles (one `sleep_until` per cycle): for each
+/// device, the cycle that last delivered a new sample and the first cycle at which the newest sample was
+/// older than the envelope's limit by its stamp. No allocation: plain counters.
+struct Watch<H> {
+    hw: H,
+    period: Nanos,
+    cycle: u64,
+    fsr: DeviceWatch,
+    pad: DeviceWatch,
+    arm: DeviceWatch,
+}
+
+#[derive(Default, Clone, Copy, Debug)]
+struct DeviceWatch {
+    limit: u64,
+    last_key: Option<u64>,
+    last_new_cycle: u64,
+    first_stale_cycle: Option<u64>,
+    age_at_first_stale: u64,
+}
+
+impl DeviceWatch {
+    fn new(limit: u32) -> Self {
+        Self { limit: limit as u64, ..Self::default() }
+    }
+    /// `key` identifies a sample (sequence number or stamp); `age` is its age in cycles now.
+    fn see(&mut self, cycle: u64, key: u64, age: u64) {
+        if self.last_key != Some(key) {
+            self.last_key = Some(key);
+            self.last_new_cycle = cycle;
+        }
+        if age > self.limit && self.first_stale_cycle.is_none() {
+            self.first_stale_cycle = Some(cycle);
+            self.age_at_first_stale = age;
+        }
+    }
+    /// Loop cycles from the last cycle that saw a new sample to the first cycle that saw a stale one.
+    fn cycles_to_stale(&self) -> Option<u64> {
+        self.first_stale_cycle.map(|c| c - self.last_new_cycle)
+    }
+}
+
+impl<H: Clock> Watch<H> {
+    fn new(hw: H, period: Nanos, safety: &SafetyConfig) -> Self {
+        Self {
+            hw,
+            period,
+            cycle: 0,
+            fsr: DeviceWatch::new(safety.max_staleness_cycles),
+            pad: DeviceWatch::new(safety.max_pad_staleness_cycles),
+            arm: DeviceWatch::new(safety.max_staleness_cycles),
+        }
+    }
+    fn age(&self, stamp: Nanos) -> u64 {
+        self.hw.now().saturating_sub(stamp) / self.period
+    }
+}
+
+impl<H: Arm + Clock> Arm for Watch<H> {
+    fn read_state(&mut self) -> Result<ArmState, ArmError> {
+        let r = self.hw.read_state();
+        if let Ok(s) = &r {
+            let age = self.age(s.stamp);
+            self.arm.see(self.cycle, s.stamp, age);
+        }
+        r
+    }
+    fn servo(&mut self, target: &Pose) -> Result<(), ArmError> {
+        self.hw.servo(target)
+    }
+    fn protective_stop(&mut self) -> Result<(), ArmError> {
+        self.hw.protective_stop()
+    }
+    fn clear_stop(&mut self) -> Result<(), ArmError> {
+        self.hw.clear_stop()
+    }
+}
+impl<H: ForceCell + Clock> ForceCell for Watch<H> {
+    fn read_force(&mut self) -> Result<ForceSample, SensorError> {
+        let r = self.hw.read_force();
+        if let Ok(s) = &r {
+            let age = self.age(s.stamp);
+            self.fsr.see(self.cycle, s.seq as u64, age);
+        }
+        r
+    }
+}
+impl<H: PressurePad + Clock> PressurePad for Watch<H> {
+    fn read_frame(&mut self) -> Result<PadFrame, SensorError> {
+        let r = self.hw.read_frame();
+        if let Ok(f) = &r {
+            let age = self.age(f.stamp);
+            self.pad.see(self.cycle, f.seq as u64, age);
+        }
+        r
+    }
+}
+impl<H: Clock> Clock for Watch<H> {
+    fn now(&self) -> Nanos {
+        self.hw.now()
+    }
+    fn sleep_until(&mut self, t: Nanos) {
+        self.cycle += 1;
+        self.hw.sleep_until(t)
+    }
+}
+
+/// A small pulling zigzag on the pad: two 20 mm strokes along y, 20 mm apart (about 6 s of tracking).
+fn short_plan() -> ZigzagPlan {
+    let mut spec = ZigzagSpec::default();
+    spec.site_origin = [0.375, -0.025];
+    spec.width = 0.045;
+    spec.height = 0.045;
+    spec.stroke_axis = Axis::Y;
+    spec.second_pass = false;
+    ZigzagPlan::new(spec).expect("a valid short plan")
+}
+
+fn hold(f: f64, secs: f64) -> Motion {
+    Motion::Hold { duration_s: secs, reference: ForceReference::Constant(f) }
+}
+
+struct Running {
+    rig: SimRig,
+    handle: RtHandle<Watch<UrCell>, SwabOutcome>,
+}
+
+fn start(motion: Motion, cfg: SwabConfig) -> Running {
+    let id = ident();
+    let sim = SimConfig::default();
+    let rig = SimRig::spawn(SimRigConfig::new(sim.clone())).expect("the simulated rig starts");
+    let hw = UrCell::open(&rig.hardware_config()).expect("the drivers connect to the rig");
+    let period = rig.control_period();
+    let safety = SafetyConfig::default();
+    let task = SwabTask::new(
+        cfg,
+        motion,
+        law(id, "sa-klqr").expect("the SA-KLQR law"),
+        id.calibration.clone(),
+        *rig.geometry(),
+        safety.clone(),
+        period,
+    )
+    .with_pad_origin(sim.site.pad_origin_m);
+    let handle = rt::spawn("wire", Watch::new(hw, period, &safety), task, period).expect("the RT thread");
+    Running { rig, handle }
+}
+
+impl Running {
+    /// Waits for the swab to end (bounded), then gives back the hardware and the outcome.
+    fn finish(self, secs: f64) -> (SimRig, Watch<UrCell>, SwabOutcome, (u64, u64)) {
+        let deadline = Instant::now() + Duration::from_secs_f64(secs);
+        while !self.handle.is_finished() {
+            if Instant::now() > deadline {
+                self.handle.abort();
+                let (_, o) = self.handle.join().expect("the RT thread");
+                panic!("the swab did not end in {secs} s (aborted: {:?} in {:?})", o.fault, o.last_phase);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let st = self.handle.stats();
+        let counts = (
+            st.cycles.load(std::sync::atomic::Ordering::Relaxed),
+            st.overruns.load(std::sync::atomic::Ordering::Relaxed),
+        );
+        let (hw, out) = self.handle.join().expect("the RT thread");
+        (self.rig, hw, out, counts)
+    }
+
+    /// Waits until the sponge presses (ground truth) and then `settle` seconds more: alignment takes
+    /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
+    fn wait_for_tracking(&self, settle: f64) {
+        wait_until(15.0, "contact", || self.rig.with_cell(|c| c.truth().contact_force_n) > 2.0);
+        std::thread::sleep(Duration::from_secs_f64(settle));
+        assert!(!self.handle.is_finished(), "the swab ended before the fault was injected");
+    }
+}
+
+fn contact_force(rig: &SimRig) -> f64 {
+    rig.with_cell(|c| c.truth().contact_force_n)
+}
+
+fn robot_safety(rig: &SimRig) -> SafetyMode {
+    rig.with_cell(|c| c.read_state().expect("the sim arm answers").safety_mode)
+}
+
+#[test]
+fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
+    let _g = serial_guard();
+    let plan = short_plan();
+    let plan_s = plan.duration();
+    let run = start(Motion::Zigzag(plan), SwabConfig::default());
+    // Damage frames on both serial lines while the loop runs: counted and skipped, never passed on
+    // (a damaged FSR frame passed on would read as a force jump the loop reacts to).
+    // One damaged frame at a time, 50 ms apart: a burst would be a silence the loop rightly faults on
+    // (six pad frames in a row are 60 ms without a scan).
+    run.wait_for_tracking(2.0);
+    for _ in 0..3 {
+        for inj in [Injection::Corrupt, Injection::Truncate] {
+            run.rig.fsr().inject(inj);
+            std::thread::sleep(Duration::from_millis(50));
+            run.rig.pad().inject(inj);
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    let (rig, hw, out, (cycles, overruns)) = run.finish(40.0);
+    let m = out.metrics;
+    // The same swab on the simulated cell in virtual time, without the wire: the reference.
+    let id = ident();
+    let (reference, _) = swab_agent::experiments::run_swab(
+        &SimConfig::default(),
+        id,
+        law(id, "sa-klqr").unwrap(),
+        SwabConfig::default(),
+        Motion::Zigzag(short_plan()),
+    )
+    .expect("the virtual swab runs");
+    eprintln!("virtual: {:?} {:?}", reference.fault, reference.metrics);
+    let st = hw.hw.stats();
+    eprintln!(
+        "wire swab: {cycles} cycles, {overruns} overruns, loop priority {:?}, plan {plan_s:.2} s, {m:?}\narm {:?}\nfsr {:?}\npad {:?}\nrtde sim {:?}\nrig {:?}",
+        hw.hw.loop_priority(),
+        st.arm,
+        st.force,
+        st.pad,
+        rig.rtde().stats(),
+        rig.stats()
+    );
+    assert!(out.complete(), "fault {:?} in {:?}", out.fault, out.last_phase);
+    assert!(m.tracking_s >= plan_s - 0.01, "tracking {} s of a {plan_s} s plan", m.tracking_s);
+    // Over the wire the loop sees the devices' own sampling phases and up to a cycle more latency, yet
+    // it must swab like the loop on the simulated cell. Measured: MAE 1.48 vs 1.45 N, D 10.8 vs 10.7 mm,
+    // coverage equal (the force error is the centroid regulation's modulation of the force on this small
+    // site, the same in both). Tolerances: 0.3 N of MAE (~6 FSR noise SDs after calibration), 2 mm of D
+    // (a third of a pad cell), 5 coverage points, and a third of the roll corrections; a loop broken by
+    // the transport (stale or mangled samples, lost targets) is off by newtons or faults.
+    let r = reference.metrics;
+    assert!(reference.complete(), "the virtual reference swab faulted: {:?}", reference.fault);
+    assert!((m.force_mae_n - r.force_mae_n).abs() < 0.3, "MAE {} vs {} N", m.force_mae_n, r.force_mae_n);
+    assert!(m.force_max_ae_n < r.force_max_ae_n + 1.0, "max {} vs {} N", m.force_max_ae_n, r.force_max_ae_n);
+    assert!(
+        (m.centroid_error_m - r.centroid_error_m).abs() < 0.002,
+        "D {} vs {} m",
+        m.centroid_error_m,
+        r.centroid_error_m
+    );
+    assert!((m.coverage_pct - r.coverage_pct).abs() < 5.0, "coverage {} vs {} %", m.coverage_pct, r.coverage_pct);
+    let (wc, rc) = (m.roll_corrections as f64, r.roll_corrections as f64);
+    assert!((wc - rc).abs() <= (rc / 3.0).max(3.0), "roll corrections {wc} vs {rc}");
+    // Coverage is over the 10x10 cm grid: the 45 mm site is 20 % of it; the sponge wipes all of it.
+    assert!(m.coverage_pct > 0.8 * 20.25, "coverage {} %", m.coverage_pct);
+    // Every injected fault was seen and skipped.
+    assert!(rig.fsr().injections_done() && rig.pad().injections_done());
+    assert_eq!(st.force.corrupt, 3, "FSR corrupt frames");
+    assert_eq!(st.force.truncated, 3, "FSR truncated frames");
+    assert_eq!(st.pad.corrupt, 3, "pad corrupt frames");
+    assert_eq!(st.pad.truncated, 3, "pad truncated frames");
+    assert_eq!(st.force.rejected + st.pad.rejected, 0);
+    // The arm was driven over the socket: one servo package per commanded cycle, applied by the script.
+    let applied = rig.rtde().stats().inputs_applied;
+    assert!(applied as f64 > 0.9 * st.arm.servo_packages as f64, "{applied} of {} applied", st.arm.servo_packages);
+    assert_eq!(rig.rtde().stats().watchdog_trips, 0);
+    // Retracted: the sponge is off the surface and the arm still allows motion.
+    assert!(contact_force(&rig) < 0.5, "still pressing {} N", contact_force(&rig));
+    assert_eq!(robot_safety(&rig), SafetyMode::Normal);
+}
+
+#[test]
+fn a_dropped_rtde_connection_faults_stops_and_latches() {
+    let _g = serial_guard();
+    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    run.wait_for_tracking(2.5);
+    run.rig.rtde().drop_client();
+    let (rig, mut hw, out, _) = run.finish(15.0);
+    // The reader sees the end of stream at once (Disconnected -> Device); on a starved machine the
+    // envelope's stamp check (Stale) may fire first: both name the arm and both are correct.
+    assert!(
+        matches!(out.fault, Some(Fault::Device { sensor: Source::Arm }) | Some(Fault::Stale { sensor: Source::Arm, .. })),
+        "{:?}",
+        out.fault
+    );
+    assert!(!out.complete());
+    assert_eq!(out.last_phase, Phase::Track);
+    // With the link gone the retract cannot be sent: the loop stops the robot, and the script's watchdog
+    // (no counter update for 100 ms) stops it on the controller's side.
+    wait_until(5.0, "the watchdog to stop the robot", || rig.rtde().stats().watchdog_trips >= 1);
+    assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
+    // The driver reconnects, but its stop latch holds: no target leaves it until the operator clears it.
+    wait_until(5.0, "the driver to reconnect", || hw.hw.arm().is_connected());
+    let here = rig.with_cell(|c| c.read_state().unwrap().tcp);
+    assert_eq!(hw.servo(&here), Err(ArmError::Stopped));
+}
+
+#[test]
+fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
+    let _g = serial_guard();
+    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    run.wait_for_tracking(2.5);
+    run.rig.rtde().set_stalled(true);
+    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let limit = SafetyConfig::default().max_staleness_cycles;
+    assert!(
+        matches!(out.fault, Some(Fault::Stale { sensor: Source::Arm, limit: l, .. }) if l == limit),
+        "{:?}",
+        out.fault
+    );
+    assert_eq!(out.last_phase, Phase::Track);
+    // In the loop's own cycles: the fault came at most limit + 1 cycles after the last cycle that saw a
+    // fresh package (limit cycles tolerated, the next one faults; a late cycle only shortens the count).
+    let n = hw.arm.cycles_to_stale().expect("the watch saw the stale state");
+    eprintln!("stall: fault {n} cycles after the last package ({overruns} overruns): {:?}", out.fault);
+    assert!(n <= limit as u64 + 1, "{n} cycles");
+    if let Some(Fault::Stale { age_cycles, .. }) = out.fault {
+        assert_eq!(age_cycles as u64, hw.arm.age_at_first_stale, "the fault is the first stale cycle");
+    }
+    // The stream is stalled but inputs still arrive: the loop retracts over the socket until the driver
+    // gives up on the silent connection (500 ms), then stops; either way the sponge is no longer driven
+    // into the surface and nothing moves it afterwards.
+    let applied = rig.rtde().stats().inputs_applied;
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(rig.rtde().stats().inputs_applied, applied, "targets applied after the swab ended");
+    let stopped = robot_safety(&rig) == SafetyMode::ProtectiveStop;
+    assert!(stopped || contact_force(&rig) < 0.5, "neither stopped nor lifted: {} N", contact_force(&rig));
+}
+
+#[test]
+fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
+    let _g = serial_guard();
+    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    run.wait_for_tracking(2.5);
+    // The robot's safety system stops the arm (a bumped cell, a force limit on the controller).
+    run.rig.with_cell(|c| c.protective_stop()).expect("the sim stops");
+    let (rig, mut hw, out, _) = run.finish(15.0);
+    assert_eq!(out.fault, Some(Fault::RobotSafety { mode: SafetyMode::ProtectiveStop }));
+    assert!(!out.complete());
+    assert_eq!(out.last_phase, Phase::Track);
+    // The arm refuses targets; the loop asks the script for a stop of its own, which latches in the driver.
+    wait_until(5.0, "the stop request to reach the script", || rig.rtde().stats().stops_requested == 1);
+    let here = rig.with_cell(|c| c.read_state().unwrap().tcp);
+    assert_eq!(hw.servo(&here), Err(ArmError::Stopped));
+    let snap = hw.hw.arm().snapshot().expect("the stream still runs");
+    assert_eq!(snap.state.safety_mode, SafetyMode::ProtectiveStop);
+    assert_eq!(snap.state.robot_mode, RobotMode::Running);
+}
+
+#[test]
+fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
+    let _g = serial_guard();
+    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    run.wait_for_tracking(2.5);
+    run.rig.fsr().set_paused(true);
+    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let limit = SafetyConfig::default().max_staleness_cycles;
+    assert!(
+        matches!(out.fault, Some(Fault::Stale { sensor: Source::ForceCell, limit: l, .. }) if l == limit),
+        "{:?}",
+        out.fault
+    );
+    assert_eq!(out.last_phase, Phase::Track);
+    let n = hw.fsr.cycles_to_stale().expect("the watch saw the stale sample");
+    eprintln!("fsr silent: fault {n} cycles after the last sample ({overruns} overruns): {:?}", out.fault);
+    assert!(n <= limit as u64 + 1, "{n} cycles");
+    if let Some(Fault::Stale { age_cycles, .. }) = out.fault {
+        assert_eq!(age_cycles as u64, hw.fsr.age_at_first_stale, "the fault is the first stale cycle");
+    }
+    // The arm link is healthy: the loop retracted from the last trusted pose, over the socket.
+    wait_until(5.0, "the sponge to lift", || contact_force(&rig) < 0.5);
+    assert_eq!(robot_safety(&rig), SafetyMode::Normal);
+    // The driver's backstop: a read now fails as stale rather than handing out the old sample.
+    let mut hw = hw;
+    wait_until(2.0, "the driver's backstop", || hw.read_force() == Err(SensorError::Stale));
+}
+
+#[test]
+fn a_silent_pad_raises_a_staleness_fault() {
+    let _g = serial_guard();
+    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    run.wait_for_tracking(2.5);
+    run.rig.pad().set_paused(true);
+    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    // The pad scans once per 5 cycles; the envelope allows three frame periods (15 cycles).
+    let limit = SafetyConfig::default().max_pad_staleness_cycles;
+    assert!(
+        matches!(out.fault, Some(Fault::Stale { sensor: Source::Pad, limit: l, .. }) if l == limit),
+        "{:?}",
+        out.fault
+    );
+    let n = hw.pad.cycles_to_stale().expect("the watch saw the stale frame");
+    eprintln!("pad silent: fault {n} cycles after the last frame ({overruns} overruns): {:?}", out.fault);
+    assert!(n <= limit as u64 + 1, "{n} cycles");
+    wait_until(5.0, "the sponge to lift", || contact_force(&rig) < 0.5);
+}
+
+#[test]
+fn doctor_reads_the_physics_driven_rig() {
+    let _g = serial_guard();
+    let id = ident();
+    let rig = SimRig::spawn(SimRigConfig::new(SimConfig::default())).expect("the simulated rig starts");
+    let hw = rig.hardware_config();
+    let mut cfg = DoctorConfig::default();
+    cfg.arm = Some(hw.rtde);
+    cfg.force = Some(hw.fsr);
+    cfg.pad = Some(hw.pad);
+    cfg.force_calibration = Some(id.calibration.clone());
+    cfg.observe = Duration::from_millis(800);
+    // Silence the FSR for 60 ms (3x its 20 ms backstop) and damage two pad frames inside the window.
+    let report = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(Duration::from_millis(450));
+            rig.fsr().set_paused(true);
+            rig.pad().inject(Injection::Corrupt);
+            rig.pad().inject(Injection::Truncate);
+            std::thread::sleep(Duration::from_millis(60));
+            rig.fsr().set_paused(false);
+        });
+        probe(&cfg)
+    });
+    let text = report.to_string();
+    eprintln!("{text}");
+    let Probe::Seen(arm) = &report.arm else { panic!("arm: {:?}", report.arm) };
+    assert_eq!(arm.robot_mode, Some(RobotMode::Running));
+    assert_eq!(arm.safety_mode, Some(SafetyMode::Normal));
+    assert!(arm.stats.packages > 0 && arm.rate_hz > 0.0);
+    assert!(text.contains("robot mode Running, safety Normal"), "{text}");
+    let Probe::Seen(fsr) = &report.force else { panic!("fsr: {:?}", report.force) };
+    assert!(fsr.stats.stale_faults >= 1, "the 60 ms silence was not seen as stale");
+    // The sponge hangs in the air at the home pose: the calibrated force reads near zero.
+    assert!(fsr.last_value.contains(" N"), "{}", fsr.last_value);
+    let Probe::Seen(pad) = &report.pad else { panic!("pad: {:?}", report.pad) };
+    assert_eq!(pad.stats.corrupt, 1);
+    assert_eq!(pad.stats.truncated, 1);
+    assert!(text.contains("calibration: "), "{text}");
+    assert!(report.problems().iter().any(|p| p.contains("fsr") && p.contains("staleness")), "{text}");
+    // The pad is untouched at home: no loaded cells, so its frames are sent at the sim's 100 Hz anyway.
+    assert!(pad.stats.frames_ok > 0);
+}
