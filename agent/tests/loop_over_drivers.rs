@@ -6,6 +6,14 @@
 //! Wall-clock tests on a shared 2-core machine: they run one at a time (a process-wide lock), wait with
 //! generous deadlines, and never assert on elapsed time. Staleness is measured in the loop's own control
 //! cycles (see [`Watch`]), so a late cycle (counted as an overrun) cannot make a bound fail.
+//!
+//! Scheduling jitter, explicitly: on the loaded 2-core VM these tests run on, pty bytes reach the reader
+//! through a normal-priority kernel worker (the tty flip buffer), and gaps of 10..25 ms between FSR
+//! frames were measured even with the data threads at `SCHED_FIFO`. The default limits (3 cycles for the
+//! arm and FSR, 15 for the pad) would then fault a healthy swab on the test machine, not on a cell. So
+//! each test keeps the default limit for the device whose silence it tests and widens the others to
+//! [`TOLERANT_CYCLES`] (with the drivers' backstops above them), and the staleness tests silence their
+//! device soon after the loop starts to keep the exposure to false faults short.
 
 use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
@@ -35,7 +43,8 @@ fn serial_guard() -> MutexGuard<'static, ()> {
 fn ident() -> &'static Identified {
     static ID: OnceLock<Identified> = OnceLock::new();
     ID.get_or_init(|| {
-        identify(&SimConfig::default(), &IdentifyConfig::default()).expect("identification on the default cell")
+        identify(&SimConfig::default(), &IdentifyConfig::default())
+            .expect("identification on the default cell")
     })
 }
 
@@ -174,13 +183,37 @@ struct Running {
     handle: RtHandle<Watch<UrCell>, SwabOutcome>,
 }
 
-fn start(motion: Motion, cfg: SwabConfig) -> Running {
+/// The widened staleness limit for devices a test is not about: 60 ms, above the measured pty gaps.
+const TOLERANT_CYCLES: u32 = 30;
+
+/// Which devices keep the default staleness limit.
+#[derive(Clone, Copy, PartialEq)]
+enum Strict {
+    None,
+    Arm,
+    Fsr,
+    Pad,
+}
+
+fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
     let id = ident();
     let sim = SimConfig::default();
     let rig = SimRig::spawn(SimRigConfig::new(sim.clone())).expect("the simulated rig starts");
-    let hw = UrCell::open(&rig.hardware_config()).expect("the drivers connect to the rig");
+    let mut hc = rig.hardware_config();
+    let mut safety = SafetyConfig::default();
+    // Backstops above the loop's limits, so the loop's own stamp check decides (see the module doc).
+    let backstop = Duration::from_millis(2 * TOLERANT_CYCLES as u64 * 2);
+    hc.rtde.stale_after = backstop;
+    hc.fsr.stale_after = backstop;
+    hc.pad.stale_after = backstop;
+    if strict != Strict::Arm && strict != Strict::Fsr {
+        safety.max_staleness_cycles = TOLERANT_CYCLES;
+    }
+    if strict != Strict::Pad {
+        safety.max_pad_staleness_cycles = TOLERANT_CYCLES;
+    }
+    let hw = UrCell::open(&hc).expect("the drivers connect to the rig");
     let period = rig.control_period();
-    let safety = SafetyConfig::default();
     let task = SwabTask::new(
         cfg,
         motion,
@@ -218,8 +251,19 @@ impl Running {
 
     /// Waits until the sponge presses (ground truth) and then `settle` seconds more: alignment takes
     /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
+    /// Waits until the loop is commanding the arm over the socket.
+    fn wait_for_commands(&self) {
+        wait_until(10.0, "the first servo targets", || {
+            assert!(!self.handle.is_finished(), "the swab ended before it commanded anything");
+            self.rig.rtde().stats().inputs_applied > 20
+        });
+    }
+
     fn wait_for_tracking(&self, settle: f64) {
-        wait_until(15.0, "contact", || self.rig.with_cell(|c| c.truth().contact_force_n) > 2.0);
+        wait_until(15.0, "contact", || {
+            assert!(!self.handle.is_finished(), "the swab ended before contact");
+            self.rig.with_cell(|c| c.truth().contact_force_n) > 2.0
+        });
         std::thread::sleep(Duration::from_secs_f64(settle));
         assert!(!self.handle.is_finished(), "the swab ended before the fault was injected");
     }
@@ -238,7 +282,7 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
     let _g = serial_guard();
     let plan = short_plan();
     let plan_s = plan.duration();
-    let run = start(Motion::Zigzag(plan), SwabConfig::default());
+    let run = start(Motion::Zigzag(plan), SwabConfig::default(), Strict::None);
     // Damage frames on both serial lines while the loop runs: counted and skipped, never passed on
     // (a damaged FSR frame passed on would read as a force jump the loop reacts to).
     // One damaged frame at a time, 50 ms apart: a burst would be a silence the loop rightly faults on
@@ -253,6 +297,10 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
         }
     }
     let (rig, hw, out, (cycles, overruns)) = run.finish(40.0);
+    // Read at once: 100 ms after the agent's last update the script's watchdog stops the robot (by
+    // design: the agent has gone quiet), which is checked last.
+    let (end_force, end_safety, end_trips) =
+        (contact_force(&rig), robot_safety(&rig), rig.rtde().stats().watchdog_trips);
     let m = out.metrics;
     // The same swab on the simulated cell in virtual time, without the wire: the reference.
     let id = ident();
@@ -293,7 +341,12 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
         m.centroid_error_m,
         r.centroid_error_m
     );
-    assert!((m.coverage_pct - r.coverage_pct).abs() < 5.0, "coverage {} vs {} %", m.coverage_pct, r.coverage_pct);
+    assert!(
+        (m.coverage_pct - r.coverage_pct).abs() < 5.0,
+        "coverage {} vs {} %",
+        m.coverage_pct,
+        r.coverage_pct
+    );
     let (wc, rc) = (m.roll_corrections as f64, r.roll_corrections as f64);
     assert!((wc - rc).abs() <= (rc / 3.0).max(3.0), "roll corrections {wc} vs {rc}");
     // Coverage is over the 10x10 cm grid: the 45 mm site is 20 % of it; the sponge wipes all of it.
@@ -307,24 +360,32 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
     assert_eq!(st.force.rejected + st.pad.rejected, 0);
     // The arm was driven over the socket: one servo package per commanded cycle, applied by the script.
     let applied = rig.rtde().stats().inputs_applied;
-    assert!(applied as f64 > 0.9 * st.arm.servo_packages as f64, "{applied} of {} applied", st.arm.servo_packages);
-    assert_eq!(rig.rtde().stats().watchdog_trips, 0);
-    // Retracted: the sponge is off the surface and the arm still allows motion.
-    assert!(contact_force(&rig) < 0.5, "still pressing {} N", contact_force(&rig));
-    assert_eq!(robot_safety(&rig), SafetyMode::Normal);
+    assert!(
+        applied as f64 > 0.9 * st.arm.servo_packages as f64,
+        "{applied} of {} applied",
+        st.arm.servo_packages
+    );
+    // Retracted: the sponge is off the surface, and the arm allowed motion throughout.
+    assert!(end_force < 0.5, "still pressing {end_force} N");
+    assert_eq!((end_safety, end_trips), (SafetyMode::Normal, 0));
+    wait_until(5.0, "the watchdog once the agent is quiet", || rig.rtde().stats().watchdog_trips == 1);
+    assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
 }
 
 #[test]
 fn a_dropped_rtde_connection_faults_stops_and_latches() {
     let _g = serial_guard();
-    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     run.wait_for_tracking(2.5);
     run.rig.rtde().drop_client();
     let (rig, mut hw, out, _) = run.finish(15.0);
     // The reader sees the end of stream at once (Disconnected -> Device); on a starved machine the
     // envelope's stamp check (Stale) may fire first: both name the arm and both are correct.
     assert!(
-        matches!(out.fault, Some(Fault::Device { sensor: Source::Arm }) | Some(Fault::Stale { sensor: Source::Arm, .. })),
+        matches!(
+            out.fault,
+            Some(Fault::Device { sensor: Source::Arm }) | Some(Fault::Stale { sensor: Source::Arm, .. })
+        ),
         "{:?}",
         out.fault
     );
@@ -343,8 +404,9 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
 #[test]
 fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
     let _g = serial_guard();
-    let run = start(hold(8.0, 6.0), SwabConfig::default());
-    run.wait_for_tracking(2.5);
+    // The arm's limit is shared with the FSR's (one field): stall early to keep the exposure short.
+    let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
+    run.wait_for_commands();
     run.rig.rtde().set_stalled(true);
     let (rig, hw, out, (_, overruns)) = run.finish(15.0);
     let limit = SafetyConfig::default().max_staleness_cycles;
@@ -353,7 +415,6 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
         "{:?}",
         out.fault
     );
-    assert_eq!(out.last_phase, Phase::Track);
     // In the loop's own cycles: the fault came at most limit + 1 cycles after the last cycle that saw a
     // fresh package (limit cycles tolerated, the next one faults; a late cycle only shortens the count).
     let n = hw.arm.cycles_to_stale().expect("the watch saw the stale state");
@@ -375,7 +436,7 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
 #[test]
 fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let _g = serial_guard();
-    let run = start(hold(8.0, 6.0), SwabConfig::default());
+    let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     run.wait_for_tracking(2.5);
     // The robot's safety system stops the arm (a bumped cell, a force limit on the controller).
     run.rig.with_cell(|c| c.protective_stop()).expect("the sim stops");
@@ -395,8 +456,8 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
 #[test]
 fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
     let _g = serial_guard();
-    let run = start(hold(8.0, 6.0), SwabConfig::default());
-    run.wait_for_tracking(2.5);
+    let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Fsr);
+    run.wait_for_commands();
     run.rig.fsr().set_paused(true);
     let (rig, hw, out, (_, overruns)) = run.finish(15.0);
     let limit = SafetyConfig::default().max_staleness_cycles;
@@ -405,14 +466,14 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
         "{:?}",
         out.fault
     );
-    assert_eq!(out.last_phase, Phase::Track);
     let n = hw.fsr.cycles_to_stale().expect("the watch saw the stale sample");
     eprintln!("fsr silent: fault {n} cycles after the last sample ({overruns} overruns): {:?}", out.fault);
     assert!(n <= limit as u64 + 1, "{n} cycles");
     if let Some(Fault::Stale { age_cycles, .. }) = out.fault {
         assert_eq!(age_cycles as u64, hw.fsr.age_at_first_stale, "the fault is the first stale cycle");
     }
-    // The arm link is healthy: the loop retracted from the last trusted pose, over the socket.
+    // The arm link is healthy: the loop retracted from the last trusted pose, over the socket (it faulted
+    // early in the swab, so the sponge may not have touched yet; it must not press now).
     wait_until(5.0, "the sponge to lift", || contact_force(&rig) < 0.5);
     assert_eq!(robot_safety(&rig), SafetyMode::Normal);
     // The driver's backstop: a read now fails as stale rather than handing out the old sample.
@@ -423,8 +484,8 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
 #[test]
 fn a_silent_pad_raises_a_staleness_fault() {
     let _g = serial_guard();
-    let run = start(hold(8.0, 6.0), SwabConfig::default());
-    run.wait_for_tracking(2.5);
+    let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Pad);
+    run.wait_for_commands();
     run.rig.pad().set_paused(true);
     let (rig, hw, out, (_, overruns)) = run.finish(15.0);
     // The pad scans once per 5 cycles; the envelope allows three frame periods (15 cycles).

@@ -8,9 +8,19 @@
 //! own control cycles; the drivers' backstops (`stale_after`) sit above it.
 //!
 //! The thread that first sleeps on the cell's clock is the loop's: it is raised to a real-time priority
-//! there, best effort ([`super::realtime`]), as are the drivers' reader threads.
+//! there, best effort ([`super::realtime`]), below the drivers' reader threads.
+//!
+//! Scheduling jitter is tolerated explicitly, in one place: when the loop's thread wakes more than
+//! `catch_up_after` past its deadline (it overran: the machine stalled it), the readers were probably
+//! stalled too, and the arm's and FSR's newest samples predate the stall. Before the cycle goes on to
+//! judge their freshness, [`UrCell`] waits at most `catch_up` (default 1 ms, half a cycle) for both
+//! readers to publish a sample received after the deadline, polling their lock-free counters. A device
+//! that is really silent gains nothing from this (its sample stays old and the loop faults on it in the
+//! same cycle); a reader that was merely late is not mistaken for a silent device.
 
-use super::realtime::{elevate_current_thread, Priority, DATA_THREAD_FIFO};
+use std::time::Duration;
+
+use super::realtime::{elevate_current_thread, Priority, LOOP_THREAD_FIFO};
 use super::rtde::{RtdeArm, RtdeConfig, RtdeStats};
 use super::serial::{FsrSerial, PadSerial, SerialConfig, SerialStats};
 use super::{DriverError, MonotonicClock};
@@ -18,20 +28,35 @@ use crate::hal::{
     Arm, ArmError, ArmState, Clock, ForceCell, ForceSample, Nanos, PadFrame, Pose, PressurePad, SensorError,
 };
 
-/// Where the cell's three devices are.
+/// Where the cell's three devices are, and the loop's tolerance of its own lateness.
 #[derive(Debug, Clone)]
 pub struct HardwareConfig {
     pub rtde: RtdeConfig,
     pub fsr: SerialConfig,
     pub pad: SerialConfig,
+    /// A wake-up this late past its deadline counts as a stall of the loop's thread.
+    pub catch_up_after: Duration,
+    /// After such a stall, the longest wait for the readers to catch up (zero: never wait).
+    pub catch_up: Duration,
 }
 
-/// Link counters of the three devices.
+impl HardwareConfig {
+    /// The three devices with the default tolerance: a wake-up 1 ms late is a stall; wait up to 1 ms.
+    pub fn new(rtde: RtdeConfig, fsr: SerialConfig, pad: SerialConfig) -> Self {
+        Self { rtde, fsr, pad, catch_up_after: Duration::from_millis(1), catch_up: Duration::from_millis(1) }
+    }
+}
+
+/// Link counters of the three devices and the loop's stalls.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct UrCellStats {
     pub arm: RtdeStats,
     pub force: SerialStats,
     pub pad: SerialStats,
+    /// Wake-ups later than `catch_up_after`.
+    pub late_wakeups: u64,
+    /// Of those, the ones after which the readers had not caught up within `catch_up`.
+    pub catch_up_timeouts: u64,
 }
 
 /// The real swab cell.
@@ -41,6 +66,10 @@ pub struct UrCell {
     pad: PadSerial,
     clock: MonotonicClock,
     loop_priority: Option<Priority>,
+    catch_up_after: Nanos,
+    catch_up: Nanos,
+    late_wakeups: u64,
+    catch_up_timeouts: u64,
 }
 
 impl UrCell {
@@ -51,7 +80,17 @@ impl UrCell {
         let arm = RtdeArm::connect(cfg.rtde.clone(), clock)?;
         let force = FsrSerial::open(cfg.fsr.clone(), clock)?;
         let pad = PadSerial::open(cfg.pad.clone(), clock)?;
-        Ok(Self { arm, force, pad, clock, loop_priority: None })
+        Ok(Self {
+            arm,
+            force,
+            pad,
+            clock,
+            loop_priority: None,
+            catch_up_after: cfg.catch_up_after.as_nanos() as Nanos,
+            catch_up: cfg.catch_up.as_nanos() as Nanos,
+            late_wakeups: 0,
+            catch_up_timeouts: 0,
+        })
     }
 
     /// The RTDE driver (snapshot with runtime state and registers, controller version, counters).
@@ -78,7 +117,31 @@ impl UrCell {
     }
 
     pub fn stats(&self) -> UrCellStats {
-        UrCellStats { arm: self.arm.stats(), force: self.force.stats(), pad: self.pad.stats() }
+        UrCellStats {
+            arm: self.arm.stats(),
+            force: self.force.stats(),
+            pad: self.pad.stats(),
+            late_wakeups: self.late_wakeups,
+            catch_up_timeouts: self.catch_up_timeouts,
+        }
+    }
+
+    /// True once the arm's and the FSR's newest samples arrived at or after `t`.
+    fn fed_since(&mut self, t: Nanos) -> bool {
+        let arm = self.arm.snapshot().is_some_and(|s| s.received >= t);
+        arm && self.force.last_rx().is_some_and(|r| r >= t)
+    }
+
+    /// After a late wake-up: gives the readers up to `catch_up` to publish what arrived during the stall.
+    fn catch_up(&mut self, deadline: Nanos) {
+        let until = self.clock.now() + self.catch_up;
+        while !self.fed_since(deadline) {
+            if self.clock.now() >= until {
+                self.catch_up_timeouts += 1;
+                return;
+            }
+            std::thread::yield_now();
+        }
     }
 }
 
@@ -115,8 +178,14 @@ impl Clock for UrCell {
     }
     fn sleep_until(&mut self, t: Nanos) {
         if self.loop_priority.is_none() {
-            self.loop_priority = Some(elevate_current_thread(DATA_THREAD_FIFO + 1));
+            self.loop_priority = Some(elevate_current_thread(LOOP_THREAD_FIFO));
         }
-        self.clock.sleep_until(t)
+        self.clock.sleep_until(t);
+        if self.clock.now() > t + self.catch_up_after {
+            self.late_wakeups += 1;
+            if self.catch_up > 0 {
+                self.catch_up(t);
+            }
+        }
     }
 }

@@ -20,9 +20,16 @@ pub enum Priority {
     Unchanged,
 }
 
-/// `SCHED_FIFO` priority of the data threads: low among real-time priorities (1..=99), so kernel
-/// threads and anything set up deliberately higher still win; above every normal thread.
-pub const DATA_THREAD_FIFO: i32 = 10;
+/// `SCHED_FIFO` priorities, low among real-time priorities (1..=99) so kernel threads and anything set
+/// up deliberately higher still win, above every normal thread, and ordered so that after a stall of the
+/// whole machine (a VM's vCPU descheduled) data flows before it is judged: simulated devices (which stand
+/// for hardware outside this machine, which would have kept sending) first, then the drivers' readers,
+/// then the control loop.
+pub const SIM_DEVICE_FIFO: i32 = 13;
+/// The drivers' reader threads.
+pub const DATA_THREAD_FIFO: i32 = 12;
+/// The control loop's thread.
+pub const LOOP_THREAD_FIFO: i32 = 11;
 /// The fallback nice value.
 pub const DATA_THREAD_NICE: i32 = -10;
 

@@ -25,9 +25,7 @@ use super::hardware::HardwareConfig;
 use super::rtde::{RtdeConfig, RtdeSimConfig, RtdeSimServer};
 use super::serial::{DeviceSim, FsrSimulator, PadSimulator, SerialConfig};
 use super::DriverError;
-use crate::hal::{
-    secs_to_nanos, Arm, ArmError, ArmState, Clock, ForceCell, Nanos, Pose, PressurePad,
-};
+use crate::hal::{secs_to_nanos, Arm, ArmError, ArmState, Clock, ForceCell, Nanos, Pose, PressurePad};
 use crate::sim::{SimCell, SimConfig, ToolGeometry};
 
 /// Settings of the rig.
@@ -59,9 +57,11 @@ impl SimRigConfig {
     }
 
     fn validate(&self) -> Result<(), DriverError> {
-        for (field, d) in
-            [("physics_period", self.physics_period), ("fsr_period", self.fsr_period), ("pad_poll", self.pad_poll)]
-        {
+        for (field, d) in [
+            ("physics_period", self.physics_period),
+            ("fsr_period", self.fsr_period),
+            ("pad_poll", self.pad_poll),
+        ] {
             if d.is_zero() {
                 return Err(DriverError::InvalidConfig { field, reason: "must be > 0".into() });
             }
@@ -137,7 +137,7 @@ impl Drop for Plant {
 }
 
 fn plant_loop(cell: Arc<Mutex<SimCell>>, shared: Arc<PlantShared>, period: Duration) {
-    super::realtime::elevate_current_thread(super::realtime::DATA_THREAD_FIFO);
+    super::realtime::elevate_current_thread(super::realtime::SIM_DEVICE_FIFO);
     let start = Instant::now();
     let origin = lock(&cell).now();
     let mut last = start;
@@ -207,11 +207,11 @@ impl SimRig {
 
     /// Where a driver finds the three devices (the drivers' default settings, this rig's endpoints).
     pub fn hardware_config(&self) -> HardwareConfig {
-        HardwareConfig {
-            rtde: RtdeConfig::new(self.rtde.addr()),
-            fsr: SerialConfig::fsr(self.fsr.path()),
-            pad: SerialConfig::pad(self.pad.path()),
-        }
+        HardwareConfig::new(
+            RtdeConfig::new(self.rtde.addr()),
+            SerialConfig::fsr(self.fsr.path()),
+            SerialConfig::pad(self.pad.path()),
+        )
     }
 
     /// The RTDE controller (its address, stall and drop hooks, counters).

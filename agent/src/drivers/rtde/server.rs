@@ -272,7 +272,7 @@ fn serve<A: Arm + Send>(
     cfg: RtdeSimConfig,
     mut tick: Option<TickHook<A>>,
 ) {
-    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::DATA_THREAD_FIFO);
+    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::SIM_DEVICE_FIFO);
     let start = Instant::now();
     // The program's state outlives client connections, as on a real controller.
     let mut script = Script::new();

@@ -189,6 +189,11 @@ impl<T: Sample> SerialDevice<T> {
         &self.cfg
     }
 
+    /// Local time of the newest good frame (`None`: none yet); two atomic loads, for the control thread.
+    pub fn last_rx(&self) -> Option<Nanos> {
+        self.counters.last_rx.load(Ordering::Acquire).checked_sub(1)
+    }
+
     /// Link counters.
     pub fn stats(&self) -> SerialStats {
         let c = &self.counters;

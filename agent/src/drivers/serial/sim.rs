@@ -226,7 +226,7 @@ fn write_frame(w: &mut std::fs::File, mut buf: &[u8], shared: &Shared) -> bool {
 }
 
 fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared: Arc<Shared>) {
-    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::DATA_THREAD_FIFO);
+    crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::SIM_DEVICE_FIFO);
     let mut seq: u32 = 0;
     let mut body = Vec::with_capacity(PAD_PAYLOAD);
     let mut out = Vec::with_capacity(PAD_PAYLOAD + 16);
