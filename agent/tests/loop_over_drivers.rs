@@ -252,20 +252,38 @@ impl Running {
     /// Waits until the sponge presses (ground truth) and then `settle` seconds more: alignment takes
     /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
     /// Waits until the loop is commanding the arm over the socket.
-    fn wait_for_commands(&self) {
-        wait_until(10.0, "the first servo targets", || {
-            assert!(!self.handle.is_finished(), "the swab ended before it commanded anything");
-            self.rig.rtde().stats().inputs_applied > 20
-        });
+    fn wait_for_commands(self) -> Self {
+        self.wait_or_explain(10.0, "the first servo targets", |r| r.rig.rtde().stats().inputs_applied > 20)
     }
 
-    fn wait_for_tracking(&self, settle: f64) {
-        wait_until(15.0, "contact", || {
-            assert!(!self.handle.is_finished(), "the swab ended before contact");
-            self.rig.with_cell(|c| c.truth().contact_force_n) > 2.0
-        });
+    /// Waits until the sponge presses (ground truth) and then `settle` seconds more: alignment takes
+    /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
+    fn wait_for_tracking(self, settle: f64) -> Self {
+        let run =
+            self.wait_or_explain(15.0, "contact", |r| r.rig.with_cell(|c| c.truth().contact_force_n) > 2.0);
         std::thread::sleep(Duration::from_secs_f64(settle));
-        assert!(!self.handle.is_finished(), "the swab ended before the fault was injected");
+        run.wait_or_explain(0.0, "the swab to run on", |_| true)
+    }
+
+    /// Waits for `f`; if the swab ends first, fails with the fault that ended it.
+    fn wait_or_explain(self, secs: f64, what: &str, f: impl Fn(&Self) -> bool) -> Self {
+        let deadline = Instant::now() + Duration::from_secs_f64(secs);
+        loop {
+            if self.handle.is_finished() {
+                let (_, hw, out, counts) = self.finish(1.0);
+                panic!(
+                    "the swab ended while waiting for {what}: {:?} in {:?}, (cycles, overruns) {counts:?}, {:?}",
+                    out.fault,
+                    out.last_phase,
+                    hw.hw.stats()
+                );
+            }
+            if f(&self) {
+                return self;
+            }
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(2));
+        }
     }
 }
 
@@ -287,7 +305,7 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
     // (a damaged FSR frame passed on would read as a force jump the loop reacts to).
     // One damaged frame at a time, 50 ms apart: a burst would be a silence the loop rightly faults on
     // (six pad frames in a row are 60 ms without a scan).
-    run.wait_for_tracking(2.0);
+    let run = run.wait_for_tracking(2.0);
     for _ in 0..3 {
         for inj in [Injection::Corrupt, Injection::Truncate] {
             run.rig.fsr().inject(inj);
@@ -376,7 +394,7 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
 fn a_dropped_rtde_connection_faults_stops_and_latches() {
     let _g = serial_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
-    run.wait_for_tracking(2.5);
+    let run = run.wait_for_tracking(2.5);
     run.rig.rtde().drop_client();
     let (rig, mut hw, out, _) = run.finish(15.0);
     // The reader sees the end of stream at once (Disconnected -> Device); on a starved machine the
@@ -406,7 +424,7 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
     let _g = serial_guard();
     // The arm's limit is shared with the FSR's (one field): stall early to keep the exposure short.
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
-    run.wait_for_commands();
+    let run = run.wait_for_commands();
     run.rig.rtde().set_stalled(true);
     let (rig, hw, out, (_, overruns)) = run.finish(15.0);
     let limit = SafetyConfig::default().max_staleness_cycles;
@@ -437,7 +455,7 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
 fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let _g = serial_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
-    run.wait_for_tracking(2.5);
+    let run = run.wait_for_tracking(2.5);
     // The robot's safety system stops the arm (a bumped cell, a force limit on the controller).
     run.rig.with_cell(|c| c.protective_stop()).expect("the sim stops");
     let (rig, mut hw, out, _) = run.finish(15.0);
@@ -457,7 +475,7 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
 fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
     let _g = serial_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Fsr);
-    run.wait_for_commands();
+    let run = run.wait_for_commands();
     run.rig.fsr().set_paused(true);
     let (rig, hw, out, (_, overruns)) = run.finish(15.0);
     let limit = SafetyConfig::default().max_staleness_cycles;
@@ -485,7 +503,7 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
 fn a_silent_pad_raises_a_staleness_fault() {
     let _g = serial_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Pad);
-    run.wait_for_commands();
+    let run = run.wait_for_commands();
     run.rig.pad().set_paused(true);
     let (rig, hw, out, (_, overruns)) = run.finish(15.0);
     // The pad scans once per 5 cycles; the envelope allows three frame periods (15 cycles).
