@@ -5,9 +5,12 @@
 //! announcement, the `swabctl` API under `swab/_coord/`), [`net`] (loopback/peer session configs).
 //! The binaries `swab-coordinator` and `swabctl` only parse arguments and call into this library.
 
+pub mod client;
+pub mod demo;
 pub mod learning;
 pub mod net;
 pub mod store;
+pub mod tables;
 
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex, MutexGuard};

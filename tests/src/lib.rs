@@ -12,10 +12,10 @@ use serde::{Deserialize, Serialize};
 use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, SwabOutcome};
 use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
-    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
-    DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery,
-    ResultsReply, Site, SiteSelection, SwabMetrics, TaskAssignment, PROTO_VERSION,
+    BundleCommand, BundleCommandReply, DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome,
+    PlantSelection, ResultsReply, Site, SiteSelection, SwabMetrics, TaskAssignment, PROTO_VERSION,
 };
+use swab_coordinator::client::ApiClient;
 use swab_coordinator::{net, CoordinatorConfig, Store};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
@@ -197,9 +197,10 @@ impl Agent {
     }
 }
 
-/// A swabctl-like client on its own session.
+/// A swabctl-like client on its own session (the coordinator's [`ApiClient`], every call under a timeout).
 pub struct Client {
     pub session: zenoh::Session,
+    api: ApiClient,
 }
 
 impl Client {
@@ -207,30 +208,7 @@ impl Client {
         let session = within(STEP, "client session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
             .await
             .expect("client session");
-        Client { session }
-    }
-
-    async fn call<T: serde::de::DeserializeOwned>(
-        &self,
-        ep: CoordEndpoint,
-        payload: Vec<u8>,
-    ) -> Result<T, String> {
-        let key = proto::coord_key(ep);
-        let replies =
-            within(STEP, "api get", self.session.get(&key).payload(payload).timeout(Duration::from_secs(3)))
-                .await
-                .map_err(|e| e.to_string())?;
-        while let Ok(r) = within(STEP, "api reply", replies.recv_async()).await {
-            if let Ok(s) = r.result() {
-                return match serde_json::from_slice::<ApiReply<T>>(&s.payload().to_bytes())
-                    .map_err(|e| e.to_string())?
-                {
-                    ApiReply::Ok { body, .. } => Ok(body),
-                    ApiReply::Err { error, .. } => Err(error),
-                };
-            }
-        }
-        Err(format!("no reply on {key}"))
+        Client { api: ApiClient::new(session.clone(), Duration::from_secs(3)), session }
     }
 
     pub async fn dispatch(
@@ -250,39 +228,24 @@ impl Client {
             plan: swab_common::plan::ZigzagSpec::default(),
             min_bundle_version: None,
         };
-        self.call(CoordEndpoint::Dispatch, proto::encode(&req)).await
+        within(STEP, "dispatch", self.api.dispatch(&req)).await.map_err(|e| e.to_string())
     }
 
     pub async fn status(&self) -> Result<FleetStatus, String> {
-        self.call(CoordEndpoint::Status, Vec::new()).await
+        within(STEP, "status", self.api.status()).await.map_err(|e| e.to_string())
     }
 
     pub async fn results(&self, round: Option<&str>) -> Result<ResultsReply, String> {
-        self.call(
-            CoordEndpoint::Results,
-            proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round.map(String::from) }),
-        )
-        .await
+        within(STEP, "results", self.api.results(round)).await.map_err(|e| e.to_string())
     }
 
     pub async fn bundles(&self, command: BundleCommand) -> Result<BundleCommandReply, String> {
-        self.call(
-            CoordEndpoint::Bundles,
-            proto::encode(&BundleCommandRequest { proto: PROTO_VERSION, command }),
-        )
-        .await
+        within(STEP, "bundles", self.api.bundles(command)).await.map_err(|e| e.to_string())
     }
 
     /// Publishes and promotes a bundle.
     pub async fn roll_out(&self, b: &SignedBundle) -> Result<(), String> {
-        let envelope = serde_json::to_value(b).map_err(|e| e.to_string())?;
-        self.bundles(BundleCommand::Publish { envelope }).await?;
-        self.bundles(BundleCommand::Promote {
-            tool_type: b.manifest.tool_type.clone(),
-            version: b.manifest.version,
-        })
-        .await?;
-        Ok(())
+        within(STEP, "roll out", self.api.roll_out(b)).await.map(|_| ()).map_err(|e| e.to_string())
     }
 
     /// Polls `f` on the fleet status every 100 ms until it holds.

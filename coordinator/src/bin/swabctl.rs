@@ -3,15 +3,12 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use swab_common::plan::ZigzagSpec;
-use swab_common::proto::{
-    self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
-    DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, ResultsQuery,
-    ResultsReply, Site, SiteSelection, PROTO_VERSION,
-};
-use swab_coordinator::net;
+use swab_common::proto::{BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION};
+use swab_coordinator::client::ApiClient;
+use swab_coordinator::{demo, net, tables};
 
 #[derive(Parser)]
 #[command(about = "Swabfleet plant-manager CLI")]
@@ -48,6 +45,23 @@ enum Cmd {
     Bundles {
         #[command(subcommand)]
         cmd: BundlesCmd,
+    },
+    /// The whole fleet in one process: an embedded coordinator and simulated cells on loopback; identifies,
+    /// signs and rolls out a model bundle, dispatches sampling rounds, learns across cells (canary rollout)
+    /// and prints the results.
+    Demo {
+        /// Plants.
+        #[arg(long, default_value_t = 2)]
+        plants: usize,
+        /// Simulated cells in all, spread over the plants.
+        #[arg(long, default_value_t = 6)]
+        agents: usize,
+        /// Where the store, keys, agent state, recordings and report go (emptied first).
+        #[arg(long, default_value = "out/demo")]
+        dir: PathBuf,
+        /// Print a JSON summary instead of tables.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -91,29 +105,6 @@ enum BundlesCmd {
     },
 }
 
-async fn call<T: serde::de::DeserializeOwned>(
-    session: &zenoh::Session,
-    endpoint: CoordEndpoint,
-    payload: Vec<u8>,
-) -> anyhow::Result<T> {
-    let key = proto::coord_key(endpoint);
-    let replies = session
-        .get(&key)
-        .payload(payload)
-        .timeout(Duration::from_secs(5))
-        .await
-        .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(sample) = r.result() {
-            return match serde_json::from_slice::<ApiReply<T>>(&sample.payload().to_bytes())? {
-                ApiReply::Ok { body, .. } => Ok(body),
-                ApiReply::Err { error, .. } => bail!("coordinator refused: {error}"),
-            };
-        }
-    }
-    bail!("no coordinator answered on {key} (is it running and reachable?)")
-}
-
 fn read_json(path: &PathBuf) -> anyhow::Result<serde_json::Value> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
@@ -122,8 +113,14 @@ fn read_json(path: &PathBuf) -> anyhow::Result<serde_json::Value> {
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    if let Cmd::Demo { plants, agents, dir, json } = args.cmd {
+        let opts = demo::DemoOptions { plants, agents, dir, json, ..demo::DemoOptions::default() };
+        return demo::run(opts).await;
+    }
     let session = net::open_peer(&[], std::slice::from_ref(&args.connect)).await?;
+    let client = ApiClient::new(session.clone(), Duration::from_secs(5));
     match args.cmd {
+        Cmd::Demo { .. } => unreachable!("handled above"),
         Cmd::Round {
             cmd: RoundCmd::Dispatch { plant, zone, sites_file, tool, force_n, plan_file, round_id },
         } => {
@@ -148,99 +145,24 @@ async fn main() -> anyhow::Result<()> {
                 plan,
                 min_bundle_version: None,
             };
-            let r: DispatchRoundReply = call(&session, CoordEndpoint::Dispatch, proto::encode(&req)).await?;
+            let r = client.dispatch(&req).await?;
             println!("round {} dispatched: {} tasks", r.round_id, r.tasks);
         }
         Cmd::Status { json } => {
-            let s: FleetStatus = call(&session, CoordEndpoint::Status, Vec::new()).await?;
+            let s = client.status().await?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
-                println!(
-                    "{:<12} {:<12} {:<5} {:<10} {:>5} {:>6} {:>7}  refusal",
-                    "plant", "cell", "live", "state", "queue", "outbox", "bundle"
-                );
-                for c in &s.cells {
-                    let st = c.last_status.as_ref();
-                    let state = st.map(|s| match &s.state {
-                        proto::CellState::Idle => "idle".to_string(),
-                        proto::CellState::Busy { .. } => "busy".to_string(),
-                        proto::CellState::Faulted { fault } => format!("FAULT {fault}"),
-                    });
-                    println!(
-                        "{:<12} {:<12} {:<5} {:<10} {:>5} {:>6} {:>7}  {}",
-                        c.plant,
-                        c.cell,
-                        if c.live { "yes" } else { "no" },
-                        state.unwrap_or_else(|| "-".into()),
-                        st.map(|s| s.queue_len).unwrap_or(0),
-                        st.map(|s| s.outbox_len).unwrap_or(0),
-                        st.and_then(|s| s.bundle.as_ref())
-                            .map(|b| format!("v{}", b.version))
-                            .unwrap_or_else(|| "-".into()),
-                        st.and_then(|s| s.bundle_refusal.as_ref())
-                            .map(|r| r.reason.clone())
-                            .unwrap_or_default()
-                    );
-                }
-                println!("pending tasks: {}; current bundles: {:?}", s.pending_tasks, s.current_bundles);
+                print!("{}", tables::status_table(&s));
             }
         }
         Cmd::Results { round, csv, json } => {
-            let r: ResultsReply = call(
-                &session,
-                CoordEndpoint::Results,
-                proto::encode(&ResultsQuery { proto: PROTO_VERSION, round_id: round }),
-            )
-            .await?;
+            let r = client.results(round.as_deref()).await?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r.results)?);
                 return Ok(());
             }
-            let sep = if csv { "," } else { " " };
-            let header = [
-                "task",
-                "attempt",
-                "plant",
-                "cell",
-                "site",
-                "sample",
-                "outcome",
-                "coverage_pct",
-                "force_rmse_n",
-                "centroid_mm",
-                "fuzzy_en",
-                "duration_s",
-                "bundle",
-                "superseded",
-            ];
-            println!("{}", header.join(sep));
-            for s in &r.results {
-                let x = &s.report;
-                let m = x.metrics.as_ref();
-                let f = |v: Option<f64>| v.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into());
-                let outcome = match &x.outcome {
-                    Outcome::Complete => "complete".to_string(),
-                    Outcome::Incomplete { reason } => format!("incomplete: {reason}"),
-                };
-                let row = [
-                    x.task_id.clone(),
-                    x.attempt.to_string(),
-                    x.plant.clone(),
-                    x.cell.clone(),
-                    x.site_id.clone(),
-                    x.sample_id.clone(),
-                    if csv { format!("\"{outcome}\"") } else { outcome },
-                    f(m.map(|m| m.coverage_pct)),
-                    f(m.map(|m| m.force_rmse_n)),
-                    f(m.map(|m| m.centroid_error_mm)),
-                    f(m.map(|m| m.fuzzy_en)),
-                    f(m.map(|m| m.duration_s)),
-                    x.bundle_version.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
-                    s.superseded.to_string(),
-                ];
-                println!("{}", row.join(sep));
-            }
+            print!("{}", tables::results_table(&r.results, csv));
         }
         Cmd::Bundles { cmd } => {
             let command = match cmd {
@@ -249,8 +171,7 @@ async fn main() -> anyhow::Result<()> {
                 BundlesCmd::Promote { tool, version } => BundleCommand::Promote { tool_type: tool, version },
                 BundlesCmd::Rollback { tool } => BundleCommand::Rollback { tool_type: tool },
             };
-            let req = BundleCommandRequest { proto: PROTO_VERSION, command };
-            let r: BundleCommandReply = call(&session, CoordEndpoint::Bundles, proto::encode(&req)).await?;
+            let r = client.bundles(command).await?;
             for b in r.bundles {
                 println!(
                     "{} v{} {} {}",

@@ -1,0 +1,303 @@
+//! `swabctl demo`: the whole fleet in one process, on loopback.
+//!
+//! An embedded coordinator (SQLite store in the demo directory) and simulated cells — each a full agent
+//! ([`swab_agent::fleet::run`]) with its own Zenoh session, running SA-KLQR swabs on the simulated cell
+//! ([`swab_agent::fleet::executor::CellExecutor`]) — for `plants` plants. It identifies the cell's Koopman
+//! models on the simulated cell, signs the model bundle with a fresh demo key (pinned by every agent), rolls
+//! it out, dispatches a sampling round over every site, collects the results, lets the fleet learn from
+//! them (merged EDMD statistics, refit, canary on one cell), runs a second round that decides the canary,
+//! and prints the results and the rollout. Swabs run on the simulated cell's virtual clock: a 50 s swab
+//! takes a fraction of a second.
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use ed25519_dalek::SigningKey;
+use swab_agent::cell::safety::SafetyConfig;
+use swab_agent::cell::swab::SwabConfig;
+use swab_agent::fleet::executor::{CellExecutor, SimRig};
+use swab_agent::fleet::{self, AgentConfig, Shutdown};
+use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimConfig;
+use swab_common::bundle::{signing_key_file_text, verifying_key_file_text, BundleSpec, SignedBundle};
+use swab_common::models::CellModelSet;
+use swab_common::plan::ZigzagSpec;
+use swab_common::proto::{
+    DispatchRoundRequest, FleetStatus, PlantSelection, ResultsReply, Site, SiteSelection, PROTO_VERSION,
+};
+use tokio::sync::watch;
+
+use crate::client::ApiClient;
+use crate::{net, tables, CoordinatorConfig, Store};
+
+/// What the demo runs.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    pub plants: usize,
+    /// Cells in all, spread evenly over the plants.
+    pub agents: usize,
+    pub sites_per_plant: usize,
+    pub rounds: usize,
+    pub dir: PathBuf,
+    pub json: bool,
+    pub target_force_n: f64,
+    pub tool_type: String,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        Self {
+            plants: 2,
+            agents: 6,
+            sites_per_plant: 6,
+            rounds: 2,
+            dir: PathBuf::from("out/demo"),
+            json: false,
+            target_force_n: 10.0,
+            tool_type: "sponge-std".into(),
+        }
+    }
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+struct DemoAgent {
+    stop: watch::Sender<Shutdown>,
+    handle: tokio::task::JoinHandle<Result<(), fleet::FleetError>>,
+    session: zenoh::Session,
+}
+
+/// Polls `f` every 100 ms until it gives a value, or fails after `limit`.
+async fn wait_for<T, F, Fut>(what: &str, limit: Duration, mut f: F) -> anyhow::Result<T>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Option<T>>,
+{
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f().await {
+            return Ok(v);
+        }
+        if t0.elapsed() > limit {
+            bail!("timed out after {limit:?} waiting for {what}");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn say(json: bool, text: &str) {
+    if !json {
+        println!("{text}");
+    }
+}
+
+/// Runs the demo; prints tables (or a JSON summary with `json`).
+pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
+    if opts.plants == 0 || opts.agents < opts.plants {
+        bail!("--agents ({}) must be at least --plants ({}), and --plants at least 1", opts.agents, opts.plants);
+    }
+    let t_start = Instant::now();
+    let dir = &opts.dir;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("emptying {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+
+    // 1. Identify the cell's models on the simulated cell.
+    say(opts.json, "identifying the cell's Koopman models on the simulated cell (PRBS at 12 operating points)...");
+    let sim = SimConfig::default();
+    let t0 = Instant::now();
+    let ident = {
+        let (sim, mut cfg) = (sim.clone(), IdentifyConfig::default());
+        cfg.tool_type = opts.tool_type.clone();
+        tokio::task::spawn_blocking(move || identify(&sim, &cfg)).await?.context("identification")?
+    };
+    let models: CellModelSet = ident.models;
+    let identify_s = t0.elapsed().as_secs_f64();
+    say(
+        opts.json,
+        &format!(
+            "  {} regions, {} observables, identified in {identify_s:.1} s",
+            models.regions.len(),
+            models.regions[0].a.rows
+        ),
+    );
+
+    // 2. The demo's signing key, pinned by every agent.
+    let key = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+    std::fs::write(dir.join("bundle-signing.key"), signing_key_file_text(&key))?;
+    std::fs::write(dir.join("bundle-signing.pub"), verifying_key_file_text(&key.verifying_key()))?;
+    let now_s = (fleet::now_ms() / 1000) as i64;
+    let spec = BundleSpec {
+        tool_type: opts.tool_type.clone(),
+        version: 1,
+        created_unix_s: now_s,
+        expires_unix_s: now_s + 30 * 24 * 3600,
+    };
+    let bundle = SignedBundle::create(&models, &spec, &key).context("signing the bundle")?;
+    std::fs::write(dir.join("bundle-v1.json"), bundle.to_json())?;
+
+    // 3. The coordinator.
+    let port = free_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let coord_session = net::open_peer(std::slice::from_ref(&endpoint), &[]).await?;
+    let store = Store::open(&dir.join("coordinator.db"))?;
+    let mut cfg = CoordinatorConfig::default();
+    cfg.signing_key = Some(key.clone());
+    cfg.publish_key = Some(key.verifying_key());
+    cfg.dispatch_period = Duration::from_millis(200);
+    // Demo-sized learning: refit once a round's worth of contact (about 12 swabs) is pooled.
+    cfg.learning.refit_after_samples = 150_000;
+    let (coord_stop, coord_rx) = watch::channel(false);
+    let coordinator = tokio::spawn(crate::run(coord_session.clone(), store, cfg, coord_rx));
+    say(opts.json, &format!("coordinator listening on {endpoint} (store {})", dir.join("coordinator.db").display()));
+
+    // 4. The cells.
+    let plants: Vec<String> = (0..opts.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
+    let mut sites: Vec<(String, Vec<Site>)> = Vec::new();
+    for (pi, plant) in plants.iter().enumerate() {
+        let s = (0..opts.sites_per_plant)
+            .map(|i| Site {
+                id: format!("{}-s{:02}", plant.trim_start_matches("plant-"), i + 1),
+                zone: 1 + ((i + pi) % 3) as u8,
+                location: format!("{plant}, line {}, station {}", 1 + i / 3, 1 + i % 3),
+                area_cm2: 100.0,
+            })
+            .collect();
+        sites.push((plant.clone(), s));
+    }
+    let mut agents = Vec::new();
+    for i in 0..opts.agents {
+        let p = i % opts.plants;
+        let plant = &plants[p];
+        let cell = format!("cell-{}", 1 + i / opts.plants);
+        let session = net::open_peer(&[], std::slice::from_ref(&endpoint)).await?;
+        let site_ids = sites[p].1.iter().map(|s| s.id.clone()).collect();
+        let mut acfg = AgentConfig::new(
+            plant,
+            &cell,
+            &opts.tool_type,
+            site_ids,
+            dir.join("agents").join(format!("{plant}-{cell}")),
+            key.verifying_key(),
+        );
+        acfg.bundle_poll = Duration::from_secs(1);
+        acfg.status_period = Duration::from_millis(500);
+        let rig = SimRig::new(sim.clone(), &format!("{plant}-{cell}")).map_err(anyhow::Error::msg)?;
+        let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
+            .map_err(anyhow::Error::msg)?
+            .with_telemetry_hz(50.0, sim.control_period_s);
+        let (stop, rx) = watch::channel(Shutdown::Run);
+        let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), acfg, exec, rx));
+        agents.push(DemoAgent { stop, handle, session });
+    }
+    let client = ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(5));
+    let n_agents = opts.agents;
+    wait_for("every cell to report", Duration::from_secs(30), || async {
+        let s = client.status().await.ok()?;
+        (s.cells.iter().filter(|c| c.live && c.last_status.is_some()).count() >= n_agents).then_some(())
+    })
+    .await?;
+    say(opts.json, &format!("{} simulated cells live in {} plants", opts.agents, opts.plants));
+
+    // 5. Roll out the bundle and wait until every cell runs it.
+    client.roll_out(&bundle).await?;
+    let all_on = |s: &FleetStatus, v: u64| {
+        s.cells.iter().filter(|c| c.live).all(|c| {
+            c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v)
+        })
+    };
+    wait_for("every cell to switch to bundle v1", Duration::from_secs(30), || async {
+        let s = client.status().await.ok()?;
+        all_on(&s, 1).then_some(())
+    })
+    .await?;
+    say(opts.json, "model bundle v1 signed, published and running on every cell");
+
+    // 6. Rounds.
+    let mut rounds: Vec<(String, ResultsReply, f64)> = Vec::new();
+    for r in 0..opts.rounds {
+        let round_id = format!("demo-round-{}", r + 1);
+        let req = DispatchRoundRequest {
+            proto: PROTO_VERSION,
+            round_id: Some(round_id.clone()),
+            plants: sites
+                .iter()
+                .map(|(plant, s)| PlantSelection { plant: plant.clone(), selection: SiteSelection::Sites { sites: s.clone() } })
+                .collect(),
+            tool_type: opts.tool_type.clone(),
+            target_force_n: opts.target_force_n,
+            plan: ZigzagSpec::pulling(),
+            min_bundle_version: None,
+        };
+        let t_round = Instant::now();
+        let reply = client.dispatch(&req).await?;
+        say(opts.json, &format!("\nround {round_id}: {} swabs dispatched", reply.tasks));
+        let n = reply.tasks;
+        let results = wait_for("the round's results", Duration::from_secs(600), || async {
+            let r = client.results(Some(&round_id)).await.ok()?;
+            (r.results.iter().filter(|x| !x.superseded).count() >= n).then_some(r)
+        })
+        .await?;
+        let secs = t_round.elapsed().as_secs_f64();
+        if !opts.json {
+            print!("{}", tables::results_table(&results.results, false));
+            let done = results.results.iter().filter(|x| x.report.metrics.is_some()).count();
+            println!("{n} results in {secs:.1} s ({done} with metrics)");
+        }
+        rounds.push((round_id, results, secs));
+        // Let the learning statistics of the last swabs arrive before the next round.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+
+    let status = client.status().await?;
+    if opts.json {
+        let summary = serde_json::json!({
+            "identify_s": identify_s,
+            "rounds": rounds.iter().map(|(id, r, s)| serde_json::json!({
+                "round_id": id, "wall_s": s, "results": r.results,
+            })).collect::<Vec<_>>(),
+            "status": status,
+            "dir": dir,
+        });
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!("\nfleet status:");
+        print!("{}", tables::status_table(&status));
+        println!(
+            "\nstore: {}\nbundle signing key (demo only): {}\nagent state: {}\ntotal {:.1} s",
+            dir.join("coordinator.db").display(),
+            dir.join("bundle-signing.key").display(),
+            dir.join("agents").display(),
+            t_start.elapsed().as_secs_f64()
+        );
+    }
+
+    // 7. Shut down: cells finish, coordinator stops.
+    for a in &agents {
+        let _ = a.stop.send(Shutdown::Graceful);
+    }
+    for a in agents {
+        match tokio::time::timeout(Duration::from_secs(30), a.handle).await {
+            Ok(Ok(Ok(()))) => {}
+            Ok(Ok(Err(e))) => eprintln!("agent ended with an error: {e}"),
+            Ok(Err(e)) => eprintln!("agent task failed: {e}"),
+            Err(_) => eprintln!("agent did not stop within 30 s"),
+        }
+        let _ = a.session.close().await;
+    }
+    let _ = coord_stop.send(true);
+    match tokio::time::timeout(Duration::from_secs(10), coordinator).await {
+        Ok(Ok(Ok(()))) => {}
+        Ok(Ok(Err(e))) => bail!("coordinator failed: {e}"),
+        Ok(Err(e)) => bail!("coordinator task failed: {e}"),
+        Err(_) => bail!("coordinator did not stop within 10 s"),
+    }
+    let _ = client.session().close().await;
+    let _ = coord_session.close().await;
+    Ok(())
+}
