@@ -86,6 +86,9 @@ impl Default for IdentifyConfig {
             forces_n: vec![2.5, 4.5, 6.5, 8.5, 10.5, 12.5],
             wetness: vec![0.25, 0.7],
             excitation_s: 8.0,
+            // +-6 mrad: larger amplitudes (15 mrad was tried) raise the held-out R^2 but make the polynomial
+            // and RBF terms extrapolate badly at first contact (roll 0, far below every region's operating
+            // roll), where SA-KLQR then starts with a saturated wrong-way command and loses contact.
             prbs_amplitude_rad: 0.006,
             prbs_hold_cycles: 6,
             rbf_centres: 8,
@@ -306,6 +309,20 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
             runs.push(excite(sim, &calibration, f, w, cfg, seed)?);
         }
     }
+    let models = design_models(sim, cfg, &runs, table)?;
+    let pid = tune_pid(sim, &calibration)?;
+    let smc = tune_smc(sim.control_period_s, &runs);
+    Ok(Identified { models, runs, calibration, pid, smc })
+}
+
+/// Steps 3-4 of the module doc on logged runs: the shared lifting, EDMD and the tracking LQR per region
+/// (weights from `cfg`), packaged and validated. `table` is the FSR calibration shipped with the models.
+pub fn design_models(
+    sim: &SimConfig,
+    cfg: &IdentifyConfig,
+    runs: &[ExcitationRun],
+    table: Vec<(f64, f64)>,
+) -> Result<CellModelSet, IdentifyError> {
     let data: Vec<(Vec<f64>, Vec<f64>)> = runs.iter().map(|r| r.states_inputs()).collect();
     let all_x: Vec<f64> = data.iter().flat_map(|(x, _)| x.iter().copied()).collect();
     let spec = cell_lifting(&all_x, cfg)?;
@@ -386,15 +403,13 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
         provenance: format!("swab-agent identify on the simulated cell, seed {}", cfg.seed),
     };
     models.validate()?;
-    let pid = tune_pid(sim, &calibration)?;
-    let smc = tune_smc(sim.control_period_s, &runs);
-    Ok(Identified { models, runs, calibration, pid, smc })
+    Ok(models)
 }
 
 /// SA-KLQR force law from a validated model set.
 pub fn saklqr_law(models: &CellModelSet) -> Result<ForceLaw, IdentifyError> {
     let (ctrl, lifting, rows) = models.build()?;
-    Ok(ForceLaw::SaKlqr(Box::new(SaKlqrLaw::new(ctrl, lifting, rows))))
+    Ok(ForceLaw::SaKlqr(Box::new(SaKlqrLaw::new(ctrl, lifting, rows, models.control_period_s))))
 }
 
 /// PID by Ziegler–Nichols from a relay experiment at 10 N on the cell (Astrom & Hagglund 1984), output in
@@ -424,48 +439,105 @@ pub fn tune_pid(sim: &SimConfig, calib: &ForceCalibration) -> Result<PidConfig, 
     })
 }
 
-/// SMC with a nominal model y'' = -a0 y - a1 y' + b0 u fitted by least squares to the excitation runs'
-/// (force, roll) data around each run's mean (the paper's f0(x, x') and b0).
+/// SMC with a nominal model y'' = -a0 y - a1 y' + b0 u(t - d) fitted to the excitation runs' (force, roll)
+/// data around each run's mean (the paper's f0(x, x') and b0), and gains designed from that model.
+///
+/// Fit: the state-variable-filter method (Young 1981; Garnier & Wang 2008, ch. 4): force and roll both pass
+/// through the same second-order low-pass L(s) = w_f^2 / (s^2 + 2 w_f s + w_f^2), whose states give the
+/// filtered y, y', y'' without differentiating noisy samples; since L commutes with the linear model the
+/// regression y_f'' = -a0 y_f - a1 y_f' + b0 u_f(t - d) is unbiased by the filter. The input delay d (servo
+/// latency) is chosen among 0..=4 cycles by the smallest residual. The previous version regressed raw second
+/// differences, which amplify the FSR noise by 1/dt^2 and gave a model 3x too fast.
+///
+/// Design (written down so the baseline's starting point is as principled as PID's Ziegler–Nichols): with the
+/// model inverted by the (r'' - f0) / b0 term, the error obeys e'' + b0 (K2 + Ks l1) e' + b0 (K1 + Ks) e
+/// + b0 Ks l2 int(e) = 0 inside the boundary layer; we place it at the model's natural frequency
+/// w_c = sqrt(a0), critically damped (K1 = Ks = w_c^2 / (2 b0), K2 = w_c / b0, l1 = 2 / w_c), with a slow
+/// integral corner (l2 = w_c / 20) and a boundary layer phi = 0.5 N (the alignment tolerance) whose
+/// switching gain epsilon = Ks phi doubles the s-gain inside it. The experiments then fine-tune one scale on
+/// K1, K2, Ks and epsilon, as they do for PID.
 pub fn tune_smc(dt: f64, runs: &[ExcitationRun]) -> SmcConfig {
-    // Regress y_ddot on [y, y_dot, u] with centred signals.
-    let mut g = [[0.0f64; 3]; 3];
-    let mut h = [0.0f64; 3];
-    for r in runs {
-        let fm = r.f.iter().sum::<f64>() / r.f.len() as f64;
-        let tm = r.theta.iter().sum::<f64>() / r.theta.len() as f64;
-        for k in 2..r.f.len() {
-            let y = r.f[k - 1] - fm;
-            let yd = (r.f[k - 1] - r.f[k - 2]) / dt;
-            let ydd = (r.f[k] - 2.0 * r.f[k - 1] + r.f[k - 2]) / (dt * dt);
-            let u = r.theta[k - 2] - tm;
-            let phi = [y, yd, u];
-            for i in 0..3 {
-                h[i] += phi[i] * ydd;
-                for j in 0..3 {
-                    g[i][j] += phi[i] * phi[j];
-                }
-            }
-        }
-    }
-    let sol = solve3(g, h).unwrap_or([-400.0, -30.0, 40_000.0]);
-    let (a0, a1, b0) = (-sol[0], -sol[1], sol[2]);
-    let b0 = if b0.abs() < 1.0 { 40_000.0 } else { b0 };
+    let fallback = (5_000.0, 140.0, 2.0e5);
+    let (a0, a1, b0) = fit_second_order(dt, runs).unwrap_or(fallback);
+    let wc = a0.sqrt();
+    let (k1, k_s, k2) = (wc * wc / (2.0 * b0), wc * wc / (2.0 * b0), wc / b0);
+    let phi = 0.5;
     SmcConfig {
         a0,
         a1,
         b0,
-        k1: 0.004,
-        k2: 0.0002,
-        k_s: 0.002,
-        epsilon: 0.002,
-        phi: 2.0,
-        lambda1: 0.02,
-        lambda2: 5.0,
+        k1,
+        k2,
+        k_s,
+        epsilon: k_s * phi,
+        phi,
+        lambda1: 2.0 / wc,
+        lambda2: wc / 20.0,
         dt,
-        derivative_filter_tau: 0.01,
+        derivative_filter_tau: 0.5 / wc,
         u_min: -0.3,
         u_max: 0.5,
     }
+}
+
+/// The state-variable-filter fit of [`tune_smc`]: (a0, a1, b0), or None when the data do not determine a
+/// stable, positive-gain second-order model.
+fn fit_second_order(dt: f64, runs: &[ExcitationRun]) -> Option<(f64, f64, f64)> {
+    let wf = 2.0 * std::f64::consts::PI * 15.0;
+    // Filter states (value, derivative) advanced by semi-implicit Euler; returns (x_f, x_f', x_f'') per sample.
+    let svf = |x: &[f64]| -> Vec<[f64; 3]> {
+        let (mut p, mut q) = (0.0, 0.0);
+        x.iter()
+            .map(|&v| {
+                let qd = wf * wf * (v - p) - 2.0 * wf * q;
+                let out = [p, q, qd];
+                q += dt * qd;
+                p += dt * q;
+                out
+            })
+            .collect()
+    };
+    let filtered: Vec<(Vec<[f64; 3]>, Vec<[f64; 3]>)> = runs
+        .iter()
+        .map(|r| {
+            let fm = r.f.iter().sum::<f64>() / r.f.len() as f64;
+            let tm = r.theta.iter().sum::<f64>() / r.theta.len() as f64;
+            let y: Vec<f64> = r.f.iter().map(|v| v - fm).collect();
+            let u: Vec<f64> = r.theta.iter().map(|v| v - tm).collect();
+            (svf(&y), svf(&u))
+        })
+        .collect();
+    // Skip the filter's start-up transient (5 time constants).
+    let skip = (5.0 / wf / dt) as usize + 4;
+    let mut best: Option<(f64, [f64; 3])> = None;
+    for d in 0..=4usize {
+        let mut g = [[0.0f64; 3]; 3];
+        let mut h = [0.0f64; 3];
+        let mut yy = 0.0;
+        for (yf, uf) in &filtered {
+            for k in skip.max(d)..yf.len() {
+                let phi = [yf[k][0], yf[k][1], uf[k - d][0]];
+                let target = yf[k][2];
+                yy += target * target;
+                for i in 0..3 {
+                    h[i] += phi[i] * target;
+                    for j in 0..3 {
+                        g[i][j] += phi[i] * phi[j];
+                    }
+                }
+            }
+        }
+        let Some(sol) = solve3(g, h) else { continue };
+        // Residual sum of squares of the least-squares fit: y'y - h' sol.
+        let rss = yy - (0..3).map(|i| h[i] * sol[i]).sum::<f64>();
+        if best.is_none_or(|(b, _)| rss < b) {
+            best = Some((rss, sol));
+        }
+    }
+    let (_, sol) = best?;
+    let (a0, a1, b0) = (-sol[0], -sol[1], sol[2]);
+    (a0 > 0.0 && a1 > 0.0 && b0 > 0.0 && a0.is_finite() && a1.is_finite() && b0.is_finite())
+        .then_some((a0, a1, b0))
 }
 
 fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {

@@ -384,3 +384,77 @@ fn bad_designs_are_typed_errors() {
         Err(ControlError::NoRegions)
     ));
 }
+
+// The reference preview (lqr module doc) comes from the nominal closed loop's impulse-response moments
+// mu1 = sum j h_j and mu2 = sum j^2 h_j: checked against a simulated unit step on the design model itself,
+// h_j = y_j - y_(j-1). 3000 steps of a loop with rho < 1 leave tails far below the tolerances.
+fn step_response(
+    gains: &swab_common::control::LqrGains,
+    a: &Mat<f64>,
+    b: &Mat<f64>,
+    c: &Mat<f64>,
+    r: impl Fn(usize) -> (f64, f64, f64),
+    preview: bool,
+    steps: usize,
+) -> Vec<(f64, f64)> {
+    let n = a.nrows();
+    let mut ctl = SaKlqr::from_gains(config(1, 1), &[&[0.0]], std::slice::from_ref(gains)).unwrap();
+    let (a1, a2) = (gains.preview_steps[0], gains.preview_steps2[0]);
+    let mut z = vec![0.0; n];
+    let mut cmd = ctl.new_cmd();
+    let mut out = Vec::with_capacity(steps);
+    for k in 0..steps {
+        let y = [(0..n).map(|j| c[(0, j)] * z[j]).sum::<f64>()];
+        let (rk, rd, rdd) = r(k);
+        out.push((y[0], rk));
+        let rp = if preview { rk + a1 * rd + a2 * rdd } else { rk };
+        let obs = Obs { z: &z, y: &y, r: &[rp], schedule: &[0.0], orientation: UnitQuaternion::identity() };
+        ctl.step(&obs, &mut cmd).unwrap();
+        z = (0..n).map(|i| (0..n).map(|j| a[(i, j)] * z[j]).sum::<f64>() + b[(i, 0)] * cmd.u[0]).collect();
+    }
+    out
+}
+
+#[test]
+fn preview_matches_the_closed_loop_moments_and_removes_the_lag() {
+    let (n, m) = (8, 1);
+    let (a, b, c) = model(n, m, 7);
+    let gains = design_tracking_lqr(
+        a.as_ref(),
+        b.as_ref(),
+        c.as_ref(),
+        &vec![0.0; n],
+        &[0.0],
+        &weights(n, m),
+        &DareOptions::default(),
+    )
+    .unwrap();
+    let s = step_response(&gains, &a, &b, &c, |_| (1.0, 0.0, 0.0), false, 3000);
+    let (mut mu1, mut mu2, mut prev) = (0.0, 0.0, 0.0);
+    for (j, (y, _)) in s.iter().enumerate() {
+        let h = y - prev;
+        prev = *y;
+        mu1 += j as f64 * h;
+        mu2 += (j * j) as f64 * h;
+    }
+    let (a1, a2) = (gains.preview_steps[0], gains.preview_steps2[0]);
+    // With integral action and exact feedforward the error area is the integrator's final value, 0.
+    assert!(a1.abs() < 1e-8 && mu1.abs() < 1e-8, "a1 {a1}, simulated mu1 {mu1}");
+    let expected = mu1 * mu1 - 0.5 * mu2;
+    assert!(a2.abs() > 1.0, "a lagging loop needs curvature preview: {a2}");
+    assert!((a2 - expected).abs() < 1e-6 * expected.abs(), "a2 {a2} vs simulated {expected}");
+
+    // A slow sine (w = 0.01 rad per step): without preview the error is O(w^2), with it O(w^3); after the
+    // transient (last 1000 of 4000 steps) the preview cuts the error by far more than half.
+    let w = 0.01;
+    let sine = move |k: usize| {
+        let t = k as f64;
+        ((w * t).sin(), w * (w * t).cos(), -w * w * (w * t).sin())
+    };
+    let err = |preview: bool| {
+        let tr = step_response(&gains, &a, &b, &c, sine, preview, 4000);
+        tr[3000..].iter().map(|(y, r)| (y - r).abs()).fold(0.0, f64::max)
+    };
+    let (plain, previewed) = (err(false), err(true));
+    assert!(previewed < 0.2 * plain, "preview {previewed} vs plain {plain}");
+}

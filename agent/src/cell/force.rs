@@ -86,14 +86,17 @@ pub struct SaKlqrLaw {
     schedule: [f64; NS],
     /// One-step predictor of the selected region: (A row of F, B row of F) in the lifted coordinates.
     predict_rows: Vec<(Vec<f64>, Vec<f64>)>,
+    /// Control period, s (turns the model's preview in periods into seconds).
+    dt: f64,
 }
 
 impl SaKlqrLaw {
-    /// `predict_rows[i]` holds region i's row of (A, B) that predicts z_0 = F (the identity observable).
-    pub fn new(ctrl: SaKlqr, lifting: Lifting, predict_rows: Vec<(Vec<f64>, Vec<f64>)>) -> Self {
+    /// `predict_rows[i]` holds region i's row of (A, B) that predicts z_0 = F (the identity observable);
+    /// `dt` is the control period (s) the models were identified at.
+    pub fn new(ctrl: SaKlqr, lifting: Lifting, predict_rows: Vec<(Vec<f64>, Vec<f64>)>, dt: f64) -> Self {
         let cmd = ctrl.new_cmd();
         let z = vec![0.0; lifting.dim()];
-        Self { ctrl, lifting, cmd, state: ForceState::default(), z, schedule: [0.0; NS], predict_rows }
+        Self { ctrl, lifting, cmd, state: ForceState::default(), z, schedule: [0.0; NS], predict_rows, dt }
     }
     pub fn controller(&self) -> &SaKlqr {
         &self.ctrl
@@ -148,7 +151,10 @@ impl ForceLaw {
                 l.lifting.lift_into(l.state.x(), &mut l.z);
                 l.schedule = [inp.f, inp.theta];
                 let y = [inp.f];
-                let r = [inp.r];
+                // Reference preview from the model's closed loop (swab_common::control::lqr, "Reference
+                // preview"): r + a1 r' + a2 r'' cancels the nominal loop's low-frequency lag to second order.
+                let (a1, a2) = l.ctrl.preview(0);
+                let r = [inp.r + a1 * l.dt * inp.r_dot + a2 * l.dt * l.dt * inp.r_ddot];
                 let obs = Obs { z: &l.z, y: &y, r: &r, schedule: &l.schedule, orientation: inp.orientation };
                 l.ctrl.step(&obs, &mut l.cmd).map_err(|_: control::Fault| Fault::Controller)?;
                 let u = l.cmd.u[0];

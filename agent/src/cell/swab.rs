@@ -8,6 +8,12 @@
 //! held; tracking is hybrid — the plan drives the sponge's x, y while the force law drives the roll, with
 //! the TCP height fixed where contact was found, so the roll alone sets the pressing depth through the
 //! elastic handle.
+//!
+//! Centroid regulation (Algorithm 2) acts on two further motions, each on the axis it can reach: a *tilt*
+//! of the face about its own centre (roll corrections accumulated, the TCP height compensated so the
+//! pressing depth is the force loop's alone) moves the pressure centre across the roll axis; a set-point
+//! *lead* along the planned motion ([`PathLead`]) takes out the sponge's friction lag, which lies along
+//! the stroke and which no roll can move when the stroke runs along the roll axis.
 
 use super::force::{ForceInput, ForceLaw};
 use super::rt::{Cycle, CycleTask};
@@ -19,7 +25,9 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use swab_common::contact::coverage::{CoverageGrid, GridSpec};
 use swab_common::contact::fuzzy::{FuzzyEnParams, SlidingFuzzyEn, Tolerance};
-use swab_common::contact::regulation::{RegulationInput, Regulator, RegulatorConfig};
+use swab_common::contact::regulation::{
+    PathLead, PathLeadConfig, RegulationInput, Regulator, RegulatorConfig,
+};
 use swab_common::contact::{centroid_error, centroid_pad, Contact};
 use swab_common::plan::ZigzagPlan;
 
@@ -63,6 +71,10 @@ pub struct SwabConfig {
     pub pad_contact_threshold: f64,
     /// Slow-down of the plan's clock at full path smoothing (0: never slow down).
     pub smoothing_slowdown: f64,
+    /// Set-point lead along the motion (Algorithm 2, "modify trajectory"; see [`PathLead`]).
+    pub path_lead: PathLeadConfig,
+    /// Largest face tilt the centroid regulation may accumulate, rad (either way).
+    pub max_tilt_rad: f64,
 }
 
 impl Default for SwabConfig {
@@ -87,6 +99,8 @@ impl Default for SwabConfig {
             pad_cell_floor: 0.05,
             pad_contact_threshold: 1.0,
             smoothing_slowdown: 0.5,
+            path_lead: PathLeadConfig::default(),
+            max_tilt_rad: 0.1,
         }
     }
 }
@@ -186,6 +200,10 @@ pub struct TraceRow {
     pub fuzzy_en: Option<f64>,
     pub misaligned: bool,
     pub unstable: bool,
+    /// Face tilt the centroid regulation holds on top of the force roll, rad (0 without regulation).
+    pub tilt_rad: f64,
+    /// Set-point lead along the motion, m (0 without regulation).
+    pub lead_m: f64,
 }
 
 /// Summary numbers of one swab.
@@ -257,6 +275,9 @@ pub struct SwabTask {
     plan_t: f64,
     smooth_xy: [f64; 2],
     regulator: Option<Regulator>,
+    lead: Option<PathLead>,
+    lead_offset: [f64; 2],
+    tilt: f64,
     fuzzy: Option<SlidingFuzzyEn>,
     last_fuzzy: Option<f64>,
     last_pad_seq: Option<u32>,
@@ -320,6 +341,9 @@ impl SwabTask {
             plan_t: 0.0,
             smooth_xy: [0.0; 2],
             regulator: None,
+            lead: None,
+            lead_offset: [0.0; 2],
+            tilt: 0.0,
             fuzzy: None,
             last_fuzzy: None,
             last_pad_seq: None,
@@ -392,6 +416,19 @@ impl SwabTask {
     fn tcp_for(&self, xy: [f64; 2], theta: f64) -> Pose {
         let p = self.geometry.tcp_pose_for_sponge(xy, 0.0, theta);
         Pose::new(Vector3::new(p.position.x, p.position.y, self.tcp_z), p.orientation)
+    }
+
+    /// [`Self::tcp_for`] with the face further tilted by `tilt` about its own centre: orientation at roll
+    /// theta + tilt, the TCP moved so the rigid face centre stays where roll `theta` alone puts it (same
+    /// xy, same depth), so the tilt changes the contact angle and not the pressing depth.
+    fn tcp_for_tilted(&self, xy: [f64; 2], theta: f64, tilt: f64) -> Pose {
+        if tilt == 0.0 {
+            return self.tcp_for(xy, theta);
+        }
+        let plain = self.geometry.tcp_pose_for_sponge(xy, 0.0, theta);
+        let tilted = self.geometry.tcp_pose_for_sponge(xy, 0.0, theta + tilt);
+        let z = self.tcp_z + (tilted.position.z - plain.position.z);
+        Pose::new(Vector3::new(tilted.position.x, tilted.position.y, z), tilted.orientation)
     }
 
     fn enter(&mut self, phase: Phase, now: Nanos) {
@@ -474,16 +511,16 @@ impl SwabTask {
     }
 
     /// Centroid regulation on a new pad frame: returns (centroid, D, roll correction, force factor, smoothing).
-    fn regulate(&mut self, plan_xy: [f64; 2]) -> Result<RegulationStep, Fault> {
+    fn regulate(&mut self, plan_xy: [f64; 2], plan_v: [f64; 2]) -> Result<RegulationStep, Fault> {
         let contact = centroid_pad(&self.pad_forces, self.cfg.pad_cell_floor, self.cfg.pad_contact_threshold)
             .map_err(|_| Fault::NonFinite { sensor: super::safety::Source::Pad })?;
-        let (centroid, d) = match contact {
+        let (centroid, d, error) = match contact {
             Contact::Touching(c) => {
                 let target = [plan_xy[0] + self.centre_offset[0], plan_xy[1] + self.centre_offset[1]];
-                let (d, _) = centroid_error(&c, target[0], target[1]);
-                (Some([c.x, c.y]), Some(d))
+                let (d, e) = centroid_error(&c, target[0], target[1]);
+                (Some([c.x, c.y]), Some(d), Some(e))
             }
-            Contact::None { .. } => (None, None),
+            Contact::None { .. } => (None, None, None),
         };
         if let (Some(d), Some(f)) = (d, self.fuzzy.as_mut()) {
             if let Ok(Some(v)) = f.push(d * 1e3) {
@@ -500,6 +537,9 @@ impl SwabTask {
                 misaligned: false,
                 unstable: false,
             });
+        }
+        if let Some(lead) = self.lead.as_mut() {
+            self.lead_offset = lead.step(error, plan_v).map_err(|_| Fault::Controller)?;
         }
         let reg = self.regulator.as_mut().expect("started");
         // The roll axis (tool +y) lies along base -Y at nominal: psi = pi/2 from site +x.
@@ -604,6 +644,8 @@ impl SwabTask {
                 fuzzy_en: self.last_fuzzy,
                 misaligned: flags.0,
                 unstable: flags.1,
+                tilt_rad: self.tilt,
+                lead_m: self.lead.as_ref().map_or(0.0, |l| l.lead_m()),
             });
         }
     }
@@ -715,12 +757,12 @@ impl SwabTask {
             }
             Phase::Track => {
                 let t_motion = self.plan_t;
-                let (done, plan_xy_cell) = match &self.motion {
+                let (done, plan_xy_cell, plan_v) = match &self.motion {
                     Motion::Zigzag(plan) => {
                         let sp = plan.at(t_motion.min(plan.duration()));
-                        (t_motion >= plan.duration(), sp.cell_xy(plan))
+                        (t_motion >= plan.duration(), sp.cell_xy(plan), [sp.vx, sp.vy])
                     }
-                    Motion::Hold { duration_s, .. } => (t_motion >= *duration_s, self.start_xy),
+                    Motion::Hold { duration_s, .. } => (t_motion >= *duration_s, self.start_xy, [0.0; 2]),
                 };
                 let plan_site = site_xy(plan_xy_cell, self.site_origin);
                 let RegulationStep {
@@ -732,7 +774,7 @@ impl SwabTask {
                     misaligned: mis,
                     unstable: unst,
                 } = if m.new_pad_frame {
-                    self.regulate(plan_site)?
+                    self.regulate(plan_site, plan_v)?
                 } else {
                     RegulationStep { force_factor: self.force_scale, ..RegulationStep::default() }
                 };
@@ -772,14 +814,18 @@ impl SwabTask {
                 if roll_corr != 0.0 {
                     self.roll_corrections += 1;
                 }
-                self.theta = out.theta + roll_corr;
+                self.theta = out.theta;
+                // Roll corrections accumulate into the face tilt (module doc), bounded.
+                self.tilt = (self.tilt + roll_corr).clamp(-self.cfg.max_tilt_rad, self.cfg.max_tilt_rad);
                 // Path smoothing (Algorithm 2, FuzzyEn high): low-pass the set-point and slow the plan's clock.
+                // The lead (zero without regulation) moves the set-point ahead of the plan along the motion.
                 let a = if m.new_pad_frame { smoothing } else { 0.0 };
+                let goal = [plan_xy_cell[0] + self.lead_offset[0], plan_xy_cell[1] + self.lead_offset[1]];
                 self.smooth_xy = [
-                    a * self.smooth_xy[0] + (1.0 - a) * plan_xy_cell[0],
-                    a * self.smooth_xy[1] + (1.0 - a) * plan_xy_cell[1],
+                    a * self.smooth_xy[0] + (1.0 - a) * goal[0],
+                    a * self.smooth_xy[1] + (1.0 - a) * goal[1],
                 ];
-                let pose = self.tcp_for(self.smooth_xy, self.theta);
+                let pose = self.tcp_for_tilted(self.smooth_xy, self.theta, self.tilt);
                 self.send(hw, &pose)?;
                 self.record(
                     now,
@@ -847,6 +893,7 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
                 .expect("validated at construction"),
         );
         self.regulator = Regulator::new(self.cfg.regulator).ok();
+        self.lead = PathLead::new(self.cfg.path_lead).ok();
         let params = FuzzyEnParams { r: Tolerance::Absolute(self.cfg.fuzzy_r), ..FuzzyEnParams::default() };
         self.fuzzy = SlidingFuzzyEn::new(self.cfg.fuzzy_window, &params).ok();
         let (origin, start) = match &self.motion {

@@ -25,7 +25,9 @@ use swab_common::plan::{ZigzagPlan, ZigzagSpec};
 pub use centroid::{centroid_regulation, CentroidRow, CentroidStudy};
 pub use observables::{observables_study, ObservableRow, ObservablesConfig};
 pub use report::{targets, Metrics, TargetCheck};
-pub use tracking::{force_tracking, law, paper_cases, tune_baselines, TrackingCase, TrackingRow, TuningRow};
+pub use tracking::{
+    force_tracking, law, paper_cases, tune_baselines, tune_saklqr, TrackingCase, TrackingRow, TuningRow,
+};
 pub use wet::{wet_sponge, WetConfig, WetSponge};
 
 /// Errors of the experiments.
@@ -128,7 +130,8 @@ pub struct SuiteResult {
 pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
     let mut ident = identify(sim, &cfg.identify)?;
     let observables = observables_study(&ident.runs, &cfg.observables)?;
-    let tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
+    let mut tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
+    tuning.extend(tracking::tune_saklqr(sim, &mut ident, &cfg.identify, &cfg.tuning_scales)?);
     let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
     let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
     let centroid = centroid_regulation(sim, &ident, &plan)?;

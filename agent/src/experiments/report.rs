@@ -38,6 +38,37 @@ pub struct Baselines {
     pub smc_a0: f64,
     pub smc_a1: f64,
     pub smc_b0: f64,
+    /// SA-KLQR's LQR input weight R after tuning (the same in every region).
+    pub saklqr_r: f64,
+}
+
+/// One SA-KLQR region as designed: centre (F N, theta rad), the augmented closed loop's spectral radius and
+/// the model-derived reference preview (a1 dt s, a2 dt^2 s^2; `swab_common::control::lqr`).
+#[derive(Debug, Clone, Serialize)]
+pub struct RegionSummary {
+    pub centre: Vec<f64>,
+    pub spectral_radius: f64,
+    pub preview_s: f64,
+    pub preview_s2: f64,
+}
+
+/// The regions of the identified model set (empty if it does not build, which identification already
+/// rules out).
+pub fn region_summaries(ident: &Identified) -> Vec<RegionSummary> {
+    let dt = ident.models.control_period_s;
+    let Ok((ctrl, _, _)) = ident.models.build() else { return Vec::new() };
+    ident
+        .models
+        .regions
+        .iter()
+        .zip(ctrl.region_gains())
+        .map(|(r, g)| RegionSummary {
+            centre: r.centre.clone(),
+            spectral_radius: g.dare.spectral_radius,
+            preview_s: g.preview_steps.first().copied().unwrap_or(0.0) * dt,
+            preview_s2: g.preview_steps2.first().copied().unwrap_or(0.0) * dt * dt,
+        })
+        .collect()
 }
 
 /// One of the paper's targets, checked.
@@ -57,6 +88,7 @@ pub struct Metrics {
     pub force_tracking: Vec<TrackingRow>,
     pub tuning: Vec<TuningRow>,
     pub baselines: Baselines,
+    pub saklqr_regions: Vec<RegionSummary>,
     pub centroid_regulation: CentroidStudy,
     pub wet_sponge: WetSponge,
     pub characterization: Option<Characterization>,
@@ -85,6 +117,12 @@ impl Metrics {
             smc_a0: s.a0,
             smc_a1: s.a1,
             smc_b0: s.b0,
+            saklqr_r: ident
+                .models
+                .regions
+                .first()
+                .and_then(|r| r.r.data.first().copied())
+                .unwrap_or(f64::NAN),
         };
         let targets = targets(&observables, &force_tracking, &centroid.regulated);
         let all_targets_pass = targets.iter().all(|t| t.pass);
@@ -94,6 +132,7 @@ impl Metrics {
             force_tracking,
             tuning,
             baselines,
+            saklqr_regions: region_summaries(ident),
             centroid_regulation: centroid.clone(),
             wet_sponge,
             characterization: None,
@@ -227,10 +266,12 @@ pub fn tables_md(m: &Metrics) -> String {
     let b = &m.baselines;
     let _ = writeln!(
         s,
-        "\n### Baseline tuning\n\nStarting points: PID by Ziegler–Nichols from a relay experiment at 10 N; SMC from a nominal \
-         second-order model least-squares-fitted to the identification runs. Fine-tuning: every gain of a controller \
-         scaled by one factor from the same grid, on a separate 1 Hz sine over the same span (2 s), keeping the lowest \
-         RMSE among the runs that complete (the starting gains are kept if none does).\n"
+        "\n### Tuning (same effort for every controller)\n\nStarting points: PID by Ziegler–Nichols from a relay experiment \
+         at 10 N; SMC designed on a nominal second-order model fitted to the identification runs by the \
+         state-variable-filter method (error poles at the model's natural frequency, critically damped); SA-KLQR \
+         with the identification's LQR weights. Fine-tuning: one scale s from the same grid per controller — every \
+         PID and SMC gain times s, SA-KLQR's input weight R / s^2 — on a separate 1 Hz sine over the same span (2 s), \
+         keeping the lowest RMSE among the runs that complete (the starting point is kept if none does).\n"
     );
     let _ = writeln!(s, "| controller | gain scale | RMSE (N) | complete |\n|---|---|---|---|");
     for r in &m.tuning {
@@ -246,8 +287,8 @@ pub fn tables_md(m: &Metrics) -> String {
     }
     let _ = writeln!(
         s,
-        "\nKept: PID kp {:.4e}, ki {:.4e}, kd {:.4e}; SMC k1 {:.4e}, k2 {:.4e}, k_s {:.4e} (nominal a0 {:.4e}, a1 {:.4e}, b0 {:.4e}).",
-        b.pid_kp, b.pid_ki, b.pid_kd, b.smc_k1, b.smc_k2, b.smc_k_s, b.smc_a0, b.smc_a1, b.smc_b0
+        "\nKept: PID kp {:.4e}, ki {:.4e}, kd {:.4e}; SMC k1 {:.4e}, k2 {:.4e}, k_s {:.4e} (nominal a0 {:.4e}, a1 {:.4e}, b0 {:.4e}); SA-KLQR R {:.4e}.",
+        b.pid_kp, b.pid_ki, b.pid_kd, b.smc_k1, b.smc_k2, b.smc_k_s, b.smc_a0, b.smc_a1, b.smc_b0, b.saklqr_r
     );
     let _ = writeln!(s, "\n## 3. Centroid regulation (full zigzag, SA-KLQR)\n");
     let _ = writeln!(

@@ -4,7 +4,7 @@
 use super::{run_swab, ExperimentError};
 use crate::cell::force::ForceLaw;
 use crate::cell::swab::{ForceReference, Motion, Phase, SwabConfig};
-use crate::identify::{baseline_laws, saklqr_law, Identified};
+use crate::identify::{baseline_laws, design_models, saklqr_law, Identified, IdentifyConfig};
 use crate::sim::SimConfig;
 use serde::Serialize;
 
@@ -151,8 +151,23 @@ pub fn tuning_reference() -> ForceReference {
     ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: 1.0 }
 }
 
-/// The gain scales of the baseline fine-tuning (halvings from 2x the starting gains).
-pub const TUNING_SCALES: [f64; 8] = [2.0, 1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625];
+/// The gain scales of the fine-tuning, the same grid for every controller: 2^(k/2) from 4x down to 1/16x of the
+/// starting gains (half-octave steps, so the kept scale is within ~19 % of the grid's best).
+pub const TUNING_SCALES: [f64; 13] = [
+    4.0,
+    2.0 * std::f64::consts::SQRT_2,
+    2.0,
+    std::f64::consts::SQRT_2,
+    1.0,
+    std::f64::consts::FRAC_1_SQRT_2,
+    0.5,
+    0.353_553_390_593_273_8,
+    0.25,
+    0.176_776_695_296_636_9,
+    0.125,
+    0.088_388_347_648_318_4,
+    0.0625,
+];
 
 /// Fine-tunes the baselines after their model-free starting points (PID: Ziegler–Nichols from the relay;
 /// SMC: the nominal model fitted to the identification data), as the paper does: every gain of a controller
@@ -202,5 +217,51 @@ pub fn tune_baselines(
     }
     ident.pid = best_pid.1;
     ident.smc = best_smc.1;
+    Ok(log)
+}
+
+/// Fine-tunes SA-KLQR with the same effort as the baselines ([`tune_baselines`]): its one knob, the LQR input
+/// weight, is set to R = R_0 / s^2 for each scale s of the same grid (LQR gains scale roughly like R^-1/2, so s
+/// is comparable to the baselines' gain scale), every region redesigned from the same identified models, run
+/// on the same tuning reference; the lowest RMSE that completes is kept (R_0, the identification default, if
+/// none does). Returns the tuning log rows ("sa-klqr").
+pub fn tune_saklqr(
+    sim: &SimConfig,
+    ident: &mut Identified,
+    icfg: &IdentifyConfig,
+    scales: &[f64],
+) -> Result<Vec<TuningRow>, ExperimentError> {
+    let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
+    let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };
+    let table = ident.models.fsr_calibration.clone();
+    let mut log = Vec::new();
+    let mut best: Option<(f64, swab_common::models::CellModelSet)> = None;
+    for &s in scales {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(ExperimentError::InvalidParameter {
+                name: "tuning scale",
+                reason: format!("{s} is not a positive finite number"),
+            });
+        }
+        let mut c = icfg.clone();
+        c.r_roll_increment = icfg.r_roll_increment / (s * s);
+        let models = design_models(sim, &c, &ident.runs, table.clone())?;
+        let law = saklqr_law(&models)?;
+        let (out, _) = run_swab(sim, ident, law, cfg.clone(), motion.clone())?;
+        let rmse = out.metrics.force_rmse_n;
+        log.push(TuningRow {
+            controller: "sa-klqr".into(),
+            gain_scale: s,
+            rmse_n: rmse,
+            complete: out.complete(),
+            fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
+        });
+        if out.complete() && best.as_ref().is_none_or(|(b, _)| rmse < *b) {
+            best = Some((rmse, models));
+        }
+    }
+    if let Some((_, models)) = best {
+        ident.models = models;
+    }
     Ok(log)
 }

@@ -363,16 +363,20 @@ impl Swab {
             self.sticking = true;
         }
 
-        // Pressure centre. Face tilt: with outward normal n the face is lower (more compressed) where
-        // n_xy points, compression slope g = n_xy / -n_z; the handle's bending rotates the face back toward
-        // its root by the cantilever tip slope 1.5 w / L. On an elastic foundation a slope g shifts the centre by
-        // a^2 g / (3 c) per axis (a = half footprint).
+        // Pressure centre. Face tilt: the face plane through its centre with normal n (pointing into the
+        // surface, n_z < 0) satisfies n_xy . dp + n_z dz = 0, so it rises (dz > 0, less compression) where
+        // n_xy points: the compression slope is g = -n_xy / -n_z. (This was once written +n_xy / -n_z, which
+        // put the rolled face's low edge on the wrong side: rolling the sponge down lowers its *far* edge,
+        // the one away from the gripper, as the roll's rotation about the TCP moves far points most.) The
+        // handle's bending rotates the face back toward its root by the cantilever tip slope 1.5 w / L, the
+        // opposite way: contact angle alignment (phase 1) is the roll at which the two cancel. On an elastic
+        // foundation a slope g shifts the centre by a^2 g / (3 c) per axis (a = half footprint).
         let half_x = 0.5 * cfg.footprint_x_m;
         let half_y = 0.5 * cfg.footprint_y_m;
         if self.force > 0.0 {
             let nz = (-normal.z).max(1e-3);
             let psi = 1.5 * self.deflection.max(0.0) / cfg.handle_length_m;
-            let g = Vector2::new(normal.x, normal.y) / nz - handle_dir * psi;
+            let g = -Vector2::new(normal.x, normal.y) / nz - handle_dir * psi;
             let c_eff = self.compression.max(1e-4);
             let e_tilt = Vector2::new(half_x * half_x * g.x, half_y * half_y * g.y) / (3.0 * c_eff);
             // Pivot: the paper observes the centroid trailing a lateral stroke (the sponge sticks and the

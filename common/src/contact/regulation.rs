@@ -18,7 +18,17 @@
 //! (a turned by -90 deg), so the pressure, and the centroid, move towards +w. The correction therefore
 //! is `delta_roll = -roll_gain * (e . w)` with e = C - C*: for a roll axis along site +y (psi = 90 deg),
 //! w = +x and a centroid too far towards +x gives a negative roll. The paper feeds this correction
-//! through Algorithm 1; the agent adds it to the SA-KLQR roll reference.
+//! through Algorithm 1. The agent accumulates the corrections into a *tilt* of the face about its own
+//! centre (the pressing depth, which the force loop sets through the same roll, is held by the TCP height),
+//! so the force loop does not undo them: roll then has two jobs, depth for the force and contact angle for
+//! the centroid, on two independent motions.
+//!
+//! A roll moves the pressure centre only across its axis. The component of the centroid error along the roll
+//! axis — on the simulated and the real tool, the sponge trailing the stroke by its friction-loaded lateral
+//! compliance and its pivot — is Algorithm 2's other lever, "modify trajectory": [`PathLead`] leads the
+//! sponge's set-point along the planned motion by an adaptively estimated lag, so the pressure centre,
+//! not the rigid tool, follows the plan (our reading of the paper's outer position loop, which it leaves
+//! unspecified).
 
 use super::{centroid_error, Contact, ContactError};
 
@@ -267,5 +277,146 @@ impl Regulator {
             correction_interval: interval,
             path_smoothing,
         })
+    }
+}
+
+/// Settings of [`PathLead`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+#[non_exhaustive]
+pub struct PathLeadConfig {
+    /// Adaptation gain: the lead moves by this fraction of the along-motion centroid error per pad frame.
+    /// Default 0.05 (a ~20-frame, 0.2 s at the pad's 100 Hz, time constant).
+    pub gain: f64,
+    /// Largest lead (m). Default 0.02 (the sponge's half length plus margin: a lag beyond it is not a
+    /// friction lag but a stuck or lost sponge, which the safety envelope handles).
+    pub max_lead_m: f64,
+    /// Speed (m/s) below which the lead is scaled down in proportion, so it passes smoothly through zero where
+    /// the plan stops or reverses, and below which it does not adapt. Default 0.005.
+    pub speed_ref_m_s: f64,
+}
+
+impl Default for PathLeadConfig {
+    fn default() -> Self {
+        Self { gain: 0.05, max_lead_m: 0.02, speed_ref_m_s: 0.005 }
+    }
+}
+
+impl PathLeadConfig {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ContactError> {
+        for (name, v) in
+            [("gain", self.gain), ("max_lead_m", self.max_lead_m), ("speed_ref_m_s", self.speed_ref_m_s)]
+        {
+            if !v.is_finite() || v <= 0.0 {
+                return Err(ContactError::InvalidParameter {
+                    name,
+                    value: v,
+                    reason: "must be finite and > 0",
+                });
+            }
+        }
+        if self.gain > 1.0 {
+            return Err(ContactError::InvalidParameter {
+                name: "gain",
+                value: self.gain,
+                reason: "must be <= 1 (a larger step overshoots the measured lag)",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Algorithm 2's trajectory modification for the centroid error the roll cannot reach: while the plan moves,
+/// the sponge's pressure centre trails its set-point by a lag L along the motion (Coulomb friction over the
+/// lateral compliance, plus the pivot; both independent of speed once sliding). The lead estimate is adapted
+/// from the centroid error e = C - C* projected on the motion direction v/|v|:
+///   L <- clamp(L - gain (e . v/|v|), 0, max_lead),
+/// and the set-point is offset by L v / max(|v|, v_ref). Pure: it returns the offset and applies nothing.
+#[derive(Debug, Clone)]
+pub struct PathLead {
+    cfg: PathLeadConfig,
+    lead_m: f64,
+}
+
+impl PathLead {
+    pub fn new(cfg: PathLeadConfig) -> Result<Self, ContactError> {
+        cfg.validate()?;
+        Ok(Self { cfg, lead_m: 0.0 })
+    }
+
+    /// The current lag estimate L (m).
+    pub fn lead_m(&self) -> f64 {
+        self.lead_m
+    }
+
+    /// Back to no lead (between swabs).
+    pub fn reset(&mut self) {
+        self.lead_m = 0.0;
+    }
+
+    /// The set-point offset (m, site frame) for the planned velocity `velocity` (m/s, site frame), after
+    /// adapting on this pad frame's centroid error `error` = C - C* (m), if the pad sees contact.
+    /// Non-finite inputs are rejected and leave the estimate unchanged.
+    pub fn step(&mut self, error: Option<[f64; 2]>, velocity: [f64; 2]) -> Result<[f64; 2], ContactError> {
+        let named = [("velocity.x", velocity[0]), ("velocity.y", velocity[1])];
+        let errs = error.map(|e| [("error.x", e[0]), ("error.y", e[1])]);
+        for (name, v) in named.iter().chain(errs.iter().flatten()) {
+            if !v.is_finite() {
+                return Err(ContactError::InvalidParameter { name, value: *v, reason: "not finite" });
+            }
+        }
+        let speed = velocity[0].hypot(velocity[1]);
+        if let (Some(e), true) = (error, speed >= self.cfg.speed_ref_m_s) {
+            let along = (e[0] * velocity[0] + e[1] * velocity[1]) / speed;
+            self.lead_m = (self.lead_m - self.cfg.gain * along).clamp(0.0, self.cfg.max_lead_m);
+        }
+        let scale = self.lead_m / speed.max(self.cfg.speed_ref_m_s);
+        Ok([scale * velocity[0], scale * velocity[1]])
+    }
+}
+
+#[cfg(test)]
+mod path_lead_tests {
+    use super::*;
+
+    // A sponge that trails its set-point by a fixed 12 mm along a +y stroke: the lead converges to the lag
+    // (the error decays by (1 - gain) per frame; 200 frames leave 0.95^200 ~ 4e-5 of it, < 1 um), and the
+    // offset flips with the motion's direction.
+    #[test]
+    fn lead_converges_to_a_constant_lag_and_follows_the_direction() {
+        let mut lead = PathLead::new(PathLeadConfig::default()).unwrap();
+        let lag = 0.012;
+        let v = [0.0, 0.02];
+        let mut offset = [0.0; 2];
+        for _ in 0..200 {
+            // The pressure centre sits at set-point + offset - lag along v; C* is the plan point.
+            let e = [offset[0], offset[1] - lag];
+            offset = lead.step(Some(e), v).unwrap();
+        }
+        assert!((lead.lead_m() - lag).abs() < 1e-6, "lead {}", lead.lead_m());
+        assert!((offset[1] - lag).abs() < 1e-6 && offset[0] == 0.0, "{offset:?}");
+        let back = lead.step(None, [0.0, -0.02]).unwrap();
+        assert!((back[1] + lag).abs() < 1e-6, "reversed stroke leads the other way: {back:?}");
+        // Half the reference speed: half the offset (smooth through a stop), and no adaptation.
+        let slow = lead.step(Some([0.0, 0.05]), [0.0025, 0.0]).unwrap();
+        assert!((slow[0] - 0.5 * lag).abs() < 1e-6 && (lead.lead_m() - lag).abs() < 1e-6, "{slow:?}");
+    }
+
+    #[test]
+    fn lead_is_bounded_and_rejects_bad_input() {
+        let mut lead = PathLead::new(PathLeadConfig::default()).unwrap();
+        for _ in 0..1000 {
+            lead.step(Some([0.0, -1.0]), [0.0, 0.02]).unwrap();
+        }
+        assert_eq!(lead.lead_m(), 0.02, "clamped at max_lead_m");
+        for _ in 0..1000 {
+            lead.step(Some([0.0, 1.0]), [0.0, 0.02]).unwrap();
+        }
+        assert_eq!(lead.lead_m(), 0.0, "never negative: a lead, not a lag");
+        let err = lead.step(Some([f64::NAN, 0.0]), [0.0, 0.02]).unwrap_err();
+        assert!(matches!(err, ContactError::InvalidParameter { name: "error.x", .. }), "{err:?}");
+        assert!(PathLead::new(PathLeadConfig { gain: 1.5, ..PathLeadConfig::default() }).is_err());
+        assert!(PathLead::new(PathLeadConfig { max_lead_m: f64::NAN, ..PathLeadConfig::default() }).is_err());
     }
 }

@@ -10,6 +10,16 @@
 //!
 //! the paper's u = -K z + K_r v + K_I sum(e) written around (z0, u0). With the nominal model the integrator
 //! settles at xi = 0 (the feedforward already yields y = r); it absorbs model error only.
+//!
+//! Reference preview (our addition; the paper's law is static in v). The nominal closed loop from r to y,
+//! with impulse response h_j = C_a A_cl^(j-1) B_cl, has the low-frequency expansion
+//! T(e^s) = 1 - mu1 s + (mu2 / 2) s^2 + O(s^3) (s in radians per sample), with the moments
+//! mu1 = sum j h_j = C_a M^-2 B_cl and mu2 = sum j^2 h_j = C_a (I + A_cl) M^-3 B_cl, M = I - A_cl.
+//! Feeding the loop r + a1 r' + a2 r'' (derivatives per sample) instead of r makes
+//! T (1 + a1 s + a2 s^2) = 1 + O(s^3) for a1 = mu1, a2 = mu1^2 - mu2 / 2 ([`LqrGains::preview_steps`],
+//! [`LqrGains::preview_steps2`]). With integral action and the exact steady-state feedforward, mu1 = 0 (the
+//! error's area, the integrator's final value, is zero: the loop already follows ramps), so the lag it leaves
+//! is the curvature term, which a2 cancels. Computed from the model, never fitted to a tracking run.
 
 use super::dare::{solve_dare, validate_pd, validate_psd, DareOptions, DareSolution};
 use super::{check_finite, check_shape, ControlError};
@@ -44,6 +54,11 @@ pub struct LqrGains {
     pub y0: Vec<f64>,
     /// The augmented DARE's solution (P, gain, residual, closed-loop spectral radius of the augmented loop).
     pub dare: DareSolution,
+    /// Reference preview per output (module doc, "Reference preview"): a1 in control periods, the weight
+    /// of r' (per second: a1 dt)...
+    pub preview_steps: Vec<f64>,
+    /// ... and a2 in control periods squared, the weight of r'' (per second squared: a2 dt^2).
+    pub preview_steps2: Vec<f64>,
 }
 
 impl LqrGains {
@@ -200,5 +215,77 @@ pub fn design_tracking_lqr(
     let k_i = Mat::<f64>::from_fn(m, p, |i, j| -dare.k[(i, n + j)]);
     let k_r = &n_u + &k * &n_z;
     let y0: Vec<f64> = (0..p).map(|i| (0..n).map(|j| c[(i, j)] * z0[j]).sum()).collect();
-    Ok(LqrGains { k, k_r, k_i, n_z, n_u, z0: z0.to_vec(), u0: u0.to_vec(), y0, dare })
+    let (preview_steps, preview_steps2) = closed_loop_preview(a, b, c, &k, &k_r, &k_i);
+    Ok(LqrGains {
+        k,
+        k_r,
+        k_i,
+        n_z,
+        n_u,
+        z0: z0.to_vec(),
+        u0: u0.to_vec(),
+        y0,
+        dare,
+        preview_steps,
+        preview_steps2,
+    })
+}
+
+/// The preview coefficients (a1, a2) of the module doc, per output, for the law u = -K dz + K_r dr + K_I xi
+/// on dz' = A dz + B du, xi' = xi + r - C dz: A_cl = [A - B K, B K_I; -C, I], B_cl = [B K_r; I], C_a = [C 0].
+/// An output whose DC gain is not 1 (no steady-state tracking) or whose moments are not finite gets no
+/// preview (0, 0) rather than a wrong one.
+fn closed_loop_preview(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    c: MatRef<'_, f64>,
+    k: &Mat<f64>,
+    k_r: &Mat<f64>,
+    k_i: &Mat<f64>,
+) -> (Vec<f64>, Vec<f64>) {
+    use faer::linalg::solvers::Solve;
+    let (n, p) = (a.nrows(), c.nrows());
+    let na = n + p;
+    let bk = b * k;
+    let bki = b * k_i;
+    let bkr = b * k_r;
+    let acl = Mat::<f64>::from_fn(na, na, |i, j| match (i < n, j < n) {
+        (true, true) => a[(i, j)] - bk[(i, j)],
+        (true, false) => bki[(i, j - n)],
+        (false, true) => -c[(i - n, j)],
+        (false, false) => {
+            if i == j {
+                1.0
+            } else {
+                0.0
+            }
+        }
+    });
+    let eye = Mat::<f64>::identity(na, na);
+    let mm = &eye - &acl;
+    let bcl = Mat::<f64>::from_fn(na, p, |i, j| {
+        if i < n {
+            bkr[(i, j)]
+        } else if i - n == j {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    let lu = mm.partial_piv_lu();
+    let x1 = lu.solve(&bcl);
+    let x2 = lu.solve(&x1);
+    let x3 = lu.solve(&x2);
+    let x3p = &x3 + &acl * &x3; // (I + A_cl) M^-3 B_cl
+    let out = |x: &Mat<f64>, j: usize| (0..n).map(|l| c[(j, l)] * x[(l, j)]).sum::<f64>();
+    let (mut p1, mut p2) = (vec![0.0; p], vec![0.0; p]);
+    for j in 0..p {
+        let (dc, mu1, mu2) = (out(&x1, j), out(&x2, j), out(&x3p, j));
+        // 1e-6: the design's DC gain is 1 to round-off; anything else is not a tracking loop.
+        if (dc - 1.0).abs() < 1e-6 && mu1.is_finite() && mu2.is_finite() {
+            p1[j] = mu1;
+            p2[j] = mu1 * mu1 - 0.5 * mu2;
+        }
+    }
+    (p1, p2)
 }

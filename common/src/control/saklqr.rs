@@ -174,10 +174,12 @@ pub struct SaKlqr {
     k_r: Vec<f64>,     // regions x m x p
     k_i: Vec<f64>,     // regions x m x p
     bias: Vec<f64>,    // regions x m
+    preview: Vec<f64>, // regions x 2p: (a1, a2) per output, reference preview (lqr module doc)
     cur_k: Vec<f64>,
     cur_k_r: Vec<f64>,
     cur_k_i: Vec<f64>,
     cur_bias: Vec<f64>,
+    cur_preview: Vec<f64>,
     xi: Vec<f64>,
     u_last: Vec<f64>,
     u_raw: Vec<f64>,
@@ -270,10 +272,12 @@ impl SaKlqr {
             k_r: Vec::with_capacity(regions * m * p),
             k_i: Vec::with_capacity(regions * m * p),
             bias: Vec::with_capacity(regions * m),
+            preview: Vec::with_capacity(regions * 2 * p),
             cur_k: vec![0.0; m * n],
             cur_k_r: vec![0.0; m * p],
             cur_k_i: vec![0.0; m * p],
             cur_bias: vec![0.0; m],
+            cur_preview: vec![0.0; 2 * p],
             xi: vec![0.0; p],
             u_last: vec![0.0; m],
             u_raw: vec![0.0; m],
@@ -291,6 +295,13 @@ impl SaKlqr {
                 out.k_i.extend((0..p).map(|j| g.k_i[(i, j)]));
             }
             out.bias.extend(g.bias());
+            for j in 0..p {
+                out.preview.push(g.preview_steps.get(j).copied().unwrap_or(0.0));
+                out.preview.push(g.preview_steps2.get(j).copied().unwrap_or(0.0));
+            }
+        }
+        if let Some(&v) = out.preview.iter().find(|v| !v.is_finite()) {
+            return Err(param("preview_steps", v, "every region's reference preview must be finite"));
         }
         Ok(out)
     }
@@ -332,6 +343,15 @@ impl SaKlqr {
     /// The blended state feedback currently in force (m x n, row-major).
     pub fn current_k(&self) -> &[f64] {
         &self.cur_k
+    }
+    /// The blended reference preview currently in force for output `j`: (a1 in control periods, a2 in control
+    /// periods squared), see [`super::lqr::LqrGains::preview_steps`]; the caller feeds r + a1 dt r' +
+    /// a2 dt^2 r'' as the reference. (0, 0) before the first step and for an output index out of range.
+    pub fn preview(&self, j: usize) -> (f64, f64) {
+        match self.cur_preview.get(2 * j..2 * j + 2) {
+            Some(v) => (v[0], v[1]),
+            None => (0.0, 0.0),
+        }
     }
     /// The configuration.
     pub fn config(&self) -> &SaKlqrConfig {
@@ -401,6 +421,7 @@ impl SaKlqr {
         blend(&mut self.cur_k_r, &self.k_r[best * m * p..(best + 1) * m * p]);
         blend(&mut self.cur_k_i, &self.k_i[best * m * p..(best + 1) * m * p]);
         blend(&mut self.cur_bias, &self.bias[best * m..(best + 1) * m]);
+        blend(&mut self.cur_preview, &self.preview[best * 2 * p..(best + 1) * 2 * p]);
 
         // Eq. u_k, then rate limit and saturation.
         let mut saturated = false;
