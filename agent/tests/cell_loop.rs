@@ -110,8 +110,16 @@ fn zigzag_swab_completes_and_covers_the_site() {
     // Strokes 20 mm apart with a 25 mm sponge: the pad sees the whole site but its rim cells.
     assert!(m.coverage_pct > 95.0, "coverage {} %", m.coverage_pct);
     assert!(m.force_error_pct < 2.0, "force error {} %", m.force_error_pct);
-    assert!(m.centroid_error_m > 0.0 && m.centroid_error_m < 0.02, "centroid error {} m", m.centroid_error_m);
+    // Without regulation the pressure centre trails the plan by the sponge's friction lag plus its pivot
+    // (~6.5 mm + ~7 mm along each stroke at 10 N): the drift the regulation must cure is there (measured
+    // 1.3 cm), but bounded by the footprint.
+    assert!(
+        m.centroid_error_m > 0.01 && m.centroid_error_m < 0.02,
+        "centroid error {} m",
+        m.centroid_error_m
+    );
     assert_eq!(m.roll_corrections, 0, "regulation was off");
+    assert!(out.trace.iter().all(|r| r.tilt_rad == 0.0 && r.lead_m == 0.0), "regulation was off");
 }
 
 #[test]
@@ -128,27 +136,40 @@ fn centroid_regulation_acts_during_the_zigzag() {
     assert!(out.metrics.roll_corrections > 0);
     assert!(out.trace.iter().any(|r| r.misaligned), "the regulator never saw a misalignment");
     assert!(out.metrics.fuzzy_en > 0.0, "no Fuzzy Entropy was computed");
+    // The paper's targets with regulation (measured 0.40 cm, 2.2 %): the lead takes out the along-stroke
+    // lag that roll cannot reach, and the force modulation stays brief.
+    let m = out.metrics;
+    assert!(m.centroid_error_m < 0.008, "centroid error {} m", m.centroid_error_m);
+    assert!(m.force_error_pct < 3.0, "force error {} %", m.force_error_pct);
+    assert!(m.coverage_pct >= 97.0, "coverage {} %", m.coverage_pct);
+    // The learned lead is the physical lag (friction over lateral stiffness plus pivot, ~1.4 cm at 10 N),
+    // not a runaway: well inside its 2 cm bound at the end of the zigzag.
+    let lead = out.trace.iter().rev().find(|r| r.phase == Phase::Track).map(|r| r.lead_m).unwrap();
+    assert!((0.005..0.019).contains(&lead), "lead {lead} m");
+    assert!(out.trace.iter().all(|r| r.tilt_rad.abs() <= 0.1 + 1e-12), "tilt beyond its bound");
 }
 
 #[test]
-fn a_pushing_stroke_distorts_the_tool_and_the_envelope_stops_it() {
-    // The plan module's default runs strokes along x: half of them push the raked handle (see
-    // `experiments::default_plan`). The loop must end that swab safely, never silently.
+fn strokes_along_the_handle_complete_both_ways() {
+    // The plan module's default runs strokes along x, half of them pushing the raked handle toward the sponge,
+    // then a perpendicular second pass. Before the face-tilt sign fix in `sim::tool` the pushing strokes drove
+    // the pressure centre off the FSR, the loop rolled to its limit and the envelope stopped the swab; with the
+    // face levelled by alignment, pushing and pulling are symmetric and the swab completes undistorted.
     let id = ident();
     let plan = swab_common::plan::ZigzagPlan::new(swab_common::plan::ZigzagSpec::default()).unwrap();
-    let out = run_swab(
+    let (out, counters) = run_swab_counted(
         &SimConfig::default(),
         id,
         law(id, "sa-klqr").unwrap(),
         no_regulation(),
-        Motion::Zigzag(plan),
-    );
-    assert!(
-        matches!(out.fault, Some(Fault::RollLimit { .. }) | Some(Fault::Saturated { .. })),
-        "{:?}",
-        out.fault
-    );
-    assert_eq!(out.last_phase, Phase::Track);
+        Motion::Zigzag(plan.clone()),
+    )
+    .expect("the swab runs");
+    assert!(out.complete(), "fault {:?} in {:?}", out.fault, out.last_phase);
+    assert_eq!(counters.distortion_events, 0, "no tool distortion on either stroke direction");
+    assert!(out.metrics.tracking_s >= plan.duration() - 0.01, "tracking {} s", out.metrics.tracking_s);
+    // Same force quality as the strokes across the handle (zigzag_swab_completes_and_covers_the_site).
+    assert!(out.metrics.force_error_pct < 2.0, "force error {} %", out.metrics.force_error_pct);
 }
 
 /// Runs a 6 s hold at 8 N with one injected fault at 3 s (well inside tracking).

@@ -74,10 +74,12 @@ pub fn run_swab(
 
 /// The full-site zigzag of the experiments: strokes along the site's y axis, across the handle, one pass.
 ///
-/// Why not the plan module's default (strokes along x plus a perpendicular second pass): the handle leaves
-/// the TCP along base -x, so strokes along x alternate between pulling and *pushing* the raked handle, and
-/// on the simulated cell a pushing stroke at 10 N buckles the handle (distortion events, force collapse,
-/// the roll runs to its limit and the envelope faults). People swab by pulling; so does this plan.
+/// Why not the plan module's default (strokes along x plus a perpendicular second pass): both complete on the
+/// simulated cell (`cell_loop::strokes_along_the_handle_complete_both_ways`), but strokes across the handle
+/// are the harder case for the centroid regulation — the sponge's friction lag then lies along the roll axis,
+/// where no roll can move the pressure centre — and one pass keeps the run comparable to the paper's ~90 s
+/// swab. (An earlier version chose this plan because pushing strokes along x buckled the handle; that was a
+/// sign error in the simulated face tilt, since fixed.)
 pub fn default_plan() -> Result<ZigzagPlan, ExperimentError> {
     ZigzagPlan::new(pulling_plan_spec()).map_err(|e| ExperimentError::Plan(e.to_string()))
 }

@@ -4,8 +4,12 @@
 //! Split: the first `1 - holdout_fraction` of each run trains, the rest is held out (identification's own
 //! split, `crate::identify`), so every operating point appears in both and no held-out sample was seen.
 //! Score: the FSR force (the first state coordinate, N) predicted `horizon` cycles ahead from every
-//! held-out start, pooled over runs. A one-step score is kept too, but at 500 Hz the force barely moves in
-//! one cycle, so every lifting scores R^2 ~ 1 there; the n-step score is the one that separates them.
+//! held-out start, pooled over runs. A one-step score is kept too, but at 500 Hz it is bounded by the FSR
+//! noise for every lifting (all seven score R^2 0.955..0.960 within 0.004 of each other), so it cannot
+//! separate them — nor can it be what the paper's table measured, whose liftings span R^2 0.76..0.96.
+//! The paper states no horizon; we score 25 cycles (50 ms), about the force loop's dominant closed-loop time
+//! constant (spectral radius ~0.956 per 2 ms step, 1 / (1 - 0.956) ~ 23 steps): the span over which the
+//! controller relies on the model.
 
 use super::ExperimentError;
 use crate::cell::force::NX;
