@@ -450,10 +450,10 @@ pub fn tune_pid(sim: &SimConfig, calib: &ForceCalibration) -> Result<PidConfig, 
 /// differences, which amplify the FSR noise by 1/dt^2 and gave a model 3x too fast.
 ///
 /// Design (written down so the baseline's starting point is as principled as PID's Ziegler–Nichols): with the
-/// model inverted by the (r'' - f0) / b0 term, the error obeys e'' + b0 (K2 + Ks l1) e' + b0 (K1 + Ks) e
-/// + b0 Ks l2 int(e) = 0 inside the boundary layer; we place it at the model's natural frequency
-/// w_c = sqrt(a0), critically damped (K1 = Ks = w_c^2 / (2 b0), K2 = w_c / b0, l1 = 2 / w_c), with a slow
-/// integral corner (l2 = w_c / 20) and a boundary layer phi = 0.5 N (the alignment tolerance) whose
+/// model inverted by the (r'' - f0) / b0 term, the error inside the boundary layer obeys
+/// e'' + b0 (K2 + Ks l1) e' + b0 (K1 + Ks) e + b0 Ks l2 int(e) = 0; we place it at the model's natural
+/// frequency w_c = sqrt(a0), critically damped (K1 = Ks = w_c^2 / (2 b0), K2 = w_c / b0, l1 = 2 / w_c), with a
+/// slow integral corner (l2 = w_c / 20) and a boundary layer phi = 0.5 N (the alignment tolerance) whose
 /// switching gain epsilon = Ks phi doubles the s-gain inside it. The experiments then fine-tune one scale on
 /// K1, K2, Ks and epsilon, as they do for PID.
 pub fn tune_smc(dt: f64, runs: &[ExcitationRun]) -> SmcConfig {
@@ -497,7 +497,9 @@ fn fit_second_order(dt: f64, runs: &[ExcitationRun]) -> Option<(f64, f64, f64)> 
             })
             .collect()
     };
-    let filtered: Vec<(Vec<[f64; 3]>, Vec<[f64; 3]>)> = runs
+    // Per run: the filtered (value, derivative, second derivative) of the force and of the roll.
+    type Filtered = Vec<[f64; 3]>;
+    let filtered: Vec<(Filtered, Filtered)> = runs
         .iter()
         .map(|r| {
             let fm = r.f.iter().sum::<f64>() / r.f.len() as f64;
