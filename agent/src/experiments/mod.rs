@@ -25,7 +25,9 @@ use swab_common::plan::{ZigzagPlan, ZigzagSpec};
 pub use centroid::{centroid_regulation, CentroidRow, CentroidStudy};
 pub use observables::{observables_study, ObservableRow, ObservablesConfig};
 pub use report::{targets, Metrics, TargetCheck};
-pub use tracking::{force_tracking, law, paper_cases, tune_baselines, TrackingCase, TrackingRow, TuningRow};
+pub use tracking::{
+    force_tracking, law, paper_cases, tune_baselines, tune_saklqr, TrackingCase, TrackingRow, TuningRow,
+};
 pub use wet::{wet_sponge, WetConfig, WetSponge};
 
 /// Errors of the experiments.
@@ -72,10 +74,12 @@ pub fn run_swab(
 
 /// The full-site zigzag of the experiments: strokes along the site's y axis, across the handle, one pass.
 ///
-/// Why not the plan module's default (strokes along x plus a perpendicular second pass): the handle leaves
-/// the TCP along base -x, so strokes along x alternate between pulling and *pushing* the raked handle, and
-/// on the simulated cell a pushing stroke at 10 N buckles the handle (distortion events, force collapse,
-/// the roll runs to its limit and the envelope faults). People swab by pulling; so does this plan.
+/// Why not the plan module's default (strokes along x plus a perpendicular second pass): both complete on the
+/// simulated cell (`cell_loop::strokes_along_the_handle_complete_both_ways`), but strokes across the handle
+/// are the harder case for the centroid regulation — the sponge's friction lag then lies along the roll axis,
+/// where no roll can move the pressure centre — and one pass keeps the run comparable to the paper's ~90 s
+/// swab. (An earlier version chose this plan because pushing strokes along x buckled the handle; that was a
+/// sign error in the simulated face tilt, since fixed.)
 pub fn default_plan() -> Result<ZigzagPlan, ExperimentError> {
     ZigzagPlan::new(pulling_plan_spec()).map_err(|e| ExperimentError::Plan(e.to_string()))
 }
@@ -128,7 +132,8 @@ pub struct SuiteResult {
 pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
     let mut ident = identify(sim, &cfg.identify)?;
     let observables = observables_study(&ident.runs, &cfg.observables)?;
-    let tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
+    let mut tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
+    tuning.extend(tracking::tune_saklqr(sim, &mut ident, &cfg.identify, &cfg.tuning_scales)?);
     let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
     let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
     let centroid = centroid_regulation(sim, &ident, &plan)?;
