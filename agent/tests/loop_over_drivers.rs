@@ -23,7 +23,7 @@ use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutcome, SwabTask};
 use swab_agent::drivers::doctor::{probe, DoctorConfig, Probe};
 use swab_agent::drivers::hardware::UrCell;
-use swab_agent::drivers::rig::{SimRig, SimRigConfig};
+use swab_agent::drivers::rig::{RigTruth, SimRig, SimRigConfig};
 use swab_agent::drivers::serial::Injection;
 use swab_agent::experiments::tracking::law;
 use swab_agent::hal::{
@@ -260,7 +260,7 @@ impl Running {
     /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
     fn wait_for_tracking(self, settle: f64) -> Self {
         let run =
-            self.wait_or_explain(15.0, "contact", |r| r.rig.with_cell(|c| c.truth().contact_force_n) > 2.0);
+            self.wait_or_explain(15.0, "contact", |r| contact_force(&r.rig) > 2.0);
         std::thread::sleep(Duration::from_secs_f64(settle));
         run.wait_or_explain(0.0, "the swab to run on", |_| true)
     }
@@ -270,12 +270,12 @@ impl Running {
         let deadline = Instant::now() + Duration::from_secs_f64(secs);
         loop {
             if self.handle.is_finished() {
-                let (_, hw, out, counts) = self.finish(1.0);
+                let (rig, hw, out, counts) = self.finish(1.0);
                 panic!(
-                    "the swab ended while waiting for {what}: {:?} in {:?}, (cycles, overruns) {counts:?}, {:?}",
+                    "the swab ended while waiting for {what}: {:?} in {:?}\n{}",
                     out.fault,
                     out.last_phase,
-                    hw.hw.stats()
+                    diagnostics(&rig, &hw, counts)
                 );
             }
             if f(&self) {
@@ -287,12 +287,45 @@ impl Running {
     }
 }
 
+/// The link and scheduling figures behind a run, for the log (and a failure's message): where a gap
+/// between samples arose, on the simulator's side (plant, device writes) or in transport and reader.
+fn diagnostics(rig: &SimRig, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64)) -> String {
+    let st = hw.hw.stats();
+    let ms = |ns: u64| ns as f64 * 1e-6;
+    format!(
+        "loop: {cycles} cycles, {overruns} overruns, {} late wake-ups ({} catch-up timeouts), priority {:?}\n\
+         rig: max plant step gap {:.1} ms, max plant lock wait {:.1} ms\n\
+         fsr: sim max write gap {:.1} ms, reader max rx gap {:.1} ms, {:?}\n\
+         pad: sim max write gap {:.1} ms, reader max rx gap {:.1} ms, {:?}\n\
+         arm: {:?}\nrtde sim: {:?}",
+        st.late_wakeups,
+        st.catch_up_timeouts,
+        hw.hw.loop_priority(),
+        ms(rig.stats().max_step_gap),
+        ms(rig.stats().max_lock_wait),
+        ms(rig.fsr().stats().max_write_gap),
+        ms(st.force.max_rx_gap),
+        st.force,
+        ms(rig.pad().stats().max_write_gap),
+        ms(st.pad.max_rx_gap),
+        st.pad,
+        st.arm,
+        rig.rtde().stats(),
+    )
+}
+
+// Polled through the plant's lock-free snapshot: this thread runs at normal priority, and holding the
+// cell's lock while descheduled would stall the physics and every device behind it.
+fn truth(rig: &SimRig) -> RigTruth {
+    rig.truth().expect("the plant has stepped")
+}
+
 fn contact_force(rig: &SimRig) -> f64 {
-    rig.with_cell(|c| c.truth().contact_force_n)
+    truth(rig).truth.contact_force_n
 }
 
 fn robot_safety(rig: &SimRig) -> SafetyMode {
-    rig.with_cell(|c| c.read_state().expect("the sim arm answers").safety_mode)
+    truth(rig).safety_mode
 }
 
 #[test]
@@ -314,7 +347,9 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
             std::thread::sleep(Duration::from_millis(50));
         }
     }
-    let (rig, hw, out, (cycles, overruns)) = run.finish(40.0);
+    let (rig, hw, out, counts) = run.finish(40.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (cycles, overruns) = counts;
     // Read at once: 100 ms after the agent's last update the script's watchdog stops the robot (by
     // design: the agent has gone quiet), which is checked last.
     let (end_force, end_safety, end_trips) =
@@ -396,7 +431,8 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     let run = run.wait_for_tracking(2.5);
     run.rig.rtde().drop_client();
-    let (rig, mut hw, out, _) = run.finish(15.0);
+    let (rig, mut hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
     // The reader sees the end of stream at once (Disconnected -> Device); on a starved machine the
     // envelope's stamp check (Stale) may fire first: both name the arm and both are correct.
     assert!(
@@ -415,7 +451,7 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
     assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
     // The driver reconnects, but its stop latch holds: no target leaves it until the operator clears it.
     wait_until(5.0, "the driver to reconnect", || hw.hw.arm().is_connected());
-    let here = rig.with_cell(|c| c.read_state().unwrap().tcp);
+    let here = truth(&rig).truth.tcp;
     assert_eq!(hw.servo(&here), Err(ArmError::Stopped));
 }
 
@@ -426,7 +462,9 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
     let run = run.wait_for_commands();
     run.rig.rtde().set_stalled(true);
-    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let (rig, hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (_, overruns) = counts;
     let limit = SafetyConfig::default().max_staleness_cycles;
     assert!(
         matches!(out.fault, Some(Fault::Stale { sensor: Source::Arm, limit: l, .. }) if l == limit),
@@ -458,13 +496,14 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let run = run.wait_for_tracking(2.5);
     // The robot's safety system stops the arm (a bumped cell, a force limit on the controller).
     run.rig.with_cell(|c| c.protective_stop()).expect("the sim stops");
-    let (rig, mut hw, out, _) = run.finish(15.0);
+    let (rig, mut hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
     assert_eq!(out.fault, Some(Fault::RobotSafety { mode: SafetyMode::ProtectiveStop }));
     assert!(!out.complete());
     assert_eq!(out.last_phase, Phase::Track);
     // The arm refuses targets; the loop asks the script for a stop of its own, which latches in the driver.
     wait_until(5.0, "the stop request to reach the script", || rig.rtde().stats().stops_requested == 1);
-    let here = rig.with_cell(|c| c.read_state().unwrap().tcp);
+    let here = truth(&rig).truth.tcp;
     assert_eq!(hw.servo(&here), Err(ArmError::Stopped));
     let snap = hw.hw.arm().snapshot().expect("the stream still runs");
     assert_eq!(snap.state.safety_mode, SafetyMode::ProtectiveStop);
@@ -477,7 +516,9 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Fsr);
     let run = run.wait_for_commands();
     run.rig.fsr().set_paused(true);
-    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let (rig, hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (_, overruns) = counts;
     let limit = SafetyConfig::default().max_staleness_cycles;
     assert!(
         matches!(out.fault, Some(Fault::Stale { sensor: Source::ForceCell, limit: l, .. }) if l == limit),
@@ -505,7 +546,9 @@ fn a_silent_pad_raises_a_staleness_fault() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Pad);
     let run = run.wait_for_commands();
     run.rig.pad().set_paused(true);
-    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let (rig, hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (_, overruns) = counts;
     // The pad scans once per 5 cycles; the envelope allows three frame periods (15 cycles).
     let limit = SafetyConfig::default().max_pad_staleness_cycles;
     assert!(

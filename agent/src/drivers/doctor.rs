@@ -237,6 +237,8 @@ fn delta(a: &SerialStats, b: &SerialStats) -> SerialStats {
         last_seq: b.last_seq,
         last_rx: b.last_rx,
         link_lost: b.link_lost,
+        // A maximum over the link's life, not a difference.
+        max_rx_gap: b.max_rx_gap,
     }
 }
 

@@ -25,8 +25,10 @@ use super::hardware::HardwareConfig;
 use super::rtde::{RtdeConfig, RtdeSimConfig, RtdeSimServer};
 use super::serial::{DeviceSim, FsrSimulator, PadSimulator, SerialConfig};
 use super::DriverError;
-use crate::hal::{secs_to_nanos, Arm, ArmError, ArmState, Clock, ForceCell, Nanos, Pose, PressurePad};
-use crate::sim::{SimCell, SimConfig, ToolGeometry};
+use crate::hal::{
+    secs_to_nanos, Arm, ArmError, ArmState, Clock, ForceCell, Nanos, Pose, PressurePad, SafetyMode,
+};
+use crate::sim::{GroundTruth, SimCell, SimConfig, ToolGeometry};
 
 /// Settings of the rig.
 #[derive(Debug, Clone)]
@@ -111,14 +113,28 @@ pub struct RigStats {
     pub sim_time: Nanos,
     /// Longest wait between two advances (the plant's scheduling jitter), ns.
     pub max_step_gap: Nanos,
+    /// Longest wait of the plant thread for the cell's lock, ns (another holder was descheduled).
+    pub max_lock_wait: Nanos,
+}
+
+/// What the cell looked like after a physics step: ground truth and the arm's safety status.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigTruth {
+    pub truth: GroundTruth,
+    pub safety_mode: SafetyMode,
 }
 
 #[derive(Default)]
 struct PlantShared {
+    /// Published by the plant after each step with `try_lock` (it never waits on a reader), so an
+    /// observer on a normal-priority thread reads the world without taking the cell's lock: a holder of
+    /// that lock descheduled by the machine's load would stall the physics and all three devices.
+    truth: Mutex<Option<RigTruth>>,
     shutdown: AtomicBool,
     steps: AtomicU64,
     sim_time: AtomicU64,
     max_gap: AtomicU64,
+    max_lock_wait: AtomicU64,
 }
 
 /// The physics advancing on the wall clock; stops when dropped.
@@ -149,7 +165,14 @@ fn plant_loop(cell: Arc<Mutex<SimCell>>, shared: Arc<PlantShared>, period: Durat
         let t = origin + now.duration_since(start).as_nanos() as Nanos;
         // After a long scheduling gap this simulates the whole gap at once: simulated time follows the
         // wall clock, so the devices' samples keep the physical meaning of their stamps.
-        lock(&cell).sleep_until(t);
+        let before = Instant::now();
+        let mut c = lock(&cell);
+        shared.max_lock_wait.fetch_max(before.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        c.sleep_until(t);
+        if let Ok(mut slot) = shared.truth.try_lock() {
+            *slot = c.read_state().ok().map(|s| RigTruth { truth: c.truth(), safety_mode: s.safety_mode });
+        }
+        drop(c);
         shared.sim_time.store(t - origin, Ordering::Relaxed);
         shared.steps.fetch_add(1, Ordering::Relaxed);
         // At least a short sleep even when behind: this thread may run at a real-time priority.
@@ -229,8 +252,15 @@ impl SimRig {
         &self.pad
     }
 
-    /// Runs `f` on the simulated cell, e.g. to read its ground truth or trigger a protective stop as the
-    /// robot's safety system would. Hold it briefly: the physics waits meanwhile.
+    /// The cell after the plant's latest physics step (`None` before the first), read without taking the
+    /// cell's lock: what a test polls while the loop runs.
+    pub fn truth(&self) -> Option<RigTruth> {
+        *self.plant.shared.truth.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Runs `f` on the simulated cell, e.g. to trigger a protective stop as the robot's safety system
+    /// would. Hold it briefly: the physics and all three devices wait meanwhile, and on a loaded machine
+    /// a caller on a normal-priority thread can be descheduled holding it (poll [`SimRig::truth`]).
     pub fn with_cell<R>(&self, f: impl FnOnce(&mut SimCell) -> R) -> R {
         f(&mut lock(&self.cell))
     }
@@ -257,6 +287,7 @@ impl SimRig {
             physics_steps: s.steps.load(Ordering::Relaxed),
             sim_time: s.sim_time.load(Ordering::Relaxed),
             max_step_gap: s.max_gap.load(Ordering::Relaxed),
+            max_lock_wait: s.max_lock_wait.load(Ordering::Relaxed),
         }
     }
 }

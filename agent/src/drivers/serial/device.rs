@@ -95,6 +95,9 @@ pub struct SerialStats {
     pub last_rx: Option<Nanos>,
     /// The device is currently unreachable.
     pub link_lost: bool,
+    /// Longest time between two good frames as the reader received them, ns (device, transport and
+    /// reader jitter together; silences included).
+    pub max_rx_gap: u64,
 }
 
 /// A sample type carried by the framing.
@@ -139,6 +142,7 @@ struct Counters {
     last_seq: AtomicU64,
     /// Local time of the newest good frame + 1 (0: none yet).
     last_rx: AtomicU64,
+    max_rx_gap: AtomicU64,
     link_lost: AtomicBool,
     shutdown: AtomicBool,
 }
@@ -213,6 +217,7 @@ impl<T: Sample> SerialDevice<T> {
             last_seq: seq.checked_sub(1).map(|s| s as u32),
             last_rx: rx.checked_sub(1),
             link_lost: c.link_lost.load(Ordering::Acquire),
+            max_rx_gap: c.max_rx_gap.load(Ordering::Relaxed),
         }
     }
 
@@ -294,6 +299,9 @@ fn handle_event<T: Sample>(
             }
             *last_seq = Some(seq);
             latest.publish(sample);
+            if let Some(prev) = c.last_rx.load(Ordering::Relaxed).checked_sub(1) {
+                c.max_rx_gap.fetch_max(now.saturating_sub(prev), Ordering::Relaxed);
+            }
             c.last_seq.store(u64::from(seq) + 1, Ordering::Release);
             c.last_rx.store(now + 1, Ordering::Release);
             c.frames_ok.fetch_add(1, Ordering::Relaxed);

@@ -38,6 +38,9 @@ pub struct SimStats {
     pub injected: u64,
     /// Frames not written because nobody drained the pty.
     pub overflowed: u64,
+    /// Longest time between two frames written while the device was not paused, ns (the simulator's
+    /// own scheduling jitter, before the pty's).
+    pub max_write_gap: u64,
 }
 
 #[derive(Default)]
@@ -48,6 +51,7 @@ struct Shared {
     sent: AtomicU64,
     injected: AtomicU64,
     overflowed: AtomicU64,
+    max_write_gap: AtomicU64,
 }
 
 /// Fills one frame's payload for a sequence number; `false`: the device has nothing to send this period
@@ -104,6 +108,7 @@ impl DeviceSim {
             sent: self.shared.sent.load(Ordering::Relaxed),
             injected: self.shared.injected.load(Ordering::Relaxed),
             overflowed: self.shared.overflowed.load(Ordering::Relaxed),
+            max_write_gap: self.shared.max_write_gap.load(Ordering::Relaxed),
         }
     }
 }
@@ -231,6 +236,8 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
     let mut body = Vec::with_capacity(PAD_PAYLOAD);
     let mut out = Vec::with_capacity(PAD_PAYLOAD + 16);
     let mut next = Instant::now();
+    // The last frame written since the device last resumed (pauses are not jitter).
+    let mut last_write: Option<Instant> = None;
     while !shared.shutdown.load(Ordering::Acquire) {
         let now = Instant::now();
         if now < next {
@@ -243,6 +250,7 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
             next = now + period;
         }
         if shared.paused.load(Ordering::Acquire) {
+            last_write = None;
             continue;
         }
         let inj = shared.queue.lock().unwrap_or_else(|p| p.into_inner()).pop_front();
@@ -284,6 +292,11 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
             _ => {}
         }
         if write_frame(&mut pty.master, &out, &shared) {
+            let now = Instant::now();
+            if let Some(l) = last_write {
+                shared.max_write_gap.fetch_max(now.duration_since(l).as_nanos() as u64, Ordering::Relaxed);
+            }
+            last_write = Some(now);
             match inj {
                 Some(Injection::Corrupt | Injection::Truncate | Injection::OutOfRange) => {
                     shared.injected.fetch_add(1, Ordering::Relaxed)
