@@ -24,7 +24,8 @@ use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutc
 use swab_agent::drivers::doctor::{probe, DoctorConfig, Probe};
 use swab_agent::drivers::hardware::UrCell;
 use swab_agent::drivers::rig::{RigTruth, SimRig, SimRigConfig};
-use swab_agent::drivers::serial::Injection;
+use swab_agent::drivers::rtde::RtdeSimProbe;
+use swab_agent::drivers::serial::{Injection, SimProbe};
 use swab_agent::experiments::tracking::law;
 use swab_agent::hal::{
     Arm, ArmError, ArmState, Clock, ForceCell, ForceSample, Nanos, PadFrame, Pose, PressurePad, RobotMode,
@@ -63,6 +64,7 @@ struct Watch<H> {
     hw: H,
     period: Nanos,
     cycle: u64,
+    lock_step: LockStep,
     fsr: DeviceWatch,
     pad: DeviceWatch,
     arm: DeviceWatch,
@@ -99,11 +101,12 @@ impl DeviceWatch {
 }
 
 impl<H: Clock> Watch<H> {
-    fn new(hw: H, period: Nanos, safety: &SafetyConfig) -> Self {
+    fn new(hw: H, period: Nanos, safety: &SafetyConfig, lock_step: LockStep) -> Self {
         Self {
             hw,
             period,
             cycle: 0,
+            lock_step,
             fsr: DeviceWatch::new(safety.max_staleness_cycles),
             pad: DeviceWatch::new(safety.max_pad_staleness_cycles),
             arm: DeviceWatch::new(safety.max_staleness_cycles),
@@ -153,13 +156,118 @@ impl<H: PressurePad + Clock> PressurePad for Watch<H> {
         r
     }
 }
-impl<H: Clock> Clock for Watch<H> {
+impl Clock for Watch<UrCell> {
     fn now(&self) -> Nanos {
         self.hw.now()
     }
     fn sleep_until(&mut self, t: Nanos) {
         self.cycle += 1;
-        self.hw.sleep_until(t)
+        self.hw.sleep_until(t);
+        self.lock_step.wait_for_delivery(&self.hw);
+    }
+}
+
+/// Keeps the loop in lock-step with what the simulated devices have written, so that the simulator's
+/// side of this one machine (its threads and the pty's normal-priority kernel worker, both stalled by
+/// the load and by the VM's vCPU being descheduled) cannot pass for a silent device.
+///
+/// At each wake-up, before the cycle reads anything, it waits (bounded by [`LOCK_STEP_MAX_WAIT`]) until
+/// every frame and package the simulators had written by then has been accounted for by the drivers
+/// (good, corrupt, truncated or rejected), and until the FSR and the RTDE stream, unless silenced by the
+/// test, are not behind their own schedule. A device silenced by the test has nothing in flight and is
+/// not due, so it is never waited for: its staleness is judged on the loop's clock as before. A cell's
+/// devices are outside the host and keep sending through its stalls; this gives the rig that property.
+struct LockStep {
+    fsr: SimProbe,
+    pad: SimProbe,
+    rtde: RtdeSimProbe,
+    /// Frames (packages) given up on after a timed-out wait, per device (fsr, pad, arm): lost for good
+    /// (e.g. in a dropped connection's socket), never waited for again.
+    lost: [u64; 3],
+    /// The written count at which waiting for a device to catch up its schedule was given up (it is
+    /// not waited for again until it writes something).
+    gave_up_due: [Option<u64>; 3],
+    waits: u64,
+    timeouts: u64,
+    max_wait: Duration,
+}
+
+/// The longest lock-step wait: measured lags of the reader behind the simulator's writes on the loaded
+/// 2-core VM reach ~25 ms (reader max rx gap minus the device's max write gap); 40 ms covers them and
+/// stays well under the script's 100 ms watchdog.
+const LOCK_STEP_MAX_WAIT: Duration = Duration::from_millis(40);
+
+impl LockStep {
+    fn new(rig: &SimRig) -> Self {
+        Self {
+            fsr: rig.fsr().probe(),
+            pad: rig.pad().probe(),
+            rtde: rig.rtde().probe(),
+            lost: [0; 3],
+            gave_up_due: [None; 3],
+            waits: 0,
+            timeouts: 0,
+            max_wait: Duration::ZERO,
+        }
+    }
+
+    /// What the drivers have accounted for, per device.
+    fn received(hw: &UrCell) -> [u64; 3] {
+        let st = hw.stats();
+        let serial = |s: &swab_agent::drivers::serial::SerialStats| s.frames_ok + s.corrupt + s.truncated + s.rejected;
+        [serial(&st.force), serial(&st.pad), st.arm.packages + st.arm.bad_packages]
+    }
+
+    /// Written counts and whether each device is behind its schedule (FSR 1 ms, arm 2 ms, plus 1 ms of
+    /// slack; the pad sends only new scans, so only what it wrote is awaited).
+    fn written_and_due(&self) -> ([u64; 3], [bool; 3]) {
+        let written = [self.fsr.frames_written(), self.pad.frames_written(), self.rtde.outputs_sent()];
+        let late = |since: Option<Duration>, period_ms: u64| {
+            since.is_some_and(|d| d > Duration::from_millis(period_ms + 1))
+        };
+        let due = [
+            !self.fsr.paused() && late(self.fsr.since_last_write(), 1),
+            false,
+            !self.rtde.stalled() && late(self.rtde.since_last_output(), 2),
+        ];
+        (written, due)
+    }
+
+    fn wait_for_delivery(&mut self, hw: &UrCell) {
+        let start = Instant::now();
+        let (target, _) = self.written_and_due();
+        let mut waited = false;
+        loop {
+            let received = Self::received(hw);
+            let (written, due) = self.written_and_due();
+            let mut pending = [false; 3];
+            for i in 0..3 {
+                let in_flight = received[i] + self.lost[i] < target[i];
+                let behind = due[i] && self.gave_up_due[i] != Some(written[i]);
+                pending[i] = in_flight || behind;
+            }
+            if !pending.iter().any(|p| *p) {
+                break;
+            }
+            if start.elapsed() > LOCK_STEP_MAX_WAIT {
+                self.timeouts += 1;
+                for i in 0..3 {
+                    if pending[i] {
+                        self.lost[i] = target[i].saturating_sub(received[i]).max(self.lost[i]);
+                        if due[i] {
+                            self.gave_up_due[i] = Some(written[i]);
+                        }
+                    }
+                }
+                break;
+            }
+            waited = true;
+            std::thread::sleep(Duration::from_micros(50));
+        }
+        if waited {
+            self.waits += 1;
+            self.max_wait = self.max_wait.max(start.elapsed());
+        }
     }
 }
 
@@ -224,7 +332,8 @@ fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
         period,
     )
     .with_pad_origin(sim.site.pad_origin_m);
-    let handle = rt::spawn("wire", Watch::new(hw, period, &safety), task, period).expect("the RT thread");
+    let watch = Watch::new(hw, period, &safety, LockStep::new(&rig));
+    let handle = rt::spawn("wire", watch, task, period).expect("the RT thread");
     Running { rig, handle }
 }
 
@@ -294,6 +403,7 @@ fn diagnostics(rig: &SimRig, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64))
     let ms = |ns: u64| ns as f64 * 1e-6;
     format!(
         "loop: {cycles} cycles, {overruns} overruns, {} late wake-ups ({} catch-up timeouts), priority {:?}\n\
+         lock-step: {} waits, max {:.1} ms, {} timeouts, given up on {:?}\n\
          rig: max plant step gap {:.1} ms, max plant lock wait {:.1} ms\n\
          fsr: sim max write gap {:.1} ms, reader max rx gap {:.1} ms, {:?}\n\
          pad: sim max write gap {:.1} ms, reader max rx gap {:.1} ms, {:?}\n\
@@ -301,6 +411,10 @@ fn diagnostics(rig: &SimRig, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64))
         st.late_wakeups,
         st.catch_up_timeouts,
         hw.hw.loop_priority(),
+        hw.lock_step.waits,
+        hw.lock_step.max_wait.as_secs_f64() * 1e3,
+        hw.lock_step.timeouts,
+        hw.lock_step.lost,
         ms(rig.stats().max_step_gap),
         ms(rig.stats().max_lock_wait),
         ms(rig.fsr().stats().max_write_gap),

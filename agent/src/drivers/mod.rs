@@ -91,6 +91,18 @@ impl DriverError {
     }
 }
 
+/// Nanoseconds since a process-wide origin + 1 (0 stays free for "never"): simulators record when they
+/// last wrote so a test can tell a device that is behind its schedule from one that is silent.
+pub(crate) fn epoch_stamp() -> u64 {
+    static ORIGIN: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    ORIGIN.get_or_init(Instant::now).elapsed().as_nanos() as u64 + 1
+}
+
+/// Time since an [`epoch_stamp`] (`None` for 0, "never").
+pub(crate) fn since_epoch_stamp(stamp: u64) -> Option<std::time::Duration> {
+    (stamp != 0).then(|| std::time::Duration::from_nanos(epoch_stamp().saturating_sub(stamp)))
+}
+
 /// A copyable monotonic clock for drivers: every driver and the cell loop can hold a copy of the same
 /// origin, so sample stamps and the loop's `now` are on one time base (`hal::WallClock` is not `Copy`).
 #[derive(Debug, Clone, Copy)]

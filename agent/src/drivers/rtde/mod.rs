@@ -14,7 +14,7 @@ pub mod proto;
 pub mod server;
 
 pub use client::{ControllerVersion, RtdeArm, RtdeConfig, RtdeSnapshot, RtdeStats};
-pub use server::{RtdeSimConfig, RtdeSimServer, RtdeSimStats};
+pub use server::{RtdeSimConfig, RtdeSimProbe, RtdeSimServer, RtdeSimStats};
 
 /// `input_int_register_24`: what the script should do ([`MODE_IDLE`], [`MODE_SERVO`], [`MODE_STOP`]).
 pub const REG_MODE: usize = 24;

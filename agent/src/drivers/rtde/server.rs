@@ -60,6 +60,30 @@ struct Control {
     inputs_applied: AtomicU64,
     watchdog_trips: AtomicU64,
     stops_requested: AtomicU64,
+    /// [`epoch_stamp`](crate::drivers::epoch_stamp) of the last output package sent (0: none yet).
+    last_output: AtomicU64,
+}
+
+/// A cloneable, thread-safe view of the controller simulator's output stream, for a test that keeps the
+/// loop in lock-step with what the simulator has sent.
+#[derive(Clone)]
+pub struct RtdeSimProbe {
+    control: Arc<Control>,
+}
+
+impl RtdeSimProbe {
+    /// Output data packages sent so far (over every client connection).
+    pub fn outputs_sent(&self) -> u64 {
+        self.control.outputs_sent.load(Ordering::Acquire)
+    }
+    /// True while the stream is stalled by [`RtdeSimServer::set_stalled`].
+    pub fn stalled(&self) -> bool {
+        self.control.stalled.load(Ordering::Acquire)
+    }
+    /// Time since the last output package (`None`: none yet).
+    pub fn since_last_output(&self) -> Option<Duration> {
+        crate::drivers::since_epoch_stamp(self.control.last_output.load(Ordering::Acquire))
+    }
 }
 
 /// A hook run every output period with the elapsed simulated-controller time (e.g. to advance a
@@ -115,6 +139,11 @@ impl<A: Arm + Send + 'static> RtdeSimServer<A> {
     /// Runs `f` on the simulated arm (e.g. to inspect it or clear a stop as the operator would).
     pub fn with_arm<R>(&self, f: impl FnOnce(&mut A) -> R) -> R {
         f(&mut self.arm.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+
+    /// A view of the output stream's progress that other threads can hold.
+    pub fn probe(&self) -> RtdeSimProbe {
+        RtdeSimProbe { control: self.control.clone() }
     }
 
     /// Stops (true) or resumes (false) the output stream while keeping the connection open.
@@ -470,7 +499,8 @@ fn serve_client<A: Arm + Send>(
                     if stream_write(&mut stream, &out).is_err() {
                         return;
                     }
-                    control.outputs_sent.fetch_add(1, Ordering::Relaxed);
+                    control.last_output.store(crate::drivers::epoch_stamp(), Ordering::Release);
+                    control.outputs_sent.fetch_add(1, Ordering::Release);
                 }
             }
         }

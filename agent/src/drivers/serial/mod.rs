@@ -12,4 +12,4 @@ pub mod port;
 pub mod sim;
 
 pub use device::{FsrSerial, PadSerial, SerialConfig, SerialStats};
-pub use sim::{DeviceSim, FsrSimulator, Injection, PadSimulator, SimStats};
+pub use sim::{DeviceSim, FsrSimulator, Injection, PadSimulator, SimProbe, SimStats};

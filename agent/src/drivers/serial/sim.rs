@@ -52,6 +52,35 @@ struct Shared {
     injected: AtomicU64,
     overflowed: AtomicU64,
     max_write_gap: AtomicU64,
+    /// [`epoch_stamp`](crate::drivers::epoch_stamp) of the last frame written (0: none yet).
+    last_write: AtomicU64,
+}
+
+/// A cloneable, thread-safe view of a device simulator's progress, for a test that keeps the loop in
+/// lock-step with what the simulator has written (see `agent/tests/loop_over_drivers.rs`).
+#[derive(Clone)]
+pub struct SimProbe {
+    shared: Arc<Shared>,
+    period: Duration,
+}
+
+impl SimProbe {
+    /// Frames written so far, intact or with an injected fault (each one the receiver must account for).
+    pub fn frames_written(&self) -> u64 {
+        self.shared.sent.load(Ordering::Acquire) + self.shared.injected.load(Ordering::Acquire)
+    }
+    /// True while silenced by [`DeviceSim::set_paused`].
+    pub fn paused(&self) -> bool {
+        self.shared.paused.load(Ordering::Acquire)
+    }
+    /// Time since the last frame was written (`None`: none yet).
+    pub fn since_last_write(&self) -> Option<Duration> {
+        crate::drivers::since_epoch_stamp(self.shared.last_write.load(Ordering::Acquire))
+    }
+    /// The device's sampling (or polling) period.
+    pub fn period(&self) -> Duration {
+        self.period
+    }
 }
 
 /// Fills one frame's payload for a sequence number; `false`: the device has nothing to send this period
@@ -61,6 +90,7 @@ type PayloadFn = Box<dyn FnMut(u32, &mut Vec<u8>) -> bool + Send>;
 /// A device simulator thread writing frames of one kind to a pty.
 pub struct DeviceSim {
     path: String,
+    period: Duration,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
 }
@@ -78,12 +108,17 @@ impl DeviceSim {
             .name("serial-sim".into())
             .spawn(move || run(pty, kind, period, payload, s2))
             .map_err(|e| DriverError::io("spawning a device simulator", &e))?;
-        Ok(Self { path, shared, thread: Some(thread) })
+        Ok(Self { path, period, shared, thread: Some(thread) })
     }
 
     /// The pty slave path a driver opens.
     pub fn path(&self) -> &str {
         &self.path
+    }
+
+    /// A view of the simulator's progress that other threads can hold.
+    pub fn probe(&self) -> SimProbe {
+        SimProbe { shared: self.shared.clone(), period: self.period }
     }
 
     /// Queues a fault for the next frame.
@@ -297,6 +332,7 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
                 shared.max_write_gap.fetch_max(now.duration_since(l).as_nanos() as u64, Ordering::Relaxed);
             }
             last_write = Some(now);
+            shared.last_write.store(crate::drivers::epoch_stamp(), Ordering::Release);
             match inj {
                 Some(Injection::Corrupt | Injection::Truncate | Injection::OutOfRange) => {
                     shared.injected.fetch_add(1, Ordering::Relaxed)
