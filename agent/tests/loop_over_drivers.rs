@@ -536,7 +536,8 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
     assert!(end_force < 0.5, "still pressing {end_force} N");
     assert_eq!((end_safety, end_trips), (SafetyMode::Normal, 0));
     wait_until(5.0, "the watchdog once the agent is quiet", || rig.rtde().stats().watchdog_trips == 1);
-    assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
+    // The snapshot follows at the plant's next step.
+    wait_until(1.0, "the stop to show", || robot_safety(&rig) == SafetyMode::ProtectiveStop);
 }
 
 #[test]
@@ -562,7 +563,8 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
     // With the link gone the retract cannot be sent: the loop stops the robot, and the script's watchdog
     // (no counter update for 100 ms) stops it on the controller's side.
     wait_until(5.0, "the watchdog to stop the robot", || rig.rtde().stats().watchdog_trips >= 1);
-    assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
+    // The snapshot follows at the plant's next step.
+    wait_until(1.0, "the stop to show", || robot_safety(&rig) == SafetyMode::ProtectiveStop);
     // The driver reconnects, but its stop latch holds: no target leaves it until the operator clears it.
     wait_until(5.0, "the driver to reconnect", || hw.hw.arm().is_connected());
     let here = truth(&rig).truth.tcp;

@@ -250,6 +250,13 @@ impl Script {
         }
     }
 
+    /// The simulator's own thread was not running for `gap` (the host stalled it): a real controller
+    /// would have kept running and seen the agent's updates sent meanwhile, so the watchdog does not
+    /// count that time against the agent (the agent's packages queued in the socket are read first).
+    fn exclude_own_stall(&mut self, gap: Duration) {
+        self.last_update += gap;
+    }
+
     /// One update from the agent, as the script's loop would act on it.
     fn apply<A: Arm>(&mut self, arm: &mut A, control: &Control) {
         let counter = self.ints[REG_COUNTER];
@@ -357,7 +364,15 @@ fn serve_client<A: Arm + Send>(
     let mut last_state: Option<ArmState> = None;
     const OUT_RECIPE: u8 = 1;
     const IN_RECIPE: u8 = 1;
+    // This thread wakes at least every 1 ms; a longer gap is the host stalling the simulator itself.
+    const OWN_STALL: Duration = Duration::from_millis(5);
+    let mut last_iteration = Instant::now();
     loop {
+        let gap = last_iteration.elapsed();
+        last_iteration = Instant::now();
+        if gap > OWN_STALL {
+            script.exclude_own_stall(gap);
+        }
         if control.shutdown.load(Ordering::Acquire) || control.drop_client.swap(false, Ordering::AcqRel) {
             break;
         }
