@@ -214,7 +214,8 @@ impl LockStep {
     /// What the drivers have accounted for, per device.
     fn received(hw: &UrCell) -> [u64; 3] {
         let st = hw.stats();
-        let serial = |s: &swab_agent::drivers::serial::SerialStats| s.frames_ok + s.corrupt + s.truncated + s.rejected;
+        let serial =
+            |s: &swab_agent::drivers::serial::SerialStats| s.frames_ok + s.corrupt + s.truncated + s.rejected;
         [serial(&st.force), serial(&st.pad), st.arm.packages + st.arm.bad_packages]
     }
 
@@ -368,8 +369,7 @@ impl Running {
     /// Waits until the sponge presses (ground truth) and then `settle` seconds more: alignment takes
     /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
     fn wait_for_tracking(self, settle: f64) -> Self {
-        let run =
-            self.wait_or_explain(15.0, "contact", |r| contact_force(&r.rig) > 2.0);
+        let run = self.wait_or_explain(15.0, "contact", |r| contact_force(&r.rig) > 2.0);
         std::thread::sleep(Duration::from_secs_f64(settle));
         run.wait_or_explain(0.0, "the swab to run on", |_| true)
     }

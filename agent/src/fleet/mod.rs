@@ -17,8 +17,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use ed25519_dalek::VerifyingKey;
 use swab_common::bundle::{BundlePayload, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
-    self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleQuery, BundleRef,
-    BundleRefusalReport, CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError,
+    self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleQuery,
+    BundleRef, BundleRefusalReport, CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError,
     ReconcileReply, ReconcileRequest, Refusal, ResultAck, SwabMetrics, TaskAssignment, TaskRef,
     TelemetrySample, PROTO_VERSION,
 };
@@ -551,7 +551,9 @@ where
         shared.started.store(true, Ordering::SeqCst);
         shared.wake.notify_all();
     }
-    if let Some(env) = get_first(&session, &bundle_key, Some(bundle_query.clone()), config.query_timeout).await {
+    if let Some(env) =
+        get_first(&session, &bundle_key, Some(bundle_query.clone()), config.query_timeout).await
+    {
         shared.offer_bundle(&env);
     }
 
