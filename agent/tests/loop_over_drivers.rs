@@ -23,8 +23,9 @@ use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutcome, SwabTask};
 use swab_agent::drivers::doctor::{probe, DoctorConfig, Probe};
 use swab_agent::drivers::hardware::UrCell;
-use swab_agent::drivers::rig::{SimRig, SimRigConfig};
-use swab_agent::drivers::serial::Injection;
+use swab_agent::drivers::rig::{RigTruth, SimRig, SimRigConfig};
+use swab_agent::drivers::rtde::RtdeSimProbe;
+use swab_agent::drivers::serial::{Injection, SimProbe};
 use swab_agent::experiments::tracking::law;
 use swab_agent::hal::{
     Arm, ArmError, ArmState, Clock, ForceCell, ForceSample, Nanos, PadFrame, Pose, PressurePad, RobotMode,
@@ -63,6 +64,7 @@ struct Watch<H> {
     hw: H,
     period: Nanos,
     cycle: u64,
+    lock_step: LockStep,
     fsr: DeviceWatch,
     pad: DeviceWatch,
     arm: DeviceWatch,
@@ -99,11 +101,12 @@ impl DeviceWatch {
 }
 
 impl<H: Clock> Watch<H> {
-    fn new(hw: H, period: Nanos, safety: &SafetyConfig) -> Self {
+    fn new(hw: H, period: Nanos, safety: &SafetyConfig, lock_step: LockStep) -> Self {
         Self {
             hw,
             period,
             cycle: 0,
+            lock_step,
             fsr: DeviceWatch::new(safety.max_staleness_cycles),
             pad: DeviceWatch::new(safety.max_pad_staleness_cycles),
             arm: DeviceWatch::new(safety.max_staleness_cycles),
@@ -153,13 +156,119 @@ impl<H: PressurePad + Clock> PressurePad for Watch<H> {
         r
     }
 }
-impl<H: Clock> Clock for Watch<H> {
+impl Clock for Watch<UrCell> {
     fn now(&self) -> Nanos {
         self.hw.now()
     }
     fn sleep_until(&mut self, t: Nanos) {
         self.cycle += 1;
-        self.hw.sleep_until(t)
+        self.hw.sleep_until(t);
+        self.lock_step.wait_for_delivery(&self.hw);
+    }
+}
+
+/// Keeps the loop in lock-step with what the simulated devices have written, so that the simulator's
+/// side of this one machine (its threads and the pty's normal-priority kernel worker, both stalled by
+/// the load and by the VM's vCPU being descheduled) cannot pass for a silent device.
+///
+/// At each wake-up, before the cycle reads anything, it waits (bounded by [`LOCK_STEP_MAX_WAIT`]) until
+/// every frame and package the simulators had written by then has been accounted for by the drivers
+/// (good, corrupt, truncated or rejected), and until the FSR and the RTDE stream, unless silenced by the
+/// test, are not behind their own schedule. A device silenced by the test has nothing in flight and is
+/// not due, so it is never waited for: its staleness is judged on the loop's clock as before. A cell's
+/// devices are outside the host and keep sending through its stalls; this gives the rig that property.
+struct LockStep {
+    fsr: SimProbe,
+    pad: SimProbe,
+    rtde: RtdeSimProbe,
+    /// Frames (packages) given up on after a timed-out wait, per device (fsr, pad, arm): lost for good
+    /// (e.g. in a dropped connection's socket), never waited for again.
+    lost: [u64; 3],
+    /// The written count at which waiting for a device to catch up its schedule was given up (it is
+    /// not waited for again until it writes something).
+    gave_up_due: [Option<u64>; 3],
+    waits: u64,
+    timeouts: u64,
+    max_wait: Duration,
+}
+
+/// The longest lock-step wait: measured lags of the reader behind the simulator's writes on the loaded
+/// 2-core VM reach ~25 ms (reader max rx gap minus the device's max write gap); 40 ms covers them and
+/// stays well under the script's 100 ms watchdog.
+const LOCK_STEP_MAX_WAIT: Duration = Duration::from_millis(40);
+
+impl LockStep {
+    fn new(rig: &SimRig) -> Self {
+        Self {
+            fsr: rig.fsr().probe(),
+            pad: rig.pad().probe(),
+            rtde: rig.rtde().probe(),
+            lost: [0; 3],
+            gave_up_due: [None; 3],
+            waits: 0,
+            timeouts: 0,
+            max_wait: Duration::ZERO,
+        }
+    }
+
+    /// What the drivers have accounted for, per device.
+    fn received(hw: &UrCell) -> [u64; 3] {
+        let st = hw.stats();
+        let serial =
+            |s: &swab_agent::drivers::serial::SerialStats| s.frames_ok + s.corrupt + s.truncated + s.rejected;
+        [serial(&st.force), serial(&st.pad), st.arm.packages + st.arm.bad_packages]
+    }
+
+    /// Written counts and whether each device is behind its schedule (FSR 1 ms, arm 2 ms, plus 1 ms of
+    /// slack; the pad sends only new scans, so only what it wrote is awaited).
+    fn written_and_due(&self) -> ([u64; 3], [bool; 3]) {
+        let written = [self.fsr.frames_written(), self.pad.frames_written(), self.rtde.outputs_sent()];
+        let late = |since: Option<Duration>, period_ms: u64| {
+            since.is_some_and(|d| d > Duration::from_millis(period_ms + 1))
+        };
+        let due = [
+            !self.fsr.paused() && late(self.fsr.since_last_write(), 1),
+            false,
+            !self.rtde.stalled() && late(self.rtde.since_last_output(), 2),
+        ];
+        (written, due)
+    }
+
+    fn wait_for_delivery(&mut self, hw: &UrCell) {
+        let start = Instant::now();
+        let (target, _) = self.written_and_due();
+        let mut waited = false;
+        loop {
+            let received = Self::received(hw);
+            let (written, due) = self.written_and_due();
+            let mut pending = [false; 3];
+            for i in 0..3 {
+                let in_flight = received[i] + self.lost[i] < target[i];
+                let behind = due[i] && self.gave_up_due[i] != Some(written[i]);
+                pending[i] = in_flight || behind;
+            }
+            if !pending.iter().any(|p| *p) {
+                break;
+            }
+            if start.elapsed() > LOCK_STEP_MAX_WAIT {
+                self.timeouts += 1;
+                for i in 0..3 {
+                    if pending[i] {
+                        self.lost[i] = target[i].saturating_sub(received[i]).max(self.lost[i]);
+                        if due[i] {
+                            self.gave_up_due[i] = Some(written[i]);
+                        }
+                    }
+                }
+                break;
+            }
+            waited = true;
+            std::thread::sleep(Duration::from_micros(50));
+        }
+        if waited {
+            self.waits += 1;
+            self.max_wait = self.max_wait.max(start.elapsed());
+        }
     }
 }
 
@@ -224,7 +333,8 @@ fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
         period,
     )
     .with_pad_origin(sim.site.pad_origin_m);
-    let handle = rt::spawn("wire", Watch::new(hw, period, &safety), task, period).expect("the RT thread");
+    let watch = Watch::new(hw, period, &safety, LockStep::new(&rig));
+    let handle = rt::spawn("wire", watch, task, period).expect("the RT thread");
     Running { rig, handle }
 }
 
@@ -259,8 +369,7 @@ impl Running {
     /// Waits until the sponge presses (ground truth) and then `settle` seconds more: alignment takes
     /// ~1.5 s (0.8 s ramp + 0.3 s dwell + convergence), so 2.5 s puts a hold well into tracking.
     fn wait_for_tracking(self, settle: f64) -> Self {
-        let run =
-            self.wait_or_explain(15.0, "contact", |r| r.rig.with_cell(|c| c.truth().contact_force_n) > 2.0);
+        let run = self.wait_or_explain(15.0, "contact", |r| contact_force(&r.rig) > 2.0);
         std::thread::sleep(Duration::from_secs_f64(settle));
         run.wait_or_explain(0.0, "the swab to run on", |_| true)
     }
@@ -270,12 +379,12 @@ impl Running {
         let deadline = Instant::now() + Duration::from_secs_f64(secs);
         loop {
             if self.handle.is_finished() {
-                let (_, hw, out, counts) = self.finish(1.0);
+                let (rig, hw, out, counts) = self.finish(1.0);
                 panic!(
-                    "the swab ended while waiting for {what}: {:?} in {:?}, (cycles, overruns) {counts:?}, {:?}",
+                    "the swab ended while waiting for {what}: {:?} in {:?}\n{}",
                     out.fault,
                     out.last_phase,
-                    hw.hw.stats()
+                    diagnostics(&rig, &hw, counts)
                 );
             }
             if f(&self) {
@@ -287,12 +396,50 @@ impl Running {
     }
 }
 
+/// The link and scheduling figures behind a run, for the log (and a failure's message): where a gap
+/// between samples arose, on the simulator's side (plant, device writes) or in transport and reader.
+fn diagnostics(rig: &SimRig, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64)) -> String {
+    let st = hw.hw.stats();
+    let ms = |ns: u64| ns as f64 * 1e-6;
+    format!(
+        "loop: {cycles} cycles, {overruns} overruns, {} late wake-ups ({} catch-up timeouts), priority {:?}\n\
+         lock-step: {} waits, max {:.1} ms, {} timeouts, given up on {:?}\n\
+         rig: max plant step gap {:.1} ms, max plant lock wait {:.1} ms\n\
+         fsr: sim max write gap {:.1} ms, reader max rx gap {:.1} ms, {:?}\n\
+         pad: sim max write gap {:.1} ms, reader max rx gap {:.1} ms, {:?}\n\
+         arm: {:?}\nrtde sim: {:?}",
+        st.late_wakeups,
+        st.catch_up_timeouts,
+        hw.hw.loop_priority(),
+        hw.lock_step.waits,
+        hw.lock_step.max_wait.as_secs_f64() * 1e3,
+        hw.lock_step.timeouts,
+        hw.lock_step.lost,
+        ms(rig.stats().max_step_gap),
+        ms(rig.stats().max_lock_wait),
+        ms(rig.fsr().stats().max_write_gap),
+        ms(st.force.max_rx_gap),
+        st.force,
+        ms(rig.pad().stats().max_write_gap),
+        ms(st.pad.max_rx_gap),
+        st.pad,
+        st.arm,
+        rig.rtde().stats(),
+    )
+}
+
+// Polled through the plant's lock-free snapshot: this thread runs at normal priority, and holding the
+// cell's lock while descheduled would stall the physics and every device behind it.
+fn truth(rig: &SimRig) -> RigTruth {
+    rig.truth().expect("the plant has stepped")
+}
+
 fn contact_force(rig: &SimRig) -> f64 {
-    rig.with_cell(|c| c.truth().contact_force_n)
+    truth(rig).truth.contact_force_n
 }
 
 fn robot_safety(rig: &SimRig) -> SafetyMode {
-    rig.with_cell(|c| c.read_state().expect("the sim arm answers").safety_mode)
+    truth(rig).safety_mode
 }
 
 #[test]
@@ -314,7 +461,9 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
             std::thread::sleep(Duration::from_millis(50));
         }
     }
-    let (rig, hw, out, (cycles, overruns)) = run.finish(40.0);
+    let (rig, hw, out, counts) = run.finish(40.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (cycles, overruns) = counts;
     // Read at once: 100 ms after the agent's last update the script's watchdog stops the robot (by
     // design: the agent has gone quiet), which is checked last.
     let (end_force, end_safety, end_trips) =
@@ -387,7 +536,8 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
     assert!(end_force < 0.5, "still pressing {end_force} N");
     assert_eq!((end_safety, end_trips), (SafetyMode::Normal, 0));
     wait_until(5.0, "the watchdog once the agent is quiet", || rig.rtde().stats().watchdog_trips == 1);
-    assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
+    // The snapshot follows at the plant's next step.
+    wait_until(1.0, "the stop to show", || robot_safety(&rig) == SafetyMode::ProtectiveStop);
 }
 
 #[test]
@@ -396,7 +546,8 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     let run = run.wait_for_tracking(2.5);
     run.rig.rtde().drop_client();
-    let (rig, mut hw, out, _) = run.finish(15.0);
+    let (rig, mut hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
     // The reader sees the end of stream at once (Disconnected -> Device); on a starved machine the
     // envelope's stamp check (Stale) may fire first: both name the arm and both are correct.
     assert!(
@@ -412,10 +563,11 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
     // With the link gone the retract cannot be sent: the loop stops the robot, and the script's watchdog
     // (no counter update for 100 ms) stops it on the controller's side.
     wait_until(5.0, "the watchdog to stop the robot", || rig.rtde().stats().watchdog_trips >= 1);
-    assert_eq!(robot_safety(&rig), SafetyMode::ProtectiveStop);
+    // The snapshot follows at the plant's next step.
+    wait_until(1.0, "the stop to show", || robot_safety(&rig) == SafetyMode::ProtectiveStop);
     // The driver reconnects, but its stop latch holds: no target leaves it until the operator clears it.
     wait_until(5.0, "the driver to reconnect", || hw.hw.arm().is_connected());
-    let here = rig.with_cell(|c| c.read_state().unwrap().tcp);
+    let here = truth(&rig).truth.tcp;
     assert_eq!(hw.servo(&here), Err(ArmError::Stopped));
 }
 
@@ -426,7 +578,9 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
     let run = run.wait_for_commands();
     run.rig.rtde().set_stalled(true);
-    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let (rig, hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (_, overruns) = counts;
     let limit = SafetyConfig::default().max_staleness_cycles;
     assert!(
         matches!(out.fault, Some(Fault::Stale { sensor: Source::Arm, limit: l, .. }) if l == limit),
@@ -458,13 +612,14 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let run = run.wait_for_tracking(2.5);
     // The robot's safety system stops the arm (a bumped cell, a force limit on the controller).
     run.rig.with_cell(|c| c.protective_stop()).expect("the sim stops");
-    let (rig, mut hw, out, _) = run.finish(15.0);
+    let (rig, mut hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
     assert_eq!(out.fault, Some(Fault::RobotSafety { mode: SafetyMode::ProtectiveStop }));
     assert!(!out.complete());
     assert_eq!(out.last_phase, Phase::Track);
     // The arm refuses targets; the loop asks the script for a stop of its own, which latches in the driver.
     wait_until(5.0, "the stop request to reach the script", || rig.rtde().stats().stops_requested == 1);
-    let here = rig.with_cell(|c| c.read_state().unwrap().tcp);
+    let here = truth(&rig).truth.tcp;
     assert_eq!(hw.servo(&here), Err(ArmError::Stopped));
     let snap = hw.hw.arm().snapshot().expect("the stream still runs");
     assert_eq!(snap.state.safety_mode, SafetyMode::ProtectiveStop);
@@ -477,7 +632,9 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Fsr);
     let run = run.wait_for_commands();
     run.rig.fsr().set_paused(true);
-    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let (rig, hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (_, overruns) = counts;
     let limit = SafetyConfig::default().max_staleness_cycles;
     assert!(
         matches!(out.fault, Some(Fault::Stale { sensor: Source::ForceCell, limit: l, .. }) if l == limit),
@@ -505,7 +662,9 @@ fn a_silent_pad_raises_a_staleness_fault() {
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Pad);
     let run = run.wait_for_commands();
     run.rig.pad().set_paused(true);
-    let (rig, hw, out, (_, overruns)) = run.finish(15.0);
+    let (rig, hw, out, counts) = run.finish(15.0);
+    eprintln!("{}", diagnostics(&rig, &hw, counts));
+    let (_, overruns) = counts;
     // The pad scans once per 5 cycles; the envelope allows three frame periods (15 cycles).
     let limit = SafetyConfig::default().max_pad_staleness_cycles;
     assert!(

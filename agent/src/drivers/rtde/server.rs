@@ -60,6 +60,30 @@ struct Control {
     inputs_applied: AtomicU64,
     watchdog_trips: AtomicU64,
     stops_requested: AtomicU64,
+    /// [`epoch_stamp`](crate::drivers::epoch_stamp) of the last output package sent (0: none yet).
+    last_output: AtomicU64,
+}
+
+/// A cloneable, thread-safe view of the controller simulator's output stream, for a test that keeps the
+/// loop in lock-step with what the simulator has sent.
+#[derive(Clone)]
+pub struct RtdeSimProbe {
+    control: Arc<Control>,
+}
+
+impl RtdeSimProbe {
+    /// Output data packages sent so far (over every client connection).
+    pub fn outputs_sent(&self) -> u64 {
+        self.control.outputs_sent.load(Ordering::Acquire)
+    }
+    /// True while the stream is stalled by [`RtdeSimServer::set_stalled`].
+    pub fn stalled(&self) -> bool {
+        self.control.stalled.load(Ordering::Acquire)
+    }
+    /// Time since the last output package (`None`: none yet).
+    pub fn since_last_output(&self) -> Option<Duration> {
+        crate::drivers::since_epoch_stamp(self.control.last_output.load(Ordering::Acquire))
+    }
 }
 
 /// A hook run every output period with the elapsed simulated-controller time (e.g. to advance a
@@ -115,6 +139,11 @@ impl<A: Arm + Send + 'static> RtdeSimServer<A> {
     /// Runs `f` on the simulated arm (e.g. to inspect it or clear a stop as the operator would).
     pub fn with_arm<R>(&self, f: impl FnOnce(&mut A) -> R) -> R {
         f(&mut self.arm.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+
+    /// A view of the output stream's progress that other threads can hold.
+    pub fn probe(&self) -> RtdeSimProbe {
+        RtdeSimProbe { control: self.control.clone() }
     }
 
     /// Stops (true) or resumes (false) the output stream while keeping the connection open.
@@ -219,6 +248,13 @@ impl Script {
             tripped: false,
             state: SCRIPT_WAITING,
         }
+    }
+
+    /// The simulator's own thread was not running for `gap` (the host stalled it): a real controller
+    /// would have kept running and seen the agent's updates sent meanwhile, so the watchdog does not
+    /// count that time against the agent (the agent's packages queued in the socket are read first).
+    fn exclude_own_stall(&mut self, gap: Duration) {
+        self.last_update += gap;
     }
 
     /// One update from the agent, as the script's loop would act on it.
@@ -328,7 +364,15 @@ fn serve_client<A: Arm + Send>(
     let mut last_state: Option<ArmState> = None;
     const OUT_RECIPE: u8 = 1;
     const IN_RECIPE: u8 = 1;
+    // This thread wakes at least every 1 ms; a longer gap is the host stalling the simulator itself.
+    const OWN_STALL: Duration = Duration::from_millis(5);
+    let mut last_iteration = Instant::now();
     loop {
+        let gap = last_iteration.elapsed();
+        last_iteration = Instant::now();
+        if gap > OWN_STALL {
+            script.exclude_own_stall(gap);
+        }
         if control.shutdown.load(Ordering::Acquire) || control.drop_client.swap(false, Ordering::AcqRel) {
             break;
         }
@@ -470,7 +514,8 @@ fn serve_client<A: Arm + Send>(
                     if stream_write(&mut stream, &out).is_err() {
                         return;
                     }
-                    control.outputs_sent.fetch_add(1, Ordering::Relaxed);
+                    control.last_output.store(crate::drivers::epoch_stamp(), Ordering::Release);
+                    control.outputs_sent.fetch_add(1, Ordering::Release);
                 }
             }
         }
