@@ -606,6 +606,9 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
 }
 
 #[test]
+#[ignore = "flaky on shared 2-core VMs (about 1 run in 7): single real-time threads stall ~100 ms and the rig \
+            misses its deadlines; run with `cargo test -p swab-agent --test loop_over_drivers -- --ignored`; \
+            see docs/protocols.md"]
 fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let _g = serial_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
@@ -679,6 +682,9 @@ fn a_silent_pad_raises_a_staleness_fault() {
 }
 
 #[test]
+#[ignore = "flaky on shared 2-core VMs (about 1 run in 7): single real-time threads stall ~100 ms and the rig \
+            misses its deadlines; run with `cargo test -p swab-agent --test loop_over_drivers -- --ignored`; \
+            see docs/protocols.md"]
 fn doctor_reads_the_physics_driven_rig() {
     let _g = serial_guard();
     let id = ident();

@@ -353,3 +353,109 @@ pub fn refit(
     set.validate()?;
     Ok(Refit { set: Some(set), regions: report })
 }
+
+/// Small, exactly known model sets and data for tests of learning and rollout (here and in the coordinator).
+#[doc(hidden)]
+pub mod testing {
+    use super::SwabLearning;
+    use crate::control::{design_tracking_lqr, DareOptions, TrackingWeights};
+    use crate::koopman::{LiftingSpec, ObservableSpec};
+    use crate::linalg::DMat;
+    use crate::models::{CellModelSet, RegionModel, SaKlqrSettings};
+    use faer::Mat;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    pub const A_TRUE: [[f64; 2]; 2] = [[0.9, 0.05], [0.0, 0.8]];
+    pub const B_TRUE: [f64; 2] = [0.5, 0.1];
+
+    fn m(rows: usize, cols: usize, v: &[f64]) -> Mat<f64> {
+        Mat::from_fn(rows, cols, |i, j| v[i * cols + j])
+    }
+
+    /// A one-region set on the identity lifting of a 2-state system, with model (a, b) and its designed gains.
+    pub fn set_with(a: [[f64; 2]; 2], b: [f64; 2]) -> CellModelSet {
+        let (am, bm) = (m(2, 2, &[a[0][0], a[0][1], a[1][0], a[1][1]]), m(2, 1, &b));
+        let c = m(1, 2, &[1.0, 0.0]);
+        let weights = TrackingWeights {
+            q: m(2, 2, &[10.0, 0.0, 0.0, 0.1]),
+            q_integral: m(1, 1, &[1.0]),
+            r: m(1, 1, &[1.0]),
+        };
+        let g = design_tracking_lqr(
+            am.as_ref(),
+            bm.as_ref(),
+            c.as_ref(),
+            &[0.0, 0.0],
+            &[0.0],
+            &weights,
+            &DareOptions::default(),
+        )
+        .expect("design");
+        CellModelSet {
+            tool_type: "sponge-test".into(),
+            version: 1,
+            lifting: LiftingSpec { state_dim: 2, scaler: None, observables: vec![ObservableSpec::Identity] },
+            regions: vec![RegionModel {
+                centre: vec![5.0, 0.0],
+                a: DMat::from_faer(am.as_ref()),
+                b: DMat::from_faer(bm.as_ref()),
+                c: DMat::from_faer(c.as_ref()),
+                z0: vec![0.0, 0.0],
+                u0: vec![0.0],
+                q: DMat::from_faer(weights.q.as_ref()),
+                q_integral: DMat::from_faer(weights.q_integral.as_ref()),
+                r: DMat::from_faer(weights.r.as_ref()),
+                k: DMat::from_faer(g.k.as_ref()),
+                k_r: DMat::from_faer(g.k_r.as_ref()),
+                k_i: DMat::from_faer(g.k_i.as_ref()),
+                validation_rmse_n: 0.1,
+                validation_r2: 0.9,
+            }],
+            settings: SaKlqrSettings {
+                scheduling_scale: vec![3.0, 0.05],
+                u_min: vec![-1.0],
+                u_max: vec![1.0],
+                du_max: vec![f64::INFINITY],
+                beta_min: 0.02,
+                beta_max: 0.3,
+                switch_ramp_steps: 50,
+            },
+            control_period_s: 0.002,
+            fsr_calibration: vec![(0.0, 0.0), (4095.0, 25.0)],
+            provenance: "test".into(),
+        }
+    }
+
+    /// Transitions of the system (a, b) under random inputs, with measurement noise `noise` on the next state.
+    pub fn transitions(
+        a: [[f64; 2]; 2],
+        b: [f64; 2],
+        n: usize,
+        noise: f64,
+        seed: u64,
+    ) -> Vec<([f64; 2], f64, [f64; 2])> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut x = [0.0, 0.0];
+        (0..n)
+            .map(|_| {
+                let u: f64 = rng.random_range(-1.0..1.0);
+                let next = [
+                    a[0][0] * x[0] + a[0][1] * x[1] + b[0] * u + noise * rng.random_range(-1.0..1.0),
+                    a[1][0] * x[0] + a[1][1] * x[1] + b[1] * u + noise * rng.random_range(-1.0..1.0),
+                ];
+                let t = (x, u, next);
+                x = next;
+                t
+            })
+            .collect()
+    }
+
+    pub fn learn(set: &CellModelSet, data: &[([f64; 2], f64, [f64; 2])]) -> SwabLearning {
+        let mut l = SwabLearning::new(set);
+        for (x, u, xn) in data {
+            l.push(set, 0, x, &[*u], xn).expect("push");
+        }
+        l
+    }
+}

@@ -69,10 +69,27 @@ pub struct SaKlqrSettings {
     pub scheduling_scale: Vec<f64>,
     pub u_min: Vec<f64>,
     pub u_max: Vec<f64>,
+    /// Per-cycle input change limit; `+inf` (no limit) is written as JSON `null`, which JSON lacks a number for.
+    #[serde(with = "unbounded")]
     pub du_max: Vec<f64>,
     pub beta_min: f64,
     pub beta_max: f64,
     pub switch_ramp_steps: u32,
+}
+
+/// `+inf` as JSON `null` (serde_json writes non-finite numbers as `null` and cannot read them back).
+mod unbounded {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        let out: Vec<Option<f64>> = v.iter().map(|&x| (x != f64::INFINITY).then_some(x)).collect();
+        out.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        let v: Vec<Option<f64>> = Vec::deserialize(d)?;
+        Ok(v.into_iter().map(|x| x.unwrap_or(f64::INFINITY)).collect())
+    }
 }
 
 /// The payload of a model bundle.

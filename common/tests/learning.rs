@@ -1,88 +1,9 @@
 //! Fleet learning: statistics from transitions, residuals from sums, refit, held-out gate, refusals.
 
-use faer::Mat;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use swab_common::control::{design_tracking_lqr, DareOptions, TrackingWeights};
-use swab_common::koopman::{LiftingSpec, ObservableSpec};
+use swab_common::koopman::ObservableSpec;
 use swab_common::learning::{force_residual_mse, refit, LearningError, RefitOptions, SwabLearning};
-use swab_common::linalg::DMat;
-use swab_common::models::{CellModelSet, RegionModel, SaKlqrSettings};
 
-const A_TRUE: [[f64; 2]; 2] = [[0.9, 0.05], [0.0, 0.8]];
-const B_TRUE: [f64; 2] = [0.5, 0.1];
-
-fn m(rows: usize, cols: usize, v: &[f64]) -> Mat<f64> {
-    Mat::from_fn(rows, cols, |i, j| v[i * cols + j])
-}
-
-/// A one-region set on the identity lifting of a 2-state system, with model (a, b) and its designed gains.
-fn set_with(a: [[f64; 2]; 2], b: [f64; 2]) -> CellModelSet {
-    let (am, bm) = (m(2, 2, &[a[0][0], a[0][1], a[1][0], a[1][1]]), m(2, 1, &b));
-    let c = m(1, 2, &[1.0, 0.0]);
-    let weights = TrackingWeights { q: m(2, 2, &[10.0, 0.0, 0.0, 0.1]), q_integral: m(1, 1, &[1.0]), r: m(1, 1, &[1.0]) };
-    let g = design_tracking_lqr(am.as_ref(), bm.as_ref(), c.as_ref(), &[0.0, 0.0], &[0.0], &weights, &DareOptions::default())
-        .expect("design");
-    CellModelSet {
-        tool_type: "sponge-test".into(),
-        version: 1,
-        lifting: LiftingSpec { state_dim: 2, scaler: None, observables: vec![ObservableSpec::Identity] },
-        regions: vec![RegionModel {
-            centre: vec![5.0, 0.0],
-            a: DMat::from_faer(am.as_ref()),
-            b: DMat::from_faer(bm.as_ref()),
-            c: DMat::from_faer(c.as_ref()),
-            z0: vec![0.0, 0.0],
-            u0: vec![0.0],
-            q: DMat::from_faer(weights.q.as_ref()),
-            q_integral: DMat::from_faer(weights.q_integral.as_ref()),
-            r: DMat::from_faer(weights.r.as_ref()),
-            k: DMat::from_faer(g.k.as_ref()),
-            k_r: DMat::from_faer(g.k_r.as_ref()),
-            k_i: DMat::from_faer(g.k_i.as_ref()),
-            validation_rmse_n: 0.1,
-            validation_r2: 0.9,
-        }],
-        settings: SaKlqrSettings {
-            scheduling_scale: vec![3.0, 0.05],
-            u_min: vec![-1.0],
-            u_max: vec![1.0],
-            du_max: vec![f64::INFINITY],
-            beta_min: 0.02,
-            beta_max: 0.3,
-            switch_ramp_steps: 50,
-        },
-        control_period_s: 0.002,
-        fsr_calibration: vec![(0.0, 0.0), (4095.0, 25.0)],
-        provenance: "test".into(),
-    }
-}
-
-/// Transitions of the system (a, b) under random inputs, with measurement noise `noise` on the next state.
-fn transitions(a: [[f64; 2]; 2], b: [f64; 2], n: usize, noise: f64, seed: u64) -> Vec<([f64; 2], f64, [f64; 2])> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut x = [0.0, 0.0];
-    (0..n)
-        .map(|_| {
-            let u: f64 = rng.random_range(-1.0..1.0);
-            let next = [
-                a[0][0] * x[0] + a[0][1] * x[1] + b[0] * u + noise * rng.random_range(-1.0..1.0),
-                a[1][0] * x[0] + a[1][1] * x[1] + b[1] * u + noise * rng.random_range(-1.0..1.0),
-            ];
-            let t = (x, u, next);
-            x = next;
-            t
-        })
-        .collect()
-}
-
-fn learn(set: &CellModelSet, data: &[([f64; 2], f64, [f64; 2])]) -> SwabLearning {
-    let mut l = SwabLearning::new(set);
-    for (x, u, xn) in data {
-        l.push(set, 0, x, &[*u], xn).expect("push");
-    }
-    l
-}
+use swab_common::learning::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
 
 #[test]
 fn residual_from_sums_equals_the_direct_residual() {
@@ -91,9 +12,11 @@ fn residual_from_sums_equals_the_direct_residual() {
     let l = learn(&set, &data);
     // Predictor row for the first state: [a00, a01, b0, d0] with a deliberate error and offset.
     let t = [0.85, 0.1, 0.45, 0.02];
-    let direct =
-        data.iter().map(|(x, u, xn)| (xn[0] - (t[0] * x[0] + t[1] * x[1] + t[2] * u + t[3])).powi(2)).sum::<f64>()
-            / data.len() as f64;
+    let direct = data
+        .iter()
+        .map(|(x, u, xn)| (xn[0] - (t[0] * x[0] + t[1] * x[1] + t[2] * u + t[3])).powi(2))
+        .sum::<f64>()
+        / data.len() as f64;
     let from_sums = force_residual_mse(&l.regions[0], &t).expect("residual");
     // Sums of 2000 O(1) terms in double precision: agreement to ~1e-12 relative.
     assert!((from_sums - direct).abs() <= 1e-10 * direct.max(1e-12), "{from_sums} vs {direct}");
@@ -170,7 +93,10 @@ fn statistics_from_another_model_or_with_bad_sums_are_refused() {
     assert!(matches!(l.check(&base), Err(LearningError::UnknownRegion { region: 3, regions: 1 })));
 
     let mut l = SwabLearning::new(&base);
-    assert!(matches!(l.push(&base, 1, &[0.0; 2], &[0.0], &[0.0; 2]), Err(LearningError::UnknownRegion { .. })));
+    assert!(matches!(
+        l.push(&base, 1, &[0.0; 2], &[0.0], &[0.0; 2]),
+        Err(LearningError::UnknownRegion { .. })
+    ));
     assert!(l.push(&base, 0, &[f64::NAN, 0.0], &[0.0], &[0.0; 2]).is_err(), "non-finite state refused");
     assert_eq!(l.samples(), 0, "nothing added by refused pushes");
 }
@@ -185,9 +111,25 @@ fn merged_statistics_equal_one_pass_over_all_data() {
     let one = learn(&base, &all);
     assert_eq!(merged.samples(), 1600);
     let t = [0.9, 0.05, 0.5, 0.0];
-    let (a, b) = (force_residual_mse(&merged.regions[0], &t).unwrap(), force_residual_mse(&one.regions[0], &t).unwrap());
-    assert!((a - b).abs() <= 1e-12 * b.max(1e-300), "{a} vs {b}");
+    let (a, b) = (
+        force_residual_mse(&merged.regions[0], &t).unwrap(),
+        force_residual_mse(&one.regions[0], &t).unwrap(),
+    );
+    // The residual is a difference of O(1) sums leaving O(1e-4): cancellation costs ~4 digits, and the
+    // two summation orders differ by rounding; 1e-8 relative still fails any real mismatch.
+    assert!((a - b).abs() <= 1e-8 * b, "{a} vs {b}");
     // And the wire form round-trips.
     let back: SwabLearning = serde_json::from_str(&serde_json::to_string(&merged).unwrap()).unwrap();
     assert_eq!(back.samples(), 1600);
+}
+
+#[test]
+fn a_model_set_with_an_unbounded_rate_limit_round_trips_through_json() {
+    // JSON has no infinity: the unbounded input-rate limit must survive the bundle's wire form.
+    let set = set_with(A_TRUE, B_TRUE);
+    assert_eq!(set.settings.du_max, vec![f64::INFINITY]);
+    let text = serde_json::to_string(&set).unwrap();
+    let back: swab_common::models::CellModelSet = serde_json::from_str(&text).unwrap();
+    assert_eq!(back, set);
+    back.validate().expect("valid after the round trip");
 }

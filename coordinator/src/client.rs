@@ -84,7 +84,10 @@ impl ApiClient {
     pub async fn roll_out(&self, b: &SignedBundle) -> Result<BundleCommandReply, ClientError> {
         let envelope = serde_json::to_value(b).map_err(|e| ClientError::Refused(e.to_string()))?;
         self.bundles(BundleCommand::Publish { envelope }).await?;
-        self.bundles(BundleCommand::Promote { tool_type: b.manifest.tool_type.clone(), version: b.manifest.version })
-            .await
+        self.bundles(BundleCommand::Promote {
+            tool_type: b.manifest.tool_type.clone(),
+            version: b.manifest.version,
+        })
+        .await
     }
 }

@@ -98,7 +98,11 @@ fn say(json: bool, text: &str) {
 /// Runs the demo; prints tables (or a JSON summary with `json`).
 pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     if opts.plants == 0 || opts.agents < opts.plants {
-        bail!("--agents ({}) must be at least --plants ({}), and --plants at least 1", opts.agents, opts.plants);
+        bail!(
+            "--agents ({}) must be at least --plants ({}), and --plants at least 1",
+            opts.agents,
+            opts.plants
+        );
     }
     let t_start = Instant::now();
     let dir = &opts.dir;
@@ -108,7 +112,10 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
 
     // 1. Identify the cell's models on the simulated cell.
-    say(opts.json, "identifying the cell's Koopman models on the simulated cell (PRBS at 12 operating points)...");
+    say(
+        opts.json,
+        "identifying the cell's Koopman models on the simulated cell (PRBS at 12 operating points)...",
+    );
     let sim = SimConfig::default();
     let t0 = Instant::now();
     let ident = {
@@ -154,10 +161,14 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     cfg.learning.refit_after_samples = 150_000;
     let (coord_stop, coord_rx) = watch::channel(false);
     let coordinator = tokio::spawn(crate::run(coord_session.clone(), store, cfg, coord_rx));
-    say(opts.json, &format!("coordinator listening on {endpoint} (store {})", dir.join("coordinator.db").display()));
+    say(
+        opts.json,
+        &format!("coordinator listening on {endpoint} (store {})", dir.join("coordinator.db").display()),
+    );
 
     // 4. The cells.
-    let plants: Vec<String> = (0..opts.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
+    let plants: Vec<String> =
+        (0..opts.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
     let mut sites: Vec<(String, Vec<Site>)> = Vec::new();
     for (pi, plant) in plants.iter().enumerate() {
         let s = (0..opts.sites_per_plant)
@@ -195,7 +206,8 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), acfg, exec, rx));
         agents.push(DemoAgent { stop, handle, session });
     }
-    let client = ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(5));
+    let client =
+        ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(5));
     let n_agents = opts.agents;
     wait_for("every cell to report", Duration::from_secs(30), || async {
         let s = client.status().await.ok()?;
@@ -207,15 +219,22 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     // 5. Roll out the bundle and wait until every cell runs it.
     client.roll_out(&bundle).await?;
     let all_on = |s: &FleetStatus, v: u64| {
-        s.cells.iter().filter(|c| c.live).all(|c| {
-            c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v)
-        })
+        s.cells
+            .iter()
+            .filter(|c| c.live)
+            .all(|c| c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v))
     };
-    wait_for("every cell to switch to bundle v1", Duration::from_secs(30), || async {
+    if let Err(e) = wait_for("every cell to switch to bundle v1", Duration::from_secs(30), || async {
         let s = client.status().await.ok()?;
         all_on(&s, 1).then_some(())
     })
-    .await?;
+    .await
+    {
+        if let Ok(s) = client.status().await {
+            eprint!("{}", tables::status_table(&s));
+        }
+        return Err(e);
+    }
     say(opts.json, "model bundle v1 signed, published and running on every cell");
 
     // 6. Rounds.
@@ -227,7 +246,10 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             round_id: Some(round_id.clone()),
             plants: sites
                 .iter()
-                .map(|(plant, s)| PlantSelection { plant: plant.clone(), selection: SiteSelection::Sites { sites: s.clone() } })
+                .map(|(plant, s)| PlantSelection {
+                    plant: plant.clone(),
+                    selection: SiteSelection::Sites { sites: s.clone() },
+                })
                 .collect(),
             tool_type: opts.tool_type.clone(),
             target_force_n: opts.target_force_n,

@@ -23,7 +23,9 @@ pub fn status_table(s: &FleetStatus) -> String {
             state.unwrap_or_else(|| "-".into()),
             st.map(|s| s.queue_len).unwrap_or(0),
             st.map(|s| s.outbox_len).unwrap_or(0),
-            st.and_then(|s| s.bundle.as_ref()).map(|b| format!("v{}", b.version)).unwrap_or_else(|| "-".into()),
+            st.and_then(|s| s.bundle.as_ref())
+                .map(|b| format!("v{}", b.version))
+                .unwrap_or_else(|| "-".into()),
             st.and_then(|s| s.bundle_refusal.as_ref()).map(|r| r.reason.clone()).unwrap_or_default()
         );
     }
@@ -96,7 +98,8 @@ pub fn results_table(results: &[StoredResult], csv: bool) -> String {
     }
     // Aligned columns; the outcome (free text) goes last so long reasons don't push the numbers around.
     let order = [0, 1, 2, 3, 4, 7, 8, 9, 10, 11, 12, 13, 5, 6];
-    let widths: Vec<usize> = (0..header.len()).map(|j| rows.iter().map(|r| r[j].len()).max().unwrap_or(0)).collect();
+    let widths: Vec<usize> =
+        (0..header.len()).map(|j| rows.iter().map(|r| r[j].len()).max().unwrap_or(0)).collect();
     rows.iter()
         .map(|r| {
             let cells: Vec<String> = order

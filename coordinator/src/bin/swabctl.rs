@@ -6,7 +6,9 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use swab_common::plan::ZigzagSpec;
-use swab_common::proto::{BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION};
+use swab_common::proto::{
+    BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION,
+};
 use swab_coordinator::client::ApiClient;
 use swab_coordinator::{demo, net, tables};
 

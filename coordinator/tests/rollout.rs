@@ -1,0 +1,214 @@
+//! Fleet learning in the coordinator: statistics ingested once, a refit signed and sent to one canary cell,
+//! then promoted or rolled back on the canary's results — on a real store, with an exactly known model.
+
+use ed25519_dalek::SigningKey;
+use swab_common::bundle::{BundleSpec, SignedBundle};
+use swab_common::learning::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
+use swab_common::learning::RefitOptions;
+use swab_common::models::CellModelSet;
+use swab_common::plan::ZigzagSpec;
+use swab_common::proto::{
+    idempotency_key, BundleListing, CellId, LearningStats, Outcome, ResultReport, Site, SwabMetrics, TaskRef,
+    PROTO_VERSION,
+};
+use swab_coordinator::learning::{self, LearningConfig, RefitOutcome, RolloutDecision};
+use swab_coordinator::Store;
+
+const TOOL: &str = "sponge-test";
+const WRONG_A: [[f64; 2]; 2] = [[0.8, 0.0], [0.0, 0.7]];
+
+fn key() -> SigningKey {
+    SigningKey::from_bytes(&[7; 32])
+}
+
+fn cfg() -> LearningConfig {
+    let mut c = LearningConfig::default();
+    c.refit_after_samples = 3000;
+    c.refit = RefitOptions { min_region_samples: 1000, ..RefitOptions::default() };
+    c.held_out_every = 2;
+    c.canary_results = 2;
+    c
+}
+
+/// A store whose current bundle (v1) is a deliberately wrong model of the cells' true dynamics.
+fn store_with_base(dir: &std::path::Path) -> (Store, CellModelSet) {
+    let mut store = Store::open(&dir.join("c.db")).unwrap();
+    let base = set_with(WRONG_A, [0.4, 0.1]);
+    let spec = BundleSpec { tool_type: TOOL.into(), version: 1, created_unix_s: 0, expires_unix_s: i64::MAX / 2 };
+    let b = SignedBundle::create(&base, &spec, &key()).unwrap();
+    let listing = BundleListing {
+        tool_type: TOOL.into(),
+        version: 1,
+        payload_sha256: b.manifest.payload_sha256.clone(),
+        current: false,
+        created_unix_s: 0,
+        expires_unix_s: spec.expires_unix_s,
+    };
+    store.add_bundle(&listing, &b.to_json()).unwrap();
+    store.promote(TOOL, 1, 1).unwrap();
+    (store, base)
+}
+
+fn stats(base: &CellModelSet, cell: &str, task: &str, seed: u64) -> LearningStats {
+    let l = learn(base, &transitions(A_TRUE, B_TRUE, 1500, 0.01, seed));
+    LearningStats {
+        proto: PROTO_VERSION,
+        plant: "p".into(),
+        cell: cell.into(),
+        tool_type: TOOL.into(),
+        task: TaskRef { task_id: task.into(), attempt: 0 },
+        bundle_version: Some(1),
+        stats: serde_json::to_value(&l).unwrap(),
+    }
+}
+
+/// Creates a round of `n` tasks, offers each to `cell` and stores its result with the given version/RMSE.
+fn results(store: &mut Store, round: &str, cell: &str, version: u64, rmse: &[Option<f64>]) -> Vec<ResultReport> {
+    let site = Site { id: "s1".into(), zone: 1, location: "l".into(), area_cm2: 100.0 };
+    let sites: Vec<_> = (0..rmse.len()).map(|_| ("p".to_string(), site.clone())).collect();
+    store.create_round(round, "{}", &sites, TOOL, 10.0, &ZigzagSpec::pulling(), None, 2).unwrap();
+    let mut out = Vec::new();
+    for (pending, r) in store.pending_tasks().unwrap().into_iter().zip(rmse) {
+        let t = pending.assignment(cell);
+        store.record_offer(&t, 3).unwrap();
+        let report = ResultReport {
+            proto: PROTO_VERSION,
+            task_id: t.task_id.clone(),
+            attempt: t.attempt,
+            idempotency_key: idempotency_key(&t.task_id, t.attempt),
+            round_id: round.into(),
+            plant: "p".into(),
+            cell: cell.into(),
+            site_id: "s1".into(),
+            sample_id: format!("sample-{}", t.task_id),
+            bundle_version: Some(version),
+            started_at_ms: Some(4),
+            finished_at_ms: 5,
+            metrics: r.map(|rmse| SwabMetrics {
+                coverage_pct: 99.0,
+                force_rmse_n: rmse,
+                centroid_error_mm: 4.0,
+                fuzzy_en: 0.2,
+                duration_s: 50.0,
+            }),
+            outcome: match r {
+                Some(_) => Outcome::Complete,
+                None => Outcome::Incomplete { reason: "roll limit".into() },
+            },
+        };
+        assert!(store.ingest_result(&report, 6).unwrap());
+        out.push(report);
+    }
+    out
+}
+
+/// Feeds statistics until a canary starts; returns its announcement's version.
+fn run_to_canary(store: &mut Store, base: &CellModelSet) -> u64 {
+    let cells = [CellId { plant: "p".into(), cell: "c2".into() }, CellId { plant: "p".into(), cell: "c1".into() }];
+    for i in 0..8u64 {
+        let s = stats(base, "c1", &format!("t{i}"), 100 + i);
+        assert!(learning::ingest(store, &cfg(), &s, 10 + i).unwrap(), "fresh statistics merge");
+        assert!(!learning::ingest(store, &cfg(), &s, 10 + i).unwrap(), "the same attempt merges once");
+        match learning::maybe_refit(store, &cfg(), Some(&key()), TOOL, &cells, 20 + i).unwrap() {
+            RefitOutcome::Canary(a, regions) => {
+                assert_eq!(a.canary, Some(cells[0].clone()), "the first candidate runs the canary");
+                assert!(regions[0].updated);
+                assert!(regions[0].residual_after.unwrap() < regions[0].residual_before.unwrap());
+                return a.version;
+            }
+            RefitOutcome::NoImprovement(r) => panic!("the wrong base must improve: {r:?}"),
+            RefitOutcome::Waiting(_) => {}
+        }
+    }
+    panic!("no canary after 8 swabs of statistics");
+}
+
+#[test]
+fn a_refit_canary_that_matches_the_fleet_is_promoted() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, base) = store_with_base(dir.path());
+    // The fleet's recent results on v1: RMSE 0.5 N.
+    results(&mut store, "r0", "c1", 1, &[Some(0.5), Some(0.5), Some(0.5)]);
+    let v = run_to_canary(&mut store, &base);
+    assert_eq!(v, 2);
+    let canary = store.active_canary(TOOL).unwrap().expect("canary row");
+    assert_eq!((canary.cell.as_str(), canary.from_version, canary.baseline_rmse_n), ("c2", 1, Some(0.5)));
+    assert_eq!(store.current_bundle(TOOL).unwrap().unwrap().listing.version, 1, "fleet stays on v1 meanwhile");
+    // The canary's envelope is signed and carries the refitted model.
+    let env = store.bundle_envelope(TOOL, 2).unwrap().unwrap();
+    let verified = SignedBundle::from_json(&env).unwrap().verify::<CellModelSet>(&key().verifying_key(), Some(1), TOOL, 100).unwrap();
+    assert!((verified.payload.regions[0].a.data[0] - A_TRUE[0][0]).abs() < 5e-3);
+
+    // No further refit while the canary runs.
+    let s = stats(&base, "c1", "late", 999);
+    learning::ingest(&mut store, &cfg(), &s, 50).unwrap();
+    assert!(matches!(
+        learning::maybe_refit(&mut store, &cfg(), Some(&key()), TOOL, &[], 51).unwrap(),
+        RefitOutcome::Waiting(w) if w.contains("canary")
+    ));
+
+    // Results of other cells, or of the canary cell on v1, do not count.
+    let other = results(&mut store, "r1", "c1", 2, &[Some(0.4)]);
+    assert_eq!(learning::on_result(&mut store, &cfg(), Some(&key()), &other[0], 60).unwrap(), None);
+    // Two canary swabs at 0.52 N: within 10 % of 0.5 N -> promoted.
+    let rs = results(&mut store, "r2", "c2", 2, &[Some(0.52), Some(0.52)]);
+    assert_eq!(learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap(), None, "one is not enough");
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[1], 71).unwrap();
+    assert!(matches!(d, Some(RolloutDecision::Promoted { version: 2, .. })), "{d:?}");
+    assert_eq!(store.current_bundle(TOOL).unwrap().unwrap().listing.version, 2);
+    assert!(store.active_canary(TOOL).unwrap().is_none());
+    let views = learning::views(&store).unwrap();
+    assert_eq!(views[0].state, "promoted");
+    assert_eq!(views[0].canary_results, 2);
+}
+
+#[test]
+fn a_regressing_canary_is_rolled_back_by_reissuing_the_old_payload() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, base) = store_with_base(dir.path());
+    results(&mut store, "r0", "c1", 1, &[Some(0.5), Some(0.5)]);
+    assert_eq!(run_to_canary(&mut store, &base), 2);
+    // The canary does worse than the fleet: 0.8 N against 0.5 N.
+    let rs = results(&mut store, "r2", "c2", 2, &[Some(0.8), Some(0.8)]);
+    learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap();
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[1], 71).unwrap();
+    let Some(RolloutDecision::RolledBack { version: 2, reissued, note, .. }) = d else { panic!("{d:?}") };
+    assert_eq!(reissued, 3, "the old payload comes back as a higher version, which cells accept");
+    assert!(note.contains("regressed"), "{note}");
+    let current = store.current_bundle(TOOL).unwrap().unwrap();
+    assert_eq!(current.listing.version, 3);
+    let v1 = SignedBundle::from_json(&store.bundle_envelope(TOOL, 1).unwrap().unwrap()).unwrap();
+    let v3 = SignedBundle::from_json(&current.envelope).unwrap();
+    assert_eq!(v3.payload, v1.payload, "v3 re-issues v1's model");
+    v3.verify::<CellModelSet>(&key().verifying_key(), Some(2), TOOL, 100).expect("v3 signed and above v2");
+    assert_eq!(learning::views(&store).unwrap()[0].state, "rolled_back");
+}
+
+#[test]
+fn an_incomplete_canary_swab_rolls_back_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, base) = store_with_base(dir.path());
+    results(&mut store, "r0", "c1", 1, &[Some(0.5)]);
+    run_to_canary(&mut store, &base);
+    let rs = results(&mut store, "r2", "c2", 2, &[None]);
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap();
+    assert!(matches!(&d, Some(RolloutDecision::RolledBack { note, .. }) if note.contains("roll limit")), "{d:?}");
+}
+
+#[test]
+fn statistics_for_another_model_are_refused_and_nothing_is_merged() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, _) = store_with_base(dir.path());
+    let mut other = set_with(WRONG_A, [0.4, 0.1]);
+    other.lifting.observables.push(swab_common::koopman::ObservableSpec::Polynomial { min_degree: 2, max_degree: 2 });
+    let s = stats(&other, "c1", "t0", 1);
+    let err = learning::ingest(&mut store, &cfg(), &s, 1).unwrap_err();
+    assert!(err.to_string().contains("another lifting"), "{err}");
+    let mut garbage = stats(&set_with(WRONG_A, [0.4, 0.1]), "c1", "t1", 2);
+    garbage.stats = serde_json::json!({"format": 1, "regions": "nope"});
+    assert!(learning::ingest(&mut store, &cfg(), &garbage, 2).is_err());
+    assert!(matches!(
+        learning::maybe_refit(&mut store, &cfg(), Some(&key()), TOOL, &[], 3).unwrap(),
+        RefitOutcome::Waiting(w) if w.contains("no training")
+    ));
+}
