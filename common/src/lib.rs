@@ -9,6 +9,8 @@
 //!   Algorithm 2, and the coverage a swab achieved.
 //! - [`plan`]: zigzag (boustrophedon) sampling plans, sampled at the control rate.
 //! - [`linalg`]: the serialisable dense matrix shared by models, bundles and the wire.
+//! - [`settings`]: the binaries' layered settings (defaults, TOML file, `SWAB__*` environment), logging
+//!   and progress helpers: the one module that reads files and the environment (at start-up).
 //!
 //! Every module has its own precise error enum; [`Error`] gathers them for callers that mix modules.
 
@@ -21,5 +23,6 @@ pub mod linalg;
 pub mod models;
 pub mod plan;
 pub mod proto;
+pub mod settings;
 
 pub use error::Error;

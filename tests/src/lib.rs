@@ -125,6 +125,15 @@ impl Coordinator {
         Coordinator { session, stop, handle }
     }
 
+    /// Starts a coordinator on a session the caller opened (e.g. a TLS client of a zenohd router), with
+    /// the caller's config.
+    pub async fn start_on(session: zenoh::Session, db: &Path, cfg: CoordinatorConfig) -> Coordinator {
+        let store = Store::open(db).expect("store");
+        let (stop, rx) = watch::channel(false);
+        let handle = tokio::spawn(swab_coordinator::run(session.clone(), store, cfg, rx));
+        Coordinator { session, stop, handle }
+    }
+
     /// Stops it (as a crash: its session closes; nothing is flushed beyond what was committed).
     pub async fn stop(self) {
         let _ = self.stop.send(true);
@@ -175,6 +184,16 @@ impl Agent {
         Agent { cell: spec.cell.clone(), session, executed, stop, handle }
     }
 
+    /// Starts an agent on a session the caller opened, with the caller's config (e.g. from settings).
+    pub async fn start_on(session: zenoh::Session, cfg: AgentConfig, swab_time: Duration) -> Agent {
+        let executed = Arc::new(AtomicUsize::new(0));
+        let exec = SleepExecutor { swab_time, executed: executed.clone() };
+        let (stop, rx) = watch::channel(Shutdown::Run);
+        let cell = cfg.cell.clone();
+        let handle = tokio::spawn(fleet::run::<TestModel, _>(session.clone(), cfg, exec, rx));
+        Agent { cell, session, executed, stop, handle }
+    }
+
     /// Kills the agent: no more writes, session closed (its liveliness token vanishes).
     pub async fn kill(self) {
         let _ = self.stop.send(Shutdown::Abort);
@@ -202,6 +221,11 @@ impl Client {
         let session = within(STEP, "client session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
             .await
             .expect("client session");
+        Client { session }
+    }
+
+    /// A client on a session the caller opened.
+    pub fn on(session: zenoh::Session) -> Client {
         Client { session }
     }
 

@@ -1,0 +1,443 @@
+//! `swab-agent`'s settings: built-in defaults, then a TOML file (`--config PATH`, else
+//! `/etc/swabfleet/swab-agent.toml`), then `SWAB__SECTION__KEY` environment variables
+//! (layering in [`swab_common::settings`]).
+//!
+//! Sections: `[agent]` (identity, sites, state, pinned bundle key), `[zenoh]` (mode, endpoints, TLS),
+//! `[hardware]` (simulated cell, or UR RTDE + serial FSR and pad), `[safety]` ([`SafetyConfig`]),
+//! `[timings]` (the fleet link's periods) and `[log]`. [`Settings::load_from`] refuses unknown keys and bad
+//! values naming the key and its source; the conversions ([`Settings::agent_config`],
+//! [`Settings::zenoh_config`], [`Settings::hardware`]) give the library's own config types.
+//! `deploy/config/swab-agent.toml` is a complete example.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use swab_common::bundle::parse_verifying_key;
+use swab_common::proto;
+use swab_common::settings::{self as layered, Layered, LogSettings, SettingsError, ZenohSettings};
+
+use crate::cell::safety::{SafetyConfig, SafetyConfigError};
+use crate::drivers::rtde::RtdeConfig;
+use crate::drivers::serial::SerialConfig;
+use crate::fleet::AgentConfig;
+
+/// The binary whose settings file this is: `/etc/swabfleet/swab-agent.toml`.
+pub const BINARY: &str = "swab-agent";
+
+/// `[agent]`: who the cell is and what it can do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CellSection {
+    /// Plant id (required), a key-expression chunk: `swab/<plant>/<cell>/...`.
+    pub plant: String,
+    /// Cell id within the plant (required).
+    pub cell: String,
+    /// Tool type the cell holds (required); bundles are per tool type.
+    pub tool_type: String,
+    /// Site ids this cell can reach.
+    pub sites: Vec<String>,
+    /// Durable queue, outbox and current bundle.
+    pub state_dir: PathBuf,
+    /// Hex ed25519 public key of the bundle signer, pinned (required; `deploy/dev-ca.sh` makes one).
+    pub pinned_key: Option<PathBuf>,
+    pub queue_capacity: usize,
+}
+
+impl Default for CellSection {
+    fn default() -> Self {
+        CellSection {
+            plant: String::new(),
+            cell: String::new(),
+            tool_type: String::new(),
+            sites: Vec::new(),
+            state_dir: PathBuf::from("/var/lib/swabfleet/agent"),
+            pinned_key: None,
+            queue_capacity: 64,
+        }
+    }
+}
+
+/// Which hardware the cell drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HardwareMode {
+    /// The simulated cell (CI, demos).
+    Sim,
+    /// A UR e-Series arm over RTDE, the FSR and the pad on serial lines.
+    Rtde,
+}
+
+/// `[hardware]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HardwareSection {
+    pub mode: HardwareMode,
+    /// Simulation config (JSON, as `swab-agent experiments --config`); defaults when unset.
+    pub sim_config: Option<PathBuf>,
+    /// The controller's RTDE address, e.g. `192.0.2.10:30004` (mode `rtde`).
+    pub rtde_address: Option<String>,
+    /// Serial device of the sponge's FSR (mode `rtde`).
+    pub fsr_device: Option<String>,
+    /// Serial device of the 16x16 pad (mode `rtde`).
+    pub pad_device: Option<String>,
+    /// Line rate of both serial devices; the drivers' default (921600) when unset.
+    pub serial_baud: Option<u32>,
+}
+
+impl Default for HardwareSection {
+    fn default() -> Self {
+        HardwareSection {
+            mode: HardwareMode::Sim,
+            sim_config: None,
+            rtde_address: None,
+            fsr_device: None,
+            pad_device: None,
+            serial_baud: None,
+        }
+    }
+}
+
+/// `[timings]`: the fleet link's periods, milliseconds. Defaults are [`AgentConfig::new`]'s.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TimingsSection {
+    pub status_period_ms: u64,
+    pub outbox_retry_ms: u64,
+    pub bundle_poll_ms: u64,
+    pub reconcile_timeout_ms: u64,
+    pub query_timeout_ms: u64,
+}
+
+impl Default for TimingsSection {
+    fn default() -> Self {
+        TimingsSection {
+            status_period_ms: 1000,
+            outbox_retry_ms: 500,
+            bundle_poll_ms: 5000,
+            reconcile_timeout_ms: 2000,
+            query_timeout_ms: 2000,
+        }
+    }
+}
+
+/// The whole settings tree of `swab-agent`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentSettings {
+    pub agent: CellSection,
+    pub zenoh: ZenohSettings,
+    pub hardware: HardwareSection,
+    pub safety: SafetyConfig,
+    pub timings: TimingsSection,
+    pub log: LogSettings,
+}
+
+impl Default for AgentSettings {
+    fn default() -> Self {
+        AgentSettings {
+            agent: CellSection::default(),
+            // The coordinator's default listener (a peer on loopback); deployments connect to a router.
+            zenoh: ZenohSettings { connect: vec!["tcp/127.0.0.1:7447".into()], ..Default::default() },
+            hardware: HardwareSection::default(),
+            safety: SafetyConfig::default(),
+            timings: TimingsSection::default(),
+            log: LogSettings::default(),
+        }
+    }
+}
+
+/// The hardware a cell runs on, with the drivers' configs.
+#[derive(Debug, Clone)]
+pub enum Hardware {
+    Sim { config: Option<PathBuf> },
+    Rtde { arm: RtdeConfig, fsr: SerialConfig, pad: SerialConfig },
+}
+
+/// Loaded and checked settings of `swab-agent`.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    layered: Layered<AgentSettings>,
+}
+
+impl Settings {
+    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-agent.toml`, then `SWAB__*`.
+    pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
+        let file = layered::config_file(BINARY, explicit)?;
+        Self::load_from(file.as_deref(), layered::process_env()?)
+    }
+
+    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
+    pub fn load_from(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, SettingsError> {
+        let s = Settings { layered: Layered::load(file, env)? };
+        s.validate()?;
+        Ok(s)
+    }
+
+    pub fn values(&self) -> &AgentSettings {
+        &self.layered.values
+    }
+
+    /// Where `key` (e.g. `safety.max_force_n`) came from.
+    pub fn origin(&self, key: &str) -> layered::Origin {
+        self.layered.origin(key)
+    }
+
+    fn validate(&self) -> Result<(), SettingsError> {
+        let v = &self.layered.values;
+        let l = &self.layered;
+        for (key, value) in [("agent.plant", &v.agent.plant), ("agent.cell", &v.agent.cell), ("agent.tool_type", &v.agent.tool_type)]
+        {
+            if value.is_empty() {
+                return Err(l.missing(key));
+            }
+            proto::validate_id("id", value).map_err(|e| l.bad(key, e.to_string()))?;
+        }
+        for (i, s) in v.agent.sites.iter().enumerate() {
+            proto::validate_id("site", s).map_err(|e| l.bad("agent.sites", format!("[{i}]: {e}")))?;
+        }
+        if v.agent.pinned_key.is_none() {
+            return Err(l.missing("agent.pinned_key"));
+        }
+        if v.agent.queue_capacity == 0 {
+            return Err(l.bad("agent.queue_capacity", "must be at least 1"));
+        }
+        let t = &v.timings;
+        for (key, ms) in [
+            ("timings.status_period_ms", t.status_period_ms),
+            ("timings.outbox_retry_ms", t.outbox_retry_ms),
+            ("timings.bundle_poll_ms", t.bundle_poll_ms),
+            ("timings.reconcile_timeout_ms", t.reconcile_timeout_ms),
+            ("timings.query_timeout_ms", t.query_timeout_ms),
+        ] {
+            if ms == 0 {
+                return Err(l.bad(key, "must be at least 1 ms"));
+            }
+        }
+        v.safety.validate().map_err(|e| {
+            let key = match &e {
+                SafetyConfigError::NotPositive { field, .. } | SafetyConfigError::ZeroCount { field } => {
+                    format!("safety.{field}")
+                }
+                SafetyConfigError::EmptyWorkspace { .. } => "safety.workspace_min_m".into(),
+            };
+            // The workspace is a pair of keys: name the one that was set, if either was.
+            let key = if key == "safety.workspace_min_m" && l.origin(&key) == layered::Origin::Default {
+                "safety.workspace_max_m".to_string()
+            } else {
+                key
+            };
+            l.bad(&key, e.to_string())
+        })?;
+        self.hardware()?;
+        v.zenoh.entries().map_err(|e| l.bad(e.key, e.detail))?;
+        Ok(())
+    }
+
+    /// The fleet link's config; reads and parses the pinned public key.
+    pub fn agent_config(&self) -> Result<AgentConfig, SettingsError> {
+        let v = &self.layered.values;
+        let key = "agent.pinned_key";
+        let path = v.agent.pinned_key.as_ref().ok_or_else(|| self.layered.missing(key))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| self.layered.bad(key, format!("cannot read {}: {e}", path.display())))?;
+        let pinned = parse_verifying_key(&text)
+            .map_err(|e| self.layered.bad(key, format!("{}: {e}", path.display())))?;
+        let mut c = AgentConfig::new(
+            &v.agent.plant,
+            &v.agent.cell,
+            &v.agent.tool_type,
+            v.agent.sites.clone(),
+            v.agent.state_dir.clone(),
+            pinned,
+        );
+        let ms = Duration::from_millis;
+        c.queue_capacity = v.agent.queue_capacity;
+        c.status_period = ms(v.timings.status_period_ms);
+        c.outbox_retry = ms(v.timings.outbox_retry_ms);
+        c.bundle_poll = ms(v.timings.bundle_poll_ms);
+        c.reconcile_timeout = ms(v.timings.reconcile_timeout_ms);
+        c.query_timeout = ms(v.timings.query_timeout_ms);
+        Ok(c)
+    }
+
+    /// The safety envelope (checked at load).
+    pub fn safety_config(&self) -> SafetyConfig {
+        self.layered.values.safety.clone()
+    }
+
+    /// The hardware and its drivers' configs.
+    pub fn hardware(&self) -> Result<Hardware, SettingsError> {
+        let h = &self.layered.values.hardware;
+        let l = &self.layered;
+        match h.mode {
+            HardwareMode::Sim => Ok(Hardware::Sim { config: h.sim_config.clone() }),
+            HardwareMode::Rtde => {
+                let need = |key: &str, v: &Option<String>| v.clone().ok_or_else(|| l.missing(key));
+                let addr: SocketAddr = need("hardware.rtde_address", &h.rtde_address)?
+                    .parse()
+                    .map_err(|e| l.bad("hardware.rtde_address", format!("not an IP:port address: {e}")))?;
+                let mut fsr = SerialConfig::fsr(need("hardware.fsr_device", &h.fsr_device)?);
+                let mut pad = SerialConfig::pad(need("hardware.pad_device", &h.pad_device)?);
+                if let Some(baud) = h.serial_baud {
+                    if baud == 0 {
+                        return Err(l.bad("hardware.serial_baud", "must be positive"));
+                    }
+                    fsr.baud = baud;
+                    pad.baud = baud;
+                }
+                Ok(Hardware::Rtde { arm: RtdeConfig::new(addr), fsr, pad })
+            }
+        }
+    }
+
+    /// The Zenoh session config: mode, endpoints, scouting (off by default), TLS when configured.
+    pub fn zenoh_config(&self) -> Result<zenoh::Config, SettingsError> {
+        zenoh_config(&self.layered, &self.layered.values.zenoh)
+    }
+
+    /// The effective settings, one key per line with its source.
+    pub fn render(&self) -> String {
+        self.layered.render()
+    }
+
+    /// `swab-agent config check`: every conversion (key files, Zenoh config), then the rendering.
+    pub fn check(&self) -> Result<String, SettingsError> {
+        self.agent_config()?;
+        self.zenoh_config()?;
+        Ok(self.render())
+    }
+}
+
+/// Builds a `zenoh::Config` from the `[zenoh]` section; zenoh's own refusal names the setting and source.
+pub(crate) fn zenoh_config<T: Serialize + serde::de::DeserializeOwned + Default>(
+    l: &Layered<T>,
+    z: &ZenohSettings,
+) -> Result<zenoh::Config, SettingsError> {
+    let mut c = zenoh::Config::default();
+    for e in z.entries().map_err(|e| l.bad(e.key, e.detail))? {
+        c.insert_json5(e.path, &e.json5)
+            .map_err(|err| l.bad(e.setting, format!("zenoh refuses {} = {}: {err}", e.path, e.json5)))?;
+    }
+    Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ed25519_dalek::SigningKey;
+    use swab_common::bundle::verifying_key_file_text;
+
+    fn with_key() -> (tempfile::TempDir, PathBuf) {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("bundle.pub");
+        std::fs::write(&p, verifying_key_file_text(&SigningKey::from_bytes(&[7; 32]).verifying_key())).unwrap();
+        (d, p)
+    }
+
+    fn env(key: &Path, extra: &[(&str, &str)]) -> Vec<(String, String)> {
+        let mut v = vec![
+            ("SWAB__AGENT__PLANT".to_string(), "p1".to_string()),
+            ("SWAB__AGENT__CELL".into(), "c1".into()),
+            ("SWAB__AGENT__TOOL_TYPE".into(), "sponge-std".into()),
+            ("SWAB__AGENT__PINNED_KEY".into(), key.display().to_string()),
+        ];
+        v.extend(extra.iter().map(|(k, x)| (k.to_string(), x.to_string())));
+        v
+    }
+
+    #[test]
+    fn timing_defaults_are_the_fleet_links() {
+        let (_d, key) = with_key();
+        let s = Settings::load_from(None, env(&key, &[])).unwrap();
+        let c = s.agent_config().unwrap();
+        let reference = AgentConfig::new("p1", "c1", "sponge-std", vec![], PathBuf::new(), c.pinned_key);
+        assert_eq!(
+            (c.status_period, c.outbox_retry, c.bundle_poll, c.reconcile_timeout, c.query_timeout, c.queue_capacity),
+            (
+                reference.status_period,
+                reference.outbox_retry,
+                reference.bundle_poll,
+                reference.reconcile_timeout,
+                reference.query_timeout,
+                reference.queue_capacity
+            )
+        );
+        assert_eq!(c.pinned_key, SigningKey::from_bytes(&[7; 32]).verifying_key());
+        assert_eq!(s.safety_config(), SafetyConfig::default());
+    }
+
+    #[test]
+    fn identity_safety_and_hardware_are_checked_naming_key_and_source() {
+        let (_d, key) = with_key();
+        let e = Settings::load_from(None, env(&key, &[("SWAB__AGENT__CELL", "_coord")])).unwrap_err();
+        assert!(
+            matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { var }, .. }
+                if key == "agent.cell" && var == "SWAB__AGENT__CELL"),
+            "{e}"
+        );
+        let e = Settings::load_from(None, env(&key, &[("SWAB__SAFETY__MAX_FORCE_N", "-3")])).unwrap_err();
+        assert!(matches!(&e, SettingsError::BadValue { key, .. } if key == "safety.max_force_n"), "{e}");
+        let e = Settings::load_from(None, env(&key, &[("SWAB__HARDWARE__MODE", "rtde")])).unwrap_err();
+        assert!(matches!(&e, SettingsError::Missing { key, .. } if key == "hardware.rtde_address"), "{e}");
+        let e = Settings::load_from(
+            None,
+            env(
+                &key,
+                &[
+                    ("SWAB__HARDWARE__MODE", "rtde"),
+                    ("SWAB__HARDWARE__RTDE_ADDRESS", "robot-7"),
+                    ("SWAB__HARDWARE__FSR_DEVICE", "/dev/ttyACM0"),
+                    ("SWAB__HARDWARE__PAD_DEVICE", "/dev/ttyACM1"),
+                ],
+            ),
+        )
+        .unwrap_err();
+        assert!(matches!(&e, SettingsError::BadValue { key, .. } if key == "hardware.rtde_address"), "{e}");
+        let no_plant: Vec<_> = env(&key, &[]).into_iter().filter(|(k, _)| k != "SWAB__AGENT__PLANT").collect();
+        let e = Settings::load_from(None, no_plant).unwrap_err();
+        assert_eq!(e, SettingsError::Missing { key: "agent.plant".into(), env_var: "SWAB__AGENT__PLANT".into() });
+    }
+
+    #[test]
+    fn rtde_hardware_gives_the_drivers_configs() {
+        let (_d, key) = with_key();
+        let s = Settings::load_from(
+            None,
+            env(
+                &key,
+                &[
+                    ("SWAB__HARDWARE__MODE", "rtde"),
+                    ("SWAB__HARDWARE__RTDE_ADDRESS", "192.0.2.10:30004"),
+                    ("SWAB__HARDWARE__FSR_DEVICE", "/dev/ttyACM0"),
+                    ("SWAB__HARDWARE__PAD_DEVICE", "/dev/ttyACM1"),
+                    ("SWAB__HARDWARE__SERIAL_BAUD", "460800"),
+                ],
+            ),
+        )
+        .unwrap();
+        match s.hardware().unwrap() {
+            Hardware::Rtde { arm, fsr, pad } => {
+                assert_eq!(arm.addr, "192.0.2.10:30004".parse().unwrap());
+                assert_eq!((fsr.path.as_str(), fsr.baud), ("/dev/ttyACM0", 460800));
+                assert_eq!((pad.path.as_str(), pad.baud), ("/dev/ttyACM1", 460800));
+            }
+            other => panic!("expected RTDE hardware, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_bad_pinned_key_file_is_named() {
+        let (d, _) = with_key();
+        let bad = d.path().join("bad.pub");
+        std::fs::write(&bad, "abcd\n").unwrap();
+        let s = Settings::load_from(None, env(&bad, &[])).unwrap();
+        let e = s.agent_config().unwrap_err();
+        assert!(matches!(&e, SettingsError::BadValue { key, detail, .. }
+            if key == "agent.pinned_key" && detail.contains("2 bytes")), "{e}");
+    }
+}

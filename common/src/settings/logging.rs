@@ -1,0 +1,173 @@
+//! Logging (tracing-subscriber) and progress bars (indicatif) for the binaries.
+//!
+//! [`init_logging`] installs a stderr subscriber whose filter is `RUST_LOG` when it is set (the ecosystem's
+//! developer override, e.g. `RUST_LOG=swab_agent=debug,zenoh=warn`), else the `[log] level` setting
+//! (default, file, or `SWAB__LOG__LEVEL`). [`Progress`] draws a bar on stderr only when stderr is a
+//! terminal, so services under systemd and CI logs stay quiet.
+
+use std::io::IsTerminal;
+use std::time::Duration;
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use tracing_subscriber::EnvFilter;
+
+/// How log lines look.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// Timestamp, level, target, fields.
+    Full,
+    /// Shorter lines for a terminal.
+    Compact,
+}
+
+/// The `[log]` section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogSettings {
+    /// An `EnvFilter` directive: a level (`info`) or per-target levels (`info,swab_agent::fleet=debug`).
+    pub level: String,
+    pub format: LogFormat,
+}
+
+impl Default for LogSettings {
+    fn default() -> Self {
+        LogSettings { level: "info".into(), format: LogFormat::Full }
+    }
+}
+
+/// Why logging could not start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LogError {
+    #[error("log filter {directive:?} from {from} is invalid: {detail}")]
+    BadFilter { directive: String, from: &'static str, detail: String },
+    #[error("a global tracing subscriber is already installed")]
+    AlreadyInstalled,
+}
+
+/// The filter [`init_logging`] uses: `rust_log` when set and non-empty, else `settings.level`; the second
+/// value names which one it was.
+pub fn log_filter(settings: &LogSettings, rust_log: Option<&str>) -> Result<(EnvFilter, &'static str), LogError> {
+    let (directive, from) = match rust_log.map(str::trim).filter(|s| !s.is_empty()) {
+        Some(r) => (r.to_string(), "RUST_LOG"),
+        None => (settings.level.trim().to_string(), "log.level"),
+    };
+    let filter = EnvFilter::builder()
+        .parse(&directive)
+        .map_err(|e| LogError::BadFilter { directive: directive.clone(), from, detail: e.to_string() })?;
+    Ok((filter, from))
+}
+
+/// Installs the global stderr subscriber; call once, early in `main`.
+pub fn init_logging(settings: &LogSettings) -> Result<(), LogError> {
+    let rust_log = std::env::var("RUST_LOG").ok();
+    let (filter, _) = log_filter(settings, rust_log.as_deref())?;
+    let ansi = std::io::stderr().is_terminal();
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    let r = match settings.format {
+        LogFormat::Full => builder.try_init(),
+        LogFormat::Compact => builder.compact().try_init(),
+    };
+    r.map_err(|_| LogError::AlreadyInstalled)
+}
+
+/// A progress bar for long work (identify, experiments, demo, report), drawn only on a terminal.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    bar: ProgressBar,
+}
+
+impl Progress {
+    /// A bar of `len` steps labelled `what`; hidden when stderr is not a terminal.
+    pub fn new(len: u64, what: &str) -> Self {
+        Self::for_terminal(len, what, std::io::stderr().is_terminal())
+    }
+
+    /// A spinner for work of unknown length; hidden when stderr is not a terminal.
+    pub fn spinner(what: &str) -> Self {
+        let p = Self::build(None, what, std::io::stderr().is_terminal());
+        p.bar.enable_steady_tick(Duration::from_millis(120));
+        p
+    }
+
+    /// [`Progress::new`] with the terminal test made by the caller.
+    pub fn for_terminal(len: u64, what: &str, terminal: bool) -> Self {
+        Self::build(Some(len), what, terminal)
+    }
+
+    fn build(len: Option<u64>, what: &str, terminal: bool) -> Self {
+        let target = if terminal { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() };
+        let bar = ProgressBar::with_draw_target(len, target);
+        let template = if len.is_some() {
+            "{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})"
+        } else {
+            "{prefix} {spinner} {msg} ({elapsed})"
+        };
+        // The templates are constants; a typo would show as indicatif's default style, never a panic.
+        if let Ok(style) = ProgressStyle::with_template(template) {
+            bar.set_style(style.progress_chars("=> "));
+        }
+        bar.set_prefix(what.to_string());
+        Progress { bar }
+    }
+
+    pub fn is_hidden(&self) -> bool {
+        self.bar.is_hidden()
+    }
+
+    pub fn inc(&self, n: u64) {
+        self.bar.inc(n);
+    }
+
+    pub fn position(&self) -> u64 {
+        self.bar.position()
+    }
+
+    pub fn set_message(&self, msg: impl Into<String>) {
+        self.bar.set_message(msg.into());
+    }
+
+    /// Runs `f` (e.g. a log line) with the bar cleared, so the two do not interleave.
+    pub fn suspend<R>(&self, f: impl FnOnce() -> R) -> R {
+        self.bar.suspend(f)
+    }
+
+    /// Leaves the finished bar on screen with `msg`.
+    pub fn finish(&self, msg: impl Into<String>) {
+        self.bar.finish_with_message(msg.into());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rust_log_wins_over_the_level_setting_and_bad_filters_are_named() {
+        let s = LogSettings { level: "warn".into(), ..Default::default() };
+        let (f, from) = log_filter(&s, None).unwrap();
+        assert_eq!((f.to_string().as_str(), from), ("warn", "log.level"));
+        let (f, from) = log_filter(&s, Some("swab_agent=debug")).unwrap();
+        assert_eq!((f.to_string().as_str(), from), ("swab_agent=debug", "RUST_LOG"));
+        let (_, from) = log_filter(&s, Some("  ")).unwrap();
+        assert_eq!(from, "log.level", "an empty RUST_LOG is unset");
+        let bad = LogSettings { level: "swab_agent=loud".into(), ..Default::default() };
+        match log_filter(&bad, None) {
+            Err(LogError::BadFilter { directive, from, .. }) => {
+                assert_eq!((directive.as_str(), from), ("swab_agent=loud", "log.level"))
+            }
+            other => panic!("expected a bad filter, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn progress_is_hidden_off_a_terminal_and_still_counts() {
+        let p = Progress::for_terminal(10, "identify", false);
+        assert!(p.is_hidden());
+        p.inc(3);
+        p.inc(4);
+        assert_eq!(p.position(), 7);
+        p.finish("done");
+    }
+}

@@ -1,0 +1,435 @@
+//! Layered settings for the binaries (`swab-agent`, `swab-coordinator`, `swabctl`), with the `config` crate.
+//!
+//! Three layers, later ones winning: the typed settings' built-in [`Default`], then one TOML file
+//! (`--config PATH`, else `/etc/swabfleet/<binary>.toml` when present, see [`config_file`]), then
+//! environment variables `SWAB__SECTION__KEY` (e.g. `SWAB__SAFETY__MAX_FORCE_N=20`,
+//! `SWAB__ZENOH__CONNECT=tls/router:7447,tls/backup:7447`; lists are comma-separated).
+//!
+//! Unknown keys are refused by walking each layer against the schema (the serialised defaults) ourselves,
+//! naming the key and where it came from (file path, or environment variable): `config` alone would
+//! silently ignore them. Bad values are refused with the key and its source; [`Layered::render`] prints
+//! the effective value of every key with its source, for `config check`.
+//!
+//! This is the one module of the crate that touches the file system and the environment (at start-up, to
+//! read settings); everything else stays free of I/O.
+
+pub mod logging;
+pub mod net;
+
+use std::collections::BTreeMap;
+use std::ffi::OsString;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use config::{Config, FileFormat, Source, Value, ValueKind};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+pub use logging::{LogError, LogFormat, LogSettings, Progress};
+pub use net::{TlsSettings, ZenohEntry, ZenohMode, ZenohSettings};
+
+/// The environment prefix: `SWAB__SECTION__KEY`.
+pub const ENV_PREFIX: &str = "SWAB__";
+/// Separator between the sections of an environment variable's name.
+pub const ENV_SEPARATOR: &str = "__";
+/// Where a binary's settings file lives when `--config` is not given.
+pub const SYSTEM_DIR: &str = "/etc/swabfleet";
+
+/// Where a setting's value came from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Origin {
+    Default,
+    File { path: PathBuf },
+    Env { var: String },
+}
+
+impl fmt::Display for Origin {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Origin::Default => write!(f, "the built-in default"),
+            Origin::File { path } => write!(f, "file {}", path.display()),
+            Origin::Env { var } => write!(f, "environment variable {var}"),
+        }
+    }
+}
+
+/// Why settings were refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SettingsError {
+    #[error("cannot read settings file {path}: {detail}")]
+    Read { path: PathBuf, detail: String },
+    #[error("settings file {path} is not valid TOML: {detail}")]
+    Parse { path: PathBuf, detail: String },
+    #[error("unknown setting `{key}` in {origin} (known keys here: {known})")]
+    UnknownKey { key: String, origin: Origin, known: String },
+    #[error("bad value for `{key}` from {origin}: {detail}")]
+    BadValue { key: String, origin: Origin, detail: String },
+    #[error("`{key}` is required: set it in the settings file or with {env_var}")]
+    Missing { key: String, env_var: String },
+    #[error("environment variable {var} is not valid UTF-8")]
+    NonUnicodeEnv { var: String },
+    #[error("logging: {0}")]
+    Log(#[from] LogError),
+}
+
+/// The environment variable that sets `key`, e.g. `safety.max_force_n` -> `SWAB__SAFETY__MAX_FORCE_N`.
+pub fn env_var_for(key: &str) -> String {
+    format!("{ENV_PREFIX}{}", key.replace('.', ENV_SEPARATOR).to_uppercase())
+}
+
+/// The settings file of `binary`: `explicit` (`--config`, which must exist), else
+/// `/etc/swabfleet/<binary>.toml` when it exists, else none.
+pub fn config_file(binary: &str, explicit: Option<&Path>) -> Result<Option<PathBuf>, SettingsError> {
+    config_file_in(Path::new(SYSTEM_DIR), binary, explicit)
+}
+
+/// [`config_file`] with another system directory (tests, packaging).
+pub fn config_file_in(
+    system_dir: &Path,
+    binary: &str,
+    explicit: Option<&Path>,
+) -> Result<Option<PathBuf>, SettingsError> {
+    if let Some(p) = explicit {
+        if !p.is_file() {
+            return Err(SettingsError::Read {
+                path: p.to_path_buf(),
+                detail: "no such file (given with --config)".into(),
+            });
+        }
+        return Ok(Some(p.to_path_buf()));
+    }
+    let p = system_dir.join(format!("{binary}.toml"));
+    Ok(p.is_file().then_some(p))
+}
+
+/// The process environment's `SWAB__*` variables; a non-UTF-8 one is an error, others are ignored.
+pub fn process_env() -> Result<Vec<(String, String)>, SettingsError> {
+    let mut out = Vec::new();
+    for (k, v) in std::env::vars_os() {
+        let Some(k) = k.to_str().map(str::to_string) else { continue };
+        if !k.to_ascii_uppercase().starts_with(ENV_PREFIX) {
+            continue;
+        }
+        let v = v.into_string().map_err(|_: OsString| SettingsError::NonUnicodeEnv { var: k.clone() })?;
+        out.push((k, v));
+    }
+    Ok(out)
+}
+
+/// The schema: every leaf key of the serialised defaults (`section.key`), with whether it is a list.
+/// `None` defaults serialise as `null` and stay leaves, so optional settings are known keys too.
+#[derive(Debug, Clone)]
+struct Schema {
+    root: serde_json::Map<String, serde_json::Value>,
+}
+
+enum Node<'a> {
+    Table(&'a serde_json::Map<String, serde_json::Value>),
+    Leaf { list: bool },
+}
+
+impl Schema {
+    fn of<T: Serialize>(defaults: &T) -> Self {
+        match serde_json::to_value(defaults) {
+            Ok(serde_json::Value::Object(root)) => Schema { root },
+            // Settings types are structs of sections; anything else is a programming error caught by tests.
+            _ => Schema { root: serde_json::Map::new() },
+        }
+    }
+
+    fn lookup(&self, key: &str) -> Option<Node<'_>> {
+        let mut table = &self.root;
+        let parts: Vec<&str> = key.split('.').collect();
+        for (i, part) in parts.iter().enumerate() {
+            match table.get(*part)? {
+                serde_json::Value::Object(t) => {
+                    if i + 1 == parts.len() {
+                        return Some(Node::Table(t));
+                    }
+                    table = t;
+                }
+                v if i + 1 == parts.len() => return Some(Node::Leaf { list: v.is_array() }),
+                _ => return None,
+            }
+        }
+        Some(Node::Table(table))
+    }
+
+    /// The known keys of the table holding `key` (for error messages).
+    fn known_near(&self, key: &str) -> String {
+        let parent = key.rsplit_once('.').map(|(p, _)| p).unwrap_or("");
+        let table = if parent.is_empty() {
+            Some(&self.root)
+        } else {
+            match self.lookup(parent) {
+                Some(Node::Table(t)) => Some(t),
+                _ => None,
+            }
+        };
+        let table = table.unwrap_or(&self.root);
+        let names: Vec<String> = table
+            .keys()
+            .map(|k| if parent.is_empty() { k.clone() } else { format!("{parent}.{k}") })
+            .collect();
+        names.join(", ")
+    }
+
+    fn leaves(&self) -> Vec<String> {
+        fn walk(prefix: &str, t: &serde_json::Map<String, serde_json::Value>, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                match v {
+                    serde_json::Value::Object(inner) => walk(&key, inner, out),
+                    _ => out.push(key),
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk("", &self.root, &mut out);
+        out
+    }
+}
+
+/// The environment layer as a `config` source: values keep the variable's name as their origin.
+#[derive(Debug, Clone)]
+struct EnvLayer {
+    entries: Vec<(String, String, ValueKind)>,
+}
+
+impl Source for EnvLayer {
+    fn clone_into_box(&self) -> Box<dyn Source + Send + Sync> {
+        Box::new(self.clone())
+    }
+
+    fn collect(&self) -> Result<config::Map<String, Value>, config::ConfigError> {
+        Ok(self
+            .entries
+            .iter()
+            .map(|(key, var, kind)| (key.clone(), Value::new(Some(&env_origin(var)), kind.clone())))
+            .collect())
+    }
+}
+
+fn env_origin(var: &str) -> String {
+    format!("environment variable {var}")
+}
+
+/// Loaded, typed settings with the origin of every key.
+#[derive(Debug, Clone)]
+pub struct Layered<T> {
+    pub values: T,
+    origins: BTreeMap<String, Origin>,
+    file: Option<PathBuf>,
+}
+
+impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
+    /// Defaults, then `file` (TOML), then the `SWAB__*` entries of `env`.
+    pub fn load(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, SettingsError> {
+        let defaults = T::default();
+        let schema = Schema::of(&defaults);
+        let mut origins: BTreeMap<String, Origin> =
+            schema.leaves().into_iter().map(|k| (k, Origin::Default)).collect();
+        let default_source = Config::try_from(&defaults).map_err(|e| SettingsError::BadValue {
+            key: "(defaults)".into(),
+            origin: Origin::Default,
+            detail: e.to_string(),
+        })?;
+        let mut builder = Config::builder().add_source(default_source);
+
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| SettingsError::Read { path: path.to_path_buf(), detail: e.to_string() })?;
+            let source = config::File::from_str(&text, FileFormat::Toml);
+            let table = source
+                .collect()
+                .map_err(|e| SettingsError::Parse { path: path.to_path_buf(), detail: e.to_string() })?;
+            let origin = Origin::File { path: path.to_path_buf() };
+            let mut keys = Vec::new();
+            check_file_table(&schema, "", &table, &origin, &mut keys)?;
+            for k in keys {
+                origins.insert(k, origin.clone());
+            }
+            // Re-tag the file's values with the path so `config`'s own errors name it too.
+            builder = builder.add_source(FileLayer { values: table, origin: path.display().to_string() });
+        }
+
+        let mut entries = Vec::new();
+        for (var, raw) in env {
+            if !var.to_ascii_uppercase().starts_with(ENV_PREFIX) {
+                continue;
+            }
+            let key = var[ENV_PREFIX.len()..].to_ascii_lowercase().replace(ENV_SEPARATOR, ".");
+            let origin = Origin::Env { var: var.clone() };
+            let list = match schema.lookup(&key) {
+                Some(Node::Leaf { list }) if !key.is_empty() => list,
+                _ => {
+                    return Err(SettingsError::UnknownKey {
+                        known: schema.known_near(&key),
+                        key,
+                        origin,
+                    })
+                }
+            };
+            let kind = if list {
+                let items: Vec<Value> = raw
+                    .split(',')
+                    .map(str::trim)
+                    .filter(|s| !s.is_empty())
+                    .map(|s| Value::new(Some(&env_origin(&var)), ValueKind::String(s.to_string())))
+                    .collect();
+                ValueKind::Array(items)
+            } else {
+                // Kept as text: `config` converts it to the field's type, so "007" stays "007" for a string.
+                ValueKind::String(raw)
+            };
+            origins.insert(key.clone(), origin);
+            entries.push((key, var, kind));
+        }
+        builder = builder.add_source(EnvLayer { entries });
+
+        let merged = builder.build().map_err(|e| config_error(e, &origins))?;
+        let values: T = merged.try_deserialize().map_err(|e| config_error(e, &origins))?;
+        Ok(Layered { values, origins, file: file.map(Path::to_path_buf) })
+    }
+
+    /// Where `key` came from (the default for keys outside the schema).
+    pub fn origin(&self, key: &str) -> Origin {
+        self.origins.get(key).cloned().unwrap_or(Origin::Default)
+    }
+
+    /// The settings file that was read, if any.
+    pub fn file(&self) -> Option<&Path> {
+        self.file.as_deref()
+    }
+
+    /// A bad-value error for `key`, naming where its value came from.
+    pub fn bad(&self, key: &str, detail: impl Into<String>) -> SettingsError {
+        SettingsError::BadValue { key: key.into(), origin: self.origin(key), detail: detail.into() }
+    }
+
+    /// A missing-value error for `key`.
+    pub fn missing(&self, key: &str) -> SettingsError {
+        SettingsError::Missing { key: key.into(), env_var: env_var_for(key) }
+    }
+
+    /// The effective configuration: one `key = value  # source` line per key, TOML-like.
+    pub fn render(&self) -> String {
+        let mut out = String::new();
+        match &self.file {
+            Some(p) => out.push_str(&format!("# effective settings; file: {}\n", p.display())),
+            None => out.push_str("# effective settings; no settings file\n"),
+        }
+        let json = serde_json::to_value(&self.values).unwrap_or_default();
+        let mut rows = Vec::new();
+        for key in self.origins.keys() {
+            let mut v = &json;
+            for part in key.split('.') {
+                v = &v[part];
+            }
+            let shown = if v.is_null() { "<unset>".to_string() } else { v.to_string() };
+            rows.push((format!("{key} = {shown}"), self.origin(key)));
+        }
+        let width = rows.iter().map(|(l, _)| l.len()).max().unwrap_or(0);
+        for (line, origin) in rows {
+            out.push_str(&format!("{line:width$}  # {origin}\n"));
+        }
+        out
+    }
+}
+
+/// The file layer as a `config` source, with the file's path as every value's origin.
+#[derive(Debug, Clone)]
+struct FileLayer {
+    values: config::Map<String, Value>,
+    origin: String,
+}
+
+impl Source for FileLayer {
+    fn clone_into_box(&self) -> Box<dyn Source + Send + Sync> {
+        Box::new(self.clone())
+    }
+
+    fn collect(&self) -> Result<config::Map<String, Value>, config::ConfigError> {
+        fn retag(v: &Value, origin: &String) -> Value {
+            let kind = match &v.kind {
+                ValueKind::Table(t) => {
+                    ValueKind::Table(t.iter().map(|(k, v)| (k.clone(), retag(v, origin))).collect())
+                }
+                ValueKind::Array(a) => ValueKind::Array(a.iter().map(|v| retag(v, origin)).collect()),
+                other => other.clone(),
+            };
+            Value::new(Some(origin), kind)
+        }
+        Ok(self.values.iter().map(|(k, v)| (k.clone(), retag(v, &self.origin))).collect())
+    }
+}
+
+/// Walks a file's table against the schema: unknown keys and tables where a value belongs are refused.
+fn check_file_table(
+    schema: &Schema,
+    prefix: &str,
+    table: &config::Map<String, Value>,
+    origin: &Origin,
+    leaves: &mut Vec<String>,
+) -> Result<(), SettingsError> {
+    for (k, v) in table {
+        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+        match (schema.lookup(&key), &v.kind) {
+            (None, _) => {
+                return Err(SettingsError::UnknownKey {
+                    known: schema.known_near(&key),
+                    key,
+                    origin: origin.clone(),
+                })
+            }
+            (Some(Node::Table(_)), ValueKind::Table(inner)) => {
+                check_file_table(schema, &key, inner, origin, leaves)?
+            }
+            (Some(Node::Table(_)), _) => {
+                return Err(SettingsError::BadValue {
+                    key,
+                    origin: origin.clone(),
+                    detail: "is a section: expected a table, not a value".into(),
+                })
+            }
+            (Some(Node::Leaf { .. }), ValueKind::Table(_)) => {
+                return Err(SettingsError::BadValue {
+                    key,
+                    origin: origin.clone(),
+                    detail: "expected a value, not a table".into(),
+                })
+            }
+            (Some(Node::Leaf { .. }), _) => leaves.push(key),
+        }
+    }
+    Ok(())
+}
+
+/// Maps a `config` error to ours, naming the key and where its value came from.
+fn config_error(e: config::ConfigError, origins: &BTreeMap<String, Origin>) -> SettingsError {
+    use config::ConfigError as E;
+    let origin_of = |key: &str| origins.get(key).cloned().unwrap_or(Origin::Default);
+    match e {
+        E::Type { key: Some(key), unexpected, expected, .. } => SettingsError::BadValue {
+            origin: origin_of(&key),
+            detail: format!("found {unexpected}, expected {expected}"),
+            key,
+        },
+        E::At { error, key: Some(key), .. } => SettingsError::BadValue {
+            origin: origin_of(&key),
+            detail: match *error {
+                E::Type { unexpected, expected, .. } => format!("found {unexpected}, expected {expected}"),
+                other => other.to_string(),
+            },
+            key,
+        },
+        E::NotFound(key) => SettingsError::Missing { env_var: env_var_for(&key), key },
+        other => SettingsError::BadValue { key: "(unknown)".into(), origin: Origin::Default, detail: other.to_string() },
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,93 @@
+#!/usr/bin/env bash
+# Development PKI for a Swabfleet deployment (NOT for production: keys are unencrypted).
+#
+#   deploy/dev-ca.sh OUTDIR [PLANT:CELL ...]       (default cells: plant-a:cell-1 plant-a:cell-2)
+#
+# Makes, in OUTDIR (reusing an existing ca.pem/ca.key, so cells can be added later):
+#   ca.pem, ca.key                        the development CA (ECDSA P-256, 10 years)
+#   plant-router.{pem,key}                plant zenohd: server cert (SAN localhost, 127.0.0.1, plant-router)
+#                                         and client cert towards the enterprise router, CN router:plant
+#   enterprise-router.{pem,key}           enterprise zenohd, CN router:enterprise
+#   coordinator.{pem,key}                 CN coordinator: the only subject the ACLs let put bundles
+#   operator.{pem,key}                    CN operator: swabctl
+#   cell-<plant>-<cell>.{pem,key}         CN cell:<plant>:<cell>: the ACLs let it put only on swab/<plant>/<cell>/**
+#   bundle-signing.key, bundle-signing.pub  the ed25519 bundle-signing pair, as the code reads it:
+#                                         32-byte secret seed / public key in hex (common::bundle key files)
+# The routers' ACLs (deploy/zenohd/*.json5) name clients by these common names.
+set -euo pipefail
+
+if [[ $# -lt 1 ]]; then
+    echo "usage: $0 OUTDIR [PLANT:CELL ...]" >&2
+    exit 2
+fi
+out=$1
+shift
+cells=("$@")
+if [[ ${#cells[@]} -eq 0 ]]; then
+    cells=(plant-a:cell-1 plant-a:cell-2)
+fi
+# Identifiers as the wire allows them (common::proto::validate_id).
+id_re='^[A-Za-z0-9.-][A-Za-z0-9_.-]{0,63}$'
+for pc in "${cells[@]}"; do
+    plant=${pc%%:*}
+    cell=${pc#*:}
+    if [[ "$pc" != *:* || ! "$plant" =~ $id_re || ! "$cell" =~ $id_re ]]; then
+        echo "bad PLANT:CELL '$pc': ids are 1-64 of [A-Za-z0-9_.-], not starting with '_'" >&2
+        exit 2
+    fi
+done
+
+command -v openssl >/dev/null || { echo "openssl is required" >&2; exit 1; }
+mkdir -p "$out"
+cd "$out"
+umask 077
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+
+if [[ ! -f ca.key || ! -f ca.pem ]]; then
+    openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out ca.key 2>/dev/null
+    cat >"$tmp/ca.ext" <<EXT
+basicConstraints = critical, CA:TRUE, pathlen:0
+keyUsage = critical, keyCertSign, cRLSign
+subjectKeyIdentifier = hash
+EXT
+    openssl req -new -x509 -key ca.key -out ca.pem -days 3650 -subj "/O=Swabfleet dev/CN=Swabfleet dev CA" \
+        -extensions v3_ca -config <(printf '[req]\ndistinguished_name=dn\n[dn]\n[v3_ca]\n'; cat "$tmp/ca.ext")
+fi
+
+# leaf NAME CN [SAN]: NAME.key (PKCS#8 PEM) and NAME.pem signed by the CA, usable as TLS server and client.
+leaf() {
+    local name=$1 cn=$2 san=${3:-}
+    openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$name.key" 2>/dev/null
+    openssl req -new -key "$name.key" -out "$tmp/$name.csr" -subj "/O=Swabfleet dev/CN=$cn"
+    {
+        echo "basicConstraints = critical, CA:FALSE"
+        echo "keyUsage = critical, digitalSignature, keyEncipherment"
+        echo "extendedKeyUsage = serverAuth, clientAuth"
+        echo "authorityKeyIdentifier = keyid"
+        [[ -n "$san" ]] && echo "subjectAltName = $san"
+    } >"$tmp/$name.ext"
+    openssl x509 -req -in "$tmp/$name.csr" -CA ca.pem -CAkey ca.key -CAcreateserial -out "$name.pem" \
+        -days 825 -sha256 -extfile "$tmp/$name.ext" 2>/dev/null
+}
+
+leaf plant-router "router:plant" "DNS:localhost, DNS:plant-router, IP:127.0.0.1, IP:::1"
+leaf enterprise-router "router:enterprise" "DNS:localhost, DNS:enterprise-router, IP:127.0.0.1, IP:::1"
+leaf coordinator "coordinator"
+leaf operator "operator"
+for pc in "${cells[@]}"; do
+    leaf "cell-${pc%%:*}-${pc#*:}" "cell:${pc%%:*}:${pc#*:}"
+done
+
+# The bundle-signing pair: the last 32 bytes of the PKCS#8 (private) and SPKI (public) DER encodings of an
+# ed25519 key are the raw seed and public key.
+if [[ ! -f bundle-signing.key ]]; then
+    openssl genpkey -algorithm ed25519 -out "$tmp/bundle.pem"
+    seed=$(openssl pkey -in "$tmp/bundle.pem" -outform DER | tail -c 32 | od -An -v -tx1 | tr -d ' \n')
+    pub=$(openssl pkey -in "$tmp/bundle.pem" -pubout -outform DER | tail -c 32 | od -An -v -tx1 | tr -d ' \n')
+    printf '# swabfleet ed25519 signing key (secret seed, hex), made by dev-ca.sh\n%s\n' "$seed" >bundle-signing.key
+    printf '# swabfleet ed25519 public key (hex), made by dev-ca.sh\n%s\n' "$pub" >bundle-signing.pub
+fi
+chmod 644 ./*.pem bundle-signing.pub
+rm -f ca.srl
+echo "development PKI in $(pwd): CA, routers, coordinator, operator, ${#cells[@]} cell(s), bundle-signing pair"

@@ -1,0 +1,254 @@
+//! A real `zenohd` with the shipped plant-router config (deploy/zenohd/plant-router.json5: mutual TLS +
+//! ACL) on loopback, certificates made by deploy/dev-ca.sh at test time; the coordinator and two agents are
+//! TLS clients of it, configured from the shipped example settings (deploy/config/*.toml) with environment
+//! overrides. A small round goes through the router, and the ACL refuses a cell that puts a bundle
+//! announcement or another cell's result, while the coordinator's own put goes through.
+//!
+//! Skips, loudly, only when zenohd is not installed and SWAB_REQUIRE_ZENOHD is unset (.ci/run sets it).
+
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use swab_agent::settings::Settings as AgentSettings;
+use swab_common::bundle::parse_signing_key;
+use swab_common::proto::{self, Channel};
+use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
+use swab_tests::{bundle, free_port, site, within, Agent, AgentSpec, Client, Coordinator, STEP};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+}
+
+/// zenohd on PATH or in cargo's bin directory.
+fn find_zenohd() -> Option<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect()).unwrap_or_default();
+    if let Some(home) = std::env::var_os("CARGO_HOME") {
+        dirs.push(PathBuf::from(home).join("bin"));
+    }
+    if let Some(home) = std::env::var_os("HOME") {
+        dirs.push(PathBuf::from(home).join(".cargo/bin"));
+    }
+    dirs.into_iter().map(|d| d.join("zenohd")).find(|p| p.is_file())
+}
+
+/// The zenohd child, killed (by its own handle) and reaped on drop.
+struct Router {
+    child: Child,
+    log: PathBuf,
+}
+
+impl Router {
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Router {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start_router(zenohd: &Path, pki: &Path, port: u16, log: PathBuf) -> Router {
+    let pem = |name: &str| pki.join(name).display().to_string();
+    let cfg = |k: &str, v: String| format!("{k}:{v}");
+    let quoted = |s: String| format!("{s:?}");
+    let out = std::fs::File::create(&log).expect("router log");
+    let err = out.try_clone().expect("router log");
+    let child = Command::new(zenohd)
+        .arg("--config")
+        .arg(repo().join("deploy/zenohd/plant-router.json5"))
+        // Only the endpoints and file paths are changed; the ACL and TLS settings are the shipped ones.
+        .arg(format!("--cfg={}", cfg("listen/endpoints", format!("[\"tls/127.0.0.1:{port}\"]"))))
+        .arg(format!("--cfg={}", cfg("connect/endpoints", "[]".into())))
+        .arg(format!("--cfg={}", cfg("transport/link/tls/root_ca_certificate", quoted(pem("ca.pem")))))
+        .arg(format!("--cfg={}", cfg("transport/link/tls/listen_certificate", quoted(pem("plant-router.pem")))))
+        .arg(format!("--cfg={}", cfg("transport/link/tls/listen_private_key", quoted(pem("plant-router.key")))))
+        .arg(format!("--cfg={}", cfg("transport/link/tls/connect_certificate", quoted(pem("plant-router.pem")))))
+        .arg(format!("--cfg={}", cfg("transport/link/tls/connect_private_key", quoted(pem("plant-router.key")))))
+        .env("RUST_LOG", "zenoh=info")
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err)
+        .spawn()
+        .expect("spawn zenohd");
+    let mut router = Router { child, log };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if TcpStream::connect(("127.0.0.1", port)).is_ok() {
+            return router;
+        }
+        if let Ok(Some(status)) = router.child.try_wait() {
+            panic!("zenohd exited with {status} before listening:\n{}", router.log_text());
+        }
+        assert!(Instant::now() < deadline, "zenohd did not listen on {port} within 30 s:\n{}", router.log_text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn tls_env(pki: &Path, port: u16, who: &str) -> Vec<(String, String)> {
+    let p = |n: &str| pki.join(n).display().to_string();
+    vec![
+        ("SWAB__ZENOH__CONNECT".into(), format!("tls/127.0.0.1:{port}")),
+        ("SWAB__ZENOH__TLS__ROOT_CA".into(), p("ca.pem")),
+        ("SWAB__ZENOH__TLS__CERT".into(), p(&format!("{who}.pem"))),
+        ("SWAB__ZENOH__TLS__KEY".into(), p(&format!("{who}.key"))),
+    ]
+}
+
+async fn open(cfg: zenoh::Config, what: &str) -> zenoh::Session {
+    within(STEP, what, zenoh::open(cfg)).await.unwrap_or_else(|e| panic!("{what}: {e}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a_bundle() {
+    let Some(zenohd) = find_zenohd() else {
+        if std::env::var_os("SWAB_REQUIRE_ZENOHD").is_some() {
+            panic!("SWAB_REQUIRE_ZENOHD is set but zenohd is not installed (PATH, $CARGO_HOME/bin, ~/.cargo/bin)");
+        }
+        eprintln!("\n!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!");
+        eprintln!("!!! SKIPPED: zenohd is not installed; the deployment test did NOT run.          !!!");
+        eprintln!("!!! Install it: cargo install zenohd --locked --version <zenoh in Cargo.lock>   !!!");
+        eprintln!("!!! or run .ci/run, which installs it and sets SWAB_REQUIRE_ZENOHD=1.            !!!");
+        eprintln!("!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!\n");
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let pki = dir.path().join("pki");
+    let status = Command::new("bash")
+        .arg(repo().join("deploy/dev-ca.sh"))
+        .arg(&pki)
+        .args(["plant-a:cell-1", "plant-a:cell-2"])
+        .status()
+        .expect("run dev-ca.sh");
+    assert!(status.success(), "dev-ca.sh failed: {status}");
+
+    let port = free_port();
+    let router = start_router(&zenohd, &pki, port, dir.path().join("zenohd.log"));
+
+    // The coordinator, from the shipped example settings; the keys are the script's ed25519 pair.
+    let mut env = tls_env(&pki, port, "coordinator");
+    env.push(("SWAB__COORDINATOR__SIGNING_KEY".into(), pki.join("bundle-signing.key").display().to_string()));
+    env.push(("SWAB__COORDINATOR__PUBLISH_KEY".into(), pki.join("bundle-signing.pub").display().to_string()));
+    env.push(("SWAB__TIMINGS__DISPATCH_PERIOD_MS".into(), "200".into()));
+    env.push(("SWAB__TIMINGS__LIVENESS_GRACE_MS".into(), "1000".into()));
+    let coord_settings =
+        CoordSettings::load_from(Some(&repo().join("deploy/config/swab-coordinator.toml")), env).expect("coordinator settings");
+    let coord_cfg = coord_settings.coordinator_config().expect("coordinator config");
+    let coord_session = open(coord_settings.zenoh_config().expect("zenoh config"), "coordinator session").await;
+    let coordinator = Coordinator::start_on(coord_session, &dir.path().join("coord.db"), coord_cfg).await;
+
+    // Two agents from the shipped example, each with its own certificate, state and identity.
+    let mut agents = Vec::new();
+    for cell in ["cell-1", "cell-2"] {
+        let mut env = tls_env(&pki, port, &format!("cell-plant-a-{cell}"));
+        let state = dir.path().join(cell);
+        env.extend([
+            ("SWAB__AGENT__CELL".to_string(), cell.to_string()),
+            ("SWAB__AGENT__STATE_DIR".into(), state.display().to_string()),
+            ("SWAB__AGENT__PINNED_KEY".into(), pki.join("bundle-signing.pub").display().to_string()),
+            ("SWAB__HARDWARE__MODE".into(), "sim".into()),
+            ("SWAB__TIMINGS__STATUS_PERIOD_MS".into(), "300".into()),
+            ("SWAB__TIMINGS__OUTBOX_RETRY_MS".into(), "300".into()),
+            ("SWAB__TIMINGS__BUNDLE_POLL_MS".into(), "1000".into()),
+            ("SWAB__TIMINGS__RECONCILE_TIMEOUT_MS".into(), "1000".into()),
+            ("SWAB__TIMINGS__QUERY_TIMEOUT_MS".into(), "1000".into()),
+        ]);
+        let s = AgentSettings::load_from(Some(&repo().join("deploy/config/swab-agent.toml")), env).expect("agent settings");
+        let cfg = s.agent_config().expect("agent config");
+        assert_eq!((cfg.plant.as_str(), cfg.cell.as_str()), ("plant-a", cell));
+        let session = open(s.zenoh_config().expect("zenoh config"), "agent session").await;
+        agents.push(Agent::start_on(session, cfg, Duration::from_millis(100)).await);
+    }
+
+    // swabctl's identity: the operator certificate.
+    let ctl = SwabctlSettings::load_from(Some(&repo().join("deploy/config/swabctl.toml")), tls_env(&pki, port, "operator"))
+        .expect("swabctl settings");
+    let client = Client::on(open(ctl.zenoh_config().expect("zenoh config"), "operator session").await);
+
+    let both_live = |s: &swab_common::proto::FleetStatus| {
+        s.cells.iter().filter(|c| c.plant == "plant-a" && c.live && c.last_status.is_some()).count() == 2
+    };
+    client.wait_status("both cells live through zenohd", Duration::from_secs(20), both_live).await;
+
+    // A bundle signed with the script's key goes out through the router (announce + current queryable).
+    let key_text = std::fs::read_to_string(pki.join("bundle-signing.key")).expect("signing key");
+    let key = parse_signing_key(&key_text).expect("dev-ca.sh writes the key format the code reads");
+    client.roll_out(&bundle(1, [[0.5, 0.1], [0.0, 0.4]], &key)).await.expect("roll out v1");
+    client
+        .wait_status("both cells on bundle v1", Duration::from_secs(20), |s| {
+            s.cells
+                .iter()
+                .filter(|c| c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).map(|b| b.version) == Some(1))
+                .count()
+                == 2
+        })
+        .await;
+
+    // A small round: two sites, both cells can reach both.
+    let sites = vec![site("line1-conveyor"), site("line1-slicer")];
+    let reply = client.dispatch("r-zenohd", vec![("plant-a".into(), sites)]).await.expect("dispatch");
+    assert_eq!(reply.tasks.len(), 2);
+    let results = client.wait_results("r-zenohd", 2, Duration::from_secs(30)).await;
+    assert_eq!(results.results.len(), 2, "both swabs reported through the router");
+    let executed: usize = agents.iter().map(|a| a.executed.load(std::sync::atomic::Ordering::SeqCst)).sum();
+    assert_eq!(executed, 2, "each task ran once");
+
+    // The ACL. An observer with the coordinator's certificate watches everything under swab/**.
+    let observer = open(coord_settings.zenoh_config().expect("zenoh config"), "observer session").await;
+    let seen = within(STEP, "observer subscriber", observer.declare_subscriber("swab/**")).await.expect("subscribe");
+    tokio::time::sleep(Duration::from_millis(500)).await; // let the subscription reach the router
+
+    let rogue = &agents[0].session; // cell-1's own session, with cell-1's certificate
+    let forged_bundle = proto::bundle_announce_key(swab_tests::TOOL);
+    let forged_other_cell = proto::cell_key("plant-a", "cell-2", Channel::Result);
+    let sentinel = proto::cell_key("plant-a", "cell-1", Channel::Telemetry);
+    within(STEP, "forged bundle put", rogue.put(&forged_bundle, "{\"forged\":true}")).await.expect("put is sent");
+    within(STEP, "forged result put", rogue.put(&forged_other_cell, "{\"forged\":true}")).await.expect("put is sent");
+    // Same session, same link, same priority: the router handles these in order, so once the sentinel is
+    // delivered, a forged put that the router had let through would already have been delivered before it.
+    within(STEP, "sentinel put", rogue.put(&sentinel, "{\"sentinel\":true}")).await.expect("put is sent");
+    let probe = "swab/_bundles/acl-probe/announce";
+    within(STEP, "coordinator put", coordinator.session.put(probe, "{\"probe\":true}")).await.expect("put is sent");
+
+    let (mut got_sentinel, mut got_probe, mut forged) = (false, false, Vec::new());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !(got_sentinel && got_probe) && Instant::now() < deadline {
+        let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(200), seen.recv_async()).await else { continue };
+        let key = s.key_expr().as_str().to_string();
+        let body = String::from_utf8_lossy(&s.payload().to_bytes()).to_string();
+        if body.contains("forged") {
+            forged.push(key.clone());
+        }
+        got_sentinel |= key == sentinel && body.contains("sentinel");
+        got_probe |= key == probe;
+    }
+    // A little more time for anything out of order.
+    let extra = Instant::now() + Duration::from_millis(500);
+    while Instant::now() < extra {
+        if let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(100), seen.recv_async()).await {
+            if String::from_utf8_lossy(&s.payload().to_bytes()).contains("forged") {
+                forged.push(s.key_expr().as_str().to_string());
+            }
+        }
+    }
+    assert!(got_sentinel, "cell-1's put on its own key went through the router\n{}", router.log_text());
+    assert!(got_probe, "the coordinator's put on a bundle key went through the router");
+    assert!(forged.is_empty(), "the ACL let a cell's forged puts through: {forged:?}");
+
+    // The fleet still works after the refused puts: the agents kept their bundle and their results.
+    let s = client.status().await.expect("status");
+    assert!(both_live(&s));
+
+    drop(seen);
+    within(STEP, "observer close", observer.close()).await.expect("close");
+    within(STEP, "client close", client.session.close()).await.expect("close");
+    for a in agents {
+        a.stop().await;
+    }
+    coordinator.stop().await;
+    drop(router);
+}

@@ -1,0 +1,130 @@
+//! The shipped example settings (deploy/config/*.toml) load with the binaries' loaders, and their TLS
+//! sections give zenoh configs that zenoh accepts, pointing at certificates deploy/dev-ca.sh made.
+//! Needs openssl (the script's one tool); no router.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use swab_agent::settings::{Hardware, Settings as AgentSettings};
+use swab_common::settings::{Origin, SettingsError};
+use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+}
+
+fn pki() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let pki = dir.path().join("pki");
+    let status = Command::new("bash")
+        .arg(repo().join("deploy/dev-ca.sh"))
+        .arg(&pki)
+        .arg("plant-a:cell-1")
+        .status()
+        .expect("run dev-ca.sh");
+    assert!(status.success(), "dev-ca.sh failed: {status}");
+    (dir, pki)
+}
+
+fn tls_env(pki: &Path, who: &str) -> Vec<(String, String)> {
+    let p = |n: String| pki.join(n).display().to_string();
+    vec![
+        ("SWAB__ZENOH__TLS__ROOT_CA".into(), p("ca.pem".into())),
+        ("SWAB__ZENOH__TLS__CERT".into(), p(format!("{who}.pem"))),
+        ("SWAB__ZENOH__TLS__KEY".into(), p(format!("{who}.key"))),
+    ]
+}
+
+fn json(c: &zenoh::Config, path: &str) -> String {
+    c.get_json(path).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+#[test]
+fn the_example_agent_settings_load_and_give_a_tls_zenoh_config() {
+    let (_d, pki) = pki();
+    let file = repo().join("deploy/config/swab-agent.toml");
+    let mut env = tls_env(&pki, "cell-plant-a-cell-1");
+    env.push(("SWAB__AGENT__PINNED_KEY".into(), pki.join("bundle-signing.pub").display().to_string()));
+    env.push(("SWAB__SAFETY__MAX_FORCE_N".into(), "20".into()));
+    let s = AgentSettings::load_from(Some(&file), env).expect("the example loads");
+
+    // default < file < environment, on the real schema.
+    assert_eq!(s.values().safety.max_force_n, 20.0);
+    assert_eq!(s.origin("safety.max_force_n"), Origin::Env { var: "SWAB__SAFETY__MAX_FORCE_N".into() });
+    assert_eq!(s.values().agent.plant, "plant-a");
+    assert_eq!(s.origin("agent.plant"), Origin::File { path: file.clone() });
+    assert_eq!(s.values().hardware.sim_config, None);
+    assert_eq!(s.origin("hardware.sim_config"), Origin::Default);
+
+    let cfg = s.agent_config().expect("agent config");
+    assert_eq!((cfg.plant.as_str(), cfg.cell.as_str(), cfg.tool_type.as_str()), ("plant-a", "cell-1", "sponge-std"));
+    assert_eq!(cfg.sites, vec!["line1-conveyor".to_string(), "line1-slicer".into()]);
+    match s.hardware().expect("hardware") {
+        Hardware::Rtde { arm, fsr, pad } => {
+            assert_eq!(arm.addr.to_string(), "192.0.2.10:30004");
+            assert_eq!((fsr.path.as_str(), pad.path.as_str()), ("/dev/ttyACM0", "/dev/ttyACM1"));
+        }
+        other => panic!("the example drives a UR over RTDE, got {other:?}"),
+    }
+
+    let z = s.zenoh_config().expect("zenoh accepts the TLS config");
+    assert_eq!(json(&z, "mode"), "\"client\"");
+    assert_eq!(json(&z, "connect/endpoints"), "[\"tls/plant-router:7447\"]");
+    assert_eq!(json(&z, "scouting/multicast/enabled"), "false");
+    assert_eq!(json(&z, "transport/link/tls/enable_mtls"), "true");
+    let ca = pki.join("ca.pem").display().to_string();
+    assert_eq!(json(&z, "transport/link/tls/root_ca_certificate"), format!("{ca:?}"));
+    let cert = format!("{:?}", pki.join("cell-plant-a-cell-1.pem").display().to_string());
+    assert_eq!(json(&z, "transport/link/tls/connect_certificate"), cert);
+    assert_eq!(json(&z, "transport/link/tls/listen_certificate"), cert);
+
+    let rendered = s.check().expect("config check passes");
+    assert!(rendered.contains("safety.max_force_n = 20.0") && rendered.contains("SWAB__SAFETY__MAX_FORCE_N"), "{rendered}");
+}
+
+#[test]
+fn the_example_coordinator_and_swabctl_settings_load() {
+    let (_d, pki) = pki();
+    let mut env = tls_env(&pki, "coordinator");
+    env.push(("SWAB__COORDINATOR__SIGNING_KEY".into(), pki.join("bundle-signing.key").display().to_string()));
+    env.push(("SWAB__COORDINATOR__PUBLISH_KEY".into(), pki.join("bundle-signing.pub").display().to_string()));
+    let s = CoordSettings::load_from(Some(&repo().join("deploy/config/swab-coordinator.toml")), env)
+        .expect("the example loads");
+    let c = s.coordinator_config().expect("the script's key pair parses");
+    assert_eq!(
+        c.signing_key.expect("signing key").verifying_key(),
+        c.publish_key.expect("publish key"),
+        "dev-ca.sh's bundle-signing.key and .pub are one ed25519 pair"
+    );
+    assert!(s.canary().enabled);
+    assert_eq!(s.canary().canary_cells(20), 2);
+    let z = s.zenoh_config().expect("zenoh accepts it");
+    assert_eq!(json(&z, "transport/link/tls/verify_name_on_connect"), "true");
+
+    let ctl = SwabctlSettings::load_from(Some(&repo().join("deploy/config/swabctl.toml")), tls_env(&pki, "operator"))
+        .expect("swabctl example loads");
+    assert_eq!(ctl.timeout(), std::time::Duration::from_secs(3));
+    ctl.check().expect("swabctl config check");
+}
+
+#[test]
+fn an_unknown_key_in_the_example_or_the_environment_is_refused_with_its_source() {
+    let (d, pki) = pki();
+    let text = std::fs::read_to_string(repo().join("deploy/config/swab-agent.toml")).unwrap();
+    let bad = d.path().join("agent.toml");
+    std::fs::write(&bad, text.replace("max_force_n = 25.0", "max_force = 25.0")).unwrap();
+    let e = AgentSettings::load_from(Some(&bad), tls_env(&pki, "cell-plant-a-cell-1")).unwrap_err();
+    assert!(
+        matches!(&e, SettingsError::UnknownKey { key, origin: Origin::File { path }, .. }
+            if key == "safety.max_force" && path == &bad),
+        "{e}"
+    );
+    let mut env = tls_env(&pki, "cell-plant-a-cell-1");
+    env.push(("SWAB__ZENOH__TLS__CA".into(), "x".into()));
+    let e = AgentSettings::load_from(Some(&repo().join("deploy/config/swab-agent.toml")), env).unwrap_err();
+    assert!(
+        matches!(&e, SettingsError::UnknownKey { key, origin: Origin::Env { var }, .. }
+            if key == "zenoh.tls.ca" && var == "SWAB__ZENOH__TLS__CA"),
+        "{e}"
+    );
+}
