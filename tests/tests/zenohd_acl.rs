@@ -15,7 +15,7 @@ use swab_agent::settings::Settings as AgentSettings;
 use swab_common::bundle::parse_signing_key;
 use swab_common::proto::{self, Channel};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
-use swab_tests::{bundle, free_port, site, within, Agent, AgentSpec, Client, Coordinator, STEP};
+use swab_tests::{bundle, free_port, site, within, Agent, Client, Coordinator, STEP};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()

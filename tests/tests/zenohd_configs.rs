@@ -128,3 +128,51 @@ fn an_unknown_key_in_the_example_or_the_environment_is_refused_with_its_source()
         "{e}"
     );
 }
+
+#[test]
+fn the_router_configs_parse_as_zenoh_configs_with_mtls_and_a_deny_by_default_acl() {
+    for name in ["plant-router.json5", "enterprise-router.json5"] {
+        let path = repo().join("deploy/zenohd").join(name);
+        let c = zenoh::Config::from_file(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(json(&c, "mode"), "\"router\"", "{name}");
+        assert_eq!(json(&c, "transport/link/tls/enable_mtls"), "true", "{name}");
+        assert_eq!(json(&c, "scouting/multicast/enabled"), "false", "{name}");
+        assert_eq!(json(&c, "access_control/enabled"), "true", "{name}");
+        assert_eq!(json(&c, "access_control/default_permission"), "\"deny\"", "{name}");
+        // Every policy names rules and subjects that exist.
+        let acl: serde_json::Value = serde_json::from_str(&json(&c, "access_control")).unwrap();
+        let ids = |k: &str| -> Vec<String> {
+            acl[k].as_array().unwrap().iter().map(|r| r["id"].as_str().unwrap().to_string()).collect()
+        };
+        let (rules, subjects) = (ids("rules"), ids("subjects"));
+        for p in acl["policies"].as_array().unwrap() {
+            for r in p["rules"].as_array().unwrap() {
+                assert!(rules.contains(&r.as_str().unwrap().to_string()), "{name}: policy names rule {r}");
+            }
+            for s in p["subjects"].as_array().unwrap() {
+                assert!(subjects.contains(&s.as_str().unwrap().to_string()), "{name}: policy names subject {s}");
+            }
+        }
+        // No rule lets anyone but the trusted subjects put on bundle keys.
+        for p in acl["policies"].as_array().unwrap() {
+            let trusted = p["subjects"].as_array().unwrap().iter().all(|s| {
+                let s = s.as_str().unwrap();
+                s == "coordinator" || s == "enterprise-router"
+            });
+            if trusted {
+                continue;
+            }
+            for r in p["rules"].as_array().unwrap() {
+                let rule = acl["rules"].as_array().unwrap().iter().find(|x| x["id"] == *r).unwrap();
+                let allows_put = rule["permission"] == "allow"
+                    && rule["messages"].as_array().unwrap().iter().any(|m| m == "put")
+                    && rule["flows"].as_array().unwrap().iter().any(|f| f == "ingress");
+                let on_bundles = rule["key_exprs"].as_array().unwrap().iter().any(|k| {
+                    let k = k.as_str().unwrap();
+                    k.starts_with("swab/_bundles") || k == "swab/**"
+                });
+                assert!(!(allows_put && on_bundles), "{name}: rule {r} lets policy {} put bundles", p["id"]);
+            }
+        }
+    }
+}
