@@ -190,8 +190,11 @@ impl Settings {
     fn validate(&self) -> Result<(), SettingsError> {
         let v = &self.layered.values;
         let l = &self.layered;
-        for (key, value) in [("agent.plant", &v.agent.plant), ("agent.cell", &v.agent.cell), ("agent.tool_type", &v.agent.tool_type)]
-        {
+        for (key, value) in [
+            ("agent.plant", &v.agent.plant),
+            ("agent.cell", &v.agent.cell),
+            ("agent.tool_type", &v.agent.tool_type),
+        ] {
             if value.is_empty() {
                 return Err(l.missing(key));
             }
@@ -335,7 +338,8 @@ mod tests {
     fn with_key() -> (tempfile::TempDir, PathBuf) {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("bundle.pub");
-        std::fs::write(&p, verifying_key_file_text(&SigningKey::from_bytes(&[7; 32]).verifying_key())).unwrap();
+        std::fs::write(&p, verifying_key_file_text(&SigningKey::from_bytes(&[7; 32]).verifying_key()))
+            .unwrap();
         (d, p)
     }
 
@@ -357,7 +361,14 @@ mod tests {
         let c = s.agent_config().unwrap();
         let reference = AgentConfig::new("p1", "c1", "sponge-std", vec![], PathBuf::new(), c.pinned_key);
         assert_eq!(
-            (c.status_period, c.outbox_retry, c.bundle_poll, c.reconcile_timeout, c.query_timeout, c.queue_capacity),
+            (
+                c.status_period,
+                c.outbox_retry,
+                c.bundle_poll,
+                c.reconcile_timeout,
+                c.query_timeout,
+                c.queue_capacity
+            ),
             (
                 reference.status_period,
                 reference.outbox_retry,
@@ -398,9 +409,13 @@ mod tests {
         )
         .unwrap_err();
         assert!(matches!(&e, SettingsError::BadValue { key, .. } if key == "hardware.rtde_address"), "{e}");
-        let no_plant: Vec<_> = env(&key, &[]).into_iter().filter(|(k, _)| k != "SWAB__AGENT__PLANT").collect();
+        let no_plant: Vec<_> =
+            env(&key, &[]).into_iter().filter(|(k, _)| k != "SWAB__AGENT__PLANT").collect();
         let e = Settings::load_from(None, no_plant).unwrap_err();
-        assert_eq!(e, SettingsError::Missing { key: "agent.plant".into(), env_var: "SWAB__AGENT__PLANT".into() });
+        assert_eq!(
+            e,
+            SettingsError::Missing { key: "agent.plant".into(), env_var: "SWAB__AGENT__PLANT".into() }
+        );
     }
 
     #[test]
@@ -437,7 +452,10 @@ mod tests {
         std::fs::write(&bad, "abcd\n").unwrap();
         let s = Settings::load_from(None, env(&bad, &[])).unwrap();
         let e = s.agent_config().unwrap_err();
-        assert!(matches!(&e, SettingsError::BadValue { key, detail, .. }
-            if key == "agent.pinned_key" && detail.contains("2 bytes")), "{e}");
+        assert!(
+            matches!(&e, SettingsError::BadValue { key, detail, .. }
+            if key == "agent.pinned_key" && detail.contains("2 bytes")),
+            "{e}"
+        );
     }
 }

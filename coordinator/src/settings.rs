@@ -114,7 +114,10 @@ impl CanaryPolicy {
             return Err(("canary.fraction", format!("must be in (0, 1], got {}", self.fraction)));
         }
         if !(self.max_failure_ratio.is_finite() && (0.0..1.0).contains(&self.max_failure_ratio)) {
-            return Err(("canary.max_failure_ratio", format!("must be in [0, 1), got {}", self.max_failure_ratio)));
+            return Err((
+                "canary.max_failure_ratio",
+                format!("must be in [0, 1), got {}", self.max_failure_ratio),
+            ));
         }
         if self.min_cells == 0 {
             return Err(("canary.min_cells", "must be at least 1".into()));
@@ -209,8 +212,8 @@ fn read_key<T, E: std::fmt::Display>(
     path: &Path,
     parse: impl Fn(&str) -> Result<T, E>,
 ) -> Result<T, SettingsError> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| l.bad(key, format!("cannot read {}: {e}", path.display())))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| l.bad(key, format!("cannot read {}: {e}", path.display())))?;
     parse(&text).map_err(|e| l.bad(key, format!("{}: {e}", path.display())))
 }
 
@@ -387,8 +390,11 @@ mod tests {
     #[test]
     fn canary_policy_is_checked_and_sizes_the_first_wave() {
         let e = Settings::load_from(None, env(&[("SWAB__CANARY__FRACTION", "1.5")])).unwrap_err();
-        assert!(matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { .. }, .. }
-            if key == "canary.fraction"), "{e}");
+        assert!(
+            matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { .. }, .. }
+            if key == "canary.fraction"),
+            "{e}"
+        );
         let p = CanaryPolicy::default();
         // 10 % of 25 cells is 2.5 -> 3; never fewer than min_cells, never more than the fleet.
         assert_eq!((p.canary_cells(25), p.canary_cells(3), p.canary_cells(0)), (3, 1, 0));
@@ -407,7 +413,10 @@ mod tests {
         let s = Settings::load_from(None, env(&[("SWAB__COORDINATOR__PUBLISH_KEY", key.to_str().unwrap())]))
             .unwrap();
         let e = s.coordinator_config().unwrap_err();
-        assert!(matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { var }, .. }
-            if key == "coordinator.publish_key" && var == "SWAB__COORDINATOR__PUBLISH_KEY"), "{e}");
+        assert!(
+            matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { var }, .. }
+            if key == "coordinator.publish_key" && var == "SWAB__COORDINATOR__PUBLISH_KEY"),
+            "{e}"
+        );
     }
 }

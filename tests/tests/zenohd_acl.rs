@@ -23,7 +23,8 @@ fn repo() -> PathBuf {
 
 /// zenohd on PATH or in cargo's bin directory.
 fn find_zenohd() -> Option<PathBuf> {
-    let mut dirs: Vec<PathBuf> = std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect()).unwrap_or_default();
+    let mut dirs: Vec<PathBuf> =
+        std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect()).unwrap_or_default();
     if let Some(home) = std::env::var_os("CARGO_HOME") {
         dirs.push(PathBuf::from(home).join("bin"));
     }
@@ -65,11 +66,24 @@ fn start_router(zenohd: &Path, pki: &Path, port: u16, log: PathBuf) -> Router {
         .arg(format!("--cfg={}", cfg("listen/endpoints", format!("[\"tls/127.0.0.1:{port}\"]"))))
         .arg(format!("--cfg={}", cfg("connect/endpoints", "[]".into())))
         .arg(format!("--cfg={}", cfg("transport/link/tls/root_ca_certificate", quoted(pem("ca.pem")))))
-        .arg(format!("--cfg={}", cfg("transport/link/tls/listen_certificate", quoted(pem("plant-router.pem")))))
-        .arg(format!("--cfg={}", cfg("transport/link/tls/listen_private_key", quoted(pem("plant-router.key")))))
-        .arg(format!("--cfg={}", cfg("transport/link/tls/connect_certificate", quoted(pem("plant-router.pem")))))
-        .arg(format!("--cfg={}", cfg("transport/link/tls/connect_private_key", quoted(pem("plant-router.key")))))
-        .env("RUST_LOG", "zenoh=info")
+        .arg(format!(
+            "--cfg={}",
+            cfg("transport/link/tls/listen_certificate", quoted(pem("plant-router.pem")))
+        ))
+        .arg(format!(
+            "--cfg={}",
+            cfg("transport/link/tls/listen_private_key", quoted(pem("plant-router.key")))
+        ))
+        .arg(format!(
+            "--cfg={}",
+            cfg("transport/link/tls/connect_certificate", quoted(pem("plant-router.pem")))
+        ))
+        .arg(format!(
+            "--cfg={}",
+            cfg("transport/link/tls/connect_private_key", quoted(pem("plant-router.key")))
+        ))
+        // The ACL's decisions are traced: the test reads them to show the router itself refused the puts.
+        .env("RUST_LOG", "zenoh=info,zenoh::net::routing::interceptor::access_control=trace")
         .stdin(Stdio::null())
         .stdout(out)
         .stderr(err)
@@ -84,7 +98,11 @@ fn start_router(zenohd: &Path, pki: &Path, port: u16, log: PathBuf) -> Router {
         if let Ok(Some(status)) = router.child.try_wait() {
             panic!("zenohd exited with {status} before listening:\n{}", router.log_text());
         }
-        assert!(Instant::now() < deadline, "zenohd did not listen on {port} within 30 s:\n{}", router.log_text());
+        assert!(
+            Instant::now() < deadline,
+            "zenohd did not listen on {port} within 30 s:\n{}",
+            router.log_text()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 }
@@ -136,9 +154,11 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
     env.push(("SWAB__TIMINGS__DISPATCH_PERIOD_MS".into(), "200".into()));
     env.push(("SWAB__TIMINGS__LIVENESS_GRACE_MS".into(), "1000".into()));
     let coord_settings =
-        CoordSettings::load_from(Some(&repo().join("deploy/config/swab-coordinator.toml")), env).expect("coordinator settings");
+        CoordSettings::load_from(Some(&repo().join("deploy/config/swab-coordinator.toml")), env)
+            .expect("coordinator settings");
     let coord_cfg = coord_settings.coordinator_config().expect("coordinator config");
-    let coord_session = open(coord_settings.zenoh_config().expect("zenoh config"), "coordinator session").await;
+    let coord_session =
+        open(coord_settings.zenoh_config().expect("zenoh config"), "coordinator session").await;
     let coordinator = Coordinator::start_on(coord_session, &dir.path().join("coord.db"), coord_cfg).await;
 
     // Two agents from the shipped example, each with its own certificate, state and identity.
@@ -157,7 +177,8 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
             ("SWAB__TIMINGS__RECONCILE_TIMEOUT_MS".into(), "1000".into()),
             ("SWAB__TIMINGS__QUERY_TIMEOUT_MS".into(), "1000".into()),
         ]);
-        let s = AgentSettings::load_from(Some(&repo().join("deploy/config/swab-agent.toml")), env).expect("agent settings");
+        let s = AgentSettings::load_from(Some(&repo().join("deploy/config/swab-agent.toml")), env)
+            .expect("agent settings");
         let cfg = s.agent_config().expect("agent config");
         assert_eq!((cfg.plant.as_str(), cfg.cell.as_str()), ("plant-a", cell));
         let session = open(s.zenoh_config().expect("zenoh config"), "agent session").await;
@@ -165,8 +186,11 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
     }
 
     // swabctl's identity: the operator certificate.
-    let ctl = SwabctlSettings::load_from(Some(&repo().join("deploy/config/swabctl.toml")), tls_env(&pki, port, "operator"))
-        .expect("swabctl settings");
+    let ctl = SwabctlSettings::load_from(
+        Some(&repo().join("deploy/config/swabctl.toml")),
+        tls_env(&pki, port, "operator"),
+    )
+    .expect("swabctl settings");
     let client = Client::on(open(ctl.zenoh_config().expect("zenoh config"), "operator session").await);
 
     let both_live = |s: &swab_common::proto::FleetStatus| {
@@ -182,7 +206,9 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         .wait_status("both cells on bundle v1", Duration::from_secs(20), |s| {
             s.cells
                 .iter()
-                .filter(|c| c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).map(|b| b.version) == Some(1))
+                .filter(|c| {
+                    c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).map(|b| b.version) == Some(1)
+                })
                 .count()
                 == 2
         })
@@ -199,25 +225,34 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
 
     // The ACL. An observer with the coordinator's certificate watches everything under swab/**.
     let observer = open(coord_settings.zenoh_config().expect("zenoh config"), "observer session").await;
-    let seen = within(STEP, "observer subscriber", observer.declare_subscriber("swab/**")).await.expect("subscribe");
+    let seen =
+        within(STEP, "observer subscriber", observer.declare_subscriber("swab/**")).await.expect("subscribe");
     tokio::time::sleep(Duration::from_millis(500)).await; // let the subscription reach the router
 
     let rogue = &agents[0].session; // cell-1's own session, with cell-1's certificate
     let forged_bundle = proto::bundle_announce_key(swab_tests::TOOL);
     let forged_other_cell = proto::cell_key("plant-a", "cell-2", Channel::Result);
     let sentinel = proto::cell_key("plant-a", "cell-1", Channel::Telemetry);
-    within(STEP, "forged bundle put", rogue.put(&forged_bundle, "{\"forged\":true}")).await.expect("put is sent");
-    within(STEP, "forged result put", rogue.put(&forged_other_cell, "{\"forged\":true}")).await.expect("put is sent");
+    within(STEP, "forged bundle put", rogue.put(&forged_bundle, "{\"forged\":true}"))
+        .await
+        .expect("put is sent");
+    within(STEP, "forged result put", rogue.put(&forged_other_cell, "{\"forged\":true}"))
+        .await
+        .expect("put is sent");
     // Same session, same link, same priority: the router handles these in order, so once the sentinel is
     // delivered, a forged put that the router had let through would already have been delivered before it.
     within(STEP, "sentinel put", rogue.put(&sentinel, "{\"sentinel\":true}")).await.expect("put is sent");
     let probe = "swab/_bundles/acl-probe/announce";
-    within(STEP, "coordinator put", coordinator.session.put(probe, "{\"probe\":true}")).await.expect("put is sent");
+    within(STEP, "coordinator put", coordinator.session.put(probe, "{\"probe\":true}"))
+        .await
+        .expect("put is sent");
 
     let (mut got_sentinel, mut got_probe, mut forged) = (false, false, Vec::new());
     let deadline = Instant::now() + Duration::from_secs(10);
     while !(got_sentinel && got_probe) && Instant::now() < deadline {
-        let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(200), seen.recv_async()).await else { continue };
+        let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(200), seen.recv_async()).await else {
+            continue;
+        };
         let key = s.key_expr().as_str().to_string();
         let body = String::from_utf8_lossy(&s.payload().to_bytes()).to_string();
         if body.contains("forged") {
@@ -238,6 +273,21 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
     assert!(got_sentinel, "cell-1's put on its own key went through the router\n{}", router.log_text());
     assert!(got_probe, "the coordinator's put on a bundle key went through the router");
     assert!(forged.is_empty(), "the ACL let a cell's forged puts through: {forged:?}");
+    // And it was the router's ACL that dropped them (not the client declining to send): zenohd traced the
+    // refusal of each key on ingress from cell-1.
+    for key in [&forged_bundle, &forged_other_cell] {
+        let needle = format!("is unauthorized to Put (ingress) on {key}");
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !router.log_text().contains(&needle) && Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(router.log_text().contains(&needle), "zenohd did not log {needle:?}:\n{}", router.log_text());
+    }
+    assert!(
+        !router.log_text().contains("did not match any configured ACL subject"),
+        "every client's certificate names an ACL subject:\n{}",
+        router.log_text()
+    );
 
     // The fleet still works after the refused puts: the agents kept their bundle and their results.
     let s = client.status().await.expect("status");

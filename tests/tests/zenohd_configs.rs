@@ -57,7 +57,10 @@ fn the_example_agent_settings_load_and_give_a_tls_zenoh_config() {
     assert_eq!(s.origin("hardware.sim_config"), Origin::Default);
 
     let cfg = s.agent_config().expect("agent config");
-    assert_eq!((cfg.plant.as_str(), cfg.cell.as_str(), cfg.tool_type.as_str()), ("plant-a", "cell-1", "sponge-std"));
+    assert_eq!(
+        (cfg.plant.as_str(), cfg.cell.as_str(), cfg.tool_type.as_str()),
+        ("plant-a", "cell-1", "sponge-std")
+    );
     assert_eq!(cfg.sites, vec!["line1-conveyor".to_string(), "line1-slicer".into()]);
     match s.hardware().expect("hardware") {
         Hardware::Rtde { arm, fsr, pad } => {
@@ -79,7 +82,10 @@ fn the_example_agent_settings_load_and_give_a_tls_zenoh_config() {
     assert_eq!(json(&z, "transport/link/tls/listen_certificate"), cert);
 
     let rendered = s.check().expect("config check passes");
-    assert!(rendered.contains("safety.max_force_n = 20.0") && rendered.contains("SWAB__SAFETY__MAX_FORCE_N"), "{rendered}");
+    assert!(
+        rendered.contains("safety.max_force_n = 20.0") && rendered.contains("SWAB__SAFETY__MAX_FORCE_N"),
+        "{rendered}"
+    );
 }
 
 #[test]
@@ -101,8 +107,11 @@ fn the_example_coordinator_and_swabctl_settings_load() {
     let z = s.zenoh_config().expect("zenoh accepts it");
     assert_eq!(json(&z, "transport/link/tls/verify_name_on_connect"), "true");
 
-    let ctl = SwabctlSettings::load_from(Some(&repo().join("deploy/config/swabctl.toml")), tls_env(&pki, "operator"))
-        .expect("swabctl example loads");
+    let ctl = SwabctlSettings::load_from(
+        Some(&repo().join("deploy/config/swabctl.toml")),
+        tls_env(&pki, "operator"),
+    )
+    .expect("swabctl example loads");
     assert_eq!(ctl.timeout(), std::time::Duration::from_secs(3));
     ctl.check().expect("swabctl config check");
 }
@@ -150,7 +159,10 @@ fn the_router_configs_parse_as_zenoh_configs_with_mtls_and_a_deny_by_default_acl
                 assert!(rules.contains(&r.as_str().unwrap().to_string()), "{name}: policy names rule {r}");
             }
             for s in p["subjects"].as_array().unwrap() {
-                assert!(subjects.contains(&s.as_str().unwrap().to_string()), "{name}: policy names subject {s}");
+                assert!(
+                    subjects.contains(&s.as_str().unwrap().to_string()),
+                    "{name}: policy names subject {s}"
+                );
             }
         }
         // No rule lets anyone but the trusted subjects put on bundle keys.

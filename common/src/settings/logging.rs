@@ -48,14 +48,19 @@ pub enum LogError {
 
 /// The filter [`init_logging`] uses: `rust_log` when set and non-empty, else `settings.level`; the second
 /// value names which one it was.
-pub fn log_filter(settings: &LogSettings, rust_log: Option<&str>) -> Result<(EnvFilter, &'static str), LogError> {
+pub fn log_filter(
+    settings: &LogSettings,
+    rust_log: Option<&str>,
+) -> Result<(EnvFilter, &'static str), LogError> {
     let (directive, from) = match rust_log.map(str::trim).filter(|s| !s.is_empty()) {
         Some(r) => (r.to_string(), "RUST_LOG"),
         None => (settings.level.trim().to_string(), "log.level"),
     };
-    let filter = EnvFilter::builder()
-        .parse(&directive)
-        .map_err(|e| LogError::BadFilter { directive: directive.clone(), from, detail: e.to_string() })?;
+    let filter = EnvFilter::builder().parse(&directive).map_err(|e| LogError::BadFilter {
+        directive: directive.clone(),
+        from,
+        detail: e.to_string(),
+    })?;
     Ok((filter, from))
 }
 
@@ -64,7 +69,8 @@ pub fn init_logging(settings: &LogSettings) -> Result<(), LogError> {
     let rust_log = std::env::var("RUST_LOG").ok();
     let (filter, _) = log_filter(settings, rust_log.as_deref())?;
     let ansi = std::io::stderr().is_terminal();
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    let builder =
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
     let r = match settings.format {
         LogFormat::Full => builder.try_init(),
         LogFormat::Compact => builder.compact().try_init(),

@@ -265,13 +265,7 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
             let origin = Origin::Env { var: var.clone() };
             let list = match schema.lookup(&key) {
                 Some(Node::Leaf { list }) if !key.is_empty() => list,
-                _ => {
-                    return Err(SettingsError::UnknownKey {
-                        known: schema.known_near(&key),
-                        key,
-                        origin,
-                    })
-                }
+                _ => return Err(SettingsError::UnknownKey { known: schema.known_near(&key), key, origin }),
             };
             let kind = if list {
                 let items: Vec<Value> = raw
@@ -427,7 +421,11 @@ fn config_error(e: config::ConfigError, origins: &BTreeMap<String, Origin>) -> S
             key,
         },
         E::NotFound(key) => SettingsError::Missing { env_var: env_var_for(&key), key },
-        other => SettingsError::BadValue { key: "(unknown)".into(), origin: Origin::Default, detail: other.to_string() },
+        other => SettingsError::BadValue {
+            key: "(unknown)".into(),
+            origin: Origin::Default,
+            detail: other.to_string(),
+        },
     }
 }
 

@@ -116,7 +116,10 @@ impl ZenohSettings {
                     return Err(err(key, format!("endpoint [{i}] {e:?} is not <protocol>/<address>")));
                 };
                 if !matches!(proto, "tcp" | "tls") {
-                    return Err(err(key, format!("endpoint [{i}] {e:?}: protocol {proto:?} is not tcp or tls")));
+                    return Err(err(
+                        key,
+                        format!("endpoint [{i}] {e:?}: protocol {proto:?} is not tcp or tls"),
+                    ));
                 }
                 if addr.is_empty() {
                     return Err(err(key, format!("endpoint [{i}] {e:?} has no address")));
@@ -135,14 +138,25 @@ impl ZenohSettings {
                 return Err(err("zenoh.tls.root_ca", "TLS needs the CA certificate".into()));
             }
             match (&tls.cert, &tls.key) {
-                (Some(_), None) => return Err(err("zenoh.tls.key", "zenoh.tls.cert is set without its key".into())),
-                (None, Some(_)) => return Err(err("zenoh.tls.cert", "zenoh.tls.key is set without its certificate".into())),
+                (Some(_), None) => {
+                    return Err(err("zenoh.tls.key", "zenoh.tls.cert is set without its key".into()))
+                }
+                (None, Some(_)) => {
+                    return Err(err("zenoh.tls.cert", "zenoh.tls.key is set without its certificate".into()))
+                }
                 (None, None) if tls.mutual => {
-                    return Err(err("zenoh.tls.cert", "mutual TLS needs this node's certificate and key".into()))
+                    return Err(err(
+                        "zenoh.tls.cert",
+                        "mutual TLS needs this node's certificate and key".into(),
+                    ))
                 }
                 _ => {}
             }
-            for (key, p) in [("zenoh.tls.root_ca", &tls.root_ca), ("zenoh.tls.cert", &tls.cert), ("zenoh.tls.key", &tls.key)] {
+            for (key, p) in [
+                ("zenoh.tls.root_ca", &tls.root_ca),
+                ("zenoh.tls.cert", &tls.cert),
+                ("zenoh.tls.key", &tls.key),
+            ] {
                 if let Some(p) = p {
                     if !p.is_file() {
                         return Err(err(key, format!("{} is not a readable file", p.display())));
@@ -169,7 +183,11 @@ impl ZenohSettings {
                 out.push(e("transport/link/tls/connect_private_key", path(&tls.key), "zenoh.tls.key"));
             }
             out.push(e("transport/link/tls/enable_mtls", json(&tls.mutual), "zenoh.tls.mutual"));
-            out.push(e("transport/link/tls/verify_name_on_connect", json(&tls.verify_name), "zenoh.tls.verify_name"));
+            out.push(e(
+                "transport/link/tls/verify_name_on_connect",
+                json(&tls.verify_name),
+                "zenoh.tls.verify_name",
+            ));
         }
         Ok(out)
     }

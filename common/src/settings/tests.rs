@@ -52,7 +52,9 @@ fn defaults_then_file_then_environment() {
     assert!(r.contains("motor.name = \"007\""), "{r}");
     assert!(r.contains("# environment variable SWAB__MOTOR__NAME"), "{r}");
     assert!(r.contains("motor.calibration = <unset>"), "{r}");
-    assert!(r.lines().any(|line| line.starts_with("motor.max_speed = 2.5") && line.contains(&p.display().to_string())));
+    assert!(r
+        .lines()
+        .any(|line| line.starts_with("motor.max_speed = 2.5") && line.contains(&p.display().to_string())));
 }
 
 #[test]
@@ -132,7 +134,9 @@ fn bad_values_are_refused_naming_key_and_source() {
         other => panic!("expected a bad value, got {other:?}"),
     }
     let (_d3, p3) = file("[motor]\nmax_speed = [\n");
-    assert!(matches!(Layered::<Demo>::load(Some(&p3), Vec::new()), Err(SettingsError::Parse { path, .. }) if path == p3));
+    assert!(
+        matches!(Layered::<Demo>::load(Some(&p3), Vec::new()), Err(SettingsError::Parse { path, .. }) if path == p3)
+    );
     let (_d4, p4) = file("motor = 3\n");
     assert!(matches!(
         Layered::<Demo>::load(Some(&p4), Vec::new()),
