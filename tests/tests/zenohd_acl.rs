@@ -127,11 +127,13 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         if std::env::var_os("SWAB_REQUIRE_ZENOHD").is_some() {
             panic!("SWAB_REQUIRE_ZENOHD is set but zenohd is not installed (PATH, $CARGO_HOME/bin, ~/.cargo/bin)");
         }
-        eprintln!("\n!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!");
-        eprintln!("!!! SKIPPED: zenohd is not installed; the deployment test did NOT run.          !!!");
-        eprintln!("!!! Install it: cargo install zenohd --locked --version <zenoh in Cargo.lock>   !!!");
-        eprintln!("!!! or run .ci/run, which installs it and sets SWAB_REQUIRE_ZENOHD=1.            !!!");
-        eprintln!("!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!\n");
+        // Straight to stderr: libtest captures eprintln! of passing tests, and this skip must be seen.
+        let _ = std::io::Write::write_all(
+            &mut std::io::stderr(),
+            b"\n!!! SKIPPED: zenohd is not installed; the zenohd deployment test did NOT run.\n\
+              !!! Install it: cargo install zenohd --locked --version <zenoh version in Cargo.lock>,\n\
+              !!! or run .ci/run, which installs it and sets SWAB_REQUIRE_ZENOHD=1.\n\n",
+        );
         return;
     };
     let dir = tempfile::tempdir().expect("tempdir");
@@ -217,7 +219,7 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
     // A small round: two sites, both cells can reach both.
     let sites = vec![site("line1-conveyor"), site("line1-slicer")];
     let reply = client.dispatch("r-zenohd", vec![("plant-a".into(), sites)]).await.expect("dispatch");
-    assert_eq!(reply.tasks.len(), 2);
+    assert_eq!(reply.tasks, 2);
     let results = client.wait_results("r-zenohd", 2, Duration::from_secs(30)).await;
     assert_eq!(results.results.len(), 2, "both swabs reported through the router");
     let executed: usize = agents.iter().map(|a| a.executed.load(std::sync::atomic::Ordering::SeqCst)).sum();
