@@ -149,6 +149,8 @@ impl Default for AgentSettings {
 }
 
 /// The hardware a cell runs on, with the drivers' configs.
+// Built once at start-up and matched once: the size difference between variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum Hardware {
     Sim { config: Option<PathBuf> },

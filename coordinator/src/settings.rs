@@ -265,10 +265,12 @@ impl Settings {
     /// Timings and keys for [`crate::run`]; reads and parses the key files.
     pub fn coordinator_config(&self) -> Result<CoordinatorConfig, SettingsError> {
         let v = &self.layered.values;
-        let mut c = CoordinatorConfig::default();
-        c.dispatch_period = Duration::from_millis(v.timings.dispatch_period_ms);
-        c.offer_timeout = Duration::from_millis(v.timings.offer_timeout_ms);
-        c.liveness_grace = Duration::from_millis(v.timings.liveness_grace_ms);
+        let mut c = CoordinatorConfig {
+            dispatch_period: Duration::from_millis(v.timings.dispatch_period_ms),
+            offer_timeout: Duration::from_millis(v.timings.offer_timeout_ms),
+            liveness_grace: Duration::from_millis(v.timings.liveness_grace_ms),
+            ..Default::default()
+        };
         if let Some(p) = &v.coordinator.signing_key {
             c.signing_key = Some(read_key(&self.layered, "coordinator.signing_key", p, parse_signing_key)?);
         }
