@@ -9,6 +9,7 @@ pub mod client;
 pub mod demo;
 pub mod learning;
 pub mod net;
+pub mod settings;
 pub mod store;
 pub mod tables;
 
