@@ -7,4 +7,5 @@ pub mod experiments;
 pub mod fleet;
 pub mod hal;
 pub mod identify;
+pub mod record;
 pub mod sim;

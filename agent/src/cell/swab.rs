@@ -283,6 +283,8 @@ pub struct SwabTask {
     centre_offset: [f64; 2],
     offset_sum: [f64; 2],
     offset_n: u32,
+    /// Telemetry for the recorder (`record::Tap`): one push per recorded cycle and per fault.
+    tap: Option<crate::record::Tap>,
 }
 
 impl SwabTask {
@@ -345,7 +347,15 @@ impl SwabTask {
             centre_offset: [0.0; 2],
             offset_sum: [0.0; 2],
             offset_n: 0,
+            tap: None,
         }
+    }
+
+    /// Streams every recorded cycle, new pad frame and fault into `tap` (never blocks; a full queue
+    /// counts a drop).
+    pub fn with_tap(mut self, tap: crate::record::Tap) -> Self {
+        self.tap = Some(tap);
+        self
     }
 
     /// Where the pad's corner is in the cell frame (m): the site is measured on it.
@@ -587,24 +597,28 @@ impl SwabTask {
         d: Option<f64>,
         flags: (bool, bool),
     ) {
+        let row = TraceRow {
+            t_s: nanos_to_secs(now.saturating_sub(self.t0)),
+            phase: self.phase,
+            mode,
+            force_n: f,
+            force_ref_n: f_ref,
+            roll_rad: self.theta,
+            tcp: [tcp.position.x, tcp.position.y, tcp.position.z],
+            plan_xy,
+            region,
+            beta,
+            centroid,
+            centroid_error_m: d,
+            fuzzy_en: self.last_fuzzy,
+            misaligned: flags.0,
+            unstable: flags.1,
+        };
+        if let Some(tap) = self.tap.as_mut() {
+            tap.cycle(now.saturating_sub(self.t0), &row, tcp, self.last_pad_seq, &self.pad_forces);
+        }
         if self.trace.len() < self.trace.capacity() {
-            self.trace.push(TraceRow {
-                t_s: nanos_to_secs(now.saturating_sub(self.t0)),
-                phase: self.phase,
-                mode,
-                force_n: f,
-                force_ref_n: f_ref,
-                roll_rad: self.theta,
-                tcp: [tcp.position.x, tcp.position.y, tcp.position.z],
-                plan_xy,
-                region,
-                beta,
-                centroid,
-                centroid_error_m: d,
-                fuzzy_en: self.last_fuzzy,
-                misaligned: flags.0,
-                unstable: flags.1,
-            });
+            self.trace.push(row);
         }
     }
 
@@ -885,6 +899,9 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
                 Ok(None) => Cycle::Continue,
                 Ok(Some(())) => Cycle::Done(self.finish(now, None)),
                 Err(f) => {
+                    if let Some(tap) = self.tap.as_mut() {
+                        tap.safety(now.saturating_sub(self.t0), self.phase, f);
+                    }
                     let safety = self.safety.as_mut().expect("started");
                     safety.latch(f);
                     self.fault_phase = self.phase;

@@ -1,0 +1,449 @@
+//! Swab recordings: a real swab on the simulated cell is recorded through the tap and read back channel by
+//! channel against its trace; faults reach the safety channel; bad paths are clear errors; a file cut short
+//! by a process death reads as truncated; the tap never blocks, counts its drops and does not allocate.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::OnceLock;
+
+use base64::Engine as _;
+use swab_agent::cell::rt::{run_to_completion, Cycle, CycleTask};
+use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
+use swab_agent::cell::swab::{
+    ControlMode, ForceReference, Motion, Phase, SwabConfig, SwabOutcome, SwabTask, TraceRow,
+};
+use swab_agent::experiments::tracking::law;
+use swab_agent::hal::{secs_to_nanos, Clock, Pose, PAD_CELLS};
+use swab_agent::identify::{identify, Identified, IdentifyConfig};
+use swab_agent::record::messages::*;
+use swab_agent::record::{
+    recording_path, spawn_recorder, tap, RecordError, RecorderConfig, Recording, RecordingMeta,
+    RecordingWriter, TapEvent, TOPICS,
+};
+use swab_agent::sim::{FaultEvent, FaultKind, Sensor, SimCell, SimConfig};
+
+struct Counting;
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNT_HERE.with(|c| c.get()) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// The cell's identification, as `cell_loop` runs it (a reduced one saturates the 8 N hold).
+fn ident() -> &'static Identified {
+    static ID: OnceLock<Identified> = OnceLock::new();
+    ID.get_or_init(|| {
+        identify(&SimConfig::default(), &IdentifyConfig::default())
+            .expect("identification on the default cell")
+    })
+}
+
+fn meta(task: &str) -> RecordingMeta {
+    RecordingMeta {
+        task_id: task.into(),
+        attempt: 1,
+        plant: "p1".into(),
+        cell: "c1".into(),
+        site: "s-04".into(),
+        bundle_version: Some(3),
+        start_unix_ns: 1_700_000_000_000_000_000,
+    }
+}
+
+/// Centroid and FuzzyEn on (a short FuzzyEn window so a 2 s hold fills it), regulation off so the hold is
+/// a plain SA-KLQR force hold.
+fn swab_cfg() -> SwabConfig {
+    let mut c = SwabConfig::default();
+    c.centroid_regulation = false;
+    c.fuzzy_window = 40;
+    c
+}
+
+fn task(sim: &SimConfig, cell: &SimCell, hold_s: f64) -> SwabTask {
+    let id = ident();
+    SwabTask::new(
+        swab_cfg(),
+        Motion::Hold { duration_s: hold_s, reference: ForceReference::Constant(8.0) },
+        law(id, "sa-klqr").unwrap(),
+        id.calibration.clone(),
+        *cell.geometry(),
+        SafetyConfig::default(),
+        secs_to_nanos(sim.control_period_s),
+    )
+    .with_pad_origin(sim.site.pad_origin_m)
+}
+
+fn run(sim: &SimConfig, task: &mut SwabTask) -> SwabOutcome {
+    let mut cell = SimCell::new(sim.clone()).unwrap();
+    run_to_completion(
+        &mut cell,
+        task,
+        secs_to_nanos(sim.control_period_s),
+        &AtomicBool::new(false),
+        &Default::default(),
+    )
+}
+
+/// The whole swab fits the queue (a 2 s hold is ~3 000 cycles plus ~600 pad frames), so nothing may drop.
+const BIG: usize = 16_384;
+
+fn nanos(t: &Time) -> u64 {
+    t.nanos()
+}
+
+#[test]
+fn a_recorded_swab_reads_back_channel_by_channel() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = recording_path(dir.path(), "r1-0000").unwrap();
+    let sim = SimConfig::default();
+    let cell = SimCell::new(sim.clone()).unwrap();
+    let (tx, rx) = tap(BIG);
+    let rec = spawn_recorder(&path, &meta("r1-0000"), rx, &RecorderConfig::default()).unwrap();
+    let mut t = task(&sim, &cell, 2.0).with_tap(tx);
+    let out = run(&sim, &mut t);
+    drop(t);
+    assert!(out.complete(), "fault {:?} in {:?}", out.fault, out.last_phase);
+    let summary = rec.finish(Some(&out)).unwrap();
+    assert_eq!(summary.dropped, 0);
+
+    let r = Recording::open(&path).unwrap();
+    assert!(!r.truncated);
+    assert_eq!(r.meta.as_ref(), Some(&meta("r1-0000")));
+    assert_eq!(r.dropped(), Some(0));
+    let end = r.end.as_ref().unwrap();
+    assert_eq!(end["complete"], "true");
+    // Every topic is a JSON channel with a JSON Schema; the Foxglove-native ones use Foxglove's names.
+    let topics: Vec<&str> = r.channels().iter().map(|c| c.topic.as_str()).collect();
+    assert_eq!(topics, TOPICS.to_vec());
+    for c in r.channels() {
+        assert_eq!(
+            (c.message_encoding.as_str(), c.schema_encoding.as_str()),
+            ("json", "jsonschema"),
+            "{}",
+            c.topic
+        );
+        assert_eq!(end[&format!("count:{}", c.topic)], c.messages.to_string(), "{}", c.topic);
+    }
+    assert_eq!(r.channel(TOPIC_TCP_POSE).unwrap().schema_name, "foxglove.PoseInFrame");
+    assert_eq!(r.channel(TOPIC_PAD_IMAGE).unwrap().schema_name, "foxglove.RawImage");
+    assert_eq!(r.channel(TOPIC_LOG).unwrap().schema_name, "foxglove.Log");
+
+    let s = r.series().unwrap();
+    let trace = &out.trace;
+    let n = trace.len();
+    assert!(n > 1000, "{n} cycles");
+    for (name, len) in [
+        ("force", s.force.len()),
+        ("roll", s.roll.len()),
+        ("tcp", s.tcp_pose.len()),
+        ("phase", s.phase.len()),
+        ("region", s.region.len()),
+    ] {
+        assert_eq!(len, n, "{name}: one message per recorded cycle");
+    }
+    let start = meta("r1-0000").start_unix_ns;
+    let raw_force = r.raw(TOPIC_FORCE);
+    for (i, row) in trace.iter().enumerate() {
+        // serde_json's float_roundtrip makes every value exact: no tolerance.
+        let f = &s.force[i];
+        assert_eq!(
+            (f.t_s, f.measured_n, f.reference_n),
+            (row.t_s, row.force_n, row.force_ref_n),
+            "force {i}"
+        );
+        assert_eq!(s.roll[i].roll_rad, row.roll_rad, "roll {i}");
+        let p = &s.tcp_pose[i].pose.position;
+        assert_eq!([p.x, p.y, p.z], row.tcp, "tcp {i}");
+        let q = &s.tcp_pose[i].pose.orientation;
+        // A unit quaternion: 1e-9 is far below any real orientation change and far above rounding.
+        assert!(((q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w) - 1.0).abs() < 1e-9, "tcp {i} orientation");
+        assert_eq!((s.phase[i].phase, s.phase[i].mode), (row.phase, row.mode), "phase {i}");
+        assert_eq!(s.phase[i].phase_id, phase_id(row.phase));
+        assert_eq!((s.region[i].region as usize, s.region[i].beta), (row.region, row.beta), "region {i}");
+        // Log time = start + time since the first cycle, and the message's own timestamp says the same.
+        assert_eq!(raw_force[i].log_time, nanos(&f.timestamp));
+        assert_eq!(raw_force[i].log_time, raw_force[i].publish_time);
+        let expect = start + secs_to_nanos(row.t_s);
+        assert!(
+            raw_force[i].log_time.abs_diff(expect) <= 1,
+            "force {i}: log time {} vs {expect}",
+            raw_force[i].log_time
+        );
+    }
+    assert!(raw_force.windows(2).all(|w| w[1].log_time > w[0].log_time), "log times increase");
+    for phase in [Phase::Transit, Phase::Approach, Phase::Align, Phase::Track, Phase::Retract] {
+        assert!(s.phase.iter().any(|m| m.phase == phase), "{phase:?} was recorded");
+    }
+    assert!(s.phase.iter().any(|m| m.mode == ControlMode::Hybrid));
+
+    let with_c: Vec<&TraceRow> = trace.iter().filter(|r| r.centroid.is_some()).collect();
+    assert!(!with_c.is_empty());
+    assert_eq!(s.centroid.len(), with_c.len());
+    for (m, row) in s.centroid.iter().zip(&with_c) {
+        assert_eq!(m.t_s, row.t_s);
+        assert_eq!(Some([m.x_m, m.y_m]), row.centroid);
+        assert_eq!(Some(m.error_m), row.centroid_error_m);
+        assert_eq!([m.plan_x_m, m.plan_y_m], row.plan_xy);
+    }
+    let with_f: Vec<&TraceRow> = with_c.iter().copied().filter(|r| r.fuzzy_en.is_some()).collect();
+    assert!(!with_f.is_empty(), "the 40-frame FuzzyEn window filled during the hold");
+    assert_eq!(s.fuzzy.len(), with_f.len());
+    for (m, row) in s.fuzzy.iter().zip(&with_f) {
+        assert_eq!((m.t_s, Some(m.fuzzy_en)), (row.t_s, row.fuzzy_en));
+    }
+
+    // Pad frames: the 100 Hz pad against the 500 Hz loop, every frame once, in order, and the image is the
+    // same frame as 32-bit floats.
+    let total_s = trace.last().unwrap().t_s;
+    let frames = &s.pad_frames;
+    // Frames arrive every 10 ms: 1 frame of slack at each end of the swab.
+    assert!((frames.len() as f64 - total_s * 100.0).abs() <= 2.0, "{} frames in {total_s} s", frames.len());
+    assert!(frames.windows(2).all(|w| w[1].seq > w[0].seq && w[1].t_s > w[0].t_s));
+    assert_eq!(s.pad_images.len(), frames.len());
+    for (f, img) in frames.iter().zip(&s.pad_images) {
+        assert_eq!((f.rows, f.cols, f.forces.len()), (16, 16, 16));
+        assert_eq!((img.width, img.height, img.encoding.as_str(), img.step), (16, 16, "32FC1", 64));
+        let bytes = base64::engine::general_purpose::STANDARD.decode(&img.data).unwrap();
+        let pixels: Vec<f32> =
+            bytes.chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let cells: Vec<f32> = f.forces.iter().flatten().copied().collect();
+        assert_eq!(pixels, cells);
+    }
+    // Pressing at 8 N the pad carries load; in transit (off the surface) only its noise floor: a factor 5
+    // leaves room for noise and still fails if frames were shuffled between phases.
+    let load = |f: &PadFrameMsg| f.forces.iter().flatten().map(|v| *v as f64).sum::<f64>();
+    let mean = |p: Phase| {
+        let l: Vec<f64> = frames.iter().filter(|f| f.phase == p).map(load).collect();
+        l.iter().sum::<f64>() / l.len().max(1) as f64
+    };
+    assert!(
+        mean(Phase::Track) > 5.0 * mean(Phase::Transit),
+        "track {} transit {}",
+        mean(Phase::Track),
+        mean(Phase::Transit)
+    );
+    assert!(s.safety.is_empty() && s.log.is_empty(), "a complete swab has no safety event");
+}
+
+#[test]
+fn a_fault_is_recorded_on_the_safety_channel() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("fault.mcap");
+    let mut sim = SimConfig::default();
+    sim.faults = vec![FaultEvent::new(
+        3.0,
+        FaultKind::Dropout { sensor: Sensor::Fsr, duration_s: 1.0, corrupt: false },
+    )];
+    let cell = SimCell::new(sim.clone()).unwrap();
+    let (tx, mut rx) = tap(BIG);
+    let mut t = task(&sim, &cell, 6.0).with_tap(tx);
+    let out = run(&sim, &mut t);
+    assert_eq!(out.fault, Some(Fault::Device { sensor: Source::ForceCell }));
+    // The synchronous writer: drain after the run (what a test or a replay tool does).
+    let mut w = RecordingWriter::create(&path, &meta("r1-0001"), &RecorderConfig::default()).unwrap();
+    let mut faults = 0;
+    while let Some(ev) = rx.pop() {
+        faults += matches!(ev, TapEvent::Safety(_)) as usize;
+        w.write(&ev).unwrap();
+    }
+    assert_eq!(faults, 1);
+    w.finish(rx.dropped(), Some(&out)).unwrap();
+    let r = Recording::open(&path).unwrap();
+    let s = r.series().unwrap();
+    assert_eq!(s.safety.len(), 1);
+    let e = &s.safety[0];
+    assert_eq!((e.kind.as_str(), e.code, e.phase), ("Device", 9, Phase::Track));
+    assert_eq!(e.reason, Fault::Device { sensor: Source::ForceCell }.to_string());
+    assert_eq!(serde_json::from_value::<Fault>(e.detail.clone()).unwrap(), out.fault.unwrap());
+    // The fault came after the last recorded tracking cycle, within one control period.
+    let last = out.trace.iter().rev().find(|r| r.phase == Phase::Track).unwrap();
+    assert!(e.t_s > last.t_s && e.t_s - last.t_s < 0.0025, "fault at {} s, last cycle {} s", e.t_s, last.t_s);
+    assert_eq!(s.log.len(), 1);
+    assert_eq!(s.log[0].level, 4);
+    assert!(s.log[0].message.contains("Device"));
+    let end = r.end.as_ref().unwrap();
+    assert_eq!((end["complete"].as_str(), end["last_phase"].as_str()), ("false", "Track"));
+}
+
+#[test]
+fn bad_paths_and_bad_metadata_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing_dir = dir.path().join("no-such-dir").join("x.mcap");
+    match RecordingWriter::create(&missing_dir, &meta("t1"), &RecorderConfig::default()) {
+        Err(e @ RecordError::Io { .. }) => assert!(e.to_string().contains("no-such-dir"), "{e}"),
+        other => panic!("expected an I/O error, got {:?}", other.err()),
+    }
+    let (_tx, rx) = tap(4);
+    assert!(matches!(
+        spawn_recorder(&missing_dir, &meta("t1"), rx, &RecorderConfig::default()),
+        Err(RecordError::Io { .. })
+    ));
+    match Recording::open(&dir.path().join("absent.mcap")) {
+        Err(e @ RecordError::Io { .. }) => assert!(e.to_string().contains("absent.mcap"), "{e}"),
+        other => panic!("expected an I/O error, got {other:?}"),
+    }
+    let not_mcap = dir.path().join("notes.mcap");
+    std::fs::write(&not_mcap, b"just some text, not a recording").unwrap();
+    assert!(matches!(Recording::open(&not_mcap), Err(RecordError::NotMcap { .. })));
+    let mut bad = meta("t1");
+    bad.task_id = "../escape".into();
+    assert!(matches!(
+        RecordingWriter::create(&dir.path().join("y.mcap"), &bad, &RecorderConfig::default()),
+        Err(RecordError::InvalidMeta { field: "task_id", .. })
+    ));
+    assert!(matches!(
+        recording_path(dir.path(), "a/b"),
+        Err(RecordError::InvalidMeta { field: "task_id", .. })
+    ));
+    let mut cfg = RecorderConfig::default();
+    cfg.flush_every_s = f64::NAN;
+    assert!(matches!(
+        RecordingWriter::create(&dir.path().join("z.mcap"), &meta("t1"), &cfg),
+        Err(RecordError::InvalidConfig { field: "flush_every_s", .. })
+    ));
+}
+
+/// A synthetic cycle at time `k` periods: enough to exercise the file format without a simulation.
+fn synthetic(k: u64) -> TraceRow {
+    let t = k as f64 * 0.002;
+    TraceRow {
+        t_s: t,
+        phase: Phase::Track,
+        mode: ControlMode::Hybrid,
+        force_n: 8.0 + (t * 7.0).sin(),
+        force_ref_n: 8.0,
+        roll_rad: 0.01 * t,
+        tcp: [0.4, -0.02 + 0.001 * t, 0.2],
+        plan_xy: [0.05, 0.01 * t],
+        region: (k % 3) as usize,
+        beta: 0.5,
+        centroid: (k % 5 == 0).then_some([0.05, 0.01 * t]),
+        centroid_error_m: (k % 5 == 0).then_some(0.001),
+        fuzzy_en: Some(0.2),
+        misaligned: false,
+        unstable: false,
+    }
+}
+
+fn write_synthetic(
+    w: &mut RecordingWriter,
+    from: u64,
+    to: u64,
+    tx: &mut swab_agent::record::Tap,
+    rx: &mut swab_agent::record::TapReceiver,
+) {
+    let pose = Pose::new(nalgebra::Vector3::new(0.4, 0.0, 0.2), nalgebra::UnitQuaternion::identity());
+    let mut pad = [[0.0; PAD_CELLS]; PAD_CELLS];
+    for k in from..to {
+        pad[(k % 16) as usize][3] = 1.0 + k as f64;
+        tx.cycle(secs_to_nanos(k as f64 * 0.002), &synthetic(k), &pose, Some((k / 5) as u32), &pad);
+        while let Some(ev) = rx.pop() {
+            w.write(&ev).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_recording_cut_by_a_process_death_reads_as_truncated() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("cut.mcap");
+    let (mut tx, mut rx) = tap(64);
+    let mut w = RecordingWriter::create(&path, &meta("r1-0002"), &RecorderConfig::default()).unwrap();
+    write_synthetic(&mut w, 0, 900, &mut tx, &mut rx);
+    w.flush().unwrap();
+    let at_flush = w.counts();
+    // What a kill -9 right now leaves on disk.
+    let died = std::fs::read(&path).unwrap();
+    write_synthetic(&mut w, 900, 1500, &mut tx, &mut rx);
+    w.finish(rx.dropped(), None).unwrap();
+
+    let full = Recording::from_bytes("full", &std::fs::read(&path).unwrap()).unwrap();
+    assert!(!full.truncated);
+    assert_eq!(full.raw(TOPIC_FORCE).len(), 1500);
+    assert_eq!(full.end.as_ref().unwrap()["complete"], "unknown");
+
+    let cut = Recording::from_bytes("died", &died).unwrap();
+    assert!(cut.truncated, "no data end, no end magic");
+    assert!(cut.end.is_none());
+    assert_eq!(cut.meta.as_ref(), Some(&meta("r1-0002")));
+    for c in cut.channels() {
+        assert_eq!(
+            c.messages as u64, at_flush[&c.topic],
+            "{}: everything before the flush survived",
+            c.topic
+        );
+    }
+    let forces = cut.decode::<ForceMsg>(TOPIC_FORCE).unwrap();
+    assert_eq!(forces, full.decode::<ForceMsg>(TOPIC_FORCE).unwrap()[..900].to_vec());
+
+    // Cut anywhere (mid-chunk, mid-record): never a panic, always a truncated prefix of the full recording.
+    let bytes = std::fs::read(&path).unwrap();
+    let mut last = 0;
+    for frac in [0.05, 0.2, 0.45, 0.7, 0.95, 0.999] {
+        let n = (bytes.len() as f64 * frac) as usize;
+        let r = Recording::from_bytes("cut", &bytes[..n]).unwrap();
+        assert!(r.truncated, "cut at {n} of {}", bytes.len());
+        let got = r.raw(TOPIC_FORCE).len();
+        assert!(got >= last && got <= 1500, "cut at {n}: {got} force messages after {last}");
+        assert_eq!(r.raw(TOPIC_FORCE), &full.raw(TOPIC_FORCE)[..got]);
+        last = got;
+    }
+    assert!(matches!(Recording::from_bytes("tiny", &bytes[..4]), Err(RecordError::NotMcap { .. })));
+}
+
+#[test]
+fn the_tap_counts_drops_instead_of_blocking() {
+    let (mut tx, mut rx) = tap(4);
+    let pose = Pose::new(nalgebra::Vector3::new(0.4, 0.0, 0.2), nalgebra::UnitQuaternion::identity());
+    let pad = [[0.0; PAD_CELLS]; PAD_CELLS];
+    // Ten cycles, one pad frame (seq 0) on the first: 11 events into 4 slots.
+    for k in 0..10 {
+        tx.cycle(k * 2_000_000, &synthetic(k), &pose, Some(0), &pad);
+    }
+    assert_eq!(tx.dropped(), 7);
+    assert_eq!(rx.dropped(), 7);
+    assert!(matches!(rx.pop(), Some(TapEvent::PadFrame(p)) if p.seq == 0));
+    assert!(matches!(rx.pop(), Some(TapEvent::Cycle(c)) if c.t_ns == 0));
+    assert_eq!(rx.pending(), 2);
+    assert!(!rx.is_abandoned());
+    drop(tx);
+    assert!(rx.is_abandoned());
+}
+
+#[test]
+fn the_cycle_with_a_tap_does_not_allocate() {
+    let sim = SimConfig::default();
+    let mut cell = SimCell::new(sim.clone()).unwrap();
+    let period = secs_to_nanos(sim.control_period_s);
+    // A small queue that fills: the full-queue path must not allocate either.
+    let (tx, _rx) = tap(256);
+    let mut t = task(&sim, &cell, 2.0).with_tap(tx);
+    let mut now = cell.now();
+    t.start(&mut cell, now);
+    let before = ALLOCS.load(Ordering::Relaxed);
+    // 2 000 cycles = 4 s: transit, approach, alignment and the hold.
+    for _ in 0..2_000 {
+        COUNT_HERE.with(|c| c.set(true));
+        let r = t.cycle(&mut cell, now, false);
+        COUNT_HERE.with(|c| c.set(false));
+        if let Cycle::Done(o) = r {
+            assert!(o.complete(), "{:?}", o.fault);
+            break;
+        }
+        now += period;
+        cell.sleep_until(now);
+    }
+    assert_eq!(ALLOCS.load(Ordering::Relaxed) - before, 0);
+}
