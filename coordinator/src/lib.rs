@@ -6,6 +6,7 @@
 //! The binaries `swab-coordinator` and `swabctl` only parse arguments and call into this library.
 
 pub mod net;
+pub mod report;
 pub mod store;
 
 use std::collections::{HashMap, HashSet};

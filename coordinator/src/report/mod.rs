@@ -1,0 +1,351 @@
+//! Round reports: one self-contained HTML file per round (inline SVG plots by plotters, no external assets):
+//! a results table, the faults and incomplete swabs, and per site a coverage heat map, force tracking
+//! against the reference and the centroid error over time.
+//!
+//! Inputs: the [`Store`] (tasks, sites, results) and a directory of recordings fetched from the agents,
+//! one `<task_id>.mcap` per task (`swab_agent::record::recording_path`). A missing or unreadable
+//! recording is reported for its task; it never fails the report.
+
+mod plots;
+
+use crate::store::{Store, StoreError};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use swab_agent::cell::swab::Phase;
+use swab_agent::record::{Recording, SwabSeries};
+use swab_common::proto::{Outcome, Site, StoredResult};
+
+/// Report errors.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("store: {0}")]
+    Store(#[from] StoreError),
+    #[error("round {0} is not in the store")]
+    UnknownRound(String),
+    #[error("invalid round id {round_id:?}: {why}")]
+    InvalidRound { round_id: String, why: String },
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("plotting {what}: {message}")]
+    Plot { what: String, message: String },
+}
+
+/// What [`write_round_report`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportFiles {
+    /// `<out_dir>/round-<round_id>.html`.
+    pub html: PathBuf,
+    pub tasks: usize,
+    /// Tasks whose recording was absent from the recordings directory.
+    pub missing_recordings: Vec<String>,
+    /// Tasks whose recording was present but cut short or unreadable.
+    pub damaged_recordings: Vec<String>,
+}
+
+/// One task of the round, with what is known about it.
+struct TaskView {
+    task_id: String,
+    plant: String,
+    site: Option<Site>,
+    site_id: String,
+    result: Option<StoredResult>,
+    recording: RecordingState,
+}
+
+enum RecordingState {
+    Missing,
+    Unreadable(String),
+    Read { series: Box<SwabSeries>, truncated: bool, attempt: Option<u32>, dropped: Option<u64> },
+}
+
+/// The tasks of a round. `Store::create_round` numbers them densely `<round>-0000`, `<round>-0001`, ...;
+/// the store has no per-round task listing, so they are walked in that order until the first gap.
+fn round_tasks(store: &Store, round_id: &str) -> Result<Vec<(String, String, String)>, ReportError> {
+    let mut tasks = Vec::new();
+    for n in 0.. {
+        let id = format!("{round_id}-{n:04}");
+        match store.task_target(&id) {
+            Ok((plant, site, _tool)) => tasks.push((id, plant, site)),
+            Err(StoreError::NotFound(_)) => break,
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(tasks)
+}
+
+/// The result that counts for a task: the latest attempt that was not superseded (else the latest).
+fn current_result(results: &[StoredResult], task_id: &str) -> Option<StoredResult> {
+    let mine = results.iter().filter(|r| r.report.task_id == task_id);
+    mine.clone()
+        .filter(|r| !r.superseded)
+        .max_by_key(|r| r.report.attempt)
+        .or_else(|| mine.max_by_key(|r| r.report.attempt))
+        .cloned()
+}
+
+fn read_recording(dir: &Path, task_id: &str) -> RecordingState {
+    let path = dir.join(format!("{task_id}.mcap"));
+    if !path.exists() {
+        return RecordingState::Missing;
+    }
+    match Recording::open(&path).and_then(|r| Ok((r.series()?, r))) {
+        Ok((series, r)) => RecordingState::Read {
+            series: Box::new(series),
+            truncated: r.truncated,
+            attempt: r.meta.as_ref().map(|m| m.attempt),
+            dropped: r.dropped(),
+        },
+        Err(e) => RecordingState::Unreadable(e.to_string()),
+    }
+}
+
+/// Writes `<out_dir>/round-<round_id>.html` (out_dir is created).
+pub fn write_round_report(
+    store: &Store,
+    round_id: &str,
+    recordings_dir: &Path,
+    out_dir: &Path,
+) -> Result<ReportFiles, ReportError> {
+    swab_common::proto::validate_id("round_id", round_id)
+        .map_err(|e| ReportError::InvalidRound { round_id: round_id.to_string(), why: e.to_string() })?;
+    let tasks = round_tasks(store, round_id)?;
+    if tasks.is_empty() {
+        return Err(ReportError::UnknownRound(round_id.to_string()));
+    }
+    let results = store.results(Some(round_id))?;
+    let mut sites: BTreeMap<String, Vec<Site>> = BTreeMap::new();
+    let mut views = Vec::new();
+    for (task_id, plant, site_id) in tasks {
+        if !sites.contains_key(&plant) {
+            sites.insert(plant.clone(), store.sites(&plant, None)?);
+        }
+        let site = sites[&plant].iter().find(|s| s.id == site_id).cloned();
+        let result = current_result(&results, &task_id);
+        let recording = read_recording(recordings_dir, &task_id);
+        views.push(TaskView { task_id, plant, site, site_id, result, recording });
+    }
+    let html = render(round_id, &views)?;
+    std::fs::create_dir_all(out_dir)
+        .map_err(|source| ReportError::Io { path: out_dir.display().to_string(), source })?;
+    let path = out_dir.join(format!("round-{round_id}.html"));
+    std::fs::write(&path, html)
+        .map_err(|source| ReportError::Io { path: path.display().to_string(), source })?;
+    Ok(ReportFiles {
+        html: path,
+        tasks: views.len(),
+        missing_recordings: views
+            .iter()
+            .filter(|v| matches!(v.recording, RecordingState::Missing))
+            .map(|v| v.task_id.clone())
+            .collect(),
+        damaged_recordings: views
+            .iter()
+            .filter(|v| {
+                matches!(v.recording, RecordingState::Unreadable(_))
+                    || matches!(v.recording, RecordingState::Read { truncated: true, .. })
+            })
+            .map(|v| v.task_id.clone())
+            .collect(),
+    })
+}
+
+/// HTML text escaping.
+fn esc(s: &str) -> String {
+    let mut o = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => o.push_str("&amp;"),
+            '<' => o.push_str("&lt;"),
+            '>' => o.push_str("&gt;"),
+            '"' => o.push_str("&quot;"),
+            '\'' => o.push_str("&#39;"),
+            c => o.push(c),
+        }
+    }
+    o
+}
+
+fn status(v: &TaskView) -> (&'static str, String) {
+    match &v.result {
+        None => ("pending", "no result yet".to_string()),
+        Some(r) => match &r.report.outcome {
+            Outcome::Complete => ("done", "complete".to_string()),
+            Outcome::Incomplete { reason } => ("incomplete", format!("incomplete: {reason}")),
+        },
+    }
+}
+
+fn recording_note(v: &TaskView) -> String {
+    match &v.recording {
+        RecordingState::Missing => format!("No recording for task {} was provided.", v.task_id),
+        RecordingState::Unreadable(e) => {
+            format!("The recording of task {} could not be read: {e}", v.task_id)
+        }
+        RecordingState::Read { truncated, attempt, dropped, .. } => {
+            let mut s = String::new();
+            if *truncated {
+                s.push_str(
+                    "The recording is truncated (the agent stopped mid-swab); plots show what was saved. ",
+                );
+            }
+            if let (Some(a), Some(r)) = (attempt, &v.result) {
+                if *a != r.report.attempt {
+                    let _ = write!(
+                        s,
+                        "The recording is of attempt {a}, the result of attempt {}. ",
+                        r.report.attempt
+                    );
+                }
+            }
+            if let Some(d) = dropped.filter(|d| *d > 0) {
+                let _ = write!(s, "{d} telemetry samples were dropped by the agent. ");
+            }
+            s
+        }
+    }
+}
+
+const STYLE: &str = "body{font-family:sans-serif;margin:2em;color:#222}table{border-collapse:collapse}\
+td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}td.l,th.l{text-align:left}\
+tr.incomplete{background:#fde2e2}tr.pending{background:#fff6d5}.note{color:#8a4b00}\
+section.site{border-top:2px solid #ddd;margin-top:2em}.plots{display:flex;flex-wrap:wrap;gap:1em}";
+
+fn render(round_id: &str, views: &[TaskView]) -> Result<String, ReportError> {
+    let mut h = String::new();
+    let done = views.iter().filter(|v| status(v).0 == "done").count();
+    let incomplete = views.iter().filter(|v| status(v).0 == "incomplete").count();
+    let pending = views.len() - done - incomplete;
+    let _ = write!(
+        h,
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Round {r}</title>\
+         <style>{STYLE}</style></head><body>\n<h1>Swab round {r}</h1>\n\
+         <p id=\"summary\">{n} tasks: {done} complete, {incomplete} incomplete, {pending} without a result.</p>\n",
+        r = esc(round_id),
+        n = views.len()
+    );
+    // Results table.
+    h.push_str(
+        "<h2>Results</h2>\n<table id=\"results\"><tr><th class=\"l\">task</th><th class=\"l\">site</th><th>zone</th>\
+         <th class=\"l\">location</th><th class=\"l\">cell</th><th>attempt</th><th class=\"l\">outcome</th>\
+         <th>coverage %</th><th>force RMSE N</th><th>centroid error mm</th><th>FuzzyEn</th><th>duration s</th>\
+         <th class=\"l\">sample</th><th>bundle</th></tr>\n",
+    );
+    for v in views {
+        let (class, text) = status(v);
+        let (zone, location) = v
+            .site
+            .as_ref()
+            .map(|s| (s.zone.to_string(), s.location.clone()))
+            .unwrap_or(("?".into(), "?".into()));
+        let r = v.result.as_ref().map(|r| &r.report);
+        let m = r.and_then(|r| r.metrics.as_ref());
+        let num = |x: Option<f64>, d: usize| x.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "–".into());
+        let _ = writeln!(
+            h,
+            "<tr class=\"{class}\"><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{zone}</td><td class=\"l\">{}</td>\
+             <td class=\"l\">{}</td><td>{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>\
+             <td>{}</td><td class=\"l\">{}</td><td>{}</td></tr>",
+            esc(&v.task_id),
+            esc(&v.site_id),
+            esc(&location),
+            esc(r.map(|r| r.cell.as_str()).unwrap_or("–")),
+            r.map(|r| r.attempt.to_string()).unwrap_or_else(|| "–".into()),
+            esc(&text),
+            num(m.map(|m| m.coverage_pct), 1),
+            num(m.map(|m| m.force_rmse_n), 3),
+            num(m.map(|m| m.centroid_error_mm), 2),
+            num(m.map(|m| m.fuzzy_en), 3),
+            num(m.map(|m| m.duration_s), 1),
+            esc(r.map(|r| r.sample_id.as_str()).unwrap_or("–")),
+            r.and_then(|r| r.bundle_version).map(|b| b.to_string()).unwrap_or_else(|| "–".into()),
+        );
+    }
+    h.push_str("</table>\n");
+    // Faults and incomplete swabs.
+    h.push_str("<h2>Faults and incomplete swabs</h2>\n<ul id=\"faults\">\n");
+    let mut any = false;
+    for v in views {
+        let (class, text) = status(v);
+        if class != "done" {
+            any = true;
+            let _ = writeln!(h, "<li>{} at {}: {}</li>", esc(&v.task_id), esc(&v.site_id), esc(&text));
+        }
+        if let RecordingState::Read { series, .. } = &v.recording {
+            for e in &series.safety {
+                any = true;
+                let _ = writeln!(
+                    h,
+                    "<li>{} at {}: fault {} (code {}) in {:?} at {:.3} s: {}</li>",
+                    esc(&v.task_id),
+                    esc(&v.site_id),
+                    esc(&e.kind),
+                    e.code,
+                    e.phase,
+                    e.t_s,
+                    esc(&e.reason)
+                );
+            }
+        }
+    }
+    if !any {
+        h.push_str("<li>None: every swab completed without a fault.</li>\n");
+    }
+    h.push_str("</ul>\n");
+    // Per-site sections.
+    for v in views {
+        let _ = writeln!(
+            h,
+            "<section class=\"site\" id=\"site-{}-{}\"><h2>Site {} ({}), task {}</h2>",
+            esc(&v.plant),
+            esc(&v.site_id),
+            esc(&v.site_id),
+            esc(v.site.as_ref().map(|s| s.location.as_str()).unwrap_or("unknown location")),
+            esc(&v.task_id)
+        );
+        let note = recording_note(v);
+        if !note.is_empty() {
+            let _ = writeln!(h, "<p class=\"note\">{}</p>", esc(&note));
+        }
+        if let RecordingState::Read { series, .. } = &v.recording {
+            h.push_str("<div class=\"plots\">\n");
+            let dose = coverage_dose(series);
+            h.push_str(&plots::heat_map(&format!("Coverage dose, {}", v.site_id), &dose)?);
+            let force: Vec<(f64, f64, f64)> =
+                series.force.iter().map(|m| (m.t_s, m.measured_n, m.reference_n)).collect();
+            h.push_str(&plots::force_tracking(
+                &format!("Force, {}", v.site_id),
+                &force,
+                &track_spans(series),
+            )?);
+            let d: Vec<(f64, f64)> = series.centroid.iter().map(|m| (m.t_s, m.error_m * 1e3)).collect();
+            h.push_str(&plots::centroid_error(&format!("Centroid error D, {}", v.site_id), &d)?);
+            h.push_str("</div>\n");
+        }
+        h.push_str("</section>\n");
+    }
+    h.push_str("</body></html>\n");
+    Ok(h)
+}
+
+/// Per pad cell, the sum over tracking frames of the calibrated load: where, and how hard, the sponge
+/// passed (the pad lies under the whole 10x10 cm site).
+pub(crate) fn coverage_dose(s: &SwabSeries) -> [[f64; 16]; 16] {
+    let mut dose = [[0.0; 16]; 16];
+    for f in s.pad_frames.iter().filter(|f| f.phase == Phase::Track) {
+        for (r, row) in f.forces.iter().enumerate().take(16) {
+            for (c, v) in row.iter().enumerate().take(16) {
+                if v.is_finite() && *v > 0.0 {
+                    dose[r][c] += *v as f64;
+                }
+            }
+        }
+    }
+    dose
+}
+
+/// Start and end of the tracking phase, s (None when the swab never tracked).
+fn track_spans(s: &SwabSeries) -> Option<(f64, f64)> {
+    let t: Vec<f64> = s.phase.iter().filter(|p| p.phase == Phase::Track).map(|p| p.t_s).collect();
+    Some((*t.first()?, *t.last()?))
+}
