@@ -56,10 +56,8 @@ fn record(dir: &std::path::Path, task: &str, attempt: u32, fault: Option<Fault>)
     for k in 0..1000u64 {
         let phase = if k < 100 { Phase::Transit } else { Phase::Track };
         if phase == Phase::Track {
-            for r in 4..8 {
-                for c in 4..8 {
-                    pad[r][c] = 1.0;
-                }
+            for line in &mut pad[4..8] {
+                line[4..8].fill(1.0);
             }
         }
         tx.cycle(secs_to_nanos(k as f64 * 0.002), &row(k, phase), &pose, Some((k / 5) as u32), &pad);

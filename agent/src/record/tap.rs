@@ -40,7 +40,9 @@ pub struct SafetySample {
     pub fault: Fault,
 }
 
-/// What travels through the tap's queue.
+/// What travels through the tap's queue. Every slot is pad-frame sized (~1 KB): boxing the frame would
+/// allocate in the 500 Hz step, and the slots are allocated once, in [`tap`].
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum TapEvent {
     Cycle(CycleSample),
