@@ -7,5 +7,6 @@ pub mod experiments;
 pub mod fleet;
 pub mod hal;
 pub mod identify;
+pub mod record;
 pub mod settings;
 pub mod sim;

@@ -52,7 +52,7 @@ impl Default for DemoOptions {
             plants: 2,
             agents: 6,
             sites_per_plant: 6,
-            rounds: 2,
+            rounds: 3,
             dir: PathBuf::from("out/demo"),
             json: false,
             target_force_n: 10.0,
@@ -201,7 +201,9 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         let rig = SimRig::new(sim.clone(), &format!("{plant}-{cell}")).map_err(anyhow::Error::msg)?;
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
             .map_err(anyhow::Error::msg)?
-            .with_telemetry_hz(50.0, sim.control_period_s);
+            .with_telemetry_hz(50.0, sim.control_period_s)
+            .with_recordings(dir.join("recordings"), true)
+            .map_err(anyhow::Error::msg)?;
         let (stop, rx) = watch::channel(Shutdown::Run);
         let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), acfg, exec, rx));
         agents.push(DemoAgent { stop, handle, session });
@@ -271,9 +273,66 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             let done = results.results.iter().filter(|x| x.report.metrics.is_some()).count();
             println!("{n} results in {secs:.1} s ({done} with metrics)");
         }
+        let report_store = Store::open(&dir.join("coordinator.db"))?;
+        match crate::report::write_round_report(
+            &report_store,
+            &round_id,
+            &dir.join("recordings"),
+            &dir.join("reports"),
+        ) {
+            Ok(files) => say(
+                opts.json,
+                &format!(
+                    "report: {} ({} recordings missing, {} damaged)",
+                    files.html.display(),
+                    files.missing_recordings.len(),
+                    files.damaged_recordings.len()
+                ),
+            ),
+            Err(e) => eprintln!("report for {round_id} failed: {e}"),
+        }
         rounds.push((round_id, results, secs));
-        // Let the learning statistics of the last swabs arrive before the next round.
-        tokio::time::sleep(Duration::from_millis(500)).await;
+        // Fleet learning: the cells' statistics are merged as they arrive; when a refit is due the coordinator
+        // starts a canary. Before the next round, wait for the canary to start (after the first round) or to
+        // be decided (after it ran), so the next round shows its effect.
+        let rollout = |s: &FleetStatus| s.rollouts.first().map(|r| (r.version, r.state.clone()));
+        let before = client.status().await.ok().and_then(|s| rollout(&s));
+        let waited = wait_for("fleet learning", Duration::from_secs(20), || async {
+            let s = client.status().await.ok()?;
+            let now = rollout(&s);
+            let canary_on = |v: u64| {
+                s.cells.iter().any(|c| {
+                    c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v)
+                })
+            };
+            match (&before, &now) {
+                // A new canary, switched in on its cell.
+                (None, Some((v, st))) if st == "canary" && canary_on(*v) => Some(s),
+                // A decided rollout, rolled out to every live cell.
+                (_, Some((_, st))) if st != "canary" && before != now => {
+                    let current = s.current_bundles.iter().map(|(_, v)| *v).max().unwrap_or(0);
+                    all_on(&s, current).then_some(s)
+                }
+                _ => None,
+            }
+        })
+        .await;
+        if let Ok(s) = waited {
+            if let Some(r) = s.rollouts.first() {
+                say(
+                    opts.json,
+                    &format!(
+                        "fleet learning: {} v{} {} on {}/{}{}",
+                        r.tool_type,
+                        r.version,
+                        r.state,
+                        r.canary.plant,
+                        r.canary.cell,
+                        if r.note.is_empty() { String::new() } else { format!(" ({})", r.note) }
+                    ),
+                );
+            }
+        }
     }
 
     let status = client.status().await?;
@@ -291,8 +350,10 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         println!("\nfleet status:");
         print!("{}", tables::status_table(&status));
         println!(
-            "\nstore: {}\nbundle signing key (demo only): {}\nagent state: {}\ntotal {:.1} s",
+            "\nstore: {}\nrecordings (MCAP, open in Foxglove): {}\nreports (HTML): {}\nbundle signing key (demo only): {}\nagent state: {}\ntotal {:.1} s",
             dir.join("coordinator.db").display(),
+            dir.join("recordings").display(),
+            dir.join("reports").display(),
             dir.join("bundle-signing.key").display(),
             dir.join("agents").display(),
             t_start.elapsed().as_secs_f64()

@@ -34,7 +34,8 @@ fn cfg() -> LearningConfig {
 fn store_with_base(dir: &std::path::Path) -> (Store, CellModelSet) {
     let mut store = Store::open(&dir.join("c.db")).unwrap();
     let base = set_with(WRONG_A, [0.4, 0.1]);
-    let spec = BundleSpec { tool_type: TOOL.into(), version: 1, created_unix_s: 0, expires_unix_s: i64::MAX / 2 };
+    let spec =
+        BundleSpec { tool_type: TOOL.into(), version: 1, created_unix_s: 0, expires_unix_s: i64::MAX / 2 };
     let b = SignedBundle::create(&base, &spec, &key()).unwrap();
     let listing = BundleListing {
         tool_type: TOOL.into(),
@@ -63,7 +64,13 @@ fn stats(base: &CellModelSet, cell: &str, task: &str, seed: u64) -> LearningStat
 }
 
 /// Creates a round of `n` tasks, offers each to `cell` and stores its result with the given version/RMSE.
-fn results(store: &mut Store, round: &str, cell: &str, version: u64, rmse: &[Option<f64>]) -> Vec<ResultReport> {
+fn results(
+    store: &mut Store,
+    round: &str,
+    cell: &str,
+    version: u64,
+    rmse: &[Option<f64>],
+) -> Vec<ResultReport> {
     let site = Site { id: "s1".into(), zone: 1, location: "l".into(), area_cm2: 100.0 };
     let sites: Vec<_> = (0..rmse.len()).map(|_| ("p".to_string(), site.clone())).collect();
     store.create_round(round, "{}", &sites, TOOL, 10.0, &ZigzagSpec::pulling(), None, 2).unwrap();
@@ -104,7 +111,8 @@ fn results(store: &mut Store, round: &str, cell: &str, version: u64, rmse: &[Opt
 
 /// Feeds statistics until a canary starts; returns its announcement's version.
 fn run_to_canary(store: &mut Store, base: &CellModelSet) -> u64 {
-    let cells = [CellId { plant: "p".into(), cell: "c2".into() }, CellId { plant: "p".into(), cell: "c1".into() }];
+    let cells =
+        [CellId { plant: "p".into(), cell: "c2".into() }, CellId { plant: "p".into(), cell: "c1".into() }];
     for i in 0..8u64 {
         let s = stats(base, "c1", &format!("t{i}"), 100 + i);
         assert!(learning::ingest(store, &cfg(), &s, 10 + i).unwrap(), "fresh statistics merge");
@@ -133,10 +141,17 @@ fn a_refit_canary_that_matches_the_fleet_is_promoted() {
     assert_eq!(v, 2);
     let canary = store.active_canary(TOOL).unwrap().expect("canary row");
     assert_eq!((canary.cell.as_str(), canary.from_version, canary.baseline_rmse_n), ("c2", 1, Some(0.5)));
-    assert_eq!(store.current_bundle(TOOL).unwrap().unwrap().listing.version, 1, "fleet stays on v1 meanwhile");
+    assert_eq!(
+        store.current_bundle(TOOL).unwrap().unwrap().listing.version,
+        1,
+        "fleet stays on v1 meanwhile"
+    );
     // The canary's envelope is signed and carries the refitted model.
     let env = store.bundle_envelope(TOOL, 2).unwrap().unwrap();
-    let verified = SignedBundle::from_json(&env).unwrap().verify::<CellModelSet>(&key().verifying_key(), Some(1), TOOL, 100).unwrap();
+    let verified = SignedBundle::from_json(&env)
+        .unwrap()
+        .verify::<CellModelSet>(&key().verifying_key(), Some(1), TOOL, 100)
+        .unwrap();
     assert!((verified.payload.regions[0].a.data[0] - A_TRUE[0][0]).abs() < 5e-3);
 
     // No further refit while the canary runs.
@@ -152,7 +167,11 @@ fn a_refit_canary_that_matches_the_fleet_is_promoted() {
     assert_eq!(learning::on_result(&mut store, &cfg(), Some(&key()), &other[0], 60).unwrap(), None);
     // Two canary swabs at 0.52 N: within 10 % of 0.5 N -> promoted.
     let rs = results(&mut store, "r2", "c2", 2, &[Some(0.52), Some(0.52)]);
-    assert_eq!(learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap(), None, "one is not enough");
+    assert_eq!(
+        learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap(),
+        None,
+        "one is not enough"
+    );
     let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[1], 71).unwrap();
     assert!(matches!(d, Some(RolloutDecision::Promoted { version: 2, .. })), "{d:?}");
     assert_eq!(store.current_bundle(TOOL).unwrap().unwrap().listing.version, 2);
@@ -192,7 +211,10 @@ fn an_incomplete_canary_swab_rolls_back_at_once() {
     run_to_canary(&mut store, &base);
     let rs = results(&mut store, "r2", "c2", 2, &[None]);
     let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap();
-    assert!(matches!(&d, Some(RolloutDecision::RolledBack { note, .. }) if note.contains("roll limit")), "{d:?}");
+    assert!(
+        matches!(&d, Some(RolloutDecision::RolledBack { note, .. }) if note.contains("roll limit")),
+        "{d:?}"
+    );
 }
 
 #[test]
@@ -200,7 +222,10 @@ fn statistics_for_another_model_are_refused_and_nothing_is_merged() {
     let dir = tempfile::tempdir().unwrap();
     let (mut store, _) = store_with_base(dir.path());
     let mut other = set_with(WRONG_A, [0.4, 0.1]);
-    other.lifting.observables.push(swab_common::koopman::ObservableSpec::Polynomial { min_degree: 2, max_degree: 2 });
+    other
+        .lifting
+        .observables
+        .push(swab_common::koopman::ObservableSpec::Polynomial { min_degree: 2, max_degree: 2 });
     let s = stats(&other, "c1", "t0", 1);
     let err = learning::ingest(&mut store, &cfg(), &s, 1).unwrap_err();
     assert!(err.to_string().contains("another lifting"), "{err}");

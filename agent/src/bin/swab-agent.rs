@@ -17,6 +17,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Runs the cell: joins the fleet over Zenoh and executes its queue (settings: --config, else
+    /// /etc/swabfleet/swab-agent.toml, then SWAB__SECTION__KEY variables).
+    Run {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// The agent's settings.
+    Config {
+        #[command(subcommand)]
+        command: ConfigCommand,
+    },
     /// The simulated cell.
     Sim {
         #[command(subcommand)]
@@ -60,6 +71,16 @@ enum Command {
 }
 
 #[derive(Subcommand)]
+enum ConfigCommand {
+    /// Loads the settings (defaults, then the file, then SWAB__* variables), checks every conversion and
+    /// prints each key's effective value and where it came from.
+    Check {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
 enum SimCommand {
     /// The paper's embedded-FSR test (0 to 25 N over 250 s, bare and embedded): CSV, SVG plot, summary.
     Characterize {
@@ -83,9 +104,70 @@ fn sim_config(path: Option<PathBuf>) -> anyhow::Result<SimConfig> {
     })
 }
 
+/// `swab-agent run`: the fleet link with an SA-KLQR executor on the configured hardware, until Ctrl-C.
+fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
+    use swab_agent::cell::swab::SwabConfig;
+    use swab_agent::fleet::executor::{CellExecutor, DriverRig, SimRig};
+    use swab_agent::fleet::{self, Shutdown};
+    use swab_agent::settings::{Hardware, Settings};
+    use swab_common::models::CellModelSet;
+
+    let settings = Settings::load(config.as_deref())?;
+    swab_common::settings::logging::init_logging(&settings.values().log)?;
+    let agent = settings.agent_config()?;
+    let safety = settings.safety_config();
+    let zenoh_cfg = settings.zenoh_config()?;
+    let name = format!("{}-{}", agent.plant, agent.cell);
+    let recordings = agent.state_dir.join("recordings");
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let session =
+            zenoh::open(zenoh_cfg).await.map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
+        let (tx, rx) = tokio::sync::watch::channel(Shutdown::Run);
+        tokio::spawn(async move {
+            let _ = tokio::signal::ctrl_c().await;
+            tracing::info!("Ctrl-C: finishing the swab in flight, keeping the queue");
+            let _ = tx.send(Shutdown::Graceful);
+        });
+        let swab = SwabConfig::default();
+        let result = match settings.hardware()? {
+            Hardware::Sim { config } => {
+                let sim = sim_config(config)?;
+                let period = sim.control_period_s;
+                let exec =
+                    CellExecutor::new(SimRig::new(sim, &name).map_err(anyhow::Error::msg)?, swab, safety)
+                        .map_err(anyhow::Error::msg)?
+                        .with_telemetry_hz(50.0, period)
+                        .with_recordings(recordings, true)
+                        .map_err(anyhow::Error::msg)?;
+                fleet::run::<CellModelSet, _>(session.clone(), agent, exec, rx).await
+            }
+            Hardware::Rtde { arm, fsr, pad } => {
+                let hw = swab_agent::drivers::hardware::HardwareConfig::new(arm, fsr, pad);
+                // The nominal tool of the paper's cell; a commissioned cell's geometry replaces it.
+                let d = SimConfig::default();
+                let geometry = swab_agent::sim::tool::ToolGeometry::from_config(&d.tool, &d.site);
+                let exec = CellExecutor::new(DriverRig::new(hw, geometry, &name), swab, safety)
+                    .map_err(anyhow::Error::msg)?
+                    .with_telemetry_hz(50.0, d.control_period_s)
+                    .with_recordings(recordings, false)
+                    .map_err(anyhow::Error::msg)?;
+                fleet::run::<CellModelSet, _>(session.clone(), agent, exec, rx).await
+            }
+        };
+        let _ = session.close().await;
+        result.map_err(anyhow::Error::from)
+    })
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run { config } => run(config)?,
+        Command::Config { command: ConfigCommand::Check { config } } => {
+            let settings = swab_agent::settings::Settings::load(config.as_deref())?;
+            print!("{}", settings.check()?);
+        }
         Command::Identify { out, config } => {
             let cfg = sim_config(config)?;
             let id = swab_agent::identify::identify(&cfg, &swab_agent::identify::IdentifyConfig::default())?;

@@ -82,13 +82,26 @@ pub struct CellExecutor<R: CellRig> {
     safety: SafetyConfig,
     /// Telemetry decimation: one sample every this many control cycles (500 Hz / 10 = 50 Hz).
     telemetry_every: usize,
+    /// Where each swab's MCAP recording goes (`<dir>/<task id>.mcap`), when recording.
+    recordings: Option<std::path::PathBuf>,
+    /// The rig runs on virtual time (the simulated cell): the whole swab is queued for the recorder.
+    virtual_time: bool,
 }
 
 impl<R: CellRig> CellExecutor<R> {
     /// `swab` and `safety` are the cell's commissioning settings; each task sets the target force.
     pub fn new(rig: R, swab: SwabConfig, safety: SafetyConfig) -> Result<Self, String> {
         safety.validate().map_err(|e| format!("safety config: {e}"))?;
-        Ok(Self { rig, swab, safety, telemetry_every: 10 })
+        Ok(Self { rig, swab, safety, telemetry_every: 10, recordings: None, virtual_time: false })
+    }
+
+    /// Records every swab as MCAP into `dir` (created). `virtual_time`: the rig outruns the wall clock, so
+    /// the recorder's queue must hold the whole swab rather than a few seconds of it.
+    pub fn with_recordings(mut self, dir: std::path::PathBuf, virtual_time: bool) -> Result<Self, String> {
+        std::fs::create_dir_all(&dir).map_err(|e| format!("recordings directory {}: {e}", dir.display()))?;
+        self.recordings = Some(dir);
+        self.virtual_time = virtual_time;
+        Ok(self)
     }
 
     /// Telemetry rate in Hz for a control period `period_s` (0 turns telemetry off).
@@ -102,8 +115,10 @@ impl<R: CellRig> CellExecutor<R> {
         &mut self,
         task: &TaskAssignment,
         set: &CellModelSet,
+        bundle_version: u64,
     ) -> Result<(crate::cell::swab::SwabOutcome, f64), String> {
         let plan = ZigzagPlan::new(task.plan.clone()).map_err(|e| format!("plan: {e}"))?;
+        let plan_s = plan.duration();
         let law = saklqr_law(set).map_err(|e| format!("model bundle: {e}"))?;
         let calib =
             ForceCalibration::new(&set.fsr_calibration).map_err(|e| format!("FSR calibration: {e}"))?;
@@ -121,11 +136,48 @@ impl<R: CellRig> CellExecutor<R> {
             period,
         )
         .with_pad_origin(task.plan.site_origin);
+        let mut swab = swab;
+        let recorder = match &self.recordings {
+            Some(dir) => {
+                // Virtual time: the whole swab (cycles plus 100 Hz pad frames, 1.3x margin); wall clock: the
+                // default few seconds, drained live.
+                let capacity = if self.virtual_time {
+                    let cycles = (plan_s + 60.0) / set.control_period_s;
+                    (cycles * 1.25 * 1.3) as usize
+                } else {
+                    crate::record::DEFAULT_TAP_CAPACITY
+                };
+                let (tap, rx) = crate::record::tap(capacity);
+                swab = swab.with_tap(tap);
+                let meta = crate::record::RecordingMeta {
+                    task_id: task.task_id.clone(),
+                    attempt: task.attempt,
+                    plant: task.plant.clone(),
+                    cell: task.cell.clone(),
+                    site: task.site.id.clone(),
+                    bundle_version: Some(bundle_version),
+                    start_unix_ns: super::now_ms() * 1_000_000,
+                };
+                let path = crate::record::recording_path(dir, &task.task_id).map_err(|e| e.to_string())?;
+                let cfg = crate::record::RecorderConfig::default();
+                Some(
+                    crate::record::spawn_recorder(&path, &meta, rx, &cfg)
+                        .map_err(|e| format!("recording: {e}"))?,
+                )
+            }
+            None => None,
+        };
         let started = Instant::now();
         let handle =
             rt::spawn(self.rig.name(), hw, swab, period).map_err(|e| format!("real-time thread: {e}"))?;
         let (hw, out) = handle.join().map_err(|_| "the real-time thread panicked".to_string())?;
         self.rig.give_back(hw);
+        if let Some(rec) = recorder {
+            // A recording that fails is reported in the log; the swab's result stands on its own.
+            if let Err(e) = rec.finish(Some(&out)) {
+                tracing::warn!("task {}: recording failed: {e}", task.task_id);
+            }
+        }
         Ok((out, started.elapsed().as_secs_f64()))
     }
 }
@@ -208,7 +260,7 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
             return incomplete("no verified model bundle: the robot does not move".into());
         };
         let set = &bundle.payload;
-        let (out, wall_s) = match self.run(task, set) {
+        let (out, wall_s) = match self.run(task, set, bundle.manifest.version) {
             Ok(v) => v,
             Err(reason) => return incomplete(reason),
         };
@@ -243,5 +295,42 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
                 }
             }
         }
+    }
+}
+
+/// The real cell as a rig: the UR arm over RTDE and the FSR and pad over serial ([`UrCell`]), opened at the
+/// first swab and kept open between swabs (reopened after a swab that lost it).
+///
+/// [`UrCell`]: crate::drivers::hardware::UrCell
+pub struct DriverRig {
+    cfg: crate::drivers::hardware::HardwareConfig,
+    cell: Option<crate::drivers::hardware::UrCell>,
+    geometry: ToolGeometry,
+    name: String,
+}
+
+impl DriverRig {
+    /// `geometry`: the tool's nominal kinematics from commissioning.
+    pub fn new(cfg: crate::drivers::hardware::HardwareConfig, geometry: ToolGeometry, name: &str) -> Self {
+        Self { cfg, cell: None, geometry, name: name.into() }
+    }
+}
+
+impl CellRig for DriverRig {
+    type Hw = crate::drivers::hardware::UrCell;
+    fn hardware(&mut self, _task: &TaskAssignment) -> Result<Self::Hw, String> {
+        match self.cell.take() {
+            Some(c) => Ok(c),
+            None => crate::drivers::hardware::UrCell::open(&self.cfg).map_err(|e| format!("hardware: {e}")),
+        }
+    }
+    fn give_back(&mut self, hw: Self::Hw) {
+        self.cell = Some(hw);
+    }
+    fn geometry(&self) -> ToolGeometry {
+        self.geometry
+    }
+    fn name(&self) -> &str {
+        &self.name
     }
 }
