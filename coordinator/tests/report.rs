@@ -112,7 +112,9 @@ fn a_round_report_has_its_tables_sections_notes_and_well_formed_plots() {
     for (p, s) in &sites {
         store.upsert_site(p, s).unwrap();
     }
-    store.create_round("r1", "{}", &sites, "sponge", 8.0, &swab_common::plan::ZigzagSpec::default(), None, 0).unwrap();
+    store
+        .create_round("r1", "{}", &sites, "sponge", 8.0, &swab_common::plan::ZigzagSpec::default(), None, 0)
+        .unwrap();
     // Offer and report the first three tasks; the fourth stays pending.
     for (n, outcome) in [
         Outcome::Complete,
