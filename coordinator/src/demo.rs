@@ -157,8 +157,9 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     cfg.signing_key = Some(key.clone());
     cfg.publish_key = Some(key.verifying_key());
     cfg.dispatch_period = Duration::from_millis(200);
-    // Demo-sized learning: refit once a round's worth of contact (about 12 swabs) is pooled.
-    cfg.learning.refit_after_samples = 150_000;
+    // Demo-sized learning: refit once most of the first round's contact is pooled (measured: a 150k threshold
+    // was only reached in the third round).
+    cfg.learning.refit_after_samples = 40_000;
     let (coord_stop, coord_rx) = watch::channel(false);
     let coordinator = tokio::spawn(crate::run(coord_session.clone(), store, cfg, coord_rx));
     say(
@@ -297,7 +298,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         // be decided (after it ran), so the next round shows its effect.
         let rollout = |s: &FleetStatus| s.rollouts.first().map(|r| (r.version, r.state.clone()));
         let before = client.status().await.ok().and_then(|s| rollout(&s));
-        let waited = wait_for("fleet learning", Duration::from_secs(20), || async {
+        let waited = wait_for("fleet learning", Duration::from_secs(60), || async {
             let s = client.status().await.ok()?;
             let now = rollout(&s);
             let canary_on = |v: u64| {
