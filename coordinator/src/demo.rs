@@ -153,13 +153,16 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let coord_session = net::open_peer(std::slice::from_ref(&endpoint), &[]).await?;
     let store = Store::open(&dir.join("coordinator.db"))?;
-    let mut cfg = CoordinatorConfig::default();
-    cfg.signing_key = Some(key.clone());
-    cfg.publish_key = Some(key.verifying_key());
-    cfg.dispatch_period = Duration::from_millis(200);
     // Demo-sized learning: refit once most of the first round's contact is pooled (measured: a 150k threshold
     // was only reached in the third round).
-    cfg.learning.refit_after_samples = 40_000;
+    let learning = crate::learning::LearningConfig { refit_after_samples: 40_000, ..Default::default() };
+    let cfg = CoordinatorConfig {
+        signing_key: Some(key.clone()),
+        publish_key: Some(key.verifying_key()),
+        dispatch_period: Duration::from_millis(200),
+        learning,
+        ..CoordinatorConfig::default()
+    };
     let (coord_stop, coord_rx) = watch::channel(false);
     let coordinator = tokio::spawn(crate::run(coord_session.clone(), store, cfg, coord_rx));
     say(
