@@ -73,6 +73,7 @@ fn results(
 ) -> Vec<ResultReport> {
     let site = Site { id: "s1".into(), zone: 1, location: "l".into(), area_cm2: 100.0 };
     let sites: Vec<_> = (0..rmse.len()).map(|_| ("p".to_string(), site.clone())).collect();
+    store.upsert_site("p", &site).unwrap();
     store.create_round(round, "{}", &sites, TOOL, 10.0, &ZigzagSpec::pulling(), None, 2).unwrap();
     let mut out = Vec::new();
     for (pending, r) in store.pending_tasks().unwrap().into_iter().zip(rmse) {
@@ -166,13 +167,11 @@ fn a_refit_canary_that_matches_the_fleet_is_promoted() {
     let other = results(&mut store, "r1", "c1", 2, &[Some(0.4)]);
     assert_eq!(learning::on_result(&mut store, &cfg(), Some(&key()), &other[0], 60).unwrap(), None);
     // Two canary swabs at 0.52 N: within 10 % of 0.5 N -> promoted.
-    let rs = results(&mut store, "r2", "c2", 2, &[Some(0.52), Some(0.52)]);
-    assert_eq!(
-        learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap(),
-        None,
-        "one is not enough"
-    );
-    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[1], 71).unwrap();
+    let first = results(&mut store, "r2", "c2", 2, &[Some(0.52)]);
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &first[0], 70).unwrap();
+    assert_eq!(d, None, "one is not enough");
+    let second = results(&mut store, "r3", "c2", 2, &[Some(0.52)]);
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &second[0], 71).unwrap();
     assert!(matches!(d, Some(RolloutDecision::Promoted { version: 2, .. })), "{d:?}");
     assert_eq!(store.current_bundle(TOOL).unwrap().unwrap().listing.version, 2);
     assert!(store.active_canary(TOOL).unwrap().is_none());
@@ -188,9 +187,10 @@ fn a_regressing_canary_is_rolled_back_by_reissuing_the_old_payload() {
     results(&mut store, "r0", "c1", 1, &[Some(0.5), Some(0.5)]);
     assert_eq!(run_to_canary(&mut store, &base), 2);
     // The canary does worse than the fleet: 0.8 N against 0.5 N.
-    let rs = results(&mut store, "r2", "c2", 2, &[Some(0.8), Some(0.8)]);
-    learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap();
-    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[1], 71).unwrap();
+    let first = results(&mut store, "r2", "c2", 2, &[Some(0.8)]);
+    assert_eq!(learning::on_result(&mut store, &cfg(), Some(&key()), &first[0], 70).unwrap(), None);
+    let second = results(&mut store, "r3", "c2", 2, &[Some(0.8)]);
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &second[0], 71).unwrap();
     let Some(RolloutDecision::RolledBack { version: 2, reissued, note, .. }) = d else { panic!("{d:?}") };
     assert_eq!(reissued, 3, "the old payload comes back as a higher version, which cells accept");
     assert!(note.contains("regressed"), "{note}");
