@@ -255,6 +255,12 @@ impl Site {
     }
 }
 
+/// A hash of a key that is stable across builds and machines (64-bit FNV-1a): for choices that every process
+/// must make alike, e.g. a per-attempt simulation seed or which swabs go to the held-out learning pool.
+pub fn stable_hash(key: &str) -> u64 {
+    key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
 /// The idempotency key of one attempt of a task: dispatch is at-least-once, its effect exactly-once.
 pub fn idempotency_key(task_id: &str, attempt: u32) -> String {
     format!("{task_id}#{attempt}")

@@ -75,10 +75,6 @@ fn current_set(store: &Store, tool_type: &str) -> Result<Option<(u64, CellModelS
     Ok(Some((row.listing.version, set, lifting)))
 }
 
-fn fnv1a(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
 /// Merges one swab's statistics; false when they were seen before or do not apply (no model set).
 pub fn ingest(
     store: &mut Store,
@@ -96,7 +92,7 @@ pub fn ingest(
         .check(&set)
         .map_err(|e| req(format!("learning statistics from {}/{}: {e}", stats.plant, stats.cell)))?;
     let key = proto::idempotency_key(&stats.task.task_id, stats.task.attempt);
-    let pool = if fnv1a(&key) % cfg.held_out_every.max(1) == 0 { "held_out" } else { "train" };
+    let pool = if proto::stable_hash(&key) % cfg.held_out_every.max(1) == 0 { "held_out" } else { "train" };
     let merged = store.merge_learning(&key, &stats.tool_type, &lifting, pool, now_ms, |old| {
         let mut acc = match old {
             Some(text) => {

@@ -54,15 +54,11 @@ impl SimRig {
     }
 }
 
-fn fnv1a(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
 impl CellRig for SimRig {
     type Hw = SimCell;
     fn hardware(&mut self, task: &TaskAssignment) -> Result<SimCell, String> {
         let mut cfg = self.base.clone();
-        cfg.seed = self.base.seed ^ fnv1a(&task.idempotency_key);
+        cfg.seed = self.base.seed ^ proto::stable_hash(&task.idempotency_key);
         cfg.site.pad_origin_m = task.plan.site_origin;
         SimCell::new(cfg).map_err(|e| format!("simulated cell: {e}"))
     }
