@@ -12,13 +12,17 @@ fn perr(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> ExperimentError {
     move |e| ExperimentError::Plot { path: path.clone(), message: e.to_string() }
 }
 
-fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
+/// An axis range over the finite values with 5 % padding; a single value gets +-1, none gets 0..1
+/// (shared by the experiments' plots and the coordinator's round reports).
+pub fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
     let (lo, hi) = values
         .filter(|v| v.is_finite())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
     if lo.is_finite() && hi > lo {
         let pad = 0.05 * (hi - lo);
         (lo - pad, hi + pad)
+    } else if lo.is_finite() {
+        (lo - 1.0, lo + 1.0)
     } else {
         (0.0, 1.0)
     }

@@ -2,23 +2,10 @@
 
 use super::ReportError;
 use plotters::prelude::*;
+use swab_agent::experiments::plots::span;
 
 fn perr(what: &str) -> impl Fn(&dyn std::fmt::Display) -> ReportError + '_ {
     move |e| ReportError::Plot { what: what.to_string(), message: e.to_string() }
-}
-
-fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-    if lo.is_finite() && hi > lo {
-        let pad = 0.05 * (hi - lo);
-        (lo - pad, hi + pad)
-    } else if lo.is_finite() {
-        (lo - 1.0, lo + 1.0)
-    } else {
-        (0.0, 1.0)
-    }
 }
 
 /// A perceptually ordered dark-blue to yellow ramp (viridis anchors), v in 0..1.
