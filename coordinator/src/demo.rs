@@ -27,6 +27,7 @@ use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
     DispatchRoundRequest, FleetStatus, PlantSelection, ResultsReply, Site, SiteSelection, PROTO_VERSION,
 };
+use swab_common::settings::Progress;
 use tokio::sync::watch;
 
 use crate::client::ApiClient;
@@ -244,6 +245,13 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     say(opts.json, "model bundle v1 signed, published and running on every cell");
 
     // 6. Rounds.
+    let rollout = |s: &FleetStatus| s.rollouts.first().map(|r| (r.version, r.state.clone()));
+    let canary_on = |s: &FleetStatus, v: u64| {
+        s.cells
+            .iter()
+            .any(|c| c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v))
+    };
+    let mut last_rollout = None;
     let mut rounds: Vec<(String, ResultsReply, f64)> = Vec::new();
     for r in 0..opts.rounds {
         let round_id = format!("demo-round-{}", r + 1);
@@ -266,11 +274,15 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         let reply = client.dispatch(&req).await?;
         say(opts.json, &format!("\nround {round_id}: {} swabs dispatched", reply.tasks));
         let n = reply.tasks;
+        let progress = Progress::new(n as u64, &round_id);
         let results = wait_for("the round's results", Duration::from_secs(600), || async {
             let r = client.results(Some(&round_id)).await.ok()?;
-            (r.results.iter().filter(|x| !x.superseded).count() >= n).then_some(r)
+            let done = r.results.iter().filter(|x| !x.superseded).count();
+            progress.inc((done as u64).saturating_sub(progress.position()));
+            (done >= n).then_some(r)
         })
         .await?;
+        progress.finish("swabs");
         let secs = t_round.elapsed().as_secs_f64();
         if !opts.json {
             print!("{}", tables::results_table(&results.results, false));
@@ -296,34 +308,34 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             Err(e) => eprintln!("report for {round_id} failed: {e}"),
         }
         rounds.push((round_id, results, secs));
-        // Fleet learning: the cells' statistics are merged as they arrive; when a refit is due the coordinator
-        // starts a canary. Before the next round, wait for the canary to start (after the first round) or to
-        // be decided (after it ran), so the next round shows its effect.
-        let rollout = |s: &FleetStatus| s.rollouts.first().map(|r| (r.version, r.state.clone()));
-        let before = client.status().await.ok().and_then(|s| rollout(&s));
-        let waited = wait_for("fleet learning", Duration::from_secs(60), || async {
-            let s = client.status().await.ok()?;
-            let now = rollout(&s);
-            let canary_on = |v: u64| {
-                s.cells.iter().any(|c| {
-                    c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v)
+        // Fleet learning: the cells' statistics are merged as they arrive, and when a refit is due the
+        // coordinator starts a canary at once, often mid-round. Before the next round, let what changed since
+        // the last round settle: a new canary switched in on its cell, or a decision rolled out to every cell.
+        let status = client.status().await?;
+        let now = rollout(&status);
+        let settled = match &now {
+            Some((v, state)) if state == "canary" => {
+                let v = *v;
+                wait_for("the canary cell to switch in its bundle", Duration::from_secs(60), || async {
+                    let s = client.status().await.ok()?;
+                    canary_on(&s, v).then_some(s)
                 })
-            };
-            match (&before, &now) {
-                // A new canary, switched in on its cell.
-                (None, Some((v, st))) if st == "canary" && canary_on(*v) => Some(s),
-                // A decided rollout, rolled out to every live cell.
-                (_, Some((_, st))) if st != "canary" && before != now => {
+                .await
+            }
+            Some(_) if now != last_rollout => {
+                wait_for("the decided rollout to reach every cell", Duration::from_secs(60), || async {
+                    let s = client.status().await.ok()?;
                     let current = s.current_bundles.iter().map(|(_, v)| *v).max().unwrap_or(0);
                     all_on(&s, current).then_some(s)
-                }
-                _ => None,
+                })
+                .await
             }
-        })
-        .await;
-        if let Ok(s) = waited {
-            if let Some(r) = s.rollouts.first() {
-                say(
+            _ => Ok(status),
+        };
+        let changed = now != last_rollout;
+        match settled {
+            Ok(s) => match s.rollouts.first() {
+                Some(r) if changed || r.state == "canary" => say(
                     opts.json,
                     &format!(
                         "fleet learning: {} v{} {} on {}/{}{}",
@@ -334,9 +346,12 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
                         r.canary.cell,
                         if r.note.is_empty() { String::new() } else { format!(" ({})", r.note) }
                     ),
-                );
-            }
+                ),
+                _ => say(opts.json, "fleet learning: no new model since the last round"),
+            },
+            Err(e) => eprintln!("fleet learning: {e}"),
         }
+        last_rollout = now;
     }
 
     let status = client.status().await?;
