@@ -19,6 +19,7 @@ use swab_common::proto;
 use swab_common::settings::{self as layered, Layered, LogSettings, SettingsError, ZenohSettings};
 
 use crate::cell::safety::{SafetyConfig, SafetyConfigError};
+use crate::drivers::calibration::{ForceCalibration, PadCalibration};
 use crate::drivers::rtde::RtdeConfig;
 use crate::drivers::serial::SerialConfig;
 use crate::fleet::AgentConfig;
@@ -84,6 +85,10 @@ pub struct HardwareSection {
     pub pad_device: Option<String>,
     /// Line rate of both serial devices; the drivers' default (921600) when unset.
     pub serial_baud: Option<u32>,
+    /// The sponge FSR's characterisation table, `adc,newtons` CSV (docs/protocols.md, "Calibration").
+    pub fsr_calibration: Option<PathBuf>,
+    /// The pad's per-cell gain and offset, JSON `{"gain": 16x16, "offset": 16x16}`.
+    pub pad_calibration: Option<PathBuf>,
 }
 
 impl Default for HardwareSection {
@@ -95,6 +100,8 @@ impl Default for HardwareSection {
             fsr_device: None,
             pad_device: None,
             serial_baud: None,
+            fsr_calibration: None,
+            pad_calibration: None,
         }
     }
 }
@@ -155,6 +162,13 @@ impl Default for AgentSettings {
 pub enum Hardware {
     Sim { config: Option<PathBuf> },
     Rtde { arm: RtdeConfig, fsr: SerialConfig, pad: SerialConfig },
+}
+
+/// The sensor calibrations named in `[hardware]`, loaded and checked, with the file each came from.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Calibrations {
+    pub fsr: Option<(PathBuf, ForceCalibration)>,
+    pub pad: Option<(PathBuf, PadCalibration)>,
 }
 
 /// Loaded and checked settings of `swab-agent`.
@@ -300,6 +314,41 @@ impl Settings {
         }
     }
 
+    /// Reads and checks the calibration files of `[hardware]`; a bad one is refused naming the key, where
+    /// it was set, the file and what is wrong with it.
+    pub fn calibrations(&self) -> Result<Calibrations, SettingsError> {
+        Ok(Calibrations { fsr: self.fsr_calibration()?, pad: self.pad_calibration()? })
+    }
+
+    /// `hardware.fsr_calibration`, read and checked (see [`calibrations`](Self::calibrations)).
+    pub fn fsr_calibration(&self) -> Result<Option<(PathBuf, ForceCalibration)>, SettingsError> {
+        self.calibration_file("hardware.fsr_calibration", &self.values().hardware.fsr_calibration, |p| {
+            ForceCalibration::load(p)
+        })
+    }
+
+    /// `hardware.pad_calibration`, read and checked (see [`calibrations`](Self::calibrations)).
+    pub fn pad_calibration(&self) -> Result<Option<(PathBuf, PadCalibration)>, SettingsError> {
+        self.calibration_file("hardware.pad_calibration", &self.values().hardware.pad_calibration, |p| {
+            PadCalibration::load(p)
+        })
+    }
+
+    fn calibration_file<T>(
+        &self,
+        key: &str,
+        path: &Option<PathBuf>,
+        load: impl FnOnce(&Path) -> Result<T, crate::drivers::DriverError>,
+    ) -> Result<Option<(PathBuf, T)>, SettingsError> {
+        match path {
+            None => Ok(None),
+            Some(p) => match load(p) {
+                Ok(c) => Ok(Some((p.clone(), c))),
+                Err(e) => Err(self.layered.bad(key, e.to_string())),
+            },
+        }
+    }
+
     /// The Zenoh session config: mode, endpoints, scouting (off by default), TLS when configured.
     pub fn zenoh_config(&self) -> Result<zenoh::Config, SettingsError> {
         zenoh_config(&self.layered, &self.layered.values.zenoh)
@@ -310,10 +359,12 @@ impl Settings {
         self.layered.render()
     }
 
-    /// `swab-agent config check`: every conversion (key files, Zenoh config), then the rendering.
+    /// `swab-agent config check`: every conversion (key and calibration files, Zenoh config), then the
+    /// rendering.
     pub fn check(&self) -> Result<String, SettingsError> {
         self.agent_config()?;
         self.zenoh_config()?;
+        self.calibrations()?;
         Ok(self.render())
     }
 }
@@ -444,6 +495,70 @@ mod tests {
                 assert_eq!((pad.path.as_str(), pad.baud), ("/dev/ttyACM1", 460800));
             }
             other => panic!("expected RTDE hardware, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn staleness_limits_are_per_device_and_the_shared_key_is_refused() {
+        let (d, key) = with_key();
+        let s = Settings::load_from(None, env(&key, &[])).unwrap();
+        let safety = s.safety_config();
+        assert_eq!(
+            (safety.max_arm_staleness_cycles, safety.max_fsr_staleness_cycles, safety.max_pad_staleness_cycles),
+            (3, 3, 15)
+        );
+        let file = d.path().join("agent.toml");
+        std::fs::write(&file, "[safety]\nmax_arm_staleness_cycles = 4\nmax_fsr_staleness_cycles = 6\n").unwrap();
+        let s = Settings::load_from(Some(&file), env(&key, &[("SWAB__SAFETY__MAX_FSR_STALENESS_CYCLES", "5")]))
+            .unwrap();
+        let safety = s.safety_config();
+        // The file sets both; the environment overrides the FSR's.
+        assert_eq!((safety.max_arm_staleness_cycles, safety.max_fsr_staleness_cycles), (4, 5));
+        let e = Settings::load_from(None, env(&key, &[("SWAB__SAFETY__MAX_ARM_STALENESS_CYCLES", "0")]))
+            .unwrap_err();
+        assert!(
+            matches!(&e, SettingsError::BadValue { key, .. } if key == "safety.max_arm_staleness_cycles"),
+            "{e}"
+        );
+        // The former shared key is unknown now: a file written for it must say which device it means.
+        std::fs::write(&file, "[safety]\nmax_staleness_cycles = 3\n").unwrap();
+        let e = Settings::load_from(Some(&file), env(&key, &[])).unwrap_err();
+        assert!(
+            matches!(&e, SettingsError::UnknownKey { key, .. } if key.contains("max_staleness_cycles")),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn calibration_files_are_loaded_or_refused_naming_key_and_file() {
+        let (d, key) = with_key();
+        let csv = d.path().join("fsr.csv");
+        std::fs::write(&csv, "adc,newtons\n0,0\n1000,2\n4095,20\n").unwrap();
+        let pad = d.path().join("pad.json");
+        let pad_cal = PadCalibration::uniform(0.02, 30.0).unwrap();
+        std::fs::write(&pad, serde_json::to_string(&pad_cal).unwrap()).unwrap();
+        let file = d.path().join("agent.toml");
+        std::fs::write(
+            &file,
+            format!("[hardware]\nfsr_calibration = {:?}\npad_calibration = {:?}\n", csv, pad),
+        )
+        .unwrap();
+        let s = Settings::load_from(Some(&file), env(&key, &[])).unwrap();
+        let c = s.calibrations().unwrap();
+        let (path, fsr) = c.fsr.expect("the FSR table");
+        assert_eq!(path, csv);
+        assert_eq!(fsr.points().collect::<Vec<_>>(), vec![(0.0, 0.0), (1000.0, 2.0), (4095.0, 20.0)]);
+        assert_eq!(c.pad, Some((pad.clone(), pad_cal)));
+        s.check().expect("config check loads the calibrations");
+
+        // A table whose force falls: refused at `calibrations()` and by `config check`, naming all.
+        std::fs::write(&csv, "adc,newtons\n0,0\n1000,2\n4095,1\n").unwrap();
+        let s = Settings::load_from(Some(&file), env(&key, &[])).unwrap();
+        for e in [s.calibrations().unwrap_err(), s.check().unwrap_err()] {
+            let SettingsError::BadValue { key, origin, detail } = &e else { panic!("{e:?}") };
+            assert_eq!(key, "hardware.fsr_calibration");
+            assert!(matches!(origin, layered::Origin::File { .. }), "{origin:?}");
+            assert!(detail.contains("fsr.csv") && detail.contains("force decreases"), "{e}");
         }
     }
 

@@ -15,13 +15,15 @@
 //! [`TOLERANT_CYCLES`] (with the drivers' backstops above them), and the staleness tests silence their
 //! device soon after the loop starts to keep the exposure to false faults short.
 
+use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 use swab_agent::cell::rt::{self, RtHandle};
 use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutcome, SwabTask};
-use swab_agent::drivers::doctor::{probe, DoctorConfig, Probe};
+use swab_agent::drivers::calibration::PadCalibration;
+use swab_agent::drivers::doctor::{Doctor, DoctorConfig, DoctorOverrides, Probe};
 use swab_agent::drivers::hardware::UrCell;
 use swab_agent::drivers::rig::{RigTruth, SimRig, SimRigConfig};
 use swab_agent::drivers::rtde::RtdeSimProbe;
@@ -32,6 +34,7 @@ use swab_agent::hal::{
     SafetyMode, SensorError,
 };
 use swab_agent::identify::{identify, Identified, IdentifyConfig};
+use swab_agent::settings::Settings;
 use swab_agent::sim::SimConfig;
 use swab_common::plan::{Axis, ZigzagPlan, ZigzagSpec};
 
@@ -107,9 +110,9 @@ impl<H: Clock> Watch<H> {
             period,
             cycle: 0,
             lock_step,
-            fsr: DeviceWatch::new(safety.max_staleness_cycles),
+            fsr: DeviceWatch::new(safety.max_fsr_staleness_cycles),
             pad: DeviceWatch::new(safety.max_pad_staleness_cycles),
-            arm: DeviceWatch::new(safety.max_staleness_cycles),
+            arm: DeviceWatch::new(safety.max_arm_staleness_cycles),
         }
     }
     fn age(&self, stamp: Nanos) -> u64 {
@@ -315,8 +318,11 @@ fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
     hc.rtde.stale_after = backstop;
     hc.fsr.stale_after = backstop;
     hc.pad.stale_after = backstop;
-    if strict != Strict::Arm && strict != Strict::Fsr {
-        safety.max_staleness_cycles = TOLERANT_CYCLES;
+    if strict != Strict::Arm {
+        safety.max_arm_staleness_cycles = TOLERANT_CYCLES;
+    }
+    if strict != Strict::Fsr {
+        safety.max_fsr_staleness_cycles = TOLERANT_CYCLES;
     }
     if strict != Strict::Pad {
         safety.max_pad_staleness_cycles = TOLERANT_CYCLES;
@@ -577,14 +583,14 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
 #[test]
 fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
     let _g = serial_guard();
-    // The arm's limit is shared with the FSR's (one field): stall early to keep the exposure short.
+    // Only the arm keeps the default limit; stall early anyway to keep the exposure short.
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
     let run = run.wait_for_commands();
     run.rig.rtde().set_stalled(true);
     let (rig, hw, out, counts) = run.finish(15.0);
     eprintln!("{}", diagnostics(&rig, &hw, counts));
     let (_, overruns) = counts;
-    let limit = SafetyConfig::default().max_staleness_cycles;
+    let limit = SafetyConfig::default().max_arm_staleness_cycles;
     assert!(
         matches!(out.fault, Some(Fault::Stale { sensor: Source::Arm, limit: l, .. }) if l == limit),
         "{:?}",
@@ -609,15 +615,14 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
 }
 
 #[test]
-#[ignore = "flaky on shared 2-core VMs (about 1 run in 7): single real-time threads stall ~100 ms and the rig \
-            misses its deadlines; run with `cargo test -p swab-agent --test loop_over_drivers -- --ignored`; \
-            see docs/protocols.md"]
 fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let _g = serial_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     let run = run.wait_for_tracking(2.5);
-    // The robot's safety system stops the arm (a bumped cell, a force limit on the controller).
-    run.rig.with_cell(|c| c.protective_stop()).expect("the sim stops");
+    // The robot's safety system stops the arm (a bumped cell, a force limit on the controller). Through
+    // the rig's request flag, applied by the plant's own thread: this test thread, at normal priority,
+    // must not hold the cell's lock (see `SimRig::protective_stop`).
+    run.rig.protective_stop();
     let (rig, mut hw, out, counts) = run.finish(15.0);
     eprintln!("{}", diagnostics(&rig, &hw, counts));
     assert_eq!(out.fault, Some(Fault::RobotSafety { mode: SafetyMode::ProtectiveStop }));
@@ -641,7 +646,7 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
     let (rig, hw, out, counts) = run.finish(15.0);
     eprintln!("{}", diagnostics(&rig, &hw, counts));
     let (_, overruns) = counts;
-    let limit = SafetyConfig::default().max_staleness_cycles;
+    let limit = SafetyConfig::default().max_fsr_staleness_cycles;
     assert!(
         matches!(out.fault, Some(Fault::Stale { sensor: Source::ForceCell, limit: l, .. }) if l == limit),
         "{:?}",
@@ -684,32 +689,68 @@ fn a_silent_pad_raises_a_staleness_fault() {
     wait_until(5.0, "the sponge to lift", || contact_force(&rig) < 0.5);
 }
 
+/// An agent settings file for the rig, as a commissioning engineer writes `/etc/swabfleet/swab-agent.toml`
+/// (identity and key as `swab-agent run` needs them; `[hardware]` naming the rig's endpoints and the
+/// calibration files).
+fn agent_settings_for(dir: &Path, rig: &SimRig, fsr_csv: &Path, pad_json: &Path) -> PathBuf {
+    let key = dir.join("bundle.pub");
+    let signer = ed25519_dalek::SigningKey::from_bytes(&[7; 32]);
+    std::fs::write(&key, swab_common::bundle::verifying_key_file_text(&signer.verifying_key())).unwrap();
+    let hw = rig.hardware_config();
+    let text = format!(
+        "[agent]\nplant = \"p1\"\ncell = \"c1\"\ntool_type = \"sponge-std\"\npinned_key = {key:?}\n\n\
+         [hardware]\nmode = \"rtde\"\nrtde_address = \"{}\"\nfsr_device = {:?}\npad_device = {:?}\n\
+         fsr_calibration = {fsr_csv:?}\npad_calibration = {pad_json:?}\n",
+        hw.rtde.addr, hw.fsr.path, hw.pad.path
+    );
+    let file = dir.join("swab-agent.toml");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
 #[test]
-#[ignore = "flaky on shared 2-core VMs (about 1 run in 7): single real-time threads stall ~100 ms and the rig \
-            misses its deadlines; run with `cargo test -p swab-agent --test loop_over_drivers -- --ignored`; \
-            see docs/protocols.md"]
-fn doctor_reads_the_physics_driven_rig() {
+fn doctor_reads_the_physics_driven_rig_with_the_agents_settings() {
     let _g = serial_guard();
     let id = ident();
     let rig = SimRig::spawn(SimRigConfig::new(SimConfig::default())).expect("the simulated rig starts");
+    let dir = tempfile::tempdir().unwrap();
+    // The sponge's characterisation table (the identified cell's) and a per-cell pad calibration.
+    let fsr_csv = dir.path().join("fsr-sponge-7.csv");
+    let mut table = String::from("adc,newtons\n");
+    for (adc, n) in id.calibration.points() {
+        table.push_str(&format!("{adc},{n}\n"));
+    }
+    std::fs::write(&fsr_csv, table).unwrap();
+    let pad_json = dir.path().join("pad-7.json");
+    let pad_cal = PadCalibration::uniform(0.012, 18.0).unwrap();
+    std::fs::write(&pad_json, serde_json::to_string(&pad_cal).unwrap()).unwrap();
+    let file = agent_settings_for(dir.path(), &rig, &fsr_csv, &pad_json);
+
+    let settings = Settings::load_from(Some(&file), Vec::new()).expect("the agent's settings");
+    let cfg = DoctorConfig::resolve(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(800))
+        .expect("the doctor's config from the settings");
     let hw = rig.hardware_config();
-    let mut cfg = DoctorConfig::default();
-    cfg.arm = Some(hw.rtde);
-    cfg.force = Some(hw.fsr);
-    cfg.pad = Some(hw.pad);
-    cfg.force_calibration = Some(id.calibration.clone());
-    cfg.observe = Duration::from_millis(800);
-    // Silence the FSR for 60 ms (3x its 20 ms backstop) and damage two pad frames inside the window.
+    assert_eq!(cfg.arm.as_ref().map(|a| a.addr), Some(hw.rtde.addr));
+    assert_eq!(cfg.force.as_ref().map(|f| f.path.clone()), Some(hw.fsr.path.clone()));
+    assert_eq!(cfg.pad.as_ref().map(|p| p.path.clone()), Some(hw.pad.path.clone()));
+    // The table read back is the identified calibration itself (the CSV keeps every digit).
+    assert_eq!(cfg.force_calibration.as_ref(), Some(&id.calibration));
+    assert_eq!(cfg.pad_calibration.as_ref(), Some(&pad_cal));
+
+    // Silence the FSR for 150 ms (7.5x its 20 ms backstop) and damage two pad frames, 150 ms into the
+    // 800 ms window: the injecting thread runs at normal priority and may start late on a loaded machine;
+    // the window leaves it 500 ms.
+    let doctor = Doctor::open(&cfg);
     let report = std::thread::scope(|s| {
         s.spawn(|| {
-            std::thread::sleep(Duration::from_millis(450));
+            std::thread::sleep(Duration::from_millis(150));
             rig.fsr().set_paused(true);
             rig.pad().inject(Injection::Corrupt);
             rig.pad().inject(Injection::Truncate);
-            std::thread::sleep(Duration::from_millis(60));
+            std::thread::sleep(Duration::from_millis(150));
             rig.fsr().set_paused(false);
         });
-        probe(&cfg)
+        doctor.observe()
     });
     let text = report.to_string();
     eprintln!("{text}");
@@ -719,14 +760,23 @@ fn doctor_reads_the_physics_driven_rig() {
     assert!(arm.stats.packages > 0 && arm.rate_hz > 0.0);
     assert!(text.contains("robot mode Running, safety Normal"), "{text}");
     let Probe::Seen(fsr) = &report.force else { panic!("fsr: {:?}", report.force) };
-    assert!(fsr.stats.stale_faults >= 1, "the 60 ms silence was not seen as stale");
+    // The doctor reads at the loop's priority every 0.5 ms: a 150 ms silence is seen as stale, and as
+    // a gap of at least 100 ms between samples (150 ms less the pty's worst measured delivery lag of
+    // ~25 ms for the last frame before it, with margin).
+    assert!(fsr.stats.stale_faults >= 1, "the 150 ms silence was not seen as stale: {text}");
+    assert!(fsr.max_gap >= Duration::from_millis(100), "{text}");
+    assert!(report.problems().iter().any(|p| p.contains("fsr") && p.contains("staleness")), "{text}");
     // The sponge hangs in the air at the home pose: the calibrated force reads near zero.
     assert!(fsr.last_value.contains(" N"), "{}", fsr.last_value);
     let Probe::Seen(pad) = &report.pad else { panic!("pad: {:?}", report.pad) };
-    assert_eq!(pad.stats.corrupt, 1);
-    assert_eq!(pad.stats.truncated, 1);
-    assert!(text.contains("calibration: "), "{text}");
-    assert!(report.problems().iter().any(|p| p.contains("fsr") && p.contains("staleness")), "{text}");
-    // The pad is untouched at home: no loaded cells, so its frames are sent at the sim's 100 Hz anyway.
+    assert_eq!(pad.stats.corrupt, 1, "{text}");
+    assert_eq!(pad.stats.truncated, 1, "{text}");
     assert!(pad.stats.frames_ok > 0);
+    // The calibration in use: its file, its points and range, for both sensors.
+    let fsr_line = format!("calibration: {}: {}", fsr_csv.display(), id.calibration.describe());
+    assert!(text.contains(&fsr_line), "{fsr_line}\n{text}");
+    assert!(id.calibration.describe().contains(&format!("{}-point table", id.calibration.points().count())));
+    let pad_line = format!("calibration: {}: {}", pad_json.display(), pad_cal.describe());
+    assert!(text.contains(&pad_line), "{pad_line}\n{text}");
+    assert!(!report.problems().iter().any(|p| p.contains("no calibration")), "{text}");
 }

@@ -53,8 +53,12 @@ enum Command {
         config: Option<PathBuf>,
     },
     /// Probes the configured hardware and prints what it sees: robot and safety mode, sensor rates,
-    /// stale and dropped frames, calibration in use.
+    /// stale and dropped frames, calibration in use. Reads the agent's settings (--config, else
+    /// /etc/swabfleet/swab-agent.toml when present, then SWAB__SECTION__KEY variables): `[hardware]`
+    /// addresses, devices and calibration files; each flag below overrides its setting.
     Doctor {
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// UR controller RTDE address, e.g. 192.0.2.10:30004.
         #[arg(long)]
         rtde: Option<std::net::SocketAddr>,
@@ -64,6 +68,12 @@ enum Command {
         /// Serial device of the pad.
         #[arg(long)]
         pad: Option<String>,
+        /// The FSR's characterisation table (`adc,newtons` CSV).
+        #[arg(long)]
+        fsr_calibration: Option<PathBuf>,
+        /// The pad's per-cell calibration (JSON gain/offset, 16x16 each).
+        #[arg(long)]
+        pad_calibration: Option<PathBuf>,
         /// How long to watch the streams, seconds.
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
@@ -181,19 +191,20 @@ fn main() -> anyhow::Result<()> {
                 );
             }
         }
-        Command::Doctor { rtde, fsr, pad, seconds } => {
-            use swab_agent::drivers::doctor::{probe, DoctorConfig};
+        Command::Doctor { config, rtde, fsr, pad, fsr_calibration, pad_calibration, seconds } => {
+            use swab_agent::drivers::doctor::{probe, DoctorConfig, DoctorOverrides};
+            use swab_agent::settings::{Settings, BINARY};
             if !(seconds.is_finite() && seconds > 0.0) {
                 anyhow::bail!("--seconds must be a positive number, got {seconds}");
             }
-            let mut cfg = DoctorConfig::default();
-            cfg.arm = rtde.map(swab_agent::drivers::rtde::RtdeConfig::new);
-            cfg.force = fsr.map(swab_agent::drivers::serial::SerialConfig::fsr);
-            cfg.pad = pad.map(swab_agent::drivers::serial::SerialConfig::pad);
-            cfg.observe = std::time::Duration::from_secs_f64(seconds);
-            if cfg.arm.is_none() && cfg.force.is_none() && cfg.pad.is_none() {
-                anyhow::bail!("nothing to probe: give --rtde, --fsr and/or --pad");
-            }
+            // The agent's settings when there is a file (given, or the system one); flags alone otherwise.
+            let settings = match swab_common::settings::config_file(BINARY, config.as_deref())? {
+                Some(file) => Some(Settings::load(Some(&file))?),
+                None => None,
+            };
+            let overrides = DoctorOverrides { rtde, fsr, pad, fsr_calibration, pad_calibration };
+            let observe = std::time::Duration::from_secs_f64(seconds);
+            let cfg = DoctorConfig::resolve(settings.as_ref(), &overrides, observe)?;
             print!("{}", probe(&cfg));
         }
         Command::Experiments { out, config } => {

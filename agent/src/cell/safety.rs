@@ -27,8 +27,13 @@ pub struct SafetyConfig {
     /// Workspace box in the base frame, metres: `[min, max]` per axis.
     pub workspace_min_m: [f64; 3],
     pub workspace_max_m: [f64; 3],
-    /// An arm or FSR sample older than this many control cycles is stale.
-    pub max_staleness_cycles: u32,
+    /// An arm state (RTDE package) older than this many control cycles is stale: the stream runs at the
+    /// loop's own 500 Hz, so 3 cycles is two missed packages.
+    pub max_arm_staleness_cycles: u32,
+    /// An FSR sample older than this many control cycles is stale: the FSR samples at 1 kHz, two samples
+    /// per cycle, so 3 cycles is five missed samples. Its own limit, since the FSR's serial link has its
+    /// own latency and jitter, unrelated to the arm's Ethernet.
+    pub max_fsr_staleness_cycles: u32,
     /// A pad frame older than this many control cycles is stale: the pad scans at 100 Hz, one frame per 5
     /// cycles, so the default allows three frame periods.
     pub max_pad_staleness_cycles: u32,
@@ -53,7 +58,8 @@ impl Default for SafetyConfig {
             max_tcp_speed_m_s: 0.25,
             workspace_min_m: [-0.8, -0.8, -0.05],
             workspace_max_m: [0.8, 0.8, 0.9],
-            max_staleness_cycles: 3,
+            max_arm_staleness_cycles: 3,
+            max_fsr_staleness_cycles: 3,
             max_pad_staleness_cycles: 15,
             max_saturated_cycles: 250,
             mismatch_window: 250,
@@ -99,7 +105,8 @@ impl SafetyConfig {
             }
         }
         for (field, v) in [
-            ("max_staleness_cycles", self.max_staleness_cycles as usize),
+            ("max_arm_staleness_cycles", self.max_arm_staleness_cycles as usize),
+            ("max_fsr_staleness_cycles", self.max_fsr_staleness_cycles as usize),
             ("max_pad_staleness_cycles", self.max_pad_staleness_cycles as usize),
             ("max_saturated_cycles", self.max_saturated_cycles as usize),
             ("mismatch_window", self.mismatch_window),
@@ -273,11 +280,11 @@ impl SafetyEnvelope {
         if !obs.force_n.is_finite() {
             return Some(Fault::NonFinite { sensor: Source::ForceCell });
         }
-        let (fast, pad) = (self.cfg.max_staleness_cycles, self.cfg.max_pad_staleness_cycles);
+        let c = &self.cfg;
         let checks = [
-            (Source::Arm, Some(obs.arm_stamp), fast),
-            (Source::ForceCell, Some(obs.force_stamp), fast),
-            (Source::Pad, obs.pad_stamp, pad),
+            (Source::Arm, Some(obs.arm_stamp), c.max_arm_staleness_cycles),
+            (Source::ForceCell, Some(obs.force_stamp), c.max_fsr_staleness_cycles),
+            (Source::Pad, obs.pad_stamp, c.max_pad_staleness_cycles),
         ];
         for (sensor, stamp, limit) in checks {
             if let Some(stamp) = stamp {
@@ -463,6 +470,46 @@ mod tests {
             e.check_observation(&o),
             Err(Fault::Stale { sensor: Source::ForceCell, age_cycles: 4, limit: 3 })
         );
+    }
+
+    #[test]
+    fn arm_fsr_and_pad_staleness_have_their_own_limits() {
+        let cfg = SafetyConfig {
+            max_arm_staleness_cycles: 5,
+            max_fsr_staleness_cycles: 2,
+            max_pad_staleness_cycles: 9,
+            ..SafetyConfig::default()
+        };
+        let env = || SafetyEnvelope::new(cfg.clone(), PERIOD, UnitQuaternion::identity()).unwrap();
+        // Each device at its own limit passes; one cycle more faults naming that device and its limit.
+        let mut o = obs(PERIOD * 100);
+        o.arm_stamp = PERIOD * 95;
+        o.force_stamp = PERIOD * 98;
+        o.pad_stamp = Some(PERIOD * 91);
+        assert!(env().check_observation(&o).is_ok());
+        let mut a = o;
+        a.arm_stamp = PERIOD * 94;
+        assert_eq!(
+            env().check_observation(&a),
+            Err(Fault::Stale { sensor: Source::Arm, age_cycles: 6, limit: 5 })
+        );
+        let mut f = o;
+        f.force_stamp = PERIOD * 97;
+        assert_eq!(
+            env().check_observation(&f),
+            Err(Fault::Stale { sensor: Source::ForceCell, age_cycles: 3, limit: 2 })
+        );
+        let mut p = o;
+        p.pad_stamp = Some(PERIOD * 90);
+        assert_eq!(
+            env().check_observation(&p),
+            Err(Fault::Stale { sensor: Source::Pad, age_cycles: 10, limit: 9 })
+        );
+        // Defaults: 3 cycles for the arm and the FSR alike.
+        let d = SafetyConfig::default();
+        assert_eq!((d.max_arm_staleness_cycles, d.max_fsr_staleness_cycles), (3, 3));
+        let zero = SafetyConfig { max_fsr_staleness_cycles: 0, ..SafetyConfig::default() };
+        assert_eq!(zero.validate(), Err(SafetyConfigError::ZeroCount { field: "max_fsr_staleness_cycles" }));
     }
 
     #[test]

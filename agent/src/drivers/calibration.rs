@@ -4,6 +4,8 @@
 //! (paper, "Embedded FSR Sensor Behavior Evaluation"), so a single gain is wrong; the characterisation is a
 //! measured table interpolated monotonically (a force must never decrease as the count rises).
 
+use std::path::Path;
+
 use serde::{Deserialize, Serialize};
 
 use crate::drivers::DriverError;
@@ -77,6 +79,13 @@ impl ForceCalibration {
         Self::new(&pts)
     }
 
+    /// Reads a characterisation table file (`adc,newtons` CSV, see [`from_csv`](Self::from_csv)); an
+    /// unreadable or invalid file is refused naming the file and what is wrong with it.
+    pub fn load(path: &Path) -> Result<Self, DriverError> {
+        let text = std::fs::read_to_string(path).map_err(|e| calibration_file(path, e.to_string()))?;
+        Self::from_csv(&text).map_err(|e| calibration_file(path, e.to_string()))
+    }
+
     /// Newtons for an ADC count. Counts outside the table saturate at its ends: extrapolating a sponge's
     /// characterisation is guesswork, and [`in_range`](Self::in_range) lets the caller flag it.
     pub fn newtons(&self, adc: u16) -> f64 {
@@ -118,6 +127,10 @@ impl ForceCalibration {
             self.newtons[n - 1]
         )
     }
+}
+
+fn calibration_file(path: &Path, reason: String) -> DriverError {
+    DriverError::BadCalibrationFile { path: path.display().to_string(), reason }
 }
 
 /// Fritsch–Carlson / Fritsch–Butland derivative estimates at the knots.
@@ -162,6 +175,28 @@ pub struct PadCalibration {
 }
 
 impl PadCalibration {
+    /// Parses a JSON file `{"gain": [[..16..]; 16], "offset": [[..16..]; 16]}` (row-major as the pad's
+    /// frames) and validates every cell as [`new`](Self::new) does.
+    pub fn from_json(text: &str) -> Result<Self, DriverError> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct File {
+            gain: [[f64; PAD_CELLS]; PAD_CELLS],
+            offset: [[f64; PAD_CELLS]; PAD_CELLS],
+        }
+        let f: File = serde_json::from_str(text).map_err(|e| DriverError::BadPadCalibrationFile {
+            reason: format!("not a 16x16 gain/offset JSON table: {e}"),
+        })?;
+        Self::new(f.gain, f.offset)
+    }
+
+    /// Reads a per-cell calibration file (see [`from_json`](Self::from_json)); an unreadable or invalid
+    /// file is refused naming the file and what is wrong with it.
+    pub fn load(path: &Path) -> Result<Self, DriverError> {
+        let text = std::fs::read_to_string(path).map_err(|e| calibration_file(path, e.to_string()))?;
+        Self::from_json(&text).map_err(|e| calibration_file(path, e.to_string()))
+    }
+
     /// The same gain and offset for every cell.
     pub fn uniform(gain: f64, offset: f64) -> Result<Self, DriverError> {
         Self::new([[gain; PAD_CELLS]; PAD_CELLS], [[offset; PAD_CELLS]; PAD_CELLS])
@@ -356,6 +391,39 @@ mod tests {
         dead.cells[4][9] = off(4, 9);
         let e = PadCalibration::fit(&[zero], &[dead], 2.0).unwrap_err();
         assert!(matches!(e, DriverError::BadPadCalibration { row: 4, col: 9, .. }));
+    }
+
+    #[test]
+    fn calibration_files_load_or_are_refused_naming_file_and_fault() {
+        let d = tempfile::tempdir().unwrap();
+        let good = d.path().join("fsr.csv");
+        std::fs::write(&good, "adc,newtons\n0,0\n2048,4.5\n4095,10\n").unwrap();
+        assert_eq!(ForceCalibration::load(&good).unwrap().points().count(), 3);
+        let bad = d.path().join("fsr-bad.csv");
+        std::fs::write(&bad, "adc,newtons\n0,0\n2048,4.5\n1000,10\n").unwrap();
+        let e = ForceCalibration::load(&bad).unwrap_err();
+        let DriverError::BadCalibrationFile { path, reason } = &e else { panic!("{e:?}") };
+        assert_eq!(path, &bad.display().to_string());
+        assert!(reason.contains("strictly increase") && reason.contains("point 2"), "{e}");
+        let missing = d.path().join("nope.csv");
+        let e = ForceCalibration::load(&missing).unwrap_err();
+        assert!(e.to_string().contains("nope.csv"), "{e}");
+
+        let pad = PadCalibration::uniform(0.01, 20.0).unwrap();
+        let p = d.path().join("pad.json");
+        std::fs::write(&p, serde_json::to_string(&pad).unwrap()).unwrap();
+        assert_eq!(PadCalibration::load(&p).unwrap(), pad);
+        // Values are validated as by `new`, naming the cell.
+        let mut v = serde_json::to_value(&pad).unwrap();
+        v["offset"][3][7] = serde_json::json!(5000.0);
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = PadCalibration::load(&p).unwrap_err();
+        assert!(e.to_string().contains("pad.json") && e.to_string().contains("[3][7]"), "{e}");
+        // A 15-row table is not a pad calibration.
+        v["offset"].as_array_mut().unwrap().pop();
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = PadCalibration::load(&p).unwrap_err();
+        assert!(e.to_string().contains("16x16"), "{e}");
     }
 
     #[test]

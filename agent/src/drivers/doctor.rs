@@ -1,11 +1,22 @@
 //! `swab-agent doctor`: probes the configured hardware for a short window and reports what a person
 //! commissioning a cell needs at hand — robot mode and safety status, the script's state, stream rates,
 //! stale and dropped frames, and the calibration in use — with a verdict per device.
+//!
+//! What to probe comes from the agent's own settings (`[hardware]`: addresses, devices, calibration files;
+//! [`DoctorConfig::resolve`]), each overridden by a command-line flag, so the report shows the hardware
+//! and the calibration the agent would actually use.
+//!
+//! The observation runs on its own thread at the control loop's real-time priority (best effort): the
+//! doctor then sees the streams as the loop would, and a probe starved by a busy machine is not reported
+//! as gaps and staleness of healthy devices.
 
 use std::fmt;
+use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use crate::drivers::calibration::{ForceCalibration, PadCalibration};
+use crate::drivers::realtime::{elevate_current_thread, LOOP_THREAD_FIFO};
 use crate::drivers::rtde::{ControllerVersion, RtdeArm, RtdeConfig, RtdeStats};
 use crate::drivers::serial::{FsrSerial, PadSerial, SerialConfig, SerialStats};
 use crate::drivers::{DriverError, MonotonicClock};
@@ -26,8 +37,93 @@ pub struct DoctorConfig {
     pub pad: Option<SerialConfig>,
     pub force_calibration: Option<ForceCalibration>,
     pub pad_calibration: Option<PadCalibration>,
+    /// The files the calibrations were read from, for the report.
+    pub force_calibration_file: Option<PathBuf>,
+    pub pad_calibration_file: Option<PathBuf>,
     /// How long to watch the streams.
     pub observe: Duration,
+}
+
+/// What the command line gives `swab-agent doctor`: each field that is set overrides the settings.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DoctorOverrides {
+    pub rtde: Option<SocketAddr>,
+    pub fsr: Option<String>,
+    pub pad: Option<String>,
+    pub fsr_calibration: Option<PathBuf>,
+    pub pad_calibration: Option<PathBuf>,
+}
+
+/// Why the doctor cannot start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DoctorSetupError {
+    #[error(transparent)]
+    Settings(#[from] swab_common::settings::SettingsError),
+    #[error("{flag}: {source}")]
+    Calibration { flag: &'static str, source: DriverError },
+    #[error("nothing to probe: the settings name no RTDE hardware (hardware.mode = \"rtde\") and no --rtde, --fsr or --pad was given")]
+    NothingToProbe,
+}
+
+impl DoctorConfig {
+    /// The devices and calibrations to probe: the `[hardware]` section of the agent's `settings` when
+    /// given (mode `rtde`: the controller's address and both serial devices with their line rate; the
+    /// calibration files in any mode), each replaced by the override that is set. Calibration files are
+    /// read and checked here: a bad one is refused naming the file and what is wrong with it.
+    pub fn resolve(
+        settings: Option<&crate::settings::Settings>,
+        o: &DoctorOverrides,
+        observe: Duration,
+    ) -> Result<Self, DoctorSetupError> {
+        let mut cfg = DoctorConfig { observe, ..DoctorConfig::default() };
+        if let Some(s) = settings {
+            if let crate::settings::Hardware::Rtde { arm, fsr, pad } = s.hardware()? {
+                (cfg.arm, cfg.force, cfg.pad) = (Some(arm), Some(fsr), Some(pad));
+            }
+            if o.fsr_calibration.is_none() {
+                if let Some((file, c)) = s.fsr_calibration()? {
+                    (cfg.force_calibration_file, cfg.force_calibration) = (Some(file), Some(c));
+                }
+            }
+            if o.pad_calibration.is_none() {
+                if let Some((file, c)) = s.pad_calibration()? {
+                    (cfg.pad_calibration_file, cfg.pad_calibration) = (Some(file), Some(c));
+                }
+            }
+        }
+        // A flag replaces the address or the device path; a device's other settings (line rate) stay.
+        if let Some(addr) = o.rtde {
+            match cfg.arm.as_mut() {
+                Some(a) => a.addr = addr,
+                None => cfg.arm = Some(RtdeConfig::new(addr)),
+            }
+        }
+        for (path, slot, new) in [
+            (&o.fsr, &mut cfg.force, SerialConfig::fsr as fn(String) -> SerialConfig),
+            (&o.pad, &mut cfg.pad, SerialConfig::pad as fn(String) -> SerialConfig),
+        ] {
+            if let Some(p) = path {
+                match slot.as_mut() {
+                    Some(c) => c.path = p.clone(),
+                    None => *slot = Some(new(p.clone())),
+                }
+            }
+        }
+        if let Some(file) = &o.fsr_calibration {
+            let c = ForceCalibration::load(file)
+                .map_err(|source| DoctorSetupError::Calibration { flag: "--fsr-calibration", source })?;
+            (cfg.force_calibration_file, cfg.force_calibration) = (Some(file.clone()), Some(c));
+        }
+        if let Some(file) = &o.pad_calibration {
+            let c = PadCalibration::load(file)
+                .map_err(|source| DoctorSetupError::Calibration { flag: "--pad-calibration", source })?;
+            (cfg.pad_calibration_file, cfg.pad_calibration) = (Some(file.clone()), Some(c));
+        }
+        if cfg.arm.is_none() && cfg.force.is_none() && cfg.pad.is_none() {
+            return Err(DoctorSetupError::NothingToProbe);
+        }
+        Ok(cfg)
+    }
 }
 
 impl Default for DoctorConfig {
@@ -38,6 +134,8 @@ impl Default for DoctorConfig {
             pad: None,
             force_calibration: None,
             pad_calibration: None,
+            force_calibration_file: None,
+            pad_calibration_file: None,
             observe: Duration::from_secs(2),
         }
     }
@@ -223,6 +321,14 @@ impl fmt::Display for DoctorReport {
     }
 }
 
+/// A calibration as the report shows it: its file (when it came from one) and what it holds.
+fn in_use(file: Option<&PathBuf>, what: String) -> String {
+    match file {
+        Some(f) => format!("{}: {what}", f.display()),
+        None => format!("(given in code): {what}"),
+    }
+}
+
 fn delta(a: &SerialStats, b: &SerialStats) -> SerialStats {
     SerialStats {
         frames_ok: b.frames_ok - a.frames_ok,
@@ -260,54 +366,124 @@ impl GapTracker {
     }
 }
 
-/// Probes every configured device for `cfg.observe`, all in the same window.
+/// Probes every configured device for `cfg.observe`, all in the same window: [`Doctor::open`], then
+/// [`Doctor::observe`].
 pub fn probe(cfg: &DoctorConfig) -> DoctorReport {
-    let clock = MonotonicClock::default();
-    let mut arm = cfg.arm.as_ref().map(|c| RtdeArm::connect(c.clone(), clock));
-    let mut force = cfg.force.as_ref().map(|c| FsrSerial::open(c.clone(), clock));
-    let mut pad = cfg.pad.as_ref().map(|c| PadSerial::open(c.clone(), clock));
+    Doctor::open(cfg).observe()
+}
 
-    // Warm up: let the first samples arrive so start-up is not counted as a gap or a fault.
-    let warm = Instant::now() + Duration::from_millis(200).min(cfg.observe);
-    while Instant::now() < warm {
-        std::thread::sleep(Duration::from_millis(1));
+/// The configured devices, opened and warmed up, ready to be watched.
+pub struct Doctor {
+    cfg: DoctorConfig,
+    arm: Option<Result<RtdeArm, DriverError>>,
+    force: Option<Result<FsrSerial, DriverError>>,
+    pad: Option<Result<PadSerial, DriverError>>,
+}
+
+/// What the observation thread gathered.
+#[derive(Default)]
+struct Watched {
+    ga: GapTracker,
+    gf: GapTracker,
+    gp: GapTracker,
+    fa: u64,
+    ff: u64,
+    fp: u64,
+    last_adc: Option<u16>,
+    last_pad: Option<crate::hal::PadFrame>,
+    secs: f64,
+}
+
+impl Doctor {
+    /// Connects to every configured device and lets the first samples arrive (200 ms at most), so that
+    /// start-up is not counted as a gap or a fault.
+    pub fn open(cfg: &DoctorConfig) -> Self {
+        let clock = MonotonicClock::default();
+        let arm = cfg.arm.as_ref().map(|c| RtdeArm::connect(c.clone(), clock));
+        let force = cfg.force.as_ref().map(|c| FsrSerial::open(c.clone(), clock));
+        let pad = cfg.pad.as_ref().map(|c| PadSerial::open(c.clone(), clock));
+        let warm = Instant::now() + Duration::from_millis(200).min(cfg.observe);
+        while Instant::now() < warm {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Self { cfg: cfg.clone(), arm, force, pad }
     }
-    let arm0 = arm.as_ref().and_then(|a| a.as_ref().ok()).map(|a| a.stats());
-    let f0 = force.as_ref().and_then(|d| d.as_ref().ok()).map(|d| d.stats());
-    let p0 = pad.as_ref().and_then(|d| d.as_ref().ok()).map(|d| d.stats());
 
-    let (mut ga, mut gf, mut gp) = (GapTracker::default(), GapTracker::default(), GapTracker::default());
-    let (mut fa, mut ff, mut fp) = (0u64, 0u64, 0u64);
-    let (mut last_adc, mut last_pad) = (None, None);
+    /// Watches every stream for `observe` and reports. The counters in the report are those of this
+    /// window only (what happened while opening is left out).
+    pub fn observe(self) -> DoctorReport {
+        let Doctor { cfg, mut arm, mut force, mut pad } = self;
+        let arm0 = arm.as_ref().and_then(|a| a.as_ref().ok()).map(|a| a.stats());
+        let f0 = force.as_ref().and_then(|d| d.as_ref().ok()).map(|d| d.stats());
+        let p0 = pad.as_ref().and_then(|d| d.as_ref().ok()).map(|d| d.stats());
+        let observe = cfg.observe;
+        // On a thread of its own at the loop's priority, so the doctor's reads keep the loop's cadence.
+        let w = std::thread::scope(|s| {
+            let (arm, force, pad) = (&mut arm, &mut force, &mut pad);
+            s.spawn(move || {
+                elevate_current_thread(LOOP_THREAD_FIFO);
+                watch(observe, arm, force, pad)
+            })
+            .join()
+        });
+        let w = match w {
+            Ok(w) => w,
+            Err(panic) => std::panic::resume_unwind(panic),
+        };
+        report(&cfg, arm, force, pad, (arm0, f0, p0), w)
+    }
+}
+
+fn watch(
+    observe: Duration,
+    arm: &mut Option<Result<RtdeArm, DriverError>>,
+    force: &mut Option<Result<FsrSerial, DriverError>>,
+    pad: &mut Option<Result<PadSerial, DriverError>>,
+) -> Watched {
+    let mut w = Watched::default();
     let start = Instant::now();
-    while start.elapsed() < cfg.observe {
+    while start.elapsed() < observe {
         if let Some(Ok(a)) = arm.as_mut() {
             match a.read_state() {
-                Ok(s) => ga.see(s.stamp),
-                Err(_) => fa += 1,
+                Ok(s) => w.ga.see(s.stamp),
+                Err(_) => w.fa += 1,
             }
         }
         if let Some(Ok(d)) = force.as_mut() {
             match d.read_force() {
                 Ok(s) => {
-                    gf.see(s.stamp);
-                    last_adc = Some(s.adc);
+                    w.gf.see(s.stamp);
+                    w.last_adc = Some(s.adc);
                 }
-                Err(_) => ff += 1,
+                Err(_) => w.ff += 1,
             }
         }
         if let Some(Ok(d)) = pad.as_mut() {
             match d.read_frame() {
                 Ok(s) => {
-                    gp.see(s.stamp);
-                    last_pad = Some(s);
+                    w.gp.see(s.stamp);
+                    w.last_pad = Some(s);
                 }
-                Err(_) => fp += 1,
+                Err(_) => w.fp += 1,
             }
         }
         std::thread::sleep(Duration::from_micros(500));
     }
-    let secs = start.elapsed().as_secs_f64();
+    w.secs = start.elapsed().as_secs_f64();
+    w
+}
+
+type Baselines = (Option<RtdeStats>, Option<SerialStats>, Option<SerialStats>);
+
+fn report(
+    cfg: &DoctorConfig,
+    arm: Option<Result<RtdeArm, DriverError>>,
+    force: Option<Result<FsrSerial, DriverError>>,
+    pad: Option<Result<PadSerial, DriverError>>,
+    (arm0, f0, p0): Baselines,
+    w: Watched,
+) -> DoctorReport {
+    let Watched { ga, gf, gp, fa, ff, fp, last_adc, last_pad, secs } = w;
 
     let arm_probe = match arm {
         None => Probe::NotConfigured,
@@ -375,7 +551,10 @@ pub fn probe(cfg: &DoctorConfig) -> DoctorReport {
         arm: arm_probe,
         force: force_probe,
         pad: pad_probe,
-        force_calibration: cfg.force_calibration.as_ref().map(|c| c.describe()),
-        pad_calibration: cfg.pad_calibration.as_ref().map(|c| c.describe()),
+        force_calibration: cfg
+            .force_calibration
+            .as_ref()
+            .map(|c| in_use(cfg.force_calibration_file.as_ref(), c.describe())),
+        pad_calibration: cfg.pad_calibration.as_ref().map(|c| in_use(cfg.pad_calibration_file.as_ref(), c.describe())),
     }
 }

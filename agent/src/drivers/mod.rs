@@ -81,6 +81,10 @@ pub enum DriverError {
     BadCalibrationTable { index: usize, reason: &'static str },
     #[error("pad calibration: cell [{row}][{col}]: {reason}")]
     BadPadCalibration { row: usize, col: usize, reason: &'static str },
+    #[error("pad calibration: {reason}")]
+    BadPadCalibrationFile { reason: String },
+    #[error("calibration file {path}: {reason}")]
+    BadCalibrationFile { path: String, reason: String },
     #[error("serial device {path}: {reason}")]
     Serial { path: String, reason: String },
 }

@@ -130,6 +130,8 @@ struct PlantShared {
     /// observer on a normal-priority thread reads the world without taking the cell's lock: a holder of
     /// that lock descheduled by the machine's load would stall the physics and all three devices.
     truth: Mutex<Option<RigTruth>>,
+    /// A protective stop requested by [`SimRig::protective_stop`], applied by the plant at its next step.
+    stop_request: AtomicBool,
     shutdown: AtomicBool,
     steps: AtomicU64,
     sim_time: AtomicU64,
@@ -169,6 +171,10 @@ fn plant_loop(cell: Arc<Mutex<SimCell>>, shared: Arc<PlantShared>, period: Durat
         let mut c = lock(&cell);
         shared.max_lock_wait.fetch_max(before.elapsed().as_nanos() as u64, Ordering::Relaxed);
         c.sleep_until(t);
+        if shared.stop_request.swap(false, Ordering::AcqRel) {
+            // The robot's safety system acts now, on the physics' own thread (see `SimRig::protective_stop`).
+            let _ = c.protective_stop();
+        }
         if let Ok(mut slot) = shared.truth.try_lock() {
             *slot = c.read_state().ok().map(|s| RigTruth { truth: c.truth(), safety_mode: s.safety_mode });
         }
@@ -258,9 +264,18 @@ impl SimRig {
         *self.plant.shared.truth.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Runs `f` on the simulated cell, e.g. to trigger a protective stop as the robot's safety system
-    /// would. Hold it briefly: the physics and all three devices wait meanwhile, and on a loaded machine
-    /// a caller on a normal-priority thread can be descheduled holding it (poll [`SimRig::truth`]).
+    /// The robot's safety system stops the arm (a bumped cell, a force limit on the controller), at the
+    /// plant's next physics step (within `physics_period`). A request flag rather than
+    /// [`with_cell`](Self::with_cell): a caller on a normal-priority thread descheduled while holding the cell's lock
+    /// would stall the physics and all three devices behind it (on the loaded 2-core CI machine, for
+    /// long enough that the loop rightly faults on stale samples before it sees the stop).
+    pub fn protective_stop(&self) {
+        self.plant.shared.stop_request.store(true, Ordering::Release);
+    }
+
+    /// Runs `f` on the simulated cell. Hold it briefly: the physics and all three devices wait meanwhile,
+    /// and on a loaded machine a caller on a normal-priority thread can be descheduled holding it; while
+    /// the loop runs, poll [`SimRig::truth`] and stop the arm with [`SimRig::protective_stop`].
     pub fn with_cell<R>(&self, f: impl FnOnce(&mut SimCell) -> R) -> R {
         f(&mut lock(&self.cell))
     }

@@ -2,7 +2,6 @@
 //! the real framing to a pseudo-terminal, with fault injection for tests: corrupt and truncated frames,
 //! sequence gaps, line noise, out-of-range values, and silence.
 
-use std::collections::VecDeque;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -43,9 +42,17 @@ pub struct SimStats {
     pub max_write_gap: u64,
 }
 
-#[derive(Default)]
+/// Injections queued and not yet applied, at most.
+const INJECTION_CAPACITY: usize = 256;
+
 struct Shared {
-    queue: Mutex<VecDeque<Injection>>,
+    /// The producer side of the injection queue. Only callers of [`DeviceSim::inject`] lock it; the
+    /// device's thread owns the consumer, so a caller descheduled while holding this lock (a test thread
+    /// at normal priority on a loaded machine) can never stall the device.
+    injections: Mutex<rtrb::Producer<Injection>>,
+    /// Injections queued so far, and applied to a frame so far: equal when all are done.
+    queued: AtomicU64,
+    applied: AtomicU64,
     paused: AtomicBool,
     shutdown: AtomicBool,
     sent: AtomicU64,
@@ -102,11 +109,23 @@ impl DeviceSim {
         }
         let pty = Pty::open()?;
         let path = pty.path().to_string();
-        let shared = Arc::new(Shared::default());
+        let (producer, consumer) = rtrb::RingBuffer::new(INJECTION_CAPACITY);
+        let shared = Arc::new(Shared {
+            injections: Mutex::new(producer),
+            queued: AtomicU64::new(0),
+            applied: AtomicU64::new(0),
+            paused: AtomicBool::new(false),
+            shutdown: AtomicBool::new(false),
+            sent: AtomicU64::new(0),
+            injected: AtomicU64::new(0),
+            overflowed: AtomicU64::new(0),
+            max_write_gap: AtomicU64::new(0),
+            last_write: AtomicU64::new(0),
+        });
         let s2 = shared.clone();
         let thread = std::thread::Builder::new()
             .name("serial-sim".into())
-            .spawn(move || run(pty, kind, period, payload, s2))
+            .spawn(move || run(pty, kind, period, payload, consumer, s2))
             .map_err(|e| DriverError::io("spawning a device simulator", &e))?;
         Ok(Self { path, period, shared, thread: Some(thread) })
     }
@@ -121,14 +140,22 @@ impl DeviceSim {
         SimProbe { shared: self.shared.clone(), period: self.period }
     }
 
-    /// Queues a fault for the next frame.
+    /// Queues a fault for the next frame (waits while [`INJECTION_CAPACITY`] faults are pending; the
+    /// device never waits on this).
     pub fn inject(&self, i: Injection) {
-        self.shared.queue.lock().unwrap_or_else(|p| p.into_inner()).push_back(i);
+        let mut p = self.shared.injections.lock().unwrap_or_else(|p| p.into_inner());
+        while p.push(i).is_err() {
+            if self.thread.as_ref().is_none_or(|t| t.is_finished()) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        self.shared.queued.fetch_add(1, Ordering::AcqRel);
     }
 
-    /// True once every queued fault has been sent.
+    /// True once every queued fault has been applied to a frame.
     pub fn injections_done(&self) -> bool {
-        self.shared.queue.lock().unwrap_or_else(|p| p.into_inner()).is_empty()
+        self.shared.applied.load(Ordering::Acquire) == self.shared.queued.load(Ordering::Acquire)
     }
 
     /// Silences (true) or resumes (false) the device; the sequence keeps counting while silent only by
@@ -265,7 +292,14 @@ fn write_frame(w: &mut std::fs::File, mut buf: &[u8], shared: &Shared) -> bool {
     true
 }
 
-fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared: Arc<Shared>) {
+fn run(
+    mut pty: Pty,
+    kind: u8,
+    period: Duration,
+    mut payload: PayloadFn,
+    mut injections: rtrb::Consumer<Injection>,
+    shared: Arc<Shared>,
+) {
     crate::drivers::realtime::elevate_current_thread(crate::drivers::realtime::SIM_DEVICE_FIFO);
     let mut seq: u32 = 0;
     let mut body = Vec::with_capacity(PAD_PAYLOAD);
@@ -273,6 +307,8 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
     let mut next = Instant::now();
     // The last frame written since the device last resumed (pauses are not jitter).
     let mut last_write: Option<Instant> = None;
+    // A fault taken from the queue that waits for the next frame actually sent.
+    let mut pending: Option<Injection> = None;
     while !shared.shutdown.load(Ordering::Acquire) {
         let now = Instant::now();
         if now < next {
@@ -288,7 +324,7 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
             last_write = None;
             continue;
         }
-        let inj = shared.queue.lock().unwrap_or_else(|p| p.into_inner()).pop_front();
+        let inj = pending.take().or_else(|| injections.pop().ok());
         if let Some(Injection::SkipSeq(n)) = inj {
             seq = seq.wrapping_add(n);
         }
@@ -298,10 +334,11 @@ fn run(mut pty: Pty, kind: u8, period: Duration, mut payload: PayloadFn, shared:
             if let Some(Injection::SkipSeq(n)) = inj {
                 seq = seq.wrapping_sub(n);
             }
-            if let Some(i) = inj {
-                shared.queue.lock().unwrap_or_else(|p| p.into_inner()).push_front(i);
-            }
+            pending = inj;
             continue;
+        }
+        if inj.is_some() {
+            shared.applied.fetch_add(1, Ordering::AcqRel);
         }
         let mut frame_kind = kind;
         if inj == Some(Injection::OutOfRange) {
