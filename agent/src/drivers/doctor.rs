@@ -325,7 +325,7 @@ impl fmt::Display for DoctorReport {
 fn in_use(file: Option<&PathBuf>, what: String) -> String {
     match file {
         Some(f) => format!("{}: {what}", f.display()),
-        None => format!("(given in code): {what}"),
+        None => what,
     }
 }
 
