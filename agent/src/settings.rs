@@ -504,13 +504,19 @@ mod tests {
         let s = Settings::load_from(None, env(&key, &[])).unwrap();
         let safety = s.safety_config();
         assert_eq!(
-            (safety.max_arm_staleness_cycles, safety.max_fsr_staleness_cycles, safety.max_pad_staleness_cycles),
+            (
+                safety.max_arm_staleness_cycles,
+                safety.max_fsr_staleness_cycles,
+                safety.max_pad_staleness_cycles
+            ),
             (3, 3, 15)
         );
         let file = d.path().join("agent.toml");
-        std::fs::write(&file, "[safety]\nmax_arm_staleness_cycles = 4\nmax_fsr_staleness_cycles = 6\n").unwrap();
-        let s = Settings::load_from(Some(&file), env(&key, &[("SWAB__SAFETY__MAX_FSR_STALENESS_CYCLES", "5")]))
+        std::fs::write(&file, "[safety]\nmax_arm_staleness_cycles = 4\nmax_fsr_staleness_cycles = 6\n")
             .unwrap();
+        let s =
+            Settings::load_from(Some(&file), env(&key, &[("SWAB__SAFETY__MAX_FSR_STALENESS_CYCLES", "5")]))
+                .unwrap();
         let safety = s.safety_config();
         // The file sets both; the environment overrides the FSR's.
         assert_eq!((safety.max_arm_staleness_cycles, safety.max_fsr_staleness_cycles), (4, 5));

@@ -12,8 +12,13 @@
 //! frames were measured even with the data threads at `SCHED_FIFO`. The default limits (3 cycles for the
 //! arm and FSR, 15 for the pad) would then fault a healthy swab on the test machine, not on a cell. So
 //! each test keeps the default limit for the device whose silence it tests and widens the others to
-//! [`TOLERANT_CYCLES`] (with the drivers' backstops above them), and the staleness tests silence their
-//! device soon after the loop starts to keep the exposure to false faults short.
+//! [`TOLERANT_CYCLES`] (with the drivers' backstops above them; the arm, the FSR and the pad each have
+//! their own limit), and the staleness tests silence their device soon after the loop starts to keep the
+//! exposure to false faults short.
+//!
+//! No test thread (normal priority) holds a lock that a device or plant thread (`SCHED_FIFO`) needs:
+//! ground truth is a lock-free snapshot, a protective stop is a request flag the plant applies, and
+//! injected frame faults go through a lock-free ring (docs/protocols.md, "Why the wire tests flaked").
 
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard, OnceLock};
@@ -295,8 +300,11 @@ struct Running {
     handle: RtHandle<Watch<UrCell>, SwabOutcome>,
 }
 
-/// The widened staleness limit for devices a test is not about: 60 ms, above the measured pty gaps.
-const TOLERANT_CYCLES: u32 = 30;
+/// The widened staleness limit for devices a test is not about: 200 ms, about twice the longest stall of
+/// a single simulator thread measured on the shared VM (the plant 100 ms, the pad 110 ms without a
+/// scan: the thread running when the host deschedules a vCPU stays stuck while the others move to the
+/// other one). The drivers' backstops (twice this) stay below the RTDE client's 500 ms silence drop.
+const TOLERANT_CYCLES: u32 = 100;
 
 /// Which devices keep the default staleness limit.
 #[derive(Clone, Copy, PartialEq)]

@@ -555,6 +555,9 @@ fn report(
             .force_calibration
             .as_ref()
             .map(|c| in_use(cfg.force_calibration_file.as_ref(), c.describe())),
-        pad_calibration: cfg.pad_calibration.as_ref().map(|c| in_use(cfg.pad_calibration_file.as_ref(), c.describe())),
+        pad_calibration: cfg
+            .pad_calibration
+            .as_ref()
+            .map(|c| in_use(cfg.pad_calibration_file.as_ref(), c.describe())),
     }
 }

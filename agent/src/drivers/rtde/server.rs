@@ -384,7 +384,14 @@ fn serve_client<A: Arm + Send>(
                     || e.kind() == std::io::ErrorKind::Interrupted => {}
             Err(_) => break,
         }
+        let before_lock = Instant::now();
         let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
+        let lock_wait = before_lock.elapsed();
+        if lock_wait > OWN_STALL {
+            // Blocked behind the physics (its thread stalled holding the arm): the agent's updates sent
+            // meanwhile are still unread in the socket, so that time is not the agent's silence either.
+            script.exclude_own_stall(lock_wait);
+        }
         loop {
             let (kind, r) = match ps.next_package() {
                 Ok(Some(p)) => p,
