@@ -208,6 +208,8 @@ pub enum CoordEndpoint {
     Bundles,
     /// Query [`ReconcileRequest`] from an agent at start, reply [`ReconcileReply`].
     Reconcile,
+    /// Query [`RetryRequest`] from the plant manager, reply [`RetryReply`].
+    Retry,
 }
 
 impl CoordEndpoint {
@@ -218,6 +220,7 @@ impl CoordEndpoint {
             CoordEndpoint::Results => "results",
             CoordEndpoint::Bundles => "bundles",
             CoordEndpoint::Reconcile => "reconcile",
+            CoordEndpoint::Retry => "round/retry",
         }
     }
 }
@@ -834,6 +837,41 @@ pub enum ApiReply<T> {
 pub struct DispatchRoundReply {
     pub round_id: String,
     pub tasks: usize,
+}
+
+/// The plant manager's decision on swabs cut short: each named task (and, with `round_id`, every incomplete
+/// task of that round) is swabbed again as a new attempt. Only incomplete tasks can be retried; the request is
+/// refused whole, naming the task, when one is unknown or not incomplete. The incomplete result stays stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RetryRequest {
+    pub proto: u32,
+    #[serde(default)]
+    pub round_id: Option<String>,
+    #[serde(default)]
+    pub task_ids: Vec<String>,
+}
+
+impl WireMessage for RetryRequest {
+    const NAME: &'static str = "RetryRequest";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        if self.round_id.is_none() && self.task_ids.is_empty() {
+            return Err(ProtoError::BadField {
+                field: "task_ids",
+                why: "name a round or at least one task to retry".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetryReply {
+    /// The tasks now pending again, in order.
+    pub retried: Vec<String>,
 }
 
 /// One cell as the coordinator sees it.

@@ -5,7 +5,8 @@ use std::time::Duration;
 use swab_common::bundle::SignedBundle;
 use swab_common::proto::{
     self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
-    DispatchRoundReply, DispatchRoundRequest, FleetStatus, ResultsQuery, ResultsReply, PROTO_VERSION,
+    DispatchRoundReply, DispatchRoundRequest, FleetStatus, ResultsQuery, ResultsReply, RetryReply, RetryRequest,
+    PROTO_VERSION,
 };
 
 /// What went wrong with a call.
@@ -78,6 +79,12 @@ impl ApiClient {
     pub async fn bundles(&self, command: BundleCommand) -> Result<BundleCommandReply, ClientError> {
         let req = BundleCommandRequest { proto: PROTO_VERSION, command };
         self.call(CoordEndpoint::Bundles, proto::encode(&req)).await
+    }
+
+    /// Retries incomplete tasks (named, or every incomplete task of `round`) as new attempts.
+    pub async fn retry(&self, round: Option<&str>, task_ids: &[String]) -> Result<RetryReply, ClientError> {
+        let req = RetryRequest { proto: PROTO_VERSION, round_id: round.map(String::from), task_ids: task_ids.to_vec() };
+        self.call(CoordEndpoint::Retry, proto::encode(&req)).await
     }
 
     /// Publishes a signed bundle and makes it current.

@@ -24,7 +24,8 @@ use swab_common::proto::{
     self, AgentStatus, ApiReply, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement,
     BundleCommand, BundleCommandReply, BundleCommandRequest, BundleQuery, CellId, CellState, CellView,
     Channel, CoordEndpoint, DispatchRoundReply, DispatchRoundRequest, FleetStatus, LearningStats,
-    ReconcileReply, ReconcileRequest, ResultAck, ResultReport, ResultsQuery, ResultsReply, SiteSelection,
+    ReconcileReply, ReconcileRequest, ResultAck, ResultReport, ResultsQuery, ResultsReply, RetryReply,
+    RetryRequest, SiteSelection,
     TaskAssignment, WireMessage, PROTO_VERSION,
 };
 use tokio::sync::{watch, Notify};
@@ -591,6 +592,14 @@ pub async fn run(
                         Ok(cancel) => proto::encode(&ReconcileReply { proto: PROTO_VERSION, cancel }),
                         Err(e) => { tracing::warn!("reconcile refused: {e}"); continue }
                     }
+                } else if key == proto::coord_key(CoordEndpoint::Retry) {
+                    let r = decode_req::<RetryRequest>(&q).and_then(|r| {
+                        let retried = lock(&core.store).retry_incomplete(r.round_id.as_deref(), &r.task_ids)?;
+                        tracing::info!("the manager retried {} incomplete tasks: {retried:?}", retried.len());
+                        core.kick.notify_one();
+                        Ok(RetryReply { retried })
+                    });
+                    api(r)
                 } else if key == proto::coord_key(CoordEndpoint::Bundles) {
                     let r = decode_req::<BundleCommandRequest>(&q).and_then(|r| core.bundle_command(r.command));
                     let body = match r {

@@ -506,6 +506,48 @@ impl Store {
         Ok(n > 0)
     }
 
+    /// The plant manager's retry: the named tasks, plus every incomplete task of `round_id`, go back to
+    /// pending (the next offer is a new attempt). All or nothing: an unknown task, or one that is not
+    /// incomplete, refuses the whole request and changes nothing. Returns the retried task ids.
+    pub fn retry_incomplete(
+        &mut self,
+        round_id: Option<&str>,
+        task_ids: &[String],
+    ) -> Result<Vec<String>, StoreError> {
+        let tx = self.conn.transaction()?;
+        let mut ids: Vec<String> = Vec::new();
+        if let Some(round) = round_id {
+            let known: i64 = tx.query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round], |r| r.get(0))?;
+            if known == 0 {
+                return Err(StoreError::NotFound(format!("no round {round}")));
+            }
+            let mut st = tx.prepare("SELECT id FROM tasks WHERE round_id = ?1 AND state = 'incomplete' ORDER BY id")?;
+            ids.extend(st.query_map([round], |r| r.get::<_, String>(0))?.collect::<Result<Vec<_>, _>>()?);
+        }
+        for id in task_ids {
+            let state: Option<String> =
+                tx.query_row("SELECT state FROM tasks WHERE id = ?1", [id], |r| r.get(0)).optional()?;
+            match state.as_deref() {
+                None => return Err(StoreError::NotFound(format!("no task {id}"))),
+                Some("incomplete") => {
+                    if !ids.contains(id) {
+                        ids.push(id.clone());
+                    }
+                }
+                Some(other) => {
+                    return Err(StoreError::Invalid(format!(
+                        "task {id} is {other}, not incomplete: only a swab cut short can be retried"
+                    )))
+                }
+            }
+        }
+        for id in &ids {
+            tx.execute("UPDATE tasks SET state = 'pending' WHERE id = ?1 AND state = 'incomplete'", [id])?;
+        }
+        tx.commit()?;
+        Ok(ids)
+    }
+
     /// Which of these keys (queued on a cell) were superseded.
     pub fn superseded_among(&self, keys: &[String]) -> Result<Vec<String>, StoreError> {
         let mut out = Vec::new();

@@ -267,6 +267,11 @@ impl Client {
         within(STEP, "bundles", self.api.bundles(command)).await.map_err(|e| e.to_string())
     }
 
+    /// The manager's retry of incomplete tasks.
+    pub async fn retry(&self, round: Option<&str>, tasks: &[String]) -> Result<Vec<String>, String> {
+        within(STEP, "retry", self.api.retry(round, tasks)).await.map(|r| r.retried).map_err(|e| e.to_string())
+    }
+
     /// Publishes and promotes a bundle.
     pub async fn roll_out(&self, b: &SignedBundle) -> Result<(), String> {
         within(STEP, "roll out", self.api.roll_out(b)).await.map(|_| ()).map_err(|e| e.to_string())

@@ -162,6 +162,19 @@ async fn killed_agent_in_flight_swab_is_incomplete_and_unstarted_tasks_move() {
     assert_eq!(by_task[&incomplete[0].report.task_id].len(), 1, "the interrupted swab was not redone");
     assert_eq!(revived.executed.load(Ordering::SeqCst), 0, "the revived agent's queue was reconciled away");
     assert_eq!(res.results.iter().filter(|r| r.superseded).count(), 0);
+
+    // The manager decides: a done task cannot be retried (nothing changes), the incomplete one can.
+    let cut_short = incomplete[0].report.task_id.clone();
+    let done = res.results.iter().find(|r| r.report.task_id != cut_short).unwrap().report.task_id.clone();
+    let refused = client.retry(None, &[cut_short.clone(), done.clone()]).await.unwrap_err();
+    assert!(refused.contains(&done) && refused.contains("not incomplete"), "{refused}");
+    assert!(client.retry(None, &["no-such-task".into()]).await.unwrap_err().contains("no-such-task"));
+    assert_eq!(client.retry(Some("round1"), &[]).await.unwrap(), vec![cut_short.clone()]);
+    let res = client.wait_results("round1", 13, Duration::from_secs(15)).await;
+    let attempts = &per_task(&res.results)[&cut_short];
+    assert_eq!(attempts.len(), 2, "the incomplete attempt stays on record beside the retry: {attempts:?}");
+    assert!(attempts.iter().any(|r| matches!(r.report.outcome, Outcome::Complete) && r.report.attempt > 0));
+    assert!(client.retry(Some("round1"), &[]).await.unwrap().is_empty(), "nothing left to retry");
     revived.stop().await;
     for a in agents {
         a.stop().await;

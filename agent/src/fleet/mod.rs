@@ -612,7 +612,9 @@ where
                     if a.canary.as_ref().is_some_and(|c| (c.plant.as_str(), c.cell.as_str()) != (plant, cell)) {
                         continue;
                     }
-                    let known = lock(&shared.bundles).newest().map(|v| v.manifest.payload_sha256 == a.payload_sha256).unwrap_or(false);
+                    // Known means the very bundle we run: same version and payload (a rollback re-issues an old payload
+                    // under a new version; a stale or clashing one is fetched so that its refusal is reported).
+                    let known = lock(&shared.bundles).newest().is_some_and(|v| v.manifest.version == a.version && v.manifest.payload_sha256 == a.payload_sha256);
                     if !known {
                         if let Some(env) = get_first(&session, &bundle_key, Some(bundle_query.clone()), config.query_timeout).await {
                             publish_status |= shared.offer_bundle(&env);

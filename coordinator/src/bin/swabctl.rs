@@ -89,6 +89,13 @@ enum RoundCmd {
         #[arg(long)]
         round_id: Option<String>,
     },
+    /// Swabs cut short (incomplete) are never redone on their own: retry them as new attempts, every
+    /// incomplete task of `--round`, or the tasks named. The incomplete results stay on record.
+    Retry {
+        #[arg(long)]
+        round: Option<String>,
+        tasks: Vec<String>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -149,6 +156,13 @@ async fn main() -> anyhow::Result<()> {
             };
             let r = client.dispatch(&req).await?;
             println!("round {} dispatched: {} tasks", r.round_id, r.tasks);
+        }
+        Cmd::Round { cmd: RoundCmd::Retry { round, tasks } } => {
+            if round.is_none() && tasks.is_empty() {
+                anyhow::bail!("name a round (--round R) or the tasks to retry");
+            }
+            let r = client.retry(round.as_deref(), &tasks).await?;
+            println!("{} tasks pending again: {}", r.retried.len(), r.retried.join(" "));
         }
         Cmd::Status { json } => {
             let s = client.status().await?;

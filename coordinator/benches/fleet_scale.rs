@@ -1,0 +1,334 @@
+//! Fleet scale (issue 6): `agents` simulated cells in `plants` plants against one coordinator process.
+//!
+//! ```text
+//! cargo bench -p swab-coordinator --bench fleet_scale -- [--agents 100] [--plants 3] [--swabs 300] [--small]
+//! ```
+//!
+//! The coordinator is the real `swab-coordinator` binary in a child process, so that its peak memory
+//! (`VmHWM` from `/proc/<pid>/status`) is its own. The agents are the real fleet link
+//! ([`swab_agent::fleet::run`]), each with its own Zenoh session on loopback, each running real SA-KLQR swabs
+//! on its own simulated cell ([`CellExecutor`] over [`SimRig`], virtual time, telemetry on, recordings off),
+//! and publishing its learning statistics after every swab, which the coordinator ingests. `--small` swabs a
+//! 3 x 3 cm site instead of the default 10 x 10 cm one, to see the fleet's own costs with less physics.
+//!
+//! Printed: time for a signed bundle to reach every agent (the last acceptance seen in `swabctl status`), the
+//! round's wall time from dispatch to the last result committed, results per second, the CPU time the
+//! swabs themselves took, and the coordinator's resident memory before and after, and its peak.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use ed25519_dalek::SigningKey;
+use swab_agent::cell::safety::SafetyConfig;
+use swab_agent::cell::swab::SwabConfig;
+use swab_agent::fleet::executor::{CellExecutor, SimRig};
+use swab_agent::fleet::{self, AgentConfig, Live, Shutdown, SwabExecutor, SwabOutcome};
+use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimConfig;
+use swab_common::bundle::{verifying_key_file_text, BundleSpec, SignedBundle, VerifiedBundle};
+use swab_common::models::CellModelSet;
+use swab_common::plan::ZigzagSpec;
+use swab_common::proto::{
+    DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection, TaskAssignment, PROTO_VERSION,
+};
+use swab_coordinator::client::ApiClient;
+use swab_coordinator::net;
+use tokio::sync::watch;
+
+const TOOL: &str = "sponge-std";
+
+struct Options {
+    agents: usize,
+    plants: usize,
+    swabs: usize,
+    small: bool,
+}
+
+fn options() -> anyhow::Result<Options> {
+    let mut o = Options { agents: 100, plants: 3, swabs: 300, small: false };
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut number = |name: &str| -> anyhow::Result<usize> {
+            let v = args.next().with_context(|| format!("{name} needs a value"))?;
+            v.parse().with_context(|| format!("{name} {v}: not a count"))
+        };
+        match a.as_str() {
+            "--agents" => o.agents = number("--agents")?,
+            "--plants" => o.plants = number("--plants")?,
+            "--swabs" => o.swabs = number("--swabs")?,
+            "--small" => o.small = true,
+            "--bench" => {} // cargo bench passes it
+            other => bail!("unknown argument {other} (--agents N --plants N --swabs N --small)"),
+        }
+    }
+    if o.plants == 0 || o.agents < o.plants || o.swabs == 0 {
+        bail!("need --plants >= 1, --agents >= --plants and --swabs >= 1");
+    }
+    Ok(o)
+}
+
+/// The coordinator's child process; killed when dropped.
+struct CoordinatorProcess(Child);
+
+impl Drop for CoordinatorProcess {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Resident and peak resident memory of a process, MiB, from `/proc/<pid>/status`.
+fn memory_mib(pid: u32) -> anyhow::Result<(f64, f64)> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
+    let field = |name: &str| -> anyhow::Result<f64> {
+        let line = text.lines().find(|l| l.starts_with(name)).with_context(|| format!("no {name}"))?;
+        let kib: f64 = line.split_whitespace().nth(1).context("no value")?.parse()?;
+        Ok(kib / 1024.0)
+    };
+    Ok((field("VmRSS:")?, field("VmHWM:")?))
+}
+
+/// CPU time of the calling thread (the agent's worker, where a swab runs), ns.
+fn thread_cpu_ns() -> u64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `t` is a valid, writable timespec; CLOCK_THREAD_CPUTIME_ID is always available on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    if rc != 0 {
+        return 0;
+    }
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
+/// Counts the CPU time the swabs take, to set the fleet's own costs apart from the physics.
+struct Timed {
+    inner: CellExecutor<SimRig>,
+    busy_ns: Arc<AtomicU64>,
+}
+
+impl SwabExecutor<CellModelSet> for Timed {
+    fn execute(
+        &mut self,
+        task: &TaskAssignment,
+        bundle: Option<&VerifiedBundle<CellModelSet>>,
+        live: &Live,
+    ) -> SwabOutcome {
+        let t = thread_cpu_ns();
+        let out = self.inner.execute(task, bundle, live);
+        self.busy_ns.fetch_add(thread_cpu_ns().saturating_sub(t), Ordering::Relaxed);
+        out
+    }
+}
+
+async fn wait_for<T, Fut: std::future::Future<Output = Option<T>>>(
+    what: &str,
+    limit: Duration,
+    mut f: impl FnMut() -> Fut,
+) -> anyhow::Result<T> {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f().await {
+            return Ok(v);
+        }
+        if t0.elapsed() > limit {
+            bail!("timed out after {limit:?} waiting for {what}");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn on_version(s: &FleetStatus, v: u64) -> usize {
+    s.cells
+        .iter()
+        .filter(|c| c.live && c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v))
+        .count()
+}
+
+fn sign(models: &CellModelSet, version: u64, key: &SigningKey) -> anyhow::Result<SignedBundle> {
+    let now = (fleet::now_ms() / 1000) as i64;
+    let spec =
+        BundleSpec { tool_type: TOOL.into(), version, created_unix_s: now - 10, expires_unix_s: now + 86_400 };
+    Ok(SignedBundle::create(models, &spec, key)?)
+}
+
+/// Rolls `bundle` out and returns the seconds until the last live agent reports it.
+async fn roll_out(client: &ApiClient, bundle: &SignedBundle, agents: usize) -> anyhow::Result<f64> {
+    let t = Instant::now();
+    client.roll_out(bundle).await?;
+    let v = bundle.manifest.version;
+    wait_for(&format!("every agent on v{v}"), Duration::from_secs(120), || async {
+        let s = client.status().await.ok()?;
+        (on_version(&s, v) >= agents).then_some(())
+    })
+    .await?;
+    Ok(t.elapsed().as_secs_f64())
+}
+
+#[tokio::main(flavor = "multi_thread")]
+async fn main() -> anyhow::Result<()> {
+    let o = options()?;
+    let dir = tempfile::tempdir()?;
+    let root = dir.path();
+    let key = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+    std::fs::write(root.join("publish.pub"), verifying_key_file_text(&key.verifying_key()))?;
+
+    let sim = SimConfig::default();
+    let t = Instant::now();
+    let models = {
+        let sim = sim.clone();
+        tokio::task::spawn_blocking(move || identify(&sim, &IdentifyConfig::default())).await??.models
+    };
+    eprintln!("identified the models in {:.1} s", t.elapsed().as_secs_f64());
+
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let coordinator = start_coordinator(root, &endpoint)?;
+    let pid = coordinator.0.id();
+    let client =
+        ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(10));
+    wait_for("the coordinator", Duration::from_secs(30), || async { client.status().await.ok() }).await?;
+
+    // The plants' sites: `swabs` of them spread over the plants, every agent reaching all of its plant's.
+    let plants: Vec<String> = (0..o.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
+    let sites: Vec<Vec<Site>> = (0..o.plants)
+        .map(|p| {
+            (0..o.swabs)
+                .filter(|i| i % o.plants == p)
+                .map(|i| Site {
+                    id: format!("s{i:04}"),
+                    zone: 1 + (i % 4) as u8,
+                    location: format!("{}, station {i}", plants[p]),
+                    area_cm2: if o.small { 9.0 } else { 100.0 },
+                })
+                .collect()
+        })
+        .collect();
+
+    let busy_ns = Arc::new(AtomicU64::new(0));
+    let t = Instant::now();
+    let mut agents = Vec::new();
+    for i in 0..o.agents {
+        let p = i % o.plants;
+        let cell = format!("cell-{:03}", 1 + i / o.plants);
+        let session = net::open_peer(&[], std::slice::from_ref(&endpoint)).await?;
+        let mut cfg = AgentConfig::new(
+            &plants[p],
+            &cell,
+            TOOL,
+            sites[p].iter().map(|s| s.id.clone()).collect(),
+            root.join("agents").join(format!("{}-{cell}", plants[p])),
+            key.verifying_key(),
+        );
+        cfg.queue_capacity = o.swabs;
+        let rig = SimRig::new(sim.clone(), &format!("{}-{cell}", plants[p])).map_err(anyhow::Error::msg)?;
+        let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
+            .map_err(anyhow::Error::msg)?
+            .with_telemetry_hz(50.0, sim.control_period_s);
+        let exec = Timed { inner: exec, busy_ns: busy_ns.clone() };
+        let (stop, rx) = watch::channel(Shutdown::Run);
+        let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), cfg, exec, rx));
+        agents.push((stop, handle, session));
+    }
+    wait_for("every agent to report", Duration::from_secs(120), || async {
+        let s = client.status().await.ok()?;
+        (s.cells.iter().filter(|c| c.live && c.last_status.is_some()).count() >= o.agents).then_some(())
+    })
+    .await?;
+    let agents_s = t.elapsed().as_secs_f64();
+    let (rss_idle, _) = memory_mib(pid)?;
+
+    let rollout_1 = roll_out(&client, &sign(&models, 1, &key)?, o.agents).await?;
+
+    let mut plan = ZigzagSpec::pulling();
+    if o.small {
+        (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
+    }
+    let req = DispatchRoundRequest {
+        proto: PROTO_VERSION,
+        round_id: Some("scale-1".into()),
+        plants: plants
+            .iter()
+            .zip(&sites)
+            .map(|(plant, s)| PlantSelection {
+                plant: plant.clone(),
+                selection: SiteSelection::Sites { sites: s.clone() },
+            })
+            .collect(),
+        tool_type: TOOL.into(),
+        target_force_n: 10.0,
+        plan,
+        min_bundle_version: None,
+    };
+    let t = Instant::now();
+    let reply = client.dispatch(&req).await?;
+    if reply.tasks != o.swabs {
+        bail!("dispatched {} tasks, expected {}", reply.tasks, o.swabs);
+    }
+    let accepted_s = wait_for("every task accepted", Duration::from_secs(600), || async {
+        let s = client.status().await.ok()?;
+        (s.pending_tasks == 0).then(|| t.elapsed().as_secs_f64())
+    })
+    .await?;
+    let results = wait_for("every result committed", Duration::from_secs(3600), || async {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let r = client.results(Some("scale-1")).await.ok()?;
+        (r.results.iter().filter(|x| !x.superseded).count() >= o.swabs).then_some(r)
+    })
+    .await?;
+    let round_s = t.elapsed().as_secs_f64();
+    let complete = results.results.iter().filter(|r| r.report.metrics.is_some()).count();
+    let (rss_after, peak) = memory_mib(pid)?;
+
+    // A second bundle while the fleet is warm: the rollout a refit or a manager's promote causes.
+    let rollout_2 = roll_out(&client, &sign(&models, 2, &key)?, o.agents).await?;
+    let (_, peak) = memory_mib(pid).map(|(r, p)| (r, p.max(peak)))?;
+
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let swab_cpu_s = busy_ns.load(Ordering::Relaxed) as f64 * 1e-9;
+    let site = if o.small { "3x3 cm" } else { "10x10 cm" };
+    println!("\nfleet scale: {} agents in {} plants, one coordinator process, loopback", o.agents, o.plants);
+    println!("| measure | value |");
+    println!("|---|---|");
+    println!("| agents started and reporting | {agents_s:.1} s |");
+    println!("| bundle v1 to the last of {} agents | {rollout_1:.2} s |", o.agents);
+    println!("| round of {} swabs ({site} site): every task accepted | {accepted_s:.1} s |", o.swabs);
+    println!("| round of {} swabs: every result committed | {round_s:.1} s |", o.swabs);
+    println!("| results per second | {:.1} |", o.swabs as f64 / round_s);
+    println!("| complete swabs (with metrics) | {complete} of {} |", o.swabs);
+    println!("| CPU time in the swabs themselves (all agents' worker threads) | {swab_cpu_s:.1} s |");
+    println!("| the round's wall time beyond the swabs' CPU time spread over the cores | {:.1} s |", round_s - swab_cpu_s / cores as f64);
+    println!("| bundle v2 to the last of {} agents, after the round | {rollout_2:.2} s |", o.agents);
+    println!("| coordinator resident memory, idle / after the round | {rss_idle:.0} / {rss_after:.0} MiB |");
+    println!("| coordinator peak resident memory (VmHWM) | {peak:.0} MiB |");
+    println!("| machine | {cores} cores |");
+
+    for (stop, _, _) in &agents {
+        let _ = stop.send(Shutdown::Graceful);
+    }
+    for (_, handle, session) in agents {
+        let _ = tokio::time::timeout(Duration::from_secs(30), handle).await;
+        let _ = session.close().await;
+    }
+    let _ = client.session().close().await;
+    drop(coordinator);
+    Ok(())
+}
+
+fn start_coordinator(root: &Path, endpoint: &str) -> anyhow::Result<CoordinatorProcess> {
+    let log: PathBuf = root.join("coordinator.log");
+    let child = Command::new(env!("CARGO_BIN_EXE_swab-coordinator"))
+        .arg("--db")
+        .arg(root.join("coordinator.db"))
+        .args(["--listen", endpoint])
+        .arg("--publish-key")
+        .arg(root.join("publish.pub"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log)?)
+        .spawn()
+        .context("starting swab-coordinator")?;
+    Ok(CoordinatorProcess(child))
+}

@@ -1,0 +1,178 @@
+//! Fleet learning over the wire: simulated cells running real SA-KLQR swabs publish their EDMD statistics,
+//! the coordinator merges them, refits, signs and sends the new bundle to one canary cell only, and decides
+//! from the canary's results — promotion to every cell, or rollback by re-issuing the old payload.
+
+use std::time::Duration;
+
+use swab_agent::cell::safety::SafetyConfig;
+use swab_agent::cell::swab::SwabConfig;
+use swab_agent::fleet::executor::{CellExecutor, SimRig};
+use swab_agent::fleet::{self, AgentConfig, Shutdown};
+use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimConfig;
+use swab_common::bundle::{BundleSpec, SignedBundle};
+use swab_common::models::CellModelSet;
+use swab_common::plan::ZigzagSpec;
+use swab_common::proto::{
+    DispatchRoundRequest, FleetStatus, PlantSelection, SiteSelection, StoredResult, PROTO_VERSION,
+};
+use swab_coordinator::learning::LearningConfig;
+use swab_coordinator::{net, CoordinatorConfig};
+use swab_tests::{free_port, now_s, signing_key, site, within, Client, Coordinator, STEP, TOOL};
+use tokio::sync::watch;
+
+const PLANT: &str = "plant-a";
+const CELLS: [&str; 3] = ["cell-1", "cell-2", "cell-3"];
+
+fn bundle_version(s: &FleetStatus, cell: &str) -> Option<u64> {
+    s.cells
+        .iter()
+        .find(|c| c.cell == cell)
+        .and_then(|c| c.last_status.as_ref())
+        .and_then(|st| st.bundle.as_ref())
+        .map(|b| b.version)
+}
+
+/// A 3 x 3 cm site: a short swab (alignment, a few strokes), so that two rounds fit in a debug test.
+fn small_plan() -> ZigzagSpec {
+    let mut plan = ZigzagSpec::pulling();
+    (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
+    plan
+}
+
+async fn dispatch(client: &Client, round: &str, sites: &[String]) {
+    let req = DispatchRoundRequest {
+        proto: PROTO_VERSION,
+        round_id: Some(round.into()),
+        plants: vec![PlantSelection {
+            plant: PLANT.into(),
+            selection: SiteSelection::Sites { sites: sites.iter().map(|s| site(s)).collect() },
+        }],
+        tool_type: TOOL.into(),
+        target_force_n: 10.0,
+        plan: small_plan(),
+        min_bundle_version: None,
+    };
+    let api = swab_coordinator::client::ApiClient::new(client.session.clone(), Duration::from_secs(5));
+    let r = within(STEP, "dispatch", api.dispatch(&req)).await.expect("dispatched");
+    assert_eq!(r.tasks, sites.len());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_from_its_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = SimConfig::default();
+    let models: CellModelSet = {
+        let sim = sim.clone();
+        let ident = tokio::task::spawn_blocking(move || identify(&sim, &IdentifyConfig::default()));
+        within(Duration::from_secs(120), "identify", ident).await.unwrap().expect("identified").models
+    };
+
+    let port = free_port();
+    let session = within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
+        .await
+        .unwrap();
+    let mut learning = LearningConfig::default();
+    // A 3 x 3 cm swab has ~2-4k transitions in contact: refit once a few swabs are pooled.
+    learning.refit_after_samples = 6_000;
+    learning.canary_results = 2;
+    let cfg = CoordinatorConfig {
+        dispatch_period: Duration::from_millis(200),
+        liveness_grace: Duration::from_secs(1),
+        signing_key: Some(signing_key()),
+        publish_key: Some(signing_key().verifying_key()),
+        learning,
+        ..CoordinatorConfig::default()
+    };
+    let coordinator = Coordinator::start_on(session, &dir.path().join("c.db"), cfg).await;
+
+    let sites: Vec<String> = (1..=6).map(|i| format!("s{i}")).collect();
+    let mut agents = Vec::new();
+    for cell in CELLS {
+        let session = within(STEP, "agent session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
+            .await
+            .unwrap();
+        let mut acfg = AgentConfig::new(
+            PLANT,
+            cell,
+            TOOL,
+            sites.clone(),
+            dir.path().join(cell),
+            signing_key().verifying_key(),
+        );
+        acfg.status_period = Duration::from_millis(300);
+        acfg.bundle_poll = Duration::from_secs(1);
+        acfg.reconcile_timeout = Duration::from_secs(1);
+        let rig = SimRig::new(sim.clone(), cell).unwrap();
+        let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
+        let (stop, rx) = watch::channel(Shutdown::Run);
+        let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), acfg, exec, rx));
+        agents.push((stop, handle, session));
+    }
+    let client = Client::connect(port).await;
+    let spec = BundleSpec {
+        tool_type: TOOL.into(),
+        version: 1,
+        created_unix_s: now_s() - 10,
+        expires_unix_s: now_s() + 3600,
+    };
+    client.roll_out(&SignedBundle::create(&models, &spec, &signing_key()).unwrap()).await.unwrap();
+    client
+        .wait_status("every cell on v1", Duration::from_secs(30), |s| {
+            CELLS.iter().all(|c| bundle_version(s, c) == Some(1))
+        })
+        .await;
+
+    // Round 1: the statistics of its swabs trigger a refit and a canary on one cell.
+    let v2 = |s: &FleetStatus| s.rollouts.iter().find(|r| r.version == 2).cloned();
+    dispatch(&client, "learn-1", &sites).await;
+    let s = client
+        .wait_status("a canary", Duration::from_secs(120), |s| {
+            v2(s).is_some_and(|r| {
+                r.state != "canary" || bundle_version(s, &r.canary.cell).is_some_and(|v| v >= 2)
+            })
+        })
+        .await;
+    let rollout = v2(&s).unwrap();
+    assert_eq!((rollout.from_version, rollout.tool_type.as_str()), (1, TOOL), "{rollout:?}");
+    if rollout.state == "canary" {
+        for c in CELLS.iter().filter(|c| **c != rollout.canary.cell) {
+            assert_eq!(bundle_version(&s, c), Some(1), "{c} took the canary's bundle: {s:?}");
+        }
+    }
+
+    // Round 2 gives the canary its swabs on v2; the coordinator decides, and the decision reaches every
+    // cell (a promotion is v2 itself; a rollback re-issues v1's payload as v3, since cells never go down).
+    // Later refits may start further canaries meanwhile: this test follows v2's.
+    client.wait_results("learn-1", sites.len(), Duration::from_secs(120)).await;
+    dispatch(&client, "learn-2", &sites).await;
+    let target = |r: &swab_common::proto::RolloutView| if r.state == "promoted" { 2 } else { 3 };
+    let s = client
+        .wait_status("the canary decided and rolled out", Duration::from_secs(120), |s| {
+            v2(s).is_some_and(|r| {
+                r.state != "canary" && CELLS.iter().all(|c| bundle_version(s, c).is_some_and(|v| v >= target(&r)))
+            })
+        })
+        .await;
+    let decided = v2(&s).unwrap();
+    assert!(matches!(decided.state.as_str(), "promoted" | "rolled_back"), "{decided:?}");
+    assert!(decided.canary_results >= 2, "decided on {} canary swabs: {decided:?}", decided.canary_results);
+
+    // Before the decision only the canary ran v2; it ran at least `canary_results` swabs on it.
+    let mut all: Vec<StoredResult> = client.results(Some("learn-1")).await.unwrap().results;
+    all.extend(client.results(Some("learn-2")).await.unwrap().results);
+    let on_v2: Vec<&StoredResult> = all.iter().filter(|r| r.report.bundle_version == Some(2)).collect();
+    let by_canary = on_v2.iter().filter(|r| r.report.cell == rollout.canary.cell).count();
+    assert!(by_canary >= 2, "the canary ran {by_canary} swabs on v2: {on_v2:?}");
+    if decided.state == "rolled_back" {
+        assert!(on_v2.iter().all(|r| r.report.cell == rollout.canary.cell), "{on_v2:?}");
+    }
+    assert!(all.iter().all(|r| r.report.metrics.is_some()), "every swab complete: {all:?}");
+
+    for (stop, handle, session) in agents {
+        let _ = stop.send(Shutdown::Graceful);
+        within(Duration::from_secs(30), "agent stop", handle).await.unwrap().unwrap();
+        within(STEP, "agent close", session.close()).await.unwrap();
+    }
+    coordinator.stop().await;
+}
