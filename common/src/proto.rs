@@ -16,6 +16,11 @@
 //! (queryable on the coordinator; the reply is the signed bundle envelope of [`crate::bundle`]).
 //! The coordinator's API for `swabctl` lives under `swab/_coord/` (see [`coord_key`]).
 //!
+//! Each agent also serves its swab recordings (MCAP files) on `swab/<p>/<c>/recordings/<task>`: a
+//! queryable answering [`RecordingQuery`] with [`RecordingInfo`] (size, sha256) or one chunk of at most
+//! [`RECORDING_CHUNK_MAX`] bytes (raw payload, [`RecordingChunk`] in the reply's attachment), and a
+//! [`RecordingRefusal`] as an error reply.
+//!
 //! Every message carries `proto` = [`PROTO_VERSION`]; [`decode`] refuses other versions, malformed JSON and
 //! messages that fail their own validation, naming the reason, so a bad message is refused alone.
 
@@ -208,6 +213,8 @@ pub enum CoordEndpoint {
     Bundles,
     /// Query [`ReconcileRequest`] from an agent at start, reply [`ReconcileReply`].
     Reconcile,
+    /// Query [`ReportRequest`], reply [`RoundData`] or [`TaskLocation`] (what a round report needs).
+    Report,
 }
 
 impl CoordEndpoint {
@@ -218,6 +225,7 @@ impl CoordEndpoint {
             CoordEndpoint::Results => "results",
             CoordEndpoint::Bundles => "bundles",
             CoordEndpoint::Reconcile => "reconcile",
+            CoordEndpoint::Report => "report",
         }
     }
 }
@@ -944,6 +952,376 @@ pub struct BundleListing {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BundleCommandReply {
     pub bundles: Vec<BundleListing>,
+}
+
+// ---- Swab recordings, served by each agent ------------------------------------------------------
+
+/// The largest recording chunk an agent puts in one reply: recordings run to ~90 MB, and one reply per
+/// MiB keeps every message small for routers and lets a client show progress and resume.
+pub const RECORDING_CHUNK_MAX: u32 = 1 << 20;
+
+/// Key of one task's recording on one cell: `swab/<plant>/<cell>/recordings/<task>`.
+pub fn recording_key(plant: &str, cell: &str, task_id: &str) -> String {
+    format!("{ROOT}/{plant}/{cell}/recordings/{task_id}")
+}
+
+/// The key expression an agent's recordings queryable is declared on: `swab/<plant>/<cell>/recordings/*`.
+pub fn cell_recordings_key(plant: &str, cell: &str) -> String {
+    format!("{ROOT}/{plant}/{cell}/recordings/*")
+}
+
+/// One task's recording on any cell of `plant` (`None`: of any plant), e.g. `swab/*/*/recordings/r1-0003`.
+pub fn find_recording_key(plant: Option<&str>, task_id: &str) -> String {
+    format!("{ROOT}/{}/*/recordings/{task_id}", plant.unwrap_or("*"))
+}
+
+/// Parses `swab/<plant>/<cell>/recordings/<task>` (no wildcards) into (plant, cell, task).
+pub fn parse_recording_key(key: &str) -> Result<(String, String, String), ProtoError> {
+    let parts: Vec<&str> = key.split('/').collect();
+    if parts.len() != 5 || parts[0] != ROOT || parts[3] != "recordings" {
+        return Err(ProtoError::BadId {
+            field: "key",
+            value: key.to_string(),
+            why: "expected swab/<plant>/<cell>/recordings/<task>",
+        });
+    }
+    validate_id("plant", parts[1])?;
+    validate_id("cell", parts[2])?;
+    validate_id("task_id", parts[4])?;
+    Ok((parts[1].to_string(), parts[2].to_string(), parts[4].to_string()))
+}
+
+/// Which part of a recording a query asks for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "part", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RecordingPart {
+    /// Size and digest: the reply is a [`RecordingInfo`] (JSON).
+    Info,
+    /// `len` bytes from `offset`: the reply's payload is the raw bytes (`application/octet-stream`, shorter
+    /// at the end of the file) and its attachment a [`RecordingChunk`].
+    Chunk { offset: u64, len: u32 },
+}
+
+/// The query payload on a recording key.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingQuery {
+    pub proto: u32,
+    pub part: RecordingPart,
+}
+
+impl WireMessage for RecordingQuery {
+    const NAME: &'static str = "RecordingQuery";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        if let RecordingPart::Chunk { len, .. } = self.part {
+            if len == 0 || len > RECORDING_CHUNK_MAX {
+                return Err(ProtoError::BadField {
+                    field: "part.len",
+                    why: format!("{len} is outside 1..={RECORDING_CHUNK_MAX}"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+fn sha256_field(field: &'static str, value: &str) -> Result<(), ProtoError> {
+    if value.len() != 64 || !value.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)) {
+        return Err(ProtoError::BadField { field, why: format!("{value:?} is not 64 lowercase hex digits") });
+    }
+    Ok(())
+}
+
+/// A recording as its agent has it on disk.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingInfo {
+    pub proto: u32,
+    pub plant: String,
+    pub cell: String,
+    pub task_id: String,
+    /// File size, bytes.
+    pub size: u64,
+    /// sha256 of the whole file, lowercase hex: the client checks what it assembled against it.
+    pub sha256: String,
+    /// The largest chunk this agent serves.
+    pub chunk_max: u32,
+    /// Last modification of the file (Unix ms): picks the newest when several cells have one.
+    pub modified_unix_ms: u64,
+}
+
+impl WireMessage for RecordingInfo {
+    const NAME: &'static str = "RecordingInfo";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("plant", &self.plant)?;
+        validate_id("cell", &self.cell)?;
+        validate_id("task_id", &self.task_id)?;
+        sha256_field("sha256", &self.sha256)?;
+        if self.chunk_max == 0 || self.chunk_max > RECORDING_CHUNK_MAX {
+            return Err(ProtoError::BadField {
+                field: "chunk_max",
+                why: format!("{} is outside 1..={RECORDING_CHUNK_MAX}", self.chunk_max),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The attachment of a chunk reply, describing its payload.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingChunk {
+    pub proto: u32,
+    pub task_id: String,
+    pub offset: u64,
+    /// Payload length, bytes.
+    pub len: u32,
+    /// The file's size when the chunk was read: a change between chunks means the file was rewritten.
+    pub size: u64,
+}
+
+impl WireMessage for RecordingChunk {
+    const NAME: &'static str = "RecordingChunk";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("task_id", &self.task_id)?;
+        if self.len > RECORDING_CHUNK_MAX {
+            return Err(ProtoError::BadField {
+                field: "len",
+                why: format!("{} exceeds {RECORDING_CHUNK_MAX}", self.len),
+            });
+        }
+        if self.offset.checked_add(self.len as u64).is_none_or(|end| end > self.size) {
+            return Err(ProtoError::BadField {
+                field: "offset",
+                why: format!("{} + {} runs past the file's {} bytes", self.offset, self.len, self.size),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Why an agent did not serve a recording.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum RecordingRefusalReason {
+    /// No recording of this task on this cell.
+    NotFound,
+    /// The task is being swabbed: its recording is still being written.
+    InProgress,
+    /// A chunk past the end of the file.
+    OutOfRange { offset: u64, size: u64 },
+    /// The file exists but cannot be read.
+    Unreadable { detail: String },
+    /// The query itself was refused (bad key or payload).
+    BadRequest { detail: String },
+}
+
+impl std::fmt::Display for RecordingRefusalReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::NotFound => write!(f, "no recording of this task on this cell"),
+            Self::InProgress => write!(f, "the swab is in progress; its recording is still being written"),
+            Self::OutOfRange { offset, size } => write!(f, "offset {offset} is past the file's {size} bytes"),
+            Self::Unreadable { detail } => write!(f, "the recording cannot be read: {detail}"),
+            Self::BadRequest { detail } => write!(f, "bad request: {detail}"),
+        }
+    }
+}
+
+/// The error reply of a recordings queryable.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingRefusal {
+    pub proto: u32,
+    pub plant: String,
+    pub cell: String,
+    /// The task asked for (empty when the key named none).
+    pub task_id: String,
+    pub reason: RecordingRefusalReason,
+}
+
+impl WireMessage for RecordingRefusal {
+    const NAME: &'static str = "RecordingRefusal";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("plant", &self.plant)?;
+        validate_id("cell", &self.cell)
+    }
+}
+
+/// Incremental sha256 (lowercase hex) of a recording read or received in chunks.
+#[derive(Debug, Clone, Default)]
+pub struct Sha256Stream(sha2::Sha256);
+
+impl Sha256Stream {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    pub fn update(&mut self, bytes: &[u8]) {
+        sha2::Digest::update(&mut self.0, bytes);
+    }
+    pub fn finish_hex(self) -> String {
+        hex::encode(sha2::Digest::finalize(self.0))
+    }
+}
+
+// ---- What a round report needs, served by the coordinator on `swab/_coord/report` ---------------
+
+/// What a report query asks for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "query", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ReportQuery {
+    /// The round's tasks, sites and results: a [`RoundData`].
+    Round { round_id: String },
+    /// Where one task ran: a [`TaskLocation`].
+    Task { task_id: String },
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportRequest {
+    pub proto: u32,
+    pub query: ReportQuery,
+}
+
+impl WireMessage for ReportRequest {
+    const NAME: &'static str = "ReportRequest";
+    fn proto(&self) -> u32 {
+        self.proto
+    }
+    fn validate(&self) -> Result<(), ProtoError> {
+        match &self.query {
+            ReportQuery::Round { round_id } => validate_id("round_id", round_id),
+            ReportQuery::Task { task_id } => validate_id("task_id", task_id),
+        }
+    }
+}
+
+/// One task of a round, with its site as registered (absent when the site was removed since).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundTask {
+    pub task_id: String,
+    pub plant: String,
+    pub site_id: String,
+    pub site: Option<Site>,
+}
+
+/// A round as a report sees it: every task (with or without a result) and every stored result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundData {
+    pub round_id: String,
+    pub tasks: Vec<RoundTask>,
+    pub results: Vec<StoredResult>,
+}
+
+impl RoundData {
+    /// The result that counts for a task: the latest attempt that was not superseded (else the latest).
+    pub fn current_result(&self, task_id: &str) -> Option<&StoredResult> {
+        current_result(&self.results, task_id)
+    }
+}
+
+/// The result that counts for `task_id` among `results`: the latest attempt not superseded, else the latest.
+pub fn current_result<'a>(results: &'a [StoredResult], task_id: &str) -> Option<&'a StoredResult> {
+    let mine = results.iter().filter(|r| r.report.task_id == task_id);
+    mine.clone()
+        .filter(|r| !r.superseded)
+        .max_by_key(|r| r.report.attempt)
+        .or_else(|| mine.max_by_key(|r| r.report.attempt))
+}
+
+/// Where a task ran: its round, plant and site, and its results (each names the cell).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskLocation {
+    pub round_id: String,
+    pub task: RoundTask,
+    pub results: Vec<StoredResult>,
+}
+
+#[cfg(test)]
+mod recording_tests {
+    use super::*;
+
+    #[test]
+    fn recording_keys_build_and_parse_and_refuse_wildcards() {
+        let k = recording_key("p1", "c2", "r1-0003");
+        assert_eq!(k, "swab/p1/c2/recordings/r1-0003");
+        assert_eq!(parse_recording_key(&k).unwrap(), ("p1".into(), "c2".into(), "r1-0003".into()));
+        assert_eq!(cell_recordings_key("p1", "c2"), "swab/p1/c2/recordings/*");
+        assert_eq!(find_recording_key(None, "t"), "swab/*/*/recordings/t");
+        assert_eq!(find_recording_key(Some("p1"), "t"), "swab/p1/*/recordings/t");
+        assert!(parse_recording_key("swab/*/*/recordings/t").is_err());
+        assert!(parse_recording_key("swab/p/c/status").is_err());
+        assert!(parse_recording_key("swab/p/c/recordings/t/x").is_err());
+    }
+
+    #[test]
+    fn recording_messages_round_trip_and_bad_ones_are_named() {
+        let q = RecordingQuery { proto: PROTO_VERSION, part: RecordingPart::Chunk { offset: 5, len: 1024 } };
+        assert_eq!(decode::<RecordingQuery>(&encode(&q)).unwrap(), q);
+        let q = RecordingQuery { proto: PROTO_VERSION, part: RecordingPart::Info };
+        assert_eq!(String::from_utf8(encode(&q)).unwrap(), r#"{"proto":1,"part":{"part":"info"}}"#);
+        let big = RecordingQuery {
+            proto: PROTO_VERSION,
+            part: RecordingPart::Chunk { offset: 0, len: RECORDING_CHUNK_MAX + 1 },
+        };
+        assert!(matches!(
+            decode::<RecordingQuery>(&encode(&big)),
+            Err(ProtoError::BadField { field: "part.len", .. })
+        ));
+        let c = RecordingChunk { proto: PROTO_VERSION, task_id: "t".into(), offset: 10, len: 5, size: 15 };
+        assert_eq!(decode::<RecordingChunk>(&encode(&c)).unwrap(), c);
+        let past = RecordingChunk { size: 14, ..c };
+        assert!(matches!(
+            decode::<RecordingChunk>(&encode(&past)),
+            Err(ProtoError::BadField { field: "offset", .. })
+        ));
+        let mut h = Sha256Stream::new();
+        h.update(b"ab");
+        h.update(b"c");
+        // FIPS 180-2 test vector for "abc".
+        let abc = h.finish_hex();
+        assert_eq!(abc, "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+        let info = RecordingInfo {
+            proto: PROTO_VERSION,
+            plant: "p".into(),
+            cell: "c".into(),
+            task_id: "t".into(),
+            size: 3,
+            sha256: abc,
+            chunk_max: RECORDING_CHUNK_MAX,
+            modified_unix_ms: 1,
+        };
+        assert_eq!(decode::<RecordingInfo>(&encode(&info)).unwrap(), info);
+        let upper = RecordingInfo { sha256: info.sha256.to_uppercase(), ..info };
+        assert!(matches!(
+            decode::<RecordingInfo>(&encode(&upper)),
+            Err(ProtoError::BadField { field: "sha256", .. })
+        ));
+    }
+
+    #[test]
+    fn report_requests_refuse_bad_ids() {
+        let r = ReportRequest { proto: PROTO_VERSION, query: ReportQuery::Round { round_id: "r1".into() } };
+        assert_eq!(decode::<ReportRequest>(&encode(&r)).unwrap(), r);
+        let bad = ReportRequest { proto: PROTO_VERSION, query: ReportQuery::Task { task_id: "a/b".into() } };
+        assert!(matches!(
+            decode::<ReportRequest>(&encode(&bad)),
+            Err(ProtoError::BadId { field: "task_id", .. })
+        ));
+        assert_eq!(coord_key(CoordEndpoint::Report), "swab/_coord/report");
+    }
 }
 
 #[cfg(test)]

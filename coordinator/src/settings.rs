@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use swab_common::bundle::{parse_signing_key, parse_verifying_key};
-use swab_common::settings::{self as layered, Layered, LogSettings, SettingsError, ZenohSettings};
+use swab_common::settings::{self as layered, Layered, LogSettings, Override, SettingsError, ZenohSettings};
 
 use crate::CoordinatorConfig;
 
@@ -221,8 +221,13 @@ impl Settings {
     /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-coordinator.toml`, then
     /// `SWAB__*`.
     pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
+        Self::load_with(explicit, Vec::new())
+    }
+
+    /// [`Settings::load`], then the binary's command-line flags over everything.
+    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
         let file = layered::config_file(COORDINATOR_BINARY, explicit)?;
-        Self::load_from(file.as_deref(), layered::process_env()?)
+        Self::load_from_with(file.as_deref(), layered::process_env()?, overrides)
     }
 
     /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
@@ -230,7 +235,16 @@ impl Settings {
         file: Option<&Path>,
         env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<Self, SettingsError> {
-        let layered = Layered::<CoordinatorSettings>::load(file, env)?;
+        Self::load_from_with(file, env, Vec::new())
+    }
+
+    /// [`Settings::load_from`], then `overrides` (command-line flags).
+    pub fn load_from_with(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: Vec<Override>,
+    ) -> Result<Self, SettingsError> {
+        let layered = Layered::<CoordinatorSettings>::load_with(file, env, overrides)?;
         let v = &layered.values;
         for (key, ms) in [
             ("timings.dispatch_period_ms", v.timings.dispatch_period_ms),
@@ -310,15 +324,28 @@ pub struct SwabctlSettings {
 
 impl SwabctlSettings {
     pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
+        Self::load_with(explicit, Vec::new())
+    }
+
+    /// [`SwabctlSettings::load`], then the command-line flags over everything.
+    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
         let file = layered::config_file(CTL_BINARY, explicit)?;
-        Self::load_from(file.as_deref(), layered::process_env()?)
+        Self::load_from_with(file.as_deref(), layered::process_env()?, overrides)
     }
 
     pub fn load_from(
         file: Option<&Path>,
         env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<Self, SettingsError> {
-        let layered = Layered::<CtlSettings>::load(file, env)?;
+        Self::load_from_with(file, env, Vec::new())
+    }
+
+    pub fn load_from_with(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: Vec<Override>,
+    ) -> Result<Self, SettingsError> {
+        let layered = Layered::<CtlSettings>::load_with(file, env, overrides)?;
         if layered.values.ctl.timeout_ms == 0 {
             return Err(layered.bad("ctl.timeout_ms", "must be at least 1 ms"));
         }

@@ -5,9 +5,11 @@
 //! ([`durable`]), executes the queue on a blocking worker thread through a [`SwabExecutor`] (also while
 //! the coordinator is away), retries the outbox until each result is acknowledged, and fetches, verifies
 //! and switches in bundles between swabs, keeping the old one and reporting the refusal otherwise.
+//! It also serves the cell's swab recordings in bounded chunks ([`recordings`]).
 
 pub mod durable;
 pub mod executor;
+pub mod recordings;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -120,6 +122,9 @@ pub struct AgentConfig {
     /// How long to wait at start for the coordinator's reconciliation before running autonomously.
     pub reconcile_timeout: Duration,
     pub query_timeout: Duration,
+    /// Where the executor writes `<task>.mcap` recordings, served on `swab/<p>/<c>/recordings/<task>`
+    /// (default `<state_dir>/recordings`, as `swab-agent run` records).
+    pub recordings_dir: PathBuf,
 }
 
 impl AgentConfig {
@@ -137,6 +142,7 @@ impl AgentConfig {
             cell: cell.into(),
             tool_type: tool_type.into(),
             sites,
+            recordings_dir: state_dir.join("recordings"),
             state_dir,
             queue_capacity: 64,
             pinned_key,
@@ -456,6 +462,15 @@ async fn get_first(
     None
 }
 
+/// Stops a helper task when the fleet link returns, whichever way it returns.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// Runs the agent's fleet link until `shutdown` says otherwise.
 pub async fn run<P, E>(
     session: zenoh::Session,
@@ -521,6 +536,20 @@ where
         session.declare_subscriber(proto::cell_key(plant, cell, Channel::ResultAck)).await.map_err(zerr)?;
     let announces =
         session.declare_subscriber(proto::bundle_announce_key(&config.tool_type)).await.map_err(zerr)?;
+    let _recordings = {
+        let q = session.declare_queryable(proto::cell_recordings_key(plant, cell)).await.map_err(zerr)?;
+        let server = recordings::RecordingsServer {
+            plant: plant.into(),
+            cell: cell.into(),
+            dir: config.recordings_dir.clone(),
+        };
+        let shared = shared.clone();
+        AbortOnDrop(recordings::spawn(
+            q,
+            server,
+            Arc::new(move || lock(&shared.in_flight).as_ref().map(|t| t.task_id.clone())),
+        ))
+    };
     let status_key = proto::cell_key(plant, cell, Channel::Status);
     let result_key = proto::cell_key(plant, cell, Channel::Result);
     let learning_key = proto::cell_key(plant, cell, Channel::Learning);

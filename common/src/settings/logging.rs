@@ -130,6 +130,26 @@ impl Progress {
         self.bar.position()
     }
 
+    /// Sets the total (e.g. a download's size once it is known).
+    pub fn set_length(&self, len: u64) {
+        self.bar.set_length(len);
+    }
+
+    pub fn set_position(&self, pos: u64) {
+        self.bar.set_position(pos);
+    }
+
+    /// A bar of `len` bytes labelled `what` (sizes and rates in binary units); hidden off a terminal.
+    pub fn bytes(len: u64, what: &str) -> Self {
+        let p = Self::new(len, what);
+        if let Ok(style) = ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {bytes}/{total_bytes} {msg} ({binary_bytes_per_sec}, eta {eta})",
+        ) {
+            p.bar.set_style(style.progress_chars("=> "));
+        }
+        p
+    }
+
     pub fn set_message(&self, msg: impl Into<String>) {
         self.bar.set_message(msg.into());
     }
@@ -174,6 +194,11 @@ mod tests {
         p.inc(3);
         p.inc(4);
         assert_eq!(p.position(), 7);
+        p.set_position(2);
+        assert_eq!(p.position(), 2);
+        let b = Progress::bytes(1 << 20, "recording");
+        b.set_position(1 << 19);
+        assert_eq!(b.position(), 1 << 19);
         p.finish("done");
     }
 }

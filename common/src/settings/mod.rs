@@ -39,8 +39,16 @@ pub const SYSTEM_DIR: &str = "/etc/swabfleet";
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Origin {
     Default,
-    File { path: PathBuf },
-    Env { var: String },
+    File {
+        path: PathBuf,
+    },
+    Env {
+        var: String,
+    },
+    /// A command-line flag, e.g. `--db`: the last layer, over the environment.
+    Cli {
+        flag: String,
+    },
 }
 
 impl fmt::Display for Origin {
@@ -49,6 +57,7 @@ impl fmt::Display for Origin {
             Origin::Default => write!(f, "the built-in default"),
             Origin::File { path } => write!(f, "file {}", path.display()),
             Origin::Env { var } => write!(f, "environment variable {var}"),
+            Origin::Cli { flag } => write!(f, "command-line flag {flag}"),
         }
     }
 }
@@ -190,9 +199,36 @@ impl Schema {
     }
 }
 
-/// The environment layer as a `config` source: values keep the variable's name as their origin.
+/// A setting given on the command line: the last layer, over file and environment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    /// The setting, e.g. `coordinator.db`.
+    pub key: String,
+    /// The flag it came from, e.g. `--db` (named in errors and in `config check`).
+    pub flag: String,
+    pub value: OverrideValue,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum OverrideValue {
+    /// Converted to the setting's type like an environment variable's text.
+    Text(String),
+    List(Vec<String>),
+}
+
+impl Override {
+    pub fn text(key: &str, flag: &str, value: impl Into<String>) -> Self {
+        Override { key: key.into(), flag: flag.into(), value: OverrideValue::Text(value.into()) }
+    }
+    pub fn list(key: &str, flag: &str, values: Vec<String>) -> Self {
+        Override { key: key.into(), flag: flag.into(), value: OverrideValue::List(values) }
+    }
+}
+
+/// The environment and command-line layers as a `config` source: values keep their origin's text.
 #[derive(Debug, Clone)]
 struct EnvLayer {
+    /// (key, origin text, value).
     entries: Vec<(String, String, ValueKind)>,
 }
 
@@ -205,7 +241,7 @@ impl Source for EnvLayer {
         Ok(self
             .entries
             .iter()
-            .map(|(key, var, kind)| (key.clone(), Value::new(Some(&env_origin(var)), kind.clone())))
+            .map(|(key, origin, kind)| (key.clone(), Value::new(Some(origin), kind.clone())))
             .collect())
     }
 }
@@ -227,6 +263,15 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
     pub fn load(
         file: Option<&Path>,
         env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, SettingsError> {
+        Self::load_with(file, env, Vec::new())
+    }
+
+    /// [`Layered::load`], then the command-line `overrides` over everything.
+    pub fn load_with(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: Vec<Override>,
     ) -> Result<Self, SettingsError> {
         let defaults = T::default();
         let schema = Schema::of(&defaults);
@@ -280,7 +325,36 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
                 ValueKind::String(raw)
             };
             origins.insert(key.clone(), origin);
-            entries.push((key, var, kind));
+            entries.push((key, env_origin(&var), kind));
+        }
+        for o in overrides {
+            let origin = Origin::Cli { flag: o.flag.clone() };
+            let text = origin.to_string();
+            let list = match schema.lookup(&o.key) {
+                Some(Node::Leaf { list }) if !o.key.is_empty() => list,
+                _ => {
+                    return Err(SettingsError::UnknownKey {
+                        known: schema.known_near(&o.key),
+                        key: o.key,
+                        origin,
+                    })
+                }
+            };
+            let kind = match (o.value, list) {
+                (OverrideValue::List(items), true) => ValueKind::Array(
+                    items.into_iter().map(|s| Value::new(Some(&text), ValueKind::String(s))).collect(),
+                ),
+                (OverrideValue::Text(t), false) => ValueKind::String(t),
+                (_, list) => {
+                    return Err(SettingsError::BadValue {
+                        key: o.key,
+                        origin,
+                        detail: if list { "expects a list".into() } else { "expects a single value".into() },
+                    })
+                }
+            };
+            origins.insert(o.key.clone(), origin);
+            entries.push((o.key, text, kind));
         }
         builder = builder.add_source(EnvLayer { entries });
 

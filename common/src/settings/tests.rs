@@ -158,3 +158,41 @@ fn the_settings_file_is_explicit_or_the_system_one() {
     ));
     assert_eq!(env_var_for("zenoh.tls.root_ca"), "SWAB__ZENOH__TLS__ROOT_CA");
 }
+
+#[test]
+fn command_line_flags_override_file_and_environment_and_are_named() {
+    let (_d, p) = file("[motor]\nmax_speed = 2.5\nports = [\"f\"]\n");
+    let l = Layered::<Demo>::load_with(
+        Some(&p),
+        env(&[("SWAB__MOTOR__MAX_SPEED", "3.0")]),
+        vec![
+            Override::text("motor.max_speed", "--speed", "4.5"),
+            Override::list("motor.ports", "--port", vec!["x".into(), "y".into()]),
+        ],
+    )
+    .unwrap();
+    assert_eq!(l.values.motor.max_speed, 4.5, "flag over environment over file");
+    assert_eq!(l.values.motor.ports, vec!["x".to_string(), "y".to_string()]);
+    assert_eq!(l.origin("motor.max_speed"), Origin::Cli { flag: "--speed".into() });
+    assert!(l.render().contains("# command-line flag --port"), "{}", l.render());
+    match Layered::<Demo>::load_with(
+        None,
+        env(&[]),
+        vec![Override::text("motor.max_speed", "--speed", "fast")],
+    ) {
+        Err(SettingsError::BadValue { key, origin, .. }) => {
+            assert_eq!((key.as_str(), origin), ("motor.max_speed", Origin::Cli { flag: "--speed".into() }))
+        }
+        other => panic!("expected a bad value, got {other:?}"),
+    }
+    match Layered::<Demo>::load_with(None, env(&[]), vec![Override::text("motor.speed", "--speed", "1")]) {
+        Err(SettingsError::UnknownKey { key, origin, .. }) => {
+            assert_eq!((key.as_str(), origin), ("motor.speed", Origin::Cli { flag: "--speed".into() }))
+        }
+        other => panic!("expected an unknown key, got {other:?}"),
+    }
+    assert!(matches!(
+        Layered::<Demo>::load_with(None, env(&[]), vec![Override::text("motor.ports", "--port", "a")]),
+        Err(SettingsError::BadValue { .. })
+    ));
+}

@@ -1,55 +1,126 @@
-//! The coordinator service: parses arguments, opens the store and the Zenoh session, runs until Ctrl-C.
+//! The coordinator service: parses arguments and settings, opens the store and the Zenoh session, runs
+//! [`swab_coordinator::run`] and the report endpoint until Ctrl-C.
+//!
+//! Settings: `--config PATH`, else `/etc/swabfleet/swab-coordinator.toml` when present, then `SWAB__*`
+//! environment variables; the flags below override both. `swab-coordinator config check` prints the
+//! effective settings with the source of each.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::Parser;
-use swab_common::bundle::{parse_signing_key, parse_verifying_key};
-use swab_coordinator::{net, run, CoordinatorConfig, Store};
+use clap::{Args, Parser, Subcommand};
+use swab_common::settings::{logging::init_logging, Override};
+use swab_coordinator::settings::Settings;
+use swab_coordinator::{report, run, Store};
 
 #[derive(Parser)]
-#[command(about = "Swabfleet coordinator: dispatch, results, bundles over Zenoh")]
-struct Args {
-    /// SQLite store (created if absent).
-    #[arg(long, default_value = "swabfleet.db")]
-    db: PathBuf,
-    /// Zenoh endpoints to listen on.
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+#[command(name = "swab-coordinator", about = "Swabfleet coordinator: dispatch, results, bundles over Zenoh")]
+struct Cli {
+    /// Settings file (TOML); default /etc/swabfleet/swab-coordinator.toml when it exists.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(flatten)]
+    flags: Flags,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+/// Overrides of single settings (the last layer, over file and environment).
+#[derive(Args)]
+struct Flags {
+    /// SQLite store, created if absent (`coordinator.db`).
+    #[arg(long, global = true)]
+    db: Option<PathBuf>,
+    /// Zenoh endpoints to listen on (`zenoh.listen`; repeat the flag for several).
+    #[arg(long, global = true)]
     listen: Vec<String>,
-    /// Zenoh endpoints (e.g. a zenohd router) to connect to.
-    #[arg(long)]
+    /// Zenoh endpoints, e.g. a zenohd router, to connect to (`zenoh.connect`).
+    #[arg(long, global = true)]
     connect: Vec<String>,
-    /// Hex ed25519 signing-key file, used to re-sign bundles on rollback.
-    #[arg(long)]
+    /// Hex ed25519 signing-key file, re-signs bundles on rollback (`coordinator.signing_key`).
+    #[arg(long, global = true)]
     signing_key: Option<PathBuf>,
-    /// Hex ed25519 public-key file: published bundles must be signed by it.
-    #[arg(long)]
+    /// Hex ed25519 public-key file: published bundles must be signed by it (`coordinator.publish_key`).
+    #[arg(long, global = true)]
     publish_key: Option<PathBuf>,
 }
 
-#[tokio::main(flavor = "multi_thread")]
-async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).init();
-    let args = Args::parse();
-    let mut config = CoordinatorConfig::default();
-    if let Some(p) = &args.signing_key {
-        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        config.signing_key =
-            Some(parse_signing_key(&text).with_context(|| format!("parsing {}", p.display()))?);
+impl Flags {
+    fn overrides(&self) -> Vec<Override> {
+        let path = |p: &PathBuf| p.display().to_string();
+        let mut o = Vec::new();
+        if let Some(p) = &self.db {
+            o.push(Override::text("coordinator.db", "--db", path(p)));
+        }
+        if !self.listen.is_empty() {
+            o.push(Override::list("zenoh.listen", "--listen", self.listen.clone()));
+        }
+        if !self.connect.is_empty() {
+            o.push(Override::list("zenoh.connect", "--connect", self.connect.clone()));
+        }
+        if let Some(p) = &self.signing_key {
+            o.push(Override::text("coordinator.signing_key", "--signing-key", path(p)));
+        }
+        if let Some(p) = &self.publish_key {
+            o.push(Override::text("coordinator.publish_key", "--publish-key", path(p)));
+        }
+        o
     }
-    if let Some(p) = &args.publish_key {
-        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        config.publish_key =
-            Some(parse_verifying_key(&text).with_context(|| format!("parsing {}", p.display()))?);
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Runs the coordinator (the default).
+    Run,
+    /// The coordinator's settings.
+    Config {
+        #[command(subcommand)]
+        command: ConfigCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigCommand {
+    /// Loads the settings (defaults, file, SWAB__* variables, flags), reads the key files, builds the
+    /// Zenoh config and prints each key's effective value and where it came from.
+    Check,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let settings = Settings::load_with(cli.config.as_deref(), cli.flags.overrides())?;
+    match cli.command.unwrap_or(Command::Run) {
+        Command::Config { command: ConfigCommand::Check } => {
+            print!("{}", settings.check()?);
+            Ok(())
+        }
+        Command::Run => {
+            init_logging(&settings.values().log)?;
+            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            rt.block_on(serve(settings))
+        }
     }
-    let store = Store::open(&args.db).with_context(|| format!("opening {}", args.db.display()))?;
-    let session = net::open_peer(&args.listen, &args.connect).await?;
+}
+
+async fn serve(settings: Settings) -> anyhow::Result<()> {
+    let config = settings.coordinator_config()?;
+    let db = settings.store_path().to_path_buf();
+    let store = Store::open(&db).with_context(|| format!("opening the store {}", db.display()))?;
+    // The report endpoint reads on its own connection (WAL: it never blocks the coordinator's writes).
+    let report_store = Store::open(&db).with_context(|| format!("opening the store {}", db.display()))?;
+    let session = zenoh::open(settings.zenoh_config()?)
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
+    tracing::info!(db = %db.display(), zenoh = %session.zid(), "coordinator starting");
     let (tx, rx) = tokio::sync::watch::channel(false);
     tokio::spawn(async move {
         let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("Ctrl-C: stopping");
         let _ = tx.send(true);
     });
-    run(session.clone(), store, config, rx).await?;
+    let reports = tokio::spawn(report::serve(session.clone(), report_store, rx.clone()));
+    let result = run(session.clone(), store, config, rx).await;
+    reports.abort();
     session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
-    Ok(())
+    result.map_err(anyhow::Error::from)
 }

@@ -1,7 +1,10 @@
-//! `swabctl`: the plant manager's CLI; talks to the coordinator's queryables under `swab/_coord/`.
+//! `swabctl`: the plant manager's CLI; talks to the coordinator's queryables under `swab/_coord/` and
+//! fetches recordings from the agents (`swab/<plant>/<cell>/recordings/<task>`).
+//!
+//! Settings: `--config PATH`, else `/etc/swabfleet/swabctl.toml` when present, then `SWAB__*` environment
+//! variables; `--connect` and `--timeout-ms` override both. `swabctl config check` prints them.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -9,17 +12,39 @@ use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
     BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION,
 };
-use swab_coordinator::client::ApiClient;
-use swab_coordinator::{demo, net, tables};
+use swab_common::settings::{logging::init_logging, Override, Progress};
+use swab_coordinator::client::{ApiClient, RecordingFetcher};
+use swab_coordinator::report::{fetch_round_report, FetchProgress};
+use swab_coordinator::settings::SwabctlSettings;
+use swab_coordinator::{demo, tables};
 
 #[derive(Parser)]
-#[command(about = "Swabfleet plant-manager CLI")]
+#[command(name = "swabctl", about = "Swabfleet plant-manager CLI")]
 struct Args {
-    /// The coordinator's Zenoh endpoint.
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-    connect: String,
+    /// Settings file (TOML); default /etc/swabfleet/swabctl.toml when it exists.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Zenoh endpoints to connect to: the coordinator, or a router (`zenoh.connect`; repeat for several).
+    #[arg(long, global = true)]
+    connect: Vec<String>,
+    /// How long to wait for each reply, milliseconds (`ctl.timeout_ms`).
+    #[arg(long, global = true)]
+    timeout_ms: Option<u64>,
     #[command(subcommand)]
     cmd: Cmd,
+}
+
+impl Args {
+    fn overrides(&self) -> Vec<Override> {
+        let mut o = Vec::new();
+        if !self.connect.is_empty() {
+            o.push(Override::list("zenoh.connect", "--connect", self.connect.clone()));
+        }
+        if let Some(t) = self.timeout_ms {
+            o.push(Override::text("ctl.timeout_ms", "--timeout-ms", t.to_string()));
+        }
+        o
+    }
 }
 
 #[derive(Subcommand)]
@@ -47,6 +72,25 @@ enum Cmd {
     Bundles {
         #[command(subcommand)]
         cmd: BundlesCmd,
+    },
+    /// Swab recordings (MCAP, open in Foxglove), fetched from the agents.
+    Recordings {
+        #[command(subcommand)]
+        cmd: RecordingsCmd,
+    },
+    /// A round's HTML report (results, faults, per site a coverage heat map, force tracking and centroid
+    /// error), with the recordings it needs fetched into DIR/recordings.
+    Report {
+        #[arg(long)]
+        round: String,
+        /// Output directory (created); the report is DIR/round-<R>.html.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// swabctl's settings.
+    Config {
+        #[command(subcommand)]
+        cmd: ConfigCmd,
     },
     /// The whole fleet in one process: an embedded coordinator and simulated cells on loopback; identifies,
     /// signs and rolls out a model bundle, dispatches sampling rounds, learns across cells (canary rollout)
@@ -92,6 +136,25 @@ enum RoundCmd {
 }
 
 #[derive(Subcommand)]
+enum RecordingsCmd {
+    /// Fetches one task's recording from the agent of the cell that ran it, checks its sha256 and that
+    /// it opens as a recording.
+    Get {
+        task: String,
+        /// Where to write it (default: ./<task>.mcap).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigCmd {
+    /// Loads the settings (defaults, file, SWAB__* variables, flags), builds the Zenoh config and prints
+    /// each key's effective value and where it came from.
+    Check,
+}
+
+#[derive(Subcommand)]
 enum BundlesCmd {
     List,
     /// Store a signed envelope file.
@@ -115,14 +178,96 @@ fn read_json(path: &PathBuf) -> anyhow::Result<serde_json::Value> {
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    let settings = SwabctlSettings::load_with(args.config.as_deref(), args.overrides())?;
+    if let Cmd::Config { cmd: ConfigCmd::Check } = args.cmd {
+        print!("{}", settings.check()?);
+        return Ok(());
+    }
+    init_logging(&settings.values().log)?;
     if let Cmd::Demo { plants, agents, dir, json } = args.cmd {
         let opts = demo::DemoOptions { plants, agents, dir, json, ..demo::DemoOptions::default() };
         return demo::run(opts).await;
     }
-    let session = net::open_peer(&[], std::slice::from_ref(&args.connect)).await?;
-    let client = ApiClient::new(session.clone(), Duration::from_secs(5));
-    match args.cmd {
-        Cmd::Demo { .. } => unreachable!("handled above"),
+    let session = zenoh::open(settings.zenoh_config()?)
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
+    let client = ApiClient::new(session.clone(), settings.timeout());
+    let result = command(args.cmd, &client, &settings).await;
+    session.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
+    result
+}
+
+async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> anyhow::Result<()> {
+    match cmd {
+        Cmd::Demo { .. } | Cmd::Config { .. } => unreachable!("handled in main"),
+        Cmd::Recordings { cmd: RecordingsCmd::Get { task, out } } => {
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("{task}.mcap")));
+            let fetcher = RecordingFetcher::new(client.session().clone(), settings.timeout());
+            let mut bar: Option<Progress> = None;
+            let mut on_bytes = |done: u64, total: u64| {
+                let b = bar.get_or_insert_with(|| Progress::bytes(total, &format!("recording {task}")));
+                b.set_position(done);
+            };
+            let r = fetcher.fetch_task(client, &task, &out, &mut on_bytes).await;
+            if let Some(b) = &bar {
+                b.finish(if r.is_ok() { "verified" } else { "failed" });
+            }
+            let r = r?;
+            println!(
+                "{}: {} bytes from {}/{} in {} chunks, sha256 {} verified{}",
+                r.path.display(),
+                r.size,
+                r.plant,
+                r.cell,
+                r.chunks,
+                r.sha256,
+                if r.truncated { "; the recording is truncated (the swab was interrupted)" } else { "" }
+            );
+        }
+        Cmd::Report { round, out } => {
+            let fetcher = RecordingFetcher::new(client.session().clone(), settings.timeout());
+            let mut bar: Option<Progress> = None;
+            let mut on_progress = |p: FetchProgress<'_>| match p {
+                FetchProgress::Start { tasks } => {
+                    bar = Some(Progress::new(tasks as u64, &format!("report {round}")));
+                }
+                FetchProgress::Bytes { task_id, done, total } => {
+                    if let Some(b) = &bar {
+                        b.set_message(format!("{task_id} {} / {} kB", done / 1000, total / 1000));
+                    }
+                }
+                FetchProgress::TaskDone { .. } => {
+                    if let Some(b) = &bar {
+                        b.inc(1);
+                    }
+                }
+                FetchProgress::Writing => {
+                    if let Some(b) = &bar {
+                        b.set_message("writing the HTML");
+                    }
+                }
+            };
+            let r = fetch_round_report(client, &fetcher, &round, &out, &mut on_progress).await;
+            if let Some(b) = &bar {
+                b.finish(if r.is_ok() { "done" } else { "failed" });
+            }
+            let r = r?;
+            println!(
+                "wrote {} ({} tasks; recordings: {} fetched, {} already there, {} unavailable) in {}",
+                r.files.html.display(),
+                r.files.tasks,
+                r.fetched.len(),
+                r.reused.len(),
+                r.failed.len(),
+                r.recordings_dir.display()
+            );
+            for (task, e) in &r.failed {
+                println!("  {task}: {e}");
+            }
+            for task in &r.files.damaged_recordings {
+                println!("  {task}: recording truncated or unreadable (said so in the report)");
+            }
+        }
         Cmd::Round {
             cmd: RoundCmd::Dispatch { plant, zone, sites_file, tool, force_n, plan_file, round_id },
         } => {
@@ -185,6 +330,5 @@ async fn main() -> anyhow::Result<()> {
             }
         }
     }
-    session.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     Ok(())
 }

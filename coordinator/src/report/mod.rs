@@ -2,11 +2,18 @@
 //! a results table, the faults and incomplete swabs, and per site a coverage heat map, force tracking
 //! against the reference and the centroid error over time.
 //!
-//! Inputs: the [`Store`] (tasks, sites, results) and a directory of recordings fetched from the agents,
-//! one `<task_id>.mcap` per task (`swab_agent::record::recording_path`). A missing or unreadable
-//! recording is reported for its task; it never fails the report.
+//! Inputs: a round's [`RoundData`] (tasks, sites, results: from the [`Store`] with [`round_data`], or
+//! over Zenoh from [`serve`]) and a directory of recordings fetched from the agents, one `<task_id>.mcap`
+//! per task (`swab_agent::record::recording_path`). A missing or unreadable recording is reported for its
+//! task; it never fails the report. [`fetch_round_report`] is `swabctl report`: round data from the
+//! coordinator, recordings from the agents, then the HTML.
 
+mod fetch;
 mod plots;
+mod serve;
+
+pub use fetch::{fetch_round_report, FetchProgress, FetchedReport};
+pub use serve::{answer, serve};
 
 use crate::store::{Store, StoreError};
 use std::collections::BTreeMap;
@@ -14,7 +21,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use swab_agent::cell::swab::Phase;
 use swab_agent::record::{Recording, SwabSeries};
-use swab_common::proto::{Outcome, Site, StoredResult};
+use swab_common::proto::{Outcome, RoundData, RoundTask, Site, StoredResult, TaskLocation};
 
 /// Report errors.
 #[derive(Debug, thiserror::Error)]
@@ -23,6 +30,14 @@ pub enum ReportError {
     Store(#[from] StoreError),
     #[error("round {0} is not in the store")]
     UnknownRound(String),
+    #[error("task {0} is not in the store")]
+    UnknownTask(String),
+    #[error("invalid task id {task_id:?}: {why}")]
+    InvalidTask { task_id: String, why: String },
+    #[error("coordinator: {0}")]
+    Api(#[from] crate::client::ClientError),
+    #[error("zenoh: {0}")]
+    Zenoh(String),
     #[error("invalid round id {round_id:?}: {why}")]
     InvalidRound { round_id: String, why: String },
     #[error("{path}: {source}")]
@@ -74,16 +89,6 @@ fn round_tasks(store: &Store, round_id: &str) -> Result<Vec<(String, String, Str
     Ok(tasks)
 }
 
-/// The result that counts for a task: the latest attempt that was not superseded (else the latest).
-fn current_result(results: &[StoredResult], task_id: &str) -> Option<StoredResult> {
-    let mine = results.iter().filter(|r| r.report.task_id == task_id);
-    mine.clone()
-        .filter(|r| !r.superseded)
-        .max_by_key(|r| r.report.attempt)
-        .or_else(|| mine.max_by_key(|r| r.report.attempt))
-        .cloned()
-}
-
 fn read_recording(dir: &Path, task_id: &str) -> RecordingState {
     let path = dir.join(format!("{task_id}.mcap"));
     if !path.exists() {
@@ -100,30 +105,91 @@ fn read_recording(dir: &Path, task_id: &str) -> RecordingState {
     }
 }
 
-/// Writes `<out_dir>/round-<round_id>.html` (out_dir is created).
+/// A round's tasks (with their sites) and results, from the store.
+pub fn round_data(store: &Store, round_id: &str) -> Result<RoundData, ReportError> {
+    swab_common::proto::validate_id("round_id", round_id)
+        .map_err(|e| ReportError::InvalidRound { round_id: round_id.to_string(), why: e.to_string() })?;
+    let ids = round_tasks(store, round_id)?;
+    if ids.is_empty() {
+        return Err(ReportError::UnknownRound(round_id.to_string()));
+    }
+    let mut sites: BTreeMap<String, Vec<Site>> = BTreeMap::new();
+    let mut tasks = Vec::with_capacity(ids.len());
+    for (task_id, plant, site_id) in ids {
+        if !sites.contains_key(&plant) {
+            sites.insert(plant.clone(), store.sites(&plant, None)?);
+        }
+        let site = sites[&plant].iter().find(|s| s.id == site_id).cloned();
+        tasks.push(RoundTask { task_id, plant, site_id, site });
+    }
+    Ok(RoundData { round_id: round_id.to_string(), tasks, results: store.results(Some(round_id))? })
+}
+
+/// Where a task ran: its round, plant, site and results, from the store.
+pub fn task_location(store: &Store, task_id: &str) -> Result<TaskLocation, ReportError> {
+    swab_common::proto::validate_id("task_id", task_id)
+        .map_err(|e| ReportError::InvalidTask { task_id: task_id.to_string(), why: e.to_string() })?;
+    let (plant, site_id, _tool) = match store.task_target(task_id) {
+        Ok(t) => t,
+        Err(StoreError::NotFound(_)) => return Err(ReportError::UnknownTask(task_id.to_string())),
+        Err(e) => return Err(e.into()),
+    };
+    let site = store.sites(&plant, None)?.into_iter().find(|s| s.id == site_id);
+    // Tasks are `<round>-NNNN` (see `round_tasks`); the store lists results per round, so the round's
+    // results are filtered, falling back to all results for a task named otherwise.
+    let prefix = task_id.rsplit_once('-').map(|(r, _)| r).filter(|r| !r.is_empty());
+    let mut results: Vec<StoredResult> = match prefix {
+        Some(r) => store.results(Some(r))?,
+        None => Vec::new(),
+    };
+    results.retain(|r| r.report.task_id == task_id);
+    if results.is_empty() && prefix.is_none() {
+        results = store.results(None)?.into_iter().filter(|r| r.report.task_id == task_id).collect();
+    }
+    let round_id =
+        results.first().map(|r| r.report.round_id.clone()).or(prefix.map(str::to_string)).unwrap_or_default();
+    Ok(TaskLocation {
+        round_id,
+        task: RoundTask { task_id: task_id.to_string(), plant, site_id, site },
+        results,
+    })
+}
+
+/// Writes `<out_dir>/round-<round_id>.html` (out_dir is created) from the store.
 pub fn write_round_report(
     store: &Store,
     round_id: &str,
     recordings_dir: &Path,
     out_dir: &Path,
 ) -> Result<ReportFiles, ReportError> {
+    write_report(&round_data(store, round_id)?, recordings_dir, out_dir)
+}
+
+/// Writes `<out_dir>/round-<round_id>.html` (out_dir is created) from a round's data.
+pub fn write_report(
+    data: &RoundData,
+    recordings_dir: &Path,
+    out_dir: &Path,
+) -> Result<ReportFiles, ReportError> {
+    let round_id = data.round_id.as_str();
     swab_common::proto::validate_id("round_id", round_id)
         .map_err(|e| ReportError::InvalidRound { round_id: round_id.to_string(), why: e.to_string() })?;
-    let tasks = round_tasks(store, round_id)?;
-    if tasks.is_empty() {
+    if data.tasks.is_empty() {
         return Err(ReportError::UnknownRound(round_id.to_string()));
     }
-    let results = store.results(Some(round_id))?;
-    let mut sites: BTreeMap<String, Vec<Site>> = BTreeMap::new();
-    let mut views = Vec::new();
-    for (task_id, plant, site_id) in tasks {
-        if !sites.contains_key(&plant) {
-            sites.insert(plant.clone(), store.sites(&plant, None)?);
-        }
-        let site = sites[&plant].iter().find(|s| s.id == site_id).cloned();
-        let result = current_result(&results, &task_id);
-        let recording = read_recording(recordings_dir, &task_id);
-        views.push(TaskView { task_id, plant, site, site_id, result, recording });
+    let mut views = Vec::with_capacity(data.tasks.len());
+    for t in &data.tasks {
+        // Task ids name files: refuse one that is not a plain identifier (a hostile or broken reply).
+        swab_common::proto::validate_id("task_id", &t.task_id)
+            .map_err(|e| ReportError::InvalidTask { task_id: t.task_id.clone(), why: e.to_string() })?;
+        views.push(TaskView {
+            task_id: t.task_id.clone(),
+            plant: t.plant.clone(),
+            site: t.site.clone(),
+            site_id: t.site_id.clone(),
+            result: data.current_result(&t.task_id).cloned(),
+            recording: read_recording(recordings_dir, &t.task_id),
+        });
     }
     let html = render(round_id, &views)?;
     std::fs::create_dir_all(out_dir)
