@@ -68,13 +68,13 @@ fn record(dir: &Path, task: &TaskAssignment) -> Result<(), String> {
         RecordingWriter::create(&path, &meta, &RecorderConfig::default()).map_err(|e| e.to_string())?;
     let (mut tx, mut rx) = tap(64);
     let pose = Pose::new(nalgebra::Vector3::new(0.4, 0.0, 0.2), nalgebra::UnitQuaternion::identity());
-    let mut pad = [[0.0f32; PAD_CELLS]; PAD_CELLS];
+    let mut pad = [[0.0f64; PAD_CELLS]; PAD_CELLS];
     let mut lcg = swab_common::proto::stable_hash(&task.task_id);
     for k in 0..1000u64 {
         if k % 5 == 0 {
             for v in pad.iter_mut().flatten() {
                 lcg = lcg.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                *v = (lcg >> 40) as f32 / (1u64 << 24) as f32;
+                *v = (lcg >> 40) as f64 / (1u64 << 24) as f64;
             }
         }
         tx.cycle(secs_to_nanos(k as f64 * 0.002), &row(k), &pose, Some((k / 5) as u32), &pad);
@@ -187,9 +187,12 @@ async fn recordings_are_fetched_in_chunks_and_reports_are_written_from_the_fleet
     let results = client.wait_results("rr", 3, Duration::from_secs(30)).await;
     assert!(results.results.iter().all(|r| r.report.outcome == Outcome::Complete), "{:?}", results.results);
 
-    let api = ApiClient::new(client.session.clone(), Duration::from_secs(3));
+    // Loopback peers route only their own traffic (zenoh's peer_to_peer mode): the agents are linked to the
+    // coordinator's session, so the fetch runs on it; in a deployment swabctl reaches the cells through
+    // the routers (deploy/zenohd, whose ACL allows these queries).
+    let api = ApiClient::new(coord.session.clone(), Duration::from_secs(3));
     let fetcher =
-        RecordingFetcher::new(client.session.clone(), Duration::from_secs(1)).with_chunk_len(CHUNK).unwrap();
+        RecordingFetcher::new(coord.session.clone(), Duration::from_secs(1)).with_chunk_len(CHUNK).unwrap();
     let cell_of = |task: &str| {
         let r = results.results.iter().find(|r| r.report.task_id == task).expect("result");
         r.report.cell.clone()
