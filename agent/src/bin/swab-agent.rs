@@ -160,8 +160,26 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
     })
 }
 
+/// Logging for the subcommands other than `run` (which validates the whole settings first): the `[log]`
+/// section of the settings file and `SWAB__LOG__*` when they load, else the defaults; `RUST_LOG` wins.
+fn init_tool_logging() {
+    use swab_common::settings::{self as layered, Layered};
+    let log = layered::config_file(swab_agent::settings::BINARY, None)
+        .and_then(|file| {
+            Layered::<swab_agent::settings::AgentSettings>::load(file.as_deref(), layered::process_env()?)
+        })
+        .map(|l| l.values.log)
+        .unwrap_or_default();
+    if let Err(e) = layered::logging::init_logging(&log) {
+        eprintln!("swab-agent: logging not started: {e}");
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run { .. } | Command::Config { .. }) {
+        init_tool_logging();
+    }
     match cli.command {
         Command::Run { config } => run(config)?,
         Command::Config { command: ConfigCommand::Check { config } } => {
