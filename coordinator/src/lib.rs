@@ -579,6 +579,10 @@ pub async fn run(
             q = api_q.recv_async() => {
                 let Ok(q) = q else { break };
                 let key = q.key_expr().as_str().to_string();
+                // Served by `report::serve` on its own store connection (reports read whole rounds).
+                if key == proto::coord_key(CoordEndpoint::Report) {
+                    continue;
+                }
                 let body = if key == proto::coord_key(CoordEndpoint::Dispatch) {
                     api(decode_req::<DispatchRoundRequest>(&q).and_then(|r| core.dispatch_round(r)))
                 } else if key == proto::coord_key(CoordEndpoint::Status) {
