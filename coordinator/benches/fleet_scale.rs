@@ -17,7 +17,6 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -46,10 +45,13 @@ struct Options {
     plants: usize,
     swabs: usize,
     small: bool,
+    telemetry: bool,
+    /// Swabs computing at once (default: the cores).
+    cpus: usize,
 }
 
 fn options() -> anyhow::Result<Options> {
-    let mut o = Options { agents: 100, plants: 3, swabs: 300, small: false };
+    let mut o = Options { agents: 100, plants: 3, swabs: 300, small: false, telemetry: true, cpus: 0 };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut number = |name: &str| -> anyhow::Result<usize> {
@@ -61,8 +63,10 @@ fn options() -> anyhow::Result<Options> {
             "--plants" => o.plants = number("--plants")?,
             "--swabs" => o.swabs = number("--swabs")?,
             "--small" => o.small = true,
+            "--no-telemetry" => o.telemetry = false,
+            "--swab-cpus" => o.cpus = number("--swab-cpus")?,
             "--bench" => {} // cargo bench passes it
-            other => bail!("unknown argument {other} (--agents N --plants N --swabs N --small)"),
+            other => bail!("unknown argument {other} (--agents N --plants N --swabs N --small --no-telemetry --swab-cpus N)"),
         }
     }
     if o.plants == 0 || o.agents < o.plants || o.swabs == 0 {
@@ -92,34 +96,70 @@ fn memory_mib(pid: u32) -> anyhow::Result<(f64, f64)> {
     Ok((field("VmRSS:")?, field("VmHWM:")?))
 }
 
-/// CPU time of the calling thread (the agent's worker, where a swab runs), ns.
-fn thread_cpu_ns() -> u64 {
-    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: `t` is a valid, writable timespec; CLOCK_THREAD_CPUTIME_ID is always available on Linux.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    if rc != 0 {
-        return 0;
+/// CPU time (user + system) of this process, s.
+fn own_cpu_s() -> f64 {
+    // SAFETY: an all-zero rusage is a valid value for getrusage to overwrite.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `u` is a valid, writable rusage.
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return 0.0;
     }
-    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(u.ru_utime) + tv(u.ru_stime)
 }
 
-/// Counts the CPU time the swabs take, to set the fleet's own costs apart from the physics.
-struct Timed {
+/// CPU time (user + system) of another process, s, from `/proc/<pid>/stat`.
+fn process_cpu_s(pid: u32) -> anyhow::Result<f64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+    // Fields after the command name (which may hold spaces) start at state; utime and stime are fields 14, 15.
+    let rest = text.rsplit_once(')').context("malformed stat")?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 =
+        f.get(11).context("no utime")?.parse::<f64>()? + f.get(12).context("no stime")?.parse::<f64>()?;
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    Ok(ticks / hz.max(1.0))
+}
+
+/// At most `permits` swabs compute at once. On a real fleet each cell computes on its own machine; here 100
+/// simulated cells share 2 cores, and 100 CPU-bound swab threads would starve every agent's and the
+/// coordinator's event loop (their share of the CPU would be 2 in 100), which measures the benchmark machine,
+/// not the fleet. The cells queue for the CPU instead; the wait counts as swab time, not as fleet time.
+struct Cpus {
+    free: std::sync::Mutex<usize>,
+    freed: std::sync::Condvar,
+}
+
+impl Cpus {
+    fn run<T>(&self, f: impl FnOnce() -> T) -> T {
+        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        while *free == 0 {
+            free = self.freed.wait(free).unwrap_or_else(|p| p.into_inner());
+        }
+        *free -= 1;
+        drop(free);
+        let out = f();
+        *self.free.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+        self.freed.notify_one();
+        out
+    }
+}
+
+/// A simulated cell's executor, queued for the CPU.
+struct Queued {
     inner: CellExecutor<SimRig>,
-    busy_ns: Arc<AtomicU64>,
+    cpus: Arc<Cpus>,
 }
 
-impl SwabExecutor<CellModelSet> for Timed {
+impl SwabExecutor<CellModelSet> for Queued {
     fn execute(
         &mut self,
         task: &TaskAssignment,
         bundle: Option<&VerifiedBundle<CellModelSet>>,
         live: &Live,
     ) -> SwabOutcome {
-        let t = thread_cpu_ns();
-        let out = self.inner.execute(task, bundle, live);
-        self.busy_ns.fetch_add(thread_cpu_ns().saturating_sub(t), Ordering::Relaxed);
-        out
+        let inner = &mut self.inner;
+        self.cpus.run(|| inner.execute(task, bundle, live))
     }
 }
 
@@ -143,14 +183,20 @@ async fn wait_for<T, Fut: std::future::Future<Output = Option<T>>>(
 fn on_version(s: &FleetStatus, v: u64) -> usize {
     s.cells
         .iter()
-        .filter(|c| c.live && c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v))
+        .filter(|c| {
+            c.live && c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v)
+        })
         .count()
 }
 
 fn sign(models: &CellModelSet, version: u64, key: &SigningKey) -> anyhow::Result<SignedBundle> {
     let now = (fleet::now_ms() / 1000) as i64;
-    let spec =
-        BundleSpec { tool_type: TOOL.into(), version, created_unix_s: now - 10, expires_unix_s: now + 86_400 };
+    let spec = BundleSpec {
+        tool_type: TOOL.into(),
+        version,
+        created_unix_s: now - 10,
+        expires_unix_s: now + 86_400,
+    };
     Ok(SignedBundle::create(models, &spec, key)?)
 }
 
@@ -183,6 +229,47 @@ async fn main() -> anyhow::Result<()> {
     };
     eprintln!("identified the models in {:.1} s", t.elapsed().as_secs_f64());
 
+    let mut plan = ZigzagSpec::pulling();
+    if o.small {
+        (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
+    }
+    // What a swab costs alone: the physics, the SA-KLQR loop and the learning statistics, on one core.
+    let solo_cpu_s = {
+        let verified = sign(&models, 1, &key)?.verify::<CellModelSet>(
+            &key.verifying_key(),
+            None,
+            TOOL,
+            (fleet::now_ms() / 1000) as i64,
+        )?;
+        let rig = SimRig::new(sim.clone(), "solo").map_err(anyhow::Error::msg)?;
+        let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
+            .map_err(anyhow::Error::msg)?;
+        const SOLO: u32 = 4;
+        let cpu_0 = own_cpu_s();
+        for i in 0..SOLO {
+            let task = TaskAssignment {
+                proto: PROTO_VERSION,
+                task_id: format!("solo-{i}"),
+                attempt: 0,
+                idempotency_key: format!("solo-{i}#0"),
+                round_id: "solo".into(),
+                plant: "plant-a".into(),
+                cell: "solo".into(),
+                site: Site { id: "s0".into(), zone: 1, location: "solo".into(), area_cm2: 100.0 },
+                plan: plan.clone(),
+                target_force_n: 10.0,
+                tool_type: TOOL.into(),
+                min_bundle_version: None,
+            };
+            let out = exec.execute(&task, Some(&verified), &Live::none());
+            if out.metrics.is_none() {
+                bail!("the solo swab {i} did not complete: {:?}", out.outcome);
+            }
+        }
+        (own_cpu_s() - cpu_0) / SOLO as f64
+    };
+    eprintln!("one swab alone: {solo_cpu_s:.3} s of CPU");
+
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let coordinator = start_coordinator(root, &endpoint)?;
@@ -207,7 +294,9 @@ async fn main() -> anyhow::Result<()> {
         })
         .collect();
 
-    let busy_ns = Arc::new(AtomicU64::new(0));
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let swab_cpus = if o.cpus == 0 { cores } else { o.cpus };
+    let cpus = Arc::new(Cpus { free: std::sync::Mutex::new(swab_cpus), freed: std::sync::Condvar::new() });
     let t = Instant::now();
     let mut agents = Vec::new();
     for i in 0..o.agents {
@@ -224,10 +313,12 @@ async fn main() -> anyhow::Result<()> {
         );
         cfg.queue_capacity = o.swabs;
         let rig = SimRig::new(sim.clone(), &format!("{}-{cell}", plants[p])).map_err(anyhow::Error::msg)?;
-        let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
-            .map_err(anyhow::Error::msg)?
-            .with_telemetry_hz(50.0, sim.control_period_s);
-        let exec = Timed { inner: exec, busy_ns: busy_ns.clone() };
+        let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
+            .map_err(anyhow::Error::msg)?;
+        if o.telemetry {
+            exec = exec.with_telemetry_hz(50.0, sim.control_period_s);
+        }
+        let exec = Queued { inner: exec, cpus: cpus.clone() };
         let (stop, rx) = watch::channel(Shutdown::Run);
         let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), cfg, exec, rx));
         agents.push((stop, handle, session));
@@ -241,11 +332,11 @@ async fn main() -> anyhow::Result<()> {
     let (rss_idle, _) = memory_mib(pid)?;
 
     let rollout_1 = roll_out(&client, &sign(&models, 1, &key)?, o.agents).await?;
+    // What idle cells cost: status at 1 Hz, bundle polls, outbox ticks, Zenoh keep-alives.
+    let (idle_0, t_idle) = (own_cpu_s(), Instant::now());
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    let idle_cpu_pct = 100.0 * (own_cpu_s() - idle_0) / t_idle.elapsed().as_secs_f64();
 
-    let mut plan = ZigzagSpec::pulling();
-    if o.small {
-        (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
-    }
     let req = DispatchRoundRequest {
         proto: PROTO_VERSION,
         round_id: Some("scale-1".into()),
@@ -262,6 +353,7 @@ async fn main() -> anyhow::Result<()> {
         plan,
         min_bundle_version: None,
     };
+    let (own_cpu_0, coord_cpu_0) = (own_cpu_s(), process_cpu_s(pid)?);
     let t = Instant::now();
     let reply = client.dispatch(&req).await?;
     if reply.tasks != o.swabs {
@@ -279,27 +371,48 @@ async fn main() -> anyhow::Result<()> {
     })
     .await?;
     let round_s = t.elapsed().as_secs_f64();
-    let complete = results.results.iter().filter(|r| r.report.metrics.is_some()).count();
+    let current: Vec<_> = results.results.iter().filter(|r| !r.superseded).collect();
+    let complete = current.iter().filter(|r| r.report.metrics.is_some()).count();
+    let superseded = results.results.len() - current.len();
     let (rss_after, peak) = memory_mib(pid)?;
+    let agents_cpu_s = own_cpu_s() - own_cpu_0;
+    let coord_cpu_s = process_cpu_s(pid)? - coord_cpu_0;
 
     // A second bundle while the fleet is warm: the rollout a refit or a manager's promote causes.
     let rollout_2 = roll_out(&client, &sign(&models, 2, &key)?, o.agents).await?;
     let (_, peak) = memory_mib(pid).map(|(r, p)| (r, p.max(peak)))?;
 
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let swab_cpu_s = busy_ns.load(Ordering::Relaxed) as f64 * 1e-9;
+    let swab_cpu_s = solo_cpu_s * o.swabs as f64;
     let site = if o.small { "3x3 cm" } else { "10x10 cm" };
-    println!("\nfleet scale: {} agents in {} plants, one coordinator process, loopback", o.agents, o.plants);
+    println!(
+        "\nfleet scale: {} agents in {} plants, one coordinator process, loopback, telemetry {}",
+        o.agents,
+        o.plants,
+        if o.telemetry { "on (50 Hz of the swab's virtual time)" } else { "off" }
+    );
     println!("| measure | value |");
     println!("|---|---|");
     println!("| agents started and reporting | {agents_s:.1} s |");
     println!("| bundle v1 to the last of {} agents | {rollout_1:.2} s |", o.agents);
+    println!("| CPU of the {} idle agents (one core = 100 %) | {idle_cpu_pct:.0} % |", o.agents);
     println!("| round of {} swabs ({site} site): every task accepted | {accepted_s:.1} s |", o.swabs);
     println!("| round of {} swabs: every result committed | {round_s:.1} s |", o.swabs);
     println!("| results per second | {:.1} |", o.swabs as f64 / round_s);
     println!("| complete swabs (with metrics) | {complete} of {} |", o.swabs);
-    println!("| CPU time in the swabs themselves (all agents' worker threads) | {swab_cpu_s:.1} s |");
-    println!("| the round's wall time beyond the swabs' CPU time spread over the cores | {:.1} s |", round_s - swab_cpu_s / cores as f64);
+    println!("| superseded attempts (an offer re-sent after its reply timed out) | {superseded} |");
+    println!("| swabs computing at once (the simulated arms' share of the cores) | {swab_cpus} |");
+    println!("| one swab alone (physics, SA-KLQR loop, learning statistics), CPU | {solo_cpu_s:.3} s |");
+    println!("| CPU time of the agents' process in the round | {agents_cpu_s:.1} s |");
+    println!("| of which the swabs (swabs x one swab alone) | {swab_cpu_s:.1} s |");
+    println!(
+        "| of which the fleet link (queue, outbox, status, telemetry, Zenoh) per swab | {:.0} ms |",
+        1e3 * (agents_cpu_s - swab_cpu_s) / o.swabs as f64
+    );
+    println!("| CPU time of the coordinator in the round | {coord_cpu_s:.1} s |");
+    println!(
+        "| CPU in the round / (wall x cores) | {:.0} % |",
+        100.0 * (agents_cpu_s + coord_cpu_s) / (round_s * cores as f64)
+    );
     println!("| bundle v2 to the last of {} agents, after the round | {rollout_2:.2} s |", o.agents);
     println!("| coordinator resident memory, idle / after the round | {rss_idle:.0} / {rss_after:.0} MiB |");
     println!("| coordinator peak resident memory (VmHWM) | {peak:.0} MiB |");

@@ -9,7 +9,8 @@ use swab_common::proto::{
     self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
     DispatchRoundReply, DispatchRoundRequest, FleetStatus, RecordingChunk, RecordingInfo, RecordingPart,
     RecordingQuery, RecordingRefusal, RecordingRefusalReason, ReportQuery, ReportRequest, ResultsQuery,
-    ResultsReply, RetryReply, RetryRequest, RoundData, Sha256Stream, TaskLocation, PROTO_VERSION, RECORDING_CHUNK_MAX,
+    ResultsReply, RetryReply, RetryRequest, RoundData, Sha256Stream, TaskLocation, PROTO_VERSION,
+    RECORDING_CHUNK_MAX,
 };
 use zenoh::bytes::Encoding;
 
@@ -87,7 +88,11 @@ impl ApiClient {
 
     /// Retries incomplete tasks (named, or every incomplete task of `round`) as new attempts.
     pub async fn retry(&self, round: Option<&str>, task_ids: &[String]) -> Result<RetryReply, ClientError> {
-        let req = RetryRequest { proto: PROTO_VERSION, round_id: round.map(String::from), task_ids: task_ids.to_vec() };
+        let req = RetryRequest {
+            proto: PROTO_VERSION,
+            round_id: round.map(String::from),
+            task_ids: task_ids.to_vec(),
+        };
         self.call(CoordEndpoint::Retry, proto::encode(&req)).await
     }
 

@@ -25,8 +25,7 @@ use swab_common::proto::{
     BundleCommand, BundleCommandReply, BundleCommandRequest, BundleQuery, CellId, CellState, CellView,
     Channel, CoordEndpoint, DispatchRoundReply, DispatchRoundRequest, FleetStatus, LearningStats,
     ReconcileReply, ReconcileRequest, ResultAck, ResultReport, ResultsQuery, ResultsReply, RetryReply,
-    RetryRequest, SiteSelection,
-    TaskAssignment, WireMessage, PROTO_VERSION,
+    RetryRequest, SiteSelection, TaskAssignment, WireMessage, PROTO_VERSION,
 };
 use tokio::sync::{watch, Notify};
 use zenoh::bytes::Encoding;

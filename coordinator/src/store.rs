@@ -517,11 +517,13 @@ impl Store {
         let tx = self.conn.transaction()?;
         let mut ids: Vec<String> = Vec::new();
         if let Some(round) = round_id {
-            let known: i64 = tx.query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round], |r| r.get(0))?;
+            let known: i64 =
+                tx.query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round], |r| r.get(0))?;
             if known == 0 {
                 return Err(StoreError::NotFound(format!("no round {round}")));
             }
-            let mut st = tx.prepare("SELECT id FROM tasks WHERE round_id = ?1 AND state = 'incomplete' ORDER BY id")?;
+            let mut st =
+                tx.prepare("SELECT id FROM tasks WHERE round_id = ?1 AND state = 'incomplete' ORDER BY id")?;
             ids.extend(st.query_map([round], |r| r.get::<_, String>(0))?.collect::<Result<Vec<_>, _>>()?);
         }
         for id in task_ids {

@@ -269,7 +269,10 @@ impl Client {
 
     /// The manager's retry of incomplete tasks.
     pub async fn retry(&self, round: Option<&str>, tasks: &[String]) -> Result<Vec<String>, String> {
-        within(STEP, "retry", self.api.retry(round, tasks)).await.map(|r| r.retried).map_err(|e| e.to_string())
+        within(STEP, "retry", self.api.retry(round, tasks))
+            .await
+            .map(|r| r.retried)
+            .map_err(|e| e.to_string())
     }
 
     /// Publishes and promotes a bundle.

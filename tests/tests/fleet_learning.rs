@@ -69,9 +69,10 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
     };
 
     let port = free_port();
-    let session = within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
-        .await
-        .unwrap();
+    let session =
+        within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
+            .await
+            .unwrap();
     let mut learning = LearningConfig::default();
     // A 3 x 3 cm swab has ~2-4k transitions in contact: refit once a few swabs are pooled.
     learning.refit_after_samples = 6_000;
@@ -150,7 +151,8 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
     let s = client
         .wait_status("the canary decided and rolled out", Duration::from_secs(120), |s| {
             v2(s).is_some_and(|r| {
-                r.state != "canary" && CELLS.iter().all(|c| bundle_version(s, c).is_some_and(|v| v >= target(&r)))
+                r.state != "canary"
+                    && CELLS.iter().all(|c| bundle_version(s, c).is_some_and(|v| v >= target(&r)))
             })
         })
         .await;
