@@ -5,7 +5,14 @@
 //!    the sponge's under- and over-registration is calibrated out.
 //! 2. For each operating point (force level x sponge wetness): approach, press to the force with a slow
 //!    integral roll loop, then excite the roll with a seeded PRBS on top of that loop (closed-loop
-//!    identification keeps the point) and log (F, theta).
+//!    identification keeps the point) and log (F, theta). These single-point runs train the regional models.
+//!    Then, per wetness, closed-loop *sweeps* ([`excite_sweep`]): the force set-point sweeps the operating
+//!    range (1..13.5 N) as a triangle plus a multi-sine, an integral roll loop follows it, and the PRBS rides
+//!    on top — excitation over the whole range, as the paper's demonstrations are. The sweeps are the
+//!    observables study's data. Regional models fitted on windows of the sweeps were tried and rejected:
+//!    the windows' data lie near the quasi-static curve F(theta), the 35-dimensional lifting's spurious
+//!    modes came out unstable (spectral radius up to 1.05), two regions' integral gains changed sign and
+//!    SA-KLQR drove alignment into the roll limit.
 //! 3. One lifting for all regions (SA-KLQR blends gains over the same z): identity, degree-2 polynomial and
 //!    k-means++ RBFs on the delay state x (`cell::force`), with a standardising scaler.
 //! 4. Per region: EDMD with control (Korda & Mezic 2018) on the first 75 % of its run, validation on the
@@ -48,6 +55,8 @@ pub enum IdentifyError {
     ModelSet(#[from] swab_common::models::ModelSetError),
     #[error("calibration: {0}")]
     Calibration(String),
+    #[error("identification settings: {0}")]
+    Config(String),
     #[error("operating point {force_n} N, wetness {wetness}: {fault}")]
     Run { force_n: f64, wetness: f64, fault: Fault },
 }
@@ -62,10 +71,21 @@ pub struct IdentifyConfig {
     pub forces_n: Vec<f64>,
     /// Sponge wetness of the operating points (the sim's initial wetness), 0..1.
     pub wetness: Vec<f64>,
-    /// Excitation time per operating point, s.
+    /// Excitation time per run, s.
     pub excitation_s: f64,
-    /// PRBS amplitude of the roll, rad, and its hold time in cycles.
+    /// Closed-loop sweep runs per wetness (module doc, step 2): the force set-point sweeps `sweep_range_n`
+    /// as a triangle of period `sweep_period_s` (80 % of the span: uniform coverage of the force levels)
+    /// plus a multi-sine of `sweep_hz` (the other 20 %), with the PRBS on the roll on top.
+    pub sweep_runs: usize,
+    pub sweep_range_n: [f64; 2],
+    pub sweep_period_s: f64,
+    pub sweep_hz: Vec<f64>,
+    /// Integral gain of the sweep's roll loop, rad per N per cycle.
+    pub sweep_loop_gain: f64,
+    /// PRBS amplitude of the roll at the single operating points, rad, and its hold time in cycles.
     pub prbs_amplitude_rad: f64,
+    /// PRBS amplitude on top of the sweeps, rad.
+    pub sweep_prbs_amplitude_rad: f64,
     pub prbs_hold_cycles: u32,
     /// RBF observables in the lifting.
     pub rbf_centres: usize,
@@ -86,10 +106,20 @@ impl Default for IdentifyConfig {
             forces_n: vec![2.5, 4.5, 6.5, 8.5, 10.5, 12.5],
             wetness: vec![0.25, 0.7],
             excitation_s: 8.0,
-            // +-6 mrad: larger amplitudes (15 mrad was tried) raise the held-out R^2 but make the polynomial
-            // and RBF terms extrapolate badly at first contact (roll 0, far below every region's operating
-            // roll), where SA-KLQR then starts with a saturated wrong-way command and loses contact.
+            sweep_runs: 3,
+            // 1..13.5 N: first contact (~0.8 N), the tracking references' span (2..12 N) and the zigzag's 10 N,
+            // with margin; 13.5 N bends the handle ~3.4 cm, below the 4 cm where it can distort.
+            sweep_range_n: [1.0, 13.5],
+            sweep_period_s: 4.0,
+            // Up to 1.9 Hz, just past the sweep loop's bandwidth (the roll then moves at the references' rates).
+            sweep_hz: vec![0.37, 0.9, 1.9],
+            // Crossover ~1.3 Hz at the cell's ~40 N/rad (phase margin ~75 deg with the 12 Hz arm and latency).
+            sweep_loop_gain: 6e-4,
+            // +-6 mrad at the single points: larger amplitudes (15 mrad was tried) raise the held-out R^2 but
+            // make the polynomial and RBF terms extrapolate badly at first contact (roll 0, far below every
+            // region's operating roll), where SA-KLQR then starts with a saturated wrong-way command.
             prbs_amplitude_rad: 0.006,
+            sweep_prbs_amplitude_rad: 0.008,
             prbs_hold_cycles: 6,
             rbf_centres: 8,
             q_force: 1.0,
@@ -265,10 +295,84 @@ pub fn excite(
     Ok(ExcitationRun { force_n, wetness, f, theta })
 }
 
+/// Runs one closed-loop sweep (module doc, step 2) at sponge wetness `wetness`: pressed at the middle of the
+/// span, the roll follows an integral force loop whose set-point is a multi-sine over
+/// `cfg.sweep_range_n` (seeded phases), with the PRBS added to the roll — the excitation spans the operating
+/// range in force, roll and rate, as the paper's demonstrations do, instead of perturbing single points.
+pub fn excite_sweep(
+    sim: &SimConfig,
+    calib: &ForceCalibration,
+    wetness: f64,
+    cfg: &IdentifyConfig,
+    seed: u64,
+) -> Result<ExcitationRun, IdentifyError> {
+    let [lo, hi] = cfg.sweep_range_n;
+    let mid = 0.5 * (lo + hi);
+    let half = 0.5 * (hi - lo);
+    let mut sc = sim.clone();
+    sc.tool.initial_wetness = wetness;
+    sc.seed = seed;
+    let run_err = |fault| IdentifyError::Run { force_n: mid, wetness, fault };
+    let mut fx = ContactFixture::press(&sc, calib, mid).map_err(run_err)?;
+    let dt = sc.control_period_s;
+    let cycles = (cfg.excitation_s / dt) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
+    if !(cfg.sweep_period_s.is_finite() && cfg.sweep_period_s > 0.0 && hi > lo) {
+        return Err(IdentifyError::Config(format!(
+            "sweep_period_s {} must be positive and sweep_range_n {:?} increasing",
+            cfg.sweep_period_s, cfg.sweep_range_n
+        )));
+    }
+    // Multi-sine amplitudes falling with frequency, normalised to 20 % of the half-span; the triangle takes
+    // the other 80 %, so the set-point stays inside the span.
+    let weights: Vec<f64> = (0..cfg.sweep_hz.len()).map(|i| 1.0 / (1.0 + i as f64)).collect();
+    let wsum: f64 = weights.iter().sum::<f64>().max(1e-12);
+    let phases: Vec<f64> =
+        cfg.sweep_hz.iter().map(|_| rng.random_range(0.0..std::f64::consts::TAU)).collect();
+    let tri_phase: f64 = rng.random_range(0.0..1.0);
+    let wave = |t: f64| -> f64 {
+        let ph = (t / cfg.sweep_period_s + tri_phase).rem_euclid(1.0);
+        let tri = if ph < 0.5 { -1.0 + 4.0 * ph } else { 3.0 - 4.0 * ph };
+        let sines = cfg
+            .sweep_hz
+            .iter()
+            .zip(&weights)
+            .zip(&phases)
+            .map(|((hz, w), ph)| w * (std::f64::consts::TAU * hz * t + ph).sin())
+            .sum::<f64>()
+            / wsum;
+        0.8 * tri + 0.2 * sines
+    };
+    let offset = wave(0.0);
+    let (mut f, mut theta) = (Vec::with_capacity(cycles), Vec::with_capacity(cycles));
+    let mut base = fx.theta;
+    let mut level = 0.0;
+    let mut fk = fx.step(base).map_err(run_err)?;
+    for k in 0..cycles {
+        let t = k as f64 * dt;
+        // Fade in over 1 s from the pressed force (no set-point jump at the start).
+        let fade = (t / 1.0).min(1.0);
+        let sp = mid + half * (wave(t) - offset * (1.0 - fade));
+        if k % cfg.prbs_hold_cycles.max(1) as usize == 0 {
+            let a = cfg.sweep_prbs_amplitude_rad;
+            level = if rng.random_bool(0.5) { a } else { -a };
+        }
+        base += cfg.sweep_loop_gain * (sp - fk);
+        let th = base + level;
+        f.push(fk);
+        theta.push(th);
+        fk = fx.step(th).map_err(run_err)?;
+    }
+    Ok(ExcitationRun { force_n: mid, wetness, f, theta })
+}
+
 /// Everything identification produced.
 pub struct Identified {
     pub models: CellModelSet,
+    /// The single-point PRBS runs: the regional models and the SMC's nominal model are fitted on these.
     pub runs: Vec<ExcitationRun>,
+    /// The closed-loop sweeps over the operating range ([`excite_sweep`]): the observables study's data.
+    pub sweeps: Vec<ExcitationRun>,
     pub calibration: ForceCalibration,
     pub pid: PidConfig,
     pub smc: SmcConfig,
@@ -301,18 +405,36 @@ pub fn cell_lifting(all_x: &[f64], cfg: &IdentifyConfig) -> Result<LiftingSpec, 
 /// Full identification on the simulated cell.
 pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, IdentifyError> {
     let (calibration, table) = embedded_calibration(sim)?;
+    let total = (cfg.wetness.len() * (cfg.forces_n.len() + cfg.sweep_runs)) as u64 + 2;
+    let progress = swab_common::settings::Progress::new(total, "identify");
     let mut runs = Vec::new();
     let mut seed = cfg.seed;
     for &w in &cfg.wetness {
         for &f in &cfg.forces_n {
             seed = seed.wrapping_add(1);
+            progress.set_message(format!("PRBS at {f} N, wetness {w}"));
             runs.push(excite(sim, &calibration, f, w, cfg, seed)?);
+            progress.inc(1);
         }
     }
+    let mut sweeps = Vec::new();
+    for &w in &cfg.wetness {
+        for _ in 0..cfg.sweep_runs {
+            seed = seed.wrapping_add(1);
+            progress.set_message(format!("sweep, wetness {w}"));
+            sweeps.push(excite_sweep(sim, &calibration, w, cfg, seed)?);
+            progress.inc(1);
+        }
+    }
+    progress.set_message("EDMD and LQR per region");
     let models = design_models(sim, cfg, &runs, table)?;
+    progress.inc(1);
+    progress.set_message("baselines (relay, SMC model)");
     let pid = tune_pid(sim, &calibration)?;
     let smc = tune_smc(sim.control_period_s, &runs);
-    Ok(Identified { models, runs, calibration, pid, smc })
+    progress.inc(1);
+    progress.finish(format!("{} regions", models.regions.len()));
+    Ok(Identified { models, runs, sweeps, calibration, pid, smc })
 }
 
 /// Steps 3-4 of the module doc on logged runs: the shared lifting, EDMD and the tracking LQR per region

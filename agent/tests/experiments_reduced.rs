@@ -17,11 +17,23 @@ fn reduced_suite_has_sane_numbers() {
     icfg.forces_n = vec![4.5, 8.5, 12.5];
     icfg.wetness = vec![0.25];
     icfg.excitation_s = 3.0;
+    icfg.sweep_runs = 1;
     let mut ident = identify(&sim, &icfg).expect("identification on the default cell");
     assert_eq!(ident.runs.len(), 3);
+    assert_eq!(ident.sweeps.len(), 1, "one closed-loop sweep per wetness");
+    // The sweep spans the operating range: 3 s of a 4 s triangle over 80 % of 1..13.5 N covers at least
+    // 3/4 x 80 % x 12.5 N = 7.5 N of it whatever its seeded phase; 5 N leaves room for the 1 s fade-in and
+    // the loop's lag. A sweep stuck at one point (the old single-point PRBS moves ~0.5 N) fails this.
+    let sw = &ident.sweeps[0];
+    let (lo, hi) = sw.f.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+    assert!(hi - lo > 5.0 && hi < 14.5 && lo > 0.3, "sweep force span {lo:.2}..{hi:.2} N");
 
     let ocfg = ObservablesConfig { horizon: 10, ..ObservablesConfig::default() };
-    let rows = observables_study(&ident.runs, &ocfg).expect("observables study");
+    let rows = observables_study(&ident.sweeps, &ocfg).expect("observables study");
+    let combined = rows.iter().find(|r| r.method == "combined").expect("combined row");
+    // Within-run force SD on a sweep is ~3 N; a 20 ms-ahead error of even 0.5 N would leave R^2 ~0.97, so
+    // 0.9 fails only a model that does not predict the sweep.
+    assert!(combined.r2 > 0.9, "{combined:?}");
     let names: Vec<&str> = rows.iter().map(|r| r.method.as_str()).collect();
     assert_eq!(names, METHODS);
     for r in &rows {
@@ -59,6 +71,11 @@ fn reduced_suite_has_sane_numbers() {
     let trace = traces.iter().find(|t| t.controller == "sa-klqr").expect("sa-klqr trace");
     // Two cycles at 2 Hz are 1 s of tracking at 500 Hz.
     assert!((450..=550).contains(&trace.samples.len()), "{}", trace.samples.len());
+    assert_eq!(trace.roll_rad.len(), trace.samples.len());
+    let csv = swab_agent::experiments::tracking::traces_csv(&traces);
+    let rows_csv = traces.iter().map(|t| t.samples.len()).sum::<usize>();
+    assert_eq!(csv.lines().count(), rows_csv + 1, "a header and one line per sample");
+    assert!(csv.starts_with("controller,reference,frequency_hz,t_s,force_n,reference_n,roll_rad,region\n"));
 
     let regulated = swab_agent::experiments::CentroidRow {
         centroid_error_cm: 0.5,

@@ -88,7 +88,19 @@ pub struct SaKlqrLaw {
     predict_rows: Vec<(Vec<f64>, Vec<f64>)>,
     /// Control period, s (turns the model's preview in periods into seconds).
     dt: f64,
+    /// The identified box of the lifting's input (see [`LIFTING_BOX_STD`]) and the clamped state.
+    x_lo: Vec<f64>,
+    x_hi: Vec<f64>,
+    x_clamped: Vec<f64>,
+    identity: Option<usize>,
 }
+
+/// Half-width of the box the nonlinear observables' input is clamped to, in standard deviations of the
+/// identification data about its mean (the lifting's scaler): beyond it the polynomial and RBF observables
+/// extrapolate (at first contact, for instance, roll and force sit below everything identified), so the law
+/// evaluates them at the nearest point of the box; the identity block keeps the raw state. 3 SD keeps
+/// nearly every identified sweep sample inside the box.
+pub const LIFTING_BOX_STD: f64 = 3.0;
 
 impl SaKlqrLaw {
     /// `predict_rows[i]` holds region i's row of (A, B) that predicts z_0 = F (the identity observable);
@@ -96,7 +108,29 @@ impl SaKlqrLaw {
     pub fn new(ctrl: SaKlqr, lifting: Lifting, predict_rows: Vec<(Vec<f64>, Vec<f64>)>, dt: f64) -> Self {
         let cmd = ctrl.new_cmd();
         let z = vec![0.0; lifting.dim()];
-        Self { ctrl, lifting, cmd, state: ForceState::default(), z, schedule: [0.0; NS], predict_rows, dt }
+        let nx = lifting.state_dim();
+        let identity = lifting.identity_offset();
+        let (x_lo, x_hi) = match &lifting.spec().scaler {
+            Some(sc) => (
+                sc.mean.iter().zip(&sc.std).map(|(m, s)| m - LIFTING_BOX_STD * s).collect(),
+                sc.mean.iter().zip(&sc.std).map(|(m, s)| m + LIFTING_BOX_STD * s).collect(),
+            ),
+            None => (vec![f64::NEG_INFINITY; nx], vec![f64::INFINITY; nx]),
+        };
+        Self {
+            ctrl,
+            lifting,
+            cmd,
+            state: ForceState::default(),
+            z,
+            schedule: [0.0; NS],
+            predict_rows,
+            dt,
+            x_lo,
+            x_hi,
+            x_clamped: vec![0.0; nx],
+            identity,
+        }
     }
     pub fn controller(&self) -> &SaKlqr {
         &self.ctrl
@@ -148,7 +182,15 @@ impl ForceLaw {
         match self {
             ForceLaw::SaKlqr(l) => {
                 l.state.push(inp.f, inp.theta);
-                l.lifting.lift_into(l.state.x(), &mut l.z);
+                for (((c, v), lo), hi) in l.x_clamped.iter_mut().zip(l.state.x()).zip(&l.x_lo).zip(&l.x_hi) {
+                    *c = v.clamp(*lo, *hi);
+                }
+                l.lifting.lift_into(&l.x_clamped, &mut l.z);
+                // The identity block keeps the raw state: the linear part of the model extrapolates as the
+                // local linearisation it is, and clamping roll would hide the law's own input from it.
+                if let Some(o) = l.identity {
+                    l.z[o..o + l.x_clamped.len()].copy_from_slice(l.state.x());
+                }
                 l.schedule = [inp.f, inp.theta];
                 let y = [inp.f];
                 // Reference preview from the model's closed loop (swab_common::control::lqr, "Reference

@@ -131,7 +131,7 @@ pub struct SuiteResult {
 /// Runs every experiment on the simulated cell `sim`.
 pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
     let mut ident = identify(sim, &cfg.identify)?;
-    let observables = observables_study(&ident.runs, &cfg.observables)?;
+    let observables = observables_study(&ident.sweeps, &cfg.observables)?;
     let mut tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
     tuning.extend(tracking::tune_saklqr(sim, &mut ident, &cfg.identify, &cfg.tuning_scales)?);
     let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
@@ -175,6 +175,9 @@ pub fn write_suite(
     let json = serde_json::to_string_pretty(&result.metrics)?;
     std::fs::write(&metrics, json)
         .map_err(|source| ExperimentError::Io { path: metrics.display().to_string(), source })?;
+    let csv = dir.join("tracking_traces.csv");
+    std::fs::write(&csv, tracking::traces_csv(&result.traces))
+        .map_err(|source| ExperimentError::Io { path: csv.display().to_string(), source })?;
     let tables = dir.join("tables.md");
     std::fs::write(&tables, report::tables_md(&result.metrics))
         .map_err(|source| ExperimentError::Io { path: tables.display().to_string(), source })?;

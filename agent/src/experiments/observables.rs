@@ -182,7 +182,7 @@ fn accumulate(spec: &LiftingSpec, train: &[Segment]) -> Result<EdmdAccumulator, 
 /// The method names, in table order.
 pub const METHODS: [&str; 7] = ["poly-2", "poly-3", "rbf", "fourier", "gmm-rbf", "sindy", "combined"];
 
-/// Runs the study on the identification runs.
+/// Runs the study on identification runs (the suite passes the closed-loop sweeps, [`crate::identify::excite_sweep`]).
 pub fn observables_study(
     runs: &[ExcitationRun],
     cfg: &ObservablesConfig,

@@ -229,7 +229,7 @@ pub fn tables_md(m: &Metrics) -> String {
     let _ = writeln!(
         s,
         "\n## 1. Observables\n\nFSR force predicted {} cycles ({} ms at 500 Hz) ahead from every held-out start (n-step), \
-         pooled over the held-out last 25 % of every identification run; one-step scores beside. RMSE and MAE in N; R^2 is within-run (each run's variance about its own mean, so the \
+         pooled over the held-out last 25 % of every closed-loop identification sweep (set-point over 1..13.5 N, PRBS on the roll); one-step scores beside. RMSE and MAE in N; R^2 is within-run (each run's variance about its own mean, so the \
          spread between operating points does not inflate it). \
          `dim` is the lifted dimension (for SINDy: the nonzero coefficients kept).\n",
         m.observables_horizon,

@@ -97,6 +97,31 @@ pub struct TrackingTrace {
     pub case: TrackingCase,
     /// (time since tracking began s, measured N, reference N).
     pub samples: Vec<(f64, f64, f64)>,
+    /// Commanded roll (rad) and SA-KLQR region per sample (region 0 for the baselines).
+    pub roll_rad: Vec<f64>,
+    pub region: Vec<usize>,
+}
+
+/// The traces as CSV (controller, reference, frequency, t, measured, reference, roll, region), for analysis
+/// outside the suite.
+pub fn traces_csv(traces: &[TrackingTrace]) -> String {
+    let mut out = String::from("controller,reference,frequency_hz,t_s,force_n,reference_n,roll_rad,region\n");
+    for tr in traces {
+        for (i, s) in tr.samples.iter().enumerate() {
+            out.push_str(&format!(
+                "{},{},{},{:.4},{:.5},{:.5},{:.6},{}\n",
+                tr.controller,
+                tr.case.shape.name(),
+                tr.case.hz,
+                s.0,
+                s.1,
+                s.2,
+                tr.roll_rad.get(i).copied().unwrap_or(f64::NAN),
+                tr.region.get(i).copied().unwrap_or(0)
+            ));
+        }
+    }
+    out
 }
 
 /// Force tracking: two full cycles of each case's reference, after alignment to its start value, for
@@ -119,6 +144,8 @@ pub fn force_tracking(
                 controller: controller.into(),
                 case: *case,
                 samples: track.iter().map(|r| (r.t_s - t0, r.force_n, r.force_ref_n)).collect(),
+                roll_rad: track.iter().map(|r| r.roll_rad).collect(),
+                region: track.iter().map(|r| r.region).collect(),
             });
             rows.push(TrackingRow {
                 controller: controller.into(),
