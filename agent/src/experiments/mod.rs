@@ -130,14 +130,28 @@ pub struct SuiteResult {
 
 /// Runs every experiment on the simulated cell `sim`.
 pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
+    let progress = swab_common::settings::Progress::new(6, "experiments");
+    progress.set_message("identification");
     let mut ident = identify(sim, &cfg.identify)?;
+    progress.inc(1);
+    progress.set_message("observables");
     let observables = observables_study(&ident.sweeps, &cfg.observables)?;
+    progress.inc(1);
+    progress.set_message("same-effort tuning");
     let mut tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
     tuning.extend(tracking::tune_saklqr(sim, &mut ident, &cfg.identify, &cfg.tuning_scales)?);
+    progress.inc(1);
+    progress.set_message("force tracking");
     let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
+    progress.inc(1);
+    progress.set_message("centroid regulation");
     let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
     let centroid = centroid_regulation(sim, &ident, &plan)?;
+    progress.inc(1);
+    progress.set_message("wet sponge");
     let wet = wet_sponge(sim, &ident, &cfg.identify, &cfg.observables, &cfg.wet)?;
+    progress.inc(1);
+    progress.finish("done");
     let metrics =
         Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, &centroid, wet);
     Ok(SuiteResult { metrics, traces, centroid })
