@@ -270,7 +270,10 @@ pub fn refit(
             report.push(line);
             continue;
         };
-        let model = match stats.accumulator.fit(&fit_opts) {
+        // The cell runs A and B without the affine term (`shipped_row`), so they are fitted without it:
+        // fitted jointly with d and shipped without it, they predicted the held-out swabs 100-1000x worse
+        // (measured: held-out force MSE 7-90 N^2 against the current model's 0.003-0.8).
+        let model = match stats.accumulator.without_affine().and_then(|acc| acc.fit(&fit_opts)) {
             Ok(m) => m,
             Err(e) => {
                 line.why = format!("fit failed: {e}");
@@ -337,6 +340,23 @@ pub fn refit(
         line.updated = true;
         line.why = "refitted".into();
         report.push(line);
+    }
+    // A region whose re-solved closed loop is too close to the unit circle keeps its current model, like one
+    // that is worse on held-out data; any other invalidity refuses the set.
+    loop {
+        match set.validate() {
+            Err(crate::models::ModelSetError::Unstable { region, spectral_radius, limit })
+                if report.get(region).is_some_and(|l| l.updated) =>
+            {
+                set.regions[region] = base.regions[region].clone();
+                let line = &mut report[region];
+                line.updated = false;
+                line.why = format!(
+                    "refitted closed loop not stable enough (spectral radius {spectral_radius:.6} >= {limit}): kept the current model"
+                );
+            }
+            _ => break,
+        }
     }
     if !report.iter().any(|r| r.updated) {
         return Ok(Refit { set: None, regions: report });

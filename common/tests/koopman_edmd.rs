@@ -90,6 +90,27 @@ fn recovers_affine_term_and_folds_input_scale() {
 }
 
 #[test]
+fn dropping_the_affine_regressor_equals_accumulating_without_it() {
+    let (a, b) = linear_system();
+    let (x, u) = simulate(&a, &b, Some(&[0.3, -0.2, 0.1]), 400, 5);
+    let mut with = identity_config(3, 2);
+    with.affine = true;
+    let mut acc = EdmdAccumulator::new(with).unwrap();
+    acc.push_trajectory(&x, &u, None).unwrap();
+    let mut plain = EdmdAccumulator::new(identity_config(3, 2)).unwrap();
+    plain.push_trajectory(&x, &u, None).unwrap();
+    let dropped = acc.without_affine().unwrap();
+    assert!(!dropped.config().affine);
+    assert_eq!((dropped.regression_dim(), dropped.count()), (5, 399));
+    // The same sums, so the same fit, to round-off of the summation order.
+    let (m1, m2) = (dropped.fit(&FitOptions::default()).unwrap(), plain.fit(&FitOptions::default()).unwrap());
+    assert!(max_diff(m1.a(), m2.a()) < 1e-12 && max_diff(m1.b(), m2.b()) < 1e-12);
+    assert!(m1.affine().is_none());
+    // With the offset in the data and no d to absorb it, A and B are no longer the true ones.
+    assert!(max_diff(m1.a(), a.as_ref()) > 1e-3);
+}
+
+#[test]
 fn recovers_the_finite_koopman_operator_of_the_closed_system() {
     // x1' = mu x1, x2' = lambda (x2 - x1^2): span{x1, x2, x1^2} is invariant (Brunton et al. 2016).
     let (mu, lambda) = (0.9, 0.5);

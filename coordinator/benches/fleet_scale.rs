@@ -35,6 +35,7 @@ use swab_common::proto::{
     DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection, TaskAssignment, PROTO_VERSION,
 };
 use swab_coordinator::client::ApiClient;
+use swab_coordinator::demo::wait_for;
 use swab_coordinator::net;
 use tokio::sync::watch;
 
@@ -160,23 +161,6 @@ impl SwabExecutor<CellModelSet> for Queued {
     ) -> SwabOutcome {
         let inner = &mut self.inner;
         self.cpus.run(|| inner.execute(task, bundle, live))
-    }
-}
-
-async fn wait_for<T, Fut: std::future::Future<Output = Option<T>>>(
-    what: &str,
-    limit: Duration,
-    mut f: impl FnMut() -> Fut,
-) -> anyhow::Result<T> {
-    let t0 = Instant::now();
-    loop {
-        if let Some(v) = f().await {
-            return Ok(v);
-        }
-        if t0.elapsed() > limit {
-            bail!("timed out after {limit:?} waiting for {what}");
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 

@@ -106,48 +106,18 @@ impl ApiClient {
         })
         .await
     }
-}
-
-impl ApiClient {
-    /// Calls `endpoint` and keeps every reply: a key served by more than one queryable (the report
-    /// endpoint, served next to [`crate::run`]'s catch-all API queryable) answers with the first `Ok`.
-    async fn call_any<T: serde::de::DeserializeOwned>(
-        &self,
-        endpoint: CoordEndpoint,
-        payload: Vec<u8>,
-    ) -> Result<T, ClientError> {
-        let key = proto::coord_key(endpoint);
-        let replies = self
-            .session
-            .get(&key)
-            .payload(payload)
-            .consolidation(zenoh::query::ConsolidationMode::None)
-            .timeout(self.timeout)
-            .await
-            .map_err(|e| ClientError::Zenoh { key: key.clone(), detail: e.to_string() })?;
-        let mut refusal = None;
-        while let Ok(r) = replies.recv_async().await {
-            let Ok(sample) = r.result() else { continue };
-            match serde_json::from_slice::<ApiReply<T>>(&sample.payload().to_bytes()) {
-                Ok(ApiReply::Ok { body, .. }) => return Ok(body),
-                Ok(ApiReply::Err { error, .. }) => refusal = Some(ClientError::Refused(error)),
-                Err(e) => refusal = Some(ClientError::BadReply { key: key.clone(), detail: e.to_string() }),
-            }
-        }
-        Err(refusal.unwrap_or(ClientError::NoReply { key }))
-    }
 
     /// A round's tasks, sites and results (`swab/_coord/report`, served by [`crate::report::serve`]).
     pub async fn round_data(&self, round_id: &str) -> Result<RoundData, ClientError> {
         let q =
             ReportRequest { proto: PROTO_VERSION, query: ReportQuery::Round { round_id: round_id.into() } };
-        self.call_any(CoordEndpoint::Report, proto::encode(&q)).await
+        self.call(CoordEndpoint::Report, proto::encode(&q)).await
     }
 
     /// Where a task ran (`swab/_coord/report`).
     pub async fn task_location(&self, task_id: &str) -> Result<TaskLocation, ClientError> {
         let q = ReportRequest { proto: PROTO_VERSION, query: ReportQuery::Task { task_id: task_id.into() } };
-        self.call_any(CoordEndpoint::Report, proto::encode(&q)).await
+        self.call(CoordEndpoint::Report, proto::encode(&q)).await
     }
 }
 

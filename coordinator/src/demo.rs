@@ -72,8 +72,9 @@ struct DemoAgent {
     session: zenoh::Session,
 }
 
-/// Polls `f` every 100 ms until it gives a value, or fails after `limit`.
-async fn wait_for<T, F, Fut>(what: &str, limit: Duration, mut f: F) -> anyhow::Result<T>
+/// Polls `f` every 50 ms until it gives a value, or fails after `limit` (the demo's and the fleet-scale
+/// benchmark's waits).
+pub async fn wait_for<T, F, Fut>(what: &str, limit: Duration, mut f: F) -> anyhow::Result<T>
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Option<T>>,
@@ -86,7 +87,7 @@ where
         if t0.elapsed() > limit {
             bail!("timed out after {limit:?} waiting for {what}");
         }
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
@@ -115,7 +116,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     // 1. Identify the cell's models on the simulated cell.
     say(
         opts.json,
-        "identifying the cell's Koopman models on the simulated cell (PRBS at 12 operating points)...",
+        "identifying the cell's Koopman models on the simulated cell (PRBS at 12 operating points, force sweeps)...",
     );
     let sim = SimConfig::default();
     let t0 = Instant::now();

@@ -147,14 +147,21 @@ impl Core {
             return Ok(None);
         }
         let candidates = self.canary_candidates(&stats.tool_type)?;
-        let outcome = learning::maybe_refit(
+        // The statistics are merged by now: a failed refit is the coordinator's problem, not the cell's.
+        let outcome = match learning::maybe_refit(
             &mut lock(&self.store),
             cfg,
             self.cfg.signing_key.as_ref(),
             &stats.tool_type,
             &candidates,
             now_ms(),
-        )?;
+        ) {
+            Ok(o) => o,
+            Err(e) => {
+                tracing::warn!("fleet refit of {} failed: {e}", stats.tool_type);
+                return Ok(None);
+            }
+        };
         match outcome {
             learning::RefitOutcome::Canary(a, _) => Ok(Some(a)),
             learning::RefitOutcome::NoImprovement(regions) => {

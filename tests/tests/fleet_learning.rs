@@ -33,13 +33,6 @@ fn bundle_version(s: &FleetStatus, cell: &str) -> Option<u64> {
         .map(|b| b.version)
 }
 
-/// A 3 x 3 cm site: a short swab (alignment, a few strokes), so that two rounds fit in a debug test.
-fn small_plan() -> ZigzagSpec {
-    let mut plan = ZigzagSpec::pulling();
-    (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
-    plan
-}
-
 async fn dispatch(client: &Client, round: &str, sites: &[String]) {
     let req = DispatchRoundRequest {
         proto: PROTO_VERSION,
@@ -50,7 +43,7 @@ async fn dispatch(client: &Client, round: &str, sites: &[String]) {
         }],
         tool_type: TOOL.into(),
         target_force_n: 10.0,
-        plan: small_plan(),
+        plan: ZigzagSpec::pulling(),
         min_bundle_version: None,
     };
     let api = swab_coordinator::client::ApiClient::new(client.session.clone(), Duration::from_secs(5));
@@ -60,6 +53,11 @@ async fn dispatch(client: &Client, round: &str, sites: &[String]) {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_from_its_results() {
+    // RUST_LOG=swab_coordinator=debug shows each refit's decision.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_test_writer()
+        .try_init();
     let dir = tempfile::tempdir().unwrap();
     let sim = SimConfig::default();
     let models: CellModelSet = {
@@ -74,17 +72,17 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
             .await
             .unwrap();
     let mut learning = LearningConfig::default();
-    // A 3 x 3 cm swab has ~2-4k transitions in contact: refit once a few swabs are pooled.
-    learning.refit_after_samples = 6_000;
+    // A 10 x 10 cm swab has ~20k transitions in contact: refit once two or three swabs are pooled. (A refit
+    // on much less data is worse on held-out swabs and refused by the gate: measured with 3 x 3 cm swabs,
+    // 2233 transitions gave a held-out residual of 8.8 N^2 against the current model's 0.061.)
+    learning.refit_after_samples = 30_000;
     learning.canary_results = 2;
-    let cfg = CoordinatorConfig {
-        dispatch_period: Duration::from_millis(200),
-        liveness_grace: Duration::from_secs(1),
-        signing_key: Some(signing_key()),
-        publish_key: Some(signing_key().verifying_key()),
-        learning,
-        ..CoordinatorConfig::default()
-    };
+    let mut cfg = CoordinatorConfig::default();
+    cfg.dispatch_period = Duration::from_millis(200);
+    cfg.liveness_grace = Duration::from_secs(1);
+    cfg.signing_key = Some(signing_key());
+    cfg.publish_key = Some(signing_key().verifying_key());
+    cfg.learning = learning;
     let coordinator = Coordinator::start_on(session, &dir.path().join("c.db"), cfg).await;
 
     let sites: Vec<String> = (1..=6).map(|i| format!("s{i}")).collect();

@@ -297,6 +297,24 @@ impl EdmdAccumulator {
     pub fn regression_dim(&self) -> usize {
         self.g.nrows()
     }
+
+    /// The same transitions without the affine regressor: the exact sums of `z' = A z + B u` (the affine
+    /// row and column of `G` and the affine row of `H` dropped). Used where a model is run without its
+    /// affine term (a cell's one-step predictor and LQR use `A` and `B` only), so that `A` and `B` are
+    /// the best predictor on their own rather than a split with `d`.
+    pub fn without_affine(&self) -> Result<EdmdAccumulator, KoopmanError> {
+        if !self.config.affine {
+            return Ok(self.clone());
+        }
+        let config = EdmdConfig { affine: false, ..self.config.clone() };
+        let mut out = EdmdAccumulator::new(config)?;
+        let p = out.regression_dim();
+        out.g = self.g.as_ref().submatrix(0, 0, p, p).to_owned();
+        out.h = self.h.as_ref().subrows(0, p).to_owned();
+        out.zy = self.zy.clone();
+        out.count = self.count;
+        Ok(out)
+    }
     pub fn output_dim(&self) -> usize {
         self.zy.ncols()
     }
