@@ -2,8 +2,8 @@
 //! `/etc/swabfleet/<binary>.toml`), then `SWAB__SECTION__KEY` environment variables (layering in
 //! [`swab_common::settings`]).
 //!
-//! Coordinator sections: `[coordinator]` (store, key files), `[zenoh]`, `[timings]`, `[canary]` (how a new
-//! bundle reaches the fleet) and `[log]`; `swabctl` has `[zenoh]`, `[ctl]` and `[log]`. Unknown keys and bad
+//! Coordinator sections: `[coordinator]` (store, key files), `[zenoh]`, `[timings]`, `[learning]` (fleet
+//! learning and canary rollout) and `[log]`; `swabctl` has `[zenoh]`, `[ctl]` and `[log]`. Unknown keys and bad
 //! values are refused naming the key and its source. `deploy/config/` has complete examples.
 
 use std::path::{Path, PathBuf};
@@ -53,94 +53,83 @@ impl Default for CoordTimings {
     }
 }
 
-/// `[canary]`: a newly promoted bundle goes to a few cells of its tool type first; it reaches the rest
-/// only after those cells completed enough swabs with it, and is rolled back when too many fail.
+/// `[learning]`: fleet learning and canary rollout ([`crate::learning`]): when the cells' pooled statistics
+/// have grown enough, refit, sign, send to one canary cell, and promote or roll back from its swabs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct CanaryPolicy {
-    /// Off: a promoted bundle is announced to every cell at once.
+pub struct LearningSection {
+    /// Off: statistics are not merged and no refit is made (bundles change only by hand).
     pub enabled: bool,
-    /// Share of a tool type's live cells that get the bundle first, in (0, 1].
-    pub fraction: f64,
-    /// At least this many canary cells (fewer only when the fleet is smaller).
-    pub min_cells: usize,
-    /// Complete swabs the canary cells must report with the bundle before it goes fleet-wide.
-    pub min_swabs: u32,
-    /// Share of incomplete or faulted swabs on the canary cells that rolls the bundle back, in [0, 1).
-    pub max_failure_ratio: f64,
-    /// Longest the canary stage may last before the bundle is rolled back, seconds.
-    pub max_duration_s: u64,
+    /// New training transitions (500 Hz control cycles in contact) between refits.
+    pub refit_after_samples: u64,
+    /// A region is refitted only with at least this many pooled transitions.
+    pub min_region_samples: u64,
+    /// One swab in this many goes to the held-out pool that gates each region's refit.
+    pub held_out_every: u64,
+    /// Complete canary swabs before the decision.
+    pub canary_results: usize,
+    /// Promote when the canary's mean force RMSE is at most the fleet's x (1 + this).
+    pub regression_tolerance: f64,
+    /// How many of the fleet's recent results make the baseline.
+    pub baseline_results: usize,
+    /// Lifetime of a refitted bundle, days.
+    pub bundle_lifetime_days: u32,
 }
 
-impl Default for CanaryPolicy {
+impl Default for LearningSection {
     fn default() -> Self {
-        CanaryPolicy {
-            enabled: true,
-            fraction: 0.1,
-            min_cells: 1,
-            min_swabs: 10,
-            max_failure_ratio: 0.2,
-            max_duration_s: 3600,
+        let l = crate::learning::LearningConfig::default();
+        LearningSection {
+            enabled: l.enabled,
+            refit_after_samples: l.refit_after_samples,
+            min_region_samples: l.refit.min_region_samples,
+            held_out_every: l.held_out_every,
+            canary_results: l.canary_results,
+            regression_tolerance: l.regression_tolerance,
+            baseline_results: l.baseline_results,
+            bundle_lifetime_days: (l.bundle_lifetime_s / 86_400) as u32,
         }
     }
 }
 
-impl CanaryPolicy {
-    /// How many of `fleet` cells are canaries: `max(min_cells, ceil(fraction * fleet))`, at most `fleet`;
-    /// all of them when the canary stage is off.
-    pub fn canary_cells(&self, fleet: usize) -> usize {
-        if !self.enabled {
-            return fleet;
-        }
-        let share = (self.fraction * fleet as f64).ceil() as usize;
-        share.max(self.min_cells).min(fleet)
-    }
-
-    /// The canary stage's verdict after `complete` good and `failed` bad swabs on canary cells.
-    pub fn verdict(&self, complete: u32, failed: u32) -> CanaryVerdict {
-        let total = complete + failed;
-        if total > 0 && failed as f64 / total as f64 > self.max_failure_ratio {
-            return CanaryVerdict::RollBack;
-        }
-        if complete >= self.min_swabs {
-            CanaryVerdict::Widen
-        } else {
-            CanaryVerdict::Wait
-        }
-    }
-
+impl LearningSection {
     fn check(&self) -> Result<(), (&'static str, String)> {
-        if !(self.fraction.is_finite() && self.fraction > 0.0 && self.fraction <= 1.0) {
-            return Err(("canary.fraction", format!("must be in (0, 1], got {}", self.fraction)));
+        let at_least_one = [
+            ("learning.refit_after_samples", self.refit_after_samples),
+            ("learning.min_region_samples", self.min_region_samples),
+            ("learning.held_out_every", self.held_out_every),
+            ("learning.canary_results", self.canary_results as u64),
+            ("learning.baseline_results", self.baseline_results as u64),
+            ("learning.bundle_lifetime_days", u64::from(self.bundle_lifetime_days)),
+        ];
+        if let Some((key, _)) = at_least_one.iter().find(|(_, v)| *v == 0) {
+            return Err((key, "must be at least 1".into()));
         }
-        if !(self.max_failure_ratio.is_finite() && (0.0..1.0).contains(&self.max_failure_ratio)) {
+        if self.held_out_every < 2 {
+            return Err(("learning.held_out_every", "must be at least 2 (one swab in N is held out)".into()));
+        }
+        if !(self.regression_tolerance.is_finite() && self.regression_tolerance >= 0.0) {
             return Err((
-                "canary.max_failure_ratio",
-                format!("must be in [0, 1), got {}", self.max_failure_ratio),
+                "learning.regression_tolerance",
+                format!("must be a finite fraction >= 0, got {}", self.regression_tolerance),
             ));
-        }
-        if self.min_cells == 0 {
-            return Err(("canary.min_cells", "must be at least 1".into()));
-        }
-        if self.min_swabs == 0 {
-            return Err(("canary.min_swabs", "must be at least 1".into()));
-        }
-        if self.max_duration_s == 0 {
-            return Err(("canary.max_duration_s", "must be at least 1 s".into()));
         }
         Ok(())
     }
-}
 
-/// What the canary stage says.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum CanaryVerdict {
-    /// Not enough swabs yet.
-    Wait,
-    /// Enough good swabs: announce the bundle to the whole fleet.
-    Widen,
-    /// Too many failures: roll back to the previous bundle.
-    RollBack,
+    /// The [`crate::learning::LearningConfig`] these settings describe.
+    pub fn config(&self) -> crate::learning::LearningConfig {
+        let mut c = crate::learning::LearningConfig::default();
+        c.enabled = self.enabled;
+        c.refit_after_samples = self.refit_after_samples;
+        c.refit.min_region_samples = self.min_region_samples;
+        c.held_out_every = self.held_out_every;
+        c.canary_results = self.canary_results;
+        c.regression_tolerance = self.regression_tolerance;
+        c.baseline_results = self.baseline_results;
+        c.bundle_lifetime_s = i64::from(self.bundle_lifetime_days) * 86_400;
+        c
+    }
 }
 
 /// The settings tree of `swab-coordinator`.
@@ -150,7 +139,7 @@ pub struct CoordinatorSettings {
     pub coordinator: StoreSection,
     pub zenoh: ZenohSettings,
     pub timings: CoordTimings,
-    pub canary: CanaryPolicy,
+    pub learning: LearningSection,
     pub log: LogSettings,
 }
 
@@ -161,7 +150,7 @@ impl Default for CoordinatorSettings {
             // The binary's historical default: a peer listening on loopback.
             zenoh: ZenohSettings { listen: vec!["tcp/127.0.0.1:7447".into()], ..Default::default() },
             timings: CoordTimings::default(),
-            canary: CanaryPolicy::default(),
+            learning: LearningSection::default(),
             log: LogSettings::default(),
         }
     }
@@ -258,7 +247,7 @@ impl Settings {
         if v.coordinator.db.as_os_str().is_empty() {
             return Err(layered.missing("coordinator.db"));
         }
-        v.canary.check().map_err(|(key, detail)| layered.bad(key, detail))?;
+        v.learning.check().map_err(|(key, detail)| layered.bad(key, detail))?;
         v.zenoh.entries().map_err(|e| layered.bad(e.key, e.detail))?;
         Ok(Settings { layered })
     }
@@ -283,6 +272,7 @@ impl Settings {
             dispatch_period: Duration::from_millis(v.timings.dispatch_period_ms),
             offer_timeout: Duration::from_millis(v.timings.offer_timeout_ms),
             liveness_grace: Duration::from_millis(v.timings.liveness_grace_ms),
+            learning: v.learning.config(),
             ..Default::default()
         };
         if let Some(p) = &v.coordinator.signing_key {
@@ -294,9 +284,9 @@ impl Settings {
         Ok(c)
     }
 
-    /// The canary rollout policy (checked at load).
-    pub fn canary(&self) -> CanaryPolicy {
-        self.layered.values.canary.clone()
+    /// Fleet learning and canary rollout (checked at load).
+    pub fn learning(&self) -> crate::learning::LearningConfig {
+        self.layered.values.learning.config()
     }
 
     /// The Zenoh session config: mode, endpoints, scouting (off by default), TLS when configured.
@@ -417,21 +407,29 @@ mod tests {
     }
 
     #[test]
-    fn canary_policy_is_checked_and_sizes_the_first_wave() {
-        let e = Settings::load_from(None, env(&[("SWAB__CANARY__FRACTION", "1.5")])).unwrap_err();
+    fn learning_settings_are_checked_and_reach_the_coordinator() {
+        let e = Settings::load_from(None, env(&[("SWAB__LEARNING__HELD_OUT_EVERY", "1")])).unwrap_err();
         assert!(
             matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { .. }, .. }
-            if key == "canary.fraction"),
+            if key == "learning.held_out_every"),
             "{e}"
         );
-        let p = CanaryPolicy::default();
-        // 10 % of 25 cells is 2.5 -> 3; never fewer than min_cells, never more than the fleet.
-        assert_eq!((p.canary_cells(25), p.canary_cells(3), p.canary_cells(0)), (3, 1, 0));
-        let off = CanaryPolicy { enabled: false, ..p.clone() };
-        assert_eq!(off.canary_cells(25), 25);
-        assert_eq!(p.verdict(4, 0), CanaryVerdict::Wait);
-        assert_eq!(p.verdict(10, 2), CanaryVerdict::Widen, "2/12 = 0.17 <= 0.2");
-        assert_eq!(p.verdict(8, 3), CanaryVerdict::RollBack, "3/11 = 0.27 > 0.2");
+        let e =
+            Settings::load_from(None, env(&[("SWAB__LEARNING__REGRESSION_TOLERANCE", "-0.1")])).unwrap_err();
+        assert!(
+            matches!(&e, SettingsError::BadValue { key, .. } if key == "learning.regression_tolerance"),
+            "{e}"
+        );
+        // The defaults are the library's.
+        let s = Settings::load_from(None, env(&[])).unwrap();
+        assert_eq!(s.learning(), crate::learning::LearningConfig::default());
+        let s = Settings::load_from(
+            None,
+            env(&[("SWAB__LEARNING__CANARY_RESULTS", "5"), ("SWAB__LEARNING__MIN_REGION_SAMPLES", "800")]),
+        )
+        .unwrap();
+        let c = s.coordinator_config().unwrap().learning;
+        assert_eq!((c.canary_results, c.refit.min_region_samples), (5, 800));
     }
 
     #[test]

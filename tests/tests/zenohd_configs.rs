@@ -102,8 +102,9 @@ fn the_example_coordinator_and_swabctl_settings_load() {
         c.publish_key.expect("publish key"),
         "dev-ca.sh's bundle-signing.key and .pub are one ed25519 pair"
     );
-    assert!(s.canary().enabled);
-    assert_eq!(s.canary().canary_cells(20), 2);
+    let l = s.learning();
+    assert!(l.enabled);
+    assert_eq!((l.refit_after_samples, l.canary_results, l.held_out_every), (100_000, 2, 4));
     let z = s.zenoh_config().expect("zenoh accepts it");
     assert_eq!(json(&z, "transport/link/tls/verify_name_on_connect"), "true");
 
