@@ -119,16 +119,20 @@ impl LearningSection {
 
     /// The [`crate::learning::LearningConfig`] these settings describe.
     pub fn config(&self) -> crate::learning::LearningConfig {
-        let mut c = crate::learning::LearningConfig::default();
-        c.enabled = self.enabled;
-        c.refit_after_samples = self.refit_after_samples;
-        c.refit.min_region_samples = self.min_region_samples;
-        c.held_out_every = self.held_out_every;
-        c.canary_results = self.canary_results;
-        c.regression_tolerance = self.regression_tolerance;
-        c.baseline_results = self.baseline_results;
-        c.bundle_lifetime_s = i64::from(self.bundle_lifetime_days) * 86_400;
-        c
+        let d = crate::learning::LearningConfig::default();
+        crate::learning::LearningConfig {
+            enabled: self.enabled,
+            refit_after_samples: self.refit_after_samples,
+            refit: swab_common::learning::RefitOptions {
+                min_region_samples: self.min_region_samples,
+                ..d.refit
+            },
+            held_out_every: self.held_out_every,
+            canary_results: self.canary_results,
+            regression_tolerance: self.regression_tolerance,
+            baseline_results: self.baseline_results,
+            bundle_lifetime_s: i64::from(self.bundle_lifetime_days) * 86_400,
+        }
     }
 }
 
