@@ -14,7 +14,7 @@ use swab_common::bundle::{BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    DispatchRoundRequest, FleetStatus, PlantSelection, SiteSelection, StoredResult, PROTO_VERSION,
+    DispatchRoundRequest, FleetStatus, Outcome, PlantSelection, SiteSelection, StoredResult, PROTO_VERSION,
 };
 use swab_coordinator::learning::LearningConfig;
 use swab_coordinator::{net, CoordinatorConfig};
@@ -155,19 +155,49 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
         })
         .await;
     let decided = v2(&s).unwrap();
-    assert!(matches!(decided.state.as_str(), "promoted" | "rolled_back"), "{decided:?}");
-    assert!(decided.canary_results >= 2, "decided on {} canary swabs: {decided:?}", decided.canary_results);
 
-    // Before the decision only the canary ran v2; it ran at least `canary_results` swabs on it.
+    // Before the decision only the canary ran v2. Either outcome is the protocol working: promoted after
+    // `canary_results` complete canary swabs; or rolled back, after them on a regression or at once when a
+    // canary swab was cut short (measured: a refit that saturates the roll in contact alignment, which the
+    // one-step held-out gate cannot see; the canary cell faults and latches, as it must).
     let mut all: Vec<StoredResult> = client.results(Some("learn-1")).await.unwrap().results;
     all.extend(client.results(Some("learn-2")).await.unwrap().results);
     let on_v2: Vec<&StoredResult> = all.iter().filter(|r| r.report.bundle_version == Some(2)).collect();
     let by_canary = on_v2.iter().filter(|r| r.report.cell == rollout.canary.cell).count();
-    assert!(by_canary >= 2, "the canary ran {by_canary} swabs on v2: {on_v2:?}");
-    if decided.state == "rolled_back" {
-        assert!(on_v2.iter().all(|r| r.report.cell == rollout.canary.cell), "{on_v2:?}");
+    let incomplete: Vec<&StoredResult> =
+        all.iter().filter(|r| !matches!(r.report.outcome, Outcome::Complete)).collect();
+    match decided.state.as_str() {
+        "promoted" => {
+            assert!(
+                decided.canary_results >= 2,
+                "promoted on {} canary swabs: {decided:?}",
+                decided.canary_results
+            );
+            assert!(by_canary >= 2, "the canary ran {by_canary} swabs on v2: {on_v2:?}");
+            // A later refit's canary (v3 and up) may be cut short; nothing on v1 or v2 is.
+            assert!(
+                incomplete.iter().all(|r| r.report.bundle_version.unwrap_or(0) > 2),
+                "every swab on v1 and v2 complete: {incomplete:?}"
+            );
+        }
+        "rolled_back" => {
+            assert!(on_v2.iter().all(|r| r.report.cell == rollout.canary.cell), "{on_v2:?}");
+            assert!(by_canary >= 1, "the canary ran v2: {on_v2:?}");
+            if decided.canary_results < 2 {
+                assert!(
+                    decided.note.contains("incomplete"),
+                    "rolled back early only on a cut-short swab: {decided:?}"
+                );
+            }
+            assert!(
+                incomplete
+                    .iter()
+                    .all(|r| r.report.cell == rollout.canary.cell && r.report.bundle_version == Some(2)),
+                "only the canary's v2 swabs may be cut short: {incomplete:?}"
+            );
+        }
+        other => panic!("unexpected rollout state {other}: {decided:?}"),
     }
-    assert!(all.iter().all(|r| r.report.metrics.is_some()), "every swab complete: {all:?}");
 
     for (stop, handle, session) in agents {
         let _ = stop.send(Shutdown::Graceful);

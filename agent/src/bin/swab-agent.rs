@@ -157,8 +157,14 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
                 // The nominal tool of the paper's cell; a commissioned cell's geometry replaces it.
                 let d = SimConfig::default();
                 let geometry = swab_agent::sim::tool::ToolGeometry::from_config(&d.tool, &d.site);
-                let exec = CellExecutor::new(DriverRig::new(hw, geometry, &name), swab, safety)
-                    .map_err(anyhow::Error::msg)?
+                let mut exec = CellExecutor::new(DriverRig::new(hw, geometry, &name), swab, safety)
+                    .map_err(anyhow::Error::msg)?;
+                // The cell's pad calibration file, when configured (checked at load, like `config check`).
+                if let Some((path, cal)) = settings.pad_calibration()? {
+                    tracing::info!("pad calibration from {}", path.display());
+                    exec = exec.with_pad_calibration(cal);
+                }
+                let exec = exec
                     .with_telemetry_hz(50.0, d.control_period_s)
                     .with_recordings(recordings, false)
                     .map_err(anyhow::Error::msg)?;

@@ -18,7 +18,7 @@
 use super::force::{ForceInput, ForceLaw};
 use super::rt::{Cycle, CycleTask};
 use super::safety::{Fault, Observation, SafetyConfig, SafetyEnvelope};
-use crate::drivers::calibration::ForceCalibration;
+use crate::drivers::calibration::{ForceCalibration, PadCalibration};
 use crate::hal::{nanos_to_secs, CellHardware, Nanos, Pose, PAD_CELLS};
 use crate::sim::ToolGeometry;
 use nalgebra::Vector3;
@@ -254,8 +254,9 @@ pub struct SwabTask {
     motion: Motion,
     law: ForceLaw,
     calib: ForceCalibration,
-    /// Pad raw counts to calibrated units (uniform gain; the centroid is invariant to it).
-    pad_gain: f64,
+    /// Pad raw counts to calibrated units per cell (`gain * max(raw - offset, 0)`): the cell's
+    /// commissioning fit, or a uniform gain (to which the centroid is invariant).
+    pad_cal: PadCalibration,
     geometry: ToolGeometry,
     safety_cfg: SafetyConfig,
     period: Nanos,
@@ -324,7 +325,10 @@ impl SwabTask {
             motion,
             law,
             calib,
-            pad_gain: 0.01,
+            pad_cal: PadCalibration {
+                gain: [[0.01; PAD_CELLS]; PAD_CELLS],
+                offset: [[0.0; PAD_CELLS]; PAD_CELLS],
+            },
             geometry,
             safety_cfg,
             period,
@@ -388,9 +392,16 @@ impl SwabTask {
         self
     }
 
-    /// Sets the pad's raw-count-to-force gain (from the pad's commissioning fit).
+    /// Sets one raw-count-to-force gain for every pad cell, no offset.
     pub fn with_pad_gain(mut self, gain: f64) -> Self {
-        self.pad_gain = gain;
+        self.pad_cal =
+            PadCalibration { gain: [[gain; PAD_CELLS]; PAD_CELLS], offset: [[0.0; PAD_CELLS]; PAD_CELLS] };
+        self
+    }
+
+    /// Sets the pad's per-cell calibration (the cell's commissioning fit, `[hardware] pad_calibration`).
+    pub fn with_pad_calibration(mut self, cal: PadCalibration) -> Self {
+        self.pad_cal = cal;
         self
     }
 
@@ -511,11 +522,7 @@ impl SwabTask {
         let new_pad_frame = self.last_pad_seq != Some(pad.seq);
         if new_pad_frame {
             self.last_pad_seq = Some(pad.seq);
-            for (row, line) in pad.cells.iter().enumerate() {
-                for (col, &raw) in line.iter().enumerate() {
-                    self.pad_forces[row][col] = raw as f64 * self.pad_gain;
-                }
-            }
+            self.pad_cal.apply(&pad, &mut self.pad_forces);
         }
         Ok(Measured { tcp: arm.tcp, force_n, new_pad_frame })
     }

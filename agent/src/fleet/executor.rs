@@ -82,13 +82,29 @@ pub struct CellExecutor<R: CellRig> {
     recordings: Option<std::path::PathBuf>,
     /// The rig runs on virtual time (the simulated cell): the whole swab is queued for the recorder.
     virtual_time: bool,
+    /// The pad's per-cell calibration (`[hardware] pad_calibration`); the loop's uniform gain without it.
+    pad_calibration: Option<crate::drivers::calibration::PadCalibration>,
 }
 
 impl<R: CellRig> CellExecutor<R> {
     /// `swab` and `safety` are the cell's commissioning settings; each task sets the target force.
     pub fn new(rig: R, swab: SwabConfig, safety: SafetyConfig) -> Result<Self, String> {
         safety.validate().map_err(|e| format!("safety config: {e}"))?;
-        Ok(Self { rig, swab, safety, telemetry_every: 10, recordings: None, virtual_time: false })
+        Ok(Self {
+            rig,
+            swab,
+            safety,
+            telemetry_every: 10,
+            recordings: None,
+            virtual_time: false,
+            pad_calibration: None,
+        })
+    }
+
+    /// Every swab converts the pad's raw counts with this per-cell calibration.
+    pub fn with_pad_calibration(mut self, cal: crate::drivers::calibration::PadCalibration) -> Self {
+        self.pad_calibration = Some(cal);
+        self
     }
 
     /// Records every swab as MCAP into `dir` (created). `virtual_time`: the rig outruns the wall clock, so
@@ -132,7 +148,10 @@ impl<R: CellRig> CellExecutor<R> {
             period,
         )
         .with_pad_origin(task.plan.site_origin);
-        let mut swab = swab;
+        let mut swab = match &self.pad_calibration {
+            Some(cal) => swab.with_pad_calibration(cal.clone()),
+            None => swab,
+        };
         let recorder = match &self.recordings {
             Some(dir) => {
                 // Virtual time: the whole swab (cycles plus 100 Hz pad frames, 1.3x margin); wall clock: the
