@@ -369,8 +369,9 @@ impl Settings {
     }
 }
 
-/// Builds a `zenoh::Config` from the `[zenoh]` section; zenoh's own refusal names the setting and source.
-pub(crate) fn zenoh_config<T: Serialize + serde::de::DeserializeOwned + Default>(
+/// Builds a `zenoh::Config` from a `[zenoh]` section (the agent's, the coordinator's, swabctl's); zenoh's
+/// own refusal names the setting and source.
+pub fn zenoh_config<T: Serialize + serde::de::DeserializeOwned + Default>(
     l: &Layered<T>,
     z: &ZenohSettings,
 ) -> Result<zenoh::Config, SettingsError> {

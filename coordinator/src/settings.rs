@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 use swab_common::bundle::{parse_signing_key, parse_verifying_key};
 use swab_common::settings::{self as layered, Layered, LogSettings, Override, SettingsError, ZenohSettings};
 
+use swab_agent::settings::zenoh_config;
+
 use crate::CoordinatorConfig;
 
 /// `/etc/swabfleet/swab-coordinator.toml`.
@@ -367,19 +369,6 @@ impl SwabctlSettings {
         self.zenoh_config()?;
         Ok(self.render())
     }
-}
-
-/// Builds a `zenoh::Config` from a `[zenoh]` section; zenoh's own refusal names the setting and source.
-pub fn zenoh_config<T: Serialize + serde::de::DeserializeOwned + Default>(
-    l: &Layered<T>,
-    z: &ZenohSettings,
-) -> Result<zenoh::Config, SettingsError> {
-    let mut c = zenoh::Config::default();
-    for e in z.entries().map_err(|e| l.bad(e.key, e.detail))? {
-        c.insert_json5(e.path, &e.json5)
-            .map_err(|err| l.bad(e.setting, format!("zenoh refuses {} = {}: {err}", e.path, e.json5)))?;
-    }
-    Ok(c)
 }
 
 #[cfg(test)]

@@ -148,6 +148,18 @@ impl Coordinator {
     }
 }
 
+/// An agent config with the tests' quick timings (status and outbox retry every 300 ms, bundle poll and
+/// query timeouts 1 s), pinned to [`signing_key`].
+pub fn agent_config(plant: &str, cell: &str, sites: Vec<String>, state_dir: PathBuf) -> AgentConfig {
+    let mut cfg = AgentConfig::new(plant, cell, TOOL, sites, state_dir, signing_key().verifying_key());
+    cfg.status_period = Duration::from_millis(300);
+    cfg.outbox_retry = Duration::from_millis(300);
+    cfg.bundle_poll = Duration::from_secs(1);
+    cfg.reconcile_timeout = Duration::from_secs(1);
+    cfg.query_timeout = Duration::from_secs(1);
+    cfg
+}
+
 pub struct Agent {
     pub cell: String,
     pub session: zenoh::Session,
@@ -169,19 +181,7 @@ impl Agent {
         let session = within(STEP, "agent session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
             .await
             .expect("agent session");
-        let mut cfg = AgentConfig::new(
-            &spec.plant,
-            &spec.cell,
-            TOOL,
-            spec.sites.clone(),
-            spec.state_dir.clone(),
-            signing_key().verifying_key(),
-        );
-        cfg.status_period = Duration::from_millis(300);
-        cfg.outbox_retry = Duration::from_millis(300);
-        cfg.bundle_poll = Duration::from_secs(1);
-        cfg.reconcile_timeout = Duration::from_secs(1);
-        cfg.query_timeout = Duration::from_secs(1);
+        let cfg = agent_config(&spec.plant, &spec.cell, spec.sites.clone(), spec.state_dir.clone());
         let executed = Arc::new(AtomicUsize::new(0));
         let exec = SleepExecutor { swab_time: spec.swab_time, executed: executed.clone() };
         let (stop, rx) = watch::channel(Shutdown::Run);

@@ -7,7 +7,7 @@ use std::time::Duration;
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
 use swab_agent::fleet::executor::{CellExecutor, SimRig};
-use swab_agent::fleet::{self, AgentConfig, Shutdown};
+use swab_agent::fleet::{self, Shutdown};
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimConfig;
 use swab_common::bundle::{BundleSpec, SignedBundle};
@@ -18,7 +18,9 @@ use swab_common::proto::{
 };
 use swab_coordinator::learning::LearningConfig;
 use swab_coordinator::{net, CoordinatorConfig};
-use swab_tests::{free_port, now_s, signing_key, site, within, Client, Coordinator, STEP, TOOL};
+use swab_tests::{
+    agent_config, free_port, now_s, signing_key, site, within, Client, Coordinator, STEP, TOOL,
+};
 use tokio::sync::watch;
 
 const PLANT: &str = "plant-a";
@@ -91,17 +93,7 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
         let session = within(STEP, "agent session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
             .await
             .unwrap();
-        let mut acfg = AgentConfig::new(
-            PLANT,
-            cell,
-            TOOL,
-            sites.clone(),
-            dir.path().join(cell),
-            signing_key().verifying_key(),
-        );
-        acfg.status_period = Duration::from_millis(300);
-        acfg.bundle_poll = Duration::from_secs(1);
-        acfg.reconcile_timeout = Duration::from_secs(1);
+        let acfg = agent_config(PLANT, cell, sites.clone(), dir.path().join(cell));
         let rig = SimRig::new(sim.clone(), cell).unwrap();
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
         let (stop, rx) = watch::channel(Shutdown::Run);

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use swab_agent::cell::swab::{ControlMode, Phase, TraceRow};
-use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, SwabOutcome};
+use swab_agent::fleet::{self, Shutdown, SwabExecutor, SwabOutcome};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
 use swab_agent::record::{recording_path, tap, RecorderConfig, Recording, RecordingMeta, RecordingWriter};
 use swab_common::bundle::VerifiedBundle;
@@ -17,7 +17,9 @@ use swab_common::proto::{Outcome, SwabMetrics, TaskAssignment};
 use swab_coordinator::client::{ApiClient, FetchError, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::{net, report, Store};
-use swab_tests::{bundle, free_port, signing_key, site, within, Client, Coordinator, TestModel, STEP, TOOL};
+use swab_tests::{
+    agent_config, bundle, free_port, signing_key, site, within, Client, Coordinator, TestModel, STEP,
+};
 use tokio::sync::watch;
 
 /// Small chunks so that a few-hundred-kB recording takes many replies (the agents cap chunks at 1 MiB).
@@ -124,19 +126,7 @@ impl RecordingAgent {
         let session = within(STEP, "agent session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
             .await
             .expect("agent session");
-        let mut cfg = AgentConfig::new(
-            "p1",
-            cell,
-            TOOL,
-            sites.iter().map(|s| s.to_string()).collect(),
-            state_dir,
-            signing_key().verifying_key(),
-        );
-        cfg.status_period = Duration::from_millis(300);
-        cfg.outbox_retry = Duration::from_millis(300);
-        cfg.bundle_poll = Duration::from_secs(1);
-        cfg.reconcile_timeout = Duration::from_secs(1);
-        cfg.query_timeout = Duration::from_secs(1);
+        let cfg = agent_config("p1", cell, sites.iter().map(|s| s.to_string()).collect(), state_dir);
         let recordings = cfg.recordings_dir.clone();
         std::fs::create_dir_all(&recordings).expect("recordings dir");
         let exec = RecordingExecutor { dir: recordings.clone() };
