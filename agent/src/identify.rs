@@ -123,7 +123,13 @@ impl Default for IdentifyConfig {
             prbs_hold_cycles: 6,
             rbf_centres: 8,
             q_force: 1.0,
-            q_integral: 2e-3,
+            // The integral weight is SA-KLQR's tuning knob (`experiments::tracking::tune_saklqr` scales it by
+            // s^2 on the same grid as the baselines' gains): it sets how hard the loop leans on its integrator to
+            // absorb model error, which is what limits tracking on this cell (the input weight R is not: the
+            // tracking RMSE is flat over R = 1e2 .. 1e4). 0.5 puts the grid's span, 8 .. 2e-3, across the useful
+            // range; the old default, 2e-3 (now the grid's bottom), left the low-frequency error to the
+            // regional models' feedforward and tracked a 0.5 Hz sine at 0.070 N RMSE against 0.032 N at 2.
+            q_integral: 0.5,
             r_roll_increment: 20.0,
             q_lifted: 1e-6,
             max_roll_increment_rad: 0.003,

@@ -52,12 +52,12 @@ fn reduced_suite_has_sane_numbers() {
     assert_eq!(log.len(), 4, "one PID and one SMC run per scale");
     // The model-based SMC design aligns and completes at its starting gains (the old fit did not).
     assert!(log.iter().filter(|r| r.controller == "smc").all(|r| r.complete), "{log:?}");
-    // SA-KLQR gets the same effort: one redesign per scale (R / s^2), the kept models still validate.
-    let r0 = ident.models.regions[0].r.data[0];
+    // SA-KLQR gets the same effort: one redesign per scale (Q_I s^2), the kept models still validate.
+    let qi0 = ident.models.regions[0].q_integral.data[0];
     let klog = tune_saklqr(&sim, &mut ident, &icfg, &[2.0]).expect("SA-KLQR tuning");
     assert_eq!(klog.len(), 1);
     assert!(klog[0].controller == "sa-klqr" && klog[0].complete, "{klog:?}");
-    assert!((ident.models.regions[0].r.data[0] - r0 / 4.0).abs() < 1e-12, "R / s^2 kept for s = 2");
+    assert!((ident.models.regions[0].q_integral.data[0] - qi0 * 4.0).abs() < 1e-12, "Q_I s^2 kept for s = 2");
     ident.models.validate().expect("tuned models validate");
     assert!(tune_saklqr(&sim, &mut ident, &icfg, &[f64::NAN]).is_err(), "a NaN scale is refused");
     let case = TrackingCase { shape: Shape::Sine, hz: 2.0 };

@@ -204,11 +204,27 @@ pub struct RefitOptions {
     pub max_residual_increase: f64,
     /// Tikhonov term of the fit (as identification uses).
     pub tikhonov: f64,
+    /// How strongly a refit is held to the region's current model, in units of the standardised Gram
+    /// ([`crate::koopman::EdmdAccumulator::fit_toward`]): directions of the regressors the pooled swabs excite
+    /// less than this stay at the current model. The fleet's statistics come from closed-loop tracking, where
+    /// the roll increment is nearly a function of the state, so its input gain is poorly determined; fitted
+    /// freely (0), refits saturated the roll on 5 of the 7 canaries seen (the README's fleet learning notes).
+    #[serde(default = "default_prior_weight")]
+    pub prior_weight: f64,
+}
+
+fn default_prior_weight() -> f64 {
+    1e-3
 }
 
 impl Default for RefitOptions {
     fn default() -> Self {
-        Self { min_region_samples: 4000, max_residual_increase: 0.0, tikhonov: 1e-8 }
+        Self {
+            min_region_samples: 4000,
+            max_residual_increase: 0.0,
+            tikhonov: 1e-8,
+            prior_weight: default_prior_weight(),
+        }
     }
 }
 
@@ -244,6 +260,12 @@ pub fn refit(
     if !(opts.tikhonov.is_finite() && opts.tikhonov >= 0.0) {
         return Err(LearningError::Options { name: "tikhonov", reason: format!("{}", opts.tikhonov) });
     }
+    if !(opts.prior_weight.is_finite() && opts.prior_weight >= 0.0) {
+        return Err(LearningError::Options {
+            name: "prior_weight",
+            reason: format!("{}", opts.prior_weight),
+        });
+    }
     if !(opts.max_residual_increase.is_finite() && opts.max_residual_increase >= 0.0) {
         return Err(LearningError::Options {
             name: "max_residual_increase",
@@ -272,8 +294,18 @@ pub fn refit(
         };
         // The cell runs A and B without the affine term (`shipped_row`), so they are fitted without it:
         // fitted jointly with d and shipped without it, they predicted the held-out swabs 100-1000x worse
-        // (measured: held-out force MSE 7-90 N^2 against the current model's 0.003-0.8).
-        let model = match stats.accumulator.without_affine().and_then(|acc| acc.fit(&fit_opts)) {
+        // (measured: held-out force MSE 7-90 N^2 against the current model's 0.003-0.8). The fit is shrunk
+        // toward the region's current (A, B) by `prior_weight` (see RefitOptions).
+        let reg = &base.regions[region];
+        let prior = reg.a.to_faer().and_then(|a| reg.b.to_faer().map(|b| (a, b)));
+        let fitted = prior.map_err(|e| e.to_string()).and_then(|(a0, b0)| {
+            stats
+                .accumulator
+                .without_affine()
+                .and_then(|acc| acc.fit_toward(a0.as_ref(), b0.as_ref(), None, opts.prior_weight, &fit_opts))
+                .map_err(|e| e.to_string())
+        });
+        let model = match fitted {
             Ok(m) => m,
             Err(e) => {
                 line.why = format!("fit failed: {e}");
@@ -282,7 +314,6 @@ pub fn refit(
             }
         };
         let (a, b) = (model.a(), model.b());
-        let reg = &base.regions[region];
         let mut row: Vec<f64> = (0..a.ncols()).map(|j| a[(0, j)]).collect();
         row.extend((0..b.ncols()).map(|j| b[(0, j)]));
         row.push(0.0);

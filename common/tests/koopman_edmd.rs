@@ -381,3 +381,68 @@ fn error_paths_are_typed_and_precise() {
         Err(KoopmanError::InvalidParameter { name: "input_scale", .. })
     ));
 }
+
+/// `fit_toward` (ridge centred on a prior model): with `kappa = 0` it is the plain fit; a regressor
+/// direction the data do not excite stays at the prior instead of being fitted to noise; a huge `kappa`
+/// returns the prior.
+#[test]
+fn fit_toward_keeps_the_prior_where_the_data_do_not_excite() {
+    let (a_true, b_true) = ([[0.9, 0.05], [0.0, 0.8]], [0.5, 0.1]);
+    // `gain` feeds the state back into the input (closed loop); `dither` is the input's own excitation.
+    let data = |gain: f64, dither: f64| {
+        let mut acc = EdmdAccumulator::new(EdmdConfig {
+            lifting: LiftingSpec { state_dim: 2, scaler: None, observables: vec![ObservableSpec::Identity] },
+            input_dim: 1,
+            affine: false,
+            input_scale: None,
+            output: OutputKind::State,
+        })
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut x = [1.0, -0.5];
+        let (mut xs, mut us) = (x.to_vec(), Vec::new());
+        for _ in 0..4000 {
+            let u = -gain * x[0] + dither * rng.random_range(-1.0..1.0);
+            let w: [f64; 2] = [rng.random_range(-0.05..0.05), rng.random_range(-0.05..0.05)];
+            x = [
+                a_true[0][0] * x[0] + a_true[0][1] * x[1] + b_true[0] * u + w[0],
+                a_true[1][0] * x[0] + a_true[1][1] * x[1] + b_true[1] * u + w[1],
+            ];
+            xs.extend_from_slice(&x);
+            us.push(u);
+        }
+        acc.push_trajectory(&xs, &us, None).unwrap();
+        acc
+    };
+    // A prior with the right B but a slightly wrong A.
+    let a0 = Mat::from_fn(2, 2, |i, j| a_true[i][j] + if i == j { 0.02 } else { 0.0 });
+    let b0 = Mat::from_fn(2, 1, |i, _| b_true[i]);
+    let opts = FitOptions::default();
+
+    // Open loop, well excited: kappa = 0 is the plain least-squares fit.
+    let open = data(0.0, 0.5);
+    let (free, zero) =
+        (open.fit(&opts).unwrap(), open.fit_toward(a0.as_ref(), b0.as_ref(), None, 0.0, &opts).unwrap());
+    for (i, j) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+        assert!((free.a()[(i, j)] - zero.a()[(i, j)]).abs() < 1e-9, "kappa = 0 is the plain fit (A)");
+    }
+    assert!((free.b()[(0, 0)] - zero.b()[(0, 0)]).abs() < 1e-9, "kappa = 0 is the plain fit (B)");
+
+    // Closed loop, u = -0.4 x0 + a tiny dither: B is poorly determined by the data.
+    let closed = data(0.4, 1e-4);
+    let free = closed.fit(&FitOptions { tikhonov: 1e-12, ..opts }).unwrap();
+    let held = closed.fit_toward(a0.as_ref(), b0.as_ref(), None, 1e-3, &opts).unwrap();
+    let b_err = |m: &KoopmanModel| (0..2).map(|i| (m.b()[(i, 0)] - b_true[i]).abs()).fold(0.0, f64::max);
+    assert!(b_err(&free) > 10.0 * b_err(&held), "free {} vs held {}", b_err(&free), b_err(&held));
+    assert!(b_err(&held) < 0.05, "held B error {}", b_err(&held));
+    // The well-excited direction still follows the data: A(1,1) moves from the prior toward the truth.
+    assert!((held.a()[(1, 1)] - a_true[1][1]).abs() < 0.5 * 0.02, "A(1,1) {}", held.a()[(1, 1)]);
+
+    let prior = closed.fit_toward(a0.as_ref(), b0.as_ref(), None, 1e9, &opts).unwrap();
+    assert!((prior.a()[(0, 0)] - a0[(0, 0)]).abs() < 1e-6 && (prior.b()[(0, 0)] - b0[(0, 0)]).abs() < 1e-6);
+    assert!(closed.fit_toward(a0.as_ref(), b0.as_ref(), None, f64::NAN, &opts).is_err(), "NaN kappa refused");
+    assert!(
+        closed.fit_toward(b0.as_ref(), b0.as_ref(), None, 1e-3, &opts).is_err(),
+        "wrong prior shape refused"
+    );
+}

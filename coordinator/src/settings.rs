@@ -66,6 +66,9 @@ pub struct LearningSection {
     pub refit_after_samples: u64,
     /// A region is refitted only with at least this many pooled transitions.
     pub min_region_samples: u64,
+    /// How strongly a refit is held to the current model (standardised ridge weight, 0 = free fit): regressor
+    /// directions the swabs excite less than this keep their current values.
+    pub refit_prior_weight: f64,
     /// One swab in this many goes to the held-out pool that gates each region's refit.
     pub held_out_every: u64,
     /// Complete canary swabs before the decision.
@@ -85,6 +88,7 @@ impl Default for LearningSection {
             enabled: l.enabled,
             refit_after_samples: l.refit_after_samples,
             min_region_samples: l.refit.min_region_samples,
+            refit_prior_weight: l.refit.prior_weight,
             held_out_every: l.held_out_every,
             canary_results: l.canary_results,
             regression_tolerance: l.regression_tolerance,
@@ -110,6 +114,12 @@ impl LearningSection {
         if self.held_out_every < 2 {
             return Err(("learning.held_out_every", "must be at least 2 (one swab in N is held out)".into()));
         }
+        if !(self.refit_prior_weight.is_finite() && self.refit_prior_weight >= 0.0) {
+            return Err((
+                "learning.refit_prior_weight",
+                format!("must be finite and >= 0, got {}", self.refit_prior_weight),
+            ));
+        }
         if !(self.regression_tolerance.is_finite() && self.regression_tolerance >= 0.0) {
             return Err((
                 "learning.regression_tolerance",
@@ -127,6 +137,7 @@ impl LearningSection {
             refit_after_samples: self.refit_after_samples,
             refit: swab_common::learning::RefitOptions {
                 min_region_samples: self.min_region_samples,
+                prior_weight: self.refit_prior_weight,
                 ..d.refit
             },
             held_out_every: self.held_out_every,

@@ -38,8 +38,10 @@ pub struct Baselines {
     pub smc_a0: f64,
     pub smc_a1: f64,
     pub smc_b0: f64,
-    /// SA-KLQR's LQR input weight R after tuning (the same in every region).
+    /// SA-KLQR's LQR input weight R (the same in every region).
     pub saklqr_r: f64,
+    /// SA-KLQR's LQR weight of the force-error integral Q_I after tuning (the same in every region).
+    pub saklqr_q_integral: f64,
 }
 
 /// One SA-KLQR region as designed: centre (F N, theta rad), the augmented closed loop's spectral radius and
@@ -122,6 +124,12 @@ impl Metrics {
                 .regions
                 .first()
                 .and_then(|r| r.r.data.first().copied())
+                .unwrap_or(f64::NAN),
+            saklqr_q_integral: ident
+                .models
+                .regions
+                .first()
+                .and_then(|r| r.q_integral.data.first().copied())
                 .unwrap_or(f64::NAN),
         };
         let targets = targets(&observables, &force_tracking, &centroid.regulated);
@@ -270,7 +278,7 @@ pub fn tables_md(m: &Metrics) -> String {
          at 10 N; SMC designed on a nominal second-order model fitted to the identification runs by the \
          state-variable-filter method (error poles at the model's natural frequency, critically damped); SA-KLQR \
          with the identification's LQR weights. Fine-tuning: one scale s from the same grid per controller — every \
-         PID and SMC gain times s, SA-KLQR's input weight R / s^2 — on a separate 1 Hz sine over the same span (2 s), \
+         PID and SMC gain times s, SA-KLQR's integral weight Q_I s^2 — on a separate 1 Hz sine over the same span (2 s), \
          keeping the lowest RMSE among the runs that complete (the starting point is kept if none does).\n"
     );
     let _ = writeln!(s, "| controller | gain scale | RMSE (N) | complete |\n|---|---|---|---|");
@@ -287,8 +295,8 @@ pub fn tables_md(m: &Metrics) -> String {
     }
     let _ = writeln!(
         s,
-        "\nKept: PID kp {:.4e}, ki {:.4e}, kd {:.4e}; SMC k1 {:.4e}, k2 {:.4e}, k_s {:.4e} (nominal a0 {:.4e}, a1 {:.4e}, b0 {:.4e}); SA-KLQR R {:.4e}.",
-        b.pid_kp, b.pid_ki, b.pid_kd, b.smc_k1, b.smc_k2, b.smc_k_s, b.smc_a0, b.smc_a1, b.smc_b0, b.saklqr_r
+        "\nKept: PID kp {:.4e}, ki {:.4e}, kd {:.4e}; SMC k1 {:.4e}, k2 {:.4e}, k_s {:.4e} (nominal a0 {:.4e}, a1 {:.4e}, b0 {:.4e}); SA-KLQR Q_I {:.4e} (R {:.4e}).",
+        b.pid_kp, b.pid_ki, b.pid_kd, b.smc_k1, b.smc_k2, b.smc_k_s, b.smc_a0, b.smc_a1, b.smc_b0, b.saklqr_q_integral, b.saklqr_r
     );
     let _ = writeln!(s, "\n## 3. Centroid regulation (full zigzag, SA-KLQR)\n");
     let _ = writeln!(

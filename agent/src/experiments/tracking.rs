@@ -247,11 +247,14 @@ pub fn tune_baselines(
     Ok(log)
 }
 
-/// Fine-tunes SA-KLQR with the same effort as the baselines ([`tune_baselines`]): its one knob, the LQR input
-/// weight, is set to R = R_0 / s^2 for each scale s of the same grid (LQR gains scale roughly like R^-1/2, so s
-/// is comparable to the baselines' gain scale), every region redesigned from the same identified models, run
-/// on the same tuning reference; the lowest RMSE that completes is kept (R_0, the identification default, if
-/// none does). Returns the tuning log rows ("sa-klqr").
+/// Fine-tunes SA-KLQR with the same effort as the baselines ([`tune_baselines`]): its one knob, the LQR weight
+/// of the force-error integral, is set to Q_I = Q_I0 s^2 for each scale s of the same grid (the integral gain
+/// grows roughly like Q_I^1/2, so s is comparable to the baselines' gain scale), every region redesigned from
+/// the same identified models, run on the same tuning reference; the lowest RMSE that completes is kept (Q_I0,
+/// the identification default, if none does). Why this knob and not the input weight R: scaling R (the first
+/// version of this tuning) left the RMSE flat over a 64x range, the loop's proportional bandwidth being far
+/// above what the arm delivers either way; the integral weight is what moves it. Returns the tuning log rows
+/// ("sa-klqr").
 pub fn tune_saklqr(
     sim: &SimConfig,
     ident: &mut Identified,
@@ -271,7 +274,7 @@ pub fn tune_saklqr(
             });
         }
         let mut c = icfg.clone();
-        c.r_roll_increment = icfg.r_roll_increment / (s * s);
+        c.q_integral = icfg.q_integral * s * s;
         let models = design_models(sim, &c, &ident.runs, table.clone())?;
         let law = saklqr_law(&models)?;
         let (out, _) = run_swab(sim, ident, law, cfg.clone(), motion.clone())?;

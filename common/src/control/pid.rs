@@ -148,7 +148,8 @@ pub fn ziegler_nichols(ug: UltimateGain, rule: ZnRule) -> PidGains {
 ///
 /// `plant` maps the input held over one sample of length `dt` to the next output. The experiment runs at
 /// most `max_steps` samples and needs 8 upward crossings; the period is the mean of the last 4 cycles, which
-/// must agree within 2 % (sustained oscillation), else [`ControlError::NoSustainedOscillation`].
+/// must agree within 2 % or one sample, whichever is larger (sustained oscillation), else
+/// [`ControlError::NoSustainedOscillation`].
 pub fn relay_ultimate_gain(
     mut plant: impl FnMut(f64) -> f64,
     setpoint: f64,
@@ -204,9 +205,11 @@ pub fn relay_ultimate_gain(
     let periods: Vec<f64> = crossings.windows(2).map(|w| w[1] - w[0]).collect();
     let last = &periods[periods.len() - 4..];
     let tu = last.iter().sum::<f64>() / 4.0;
-    if last.iter().any(|t| (t - tu).abs() > 0.02 * tu) {
+    // 2 % of the period, but never below one sample: a fast limit cycle (the cell's is ~6 samples) on a noisy
+    // sensor moves each interpolated crossing by a fraction of a sample, which alone exceeds 2 % of it.
+    if last.iter().any(|t| (t - tu).abs() > (0.02 * tu).max(dt)) {
         return Err(ControlError::NoSustainedOscillation {
-            reason: "cycle periods still vary by more than 2 %",
+            reason: "cycle periods still vary by more than 2 % (or one sample)",
         });
     }
     let amps: Vec<f64> = peaks[peaks.len() - 4..].iter().map(|(hi, lo)| 0.5 * (hi - lo)).collect();

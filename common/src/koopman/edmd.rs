@@ -576,6 +576,83 @@ impl EdmdAccumulator {
         let c = self.solve_output(opts)?;
         Ok(self.model_from_theta(theta.as_ref(), c, report))
     }
+
+    /// Fits `z' = A z + B u (+ d)` shrunk toward a prior model `(a0, b0, d0)` (standardised ridge regression
+    /// centred on the prior; Hoerl & Kennard 1970): `Theta` minimises
+    /// `sum ||z' - Theta w||^2 / N + kappa ||(Theta - Theta_0) D||_F^2`, with `D = diag(sqrt(G_ii / N))` the
+    /// regressors' RMS values, so `kappa` is in units of the standardised Gram (its diagonal is 1) and means
+    /// the same for every regressor whatever its physical scale. Closed form:
+    /// `Theta^T = Theta_0^T + D^-1 (G_s + kappa I)^-1 D^-1 (H / N - (G / N) Theta_0^T)`, `G_s = D^-1 (G/N) D^-1`.
+    ///
+    /// Directions the data excite well (standardised eigenvalue >> kappa) follow the data; poorly excited
+    /// ones (a closed-loop input that is nearly a function of the state, say) stay at the prior instead of
+    /// being fitted to noise. `kappa = 0` is the plain least-squares fit (on the retained spectrum).
+    /// `b0` is in physical input units (the accumulator's input scale is folded in); `d0` is required when
+    /// the accumulator is affine. `C` is fitted as in [`EdmdAccumulator::fit`].
+    pub fn fit_toward(
+        &self,
+        a0: MatRef<'_, f64>,
+        b0: MatRef<'_, f64>,
+        d0: Option<&[f64]>,
+        kappa: f64,
+        opts: &FitOptions,
+    ) -> Result<KoopmanModel, KoopmanError> {
+        if !(kappa.is_finite() && kappa >= 0.0) {
+            return Err(KoopmanError::InvalidParameter {
+                name: "kappa",
+                reason: format!("{kappa} must be finite and non-negative"),
+            });
+        }
+        let (big_m, m, p) = (self.lifting.dim(), self.config.input_dim, self.regression_dim());
+        let shape_ok = a0.nrows() == big_m
+            && a0.ncols() == big_m
+            && b0.nrows() == big_m
+            && b0.ncols() == m
+            && (self.config.affine == d0.is_some())
+            && d0.is_none_or(|d| d.len() == big_m);
+        if !shape_ok {
+            return Err(KoopmanError::DimensionMismatch {
+                what: "prior model (A M x M, B M x m, d M when affine)",
+                expected: big_m,
+                got: a0.nrows(),
+            });
+        }
+        // Theta_0^T (p x M) in the accumulator's coordinates: B_s = B / inv_scale.
+        let theta0t = Mat::from_fn(p, big_m, |j, i| {
+            if j < big_m {
+                a0[(i, j)]
+            } else if j < big_m + m {
+                b0[(i, j - big_m)] / self.inv_scale[j - big_m]
+            } else {
+                d0.map_or(0.0, |d| d[i])
+            }
+        });
+        if (0..p).any(|j| (0..big_m).any(|i| !theta0t[(j, i)].is_finite())) {
+            return Err(KoopmanError::InvalidParameter {
+                name: "prior model",
+                reason: "non-finite entry".into(),
+            });
+        }
+        let (gn, hn, _) = self.normalised(&FitOptions { tikhonov: kappa.max(opts.tikhonov), ..*opts })?;
+        let dinv: Vec<f64> = (0..p)
+            .map(|i| {
+                let d = gn[(i, i)].sqrt();
+                if d > 0.0 {
+                    1.0 / d
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let gs = Mat::from_fn(p, p, |i, j| dinv[i] * gn[(i, j)] * dinv[j]);
+        let resid = &hn - &gn * &theta0t;
+        let rs = Mat::from_fn(p, big_m, |i, j| dinv[i] * resid[(i, j)]);
+        let (xs, s, rank) = regularised_solve(gs.as_ref(), rs.as_ref(), opts.rel_tol, kappa + opts.tikhonov)?;
+        let thetat = Mat::from_fn(p, big_m, |i, j| theta0t[(i, j)] + dinv[i] * xs[(i, j)]);
+        let report = self.report(s, rank, &FitOptions { tikhonov: kappa + opts.tikhonov, ..*opts });
+        let c = self.solve_output(opts)?;
+        Ok(self.model_from_theta(thetat.transpose(), c, report))
+    }
 }
 
 /// `G += W W^T` (lower triangle only: `G` is symmetric, the caller mirrors it), `H += W T^T`,
