@@ -214,7 +214,7 @@ pub struct RefitOptions {
 }
 
 fn default_prior_weight() -> f64 {
-    1e-3
+    1e-2
 }
 
 impl Default for RefitOptions {

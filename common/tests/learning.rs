@@ -29,7 +29,22 @@ fn refit_recovers_the_true_model_and_passes_the_held_out_gate() {
     let base = set_with(wrong_a, [0.4, 0.1]);
     let train = learn(&base, &transitions(A_TRUE, B_TRUE, 6000, 0.01, 2));
     let held = learn(&base, &transitions(A_TRUE, B_TRUE, 2000, 0.01, 3));
-    let opts = RefitOptions { min_region_samples: 1000, ..RefitOptions::default() };
+    // The free least-squares refit (no pull toward the current model): exact recovery.
+    let opts = RefitOptions { min_region_samples: 1000, prior_weight: 0.0, ..RefitOptions::default() };
+    // With the default pull toward the current model the well-excited open-loop data still win: the
+    // estimate moves most of the way from the wrong model (0.1 off) to the truth, and passes the gate.
+    let held_toward =
+        refit(&base, &train, &held, 2, &RefitOptions { prior_weight: 0.01, ..opts }).expect("refit");
+    assert!(held_toward.regions[0].updated, "{:?}", held_toward.regions[0]);
+    let (before, after) =
+        (held_toward.regions[0].residual_before.unwrap(), held_toward.regions[0].residual_after.unwrap());
+    assert!(before > 10.0 * after, "held toward the base: before {before} after {after}");
+    // The price of the pull is a bias: B stays nearer the base's (0.4 against 0.5) and A absorbs some of it
+    // (measured: A(0,1) 0.082 against 0.05), a few hundredths, not the base's 0.1.
+    let a_held = &held_toward.set.as_ref().expect("a new set").regions[0].a.data;
+    for (got, want) in a_held.iter().zip(A_TRUE.iter().flatten()) {
+        assert!((got - want).abs() < 0.05, "A held toward the base {a_held:?}");
+    }
     let out = refit(&base, &train, &held, 2, &opts).expect("refit");
     let r = &out.regions[0];
     assert!(r.updated, "{r:?}");

@@ -24,7 +24,9 @@ fn key() -> SigningKey {
 fn cfg() -> LearningConfig {
     let mut c = LearningConfig::default();
     c.refit_after_samples = 3000;
-    c.refit = RefitOptions { min_region_samples: 1000, ..RefitOptions::default() };
+    // The free least-squares refit, so that the refitted model is the known true one (the pull toward the
+    // current model, `prior_weight`, is tested in common/tests/learning.rs).
+    c.refit = RefitOptions { min_region_samples: 1000, prior_weight: 0.0, ..RefitOptions::default() };
     c.held_out_every = 2;
     c.canary_results = 2;
     c
