@@ -633,6 +633,8 @@ impl EdmdAccumulator {
                 reason: "non-finite entry".into(),
             });
         }
+        // A positive pull regularises the solve, so fewer samples than regressors are acceptable then (as
+        // for a Tikhonov fit); `opts.tikhonov` is added to kappa, on the standardised Gram.
         let (gn, hn, _) = self.normalised(&FitOptions { tikhonov: kappa.max(opts.tikhonov), ..*opts })?;
         let dinv: Vec<f64> = (0..p)
             .map(|i| {
