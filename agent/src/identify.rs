@@ -313,6 +313,12 @@ pub fn excite_sweep(
     seed: u64,
 ) -> Result<ExcitationRun, IdentifyError> {
     let [lo, hi] = cfg.sweep_range_n;
+    if !(cfg.sweep_period_s.is_finite() && cfg.sweep_period_s > 0.0 && hi > lo) {
+        return Err(IdentifyError::Config(format!(
+            "sweep_period_s {} must be positive and sweep_range_n {:?} increasing",
+            cfg.sweep_period_s, cfg.sweep_range_n
+        )));
+    }
     let mid = 0.5 * (lo + hi);
     let half = 0.5 * (hi - lo);
     let mut sc = sim.clone();
@@ -323,12 +329,6 @@ pub fn excite_sweep(
     let dt = sc.control_period_s;
     let cycles = (cfg.excitation_s / dt) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
-    if !(cfg.sweep_period_s.is_finite() && cfg.sweep_period_s > 0.0 && hi > lo) {
-        return Err(IdentifyError::Config(format!(
-            "sweep_period_s {} must be positive and sweep_range_n {:?} increasing",
-            cfg.sweep_period_s, cfg.sweep_range_n
-        )));
-    }
     // Multi-sine amplitudes falling with frequency, normalised to 20 % of the half-span; the triangle takes
     // the other 80 %, so the set-point stays inside the span.
     let weights: Vec<f64> = (0..cfg.sweep_hz.len()).map(|i| 1.0 / (1.0 + i as f64)).collect();

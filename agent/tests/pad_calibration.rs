@@ -13,14 +13,14 @@ use swab_agent::sim::SimConfig;
 use swab_common::bundle::{BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
-use swab_common::proto::{Outcome, Site, TaskAssignment, PROTO_VERSION};
+use swab_common::proto::{self, Outcome, Site, TaskAssignment, PROTO_VERSION};
 
 fn task(id: &str) -> TaskAssignment {
     TaskAssignment {
         proto: PROTO_VERSION,
         task_id: id.into(),
         attempt: 0,
-        idempotency_key: format!("{id}#0"),
+        idempotency_key: proto::idempotency_key(id, 0),
         round_id: "cal".into(),
         plant: "plant-a".into(),
         cell: "cell-1".into(),

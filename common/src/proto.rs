@@ -1212,6 +1212,21 @@ impl Sha256Stream {
     pub fn finish_hex(self) -> String {
         hex::encode(sha2::Digest::finalize(self.0))
     }
+
+    /// The sha256 of a whole file, read in 256 KiB blocks (a recording can be ~90 MB: never all in memory).
+    pub fn of_file(path: &std::path::Path) -> std::io::Result<String> {
+        use std::io::Read;
+        let mut f = std::fs::File::open(path)?;
+        let mut h = Self::new();
+        let mut buf = vec![0u8; 256 * 1024];
+        loop {
+            let n = f.read(&mut buf)?;
+            if n == 0 {
+                return Ok(h.finish_hex());
+            }
+            h.update(&buf[..n]);
+        }
+    }
 }
 
 // ---- What a round report needs, served by the coordinator on `swab/_coord/report` ---------------

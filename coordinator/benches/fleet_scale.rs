@@ -32,7 +32,8 @@ use swab_common::bundle::{verifying_key_file_text, BundleSpec, SignedBundle, Ver
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection, TaskAssignment, PROTO_VERSION,
+    self, DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection, TaskAssignment,
+    PROTO_VERSION,
 };
 use swab_coordinator::client::ApiClient;
 use swab_coordinator::demo::wait_for;
@@ -231,11 +232,12 @@ async fn main() -> anyhow::Result<()> {
         const SOLO: u32 = 4;
         let cpu_0 = own_cpu_s();
         for i in 0..SOLO {
+            let task_id = format!("solo-{i}");
             let task = TaskAssignment {
                 proto: PROTO_VERSION,
-                task_id: format!("solo-{i}"),
+                idempotency_key: proto::idempotency_key(&task_id, 0),
+                task_id,
                 attempt: 0,
-                idempotency_key: format!("solo-{i}#0"),
                 round_id: "solo".into(),
                 plant: "plant-a".into(),
                 cell: "solo".into(),

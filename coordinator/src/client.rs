@@ -190,18 +190,28 @@ impl RecordingFetcher {
         Ok(self)
     }
 
-    /// Every answer to an info query on `key`: the infos and the refusals.
-    async fn infos(&self, key: &str) -> Result<(Vec<RecordingInfo>, Vec<RecordingRefusal>), FetchError> {
-        let q = RecordingQuery { proto: PROTO_VERSION, part: RecordingPart::Info };
-        let replies = self
-            .session
+    /// Sends `part` as a recording query on `key`; `consolidation` None keeps every cell's answer (a
+    /// wildcard key reaches several agents).
+    async fn ask(
+        &self,
+        key: &str,
+        part: RecordingPart,
+        consolidation: zenoh::query::ConsolidationMode,
+    ) -> Result<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>, FetchError> {
+        let q = RecordingQuery { proto: PROTO_VERSION, part };
+        self.session
             .get(key)
             .payload(proto::encode(&q))
             .encoding(Encoding::APPLICATION_JSON)
-            .consolidation(zenoh::query::ConsolidationMode::None)
+            .consolidation(consolidation)
             .timeout(self.timeout)
             .await
-            .map_err(|e| FetchError::Zenoh { key: key.into(), detail: e.to_string() })?;
+            .map_err(|e| FetchError::Zenoh { key: key.into(), detail: e.to_string() })
+    }
+
+    /// Every answer to an info query on `key`: the infos and the refusals.
+    async fn infos(&self, key: &str) -> Result<(Vec<RecordingInfo>, Vec<RecordingRefusal>), FetchError> {
+        let replies = self.ask(key, RecordingPart::Info, zenoh::query::ConsolidationMode::None).await?;
         let (mut infos, mut refusals) = (Vec::new(), Vec::new());
         while let Ok(r) = replies.recv_async().await {
             match r.result() {
@@ -371,15 +381,8 @@ impl RecordingFetcher {
         offset: u64,
         len: u32,
     ) -> Result<(RecordingChunk, Vec<u8>), FetchError> {
-        let q = RecordingQuery { proto: PROTO_VERSION, part: RecordingPart::Chunk { offset, len } };
-        let replies = self
-            .session
-            .get(key)
-            .payload(proto::encode(&q))
-            .encoding(Encoding::APPLICATION_JSON)
-            .timeout(self.timeout)
-            .await
-            .map_err(|e| FetchError::Zenoh { key: key.into(), detail: e.to_string() })?;
+        let part = RecordingPart::Chunk { offset, len };
+        let replies = self.ask(key, part, zenoh::query::ConsolidationMode::Auto).await?;
         let bad = |detail: String| FetchError::BadReply { key: key.into(), detail };
         while let Ok(r) = replies.recv_async().await {
             match r.result() {

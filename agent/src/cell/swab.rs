@@ -325,10 +325,8 @@ impl SwabTask {
             motion,
             law,
             calib,
-            pad_cal: PadCalibration {
-                gain: [[0.01; PAD_CELLS]; PAD_CELLS],
-                offset: [[0.0; PAD_CELLS]; PAD_CELLS],
-            },
+            // Without the cell's own fit: one gain for every cell (the centroid is invariant to it).
+            pad_cal: PadCalibration::uniform(0.01, 0.0).expect("a finite, positive gain and a zero offset"),
             geometry,
             safety_cfg,
             period,
@@ -389,13 +387,6 @@ impl SwabTask {
     /// Where the pad's corner is in the cell frame (m): the site is measured on it.
     pub fn with_pad_origin(mut self, origin: [f64; 2]) -> Self {
         self.pad_origin_xy = origin;
-        self
-    }
-
-    /// Sets one raw-count-to-force gain for every pad cell, no offset.
-    pub fn with_pad_gain(mut self, gain: f64) -> Self {
-        self.pad_cal =
-            PadCalibration { gain: [[gain; PAD_CELLS]; PAD_CELLS], offset: [[0.0; PAD_CELLS]; PAD_CELLS] };
         self
     }
 

@@ -98,6 +98,14 @@ pub struct Metrics {
     pub all_targets_pass: bool,
 }
 
+/// A scalar LQR weight of the first region (the same in every region), NaN without regions.
+fn first_region_weight(
+    ident: &Identified,
+    weight: impl Fn(&swab_common::models::RegionModel) -> &swab_common::linalg::DMat,
+) -> f64 {
+    ident.models.regions.first().and_then(|r| weight(r).data.first().copied()).unwrap_or(f64::NAN)
+}
+
 impl Metrics {
     pub fn new(
         ident: &Identified,
@@ -119,18 +127,8 @@ impl Metrics {
             smc_a0: s.a0,
             smc_a1: s.a1,
             smc_b0: s.b0,
-            saklqr_r: ident
-                .models
-                .regions
-                .first()
-                .and_then(|r| r.r.data.first().copied())
-                .unwrap_or(f64::NAN),
-            saklqr_q_integral: ident
-                .models
-                .regions
-                .first()
-                .and_then(|r| r.q_integral.data.first().copied())
-                .unwrap_or(f64::NAN),
+            saklqr_r: first_region_weight(ident, |r| &r.r),
+            saklqr_q_integral: first_region_weight(ident, |r| &r.q_integral),
         };
         let targets = targets(&observables, &force_tracking, &centroid.regulated);
         let all_targets_pass = targets.iter().all(|t| t.pass);

@@ -85,7 +85,7 @@ impl RecordingsServer {
         };
         let size = meta.len();
         match query.part {
-            RecordingPart::Info => match sha256_file(&path) {
+            RecordingPart::Info => match Sha256Stream::of_file(&path) {
                 Ok(sha256) => Answer::Info(RecordingInfo {
                     proto: PROTO_VERSION,
                     plant: self.plant.clone(),
@@ -123,19 +123,6 @@ impl RecordingsServer {
                 }
             }
         }
-    }
-}
-
-fn sha256_file(path: &Path) -> std::io::Result<String> {
-    let mut f = std::fs::File::open(path)?;
-    let mut h = Sha256Stream::new();
-    let mut buf = vec![0u8; 256 * 1024];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            return Ok(h.finish_hex());
-        }
-        h.update(&buf[..n]);
     }
 }
 

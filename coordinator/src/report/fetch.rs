@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use swab_common::proto::RoundData;
+use swab_common::proto::{RoundData, Sha256Stream};
 
 use super::{write_report, ReportError, ReportFiles};
 use crate::client::{ApiClient, FetchError, RecordingFetcher};
@@ -40,11 +40,6 @@ pub enum FetchProgress<'a> {
         task_id: &'a str,
     },
     Writing,
-}
-
-fn local_sha256(path: &Path) -> Option<String> {
-    let bytes = std::fs::read(path).ok()?;
-    Some(swab_common::bundle::sha256_hex(&bytes))
 }
 
 /// Fetches round `round_id`'s data and recordings and writes `<out_dir>/round-<round_id>.html`.
@@ -89,7 +84,7 @@ pub async fn fetch_round_report(
         };
         let outcome = async {
             let info = fetcher.info(&plant, &cell, &task_id).await?;
-            if local_sha256(&path).as_deref() == Some(info.sha256.as_str()) {
+            if Sha256Stream::of_file(&path).ok().as_deref() == Some(info.sha256.as_str()) {
                 return Ok(false);
             }
             let mut on_bytes =

@@ -2,8 +2,7 @@
 //! the store (a round's tasks, sites and results; where a task ran), answered as [`ApiReply`] JSON.
 //!
 //! It runs next to [`crate::run`] on its own store connection (SQLite WAL: readers never block the
-//! coordinator's writes). `run`'s catch-all API queryable also answers this key with "unknown endpoint";
-//! [`crate::client::ApiClient`] keeps the first `Ok` among the replies.
+//! coordinator's writes). `run`'s catch-all API queryable leaves this key to it.
 
 use swab_common::proto::{self, ApiReply, CoordEndpoint, ReportQuery, ReportRequest, PROTO_VERSION};
 use tokio::sync::watch;
