@@ -96,6 +96,9 @@ pub struct IdentifyConfig {
     pub q_lifted: f64,
     /// Largest roll increment per cycle, rad.
     pub max_roll_increment_rad: f64,
+    /// Constrained reference preview horizon, control periods (0: the paper's static law);
+    /// `swab_common::control::preview`.
+    pub preview_horizon: usize,
     pub seed: u64,
 }
 
@@ -130,9 +133,14 @@ impl Default for IdentifyConfig {
             // range; the old default, 2e-3 (now the grid's bottom), left the low-frequency error to the
             // regional models' feedforward and tracked a 0.5 Hz sine at 0.070 N RMSE against 0.032 N at 2.
             q_integral: 0.5,
-            r_roll_increment: 20.0,
+            // R = 2000 (was 20): at 20 the loop is "cheap control" against a 3 mrad increment and chatters on the
+            // FSR noise — at 0.5 Hz the roll increment sat on its +-3 mrad limit in 55 % of cycles, flipping sign
+            // every other cycle (a 250 Hz dither of the wrist). At 2000 that is 15 %, and the 0.5 Hz RMSE is lower
+            // on every seed tried (1, 2, 3, 7: 0.030-0.032 N against 0.033-0.038 N).
+            r_roll_increment: 2000.0,
             q_lifted: 1e-6,
             max_roll_increment_rad: 0.003,
+            preview_horizon: 0,
             seed: 7,
         }
     }
@@ -525,6 +533,7 @@ pub fn design_models(
             beta_min: 0.02,
             beta_max: 0.3,
             switch_ramp_steps: 50,
+            preview_horizon: cfg.preview_horizon,
         },
         control_period_s: sim.control_period_s,
         fsr_calibration: table,

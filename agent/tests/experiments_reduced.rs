@@ -2,7 +2,7 @@
 //! them, one force-tracking case and the target checks. Asserts structure and sanity bounds that a broken
 //! pipeline fails (non-finite scores, a lifting that does not fit, SA-KLQR not completing).
 
-use swab_agent::experiments::tracking::{Shape, CONTROLLERS};
+use swab_agent::experiments::tracking::{Shape, PREVIEW_CONTROLLER, TRACKED};
 use swab_agent::experiments::{
     force_tracking, observables::METHODS, observables_study, targets, tune_baselines, tune_saklqr,
     ObservablesConfig, TrackingCase,
@@ -62,8 +62,16 @@ fn reduced_suite_has_sane_numbers() {
     assert!(tune_saklqr(&sim, &mut ident, &icfg, &[f64::NAN]).is_err(), "a NaN scale is refused");
     let case = TrackingCase { shape: Shape::Sine, hz: 2.0 };
     let (tracking, traces) = force_tracking(&sim, &ident, &[case]).expect("tracking");
-    assert_eq!(tracking.len(), CONTROLLERS.len());
-    assert_eq!(traces.len(), CONTROLLERS.len());
+    assert_eq!(tracking.len(), TRACKED.len());
+    assert_eq!(traces.len(), TRACKED.len());
+    // The preview variant tracks too, and its law really has the preview.
+    let pv = tracking.iter().find(|r| r.controller == PREVIEW_CONTROLLER).expect("preview row");
+    assert!(pv.complete && pv.rmse_n.is_finite() && pv.rmse_n < 5.0, "{pv:?}");
+    let pv_law = swab_agent::experiments::tracking::law(&ident, PREVIEW_CONTROLLER).unwrap();
+    assert!(pv_law.preview_horizon() > 0);
+    assert_eq!(swab_agent::experiments::tracking::law(&ident, "sa-klqr").unwrap().preview_horizon(), 0);
+    // The true-force RMSE is measured (the simulator's contact force), not copied from the FSR's.
+    assert!(k_true_ok(&tracking), "{tracking:?}");
     let k = tracking.iter().find(|r| r.controller == "sa-klqr").expect("sa-klqr row");
     assert!(k.complete, "SA-KLQR must complete the 2 Hz sine: {k:?}");
     // The reference spans 2..12 N: an error as large as the span means the loop did not track at all.
@@ -75,7 +83,9 @@ fn reduced_suite_has_sane_numbers() {
     let csv = swab_agent::experiments::tracking::traces_csv(&traces);
     let rows_csv = traces.iter().map(|t| t.samples.len()).sum::<usize>();
     assert_eq!(csv.lines().count(), rows_csv + 1, "a header and one line per sample");
-    assert!(csv.starts_with("controller,reference,frequency_hz,t_s,force_n,reference_n,roll_rad,region\n"));
+    assert!(csv.starts_with(
+        "controller,reference,frequency_hz,t_s,force_n,reference_n,roll_rad,region,true_force_n\n"
+    ));
 
     let regulated = swab_agent::experiments::CentroidRow {
         centroid_error_cm: 0.5,
@@ -94,4 +104,9 @@ fn reduced_suite_has_sane_numbers() {
     assert!(checks[3..].iter().all(|c| c.pass), "the centroid row above meets every centroid target");
     let bad = swab_agent::experiments::CentroidRow { coverage_pct: 96.9, ..regulated };
     assert!(!targets(&rows, &tracking, &bad)[4].pass, "96.9 % coverage misses the 97 % target");
+}
+
+/// Every row's true-force RMSE is finite, positive and differs from its FSR RMSE (different signals).
+fn k_true_ok(rows: &[swab_agent::experiments::TrackingRow]) -> bool {
+    rows.iter().all(|r| r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0 && r.true_rmse_n != r.rmse_n)
 }

@@ -471,6 +471,7 @@ pub mod testing {
                 beta_min: 0.02,
                 beta_max: 0.3,
                 switch_ramp_steps: 50,
+                preview_horizon: 0,
             },
             control_period_s: 0.002,
             fsr_calibration: vec![(0.0, 0.0), (4095.0, 25.0)],

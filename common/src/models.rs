@@ -5,7 +5,10 @@
 //! spectral radius of every region (recomputed from the shipped gains, not trusted); [`CellModelSet::build`]
 //! turns a valid set into a ready controller. A cell does not move without a valid set.
 
-use crate::control::{design_tracking_lqr, DareOptions, LqrGains, SaKlqr, SaKlqrConfig, TrackingWeights};
+use crate::control::{
+    design_preview, design_tracking_lqr, DareOptions, LqrGains, PreviewDesign, SaKlqr, SaKlqrConfig,
+    TrackingWeights, MAX_PREVIEW_HORIZON,
+};
 use crate::koopman::{Lifting, LiftingSpec};
 use crate::linalg::DMat;
 use faer::Mat;
@@ -75,7 +78,15 @@ pub struct SaKlqrSettings {
     pub beta_min: f64,
     pub beta_max: f64,
     pub switch_ramp_steps: u32,
+    /// Constrained reference preview horizon in control periods (`control::preview`); 0 (the default, and
+    /// what a set written before the preview existed reads as) runs the paper's static law.
+    #[serde(default)]
+    pub preview_horizon: usize,
 }
+
+/// Active-set iterations allowed per preview step: each factors at most an N x N block (N the horizon); a
+/// warm-started step takes a few.
+pub const PREVIEW_MAX_ITER: usize = 40;
 
 /// `+inf` as JSON `null` (serde_json writes non-finite numbers as `null` and cannot read them back).
 mod unbounded {
@@ -124,6 +135,12 @@ impl CellModelSet {
     pub fn validate(&self) -> Result<(Lifting, Vec<LqrGains>), ModelSetError> {
         if !(self.control_period_s.is_finite() && self.control_period_s > 0.0) {
             return Err(ModelSetError::Period(self.control_period_s));
+        }
+        if self.settings.preview_horizon > MAX_PREVIEW_HORIZON {
+            return Err(ModelSetError::Control(format!(
+                "preview_horizon {} exceeds the largest supported, {MAX_PREVIEW_HORIZON} control periods",
+                self.settings.preview_horizon
+            )));
         }
         if self.regions.is_empty() {
             return Err(ModelSetError::NoRegions);
@@ -252,8 +269,13 @@ impl CellModelSet {
     pub fn build(&self) -> Result<(SaKlqr, Lifting, Vec<ForcePredictor>), ModelSetError> {
         let (lifting, gains) = self.validate()?;
         let centres: Vec<&[f64]> = self.regions.iter().map(|r| r.centre.as_slice()).collect();
-        let ctrl = SaKlqr::from_gains(self.saklqr_config(), &centres, &gains)
+        let mut ctrl = SaKlqr::from_gains(self.saklqr_config(), &centres, &gains)
             .map_err(|e| ModelSetError::Control(e.to_string()))?;
+        if self.settings.preview_horizon > 0 {
+            let designs = self.preview_designs(&gains)?;
+            ctrl.set_preview(&designs, PREVIEW_MAX_ITER)
+                .map_err(|e| ModelSetError::Control(e.to_string()))?;
+        }
         let rows = self
             .regions
             .iter()
@@ -264,6 +286,28 @@ impl CellModelSet {
             })
             .collect();
         Ok((ctrl, lifting, rows))
+    }
+}
+
+impl CellModelSet {
+    /// Each region's constrained-preview QP for `settings.preview_horizon`, from its shipped model and
+    /// weights and the gains [`CellModelSet::validate`] designed.
+    fn preview_designs(&self, gains: &[LqrGains]) -> Result<Vec<PreviewDesign>, ModelSetError> {
+        self.regions
+            .iter()
+            .zip(gains)
+            .enumerate()
+            .map(|(i, (reg, g))| {
+                let weights = TrackingWeights {
+                    q: mat(i, "Q", &reg.q)?,
+                    q_integral: mat(i, "Q_I", &reg.q_integral)?,
+                    r: mat(i, "R", &reg.r)?,
+                };
+                let (a, b, c) = (mat(i, "A", &reg.a)?, mat(i, "B", &reg.b)?, mat(i, "C", &reg.c)?);
+                design_preview(a.as_ref(), b.as_ref(), c.as_ref(), &weights, g, self.settings.preview_horizon)
+                    .map_err(|e| ModelSetError::Control(format!("region {i}: preview: {e}")))
+            })
+            .collect()
     }
 }
 

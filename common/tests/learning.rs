@@ -148,3 +148,22 @@ fn a_model_set_with_an_unbounded_rate_limit_round_trips_through_json() {
     assert_eq!(back, set);
     back.validate().expect("valid after the round trip");
 }
+
+#[test]
+fn a_model_set_builds_its_preview_and_refuses_an_oversized_one() {
+    // A set written before the preview existed (no preview_horizon) reads as the static law.
+    let set = set_with(A_TRUE, B_TRUE);
+    let mut json: serde_json::Value = serde_json::to_value(&set).unwrap();
+    json["settings"].as_object_mut().unwrap().remove("preview_horizon");
+    let old: swab_common::models::CellModelSet = serde_json::from_value(json).unwrap();
+    assert_eq!(old.settings.preview_horizon, 0);
+    assert_eq!(old.build().unwrap().0.preview_horizon(), 0);
+    // With a horizon, build designs every region's QP.
+    let mut with = set.clone();
+    with.settings.preview_horizon = 25;
+    assert_eq!(with.build().unwrap().0.preview_horizon(), 25);
+    // Past the supported horizon the set is refused, naming the setting.
+    with.settings.preview_horizon = swab_common::control::MAX_PREVIEW_HORIZON + 1;
+    let err = with.validate().unwrap_err().to_string();
+    assert!(err.contains("preview_horizon"), "{err}");
+}

@@ -50,11 +50,15 @@ impl ForceState {
 
 /// What a force law sees each cycle.
 #[derive(Debug, Clone, Copy)]
-pub struct ForceInput {
+pub struct ForceInput<'a> {
     /// Force reference and its first two time derivatives (N, N/s, N/s^2).
     pub r: f64,
     pub r_dot: f64,
     pub r_ddot: f64,
+    /// The reference over the coming cycles, r_{k+1}, r_{k+2}, ... (N), as far as the caller knows it (up to
+    /// [`ForceLaw::preview_horizon`] values; shorter or empty means held at its last value). Used by SA-KLQR's
+    /// constrained preview, ignored by the baselines.
+    pub r_future: &'a [f64],
     /// Measured (calibrated) force, N.
     pub f: f64,
     /// The roll commanded last cycle, rad.
@@ -191,8 +195,17 @@ impl ForceLaw {
         }
     }
 
+    /// How many future reference values the law can use ([`ForceInput::r_future`]); 0 for the baselines and
+    /// for SA-KLQR without a preview.
+    pub fn preview_horizon(&self) -> usize {
+        match self {
+            ForceLaw::SaKlqr(l) => l.ctrl.preview_horizon(),
+            _ => 0,
+        }
+    }
+
     /// One cycle. Never allocates. A non-finite input is a fault, and no command is produced.
-    pub fn step(&mut self, inp: &ForceInput) -> Result<ForceOutput, Fault> {
+    pub fn step(&mut self, inp: &ForceInput<'_>) -> Result<ForceOutput, Fault> {
         if !(inp.r.is_finite() && inp.f.is_finite() && inp.theta.is_finite()) {
             return Err(Fault::Controller);
         }
@@ -202,12 +215,19 @@ impl ForceLaw {
                 lift_in_box(&l.lifting, l.state.x(), (&l.x_lo, &l.x_hi), &mut l.x_clamped, &mut l.z);
                 l.schedule = [inp.f, inp.theta];
                 let y = [inp.f];
-                // Reference preview from the model's closed loop (swab_common::control::lqr, "Reference
+                // With the constrained preview the law sees the future reference itself; without it, the
+                // derivative preview from the model's closed loop (swab_common::control::lqr, "Reference
                 // preview"): r + a1 r' + a2 r'' cancels the nominal loop's low-frequency lag to second order.
-                let (a1, a2) = l.ctrl.preview(0);
-                let r = [inp.r + a1 * l.dt * inp.r_dot + a2 * l.dt * l.dt * inp.r_ddot];
+                let r = if l.ctrl.preview_horizon() > 0 {
+                    [inp.r]
+                } else {
+                    let (a1, a2) = l.ctrl.preview(0);
+                    [inp.r + a1 * l.dt * inp.r_dot + a2 * l.dt * l.dt * inp.r_ddot]
+                };
                 let obs = Obs { z: &l.z, y: &y, r: &r, schedule: &l.schedule, orientation: inp.orientation };
-                l.ctrl.step(&obs, &mut l.cmd).map_err(|_: control::Fault| Fault::Controller)?;
+                l.ctrl
+                    .step_with_preview(&obs, inp.r_future, &mut l.cmd)
+                    .map_err(|_: control::Fault| Fault::Controller)?;
                 let u = l.cmd.u[0];
                 let (a_row, b_row) = &l.predict_rows[l.cmd.region];
                 let predicted = a_row.iter().zip(&l.z).map(|(a, z)| a * z).sum::<f64>() + b_row[0] * u;

@@ -285,6 +285,8 @@ pub struct SwabTask {
     pad_forces: [[f64; PAD_CELLS]; PAD_CELLS],
     coverage: Option<CoverageGrid>,
     force_scale: f64,
+    /// The reference over the force law's preview horizon, refilled each cycle (allocated once).
+    r_future: Vec<f64>,
     trace: Vec<TraceRow>,
     // Metric sums over phase 2.
     n_track: u64,
@@ -320,10 +322,12 @@ impl SwabTask {
         safety_cfg: SafetyConfig,
         period: Nanos,
     ) -> Self {
+        let r_future = vec![0.0; law.preview_horizon()];
         Self {
             cfg,
             motion,
             law,
+            r_future,
             calib,
             // Without the cell's own fit: one gain for every cell (the centroid is invariant to it).
             pad_cal: PadCalibration::uniform(0.01, 0.0).expect("a finite, positive gain and a zero offset"),
@@ -415,6 +419,18 @@ impl SwabTask {
             Motion::Zigzag(_) => (self.cfg.target_force_n, 0.0, 0.0),
             Motion::Hold { reference, .. } => reference.eval(t),
         }
+    }
+
+    /// The alignment reference at `elapsed` s into the phase and its rate: a smooth (cosine) ramp from the
+    /// contact force to the target over `align_ramp_s`, then the target.
+    fn align_reference(&self, elapsed: f64) -> (f64, f64) {
+        use std::f64::consts::PI;
+        let (from, to) = (self.contact_f, self.align_target());
+        let ramp = (elapsed / self.cfg.align_ramp_s).min(1.0);
+        let w = 0.5 - 0.5 * (PI * ramp).cos();
+        let r_dot =
+            if ramp < 1.0 { (to - from) * 0.5 * PI * (PI * ramp).sin() / self.cfg.align_ramp_s } else { 0.0 };
+        (from + (to - from) * w, r_dot)
     }
 
     fn align_target(&self) -> f64 {
@@ -716,18 +732,10 @@ impl SwabTask {
             Phase::Align => {
                 let target = self.align_target();
                 let ramp = (elapsed / self.cfg.align_ramp_s).min(1.0);
-                // Smooth (cosine) ramp of the reference from the contact force to the target.
-                let w = 0.5 - 0.5 * (std::f64::consts::PI * ramp).cos();
-                let r = self.contact_f + (target - self.contact_f) * w;
-                let r_dot = if ramp < 1.0 {
-                    (target - self.contact_f)
-                        * 0.5
-                        * std::f64::consts::PI
-                        * (std::f64::consts::PI * ramp).sin()
-                        / self.cfg.align_ramp_s
-                } else {
-                    0.0
-                };
+                let (r, r_dot) = self.align_reference(elapsed);
+                for j in 0..self.r_future.len() {
+                    self.r_future[j] = self.align_reference(elapsed + (j + 1) as f64 * dt).0;
+                }
                 let out = self.force_step(&m, r, r_dot, 0.0)?;
                 let pose = self.tcp_for(self.start_xy, out.theta);
                 self.theta = out.theta;
@@ -811,6 +819,12 @@ impl SwabTask {
                     }
                 }
                 let (r, r_dot, r_ddot) = self.reference(t_motion);
+                // The reference ahead, on the plan's clock as it runs this cycle (slowed while smoothing).
+                let rate = 1.0 - self.cfg.smoothing_slowdown * smoothing.clamp(0.0, 1.0);
+                for j in 0..self.r_future.len() {
+                    let t = t_motion + (j + 1) as f64 * dt * rate;
+                    self.r_future[j] = self.reference(t).0 * self.force_scale;
+                }
                 let e = m.force_n - r;
                 self.n_track += 1;
                 self.sum_e2 += e * e;
@@ -884,8 +898,16 @@ impl SwabTask {
         r_ddot: f64,
     ) -> Result<super::force::ForceOutput, Fault> {
         let orientation = ToolGeometry::orientation(self.theta);
-        let out =
-            self.law.step(&ForceInput { r, r_dot, r_ddot, f: m.force_n, theta: self.theta, orientation })?;
+        let inp = ForceInput {
+            r,
+            r_dot,
+            r_ddot,
+            r_future: &self.r_future,
+            f: m.force_n,
+            theta: self.theta,
+            orientation,
+        };
+        let out = self.law.step(&inp)?;
         let safety = self.safety.as_mut().expect("started");
         safety.note_saturation(out.saturated)?;
         Ok(out)

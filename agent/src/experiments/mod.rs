@@ -12,7 +12,7 @@ pub mod tracking;
 pub mod wet;
 
 use crate::cell::force::ForceLaw;
-use crate::cell::rt::{run_to_completion, RtStats};
+use crate::cell::rt::{run_to_completion, Cycle, CycleTask, RtStats};
 use crate::cell::safety::SafetyConfig;
 use crate::cell::swab::{Motion, SwabConfig, SwabOutcome, SwabTask};
 use crate::hal::secs_to_nanos;
@@ -62,14 +62,52 @@ pub fn run_swab(
     cfg: SwabConfig,
     motion: Motion,
 ) -> Result<(SwabOutcome, SimCounters), ExperimentError> {
+    run_swab_observed(sim, ident, law, cfg, motion).map(|(out, counters, _)| (out, counters))
+}
+
+/// [`run_swab`] that also returns the simulator's ground truth of every cycle: (time since the swab
+/// started, s, true contact force on the surface, N), read at the instant the cycle measured. The cell loop
+/// sees only the FSR; this is what the surface felt, noise and calibration error aside.
+pub fn run_swab_observed(
+    sim: &SimConfig,
+    ident: &Identified,
+    law: ForceLaw,
+    cfg: SwabConfig,
+    motion: Motion,
+) -> Result<(SwabOutcome, SimCounters, Truth), ExperimentError> {
     let mut cell = SimCell::new(sim.clone())?;
     let period = secs_to_nanos(sim.control_period_s);
     let geometry = *cell.geometry();
-    let mut task =
+    let task =
         SwabTask::new(cfg, motion, law, ident.calibration.clone(), geometry, SafetyConfig::default(), period)
             .with_pad_origin(sim.site.pad_origin_m);
-    let out = run_to_completion(&mut cell, &mut task, period, &AtomicBool::new(false), &RtStats::default());
-    Ok((out, cell.counters()))
+    let mut observed = WithTruth { task, t0: 0, truth: Vec::new() };
+    let out =
+        run_to_completion(&mut cell, &mut observed, period, &AtomicBool::new(false), &RtStats::default());
+    Ok((out, cell.counters(), observed.truth))
+}
+
+/// Ground truth per cycle: (time since the swab started, s; true contact force, N).
+pub type Truth = Vec<(f64, f64)>;
+
+/// A swab task with the simulator's true contact force logged after each cycle (before time advances).
+struct WithTruth {
+    task: SwabTask,
+    t0: crate::hal::Nanos,
+    truth: Truth,
+}
+
+impl CycleTask<SimCell> for WithTruth {
+    type Outcome = SwabOutcome;
+    fn start(&mut self, hw: &mut SimCell, now: crate::hal::Nanos) {
+        self.t0 = now;
+        self.task.start(hw, now);
+    }
+    fn cycle(&mut self, hw: &mut SimCell, now: crate::hal::Nanos, abort: bool) -> Cycle<SwabOutcome> {
+        let c = self.task.cycle(hw, now, abort);
+        self.truth.push((crate::hal::nanos_to_secs(now.saturating_sub(self.t0)), hw.truth().contact_force_n));
+        c
+    }
 }
 
 /// The full-site zigzag of the experiments: strokes along the site's y axis, across the handle, one pass.

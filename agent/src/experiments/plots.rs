@@ -2,7 +2,7 @@
 
 use super::centroid::CentroidStudy;
 use super::observables::ObservableRow;
-use super::tracking::{TrackingTrace, CONTROLLERS};
+use super::tracking::{TrackingTrace, TRACKED};
 use super::ExperimentError;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
@@ -66,7 +66,7 @@ pub fn tracking_plots(traces: &[TrackingTrace], dir: &Path) -> Result<Vec<PathBu
                 .label("reference")
                 .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK));
         }
-        for (controller, colour) in CONTROLLERS.iter().zip([RED, BLUE, GREEN]) {
+        for (controller, colour) in TRACKED.iter().zip([RED, BLUE, GREEN, MAGENTA]) {
             if let Some(t) = mine.iter().find(|t| t.controller == *controller) {
                 chart
                     .draw_series(LineSeries::new(t.samples.iter().map(|s| (s.0, s.1)), colour))

@@ -1,7 +1,7 @@
 //! Experiment 2, force tracking: SA-KLQR against PID and SMC on sine and triangle references, and the
 //! fair fine-tuning of the baselines (one gain scale per controller on a separate tuning reference).
 
-use super::{run_swab, ExperimentError};
+use super::{run_swab, run_swab_observed, ExperimentError};
 use crate::cell::force::ForceLaw;
 use crate::cell::swab::{ForceReference, Motion, Phase, SwabConfig};
 use crate::identify::{baseline_laws, design_models, saklqr_law, Identified, IdentifyConfig};
@@ -17,6 +17,10 @@ pub struct TrackingRow {
     pub max_ae_n: f64,
     pub rmse_n: f64,
     pub mae_n: f64,
+    /// RMSE of the simulator's true contact force against the reference (N): what the surface felt. The
+    /// columns above are the FSR reading's, as on a robot (and in the paper); a loop that chases the sensor's
+    /// noise lowers those and raises this one.
+    pub true_rmse_n: f64,
     pub complete: bool,
     pub fault: Option<String>,
 }
@@ -26,14 +30,29 @@ pub struct TrackingRow {
 pub const TRACKING_F0_N: f64 = 2.0;
 pub const TRACKING_AMP_N: f64 = 10.0;
 
-/// The controllers compared, by their metrics names.
+/// The controllers compared, by their metrics names (the paper's three).
 pub const CONTROLLERS: [&str; 3] = ["sa-klqr", "pid", "smc"];
+
+/// SA-KLQR with the constrained reference preview (`swab_common::control::preview`) switched on, same models
+/// and tuned weights: tracked beside the paper's three so every run shows what the preview does (it is not
+/// the default law; README, "The paper's experiments").
+pub const PREVIEW_CONTROLLER: &str = "sa-klqr-preview";
+/// Its horizon, control periods (30 ms): longer horizons were worse on every case measured (30 steps: 2 Hz
+/// sine 0.79 N against 0.48 N at 15, seed 1), the linear regional model's prediction being what limits it.
+pub const PREVIEW_HORIZON: usize = 15;
+/// Every controller the force-tracking table holds: the paper's three, then the preview variant.
+pub const TRACKED: [&str; 4] = ["sa-klqr", "pid", "smc", PREVIEW_CONTROLLER];
 
 /// The force law of a controller name.
 pub fn law(ident: &Identified, controller: &str) -> Result<ForceLaw, ExperimentError> {
     let (pid, smc) = baseline_laws(&ident.pid, &ident.smc)?;
     match controller {
         "sa-klqr" => Ok(saklqr_law(&ident.models)?),
+        PREVIEW_CONTROLLER => {
+            let mut models = ident.models.clone();
+            models.settings.preview_horizon = PREVIEW_HORIZON;
+            Ok(saklqr_law(&models)?)
+        }
         "pid" => Ok(pid),
         "smc" => Ok(smc),
         other => Err(ExperimentError::InvalidParameter {
@@ -100,16 +119,20 @@ pub struct TrackingTrace {
     /// Commanded roll (rad) and SA-KLQR region per sample (region 0 for the baselines).
     pub roll_rad: Vec<f64>,
     pub region: Vec<usize>,
+    /// The simulator's true contact force per sample, N (NaN where no truth was logged).
+    pub true_force_n: Vec<f64>,
 }
 
 /// The traces as CSV (controller, reference, frequency, t, measured, reference, roll, region), for analysis
 /// outside the suite.
 pub fn traces_csv(traces: &[TrackingTrace]) -> String {
-    let mut out = String::from("controller,reference,frequency_hz,t_s,force_n,reference_n,roll_rad,region\n");
+    let mut out = String::from(
+        "controller,reference,frequency_hz,t_s,force_n,reference_n,roll_rad,region,true_force_n\n",
+    );
     for tr in traces {
         for (i, s) in tr.samples.iter().enumerate() {
             out.push_str(&format!(
-                "{},{},{},{:.4},{:.5},{:.5},{:.6},{}\n",
+                "{},{},{},{:.4},{:.5},{:.5},{:.6},{},{:.5}\n",
                 tr.controller,
                 tr.case.shape.name(),
                 tr.case.hz,
@@ -117,7 +140,8 @@ pub fn traces_csv(traces: &[TrackingTrace]) -> String {
                 s.1,
                 s.2,
                 tr.roll_rad.get(i).copied().unwrap_or(f64::NAN),
-                tr.region.get(i).copied().unwrap_or(0)
+                tr.region.get(i).copied().unwrap_or(0),
+                tr.true_force_n.get(i).copied().unwrap_or(f64::NAN)
             ));
         }
     }
@@ -134,18 +158,29 @@ pub fn force_tracking(
     let mut rows = Vec::new();
     let mut traces = Vec::new();
     for case in cases {
-        for controller in CONTROLLERS {
+        for controller in TRACKED {
             let motion = Motion::Hold { duration_s: 2.0 / case.hz, reference: case.reference() };
             let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
-            let (out, _) = run_swab(sim, ident, law(ident, controller)?, cfg, motion)?;
+            let (out, _, truth) = run_swab_observed(sim, ident, law(ident, controller)?, cfg, motion)?;
             let track: Vec<_> = out.trace.iter().filter(|r| r.phase == Phase::Track).collect();
             let t0 = track.first().map_or(0.0, |r| r.t_s);
+            let true_force_n: Vec<f64> = track.iter().map(|r| truth_at(&truth, r.t_s)).collect();
+            let true_rmse_n = {
+                let e2: Vec<f64> = track
+                    .iter()
+                    .zip(&true_force_n)
+                    .filter(|(_, f)| f.is_finite())
+                    .map(|(r, f)| (f - r.force_ref_n).powi(2))
+                    .collect();
+                (e2.iter().sum::<f64>() / e2.len().max(1) as f64).sqrt()
+            };
             traces.push(TrackingTrace {
                 controller: controller.into(),
                 case: *case,
                 samples: track.iter().map(|r| (r.t_s - t0, r.force_n, r.force_ref_n)).collect(),
                 roll_rad: track.iter().map(|r| r.roll_rad).collect(),
                 region: track.iter().map(|r| r.region).collect(),
+                true_force_n,
             });
             rows.push(TrackingRow {
                 controller: controller.into(),
@@ -154,12 +189,22 @@ pub fn force_tracking(
                 max_ae_n: out.metrics.force_max_ae_n,
                 rmse_n: out.metrics.force_rmse_n,
                 mae_n: out.metrics.force_mae_n,
+                true_rmse_n,
                 complete: out.complete(),
                 fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
             });
         }
     }
     Ok((rows, traces))
+}
+
+/// The ground-truth sample logged at `t_s` (the same cycle's time, to within a microsecond), NaN if none.
+fn truth_at(truth: &[(f64, f64)], t_s: f64) -> f64 {
+    let i = truth.partition_point(|(t, _)| *t < t_s - 1e-6);
+    match truth.get(i) {
+        Some((t, f)) if (t - t_s).abs() <= 1e-6 => *f,
+        _ => f64::NAN,
+    }
 }
 
 /// One candidate of the baseline fine-tuning.

@@ -22,7 +22,7 @@
 //! is the curvature term, which a2 cancels. Computed from the model, never fitted to a tracking run.
 
 use super::dare::{solve_dare, validate_pd, validate_psd, DareOptions, DareSolution};
-use super::{check_finite, check_shape, ControlError};
+use super::{check_model, ControlError};
 use faer::{Mat, MatRef};
 
 /// LQR weights: Q on the lifted state (n x n, symmetric PSD), Q_I on the force-error integral (p x p,
@@ -144,15 +144,7 @@ pub fn design_tracking_lqr(
     weights: &TrackingWeights,
     opts: &DareOptions,
 ) -> Result<LqrGains, ControlError> {
-    let n = a.nrows();
-    let m = b.ncols();
-    let p = c.nrows();
-    check_shape("A", a, n, n)?;
-    check_shape("B", b, n, m)?;
-    check_shape("C", c, p, n)?;
-    check_finite("A", a)?;
-    check_finite("B", b)?;
-    check_finite("C", c)?;
+    let (n, m, p) = check_model(a, b, c)?;
     for (name, v, len) in [("z0", z0, n), ("u0", u0, m)] {
         if v.len() != len {
             return Err(ControlError::Dimension {

@@ -23,6 +23,7 @@
 pub mod dare;
 pub mod lqr;
 pub mod pid;
+pub mod preview;
 pub mod saklqr;
 pub mod smc;
 
@@ -32,6 +33,7 @@ pub use pid::{
     relay_ultimate_gain, ziegler_nichols, Pid, PidConfig, PidGains, ScalarCmd, ScalarObs, UltimateGain,
     ZnRule,
 };
+pub use preview::{design_preview, BoxQp, PreviewDesign, QpOutcome, MAX_PREVIEW_HORIZON};
 pub use saklqr::{Cmd, Obs, RegionSpec, SaKlqr, SaKlqrBuilder, SaKlqrConfig};
 pub use smc::{Smc, SmcConfig, SmcObs};
 
@@ -125,6 +127,22 @@ pub(crate) fn check_shape(
         });
     }
     Ok(())
+}
+
+/// Checks a model (A n x n, B n x m, C p x n): shapes agree and every entry is finite; returns (n, m, p).
+pub(crate) fn check_model(
+    a: faer::MatRef<'_, f64>,
+    b: faer::MatRef<'_, f64>,
+    c: faer::MatRef<'_, f64>,
+) -> Result<(usize, usize, usize), ControlError> {
+    let (n, m, p) = (a.nrows(), b.ncols(), c.nrows());
+    check_shape("A", a, n, n)?;
+    check_shape("B", b, n, m)?;
+    check_shape("C", c, p, n)?;
+    check_finite("A", a)?;
+    check_finite("B", b)?;
+    check_finite("C", c)?;
+    Ok((n, m, p))
 }
 
 /// Checks a slice of a run-time observation: length, then finiteness.

@@ -26,6 +26,7 @@
 //!   selected region's gains are taken as they are.
 
 use super::lqr::{design_tracking_lqr, LqrGains, TrackingWeights};
+use super::preview::{BoxQp, PreviewDesign, QpOutcome};
 use super::{check_obs, ControlError, DareOptions, Fault};
 use faer::Mat;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
@@ -187,6 +188,33 @@ pub struct SaKlqr {
     steps_since_switch: u32,
     started: bool,
     gains: Vec<LqrGains>,
+    preview_qp: Option<Box<PreviewQp>>,
+}
+
+/// The constrained preview ([`super::preview`]): every region's condensed QP, the blend in force, and the
+/// solver's workspace, all allocated when the preview is set.
+#[derive(Debug, Clone)]
+struct PreviewQp {
+    horizon: usize,
+    nv: usize,
+    nr: usize,
+    h: Vec<f64>,
+    f_z: Vec<f64>,
+    f_xi: Vec<f64>,
+    f_r: Vec<f64>,
+    g0: Vec<f64>,
+    cur_h: Vec<f64>,
+    cur_f_z: Vec<f64>,
+    cur_f_xi: Vec<f64>,
+    cur_f_r: Vec<f64>,
+    cur_g0: Vec<f64>,
+    g: Vec<f64>,
+    r_full: Vec<f64>,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    v: Vec<f64>,
+    qp: BoxQp,
+    last: QpOutcome,
 }
 
 fn param(name: &'static str, value: f64, reason: &'static str) -> ControlError {
@@ -285,6 +313,7 @@ impl SaKlqr {
             steps_since_switch: 0,
             started: false,
             gains: gains.to_vec(),
+            preview_qp: None,
             config,
         };
         for (g, c) in gains.iter().zip(centres) {
@@ -306,6 +335,87 @@ impl SaKlqr {
         Ok(out)
     }
 
+    /// Turns on the constrained reference preview ([`super::preview`]): one design per region, in region
+    /// order, all of the controller's dimensions and one horizon; `max_iter` caps the active-set iterations
+    /// per step. From then on [`SaKlqr::step_with_preview`] minimises each region's LQR cost over the horizon
+    /// under the input bounds instead of applying the static law (the reference derivative preview
+    /// [`SaKlqr::preview`] is then for callers that do not pass the future reference).
+    pub fn set_preview(&mut self, designs: &[PreviewDesign], max_iter: usize) -> Result<(), ControlError> {
+        if designs.len() != self.regions {
+            return Err(ControlError::RegionShape {
+                index: designs.len().min(self.regions),
+                what: "preview designs (one per region)",
+                got: designs.len(),
+                expected: self.regions,
+            });
+        }
+        let horizon = designs[0].horizon;
+        let (nv, nr) = (horizon * self.m, (horizon + 1) * self.p);
+        let mut q = PreviewQp {
+            horizon,
+            nv,
+            nr,
+            h: Vec::with_capacity(self.regions * nv * nv),
+            f_z: Vec::with_capacity(self.regions * nv * self.n),
+            f_xi: Vec::with_capacity(self.regions * nv * self.p),
+            f_r: Vec::with_capacity(self.regions * nv * nr),
+            g0: Vec::with_capacity(self.regions * nv),
+            cur_h: vec![0.0; nv * nv],
+            cur_f_z: vec![0.0; nv * self.n],
+            cur_f_xi: vec![0.0; nv * self.p],
+            cur_f_r: vec![0.0; nv * nr],
+            cur_g0: vec![0.0; nv],
+            g: vec![0.0; nv],
+            r_full: vec![0.0; nr],
+            lo: vec![0.0; nv],
+            hi: vec![0.0; nv],
+            v: vec![0.0; nv],
+            qp: BoxQp::new(nv, max_iter),
+            last: QpOutcome::default(),
+        };
+        for (index, d) in designs.iter().enumerate() {
+            let shape = |what, got: usize, expected: usize| {
+                if got != expected {
+                    Err(ControlError::RegionShape { index, what, got, expected })
+                } else {
+                    Ok(())
+                }
+            };
+            shape("preview horizon", d.horizon, horizon)?;
+            shape("preview lifted state (n)", d.n, self.n)?;
+            shape("preview inputs (m)", d.m, self.m)?;
+            shape("preview outputs (p)", d.p, self.p)?;
+            shape("preview H", d.h.len(), nv * nv)?;
+            shape("preview F_z", d.f_z.len(), nv * self.n)?;
+            shape("preview F_xi", d.f_xi.len(), nv * self.p)?;
+            shape("preview F_r", d.f_r.len(), nv * nr)?;
+            shape("preview g0", d.g0.len(), nv)?;
+            for v in [&d.h, &d.f_z, &d.f_xi, &d.f_r, &d.g0] {
+                if let Some(&x) = v.iter().find(|x| !x.is_finite()) {
+                    return Err(param("preview design", x, "every entry must be finite"));
+                }
+            }
+            q.h.extend_from_slice(&d.h);
+            q.f_z.extend_from_slice(&d.f_z);
+            q.f_xi.extend_from_slice(&d.f_xi);
+            q.f_r.extend_from_slice(&d.f_r);
+            q.g0.extend_from_slice(&d.g0);
+        }
+        q.v.iter_mut().enumerate().for_each(|(k, v)| *v = self.u_last[k % self.m]);
+        self.preview_qp = Some(Box::new(q));
+        Ok(())
+    }
+
+    /// The preview horizon in steps (0: no constrained preview).
+    pub fn preview_horizon(&self) -> usize {
+        self.preview_qp.as_ref().map_or(0, |q| q.horizon)
+    }
+
+    /// How the last step's preview QP ended (None without a preview).
+    pub fn last_qp(&self) -> Option<QpOutcome> {
+        self.preview_qp.as_ref().map(|q| q.last)
+    }
+
     /// A command buffer of the right size (allocate once, before the loop).
     pub fn new_cmd(&self) -> Cmd {
         Cmd {
@@ -323,6 +433,10 @@ impl SaKlqr {
         check_obs("u_last", u_last, self.m)?;
         self.u_last.copy_from_slice(u_last);
         self.xi.iter_mut().for_each(|v| *v = 0.0);
+        if let Some(q) = self.preview_qp.as_mut() {
+            let m = self.m;
+            q.v.iter_mut().enumerate().for_each(|(k, v)| *v = u_last[k % m]);
+        }
         self.started = false;
         self.steps_since_switch = 0;
         Ok(())
@@ -359,13 +473,26 @@ impl SaKlqr {
     }
 
     /// One control step (Algorithm 1, steps 4-6). Never allocates; rejects non-finite or mis-sized
-    /// observations with a [`Fault`] and then leaves `cmd` and the controller state untouched.
+    /// observations with a [`Fault`] and then leaves `cmd` and the controller state untouched. With a
+    /// preview set, the future reference is taken as held at `obs.r` ([`SaKlqr::step_with_preview`]).
     pub fn step(&mut self, obs: &Obs<'_>, cmd: &mut Cmd) -> Result<(), Fault> {
+        self.step_with_preview(obs, &[], cmd)
+    }
+
+    /// [`SaKlqr::step`] with the future reference r_{k+1}, r_{k+2}, ... (p values per step, oldest first) for
+    /// the constrained preview. Beyond what `r_future` gives (it may be empty or shorter than the horizon)
+    /// the reference is held at its last value; entries past the horizon are ignored. Without a preview set
+    /// `r_future` is only checked.
+    pub fn step_with_preview(&mut self, obs: &Obs<'_>, r_future: &[f64], cmd: &mut Cmd) -> Result<(), Fault> {
         let (n, m, p, s) = (self.n, self.m, self.p, self.s);
         check_obs("z", obs.z, n)?;
         check_obs("y", obs.y, p)?;
         check_obs("r", obs.r, p)?;
         check_obs("schedule", obs.schedule, s)?;
+        if r_future.len() % p != 0 {
+            return Err(Fault::Dimension { field: "r_future", got: r_future.len(), expected: p });
+        }
+        check_obs("r_future", r_future, r_future.len())?;
         if cmd.u.len() != m {
             return Err(Fault::Dimension { field: "cmd.u", got: cmd.u.len(), expected: m });
         }
@@ -422,6 +549,56 @@ impl SaKlqr {
         blend(&mut self.cur_k_i, &self.k_i[best * m * p..(best + 1) * m * p]);
         blend(&mut self.cur_bias, &self.bias[best * m..(best + 1) * m]);
         blend(&mut self.cur_preview, &self.preview[best * 2 * p..(best + 1) * 2 * p]);
+        if let Some(q) = self.preview_qp.as_deref_mut() {
+            let (nv, nr) = (q.nv, q.nr);
+            blend(&mut q.cur_h, &q.h[best * nv * nv..(best + 1) * nv * nv]);
+            blend(&mut q.cur_f_z, &q.f_z[best * nv * n..(best + 1) * nv * n]);
+            blend(&mut q.cur_f_xi, &q.f_xi[best * nv * p..(best + 1) * nv * p]);
+            blend(&mut q.cur_f_r, &q.f_r[best * nv * nr..(best + 1) * nv * nr]);
+            blend(&mut q.cur_g0, &q.g0[best * nv..(best + 1) * nv]);
+            // The reference over the horizon: r_0 = r, then r_future, held at its last value.
+            q.r_full[..p].copy_from_slice(obs.r);
+            for j in 1..=q.horizon {
+                let (dst, src) = (j * p, (j - 1) * p);
+                if src + p <= r_future.len() {
+                    q.r_full[dst..dst + p].copy_from_slice(&r_future[src..src + p]);
+                } else {
+                    q.r_full.copy_within(dst - p..dst, dst);
+                }
+            }
+            for row in 0..nv {
+                let mut acc = q.cur_g0[row];
+                let fz = &q.cur_f_z[row * n..(row + 1) * n];
+                for j in 0..n {
+                    acc += fz[j] * obs.z[j];
+                }
+                for j in 0..p {
+                    acc += q.cur_f_xi[row * p + j] * self.xi[j];
+                }
+                let fr = &q.cur_f_r[row * nr..(row + 1) * nr];
+                for j in 0..nr {
+                    acc += fr[j] * q.r_full[j];
+                }
+                q.g[row] = acc;
+            }
+            // Bounds: saturation on every move; the rate window around the applied input on the first.
+            for row in 0..nv {
+                let i = row % m;
+                let (mut lo, mut hi) = (self.config.u_min[i], self.config.u_max[i]);
+                if row < m {
+                    let du = self.config.du_max[i];
+                    let (rl, rh) = (lo.max(self.u_last[i] - du), hi.min(self.u_last[i] + du));
+                    if rl <= rh {
+                        (lo, hi) = (rl, rh);
+                    }
+                }
+                q.lo[row] = lo;
+                q.hi[row] = hi;
+            }
+            // Warm start: last cycle's plan shifted by one step.
+            q.v.copy_within(m..nv, 0);
+            q.last = q.qp.solve(&q.cur_h, &q.g, &q.lo, &q.hi, &mut q.v);
+        }
 
         // Eq. u_k, then rate limit and saturation.
         let mut saturated = false;
@@ -443,11 +620,30 @@ impl SaKlqr {
             let hi = self.config.u_max[i].min(self.u_last[i] + du);
             // The rate window may lie outside [u_min, u_max] after a reset; saturation wins.
             let (lo, hi) = if lo <= hi { (lo, hi) } else { (self.config.u_min[i], self.config.u_max[i]) };
-            let u = acc.clamp(lo, hi);
-            if u != acc {
+            let u = match self.preview_qp.as_deref() {
+                // The preview's first move, already within the same window.
+                Some(q) => q.v[i].clamp(lo, hi),
+                None => acc.clamp(lo, hi),
+            };
+            // Which limit the input sits at (+1 upper, -1 lower): by the clamp for the static law, by the
+            // bound itself for the preview (whose optimum may rest on a bound the static law would not reach).
+            let at = match self.preview_qp.as_deref() {
+                Some(_) => {
+                    let tol = 1e-9 * (hi - lo).abs().min(1.0);
+                    if u >= hi - tol {
+                        1.0
+                    } else if u <= lo + tol {
+                        -1.0
+                    } else {
+                        0.0
+                    }
+                }
+                None => (acc - u).signum() * (u != acc) as u8 as f64,
+            };
+            if at != 0.0 {
                 saturated = true;
                 // Conditional integration: freeze if integrating would push further into the limit.
-                if (acc - u) * wind > 0.0 {
+                if at * wind > 0.0 {
                     frozen = true;
                 }
             }
