@@ -11,6 +11,8 @@
 //! - [`pid`]: the PID baseline (filtered derivative, back-calculation anti-windup) and Ziegler–Nichols tuning
 //!   from a relay experiment.
 //! - [`smc`]: the paper's sliding-mode baseline with a boundary layer.
+//! - [`preview`]: the optional constrained reference preview of SA-KLQR — the region's LQR cost over a horizon
+//!   that sees the future reference, under the input bounds (a box QP per step, solved allocation-free).
 //!
 //! Synthesis (offline) fails with a [`ControlError`]; a run-time `step` fails with a small `Copy` [`Fault`] and
 //! then writes no command.
