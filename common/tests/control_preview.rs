@@ -181,6 +181,10 @@ fn malformed_preview_input_is_refused() {
     let mut nan = reg.design.clone();
     nan.f_r[3] = f64::NAN;
     assert!(other.set_preview(&[nan], 10).is_err(), "a NaN in the design");
+    let mut empty = reg.design.clone();
+    (empty.horizon, empty.h, empty.f_z, empty.f_xi, empty.f_r, empty.g0) =
+        (0, vec![], vec![], vec![], vec![], vec![]);
+    assert!(other.set_preview(&[empty], 10).is_err(), "a hand-built design of horizon 0");
     assert_eq!(other.preview_horizon(), 0);
     let w = weights(n, &model(n, 3).2);
     let (a, b, c) = model(n, 3);

@@ -350,6 +350,9 @@ impl SaKlqr {
             });
         }
         let horizon = designs[0].horizon;
+        if horizon == 0 || horizon > super::preview::MAX_PREVIEW_HORIZON {
+            return Err(param("preview horizon", horizon as f64, "must be between 1 and 400 steps"));
+        }
         let (nv, nr) = (horizon * self.m, (horizon + 1) * self.p);
         let mut q = PreviewQp {
             horizon,
