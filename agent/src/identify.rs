@@ -418,6 +418,14 @@ pub fn cell_lifting(all_x: &[f64], cfg: &IdentifyConfig) -> Result<LiftingSpec, 
 
 /// Full identification on the simulated cell.
 pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, IdentifyError> {
+    // Refused before the runs, not after them (the model set's own check would say the same at the end).
+    if cfg.preview_horizon > swab_common::control::MAX_PREVIEW_HORIZON {
+        return Err(IdentifyError::Config(format!(
+            "preview_horizon {} exceeds the largest supported, {} control periods",
+            cfg.preview_horizon,
+            swab_common::control::MAX_PREVIEW_HORIZON
+        )));
+    }
     let (calibration, table) = embedded_calibration(sim)?;
     let total = (cfg.wetness.len() * (cfg.forces_n.len() + cfg.sweep_runs)) as u64 + 2;
     let progress = swab_common::settings::Progress::new(total, "identify");
@@ -694,4 +702,21 @@ pub fn baseline_laws(pid: &PidConfig, smc: &SmcConfig) -> Result<(ForceLaw, Forc
         ForceLaw::Pid { pid: Pid::new(*pid)?, theta0: 0.0 },
         ForceLaw::Smc { smc: Smc::new(*smc)?, cfg: *smc, theta0: 0.0 },
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // An oversized preview horizon is refused by name before any run is spent on it: the up-front check's
+    // Config error, not the model set's check after identification (which would be IdentifyError::ModelSet).
+    #[test]
+    fn an_oversized_preview_horizon_is_refused_up_front() {
+        let cfg = IdentifyConfig {
+            preview_horizon: swab_common::control::MAX_PREVIEW_HORIZON + 1,
+            ..IdentifyConfig::default()
+        };
+        let err = identify(&SimConfig::default(), &cfg).err().expect("refused");
+        assert!(matches!(&err, IdentifyError::Config(m) if m.contains("preview_horizon")), "{err}");
+    }
 }

@@ -131,8 +131,14 @@ fn mat(region: usize, what: &'static str, m: &DMat) -> Result<Mat<f64>, ModelSet
 
 impl CellModelSet {
     /// Checks the set and returns per-region gains designed from the shipped models (so the cell runs gains
-    /// it verified, not gains it was told about).
+    /// it verified, not gains it was told about). With a preview horizon, every region's preview QP must
+    /// design too.
     pub fn validate(&self) -> Result<(Lifting, Vec<LqrGains>), ModelSetError> {
+        self.validate_designs().map(|(lifting, gains, _)| (lifting, gains))
+    }
+
+    /// [`CellModelSet::validate`], keeping the preview designs (empty without a preview horizon).
+    fn validate_designs(&self) -> Result<(Lifting, Vec<LqrGains>, Vec<PreviewDesign>), ModelSetError> {
         if !(self.control_period_s.is_finite() && self.control_period_s > 0.0) {
             return Err(ModelSetError::Period(self.control_period_s));
         }
@@ -229,7 +235,9 @@ impl CellModelSet {
             gains.push(designed);
         }
         self.check_calibration()?;
-        Ok((lifting, gains))
+        let designs =
+            if self.settings.preview_horizon > 0 { self.preview_designs(&gains)? } else { Vec::new() };
+        Ok((lifting, gains, designs))
     }
 
     fn check_calibration(&self) -> Result<(), ModelSetError> {
@@ -267,12 +275,11 @@ impl CellModelSet {
     /// Validates and builds the controller, its lifting and each region's one-step force predictor
     /// (row 0 of A and B: the force is the first identity observable).
     pub fn build(&self) -> Result<(SaKlqr, Lifting, Vec<ForcePredictor>), ModelSetError> {
-        let (lifting, gains) = self.validate()?;
+        let (lifting, gains, designs) = self.validate_designs()?;
         let centres: Vec<&[f64]> = self.regions.iter().map(|r| r.centre.as_slice()).collect();
         let mut ctrl = SaKlqr::from_gains(self.saklqr_config(), &centres, &gains)
             .map_err(|e| ModelSetError::Control(e.to_string()))?;
-        if self.settings.preview_horizon > 0 {
-            let designs = self.preview_designs(&gains)?;
+        if !designs.is_empty() {
             ctrl.set_preview(&designs, PREVIEW_MAX_ITER)
                 .map_err(|e| ModelSetError::Control(e.to_string()))?;
         }

@@ -51,6 +51,10 @@ enum Command {
         /// Simulation config as JSON (defaults when omitted).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Constrained reference preview horizon written into the set, control periods (0, the default:
+        /// the paper's static law; 15 is what the experiments' `sa-klqr-preview` row runs; at most 400).
+        #[arg(long, default_value_t = 0)]
+        preview_horizon: usize,
     },
     /// Probes the configured hardware and prints what it sees: robot and safety mode, sensor rates,
     /// stale and dropped frames, calibration in use. Reads the agent's settings (--config, else
@@ -202,9 +206,11 @@ fn main() -> anyhow::Result<()> {
             let settings = swab_agent::settings::Settings::load(config.as_deref())?;
             print!("{}", settings.check()?);
         }
-        Command::Identify { out, config } => {
+        Command::Identify { out, config, preview_horizon } => {
             let cfg = sim_config(config)?;
-            let id = swab_agent::identify::identify(&cfg, &swab_agent::identify::IdentifyConfig::default())?;
+            let mut icfg = swab_agent::identify::IdentifyConfig::default();
+            icfg.preview_horizon = preview_horizon;
+            let id = swab_agent::identify::identify(&cfg, &icfg)?;
             let json = serde_json::to_string_pretty(&id.models)?;
             std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {} ({} regions, validated)", out.display(), id.models.regions.len());
