@@ -73,6 +73,9 @@ fn reduced_suite_has_sane_numbers() {
     // The true-force RMSE is measured (the simulator's contact force), not copied from the FSR's.
     assert!(k_true_ok(&tracking), "{tracking:?}");
     let k = tracking.iter().find(|r| r.controller == "sa-klqr").expect("sa-klqr row");
+    // At 2 Hz the reference asks for about the arm's whole roll rate: SA-KLQR rides the limit part of the
+    // time, but not all of it (a share of 0 or 100 would mean the measure is broken).
+    assert!(k.rate_limited_pct > 5.0 && k.rate_limited_pct < 99.0, "{k:?}");
     assert!(k.complete, "SA-KLQR must complete the 2 Hz sine: {k:?}");
     // The reference spans 2..12 N: an error as large as the span means the loop did not track at all.
     assert!(k.rmse_n.is_finite() && k.rmse_n < 5.0 && k.max_ae_n >= k.rmse_n && k.rmse_n >= k.mae_n, "{k:?}");

@@ -254,19 +254,21 @@ pub fn tables_md(m: &Metrics) -> String {
         "\n## 2. Force tracking\n\nReference F0 + 10 N (wave + 1) / 2 with F0 = 2 N, two full cycles after alignment to its \
          start value; errors in N over the tracking phase. MaxAE, RMSE and MAE are of the FSR reading (what the cell \
          and the paper measure); the true RMSE is of the simulator's contact force, what the surface felt — a loop \
-         that chases the sensor's noise scores lower on the first and higher on the second. `sa-klqr-preview` is SA-KLQR \
+         that chases the sensor's noise scores lower on the first and higher on the second. \"At roll-rate limit\": \
+         the share of cycles whose commanded roll moved by the envelope's roll-rate limit or more (for the \
+         baselines, more is clamped by the envelope); high at 0.5 Hz means a chattering command. `sa-klqr-preview` is SA-KLQR \
          with the constrained reference preview on (same models and weights, 15-step horizon); it is not the \
          default law, and the targets are checked on `sa-klqr`.\n"
     );
     let _ = writeln!(
         s,
-        "| controller | reference | f (Hz) | MaxAE (N) | RMSE (N) | MAE (N) | true RMSE (N) | complete |\n\
-         |---|---|---|---|---|---|---|---|"
+        "| controller | reference | f (Hz) | MaxAE (N) | RMSE (N) | MAE (N) | true RMSE (N) | at roll-rate limit (%) | \
+         complete |\n|---|---|---|---|---|---|---|---|---|"
     );
     for r in &m.force_tracking {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {}{} |",
+            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.0} | {}{} |",
             r.controller,
             r.reference,
             r.frequency_hz,
@@ -274,6 +276,7 @@ pub fn tables_md(m: &Metrics) -> String {
             r.rmse_n,
             r.mae_n,
             r.true_rmse_n,
+            r.rate_limited_pct,
             yes(r.complete),
             r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
         );

@@ -21,6 +21,10 @@ pub struct TrackingRow {
     /// columns above are the FSR reading's, as on a robot (and in the paper); a loop that chases the sensor's
     /// noise lowers those and raises this one.
     pub true_rmse_n: f64,
+    /// Share of tracking cycles whose commanded roll moved by the safety envelope's roll-rate limit or more
+    /// (%): the law riding its rate limit (SA-KLQR's own increment bound equals it), or asking for more (the
+    /// baselines, which the envelope then clamps). High at 0.5 Hz means the command chatters.
+    pub rate_limited_pct: f64,
     pub complete: bool,
     pub fault: Option<String>,
 }
@@ -182,6 +186,11 @@ pub fn force_tracking(
                 region: track.iter().map(|r| r.region).collect(),
                 true_force_n,
             });
+            let max_step =
+                crate::cell::safety::SafetyConfig::default().max_roll_rate_rad_s * sim.control_period_s;
+            let steps = track.windows(2).map(|w| (w[1].roll_rad - w[0].roll_rad).abs());
+            let limited = steps.clone().filter(|d| *d >= max_step * (1.0 - 1e-6)).count();
+            let rate_limited_pct = 100.0 * limited as f64 / steps.count().max(1) as f64;
             rows.push(TrackingRow {
                 controller: controller.into(),
                 reference: case.shape.name().into(),
@@ -190,6 +199,7 @@ pub fn force_tracking(
                 rmse_n: out.metrics.force_rmse_n,
                 mae_n: out.metrics.force_mae_n,
                 true_rmse_n,
+                rate_limited_pct,
                 complete: out.complete(),
                 fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
             });
