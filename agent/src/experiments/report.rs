@@ -87,7 +87,11 @@ pub struct Metrics {
     /// Held-out force prediction, `observables_horizon` cycles ahead; RMSE and MAE in N.
     pub observables: Vec<ObservableRow>,
     pub observables_horizon: usize,
+    /// The paper's three controllers ("sa-klqr", "pid", "smc").
     pub force_tracking: Vec<TrackingRow>,
+    /// SA-KLQR with the constrained reference preview ("sa-klqr-preview"), kept apart so `force_tracking`
+    /// holds exactly the paper's controllers.
+    pub force_tracking_preview: Vec<TrackingRow>,
     pub tuning: Vec<TuningRow>,
     pub baselines: Baselines,
     pub saklqr_regions: Vec<RegionSummary>,
@@ -130,12 +134,15 @@ impl Metrics {
             saklqr_r: first_region_weight(ident, |r| &r.r),
             saklqr_q_integral: first_region_weight(ident, |r| &r.q_integral),
         };
+        let (force_tracking_preview, force_tracking): (Vec<_>, Vec<_>) =
+            force_tracking.into_iter().partition(|r| r.controller == super::tracking::PREVIEW_CONTROLLER);
         let targets = targets(&observables, &force_tracking, &centroid.regulated);
         let all_targets_pass = targets.iter().all(|t| t.pass);
         Self {
             observables,
             observables_horizon,
             force_tracking,
+            force_tracking_preview,
             tuning,
             baselines,
             saklqr_regions: region_summaries(ident),
@@ -265,7 +272,7 @@ pub fn tables_md(m: &Metrics) -> String {
         "| controller | reference | f (Hz) | MaxAE (N) | RMSE (N) | MAE (N) | true RMSE (N) | at roll-rate limit (%) | \
          complete |\n|---|---|---|---|---|---|---|---|---|"
     );
-    for r in &m.force_tracking {
+    for r in m.force_tracking.iter().chain(&m.force_tracking_preview) {
         let _ = writeln!(
             s,
             "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.0} | {}{} |",
