@@ -136,7 +136,7 @@ impl Default for IdentifyConfig {
             // R = 2000 (was 20): at 20 the loop is "cheap control" against a 3 mrad increment and chatters on the
             // FSR noise — at 0.5 Hz the roll increment sat on its +-3 mrad limit in 55 % of cycles, flipping sign
             // every other cycle (a 250 Hz dither of the wrist). At 2000 that is 15 %, and the 0.5 Hz RMSE is lower
-            // on every seed tried (1, 2, 3, 7: 0.030-0.032 N against 0.033-0.038 N).
+            // on every seed tried (1, 2, 3, 7: 0.030-0.034 N against 0.033-0.038 N).
             r_roll_increment: 2000.0,
             q_lifted: 1e-6,
             max_roll_increment_rad: 0.003,
@@ -419,12 +419,8 @@ pub fn cell_lifting(all_x: &[f64], cfg: &IdentifyConfig) -> Result<LiftingSpec, 
 /// Full identification on the simulated cell.
 pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, IdentifyError> {
     // Refused before the runs, not after them (the model set's own check would say the same at the end).
-    if cfg.preview_horizon > swab_common::control::MAX_PREVIEW_HORIZON {
-        return Err(IdentifyError::Config(format!(
-            "preview_horizon {} exceeds the largest supported, {} control periods",
-            cfg.preview_horizon,
-            swab_common::control::MAX_PREVIEW_HORIZON
-        )));
+    if let Some(problem) = swab_common::models::preview_horizon_problem(cfg.preview_horizon) {
+        return Err(IdentifyError::Config(problem));
     }
     let (calibration, table) = embedded_calibration(sim)?;
     let total = (cfg.wetness.len() * (cfg.forces_n.len() + cfg.sweep_runs)) as u64 + 2;

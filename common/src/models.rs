@@ -84,6 +84,15 @@ pub struct SaKlqrSettings {
     pub preview_horizon: usize,
 }
 
+/// Why a preview horizon cannot be used, if it cannot (0 is the static law; the limit is the QP's size).
+pub fn preview_horizon_problem(horizon: usize) -> Option<String> {
+    (horizon > MAX_PREVIEW_HORIZON).then(|| {
+        format!(
+            "preview_horizon {horizon} exceeds the largest supported, {MAX_PREVIEW_HORIZON} control periods"
+        )
+    })
+}
+
 /// Active-set iterations allowed per preview step: each factors at most an N x N block (N the horizon); a
 /// warm-started step takes a few.
 pub const PREVIEW_MAX_ITER: usize = 40;
@@ -142,11 +151,8 @@ impl CellModelSet {
         if !(self.control_period_s.is_finite() && self.control_period_s > 0.0) {
             return Err(ModelSetError::Period(self.control_period_s));
         }
-        if self.settings.preview_horizon > MAX_PREVIEW_HORIZON {
-            return Err(ModelSetError::Control(format!(
-                "preview_horizon {} exceeds the largest supported, {MAX_PREVIEW_HORIZON} control periods",
-                self.settings.preview_horizon
-            )));
+        if let Some(problem) = preview_horizon_problem(self.settings.preview_horizon) {
+            return Err(ModelSetError::Control(problem));
         }
         if self.regions.is_empty() {
             return Err(ModelSetError::NoRegions);

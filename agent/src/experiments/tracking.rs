@@ -169,15 +169,12 @@ pub fn force_tracking(
             let track: Vec<_> = out.trace.iter().filter(|r| r.phase == Phase::Track).collect();
             let t0 = track.first().map_or(0.0, |r| r.t_s);
             let true_force_n: Vec<f64> = track.iter().map(|r| truth_at(&truth, r.t_s)).collect();
-            let true_rmse_n = {
-                let e2: Vec<f64> = track
-                    .iter()
-                    .zip(&true_force_n)
-                    .filter(|(_, f)| f.is_finite())
-                    .map(|(r, f)| (f - r.force_ref_n).powi(2))
-                    .collect();
-                (e2.iter().sum::<f64>() / e2.len().max(1) as f64).sqrt()
-            };
+            let (sum_e2, n) = track
+                .iter()
+                .zip(&true_force_n)
+                .filter(|(_, f)| f.is_finite())
+                .fold((0.0, 0usize), |(s, n), (r, f)| (s + (f - r.force_ref_n).powi(2), n + 1));
+            let true_rmse_n = (sum_e2 / n.max(1) as f64).sqrt();
             traces.push(TrackingTrace {
                 controller: controller.into(),
                 case: *case,

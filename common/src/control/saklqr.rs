@@ -183,7 +183,6 @@ pub struct SaKlqr {
     cur_preview: Vec<f64>,
     xi: Vec<f64>,
     u_last: Vec<f64>,
-    u_raw: Vec<f64>,
     selected: usize,
     steps_since_switch: u32,
     started: bool,
@@ -217,6 +216,15 @@ struct PreviewQp {
     last: QpOutcome,
 }
 
+/// `got == expected`, else [`ControlError::RegionShape`] naming region `index` and `what`.
+fn region_shape(index: usize, what: &'static str, got: usize, expected: usize) -> Result<(), ControlError> {
+    if got != expected {
+        Err(ControlError::RegionShape { index, what, got, expected })
+    } else {
+        Ok(())
+    }
+}
+
 fn param(name: &'static str, value: f64, reason: &'static str) -> ControlError {
     ControlError::InvalidParameter { name, value, reason }
 }
@@ -234,24 +242,17 @@ impl SaKlqr {
         }
         let (n, m, p) = (gains[0].n(), gains[0].m(), gains[0].p());
         let s = config.scheduling_scale.len();
-        let shape = |index, what, got: usize, expected: usize| {
-            if got != expected {
-                Err(ControlError::RegionShape { index, what, got, expected })
-            } else {
-                Ok(())
-            }
-        };
         for (i, (g, c)) in gains.iter().zip(centres).enumerate() {
-            shape(i, "lifted state (n)", g.n(), n)?;
-            shape(i, "inputs (m)", g.m(), m)?;
-            shape(i, "outputs (p)", g.p(), p)?;
-            shape(i, "centre", c.len(), s)?;
+            region_shape(i, "lifted state (n)", g.n(), n)?;
+            region_shape(i, "inputs (m)", g.m(), m)?;
+            region_shape(i, "outputs (p)", g.p(), p)?;
+            region_shape(i, "centre", c.len(), s)?;
             if let Some(j) = c.iter().position(|v| !v.is_finite()) {
                 return Err(ControlError::NonFinite { name: "region centre", row: i, col: j, value: c[j] });
             }
         }
         for (what, v) in [("u_min", &config.u_min), ("u_max", &config.u_max), ("du_max", &config.du_max)] {
-            shape(0, what, v.len(), m)?;
+            region_shape(0, what, v.len(), m)?;
         }
         for (j, &sc) in config.scheduling_scale.iter().enumerate() {
             if !(sc.is_finite() && sc > 0.0) {
@@ -308,7 +309,6 @@ impl SaKlqr {
             cur_preview: vec![0.0; 2 * p],
             xi: vec![0.0; p],
             u_last: vec![0.0; m],
-            u_raw: vec![0.0; m],
             selected: 0,
             steps_since_switch: 0,
             started: false,
@@ -377,13 +377,7 @@ impl SaKlqr {
             last: QpOutcome::default(),
         };
         for (index, d) in designs.iter().enumerate() {
-            let shape = |what, got: usize, expected: usize| {
-                if got != expected {
-                    Err(ControlError::RegionShape { index, what, got, expected })
-                } else {
-                    Ok(())
-                }
-            };
+            let shape = |what, got, expected| region_shape(index, what, got, expected);
             shape("preview horizon", d.horizon, horizon)?;
             shape("preview lifted state (n)", d.n, self.n)?;
             shape("preview inputs (m)", d.m, self.m)?;
@@ -617,7 +611,6 @@ impl SaKlqr {
                 acc += self.cur_k_r[i * p + j] * obs.r[j] + self.cur_k_i[i * p + j] * self.xi[j];
                 wind += self.cur_k_i[i * p + j] * (obs.r[j] - obs.y[j]);
             }
-            self.u_raw[i] = acc;
             let du = self.config.du_max[i];
             let lo = self.config.u_min[i].max(self.u_last[i] - du);
             let hi = self.config.u_max[i].min(self.u_last[i] + du);

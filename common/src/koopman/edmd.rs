@@ -635,7 +635,8 @@ impl EdmdAccumulator {
         }
         // A positive pull regularises the solve, so fewer samples than regressors are acceptable then (as
         // for a Tikhonov fit); `opts.tikhonov` is added to kappa, on the standardised Gram.
-        let (gn, hn, _) = self.normalised(&FitOptions { tikhonov: kappa.max(opts.tikhonov), ..*opts })?;
+        let ridge = FitOptions { tikhonov: kappa + opts.tikhonov, ..*opts };
+        let (gn, hn, _) = self.normalised(&ridge)?;
         let dinv: Vec<f64> = (0..p)
             .map(|i| {
                 let d = gn[(i, i)].sqrt();
@@ -649,9 +650,9 @@ impl EdmdAccumulator {
         let gs = Mat::from_fn(p, p, |i, j| dinv[i] * gn[(i, j)] * dinv[j]);
         let resid = &hn - &gn * &theta0t;
         let rs = Mat::from_fn(p, big_m, |i, j| dinv[i] * resid[(i, j)]);
-        let (xs, s, rank) = regularised_solve(gs.as_ref(), rs.as_ref(), opts.rel_tol, kappa + opts.tikhonov)?;
+        let (xs, s, rank) = regularised_solve(gs.as_ref(), rs.as_ref(), opts.rel_tol, ridge.tikhonov)?;
         let thetat = Mat::from_fn(p, big_m, |i, j| theta0t[(i, j)] + dinv[i] * xs[(i, j)]);
-        let report = self.report(s, rank, &FitOptions { tikhonov: kappa + opts.tikhonov, ..*opts });
+        let report = self.report(s, rank, &ridge);
         let c = self.solve_output(opts)?;
         Ok(self.model_from_theta(thetat.transpose(), c, report))
     }
