@@ -9,6 +9,7 @@
 //!   Algorithm 2, and the coverage a swab achieved.
 //! - [`plan`]: zigzag (boustrophedon) sampling plans, sampled at the control rate.
 //! - [`learning`]: fleet learning: per-region EDMD statistics from swabs, merged and refitted.
+//! - [`trace`]: the per-cycle record of a swab (phase, control mode, trace row).
 //! - [`linalg`]: the serialisable dense matrix shared by models, bundles and the wire.
 //! - [`settings`]: the binaries' layered settings (defaults, TOML file, `SWAB__*` environment), logging
 //!   and progress helpers: the one module that reads files and the environment (at start-up).
@@ -25,6 +26,7 @@ pub mod linalg;
 pub mod models;
 pub mod plan;
 pub mod proto;
+pub mod trace;
 pub mod settings;
 
 pub use error::Error;

@@ -1,0 +1,1 @@
+//! Dev-only helpers shared by every crate's integration tests.
