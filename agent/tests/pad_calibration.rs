@@ -5,10 +5,11 @@ use ed25519_dalek::SigningKey;
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
 use swab_agent::drivers::calibration::PadCalibration;
-use swab_agent::fleet::executor::{CellExecutor, SimRig};
+use swab_agent::fleet::executor::CellExecutor;
 use swab_agent::fleet::{Live, SwabExecutor};
 use swab_agent::hal::PAD_CELLS;
 use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
 use swab_common::bundle::{BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
@@ -49,7 +50,7 @@ fn a_pad_calibration_that_sees_nothing_leaves_no_coverage_and_the_default_covers
         .verify::<CellModelSet>(&key.verifying_key(), None, "sponge-std", now)
         .unwrap();
     let run = |cal: Option<PadCalibration>| {
-        let rig = SimRig::new(sim.clone(), "cell-1").unwrap();
+        let rig = SimCellRig::new(sim.clone(), "cell-1").unwrap();
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
         let mut exec = match cal {
             Some(c) => exec.with_pad_calibration(c),

@@ -7,7 +7,7 @@
 //! The coordinator is the real `swab-coordinator` binary in a child process, so that its peak memory
 //! (`VmHWM` from `/proc/<pid>/status`) is its own. The agents are the real fleet link
 //! ([`swab_agent::fleet::run`]), each with its own Zenoh session on loopback, each running real SA-KLQR swabs
-//! on its own simulated cell ([`CellExecutor`] over [`SimRig`], virtual time, telemetry on, recordings off),
+//! on its own simulated cell ([`CellExecutor`] over [`SimCellRig`], virtual time, telemetry on, recordings off),
 //! and publishing its learning statistics after every swab, which the coordinator ingests. `--small` swabs a
 //! 3 x 3 cm site instead of the default 10 x 10 cm one, to see the fleet's own costs with less physics.
 //!
@@ -24,9 +24,10 @@ use anyhow::{bail, Context};
 use ed25519_dalek::SigningKey;
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
-use swab_agent::fleet::executor::{CellExecutor, SimRig};
-use swab_agent::fleet::{self, AgentConfig, Live, Shutdown, SwabExecutor, SwabOutcome};
+use swab_agent::fleet::executor::CellExecutor;
+use swab_agent::fleet::{self, AgentConfig, Live, Shutdown, SwabExecutor, TaskOutcome};
 use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
 use swab_common::bundle::{verifying_key_file_text, BundleSpec, SignedBundle, VerifiedBundle};
 use swab_common::models::CellModelSet;
@@ -149,7 +150,7 @@ impl Cpus {
 
 /// A simulated cell's executor, queued for the CPU.
 struct Queued {
-    inner: CellExecutor<SimRig>,
+    inner: CellExecutor<SimCellRig>,
     cpus: Arc<Cpus>,
 }
 
@@ -159,7 +160,7 @@ impl SwabExecutor<CellModelSet> for Queued {
         task: &TaskAssignment,
         bundle: Option<&VerifiedBundle<CellModelSet>>,
         live: &Live,
-    ) -> SwabOutcome {
+    ) -> TaskOutcome {
         let inner = &mut self.inner;
         self.cpus.run(|| inner.execute(task, bundle, live))
     }
@@ -226,7 +227,7 @@ async fn main() -> anyhow::Result<()> {
             TOOL,
             (fleet::now_ms() / 1000) as i64,
         )?;
-        let rig = SimRig::new(sim.clone(), "solo").map_err(anyhow::Error::msg)?;
+        let rig = SimCellRig::new(sim.clone(), "solo").map_err(anyhow::Error::msg)?;
         let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
             .map_err(anyhow::Error::msg)?;
         const SOLO: u32 = 4;
@@ -298,7 +299,8 @@ async fn main() -> anyhow::Result<()> {
             key.verifying_key(),
         );
         cfg.queue_capacity = o.swabs;
-        let rig = SimRig::new(sim.clone(), &format!("{}-{cell}", plants[p])).map_err(anyhow::Error::msg)?;
+        let rig =
+            SimCellRig::new(sim.clone(), &format!("{}-{cell}", plants[p])).map_err(anyhow::Error::msg)?;
         let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
             .map_err(anyhow::Error::msg)?;
         if o.telemetry {

@@ -17,9 +17,10 @@ use anyhow::{bail, Context};
 use ed25519_dalek::SigningKey;
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
-use swab_agent::fleet::executor::{CellExecutor, SimRig};
+use swab_agent::fleet::executor::CellExecutor;
 use swab_agent::fleet::{self, AgentConfig, Shutdown};
 use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
 use swab_common::bundle::{signing_key_file_text, verifying_key_file_text, BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
@@ -204,7 +205,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         );
         acfg.bundle_poll = Duration::from_secs(1);
         acfg.status_period = Duration::from_millis(500);
-        let rig = SimRig::new(sim.clone(), &format!("{plant}-{cell}")).map_err(anyhow::Error::msg)?;
+        let rig = SimCellRig::new(sim.clone(), &format!("{plant}-{cell}")).map_err(anyhow::Error::msg)?;
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
             .map_err(anyhow::Error::msg)?
             .with_telemetry_hz(50.0, sim.control_period_s)

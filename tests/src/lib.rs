@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use ed25519_dalek::SigningKey;
 use serde::{Deserialize, Serialize};
-use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, SwabOutcome};
+use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, TaskOutcome};
 use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
     BundleCommand, BundleCommandReply, DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome,
@@ -71,11 +71,11 @@ impl SwabExecutor<TestModel> for SleepExecutor {
         task: &TaskAssignment,
         bundle: Option<&VerifiedBundle<TestModel>>,
         _live: &fleet::Live,
-    ) -> SwabOutcome {
+    ) -> TaskOutcome {
         std::thread::sleep(self.swab_time);
         self.executed.fetch_add(1, Ordering::SeqCst);
         let gain = bundle.map(|b| b.payload.a[0][0]).unwrap_or(0.0);
-        SwabOutcome {
+        TaskOutcome {
             outcome: Outcome::Complete,
             metrics: Some(SwabMetrics {
                 coverage_pct: 95.0,

@@ -6,9 +6,10 @@ use std::time::Duration;
 
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
-use swab_agent::fleet::executor::{CellExecutor, SimRig};
+use swab_agent::fleet::executor::CellExecutor;
 use swab_agent::fleet::{self, Shutdown};
 use swab_agent::identify::{identify, IdentifyConfig};
+use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
 use swab_common::bundle::{BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
@@ -94,7 +95,7 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
             .await
             .unwrap();
         let acfg = agent_config(PLANT, cell, sites.clone(), dir.path().join(cell));
-        let rig = SimRig::new(sim.clone(), cell).unwrap();
+        let rig = SimCellRig::new(sim.clone(), cell).unwrap();
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
         let (stop, rx) = watch::channel(Shutdown::Run);
         let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), acfg, exec, rx));

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use swab_agent::cell::swab::{ControlMode, Phase, TraceRow};
-use swab_agent::fleet::{self, Shutdown, SwabExecutor, SwabOutcome};
+use swab_agent::fleet::{self, Shutdown, SwabExecutor, TaskOutcome};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
 use swab_agent::record::{recording_path, tap, RecorderConfig, Recording, RecordingMeta, RecordingWriter};
 use swab_common::bundle::VerifiedBundle;
@@ -94,9 +94,9 @@ impl SwabExecutor<TestModel> for RecordingExecutor {
         task: &TaskAssignment,
         _bundle: Option<&VerifiedBundle<TestModel>>,
         _live: &fleet::Live,
-    ) -> SwabOutcome {
+    ) -> TaskOutcome {
         let recorded = record(&self.dir, task);
-        SwabOutcome {
+        TaskOutcome {
             outcome: match recorded {
                 Ok(()) => Outcome::Complete,
                 Err(e) => Outcome::Incomplete { reason: format!("recording failed: {e}") },

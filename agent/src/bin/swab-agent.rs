@@ -121,9 +121,10 @@ fn sim_config(path: Option<PathBuf>) -> anyhow::Result<SimConfig> {
 /// `swab-agent run`: the fleet link with an SA-KLQR executor on the configured hardware, until Ctrl-C.
 fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
     use swab_agent::cell::swab::SwabConfig;
-    use swab_agent::fleet::executor::{CellExecutor, DriverRig, SimRig};
+    use swab_agent::fleet::executor::{CellExecutor, DriverRig};
     use swab_agent::fleet::{self, Shutdown};
     use swab_agent::settings::{Hardware, Settings};
+    use swab_agent::sim::SimCellRig;
     use swab_common::models::CellModelSet;
 
     let settings = Settings::load(config.as_deref())?;
@@ -149,7 +150,7 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
                 let sim = sim_config(config)?;
                 let period = sim.control_period_s;
                 let exec =
-                    CellExecutor::new(SimRig::new(sim, &name).map_err(anyhow::Error::msg)?, swab, safety)
+                    CellExecutor::new(SimCellRig::new(sim, &name).map_err(anyhow::Error::msg)?, swab, safety)
                         .map_err(anyhow::Error::msg)?
                         .with_telemetry_hz(50.0, period)
                         .with_recordings(recordings, true)

@@ -60,8 +60,7 @@ fn remove_durably(path: &Path) -> Result<(), FleetError> {
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, FleetError> {
     let bytes = fs::read(path).map_err(io_err(path))?;
-    serde_json::from_slice(&bytes)
-        .map_err(|e| FleetError::Corrupt { path: path.to_path_buf(), detail: e.to_string() })
+    serde_json::from_slice(&bytes).map_err(|source| FleetError::Corrupt { path: path.to_path_buf(), source })
 }
 
 fn json_files(dir: &Path) -> Result<Vec<PathBuf>, FleetError> {
@@ -178,7 +177,7 @@ impl DurableState {
     pub fn mark_started(&mut self, seq: u64, now_ms: u64) -> Result<(), FleetError> {
         let path = self.queue_path(seq);
         let Some(entry) = self.queue.get_mut(&seq) else {
-            return Err(FleetError::Corrupt { path, detail: format!("no queued task with seq {seq}") });
+            return Err(FleetError::MissingQueueEntry { path, seq });
         };
         entry.started_at_ms = Some(now_ms);
         let bytes = serde_json::to_vec(entry).unwrap_or_default();

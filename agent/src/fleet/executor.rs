@@ -5,70 +5,78 @@
 //! ([`crate::cell::rt::spawn`]) over the hardware a [`CellRig`] hands out, and turns the outcome into the
 //! fleet's result, the swab's learning statistics ([`swab_common::learning`]) and decimated telemetry.
 //! Without a bundle, or with a plan or bundle it cannot build, the robot does not move: the task is reported
-//! incomplete with the reason.
+//! incomplete with the reason. The simulated cell's rig lives with the simulator
+//! (`sim::rig::SimCellRig`); only the binary's hardware selection and the harnesses build one.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use swab_common::bundle::VerifiedBundle;
-use swab_common::learning::SwabLearning;
+use swab_common::learning::{LearningError, SwabLearning};
 use swab_common::models::CellModelSet;
-use swab_common::plan::ZigzagPlan;
+use swab_common::plan::{PlanError, ZigzagPlan};
 use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
 
-use super::{Live, SwabExecutor, SwabOutcome};
+use super::{Live, SwabExecutor, TaskOutcome};
 use crate::cell::force::{ForceState, NX};
 use crate::cell::rt;
-use crate::cell::safety::SafetyConfig;
+use crate::cell::safety::{SafetyConfig, SafetyConfigError};
 use crate::cell::swab::{Motion, Phase, SwabConfig, SwabTask, TraceRow};
 use crate::drivers::calibration::ForceCalibration;
+use crate::drivers::hardware::{HardwareConfig, UrCell};
+use crate::drivers::DriverError;
 use crate::hal::{secs_to_nanos, CellHardware, Nanos};
-use crate::identify::saklqr_law;
+use crate::identify::{saklqr_law, IdentifyError};
+use crate::record::RecordError;
 use crate::sim::tool::ToolGeometry;
-use crate::sim::{SimCell, SimConfig};
+
+/// Why a swab could not be built or run; the task is reported incomplete with this as the reason.
+#[derive(Debug, thiserror::Error)]
+pub enum ExecutorError {
+    #[error("safety config: {0}")]
+    Safety(#[source] SafetyConfigError),
+    #[error("recordings directory {}: {source}", path.display())]
+    RecordingsDir {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("plan: {0}")]
+    Plan(#[source] PlanError),
+    #[error("model bundle: {0}")]
+    Law(#[source] IdentifyError),
+    #[error("FSR calibration: {0}")]
+    Calibration(#[source] DriverError),
+    #[error("{0}")]
+    Rig(#[source] Box<dyn std::error::Error + Send + Sync>),
+    #[error("{0}")]
+    RecordingPath(#[source] RecordError),
+    #[error("recording: {0}")]
+    Recording(#[source] RecordError),
+    #[error("real-time thread: {0}")]
+    RtSpawn(#[source] std::io::Error),
+    #[error("the real-time thread panicked")]
+    RtPanicked,
+}
+
+/// The real cell's hardware could not be opened.
+#[derive(Debug, thiserror::Error)]
+#[error("hardware: {0}")]
+pub struct HardwareError(#[source] pub DriverError);
 
 /// Where the executor gets its hardware for one swab.
 pub trait CellRig: Send + 'static {
     type Hw: CellHardware + Send + 'static;
+    /// Why the rig could not hand out hardware; its message is the task's incomplete reason.
+    type Error: std::error::Error + Send + Sync + 'static;
     /// Hardware ready to swab `task`'s site.
-    fn hardware(&mut self, task: &TaskAssignment) -> Result<Self::Hw, String>;
+    fn hardware(&mut self, task: &TaskAssignment) -> Result<Self::Hw, Self::Error>;
     /// Hardware back after the swab.
     fn give_back(&mut self, hw: Self::Hw);
     /// The tool's nominal kinematics.
     fn geometry(&self) -> ToolGeometry;
     /// Name for the real-time thread.
     fn name(&self) -> &str;
-}
-
-/// The simulated cell as a rig: a fresh cell (a new, dry sponge) per swab, with the site's pad where the
-/// plan says the site is, and a per-task seed so every swab sees its own noise.
-pub struct SimRig {
-    base: SimConfig,
-    name: String,
-}
-
-impl SimRig {
-    /// A simulated rig; `base.seed` is mixed with each task's idempotency key.
-    pub fn new(base: SimConfig, name: &str) -> Result<Self, String> {
-        base.validate().map_err(|e| format!("simulated cell config: {e}"))?;
-        Ok(Self { base, name: name.into() })
-    }
-}
-
-impl CellRig for SimRig {
-    type Hw = SimCell;
-    fn hardware(&mut self, task: &TaskAssignment) -> Result<SimCell, String> {
-        let mut cfg = self.base.clone();
-        cfg.seed = self.base.seed ^ proto::stable_hash(&task.idempotency_key);
-        cfg.site.pad_origin_m = task.plan.site_origin;
-        SimCell::new(cfg).map_err(|e| format!("simulated cell: {e}"))
-    }
-    fn give_back(&mut self, _hw: SimCell) {}
-    fn geometry(&self) -> ToolGeometry {
-        ToolGeometry::from_config(&self.base.tool, &self.base.site)
-    }
-    fn name(&self) -> &str {
-        &self.name
-    }
 }
 
 /// Runs fleet tasks as SA-KLQR swabs on a rig.
@@ -79,7 +87,7 @@ pub struct CellExecutor<R: CellRig> {
     /// Telemetry decimation: one sample every this many control cycles (500 Hz / 10 = 50 Hz).
     telemetry_every: usize,
     /// Where each swab's MCAP recording goes (`<dir>/<task id>.mcap`), when recording.
-    recordings: Option<std::path::PathBuf>,
+    recordings: Option<PathBuf>,
     /// The rig runs on virtual time (the simulated cell): the whole swab is queued for the recorder.
     virtual_time: bool,
     /// The pad's per-cell calibration (`[hardware] pad_calibration`); the loop's uniform gain without it.
@@ -88,8 +96,8 @@ pub struct CellExecutor<R: CellRig> {
 
 impl<R: CellRig> CellExecutor<R> {
     /// `swab` and `safety` are the cell's commissioning settings; each task sets the target force.
-    pub fn new(rig: R, swab: SwabConfig, safety: SafetyConfig) -> Result<Self, String> {
-        safety.validate().map_err(|e| format!("safety config: {e}"))?;
+    pub fn new(rig: R, swab: SwabConfig, safety: SafetyConfig) -> Result<Self, ExecutorError> {
+        safety.validate().map_err(ExecutorError::Safety)?;
         Ok(Self {
             rig,
             swab,
@@ -109,8 +117,10 @@ impl<R: CellRig> CellExecutor<R> {
 
     /// Records every swab as MCAP into `dir` (created). `virtual_time`: the rig outruns the wall clock, so
     /// the recorder's queue must hold the whole swab rather than a few seconds of it.
-    pub fn with_recordings(mut self, dir: std::path::PathBuf, virtual_time: bool) -> Result<Self, String> {
-        std::fs::create_dir_all(&dir).map_err(|e| format!("recordings directory {}: {e}", dir.display()))?;
+    pub fn with_recordings(mut self, dir: PathBuf, virtual_time: bool) -> Result<Self, ExecutorError> {
+        if let Err(source) = std::fs::create_dir_all(&dir) {
+            return Err(ExecutorError::RecordingsDir { path: dir, source });
+        }
         self.recordings = Some(dir);
         self.virtual_time = virtual_time;
         Ok(self)
@@ -128,16 +138,15 @@ impl<R: CellRig> CellExecutor<R> {
         task: &TaskAssignment,
         set: &CellModelSet,
         bundle_version: u64,
-    ) -> Result<(crate::cell::swab::SwabOutcome, f64), String> {
-        let plan = ZigzagPlan::new(task.plan.clone()).map_err(|e| format!("plan: {e}"))?;
+    ) -> Result<(crate::cell::swab::SwabOutcome, f64), ExecutorError> {
+        let plan = ZigzagPlan::new(task.plan.clone()).map_err(ExecutorError::Plan)?;
         let plan_s = plan.duration();
-        let law = saklqr_law(set).map_err(|e| format!("model bundle: {e}"))?;
-        let calib =
-            ForceCalibration::new(&set.fsr_calibration).map_err(|e| format!("FSR calibration: {e}"))?;
+        let law = saklqr_law(set).map_err(ExecutorError::Law)?;
+        let calib = ForceCalibration::new(&set.fsr_calibration).map_err(ExecutorError::Calibration)?;
         let mut cfg = self.swab.clone();
         cfg.target_force_n = task.target_force_n;
         let period: Nanos = secs_to_nanos(set.control_period_s);
-        let hw = self.rig.hardware(task)?;
+        let hw = self.rig.hardware(task).map_err(|e| ExecutorError::Rig(Box::new(e)))?;
         let swab = SwabTask::new(
             cfg,
             Motion::Zigzag(plan),
@@ -173,19 +182,19 @@ impl<R: CellRig> CellExecutor<R> {
                     bundle_version: Some(bundle_version),
                     start_unix_ns: super::now_ms() * 1_000_000,
                 };
-                let path = crate::record::recording_path(dir, &task.task_id).map_err(|e| e.to_string())?;
+                let path = crate::record::recording_path(dir, &task.task_id)
+                    .map_err(ExecutorError::RecordingPath)?;
                 let cfg = crate::record::RecorderConfig::default();
                 Some(
                     crate::record::spawn_recorder(&path, &meta, rx, &cfg)
-                        .map_err(|e| format!("recording: {e}"))?,
+                        .map_err(ExecutorError::Recording)?,
                 )
             }
             None => None,
         };
         let started = Instant::now();
-        let handle =
-            rt::spawn(self.rig.name(), hw, swab, period).map_err(|e| format!("real-time thread: {e}"))?;
-        let (hw, out) = handle.join().map_err(|_| "the real-time thread panicked".to_string())?;
+        let handle = rt::spawn(self.rig.name(), hw, swab, period).map_err(ExecutorError::RtSpawn)?;
+        let (hw, out) = handle.join().map_err(|_| ExecutorError::RtPanicked)?;
         self.rig.give_back(hw);
         if let Some(rec) = recorder {
             // A recording that fails is reported in the log; the swab's result stands on its own.
@@ -213,10 +222,10 @@ pub fn proto_metrics(m: &crate::cell::swab::SwabMetrics) -> Option<proto::SwabMe
 /// in charge. States are the cell's delay vector ([`ForceState`]): row k of the trace holds the force
 /// measured at k and the roll commanded after it, so `x_k = [F_k, F_k-1, F_k-2, th_k, th_k-1, th_k-2]` with
 /// `th_k` = row k-1's roll, and `u_k = th_k+1 - th_k` (the roll increment actually sent, regulation included).
-pub fn learning_from_trace(set: &CellModelSet, trace: &[TraceRow]) -> Result<SwabLearning, String> {
+pub fn learning_from_trace(set: &CellModelSet, trace: &[TraceRow]) -> Result<SwabLearning, LearningError> {
     let mut out = SwabLearning::new(set);
     let mut run: Vec<&TraceRow> = Vec::new();
-    let flush = |run: &mut Vec<&TraceRow>, out: &mut SwabLearning| -> Result<(), String> {
+    let flush = |run: &mut Vec<&TraceRow>, out: &mut SwabLearning| -> Result<(), LearningError> {
         // States need three rows of history; each transition needs the next row too.
         if run.len() >= 5 {
             let state = |k: usize| {
@@ -229,7 +238,7 @@ pub fn learning_from_trace(set: &CellModelSet, trace: &[TraceRow]) -> Result<Swa
                 let (x, x_next): ([f64; NX], [f64; NX]) = (state(k), state(k + 1));
                 let u = [run[k].roll_rad - run[k - 1].roll_rad];
                 if x.iter().chain(&x_next).chain(&u).all(|v| v.is_finite()) {
-                    out.push(set, run[k].region, &x, &u, &x_next).map_err(|e| e.to_string())?;
+                    out.push(set, run[k].region, &x, &u, &x_next)?;
                 }
             }
         }
@@ -260,8 +269,8 @@ fn telemetry(task: &TaskAssignment, row: &TraceRow) -> TelemetrySample {
     }
 }
 
-fn incomplete(reason: String) -> SwabOutcome {
-    SwabOutcome { outcome: Outcome::Incomplete { reason }, metrics: None, learning: None, fault: None }
+fn incomplete(reason: String) -> TaskOutcome {
+    TaskOutcome { outcome: Outcome::Incomplete { reason }, metrics: None, learning: None, fault: None }
 }
 
 impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
@@ -270,14 +279,14 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
         task: &TaskAssignment,
         bundle: Option<&VerifiedBundle<CellModelSet>>,
         live: &Live,
-    ) -> SwabOutcome {
+    ) -> TaskOutcome {
         let Some(bundle) = bundle else {
             return incomplete("no verified model bundle: the robot does not move".into());
         };
         let set = &bundle.payload;
         let (out, wall_s) = match self.run(task, set, bundle.manifest.version) {
             Ok(v) => v,
-            Err(reason) => return incomplete(reason),
+            Err(e) => return incomplete(e.to_string()),
         };
         if self.telemetry_every > 0 {
             for row in out.trace.iter().step_by(self.telemetry_every) {
@@ -298,10 +307,10 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
         tracing::debug!("task {} swabbed in {wall_s:.3} s wall", task.task_id);
         let metrics = proto_metrics(&out.metrics);
         match out.fault {
-            None => SwabOutcome { outcome: Outcome::Complete, metrics, learning, fault: None },
+            None => TaskOutcome { outcome: Outcome::Complete, metrics, learning, fault: None },
             Some(f) => {
                 let reason = format!("{f} (in {:?})", out.last_phase);
-                SwabOutcome {
+                TaskOutcome {
                     outcome: Outcome::Incomplete { reason: reason.clone() },
                     metrics,
                     learning,
@@ -318,25 +327,26 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
 ///
 /// [`UrCell`]: crate::drivers::hardware::UrCell
 pub struct DriverRig {
-    cfg: crate::drivers::hardware::HardwareConfig,
-    cell: Option<crate::drivers::hardware::UrCell>,
+    cfg: HardwareConfig,
+    cell: Option<UrCell>,
     geometry: ToolGeometry,
     name: String,
 }
 
 impl DriverRig {
     /// `geometry`: the tool's nominal kinematics from commissioning.
-    pub fn new(cfg: crate::drivers::hardware::HardwareConfig, geometry: ToolGeometry, name: &str) -> Self {
+    pub fn new(cfg: HardwareConfig, geometry: ToolGeometry, name: &str) -> Self {
         Self { cfg, cell: None, geometry, name: name.into() }
     }
 }
 
 impl CellRig for DriverRig {
-    type Hw = crate::drivers::hardware::UrCell;
-    fn hardware(&mut self, _task: &TaskAssignment) -> Result<Self::Hw, String> {
+    type Hw = UrCell;
+    type Error = HardwareError;
+    fn hardware(&mut self, _task: &TaskAssignment) -> Result<UrCell, HardwareError> {
         match self.cell.take() {
             Some(c) => Ok(c),
-            None => crate::drivers::hardware::UrCell::open(&self.cfg).map_err(|e| format!("hardware: {e}")),
+            None => UrCell::open(&self.cfg).map_err(HardwareError),
         }
     }
     fn give_back(&mut self, hw: Self::Hw) {

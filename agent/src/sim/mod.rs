@@ -52,6 +52,7 @@ pub mod error;
 pub mod fault;
 pub mod fsr;
 pub mod pad;
+pub mod rig;
 pub mod script;
 pub mod tool;
 
@@ -62,4 +63,5 @@ pub use config::{ArmConfig, FsrConfig, PadConfig, SimConfig, SiteConfig, ToolCon
 pub use error::SimError;
 pub use fault::{FaultEvent, FaultKind, Sensor};
 pub use fsr::FsrElectrical;
+pub use rig::{SimCellRig, SimCellRigError};
 pub use tool::ToolGeometry;

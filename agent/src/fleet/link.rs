@@ -1,0 +1,251 @@
+//! The fleet link's service loop ([`run`]): declares the cell's keys, reconciles, then waits for the next
+//! message or tick, parses it into a [`Request`] and applies it; a request that fails is logged and
+//! refused, and the loop goes on. The loop ends on a stop, a closed subscription, or a worker that died.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use swab_common::bundle::BundlePayload;
+use swab_common::proto::{self, BundleQuery, Channel, TelemetrySample, PROTO_VERSION};
+use tokio::sync::{mpsc, watch};
+use zenoh::bytes::Encoding;
+
+use super::durable::DurableState;
+use super::handlers::{bundle, reconcile, Ack, Announce, Assign, Request};
+use super::shared::{lock, Shared};
+use super::{now_ms, recordings, worker, AgentConfig, FleetError, Live, Shutdown, SwabExecutor};
+
+/// Telemetry samples buffered between the worker and the publisher (a simulated swab, whose virtual-time
+/// run hands over all its samples at once: 95 s at 50 Hz).
+const TELEMETRY_QUEUE: usize = 8192;
+
+/// The keys the link publishes on.
+pub(super) struct Keys {
+    pub status: String,
+    pub result: String,
+    pub learning: String,
+    pub telemetry: String,
+    pub bundle: String,
+}
+
+/// What the handlers work with: the session, the shared state, and what to publish before the next wait.
+pub(super) struct Link<P> {
+    session: zenoh::Session,
+    pub shared: Arc<Shared<P>>,
+    pub keys: Keys,
+    /// Who asks for the bundle: a canary cell is served the canary.
+    bundle_query: Vec<u8>,
+    pub publish_status: bool,
+    pub flush_outbox: bool,
+}
+
+impl<P: BundlePayload> Link<P> {
+    fn new(session: zenoh::Session, shared: Arc<Shared<P>>) -> Self {
+        let cfg = &shared.cfg;
+        let (plant, cell) = (cfg.plant.as_str(), cfg.cell.as_str());
+        let keys = Keys {
+            status: proto::cell_key(plant, cell, Channel::Status),
+            result: proto::cell_key(plant, cell, Channel::Result),
+            learning: proto::cell_key(plant, cell, Channel::Learning),
+            telemetry: proto::cell_key(plant, cell, Channel::Telemetry),
+            bundle: proto::bundle_current_key(&cfg.tool_type),
+        };
+        let bundle_query =
+            proto::encode(&BundleQuery { proto: PROTO_VERSION, plant: plant.into(), cell: cell.into() });
+        Link { session, shared, keys, bundle_query, publish_status: true, flush_outbox: true }
+    }
+
+    /// Publishes on `key`; a lost put is retried by its owner (status: next tick; results: outbox retry).
+    pub async fn put(&self, key: &str, bytes: Vec<u8>) {
+        if let Err(e) = self.session.put(key, bytes).encoding(Encoding::APPLICATION_JSON).await {
+            tracing::debug!("put on {key} failed: {e}");
+        }
+    }
+
+    /// Queries `key` and returns the first successful reply's payload.
+    pub async fn get_first(&self, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Option<Vec<u8>> {
+        let mut builder = self.session.get(key).timeout(timeout);
+        if let Some(p) = payload {
+            builder = builder.payload(p).encoding(Encoding::APPLICATION_JSON);
+        }
+        let replies = builder.await.ok()?;
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                return Some(sample.payload().to_bytes().into_owned());
+            }
+        }
+        None
+    }
+
+    /// The current bundle's envelope as the coordinator serves it to this cell.
+    pub async fn fetch_bundle(&self) -> Option<Vec<u8>> {
+        self.get_first(&self.keys.bundle, Some(self.bundle_query.clone()), self.shared.cfg.query_timeout)
+            .await
+    }
+
+    async fn publish_status_now(&self) {
+        self.put(&self.keys.status, proto::encode(&self.shared.status())).await;
+    }
+
+    async fn publish_outbox(&self) {
+        let pending: Vec<Vec<u8>> = lock(&self.shared.state).outbox().map(proto::encode).collect();
+        for bytes in pending {
+            self.put(&self.keys.result, bytes).await;
+        }
+    }
+
+    /// What the last requests asked to be published.
+    async fn publish_pending(&mut self) {
+        if self.publish_status {
+            self.publish_status_now().await;
+            self.publish_status = false;
+        }
+        if self.flush_outbox {
+            self.publish_outbox().await;
+            self.flush_outbox = false;
+        }
+    }
+}
+
+impl<P: BundlePayload + Send + Sync + 'static> Link<P> {
+    /// Applies one request; a failure refuses that request only, logged with the cell and the task.
+    async fn handle(&mut self, request: Request) {
+        let (name, subject) = (request.name(), request.subject());
+        if let Err(e) = request.apply(self).await {
+            let cfg = &self.shared.cfg;
+            let about = subject.map(|s| format!(" for {s}")).unwrap_or_default();
+            tracing::warn!("cell {}/{}: {name}{about} refused: {e}", cfg.plant, cfg.cell);
+        }
+    }
+}
+
+/// Stops a helper task when the fleet link returns, whichever way it returns.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Runs the agent's fleet link until `shutdown` says otherwise.
+pub async fn run<P, E>(
+    session: zenoh::Session,
+    config: AgentConfig,
+    executor: E,
+    mut shutdown: watch::Receiver<Shutdown>,
+) -> Result<(), FleetError>
+where
+    P: BundlePayload + Send + Sync + 'static,
+    E: SwabExecutor<P>,
+{
+    config.validate()?;
+    let state = DurableState::open(&config.state_dir, now_ms())?;
+    let bundles = bundle::restore::<P>(&state, &config)?;
+    let shared = Arc::new(Shared::new(config.clone(), state, bundles));
+    let (ev_tx, mut ev_rx) = mpsc::unbounded_channel();
+    let (tm_tx, mut tm_rx) = mpsc::channel::<TelemetrySample>(TELEMETRY_QUEUE);
+    let worker_handle = {
+        let (shared, tx, live) = (shared.clone(), ev_tx.clone(), Live::to(tm_tx));
+        std::thread::Builder::new()
+            .name(format!("swab-worker-{}", config.cell))
+            .spawn(move || worker::run(shared, executor, tx, live))
+            .map_err(FleetError::WorkerSpawn)?
+    };
+
+    let (plant, cell) = (config.plant.as_str(), config.cell.as_str());
+    let _token = session
+        .liveliness()
+        .declare_token(proto::cell_key(plant, cell, Channel::Alive))
+        .await
+        .map_err(FleetError::zenoh("declare the liveliness token"))?;
+    let assign = session
+        .declare_queryable(proto::cell_key(plant, cell, Channel::Assign))
+        .await
+        .map_err(FleetError::zenoh("declare the assignment queryable"))?;
+    let acks = session
+        .declare_subscriber(proto::cell_key(plant, cell, Channel::ResultAck))
+        .await
+        .map_err(FleetError::zenoh("subscribe to result acks"))?;
+    let announces = session
+        .declare_subscriber(proto::bundle_announce_key(&config.tool_type))
+        .await
+        .map_err(FleetError::zenoh("subscribe to bundle announcements"))?;
+    let _recordings = {
+        let q = session
+            .declare_queryable(proto::cell_recordings_key(plant, cell))
+            .await
+            .map_err(FleetError::zenoh("declare the recordings queryable"))?;
+        let server = recordings::RecordingsServer {
+            plant: plant.into(),
+            cell: cell.into(),
+            dir: config.recordings_dir.clone(),
+        };
+        let shared = shared.clone();
+        AbortOnDrop(recordings::spawn(
+            q,
+            server,
+            Arc::new(move || lock(&shared.in_flight).as_ref().map(|t| t.task_id.clone())),
+        ))
+    };
+
+    let mut link = Link::new(session, shared.clone());
+    reconcile::at_start(&link).await?;
+    bundle::poll(&mut link).await;
+
+    let mut status_tick = tokio::time::interval(config.status_period);
+    let mut outbox_tick = tokio::time::interval(config.outbox_retry);
+    let mut bundle_tick = tokio::time::interval(config.bundle_poll);
+    bundle_tick.tick().await;
+    loop {
+        link.publish_pending().await;
+        let request = tokio::select! {
+            changed = shutdown.changed() => {
+                let mode = if changed.is_err() { Shutdown::Graceful } else { *shutdown.borrow() };
+                match mode {
+                    Shutdown::Run => continue,
+                    Shutdown::Abort => {
+                        shared.abort.store(true, Ordering::SeqCst);
+                        shared.wake.notify_all();
+                        return Ok(());
+                    }
+                    Shutdown::Graceful => break,
+                }
+            }
+            q = assign.recv_async() => match q {
+                Ok(query) => Request::Assign(Assign::parse(query)),
+                Err(_) => break,
+            },
+            s = acks.recv_async() => match s {
+                Ok(sample) => Request::Ack(Ack::parse(&sample)),
+                Err(_) => break,
+            },
+            s = announces.recv_async() => match s {
+                Ok(sample) => Request::Announce(Announce::parse(&sample)),
+                Err(_) => break,
+            },
+            _ = bundle_tick.tick() => Request::PollBundle,
+            e = ev_rx.recv() => match e {
+                Some(event) => Request::Worker(event),
+                None => break,
+            },
+            Some(sample) = tm_rx.recv() => Request::Telemetry(sample),
+            _ = status_tick.tick() => Request::StatusTick,
+            _ = outbox_tick.tick() => Request::OutboxTick,
+        };
+        link.handle(request).await;
+        if worker_handle.is_finished() && !shared.graceful.load(Ordering::SeqCst) {
+            break;
+        }
+    }
+    // Graceful: let the swab in flight finish, then flush once.
+    shared.graceful.store(true, Ordering::SeqCst);
+    shared.wake.notify_all();
+    let joined =
+        tokio::task::spawn_blocking(move || worker_handle.join()).await.map_err(FleetError::WorkerJoin)?;
+    let worker_result = joined.map_err(|_| FleetError::WorkerPanicked)?;
+    link.publish_outbox().await;
+    link.publish_status_now().await;
+    worker_result
+}

@@ -1,0 +1,49 @@
+//! The simulated cell as the fleet executor's rig ([`SimCellRig`]): a fresh [`SimCell`] per swab.
+
+use swab_common::proto::{self, TaskAssignment};
+
+use super::tool::ToolGeometry;
+use super::{SimCell, SimConfig, SimError};
+use crate::fleet::executor::CellRig;
+
+/// Why the simulated rig could not be built or could not hand out a cell.
+#[derive(Debug, thiserror::Error)]
+pub enum SimCellRigError {
+    #[error("simulated cell config: {0}")]
+    Config(#[source] SimError),
+    #[error("simulated cell: {0}")]
+    Cell(#[source] SimError),
+}
+
+/// The simulated cell as a rig: a fresh cell (a new, dry sponge) per swab, with the site's pad where the
+/// plan says the site is, and a per-task seed so every swab sees its own noise.
+pub struct SimCellRig {
+    base: SimConfig,
+    name: String,
+}
+
+impl SimCellRig {
+    /// A simulated rig; `base.seed` is mixed with each task's idempotency key.
+    pub fn new(base: SimConfig, name: &str) -> Result<Self, SimCellRigError> {
+        base.validate().map_err(SimCellRigError::Config)?;
+        Ok(Self { base, name: name.into() })
+    }
+}
+
+impl CellRig for SimCellRig {
+    type Hw = SimCell;
+    type Error = SimCellRigError;
+    fn hardware(&mut self, task: &TaskAssignment) -> Result<SimCell, SimCellRigError> {
+        let mut cfg = self.base.clone();
+        cfg.seed = self.base.seed ^ proto::stable_hash(&task.idempotency_key);
+        cfg.site.pad_origin_m = task.plan.site_origin;
+        SimCell::new(cfg).map_err(SimCellRigError::Cell)
+    }
+    fn give_back(&mut self, _hw: SimCell) {}
+    fn geometry(&self) -> ToolGeometry {
+        ToolGeometry::from_config(&self.base.tool, &self.base.site)
+    }
+    fn name(&self) -> &str {
+        &self.name
+    }
+}
