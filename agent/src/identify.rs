@@ -20,12 +20,13 @@
 //! 5. The baselines for the experiments: PID from a Ziegler–Nichols relay experiment on the same cell, and
 //!    the sliding-mode controller with a nominal second-order model fitted to the same data.
 
-use crate::cell::force::{ForceLaw, ForceState, SaKlqrLaw, NX};
+use crate::cell::force::{ForceLaw, ForceState, NX};
 use crate::cell::safety::Fault;
 use crate::drivers::calibration::ForceCalibration;
+use crate::hal::ToolGeometry;
 use crate::hal::{nanos_to_secs, secs_to_nanos, Arm, Clock, ForceCell, Pose};
 use crate::sim::characterize::{characterize, CharacterizeOptions};
-use crate::sim::{SimCell, SimConfig, ToolGeometry};
+use crate::sim::{SimCell, SimConfig};
 use faer::Mat;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -547,11 +548,7 @@ pub fn design_models(
     Ok(models)
 }
 
-/// SA-KLQR force law from a validated model set.
-pub fn saklqr_law(models: &CellModelSet) -> Result<ForceLaw, IdentifyError> {
-    let (ctrl, lifting, rows) = models.build()?;
-    Ok(ForceLaw::SaKlqr(Box::new(SaKlqrLaw::new(ctrl, lifting, rows, models.control_period_s))))
-}
+pub use crate::cell::force::saklqr_law;
 
 /// PID by Ziegler–Nichols from a relay experiment at 10 N on the cell (Astrom & Hagglund 1984), output in
 /// roll (rad) about the pressed roll.

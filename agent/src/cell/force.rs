@@ -16,6 +16,7 @@
 use super::safety::Fault;
 use swab_common::control::{self, Cmd, Obs, Pid, SaKlqr, ScalarCmd, ScalarObs, Smc, SmcConfig, SmcObs};
 use swab_common::koopman::Lifting;
+use swab_common::models::{CellModelSet, ModelSetError};
 
 /// Dimension of the cell's Koopman state.
 pub const NX: usize = 6;
@@ -156,6 +157,13 @@ pub fn lift_in_box(
     if let Some(o) = lifting.identity_offset() {
         z[o..o + x.len()].copy_from_slice(x);
     }
+}
+
+/// The SA-KLQR force law from a model set (identified on the cell, or a bundle from the coordinator): the
+/// set is validated and its controller, lifting and predictors built.
+pub fn saklqr_law(models: &CellModelSet) -> Result<ForceLaw, ModelSetError> {
+    let (ctrl, lifting, rows) = models.build()?;
+    Ok(ForceLaw::SaKlqr(Box::new(SaKlqrLaw::new(ctrl, lifting, rows, models.control_period_s))))
 }
 
 /// The force laws of the experiments.

@@ -25,10 +25,11 @@ use super::hardware::HardwareConfig;
 use super::rtde::{RtdeConfig, RtdeSimConfig, RtdeSimServer};
 use super::serial::{DeviceSim, FsrSimulator, PadSimulator, SerialConfig};
 use super::DriverError;
+use crate::hal::ToolGeometry;
 use crate::hal::{
     secs_to_nanos, Arm, ArmError, ArmState, Clock, ForceCell, Nanos, Pose, PressurePad, SafetyMode,
 };
-use crate::sim::{GroundTruth, SimCell, SimConfig, ToolGeometry};
+use crate::sim::{GroundTruth, SimCell, SimConfig};
 
 /// Settings of the rig.
 #[derive(Debug, Clone)]

@@ -2,9 +2,10 @@
 //! fair fine-tuning of the baselines (one gain scale per controller on a separate tuning reference).
 
 use super::{run_swab, run_swab_observed, ExperimentError};
+use crate::cell::force::saklqr_law;
 use crate::cell::force::ForceLaw;
 use crate::cell::swab::{ForceReference, Motion, Phase, SwabConfig};
-use crate::identify::{baseline_laws, design_models, saklqr_law, Identified, IdentifyConfig};
+use crate::identify::{baseline_laws, design_models, Identified, IdentifyConfig, IdentifyError};
 use crate::sim::SimConfig;
 use serde::Serialize;
 
@@ -51,11 +52,11 @@ pub const TRACKED: [&str; 4] = ["sa-klqr", "pid", "smc", PREVIEW_CONTROLLER];
 pub fn law(ident: &Identified, controller: &str) -> Result<ForceLaw, ExperimentError> {
     let (pid, smc) = baseline_laws(&ident.pid, &ident.smc)?;
     match controller {
-        "sa-klqr" => Ok(saklqr_law(&ident.models)?),
+        "sa-klqr" => Ok(saklqr_law(&ident.models).map_err(IdentifyError::from)?),
         PREVIEW_CONTROLLER => {
             let mut models = ident.models.clone();
             models.settings.preview_horizon = PREVIEW_HORIZON;
-            Ok(saklqr_law(&models)?)
+            Ok(saklqr_law(&models).map_err(IdentifyError::from)?)
         }
         "pid" => Ok(pid),
         "smc" => Ok(smc),
@@ -328,7 +329,7 @@ pub fn tune_saklqr(
         let mut c = icfg.clone();
         c.q_integral = icfg.q_integral * s * s;
         let models = design_models(sim, &c, &ident.runs, table.clone())?;
-        let law = saklqr_law(&models)?;
+        let law = saklqr_law(&models).map_err(IdentifyError::from)?;
         let (out, _) = run_swab(sim, ident, law, cfg.clone(), motion.clone())?;
         let rmse = out.metrics.force_rmse_n;
         log.push(TuningRow {

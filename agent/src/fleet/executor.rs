@@ -16,13 +16,13 @@ use swab_common::plan::ZigzagPlan;
 use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
 
 use super::{Live, SwabExecutor, SwabOutcome};
+use crate::cell::force::saklqr_law;
 use crate::cell::force::{ForceState, NX};
 use crate::cell::rt;
 use crate::cell::safety::SafetyConfig;
 use crate::cell::swab::{Motion, Phase, SwabConfig, SwabTask, TraceRow};
 use crate::drivers::calibration::ForceCalibration;
 use crate::hal::{secs_to_nanos, CellHardware, Nanos};
-use crate::identify::saklqr_law;
 use crate::sim::tool::ToolGeometry;
 use crate::sim::{SimCell, SimConfig};
 

@@ -10,9 +10,16 @@
 //! - A read returns the latest sample the device has, which may be old; it fails only when the device
 //!   cannot answer at all. Deciding whether a sample is fresh enough is the caller's job.
 //! - Errors are small `Copy` enums: cheap to return from the 500 Hz loop, no allocation.
+//!
+//! The tool's nominal geometry ([`tool::ToolGeometry`]) lives here too: the real tool has it as the
+//! simulated one does, and the loop builds its servo targets from it.
 
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
+
+pub mod tool;
+
+pub use tool::ToolGeometry;
 
 /// Nanoseconds on the cell's monotonic clock.
 pub type Nanos = u64;

@@ -6,7 +6,7 @@
 //! # Layout
 //! - [`config`]: every parameter, with units and defaults; [`fault`]: timed fault events.
 //! - [`arm`]: TCP servo tracking, latency, protective stop, placeholder joint mapping.
-//! - [`tool`]: geometry, handle-sponge contact, friction and pivot, wetness, distortion.
+//! - [`tool`]: handle-sponge contact on the nominal geometry of [`crate::hal::tool`], friction and pivot, wetness, distortion.
 //! - [`fsr`]: FSR electrical model, sponge transmission, calibration; [`pad`]: the matrix pad.
 //! - [`characterize`]: the paper's sensor test; [`script`]: a scripted zigzag driver for tests and benches.
 //!
@@ -14,10 +14,10 @@
 //! - Base frame: UR convention, z up. The site is the horizontal plane `z = site.surface_z_m` (default
 //!   0.05 m); the pad lies on it with cell (0, 0)'s outer corner at `site.pad_origin_m` and extends +x, +y;
 //!   `cells[row][col]` has col along base x, row along base y, 6.25 mm pitch.
-//! - Tool frame at roll 0 ([`tool::ToolGeometry::nominal_orientation`]): rotation of pi about base x, so tool
+//! - Tool frame at roll 0 ([`crate::hal::ToolGeometry::nominal_orientation`]): rotation of pi about base x, so tool
 //!   z points down (-Z), tool x along +X, tool y along -Y. **The roll axis is tool +y** (the paper's
 //!   "end-effector y-axis rolling angle"); a roll increment is applied as q_new = q_current * q_inc about it
-//!   ([`crate::hal::Pose::with_roll_increment`] with [`tool::ToolGeometry::roll_axis`]). The paper writes
+//!   ([`crate::hal::Pose::with_roll_increment`] with [`crate::hal::ToolGeometry::roll_axis`]). The paper writes
 //!   q_inc with the sine in the x slot; we keep the axis the paper's text names.
 //! - The handle leaves the TCP along tool -x, raked `tool.handle_rake_rad` (20 deg) toward tool +z: at roll 0
 //!   it points down and toward -X. The sponge's back face is at the handle's end, its working face

@@ -1,90 +1,23 @@
-//! The swab: tool geometry, the elastic handle in series with the wet sponge, friction and pivot, wetness,
-//! distortion. See the parent module's doc for frames and the mapping from TCP pose to contact.
+//! The swab: the elastic handle in series with the wet sponge, friction and pivot, wetness, distortion, on
+//! the tool's nominal geometry ([`crate::hal::tool`], built here from the simulator's configuration). See
+//! the parent module's doc for frames and the mapping from TCP pose to contact.
 
-use nalgebra::{UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Vector2, Vector3};
 
 use super::config::{FsrConfig, SiteConfig, ToolConfig};
 use super::fsr;
-use crate::hal::Pose;
 
 /// Gravity, m/s^2.
 const G: f64 = 9.81;
 /// Above this compression ratio the hardening law continues linearly (keeps the force finite).
 const RHO_LINEAR: f64 = 0.97;
 
-/// Where the sponge is for a given TCP pose (rigid, undeformed tool).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ToolGeometry {
-    /// TCP -> sponge back face, in the tool frame.
-    handle_tool: Vector3<f64>,
-    /// Sponge back face -> working face, in the tool frame (tool +z).
-    sponge_tool: Vector3<f64>,
-    surface_z: f64,
-}
+pub use crate::hal::tool::ToolGeometry;
 
 impl ToolGeometry {
+    /// The nominal geometry of the simulated tool over the simulated site.
     pub fn from_config(tool: &ToolConfig, site: &SiteConfig) -> Self {
-        let (s, c) = tool.handle_rake_rad.sin_cos();
-        Self {
-            handle_tool: tool.handle_length_m * Vector3::new(-c, 0.0, s),
-            sponge_tool: Vector3::new(0.0, 0.0, tool.sponge_thickness_m),
-            surface_z: site.surface_z_m,
-        }
-    }
-
-    /// Nominal tool orientation (roll 0): tool z points down (-Z base), tool x along +X base.
-    pub fn nominal_orientation() -> UnitQuaternion<f64> {
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
-    }
-
-    /// The roll axis in the tool frame: tool +y (the paper's "end-effector y-axis rolling angle").
-    pub fn roll_axis() -> nalgebra::Unit<Vector3<f64>> {
-        Vector3::y_axis()
-    }
-
-    /// Orientation at roll `theta` from nominal: q = q_nominal * q_increment(theta) (paper eq. (q)).
-    pub fn orientation(theta: f64) -> UnitQuaternion<f64> {
-        Self::nominal_orientation() * UnitQuaternion::from_axis_angle(&Self::roll_axis(), theta)
-    }
-
-    /// Roll of an orientation about the tool y axis relative to nominal (the y part of the rotation vector).
-    pub fn roll_of(orientation: &UnitQuaternion<f64>) -> f64 {
-        (Self::nominal_orientation().inverse() * orientation).scaled_axis().y
-    }
-
-    /// Centre of the sponge's working face for the rigid tool at `pose`, base frame.
-    pub fn face_centre(&self, pose: &Pose) -> Vector3<f64> {
-        pose.position + pose.orientation * (self.handle_tool + self.sponge_tool)
-    }
-
-    /// Outward normal of the working face (pointing into the surface at nominal), base frame.
-    pub fn face_normal(&self, pose: &Pose) -> Vector3<f64> {
-        pose.orientation * Vector3::z()
-    }
-
-    /// Horizontal unit direction from the TCP to the sponge (the handle's projection), base frame.
-    pub fn handle_direction(&self, pose: &Pose) -> Vector2<f64> {
-        let d = pose.orientation * self.handle_tool;
-        let xy = Vector2::new(d.x, d.y);
-        let n = xy.norm();
-        if n > 1e-9 {
-            xy / n
-        } else {
-            Vector2::new(-1.0, 0.0)
-        }
-    }
-
-    /// The TCP pose that puts the rigid tool's face centre at (x, y) with `interference` metres below the
-    /// surface (negative: clearance above it), at roll `theta`.
-    pub fn tcp_pose_for_sponge(&self, centre_xy: [f64; 2], interference: f64, theta: f64) -> Pose {
-        let q = Self::orientation(theta);
-        let face = Vector3::new(centre_xy[0], centre_xy[1], self.surface_z - interference);
-        Pose::new(face - q * (self.handle_tool + self.sponge_tool), q)
-    }
-
-    /// Height of the surface, base frame.
-    pub fn surface_z(&self) -> f64 {
-        self.surface_z
+        Self::new(tool.handle_length_m, tool.handle_rake_rad, tool.sponge_thickness_m, site.surface_z_m)
     }
 }
 
