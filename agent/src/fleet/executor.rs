@@ -18,6 +18,7 @@ use swab_common::plan::{PlanError, ZigzagPlan};
 use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
 
 use super::{Live, SwabExecutor, TaskOutcome};
+use crate::cell::force::saklqr_law;
 use crate::cell::force::{ForceState, NX};
 use crate::cell::rt;
 use crate::cell::safety::{SafetyConfig, SafetyConfigError};
@@ -26,9 +27,8 @@ use crate::drivers::calibration::ForceCalibration;
 use crate::drivers::hardware::{HardwareConfig, UrCell};
 use crate::drivers::DriverError;
 use crate::hal::{secs_to_nanos, CellHardware, Nanos};
-use crate::identify::{saklqr_law, IdentifyError};
 use crate::record::RecordError;
-use crate::sim::tool::ToolGeometry;
+use crate::hal::ToolGeometry;
 
 /// Why a swab could not be built or run; the task is reported incomplete with this as the reason.
 #[derive(Debug, thiserror::Error)]
@@ -44,7 +44,7 @@ pub enum ExecutorError {
     #[error("plan: {0}")]
     Plan(#[source] PlanError),
     #[error("model bundle: {0}")]
-    Law(#[source] IdentifyError),
+    Law(#[source] swab_common::models::ModelSetError),
     #[error("FSR calibration: {0}")]
     Calibration(#[source] DriverError),
     #[error("{0}")]
