@@ -214,7 +214,7 @@ where
                 }
             }
             q = assign.recv_async() => match q {
-                Ok(query) => Request::Assign(Assign::parse(query)),
+                Ok(query) => Request::Assign(Box::new(Assign::parse(query))),
                 Err(_) => break,
             },
             s = acks.recv_async() => match s {

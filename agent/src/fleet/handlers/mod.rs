@@ -23,8 +23,8 @@ use super::worker::WorkerEvent;
 
 /// One thing the link was asked to do.
 pub(super) enum Request {
-    /// A coordinator offers a task (the assignment queryable).
-    Assign(Assign),
+    /// A coordinator offers a task (the assignment queryable); boxed, as the task is large.
+    Assign(Box<Assign>),
     /// The coordinator committed a result.
     Ack(Ack),
     /// A new bundle was announced for our tool type.
@@ -75,7 +75,7 @@ impl Request {
         link: &mut Link<P>,
     ) -> Result<(), HandlerError> {
         match self {
-            Request::Assign(cmd) => cmd.apply(link).await,
+            Request::Assign(cmd) => (*cmd).apply(link).await,
             Request::Ack(cmd) => cmd.apply(link),
             Request::Announce(cmd) => cmd.apply(link).await,
             Request::PollBundle => {
