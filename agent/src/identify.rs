@@ -424,7 +424,7 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
     }
     let (calibration, table) = embedded_calibration(sim)?;
     let total = (cfg.wetness.len() * (cfg.forces_n.len() + cfg.sweep_runs)) as u64 + 2;
-    let progress = swab_common::settings::Progress::new(total, "identify");
+    let progress = swab_host::Progress::new(total, "identify");
     let mut runs = Vec::new();
     let mut seed = cfg.seed;
     for &w in &cfg.wetness {

@@ -1,6 +1,6 @@
 //! `swab-agent`'s settings: built-in defaults, then a TOML file (`--config PATH`, else
 //! `/etc/swabfleet/swab-agent.toml`), then `SWAB__SECTION__KEY` environment variables
-//! (layering in [`swab_common::settings`]).
+//! (layering and the loader in [`swab_host::settings`]).
 //!
 //! Sections: `[agent]` (identity, sites, state, pinned bundle key), `[zenoh]` (mode, endpoints, TLS),
 //! `[hardware]` (simulated cell, or UR RTDE + serial FSR and pad), `[safety]` ([`SafetyConfig`]),
@@ -16,7 +16,9 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use swab_common::bundle::parse_verifying_key;
 use swab_common::proto;
-use swab_common::settings::{self as layered, Layered, LogSettings, SettingsError, ZenohSettings};
+use swab_host::settings::{
+    self as layered, zenoh_config, BinarySettings, Layered, LogSettings, SettingsError, ZenohSettings,
+};
 
 use crate::cell::safety::{SafetyConfig, SafetyConfigError};
 use crate::drivers::calibration::{ForceCalibration, PadCalibration};
@@ -177,11 +179,20 @@ pub struct Settings {
     layered: Layered<AgentSettings>,
 }
 
+impl BinarySettings for Settings {
+    type Values = AgentSettings;
+    const BINARY: &'static str = BINARY;
+    fn from_layered(layered: Layered<AgentSettings>) -> Result<Self, SettingsError> {
+        let s = Settings { layered };
+        s.validate()?;
+        Ok(s)
+    }
+}
+
 impl Settings {
     /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-agent.toml`, then `SWAB__*`.
     pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
-        let file = layered::config_file(BINARY, explicit)?;
-        Self::load_from(file.as_deref(), layered::process_env()?)
+        layered::load(explicit, Vec::new())
     }
 
     /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
@@ -189,9 +200,7 @@ impl Settings {
         file: Option<&Path>,
         env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<Self, SettingsError> {
-        let s = Settings { layered: Layered::load(file, env)? };
-        s.validate()?;
-        Ok(s)
+        layered::load_from(file, env, Vec::new())
     }
 
     pub fn values(&self) -> &AgentSettings {
@@ -367,20 +376,6 @@ impl Settings {
         self.calibrations()?;
         Ok(self.render())
     }
-}
-
-/// Builds a `zenoh::Config` from a `[zenoh]` section (the agent's, the coordinator's, swabctl's); zenoh's
-/// own refusal names the setting and source.
-pub fn zenoh_config<T: Serialize + serde::de::DeserializeOwned + Default>(
-    l: &Layered<T>,
-    z: &ZenohSettings,
-) -> Result<zenoh::Config, SettingsError> {
-    let mut c = zenoh::Config::default();
-    for e in z.entries().map_err(|e| l.bad(e.key, e.detail))? {
-        c.insert_json5(e.path, &e.json5)
-            .map_err(|err| l.bad(e.setting, format!("zenoh refuses {} = {}: {err}", e.path, e.json5)))?;
-    }
-    Ok(c)
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ use swab_agent::drivers::serial::{FsrSimulator, Injection, PadSimulator, SerialC
 use swab_agent::drivers::DriverError;
 use swab_agent::hal::{Arm, ArmError, ArmState, Pose, RobotMode, SafetyMode};
 use swab_agent::settings::Settings;
-use swab_common::settings::SettingsError;
+use swab_host::settings::SettingsError;
 
 /// An arm that holds still; it only latches stops.
 struct StillArm(SafetyMode);

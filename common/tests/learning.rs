@@ -1,9 +1,9 @@
 //! Fleet learning: statistics from transitions, residuals from sums, refit, held-out gate, refusals.
 
 use swab_common::koopman::ObservableSpec;
-use swab_common::learning::{force_residual_mse, refit, LearningError, RefitOptions, SwabLearning};
+use swab_common::region_stats::{force_residual_mse, refit, LearningError, RefitOptions, SwabLearning};
 
-use swab_common::learning::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
+use swab_common::region_stats::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
 
 #[test]
 fn residual_from_sums_equals_the_direct_residual() {

@@ -422,7 +422,7 @@ impl RecordingFetcher {
     ) -> Result<FetchedRecording, FetchError> {
         proto::validate_id("task_id", task_id).map_err(|e| FetchError::BadTask(e.to_string()))?;
         let info = match api.task_location(task_id).await {
-            Ok(loc) => match proto::current_result(&loc.results, task_id) {
+            Ok(loc) => match crate::report::current_result(&loc.results, task_id) {
                 Some(r) => self.info(&r.report.plant, &r.report.cell, task_id).await?,
                 None => self.find(Some(&loc.task.plant), task_id).await?,
             },

@@ -27,7 +27,7 @@ use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
     DispatchRoundRequest, FleetStatus, PlantSelection, ResultsReply, Site, SiteSelection, PROTO_VERSION,
 };
-use swab_common::settings::Progress;
+use swab_host::Progress;
 use tokio::sync::watch;
 
 use crate::client::ApiClient;

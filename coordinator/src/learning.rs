@@ -1,6 +1,6 @@
 //! Fleet learning and canary rollout.
 //!
-//! 1. Cells publish, after each swab, the EDMD statistics of what they saw ([`swab_common::learning`]).
+//! 1. Cells publish, after each swab, the EDMD statistics of what they saw ([`swab_common::region_stats`]).
 //!    [`ingest`] checks them against the tool type's current model set (same lifting, known regions,
 //!    finite sums) and merges them, once per attempt, into a *training* or a *held-out* pool (every
 //!    `held_out_every`-th swab, chosen by a hash of its idempotency key, is held out).
@@ -16,9 +16,9 @@
 
 use ed25519_dalek::SigningKey;
 use swab_common::bundle::{sha256_hex, BundlePayload, BundleSpec, SignedBundle};
-use swab_common::learning::{refit, RefitOptions, SwabLearning};
 use swab_common::models::CellModelSet;
 use swab_common::proto::{self, BundleAnnouncement, CellId, LearningStats, ResultReport, PROTO_VERSION};
+use swab_common::region_stats::{refit, RefitOptions, SwabLearning};
 
 use crate::store::{RolloutRow, Store};
 use crate::CoordError;
@@ -113,9 +113,9 @@ pub enum RefitOutcome {
     /// Not yet: too few new samples, a rollout under way, no held-out data, learning off.
     Waiting(String),
     /// Refitted, but no region improved on held-out data: nothing rolled out.
-    NoImprovement(Vec<swab_common::learning::RegionRefit>),
+    NoImprovement(Vec<swab_common::region_stats::RegionRefit>),
     /// A canary started: announce it.
-    Canary(BundleAnnouncement, Vec<swab_common::learning::RegionRefit>),
+    Canary(BundleAnnouncement, Vec<swab_common::region_stats::RegionRefit>),
 }
 
 /// Refits when enough new data arrived, and starts a canary on `canary` (the least loaded live, capable

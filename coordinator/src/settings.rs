@@ -1,6 +1,6 @@
 //! Settings of `swab-coordinator` and `swabctl`: built-in defaults, then a TOML file (`--config PATH`, else
 //! `/etc/swabfleet/<binary>.toml`), then `SWAB__SECTION__KEY` environment variables (layering in
-//! [`swab_common::settings`]).
+//! [`swab_host::settings`], one loader for both).
 //!
 //! Coordinator sections: `[coordinator]` (store, key files), `[zenoh]`, `[timings]`, `[learning]` (fleet
 //! learning and canary rollout) and `[log]`; `swabctl` has `[zenoh]`, `[ctl]` and `[log]`. Unknown keys and bad
@@ -11,9 +11,10 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use swab_common::bundle::{parse_signing_key, parse_verifying_key};
-use swab_common::settings::{self as layered, Layered, LogSettings, Override, SettingsError, ZenohSettings};
-
-use swab_agent::settings::zenoh_config;
+use swab_host::settings::{
+    self as layered, zenoh_config, BinarySettings, Layered, LogSettings, Override, SettingsError,
+    ZenohSettings,
+};
 
 use crate::CoordinatorConfig;
 
@@ -135,7 +136,7 @@ impl LearningSection {
         crate::learning::LearningConfig {
             enabled: self.enabled,
             refit_after_samples: self.refit_after_samples,
-            refit: swab_common::learning::RefitOptions {
+            refit: swab_common::region_stats::RefitOptions {
                 min_region_samples: self.min_region_samples,
                 prior_weight: self.refit_prior_weight,
                 ..d.refit
@@ -223,34 +224,10 @@ fn read_key<T, E: std::fmt::Display>(
     parse(&text).map_err(|e| l.bad(key, format!("{}: {e}", path.display())))
 }
 
-impl Settings {
-    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-coordinator.toml`, then
-    /// `SWAB__*`.
-    pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
-        Self::load_with(explicit, Vec::new())
-    }
-
-    /// [`Settings::load`], then the binary's command-line flags over everything.
-    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
-        let file = layered::config_file(COORDINATOR_BINARY, explicit)?;
-        Self::load_from_with(file.as_deref(), layered::process_env()?, overrides)
-    }
-
-    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
-    pub fn load_from(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-    ) -> Result<Self, SettingsError> {
-        Self::load_from_with(file, env, Vec::new())
-    }
-
-    /// [`Settings::load_from`], then `overrides` (command-line flags).
-    pub fn load_from_with(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-        overrides: Vec<Override>,
-    ) -> Result<Self, SettingsError> {
-        let layered = Layered::<CoordinatorSettings>::load_with(file, env, overrides)?;
+impl BinarySettings for Settings {
+    type Values = CoordinatorSettings;
+    const BINARY: &'static str = COORDINATOR_BINARY;
+    fn from_layered(layered: Layered<CoordinatorSettings>) -> Result<Self, SettingsError> {
         let v = &layered.values;
         for (key, ms) in [
             ("timings.dispatch_period_ms", v.timings.dispatch_period_ms),
@@ -267,6 +244,22 @@ impl Settings {
         v.learning.check().map_err(|(key, detail)| layered.bad(key, detail))?;
         v.zenoh.entries().map_err(|e| layered.bad(e.key, e.detail))?;
         Ok(Settings { layered })
+    }
+}
+
+impl Settings {
+    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-coordinator.toml`, then
+    /// `SWAB__*`, then the command-line flags (`overrides`) over everything.
+    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
+        layered::load(explicit, overrides)
+    }
+
+    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
+    pub fn load_from(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, SettingsError> {
+        layered::load_from(file, env, Vec::new())
     }
 
     pub fn values(&self) -> &CoordinatorSettings {
@@ -329,35 +322,31 @@ pub struct SwabctlSettings {
     layered: Layered<CtlSettings>,
 }
 
-impl SwabctlSettings {
-    pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
-        Self::load_with(explicit, Vec::new())
-    }
-
-    /// [`SwabctlSettings::load`], then the command-line flags over everything.
-    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
-        let file = layered::config_file(CTL_BINARY, explicit)?;
-        Self::load_from_with(file.as_deref(), layered::process_env()?, overrides)
-    }
-
-    pub fn load_from(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-    ) -> Result<Self, SettingsError> {
-        Self::load_from_with(file, env, Vec::new())
-    }
-
-    pub fn load_from_with(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-        overrides: Vec<Override>,
-    ) -> Result<Self, SettingsError> {
-        let layered = Layered::<CtlSettings>::load_with(file, env, overrides)?;
+impl BinarySettings for SwabctlSettings {
+    type Values = CtlSettings;
+    const BINARY: &'static str = CTL_BINARY;
+    fn from_layered(layered: Layered<CtlSettings>) -> Result<Self, SettingsError> {
         if layered.values.ctl.timeout_ms == 0 {
             return Err(layered.bad("ctl.timeout_ms", "must be at least 1 ms"));
         }
         layered.values.zenoh.entries().map_err(|e| layered.bad(e.key, e.detail))?;
         Ok(SwabctlSettings { layered })
+    }
+}
+
+impl SwabctlSettings {
+    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swabctl.toml`, then `SWAB__*`,
+    /// then the command-line flags (`overrides`) over everything.
+    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
+        layered::load(explicit, overrides)
+    }
+
+    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
+    pub fn load_from(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, SettingsError> {
+        layered::load_from(file, env, Vec::new())
     }
 
     pub fn values(&self) -> &CtlSettings {

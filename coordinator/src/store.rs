@@ -911,7 +911,7 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use swab_common::proto::{SwabMetrics, PROTO_VERSION};
+    use swab_common::proto::{ResultMetrics, PROTO_VERSION};
 
     fn site(id: &str, zone: u8) -> Site {
         Site { id: id.into(), zone, location: "line 1".into(), area_cm2: 100.0 }
@@ -931,7 +931,7 @@ mod tests {
             bundle_version: Some(1),
             started_at_ms: Some(1),
             finished_at_ms: 2,
-            metrics: Some(SwabMetrics {
+            metrics: Some(ResultMetrics {
                 coverage_pct: 97.0,
                 force_rmse_n: 0.2,
                 centroid_error_mm: 1.5,

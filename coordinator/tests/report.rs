@@ -6,7 +6,7 @@ use swab_agent::cell::safety::{Fault, Source};
 use swab_agent::cell::swab::{ControlMode, Phase, TraceRow};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
 use swab_agent::record::{recording_path, tap, RecorderConfig, RecordingMeta, RecordingWriter};
-use swab_common::proto::{Outcome, ResultReport, Site, SwabMetrics, PROTO_VERSION};
+use swab_common::proto::{Outcome, ResultMetrics, ResultReport, Site, PROTO_VERSION};
 use swab_coordinator::report::{write_round_report, ReportError};
 use swab_coordinator::Store;
 
@@ -90,7 +90,7 @@ fn result(t: &swab_common::proto::TaskAssignment, outcome: Outcome) -> ResultRep
         bundle_version: Some(2),
         started_at_ms: Some(1),
         finished_at_ms: 2,
-        metrics: Some(SwabMetrics {
+        metrics: Some(ResultMetrics {
             coverage_pct: 97.25,
             force_rmse_n: 0.125,
             centroid_error_mm: 1.5,

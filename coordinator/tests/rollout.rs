@@ -3,14 +3,14 @@
 
 use ed25519_dalek::SigningKey;
 use swab_common::bundle::{BundleSpec, SignedBundle};
-use swab_common::learning::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
-use swab_common::learning::RefitOptions;
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    idempotency_key, BundleListing, CellId, LearningStats, Outcome, ResultReport, Site, SwabMetrics, TaskRef,
-    PROTO_VERSION,
+    idempotency_key, BundleListing, CellId, LearningStats, Outcome, ResultMetrics, ResultReport, Site,
+    TaskRef, PROTO_VERSION,
 };
+use swab_common::region_stats::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
+use swab_common::region_stats::RefitOptions;
 use swab_coordinator::learning::{self, LearningConfig, RefitOutcome, RolloutDecision};
 use swab_coordinator::Store;
 
@@ -94,7 +94,7 @@ fn results(
             bundle_version: Some(version),
             started_at_ms: Some(4),
             finished_at_ms: 5,
-            metrics: r.map(|rmse| SwabMetrics {
+            metrics: r.map(|rmse| ResultMetrics {
                 coverage_pct: 99.0,
                 force_rmse_n: rmse,
                 centroid_error_mm: 4.0,

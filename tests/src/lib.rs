@@ -13,7 +13,7 @@ use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, SwabOutcome};
 use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
     BundleCommand, BundleCommandReply, DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome,
-    PlantSelection, ResultsReply, Site, SiteSelection, SwabMetrics, TaskAssignment, PROTO_VERSION,
+    PlantSelection, ResultMetrics, ResultsReply, Site, SiteSelection, TaskAssignment, PROTO_VERSION,
 };
 use swab_coordinator::client::ApiClient;
 use swab_coordinator::{net, CoordinatorConfig, Store};
@@ -77,7 +77,7 @@ impl SwabExecutor<TestModel> for SleepExecutor {
         let gain = bundle.map(|b| b.payload.a[0][0]).unwrap_or(0.0);
         SwabOutcome {
             outcome: Outcome::Complete,
-            metrics: Some(SwabMetrics {
+            metrics: Some(ResultMetrics {
                 coverage_pct: 95.0,
                 force_rmse_n: 0.1 * task.target_force_n,
                 centroid_error_mm: 2.0,

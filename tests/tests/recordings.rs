@@ -13,7 +13,7 @@ use swab_agent::fleet::{self, Shutdown, SwabExecutor, SwabOutcome};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
 use swab_agent::record::{recording_path, tap, RecorderConfig, Recording, RecordingMeta, RecordingWriter};
 use swab_common::bundle::VerifiedBundle;
-use swab_common::proto::{Outcome, SwabMetrics, TaskAssignment};
+use swab_common::proto::{Outcome, ResultMetrics, TaskAssignment};
 use swab_coordinator::client::{ApiClient, FetchError, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::{net, report, Store};
@@ -101,7 +101,7 @@ impl SwabExecutor<TestModel> for RecordingExecutor {
                 Ok(()) => Outcome::Complete,
                 Err(e) => Outcome::Incomplete { reason: format!("recording failed: {e}") },
             },
-            metrics: Some(SwabMetrics {
+            metrics: Some(ResultMetrics {
                 coverage_pct: 95.0,
                 force_rmse_n: 0.2,
                 centroid_error_mm: 1.0,

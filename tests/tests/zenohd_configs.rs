@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use swab_agent::settings::{Hardware, Settings as AgentSettings};
-use swab_common::settings::{Origin, SettingsError};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
+use swab_host::settings::{Origin, SettingsError};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()

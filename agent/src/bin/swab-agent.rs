@@ -10,6 +10,7 @@ use swab_agent::sim::SimConfig;
 
 #[derive(Parser)]
 #[command(name = "swab-agent", about = "One robot cell of the Swabfleet")]
+#[command(version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -127,7 +128,7 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
     use swab_common::models::CellModelSet;
 
     let settings = Settings::load(config.as_deref())?;
-    swab_common::settings::logging::init_logging(&settings.values().log)?;
+    swab_host::init_logging(&settings.values().log)?;
     let agent = settings.agent_config()?;
     let safety = settings.safety_config();
     let zenoh_cfg = settings.zenoh_config()?;
@@ -183,14 +184,14 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
 /// Logging for the subcommands other than `run` (which validates the whole settings first): the `[log]`
 /// section of the settings file and `SWAB__LOG__*` when they load, else the defaults; `RUST_LOG` wins.
 fn init_tool_logging() {
-    use swab_common::settings::{self as layered, Layered};
+    use swab_host::settings::{self as layered, Layered};
     let log = layered::config_file(swab_agent::settings::BINARY, None)
         .and_then(|file| {
             Layered::<swab_agent::settings::AgentSettings>::load(file.as_deref(), layered::process_env()?)
         })
         .map(|l| l.values.log)
         .unwrap_or_default();
-    if let Err(e) = layered::logging::init_logging(&log) {
+    if let Err(e) = swab_host::init_logging(&log) {
         eprintln!("swab-agent: logging not started: {e}");
     }
 }
@@ -228,7 +229,7 @@ fn main() -> anyhow::Result<()> {
                 anyhow::bail!("--seconds must be a positive number, got {seconds}");
             }
             // The agent's settings when there is a file (given, or the system one); flags alone otherwise.
-            let settings = match swab_common::settings::config_file(BINARY, config.as_deref())? {
+            let settings = match swab_host::settings::config_file(BINARY, config.as_deref())? {
                 Some(file) => Some(Settings::load(Some(&file))?),
                 None => None,
             };

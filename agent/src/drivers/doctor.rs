@@ -58,7 +58,7 @@ pub struct DoctorOverrides {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DoctorSetupError {
     #[error(transparent)]
-    Settings(#[from] swab_common::settings::SettingsError),
+    Settings(#[from] swab_host::settings::SettingsError),
     #[error("{flag}: {source}")]
     Calibration { flag: &'static str, source: DriverError },
     #[error("nothing to probe: the settings name no RTDE hardware (hardware.mode = \"rtde\") and no --rtde, --fsr or --pad was given")]

@@ -168,7 +168,7 @@ pub struct SuiteResult {
 
 /// Runs every experiment on the simulated cell `sim`.
 pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
-    let progress = swab_common::settings::Progress::new(6, "experiments");
+    let progress = swab_host::Progress::new(6, "experiments");
     progress.set_message("identification");
     let mut ident = identify(sim, &cfg.identify)?;
     progress.inc(1);

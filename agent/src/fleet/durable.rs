@@ -250,7 +250,7 @@ pub fn result_for(
     started_at_ms: Option<u64>,
     finished_at_ms: u64,
     bundle_version: Option<u64>,
-    metrics: Option<swab_common::proto::SwabMetrics>,
+    metrics: Option<swab_common::proto::ResultMetrics>,
     outcome: Outcome,
 ) -> ResultReport {
     ResultReport {

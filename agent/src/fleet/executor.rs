@@ -3,17 +3,17 @@
 //! [`CellExecutor`] builds the swab from the task (its zigzag plan, its target force) and the verified model
 //! bundle ([`CellModelSet`]: the SA-KLQR regions and the FSR calibration), runs it on the real-time thread
 //! ([`crate::cell::rt::spawn`]) over the hardware a [`CellRig`] hands out, and turns the outcome into the
-//! fleet's result, the swab's learning statistics ([`swab_common::learning`]) and decimated telemetry.
+//! fleet's result, the swab's learning statistics ([`swab_common::region_stats`]) and decimated telemetry.
 //! Without a bundle, or with a plan or bundle it cannot build, the robot does not move: the task is reported
 //! incomplete with the reason.
 
 use std::time::Instant;
 
 use swab_common::bundle::VerifiedBundle;
-use swab_common::learning::SwabLearning;
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagPlan;
 use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
+use swab_common::region_stats::SwabLearning;
 
 use super::{Live, SwabExecutor, SwabOutcome};
 use crate::cell::force::{ForceState, NX};
@@ -198,8 +198,8 @@ impl<R: CellRig> CellExecutor<R> {
 }
 
 /// The fleet's numbers from the cell's, `None` when any is not finite (the coordinator refuses such a result).
-pub fn proto_metrics(m: &crate::cell::swab::SwabMetrics) -> Option<proto::SwabMetrics> {
-    let p = proto::SwabMetrics {
+pub fn proto_metrics(m: &crate::cell::swab::SwabMetrics) -> Option<proto::ResultMetrics> {
+    let p = proto::ResultMetrics {
         coverage_pct: m.coverage_pct.clamp(0.0, 100.0),
         force_rmse_n: m.force_rmse_n,
         centroid_error_mm: m.centroid_error_m * 1000.0,

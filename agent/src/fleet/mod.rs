@@ -21,7 +21,7 @@ use swab_common::bundle::{BundlePayload, SignedBundle, VerifiedBundle};
 use swab_common::proto::{
     self, AgentStatus, AssignDecision, AssignReply, AssignRequest, BundleAnnouncement, BundleQuery,
     BundleRef, BundleRefusalReport, CellState, Channel, CoordEndpoint, LearningStats, Outcome, ProtoError,
-    ReconcileReply, ReconcileRequest, Refusal, ResultAck, SwabMetrics, TaskAssignment, TaskRef,
+    ReconcileReply, ReconcileRequest, Refusal, ResultAck, ResultMetrics, TaskAssignment, TaskRef,
     TelemetrySample, PROTO_VERSION,
 };
 use tokio::sync::{mpsc, watch};
@@ -61,7 +61,7 @@ pub enum Shutdown {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SwabOutcome {
     pub outcome: Outcome,
-    pub metrics: Option<SwabMetrics>,
+    pub metrics: Option<ResultMetrics>,
     /// The swab's learning statistics (EDMD accumulators per region), published on the learning key.
     pub learning: Option<serde_json::Value>,
     /// A latched fault: the cell refuses new tasks until restarted.

@@ -13,7 +13,7 @@ use std::time::UNIX_EPOCH;
 
 use swab_common::proto::{
     self, RecordingChunk, RecordingInfo, RecordingPart, RecordingQuery, RecordingRefusal,
-    RecordingRefusalReason, Sha256Stream, PROTO_VERSION, RECORDING_CHUNK_MAX,
+    RecordingRefusalReason, PROTO_VERSION, RECORDING_CHUNK_MAX,
 };
 use zenoh::bytes::Encoding;
 
@@ -85,7 +85,7 @@ impl RecordingsServer {
         };
         let size = meta.len();
         match query.part {
-            RecordingPart::Info => match Sha256Stream::of_file(&path) {
+            RecordingPart::Info => match swab_host::hash::sha256_file(&path) {
                 Ok(sha256) => Answer::Info(RecordingInfo {
                     proto: PROTO_VERSION,
                     plant: self.plant.clone(),

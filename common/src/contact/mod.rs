@@ -1,7 +1,7 @@
 //! Contact distribution: what the pad says about how the sponge presses, and what to do about it.
 //!
-//! - [`centroid`]: the force centroid of a pad frame (paper eq. C) and its error D (eq. D), with
-//!   "no contact" as an explicit state.
+//! - `centroid` ([`Centroid`]): the force centroid of a pad frame (paper eq. C) and its error D (eq. D),
+//!   with "no contact" as an explicit state.
 //! - [`fuzzy`]: Fuzzy Entropy (paper eq. fuzzyEn, in the standard form of Chen et al. 2007), batch and
 //!   as an allocation-free sliding-window estimator for the 500 Hz loop.
 //! - [`regulation`]: the paper's Algorithm 2 as a pure state machine with hysteresis; it returns
@@ -12,7 +12,7 @@
 //! Frames: the site frame has its origin at a corner of the 10 cm x 10 cm site, x along the pad's
 //! columns, y along its rows, z out of the surface, metres.
 
-pub mod centroid;
+mod centroid;
 pub mod coverage;
 pub mod fuzzy;
 pub mod regulation;

@@ -3,16 +3,19 @@
 //! Layout:
 //! - [`dare`]: a residual-checked solver of the discrete algebraic Riccati equation (structured doubling,
 //!   refined by Newton–Hewer steps) that diagnoses non-stabilisable pairs and unit-circle modes.
-//! - [`lqr`]: validation of the weights, discrete LQR with integral action on the force error and the model's
-//!   steady-state reference gain (the paper's eq. u_k), in deviation coordinates around an operating point.
-//! - [`saklqr`]: the state-adaptive Koopman LQR of the paper's Algorithm 1 — regions whose gains are computed
-//!   offline, nearest-centre selection (eq. k1), beta-buffered blending (eq. k2), saturation, rate limits,
-//!   anti-windup and the quaternion roll increment (eq. q). Its `step` never allocates and never solves a DARE.
+//! - `lqr` ([`design_tracking_lqr`]): validation of the weights, discrete LQR with integral action on the
+//!   force error and the model's steady-state reference gain (the paper's eq. u_k), in deviation
+//!   coordinates around an operating point.
+//! - `saklqr` ([`SaKlqr`]): the state-adaptive Koopman LQR of the paper's Algorithm 1 — regions whose gains
+//!   are computed offline, nearest-centre selection (eq. k1), beta-buffered blending (eq. k2), saturation,
+//!   rate limits, anti-windup and the quaternion roll increment (eq. q). Its `step` never allocates and
+//!   never solves a DARE.
 //! - [`pid`]: the PID baseline (filtered derivative, back-calculation anti-windup) and Ziegler–Nichols tuning
 //!   from a relay experiment.
 //! - [`smc`]: the paper's sliding-mode baseline with a boundary layer.
-//! - [`preview`]: the optional constrained reference preview of SA-KLQR — the region's LQR cost over a horizon
-//!   that sees the future reference, under the input bounds (a box QP per step, solved allocation-free).
+//! - `preview` ([`design_preview`]): the optional constrained reference preview of SA-KLQR — the region's
+//!   LQR cost over a horizon that sees the future reference, under the input bounds (a box QP per step,
+//!   solved allocation-free).
 //!
 //! Synthesis (offline) fails with a [`ControlError`]; a run-time `step` fails with a small `Copy` [`Fault`] and
 //! then writes no command.
@@ -23,10 +26,10 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod dare;
-pub mod lqr;
+mod lqr;
 pub mod pid;
-pub mod preview;
-pub mod saklqr;
+mod preview;
+mod saklqr;
 pub mod smc;
 
 pub use dare::{solve_dare, DareOptions, DareSolution};

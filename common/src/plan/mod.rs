@@ -13,7 +13,7 @@
 //! perpendicular, starting at the site corner nearest to where the first ended, after a transition
 //! leg that moves and turns the sponge by 90 degrees together.
 //!
-//! Timing. Along each segment the speed follows a jerk-limited profile ([`profile`]): at rest at the
+//! Timing. Along each segment the speed follows a jerk-limited profile ([`SegmentProfile`]): at rest at the
 //! start and end, at `v_turn = min(max_speed, sqrt(max_accel * turn_radius))` through the arcs (so the
 //! centripetal acceleration stays under max_accel), and at rest at sharp corners (turn_radius = 0).
 //! Departure: the tangential jerk is limited; the curvature step at an arc's ends is not (clothoids
@@ -21,9 +21,9 @@
 //!
 //! Plans serialise as their [`ZigzagSpec`]; deserialising validates and rebuilds them.
 
-pub mod profile;
+mod profile;
 
-use profile::SegmentProfile;
+pub use profile::{SegmentProfile, SpeedChange};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI};
 

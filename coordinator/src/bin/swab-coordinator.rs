@@ -9,12 +9,13 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use swab_common::settings::{logging::init_logging, Override};
 use swab_coordinator::settings::Settings;
 use swab_coordinator::{report, run, Store};
+use swab_host::{init_logging, settings::Override};
 
 #[derive(Parser)]
 #[command(name = "swab-coordinator", about = "Swabfleet coordinator: dispatch, results, bundles over Zenoh")]
+#[command(version)]
 struct Cli {
     /// Settings file (TOML); default /etc/swabfleet/swab-coordinator.toml when it exists.
     #[arg(long, global = true)]

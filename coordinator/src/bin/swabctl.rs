@@ -12,14 +12,15 @@ use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
     BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION,
 };
-use swab_common::settings::{logging::init_logging, Override, Progress};
 use swab_coordinator::client::{ApiClient, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::settings::SwabctlSettings;
 use swab_coordinator::{demo, tables};
+use swab_host::{init_logging, settings::Override, Progress};
 
 #[derive(Parser)]
 #[command(name = "swabctl", about = "Swabfleet plant-manager CLI")]
+#[command(version)]
 struct Args {
     /// Settings file (TOML); default /etc/swabfleet/swabctl.toml when it exists.
     #[arg(long, global = true)]
@@ -184,6 +185,7 @@ fn read_json(path: &PathBuf) -> anyhow::Result<serde_json::Value> {
 
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
+    swab_host::cli::restore_sigpipe();
     let args = Args::parse();
     let settings = SwabctlSettings::load_with(args.config.as_deref(), args.overrides())?;
     if let Cmd::Config { cmd: ConfigCmd::Check } = args.cmd {

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use swab_common::proto::{RoundData, Sha256Stream};
+use swab_common::proto::RoundData;
 
 use super::{write_report, ReportError, ReportFiles};
 use crate::client::{ApiClient, FetchError, RecordingFetcher};
@@ -66,7 +66,7 @@ pub async fn fetch_round_report(
         .tasks
         .iter()
         .filter_map(|t| {
-            data.current_result(&t.task_id)
+            super::current_result(&data.results, &t.task_id)
                 .map(|r| (t.task_id.clone(), r.report.plant.clone(), r.report.cell.clone()))
         })
         .collect();
@@ -84,7 +84,7 @@ pub async fn fetch_round_report(
         };
         let outcome = async {
             let info = fetcher.info(&plant, &cell, &task_id).await?;
-            if Sha256Stream::of_file(&path).ok().as_deref() == Some(info.sha256.as_str()) {
+            if swab_host::hash::sha256_file(&path).ok().as_deref() == Some(info.sha256.as_str()) {
                 return Ok(false);
             }
             let mut on_bytes =

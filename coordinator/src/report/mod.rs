@@ -105,6 +105,15 @@ fn read_recording(dir: &Path, task_id: &str) -> RecordingState {
     }
 }
 
+/// The result that counts for `task_id` among `results`: the latest attempt not superseded, else the latest.
+pub fn current_result<'a>(results: &'a [StoredResult], task_id: &str) -> Option<&'a StoredResult> {
+    let mine = results.iter().filter(|r| r.report.task_id == task_id);
+    mine.clone()
+        .filter(|r| !r.superseded)
+        .max_by_key(|r| r.report.attempt)
+        .or_else(|| mine.max_by_key(|r| r.report.attempt))
+}
+
 /// A round's tasks (with their sites) and results, from the store.
 pub fn round_data(store: &Store, round_id: &str) -> Result<RoundData, ReportError> {
     swab_common::proto::validate_id("round_id", round_id)
@@ -187,7 +196,7 @@ pub fn write_report(
             plant: t.plant.clone(),
             site: t.site.clone(),
             site_id: t.site_id.clone(),
-            result: data.current_result(&t.task_id).cloned(),
+            result: current_result(&data.results, &t.task_id).cloned(),
             recording: read_recording(recordings_dir, &t.task_id),
         });
     }

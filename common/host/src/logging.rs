@@ -2,8 +2,9 @@
 //!
 //! [`init_logging`] installs a stderr subscriber whose filter is `RUST_LOG` when it is set (the ecosystem's
 //! developer override, e.g. `RUST_LOG=swab_agent=debug,zenoh=warn`), else the `[log] level` setting
-//! (default, file, or `SWAB__LOG__LEVEL`). [`Progress`] draws a bar on stderr only when stderr is a
-//! terminal, so services under systemd and CI logs stay quiet.
+//! (default, file, or `SWAB__LOG__LEVEL`) with zenoh's own targets at `error` unless it names them.
+//! [`Progress`] draws a bar on stderr only when stderr is a terminal, so services under systemd and CI logs
+//! stay quiet.
 
 use std::io::IsTerminal;
 use std::time::Duration;
@@ -46,8 +47,12 @@ pub enum LogError {
     AlreadyInstalled,
 }
 
-/// The filter [`init_logging`] uses: `rust_log` when set and non-empty, else `settings.level`; the second
-/// value names which one it was.
+/// Zenoh's own targets (`zenoh`, `zenoh_transport`, ... : a directive matches by prefix) at default
+/// verbosity: its warnings (a router not up yet, a scouting hiccup) are noise at a terminal.
+pub const ZENOH_DEFAULT: &str = "zenoh=error";
+
+/// The filter [`init_logging`] uses: `rust_log` when set and non-empty, else `settings.level` with zenoh's
+/// targets at `error` unless the level names them; the second value names which one it was.
 pub fn log_filter(
     settings: &LogSettings,
     rust_log: Option<&str>,
@@ -56,7 +61,14 @@ pub fn log_filter(
         Some(r) => (r.to_string(), "RUST_LOG"),
         None => (settings.level.trim().to_string(), "log.level"),
     };
-    let filter = EnvFilter::builder().parse(&directive).map_err(|e| LogError::BadFilter {
+    let effective = if from == "RUST_LOG" || directive.contains("zenoh") {
+        directive.clone()
+    } else if directive.is_empty() {
+        ZENOH_DEFAULT.to_string()
+    } else {
+        format!("{directive},{ZENOH_DEFAULT}")
+    };
+    let filter = EnvFilter::builder().parse(&effective).map_err(|e| LogError::BadFilter {
         directive: directive.clone(),
         from,
         detail: e.to_string(),
@@ -173,7 +185,13 @@ mod tests {
     fn rust_log_wins_over_the_level_setting_and_bad_filters_are_named() {
         let s = LogSettings { level: "warn".into(), ..Default::default() };
         let (f, from) = log_filter(&s, None).unwrap();
-        assert_eq!((f.to_string().as_str(), from), ("warn", "log.level"));
+        assert_eq!(from, "log.level");
+        let mut directives: Vec<String> = f.to_string().split(',').map(str::to_string).collect();
+        directives.sort();
+        assert_eq!(directives, ["warn", "zenoh=error"], "zenoh is quiet at the default verbosity");
+        let loud = LogSettings { level: "info,zenoh=warn".into(), ..Default::default() };
+        let (f, _) = log_filter(&loud, None).unwrap();
+        assert!(!f.to_string().contains("zenoh=error"), "a level naming zenoh is kept: {f}");
         let (f, from) = log_filter(&s, Some("swab_agent=debug")).unwrap();
         assert_eq!((f.to_string().as_str(), from), ("swab_agent=debug", "RUST_LOG"));
         let (_, from) = log_filter(&s, Some("  ")).unwrap();

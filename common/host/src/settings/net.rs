@@ -1,12 +1,15 @@
 //! The `[zenoh]` section every binary shares: mode, endpoints, scouting, TLS.
 //!
-//! [`ZenohSettings::entries`] renders it as `zenoh::Config` paths with JSON5 values (this crate has no
-//! Zenoh dependency); the binaries' crates insert them into a `zenoh::Config`, which checks them again.
+//! [`ZenohSettings::entries`] renders it as `zenoh::Config` paths with JSON5 values; [`zenoh_config`]
+//! inserts them into a `zenoh::Config`, which checks them again.
 //! Key names follow zenoh 1.x's `DEFAULT_CONFIG.json5` (`transport/link/tls/...`).
 
 use std::path::PathBuf;
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+
+use super::{Layered, SettingsError};
 
 /// The Zenoh session's role.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -191,6 +194,20 @@ impl ZenohSettings {
         }
         Ok(out)
     }
+}
+
+/// Builds a `zenoh::Config` from a `[zenoh]` section (the agent's, the coordinator's, swabctl's); zenoh's
+/// own refusal names the setting and source.
+pub fn zenoh_config<T: Serialize + DeserializeOwned + Default>(
+    l: &Layered<T>,
+    z: &ZenohSettings,
+) -> Result<zenoh::Config, SettingsError> {
+    let mut c = zenoh::Config::default();
+    for e in z.entries().map_err(|e| l.bad(e.key, e.detail))? {
+        c.insert_json5(e.path, &e.json5)
+            .map_err(|err| l.bad(e.setting, format!("zenoh refuses {} = {}: {err}", e.path, e.json5)))?;
+    }
+    Ok(c)
 }
 
 #[cfg(test)]

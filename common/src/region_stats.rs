@@ -1,5 +1,5 @@
-//! Fleet learning: what a cell learns from a swab, and how the coordinator turns the fleet's statistics into
-//! a better model set.
+//! Per-region EDMD statistics from swabs (fleet learning): what a cell learns from a swab, and how the
+//! coordinator merges the fleet's statistics and refits them into a better model set.
 //!
 //! After each swab a cell ships, per SA-KLQR region it ran in, the EDMD accumulator of the transitions it
 //! saw (the additive sums `G = sum w w^T`, `H = sum w z'^T` of the paper's eq. koopman, with `w = [z; u; 1]`)

@@ -10,11 +10,10 @@
 //! silently ignore them. Bad values are refused with the key and its source; [`Layered::render`] prints
 //! the effective value of every key with its source, for `config check`.
 //!
-//! This is the one module of the crate that touches the file system and the environment (at start-up, to
-//! read settings); everything else stays free of I/O.
+//! [`load`] and [`load_from`] are the one loader of every binary: a binary's checked settings type
+//! implements [`BinarySettings`] (its name, its values, its checks beyond the schema).
 
-pub mod logging;
-pub mod net;
+mod net;
 
 use std::collections::BTreeMap;
 use std::ffi::OsString;
@@ -25,8 +24,8 @@ use config::{Config, FileFormat, Source, Value, ValueKind};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-pub use logging::{LogError, LogFormat, LogSettings, Progress};
-pub use net::{TlsSettings, ZenohEntry, ZenohMode, ZenohSettings};
+pub use crate::logging::{LogError, LogFormat, LogSettings, Progress};
+pub use net::{zenoh_config, TlsSettings, ZenohEntry, ZenohMode, ZenohSettings, ZenohSettingsError};
 
 /// The environment prefix: `SWAB__SECTION__KEY`.
 pub const ENV_PREFIX: &str = "SWAB__";
@@ -123,6 +122,36 @@ pub fn process_env() -> Result<Vec<(String, String)>, SettingsError> {
         out.push((k, v));
     }
     Ok(out)
+}
+
+/// A binary's loaded and checked settings: what [`load`] builds from the layers.
+pub trait BinarySettings: Sized {
+    /// The typed settings; its [`Default`] is the first layer and the schema unknown keys are refused against.
+    type Values: Serialize + DeserializeOwned + Default;
+    /// The binary's name: its settings file is `/etc/swabfleet/<BINARY>.toml`.
+    const BINARY: &'static str;
+    /// The checks beyond the schema (ranges, files, keys), each error naming the key and its source.
+    fn from_layered(layered: Layered<Self::Values>) -> Result<Self, SettingsError>;
+}
+
+/// The process's settings of binary `S`: defaults, the settings file (`explicit`, i.e. `--config`, else
+/// `/etc/swabfleet/<binary>.toml` when present), the `SWAB__*` environment, then `overrides` (command-line
+/// flags); checked.
+pub fn load<S: BinarySettings>(
+    explicit: Option<&Path>,
+    overrides: Vec<Override>,
+) -> Result<S, SettingsError> {
+    let file = config_file(S::BINARY, explicit)?;
+    load_from(file.as_deref(), process_env()?, overrides)
+}
+
+/// [`load`] from a given file and environment (tests, `config check` on another file).
+pub fn load_from<S: BinarySettings>(
+    file: Option<&Path>,
+    env: impl IntoIterator<Item = (String, String)>,
+    overrides: Vec<Override>,
+) -> Result<S, SettingsError> {
+    S::from_layered(Layered::load_with(file, env, overrides)?)
 }
 
 /// The schema: every leaf key of the serialised defaults (`section.key`), with whether it is a list.
