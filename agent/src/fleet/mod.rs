@@ -25,7 +25,7 @@ mod worker;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use swab_common::bundle::VerifiedBundle;
-use swab_common::proto::{Outcome, SwabMetrics, TaskAssignment};
+use swab_common::proto::{Outcome, ResultMetrics, TaskAssignment};
 
 pub use config::AgentConfig;
 pub use error::{ConfigError, FleetError};
@@ -48,7 +48,7 @@ pub enum Shutdown {
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskOutcome {
     pub outcome: Outcome,
-    pub metrics: Option<SwabMetrics>,
+    pub metrics: Option<ResultMetrics>,
     /// The swab's learning statistics (EDMD accumulators per region), published on the learning key.
     pub learning: Option<serde_json::Value>,
     /// A latched fault: the cell refuses new tasks until restarted.
