@@ -1,7 +1,6 @@
 //! Harness for end-to-end fleet tests: a coordinator and N simulated agents, each with its own Zenoh
 //! session on loopback (multicast scouting off), every await under a timeout.
 
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -32,10 +31,8 @@ pub async fn within<T>(d: Duration, what: &str, f: impl std::future::IntoFuture<
     }
 }
 
-/// A free loopback port (bound then released).
-pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("no free port")
-}
+/// A free loopback port, never the same twice in this process (the tests share one).
+pub use swab_test_support::free_port;
 
 /// Test bundle payload: a 2x2 closed-loop matrix, valid when finite and Schur stable.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -64,7 +64,7 @@ struct Shared {
 }
 
 /// A cloneable, thread-safe view of a device simulator's progress, for a test that keeps the loop in
-/// lock-step with what the simulator has written (see `agent/tests/loop_over_drivers.rs`).
+/// lock-step with what the simulator has written (see `agent/tests/it/loop_over_drivers.rs`).
 #[derive(Clone)]
 pub struct SimProbe {
     shared: Arc<Shared>,

@@ -25,7 +25,7 @@ fn cfg() -> LearningConfig {
     let mut c = LearningConfig::default();
     c.refit_after_samples = 3000;
     // The free least-squares refit, so that the refitted model is the known true one (the pull toward the
-    // current model, `prior_weight`, is tested in common/tests/learning.rs).
+    // current model, `prior_weight`, is tested in common/tests/it/learning.rs).
     c.refit = RefitOptions { min_region_samples: 1000, prior_weight: 0.0, ..RefitOptions::default() };
     c.held_out_every = 2;
     c.canary_results = 2;

@@ -3,26 +3,16 @@
 //! Needs openssl (the script's one tool); no router.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use swab_agent::settings::{Hardware, Settings as AgentSettings};
 use swab_common::settings::{Origin, SettingsError};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
-}
+use crate::common::{dev_ca, repo};
 
 fn pki() -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let pki = dir.path().join("pki");
-    let status = Command::new("bash")
-        .arg(repo().join("deploy/dev-ca.sh"))
-        .arg(&pki)
-        .arg("plant-a:cell-1")
-        .status()
-        .expect("run dev-ca.sh");
-    assert!(status.success(), "dev-ca.sh failed: {status}");
+    let pki = dev_ca(dir.path(), &["plant-a:cell-1"]);
     (dir, pki)
 }
 

@@ -8,6 +8,8 @@ use swab_agent::drivers::rtde::{RtdeArm, RtdeConfig, RtdeSimConfig, RtdeSimServe
 use swab_agent::drivers::MonotonicClock;
 use swab_agent::hal::{Arm, ArmError, ArmState, Pose, RobotMode, SafetyMode};
 
+use crate::common::wait_for;
+
 /// A kinematic arm: the TCP tracks the last servo target with a first-order lag (tau = 20 ms) on wall
 /// time; protective stops latch until `clear_stop`.
 struct KinematicArm {
@@ -84,18 +86,6 @@ fn client(server: &RtdeSimServer<KinematicArm>) -> RtdeArm {
     // Generous staleness for a loaded 2-core CI machine; the stall test below shortens it.
     cfg.stale_after = Duration::from_millis(200);
     RtdeArm::connect(cfg, MonotonicClock::default()).expect("handshake with the simulator")
-}
-
-/// Polls `f` every millisecond until it returns Some, or panics after `secs` seconds.
-fn wait_for<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(1));
-    }
 }
 
 #[test]
@@ -231,7 +221,7 @@ fn dead_agent_trips_the_watchdog_into_a_protective_stop() {
 #[test]
 fn connecting_to_a_closed_port_fails_with_a_typed_error() {
     // Bind then drop a listener to get a loopback port nobody serves.
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = swab_test_support::free_port();
     let cfg = RtdeConfig::new(format!("127.0.0.1:{port}").parse().unwrap());
     let err = RtdeArm::connect(cfg, MonotonicClock::default()).err().expect("no server");
     assert!(matches!(err, swab_agent::drivers::DriverError::Io { .. }), "{err:?}");

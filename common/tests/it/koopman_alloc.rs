@@ -1,26 +1,8 @@
 //! The per-step operations of the 500 Hz loop (`lift_into`, `step_lifted_into`, `output_into`, a delay
-//! push) allocate nothing: a counting global allocator proves it. Own test binary, so no other test's
-//! allocations interfere.
+//! push) allocate nothing: the per-thread counting allocator proves it.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use swab_common::koopman::*;
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+use swab_test_support::allocations;
 
 #[test]
 fn loop_operations_do_not_allocate() {
@@ -49,17 +31,17 @@ fn loop_operations_do_not_allocate() {
     let mut zn = vec![0.0; lifting.dim()];
     let mut y = vec![0.0; model.output_dim()];
     let mut ds = DelayStack::new(4, 1);
-    let before = ALLOCS.load(Ordering::SeqCst);
-    for k in 0..100 {
-        ds.push(&data[(k % 90) * 4..(k % 90) * 4 + 4]).unwrap();
-        lifting.lift_into(ds.stacked(), &mut z);
-        model.step_lifted_into(&z, &[0.1], &mut zn).unwrap();
-        model.output_into(&zn, &mut y).unwrap();
-    }
-    let after = ALLOCS.load(Ordering::SeqCst);
-    assert_eq!(after - before, 0, "the loop operations allocated");
+    let ((), counts) = allocations(|| {
+        for k in 0..100 {
+            ds.push(&data[(k % 90) * 4..(k % 90) * 4 + 4]).unwrap();
+            lifting.lift_into(ds.stacked(), &mut z);
+            model.step_lifted_into(&z, &[0.1], &mut zn).unwrap();
+            model.output_into(&zn, &mut y).unwrap();
+        }
+    });
+    assert_eq!(counts.total(), 0, "the loop operations allocated: {counts:?}");
     assert!(y.iter().all(|v| v.is_finite()));
     // The counter works: a Vec allocates.
-    let v: Vec<f64> = std::iter::repeat_n(1.0, 3).collect();
-    assert!(ALLOCS.load(Ordering::SeqCst) > after && v.len() == 3);
+    let (v, counts) = allocations(|| std::iter::repeat_n(1.0, 3).collect::<Vec<f64>>());
+    assert!(counts.allocs > 0 && v.len() == 3);
 }

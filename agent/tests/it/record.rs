@@ -2,9 +2,7 @@
 //! channel against its trace; faults reach the safety channel; bad paths are clear errors; a file cut short
 //! by a process death reads as truncated; the tap never blocks, counts its drops and does not allocate.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::OnceLock;
+use std::sync::atomic::AtomicBool;
 
 use base64::Engine as _;
 use swab_agent::cell::rt::{run_to_completion, Cycle, CycleTask};
@@ -14,41 +12,15 @@ use swab_agent::cell::swab::{
 };
 use swab_agent::experiments::tracking::law;
 use swab_agent::hal::{secs_to_nanos, Clock, Pose, PAD_CELLS};
-use swab_agent::identify::{identify, Identified, IdentifyConfig};
 use swab_agent::record::messages::*;
 use swab_agent::record::{
     recording_path, spawn_recorder, tap, RecordError, RecorderConfig, Recording, RecordingMeta,
     RecordingWriter, TapEvent, TOPICS,
 };
 use swab_agent::sim::{FaultEvent, FaultKind, Sensor, SimCell, SimConfig};
+use swab_test_support::allocations;
 
-struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNT_HERE.with(|c| c.get()) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-/// The cell's identification, as `cell_loop` runs it (a reduced one saturates the 8 N hold).
-fn ident() -> &'static Identified {
-    static ID: OnceLock<Identified> = OnceLock::new();
-    ID.get_or_init(|| {
-        identify(&SimConfig::default(), &IdentifyConfig::default())
-            .expect("identification on the default cell")
-    })
-}
+use crate::common::ident;
 
 fn meta(task: &str) -> RecordingMeta {
     RecordingMeta {
@@ -434,12 +406,11 @@ fn the_cycle_with_a_tap_does_not_allocate() {
     let mut t = task(&sim, &cell, 2.0).with_tap(tx);
     let mut now = cell.now();
     t.start(&mut cell, now);
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let mut allocated = 0;
     // 2 000 cycles = 4 s: transit, approach, alignment and the hold.
     for _ in 0..2_000 {
-        COUNT_HERE.with(|c| c.set(true));
-        let r = t.cycle(&mut cell, now, false);
-        COUNT_HERE.with(|c| c.set(false));
+        let (r, counts) = allocations(|| t.cycle(&mut cell, now, false));
+        allocated += counts.total();
         if let Cycle::Done(o) = r {
             assert!(o.complete(), "{:?}", o.fault);
             break;
@@ -447,5 +418,5 @@ fn the_cycle_with_a_tap_does_not_allocate() {
         now += period;
         cell.sleep_until(now);
     }
-    assert_eq!(ALLOCS.load(Ordering::Relaxed) - before, 0);
+    assert_eq!(allocated, 0);
 }

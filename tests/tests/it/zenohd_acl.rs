@@ -17,9 +17,7 @@ use swab_common::proto::{self, Channel};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
 use swab_tests::{bundle, free_port, site, within, Agent, Client, Coordinator, STEP};
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
-}
+use crate::common::{dev_ca, repo};
 
 /// zenohd on PATH or in cargo's bin directory.
 fn find_zenohd() -> Option<PathBuf> {
@@ -137,14 +135,7 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         return;
     };
     let dir = tempfile::tempdir().expect("tempdir");
-    let pki = dir.path().join("pki");
-    let status = Command::new("bash")
-        .arg(repo().join("deploy/dev-ca.sh"))
-        .arg(&pki)
-        .args(["plant-a:cell-1", "plant-a:cell-2"])
-        .status()
-        .expect("run dev-ca.sh");
-    assert!(status.success(), "dev-ca.sh failed: {status}");
+    let pki = dev_ca(dir.path(), &["plant-a:cell-1", "plant-a:cell-2"]);
 
     let port = free_port();
     let router = start_router(&zenohd, &pki, port, dir.path().join("zenohd.log"));

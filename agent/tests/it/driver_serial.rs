@@ -1,13 +1,15 @@
 //! The FSR and pad drivers against their simulators over real pseudo-terminals.
 //! Waits are bounded by generous deadlines; assertions are on counters, values and orderings.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use swab_agent::drivers::serial::{
     FsrSerial, FsrSimulator, Injection, PadSerial, PadSimulator, SerialConfig,
 };
 use swab_agent::drivers::MonotonicClock;
 use swab_agent::hal::{Clock, ForceCell, PressurePad, SensorError, PAD_CELLS};
+
+use crate::common::wait_for;
 
 /// The FSR simulator's signal: a ramp, so every sample's value is checkable against its sequence number.
 fn adc_of(seq: u32) -> u16 {
@@ -16,17 +18,6 @@ fn adc_of(seq: u32) -> u16 {
 
 fn pad_cell(seq: u32, r: usize, c: usize) -> u16 {
     ((seq as usize * 7 + r * PAD_CELLS + c) % 4096) as u16
-}
-
-fn wait_for<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_micros(500));
-    }
 }
 
 #[test]

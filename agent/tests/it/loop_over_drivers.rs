@@ -3,9 +3,9 @@
 //! (two pseudo-terminals), against [`SimRig`]: one simulated cell's physics on the wall clock behind the
 //! protocol-level simulators. Faults on the wire fault the loop, retract or stop, latch, and are reported.
 //!
-//! Wall-clock tests on a shared 2-core machine: they run one at a time (a process-wide lock), wait with
-//! generous deadlines, and never assert on elapsed time. Staleness is measured in the loop's own control
-//! cycles (see [`Watch`]), so a late cycle (counted as an overrun) cannot make a bound fail.
+//! Wall-clock tests on a shared 2-core machine: they run one at a time (each holds `wall_clock_guard()`),
+//! wait with generous deadlines, and never assert on elapsed time. Staleness is measured in the loop's own
+//! control cycles (see [`Watch`]), so a late cycle (counted as an overrun) cannot make a bound fail.
 //!
 //! Scheduling jitter, explicitly: on the loaded 2-core VM these tests run on, pty bytes reach the reader
 //! through a normal-priority kernel worker (the tty flip buffer), and gaps of 10..25 ms between FSR
@@ -21,7 +21,6 @@
 //! injected frame faults go through a lock-free ring (docs/protocols.md, "Why the wire tests flaked").
 
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 use swab_agent::cell::rt::{self, RtHandle};
@@ -38,24 +37,12 @@ use swab_agent::hal::{
     Arm, ArmError, ArmState, Clock, ForceCell, ForceSample, Nanos, PadFrame, Pose, PressurePad, RobotMode,
     SafetyMode, SensorError,
 };
-use swab_agent::identify::{identify, Identified, IdentifyConfig};
 use swab_agent::settings::Settings;
 use swab_agent::sim::SimConfig;
 use swab_common::plan::{Axis, ZigzagPlan, ZigzagSpec};
+use swab_test_support::wall_clock_guard;
 
-/// One wall-clock test at a time: each runs ~8 threads on 2 cores.
-fn serial_guard() -> MutexGuard<'static, ()> {
-    static LOCK: Mutex<()> = Mutex::new(());
-    LOCK.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-fn ident() -> &'static Identified {
-    static ID: OnceLock<Identified> = OnceLock::new();
-    ID.get_or_init(|| {
-        identify(&SimConfig::default(), &IdentifyConfig::default())
-            .expect("identification on the default cell")
-    })
-}
+use crate::common::ident;
 
 fn wait_until(secs: f64, what: &str, mut f: impl FnMut() -> bool) {
     let deadline = Instant::now() + Duration::from_secs_f64(secs);
@@ -458,7 +445,7 @@ fn robot_safety(rig: &SimRig) -> SafetyMode {
 
 #[test]
 fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     let plan = short_plan();
     let plan_s = plan.duration();
     let run = start(Motion::Zigzag(plan), SwabConfig::default(), Strict::None);
@@ -559,7 +546,7 @@ fn a_short_zigzag_completes_over_the_socket_and_two_ptys() {
 
 #[test]
 fn a_dropped_rtde_connection_faults_stops_and_latches() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     let run = run.wait_for_tracking(2.5);
     run.rig.rtde().drop_client();
@@ -590,7 +577,7 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
 
 #[test]
 fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     // Only the arm keeps the default limit; stall early anyway to keep the exposure short.
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
     let run = run.wait_for_commands();
@@ -624,7 +611,7 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
 
 #[test]
 fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::None);
     let run = run.wait_for_tracking(2.5);
     // The robot's safety system stops the arm (a bumped cell, a force limit on the controller). Through
@@ -647,7 +634,7 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
 
 #[test]
 fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Fsr);
     let run = run.wait_for_commands();
     run.rig.fsr().set_paused(true);
@@ -677,7 +664,7 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
 
 #[test]
 fn a_silent_pad_raises_a_staleness_fault() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Pad);
     let run = run.wait_for_commands();
     run.rig.pad().set_paused(true);
@@ -718,7 +705,7 @@ fn agent_settings_for(dir: &Path, rig: &SimRig, fsr_csv: &Path, pad_json: &Path)
 
 #[test]
 fn doctor_reads_the_physics_driven_rig_with_the_agents_settings() {
-    let _g = serial_guard();
+    let _g = wall_clock_guard();
     let id = ident();
     let rig = SimRig::spawn(SimRigConfig::new(SimConfig::default())).expect("the simulated rig starts");
     let dir = tempfile::tempdir().unwrap();

@@ -1,10 +1,6 @@
 //! The cell loop on the simulated cell: SA-KLQR swabs complete with the expected quality, faults latch,
 //! retract and are reported, no command is built from bad data, and the 500 Hz cycle does not allocate.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::OnceLock;
-
 use swab_agent::cell::rt::{Cycle, CycleTask};
 use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabTask};
@@ -12,35 +8,10 @@ use swab_agent::experiments::tracking::law;
 use swab_agent::experiments::{default_plan as plan_result, run_swab as run_swab_counted};
 use swab_agent::hal::{secs_to_nanos, Arm, Clock};
 use swab_agent::identify::Identified;
-use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::{FaultEvent, FaultKind, Sensor, SimCell, SimConfig};
+use swab_test_support::allocations;
 
-struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNT_HERE.with(|c| c.get()) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn ident() -> &'static Identified {
-    static ID: OnceLock<Identified> = OnceLock::new();
-    ID.get_or_init(|| {
-        identify(&SimConfig::default(), &IdentifyConfig::default())
-            .expect("identification on the default cell")
-    })
-}
+use crate::common::ident;
 
 fn default_plan() -> swab_common::plan::ZigzagPlan {
     plan_result().expect("the experiments' plan is valid")
@@ -251,13 +222,12 @@ fn the_cycle_does_not_allocate() {
     .with_pad_origin(sim.site.pad_origin_m);
     let mut now = cell.now();
     task.start(&mut cell, now);
-    let before = ALLOCS.load(Ordering::Relaxed);
     let mut cycles = 0u64;
+    let mut allocated = 0;
     // 15,000 cycles = 30 s: transit, approach, alignment and a good part of the zigzag.
     for _ in 0..15_000 {
-        COUNT_HERE.with(|c| c.set(true));
-        let r = task.cycle(&mut cell, now, false);
-        COUNT_HERE.with(|c| c.set(false));
+        let (r, counts) = allocations(|| task.cycle(&mut cell, now, false));
+        allocated += counts.total();
         cycles += 1;
         if let Cycle::Done(o) = r {
             panic!("swab ended early: {:?}", o.fault);
@@ -265,5 +235,5 @@ fn the_cycle_does_not_allocate() {
         now += period;
         cell.sleep_until(now);
     }
-    assert_eq!(ALLOCS.load(Ordering::Relaxed) - before, 0, "allocations in {cycles} cycles");
+    assert_eq!(allocated, 0, "allocations in {cycles} cycles");
 }

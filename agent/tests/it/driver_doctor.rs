@@ -3,41 +3,16 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use nalgebra::{UnitQuaternion, Vector3};
 use swab_agent::drivers::calibration::{ForceCalibration, PadCalibration};
 use swab_agent::drivers::doctor::{probe, DoctorConfig, DoctorOverrides, DoctorSetupError, Probe};
 use swab_agent::drivers::rtde::{RtdeConfig, RtdeSimConfig, RtdeSimServer};
 use swab_agent::drivers::serial::{FsrSimulator, Injection, PadSimulator, SerialConfig};
 use swab_agent::drivers::DriverError;
-use swab_agent::hal::{Arm, ArmError, ArmState, Pose, RobotMode, SafetyMode};
+use swab_agent::hal::{RobotMode, SafetyMode};
 use swab_agent::settings::Settings;
 use swab_common::settings::SettingsError;
 
-/// An arm that holds still; it only latches stops.
-struct StillArm(SafetyMode);
-
-impl Arm for StillArm {
-    fn read_state(&mut self) -> Result<ArmState, ArmError> {
-        Ok(ArmState {
-            stamp: 0,
-            tcp: Pose::new(Vector3::new(0.4, 0.0, 0.3), UnitQuaternion::identity()),
-            joints: [0.0; 6],
-            robot_mode: RobotMode::Running,
-            safety_mode: self.0,
-        })
-    }
-    fn servo(&mut self, _: &Pose) -> Result<(), ArmError> {
-        Ok(())
-    }
-    fn protective_stop(&mut self) -> Result<(), ArmError> {
-        self.0 = SafetyMode::ProtectiveStop;
-        Ok(())
-    }
-    fn clear_stop(&mut self) -> Result<(), ArmError> {
-        self.0 = SafetyMode::Normal;
-        Ok(())
-    }
-}
+use crate::common::StillArm;
 
 fn lenient(mut c: SerialConfig) -> SerialConfig {
     // The doctor's rates are not asserted here (a loaded CI machine); staleness is made lenient too.
@@ -97,7 +72,7 @@ fn doctor_reports_modes_rates_counters_and_calibration() {
 
 #[test]
 fn doctor_names_what_it_could_not_reach() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = swab_test_support::free_port();
     let mut cfg = DoctorConfig::default();
     cfg.arm = Some(RtdeConfig::new(format!("127.0.0.1:{port}").parse().unwrap()));
     cfg.force = Some(SerialConfig::fsr("/nonexistent/ttyFSR"));

@@ -1,30 +1,8 @@
 //! Same seed, same run, bit for bit; a different seed, a different run. And the hot path does not allocate.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use swab_agent::sim::script::{drive, ZigzagScript};
 use swab_agent::sim::{FaultEvent, FaultKind, SimCell, SimConfig};
-
-/// Counts allocations made on threads that opted in (tests run in parallel threads).
-struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNT_HERE.with(|c| c.get()) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+use swab_test_support::allocations;
 
 fn scenario(seed: u64) -> SimConfig {
     let mut cfg = SimConfig::default();
@@ -84,12 +62,8 @@ fn stepping_and_reading_do_not_allocate() {
     let mut cell = SimCell::new(cfg).unwrap();
     // Warm up (first samples), then count over 10 s of contact-rich swabbing.
     drive(&mut cell, &script, 1.0, |_, _| {});
-    let before = ALLOCS.load(Ordering::SeqCst);
     let mut ticks = 0u64;
-    COUNT_HERE.with(|c| c.set(true));
-    drive(&mut cell, &script, 10.0, |_, _| ticks += 1);
-    COUNT_HERE.with(|c| c.set(false));
-    let after = ALLOCS.load(Ordering::SeqCst);
+    let ((), counts) = allocations(|| drive(&mut cell, &script, 10.0, |_, _| ticks += 1));
     assert_eq!(ticks, 5000);
-    assert_eq!(after - before, 0, "{} allocations in 5000 ticks", after - before);
+    assert_eq!(counts.total(), 0, "allocations in 5000 ticks: {counts:?}");
 }

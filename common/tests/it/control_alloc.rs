@@ -6,31 +6,11 @@ use faer::Mat;
 use nalgebra::UnitQuaternion;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use swab_common::control::{
     design_preview, DareOptions, Obs, RegionSpec, SaKlqr, SaKlqrBuilder, SaKlqrConfig, TrackingWeights,
 };
+use swab_test_support::allocations;
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-// One test for both laws: the counter is global, and tests run in parallel threads would count each other.
 #[test]
 fn step_never_allocates() {
     let (mut ctl, _) = controller(false);
@@ -105,26 +85,26 @@ fn assert_no_allocation(ctl: &mut SaKlqr) -> usize {
     let mut future = vec![0.0; ctl.preview_horizon()];
     let mut regions_seen = [false; 16];
     let mut active = 0;
-    let before = ALLOCS.load(Ordering::SeqCst);
-    for k in 0..10_000 {
-        let t = k as f64 * 0.002;
-        let sched = [0.5 + 0.5 * (0.7 * t).sin(), 0.5 + 0.5 * (1.3 * t).cos(), 0.0];
-        for (j, f) in future.iter_mut().enumerate() {
-            *f = 6.0 + (std::f64::consts::TAU * (t + 0.002 * (j + 1) as f64)).sin();
+    let ((), counts) = allocations(|| {
+        for k in 0..10_000 {
+            let t = k as f64 * 0.002;
+            let sched = [0.5 + 0.5 * (0.7 * t).sin(), 0.5 + 0.5 * (1.3 * t).cos(), 0.0];
+            for (j, f) in future.iter_mut().enumerate() {
+                *f = 6.0 + (std::f64::consts::TAU * (t + 0.002 * (j + 1) as f64)).sin();
+            }
+            let obs = Obs {
+                z: &zs[k % 64],
+                y: &[5.0 + (t).sin()],
+                r: &[6.0 + (std::f64::consts::TAU * t).sin()],
+                schedule: &sched,
+                orientation: UnitQuaternion::identity(),
+            };
+            ctl.step_with_preview(&obs, &future, &mut cmd).unwrap();
+            regions_seen[cmd.region] = true;
+            active = active.max(ctl.last_qp().map_or(0, |q| q.active));
         }
-        let obs = Obs {
-            z: &zs[k % 64],
-            y: &[5.0 + (t).sin()],
-            r: &[6.0 + (std::f64::consts::TAU * t).sin()],
-            schedule: &sched,
-            orientation: UnitQuaternion::identity(),
-        };
-        ctl.step_with_preview(&obs, &future, &mut cmd).unwrap();
-        regions_seen[cmd.region] = true;
-        active = active.max(ctl.last_qp().map_or(0, |q| q.active));
-    }
-    let after = ALLOCS.load(Ordering::SeqCst);
-    assert_eq!(after - before, 0, "step allocated {} times in 10,000 steps", after - before);
+    });
+    assert_eq!(counts.total(), 0, "step allocated in 10,000 steps: {counts:?}");
     // The run must exercise switching, or the proof would be weaker than it claims.
     assert!(regions_seen.iter().filter(|&&s| s).count() >= 8);
     active

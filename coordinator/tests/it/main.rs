@@ -1,0 +1,5 @@
+//! Integration tests of swab-coordinator: the rollout of bundles and the reports.
+//! One module per concern; `cargo test -p swab-coordinator rollout` runs one of them.
+
+mod report;
+mod rollout;
