@@ -26,7 +26,7 @@ pub mod linalg;
 pub mod models;
 pub mod plan;
 pub mod proto;
-pub mod settings;
 pub mod trace;
+pub mod settings;
 
 pub use error::Error;
