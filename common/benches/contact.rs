@@ -1,13 +1,15 @@
 //! Criterion benchmarks for common::contact and common::plan.
 //!
 //! - `fuzzy_en/batch_n2000`: batch FuzzyEn of 2000 samples (m = 2, r = 0.2 SD, n = 2).
-//! - `fuzzy_en/sliding_push_w256`: one sample into the full 256-sample sliding window (target < 20 us).
+//! - `fuzzy_en/sliding_push_w256`: one sample into the full 256-sample sliding window (target < 20 us): the
+//!   sliding form's per-sample cost on the 500 Hz path; its p50 / p99 / max over 1e5 pushes is printed too.
 //! - `coverage/*_47500`: a 95 s swab at 500 Hz rasterised on the 1 mm grid, plus the report (< 20 ms).
 //! - `centroid/pad_16x16`, `regulation/step`, `plan/build_default`, `plan/sample_500hz`.
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
+use std::time::Instant;
 use swab_common::contact::{
     centroid_pad, fuzzy_entropy, Contact, CoverageGrid, FuzzyEnParams, GridSpec, PadFrame, RectFootprint,
     RegulationInput, Regulator, RegulatorConfig, SlidingFuzzyEn, Tolerance,
@@ -42,6 +44,19 @@ fn fuzzy(c: &mut Criterion) {
         })
     });
     g.finish();
+    // Per push, one sample each (the Instant overhead of ~20-40 ns included).
+    let mut ns: Vec<u64> = (0..100_000)
+        .map(|i| {
+            let t0 = Instant::now();
+            black_box(sliding.push(black_box(series[i % series.len()])).unwrap());
+            t0.elapsed().as_nanos() as u64
+        })
+        .collect();
+    ns.sort_unstable();
+    println!(
+        "sliding FuzzyEn push, window 256, m = 2, over 1e5 samples: p50 {} ns, p99 {} ns, max {} ns",
+        ns[50_000], ns[99_000], ns[99_999]
+    );
 }
 
 fn swab_poses() -> Vec<(f64, f64, f64)> {

@@ -1,8 +1,11 @@
 //! Criterion benchmarks for common::control: the DARE at n = 40 (target < 2 ms), one SA-KLQR step at
-//! n = 40 with 16 regions (target p99 < 5 us), and the same step with the constrained reference preview
-//! (15-step horizon, a box QP per step; target p99.9 well inside the 2 ms control period, ratio to the static
-//! step printed). Criterion reports means, so each step's per-call distribution over 1e5 steps is also
-//! measured and printed (p50 / p99 / max).
+//! n = 40 with 16 regions (target p99 < 5 us) on two named inputs, `unsaturated` (small lifted states on the
+//! reference: the law's output lies inside the rate and saturation limits) and `saturated` (y = 5 against
+//! r = 6: the integrator drives every step into a limit, the anti-windup path), and the same step with the
+//! constrained reference preview (15-step horizon, a box QP per step; target p99.9 well inside the 2 ms
+//! control period, ratio to the static step printed). Criterion reports means, so each step's per-call
+//! distribution over 1e5 steps is also measured and printed (p50 / p99 / max), with the fraction of steps
+//! that clamped, which is what names the inputs.
 use criterion::{criterion_group, criterion_main, Criterion};
 use faer::Mat;
 use nalgebra::UnitQuaternion;
@@ -56,30 +59,44 @@ fn controller(n: usize, m: usize, regions: usize) -> SaKlqr {
     builder.build(cfg, &DareOptions::default()).expect("design")
 }
 
-/// Seeded lifted states and a slowly moving schedule that visits many regions, cycled by step index.
+/// Seeded lifted states (scaled by `z_scale`) and a slowly moving schedule that visits many regions, cycled
+/// by step index, with a constant output y and reference r.
 struct Inputs {
     zs: Vec<Vec<f64>>,
     scheds: Vec<[f64; 3]>,
+    y: [f64; 1],
+    r: [f64; 1],
 }
 
 impl Inputs {
-    fn new(n: usize) -> Self {
+    fn new(n: usize, z_scale: f64, y: f64, r: f64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let zs = (0..64).map(|_| (0..n).map(|_| rng.random::<f64>() - 0.5).collect()).collect();
+        let zs = (0..64).map(|_| (0..n).map(|_| z_scale * (rng.random::<f64>() - 0.5)).collect()).collect();
         let scheds = (0..1024)
             .map(|k| {
                 let t = k as f64 * 0.01;
                 [0.5 + 0.5 * (0.7 * t).sin(), 0.5 + 0.5 * (1.3 * t).cos(), 0.0]
             })
             .collect();
-        Self { zs, scheds }
+        Self { zs, scheds, y: [y], r: [r] }
+    }
+
+    /// Every step clamps: the tracking error of 1 winds the integrator into the limits.
+    fn saturated(n: usize) -> Self {
+        Self::new(n, 1.0, 5.0, 6.0)
+    }
+
+    /// No step clamps: on the reference (no integration) with lifted states small enough that -K z stays
+    /// inside the rate window and the limits.
+    fn unsaturated(n: usize) -> Self {
+        Self::new(n, 1e-4, 0.0, 0.0)
     }
 
     fn obs(&self, k: usize) -> Obs<'_> {
         Obs {
             z: &self.zs[k % 64],
-            y: &[5.0],
-            r: &[6.0],
+            y: &self.y,
+            r: &self.r,
             schedule: &self.scheds[k % 1024],
             orientation: UnitQuaternion::identity(),
         }
@@ -103,21 +120,30 @@ fn bench_dare(c: &mut Criterion) {
 
 fn bench_step(c: &mut Criterion) {
     let (n, m) = (40, 2);
-    let mut ctl = controller(n, m, 16);
-    let mut cmd = ctl.new_cmd();
-    let inputs = Inputs::new(n);
-    let mut k = 0usize;
-    c.bench_function("saklqr_step_n40_r16", |bench| {
-        bench.iter(|| {
-            k = k.wrapping_add(1);
-            let obs = inputs.obs(k);
-            ctl.step(black_box(&obs), &mut cmd).unwrap();
-        })
-    });
-    let (p50, p99, p999, max) = distribution(&mut ctl, &inputs, false);
-    println!(
-        "saklqr step n=40 m=2 regions=16 over 1e5 steps: p50 {p50} ns, p99 {p99} ns, p99.9 {p999} ns, max {max} ns"
-    );
+    for (name, inputs) in [("unsaturated", Inputs::unsaturated(n)), ("saturated", Inputs::saturated(n))] {
+        let mut ctl = controller(n, m, 16);
+        let mut cmd = ctl.new_cmd();
+        let mut k = 0usize;
+        c.bench_function(&format!("saklqr_step_n40_r16_{name}"), |bench| {
+            bench.iter(|| {
+                k = k.wrapping_add(1);
+                let obs = inputs.obs(k);
+                ctl.step(black_box(&obs), &mut cmd).unwrap();
+            })
+        });
+        let mut ctl = controller(n, m, 16);
+        let clamped = (0..10_000)
+            .filter(|&k| {
+                ctl.step(&inputs.obs(k), &mut cmd).unwrap();
+                cmd.saturated
+            })
+            .count();
+        let (p50, p99, p999, max) = distribution(&mut ctl, &inputs, false);
+        println!(
+            "saklqr step n=40 m=2 regions=16, {name} input ({clamped} of 1e4 steps clamped), over 1e5 steps: \
+             p50 {p50} ns, p99 {p99} ns, p99.9 {p999} ns, max {max} ns"
+        );
+    }
 }
 
 /// The same controller with a 15-step constrained preview, stepped along a moving reference whose bounds
@@ -142,7 +168,7 @@ fn bench_preview_step(c: &mut Criterion) {
         .collect();
     ctl.set_preview(&designs, 40).expect("preview");
     let mut cmd = ctl.new_cmd();
-    let inputs = Inputs::new(n);
+    let inputs = Inputs::saturated(n);
     let future: Vec<f64> = (1..=horizon).map(|j| 6.0 + (0.05 * j as f64).sin()).collect();
     let mut k = 0usize;
     c.bench_function("saklqr_preview_step_n40_r16_h15", |bench| {
