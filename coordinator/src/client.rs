@@ -353,7 +353,7 @@ impl RecordingFetcher {
             )));
         }
         std::fs::rename(&part, out).map_err(io(out))?;
-        let truncated = match swab_agent::record::Recording::open(out) {
+        let truncated = match swab_host::recording::Recording::open(out) {
             Ok(r) => r.truncated,
             Err(e) => {
                 return Err(damaged(format!(

@@ -20,7 +20,7 @@ use swab_common::learning::{refit, RefitOptions, SwabLearning};
 use swab_common::models::CellModelSet;
 use swab_common::proto::{self, BundleAnnouncement, CellId, LearningStats, ResultReport, PROTO_VERSION};
 
-use crate::store::{RolloutRow, Store};
+use crate::store::{Pool, RolloutRow, RolloutState, Store};
 use crate::CoordError;
 
 /// Settings of fleet learning and rollout.
@@ -92,7 +92,8 @@ pub fn ingest(
         .check(&set)
         .map_err(|e| req(format!("learning statistics from {}/{}: {e}", stats.plant, stats.cell)))?;
     let key = proto::idempotency_key(&stats.task.task_id, stats.task.attempt);
-    let pool = if proto::stable_hash(&key) % cfg.held_out_every.max(1) == 0 { "held_out" } else { "train" };
+    let pool =
+        if proto::stable_hash(&key) % cfg.held_out_every.max(1) == 0 { Pool::HeldOut } else { Pool::Train };
     let merged = store.merge_learning(&key, &stats.tool_type, &lifting, pool, now_ms, |old| {
         let mut acc = match old {
             Some(text) => {
@@ -139,7 +140,7 @@ pub fn maybe_refit(
     let Some((version, base, lifting)) = current_set(store, tool_type)? else {
         return wait("no current Koopman model set");
     };
-    let Some((train_text, train_n)) = store.learning_pool(tool_type, &lifting, "train")? else {
+    let Some((train_text, train_n)) = store.learning_pool(tool_type, &lifting, Pool::Train)? else {
         return wait("no training statistics yet");
     };
     let last = store.samples_at_refit(tool_type, &lifting)?;
@@ -150,7 +151,7 @@ pub fn maybe_refit(
             cfg.refit_after_samples
         ));
     }
-    let Some((held_text, _)) = store.learning_pool(tool_type, &lifting, "held_out")? else {
+    let Some((held_text, _)) = store.learning_pool(tool_type, &lifting, Pool::HeldOut)? else {
         return wait("no held-out statistics yet");
     };
     let Some(canary) = candidates.first() else { return wait("no live cell to run a canary") };
@@ -171,7 +172,7 @@ pub fn maybe_refit(
     let baseline = store.recent_rmse(tool_type, version, None, None, cfg.baseline_results)?;
     let baseline = (!baseline.is_empty()).then(|| baseline.iter().sum::<f64>() / baseline.len() as f64);
     store.start_canary(
-        &crate::listing(&bundle),
+        &crate::core::listing(&bundle),
         &bundle.to_json(),
         version,
         (&canary.plant, &canary.cell),
@@ -214,7 +215,7 @@ pub fn reissue(
     };
     let mut b = SignedBundle::from_payload_text(old.payload, &old.manifest.payload_type, &spec, "");
     b.sign(key);
-    store.add_bundle(&crate::listing(&b), &b.to_json())?;
+    store.add_bundle(&crate::core::listing(&b), &b.to_json())?;
     store.promote(tool_type, spec.version, now_ms)?;
     Ok(spec.version)
 }
@@ -279,7 +280,7 @@ fn decide(
 ) -> Result<RolloutDecision, CoordError> {
     if promote {
         store.promote(&c.tool_type, c.version, now_ms)?;
-        store.decide_rollout(&c.tool_type, c.version, "promoted", note, now_ms)?;
+        store.decide_rollout(&c.tool_type, c.version, RolloutState::Promoted, note, now_ms)?;
         tracing::info!("{} v{} promoted to the fleet: {note}", c.tool_type, c.version);
         return Ok(RolloutDecision::Promoted {
             tool_type: c.tool_type.clone(),
@@ -289,7 +290,7 @@ fn decide(
     }
     let key = key.ok_or_else(|| req("rolling back needs the signing key"))?;
     let reissued = reissue(store, key, &c.tool_type, c.from_version, now_ms)?;
-    store.decide_rollout(&c.tool_type, c.version, "rolled_back", note, now_ms)?;
+    store.decide_rollout(&c.tool_type, c.version, RolloutState::RolledBack, note, now_ms)?;
     tracing::warn!(
         "{} v{} rolled back (v{} re-issues v{}): {note}",
         c.tool_type,
@@ -315,7 +316,7 @@ pub fn views(store: &Store) -> Result<Vec<proto::RolloutView>, CoordError> {
             version: r.version,
             from_version: r.from_version,
             canary: CellId { plant: r.plant.clone(), cell: r.cell.clone() },
-            state: r.state.clone(),
+            state: r.state.as_str().to_string(),
             baseline_rmse_n: r.baseline_rmse_n,
             canary_rmse_n: (!ok.is_empty()).then(|| ok.iter().sum::<f64>() / ok.len() as f64),
             canary_results: ok.len(),

@@ -7,7 +7,7 @@ use crate::CoordError;
 pub fn peer_config(listen: &[String], connect: &[String]) -> Result<zenoh::Config, CoordError> {
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
-        c.insert_json5(k, &v).map_err(|e| CoordError::Request(format!("zenoh config {k} = {v}: {e}")))
+        c.insert_json5(k, &v).map_err(|source| CoordError::ZenohConfig { key: k.into(), value: v, source })
     };
     set(&mut c, "mode", "\"peer\"".into())?;
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
@@ -19,5 +19,5 @@ pub fn peer_config(listen: &[String], connect: &[String]) -> Result<zenoh::Confi
 
 /// Opens a session with [`peer_config`].
 pub async fn open_peer(listen: &[String], connect: &[String]) -> Result<zenoh::Session, CoordError> {
-    zenoh::open(peer_config(listen, connect)?).await.map_err(|e| CoordError::Zenoh(e.to_string()))
+    zenoh::open(peer_config(listen, connect)?).await.map_err(CoordError::zenoh("opening a peer session"))
 }

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use swab_common::bundle::{parse_signing_key, parse_verifying_key};
 use swab_common::settings::{self as layered, Layered, LogSettings, Override, SettingsError, ZenohSettings};
 
-use swab_agent::settings::zenoh_config;
+use swab_agent::settings::zenoh_config; // swab_host::settings::zenoh_config once it lives there
 
 use crate::CoordinatorConfig;
 

@@ -2,45 +2,39 @@
 //!
 //! Layout: [`tap`] (the real-time end: fixed-size `Copy` samples into a bounded lock-free queue, drops
 //! counted), [`writer`] (tap events to MCAP messages; [`spawn_recorder`] runs it on its own thread),
-//! [`messages`] (topics, JSON message types and their `jsonschema` schemas), [`reader`] (channels,
-//! metadata and typed messages back; truncated files are read up to the cut and flagged).
+//! [`messages`] and [`reader`] (the format itself, in `swab_host::recording`, shared with the coordinator).
 //!
 //! Wiring: `let (tap, rx) = record::tap(DEFAULT_TAP_CAPACITY);` give `tap` to
 //! [`crate::cell::swab::SwabTask::with_tap`], `spawn_recorder(&path, &meta, rx, &cfg)?` before the swab
 //! starts, and `handle.finish(Some(&outcome))?` after it ends.
 
-pub mod messages;
-pub mod reader;
 pub mod tap;
 pub mod writer;
 
-pub use messages::{fault_code, TOPICS};
-pub use reader::{ChannelInfo, RawMessage, Recording, SwabSeries};
-pub use tap::{tap, CycleSample, PadSample, SafetySample, Tap, TapEvent, TapReceiver, DEFAULT_TAP_CAPACITY};
-pub use writer::{
-    recording_path, spawn_recorder, RecorderConfig, RecorderHandle, RecordingMeta, RecordingSummary,
-    RecordingWriter,
+pub use swab_host::recording::{
+    messages, reader, recording_path, ChannelInfo, RawMessage, RecordError, Recording, RecordingMeta,
+    SwabSeries, TOPICS,
 };
+pub use tap::{tap, CycleSample, PadSample, SafetySample, Tap, TapEvent, TapReceiver, DEFAULT_TAP_CAPACITY};
+pub use writer::{spawn_recorder, RecorderConfig, RecorderHandle, RecordingSummary, RecordingWriter};
 
-/// Errors of recording and reading recordings.
-#[derive(Debug, thiserror::Error)]
-pub enum RecordError {
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
-    #[error("{path}: MCAP: {source}")]
-    Mcap { path: String, source: mcap::McapError },
-    #[error("{path} is not an MCAP file (missing the MCAP magic at its start)")]
-    NotMcap { path: String },
-    #[error("{path} is corrupt: {detail}")]
-    Corrupt { path: String, detail: String },
-    #[error("{path}: message {index} on {topic} does not decode: {detail}")]
-    BadMessage { path: String, topic: String, index: usize, detail: String },
-    #[error("encoding a message for {topic}: {detail}")]
-    Encode { topic: &'static str, detail: String },
-    #[error("recording metadata {field}: {why}")]
-    InvalidMeta { field: &'static str, why: String },
-    #[error("recorder config {field}: {why}")]
-    InvalidConfig { field: &'static str, why: String },
-    #[error("recorder thread: {0}")]
-    Thread(String),
+/// A fault's kind (its variant name) and a reason code that stays fixed across releases, so dashboards and
+/// the coordinator can group faults without parsing messages.
+pub fn fault_code(f: &crate::cell::safety::Fault) -> (&'static str, u16) {
+    use crate::cell::safety::Fault::*;
+    match f {
+        Stale { .. } => ("Stale", 1),
+        NonFinite { .. } => ("NonFinite", 2),
+        ForceLimit { .. } => ("ForceLimit", 3),
+        RollLimit { .. } => ("RollLimit", 4),
+        Workspace { .. } => ("Workspace", 5),
+        Saturated { .. } => ("Saturated", 6),
+        ModelMismatch { .. } => ("ModelMismatch", 7),
+        RobotSafety { .. } => ("RobotSafety", 8),
+        Device { .. } => ("Device", 9),
+        NoContact => ("NoContact", 10),
+        AlignmentTimeout => ("AlignmentTimeout", 11),
+        Controller => ("Controller", 12),
+        Aborted => ("Aborted", 13),
+    }
 }

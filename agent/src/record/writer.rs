@@ -1,9 +1,8 @@
 //! Writing a recording: [`RecordingWriter`] turns tap events into MCAP messages (chunked, zstd), and
 //! [`spawn_recorder`] runs one on its own non-real-time thread, draining a [`TapReceiver`].
 
-use super::messages::*;
 use super::tap::{TapEvent, TapReceiver};
-use super::RecordError;
+use super::{fault_code, RecordError, RecordingMeta};
 use crate::cell::swab::SwabOutcome;
 use crate::hal::PAD_CELLS;
 use base64::Engine as _;
@@ -14,72 +13,13 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
+use swab_host::recording::messages::*;
 
-/// Who and what a recording is about (the `swab_task` metadata record).
-#[derive(Debug, Clone, PartialEq)]
-pub struct RecordingMeta {
-    pub task_id: String,
-    pub attempt: u32,
-    pub plant: String,
-    pub cell: String,
-    pub site: String,
-    /// Version of the Koopman model bundle the swab ran with (None: the cell's identified models).
-    pub bundle_version: Option<u64>,
-    /// Wall-clock time of the swab's first cycle, ns since the Unix epoch: message times are this plus the
-    /// sample's time since the start.
-    pub start_unix_ns: u64,
-}
-
-impl RecordingMeta {
-    /// Checks the identifiers (the wire's rules: 1-64 of `[A-Za-z0-9_.-]`).
-    pub fn validate(&self) -> Result<(), RecordError> {
-        use swab_common::proto::validate_id;
-        for (field, v) in
-            [("task_id", &self.task_id), ("plant", &self.plant), ("cell", &self.cell), ("site", &self.site)]
-        {
-            validate_id(field, v).map_err(|e| RecordError::InvalidMeta { field, why: e.to_string() })?;
-        }
-        Ok(())
-    }
-
-    pub(crate) fn to_map(&self) -> BTreeMap<String, String> {
-        let mut m = BTreeMap::new();
-        m.insert("task_id".into(), self.task_id.clone());
-        m.insert("attempt".into(), self.attempt.to_string());
-        m.insert("plant".into(), self.plant.clone());
-        m.insert("cell".into(), self.cell.clone());
-        m.insert("site".into(), self.site.clone());
-        m.insert("bundle_version".into(), self.bundle_version.map(|v| v.to_string()).unwrap_or_default());
-        m.insert("start_unix_ns".into(), self.start_unix_ns.to_string());
-        m.insert("agent_version".into(), env!("CARGO_PKG_VERSION").into());
-        m
-    }
-
-    pub(crate) fn from_map(m: &BTreeMap<String, String>) -> Result<Self, String> {
-        let get = |k: &str| m.get(k).cloned().ok_or_else(|| format!("missing key {k}"));
-        let num = |k: &str| get(k)?.parse::<u64>().map_err(|e| format!("{k}: {e}"));
-        let bundle = get("bundle_version")?;
-        Ok(RecordingMeta {
-            task_id: get("task_id")?,
-            attempt: num("attempt")? as u32,
-            plant: get("plant")?,
-            cell: get("cell")?,
-            site: get("site")?,
-            bundle_version: if bundle.is_empty() {
-                None
-            } else {
-                Some(bundle.parse().map_err(|e| format!("bundle_version: {e}"))?)
-            },
-            start_unix_ns: num("start_unix_ns")?,
-        })
-    }
-}
-
-/// The file of task `task_id` in `dir`: `<dir>/<task_id>.mcap` (the name the coordinator's report expects).
-pub fn recording_path(dir: &Path, task_id: &str) -> Result<PathBuf, RecordError> {
-    swab_common::proto::validate_id("task_id", task_id)
-        .map_err(|e| RecordError::InvalidMeta { field: "task_id", why: e.to_string() })?;
-    Ok(dir.join(format!("{task_id}.mcap")))
+/// The `swab_task` record as written: the metadata and the version of the agent that wrote it.
+fn meta_map(meta: &RecordingMeta) -> BTreeMap<String, String> {
+    let mut m = meta.to_map();
+    m.insert("agent_version".into(), env!("CARGO_PKG_VERSION").into());
+    m
 }
 
 /// How recordings are written.
@@ -170,7 +110,7 @@ impl RecordingWriter {
             .create(BufWriter::new(file))
             .map_err(merr)?;
         writer
-            .write_metadata(&mcap::records::Metadata { name: META_TASK.into(), metadata: meta.to_map() })
+            .write_metadata(&mcap::records::Metadata { name: META_TASK.into(), metadata: meta_map(meta) })
             .map_err(merr)?;
         let mut channels = [0u16; TOPICS.len()];
         for (i, topic) in TOPICS.iter().enumerate() {

@@ -177,43 +177,29 @@ pub fn write_characterization(
 }
 
 fn plot(rows: &[CharacterizeRow], opts: &CharacterizeOptions, path: &Path) -> Result<(), SimError> {
-    use plotters::prelude::*;
-    let err = |e: &dyn std::fmt::Display| SimError::Plot {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    };
-    let root = SVGBackend::new(path, (900, 600)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption("Embedded FSR: actual vs expected ADC (0-25 N ramp, 250 s)", ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..opts.max_force_n, 0.0..4095.0)
-        .map_err(|e| err(&e))?;
-    chart.configure_mesh().x_desc("applied force (N)").y_desc("ADC (counts)").draw().map_err(|e| err(&e))?;
-    chart
-        .draw_series(LineSeries::new(rows.iter().map(|r| (r.force_n, r.expected_adc)), BLACK.stroke_width(2)))
-        .map_err(|e| err(&e))?
-        .label("expected (bare, noiseless)")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK));
-    chart
-        .draw_series(LineSeries::new(rows.iter().map(|r| (r.force_n, r.bare_adc as f64)), BLUE))
-        .map_err(|e| err(&e))?
-        .label("actual, bare sensor")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE));
-    chart
-        .draw_series(LineSeries::new(rows.iter().map(|r| (r.force_n, r.embedded_adc as f64)), RED))
-        .map_err(|e| err(&e))?
-        .label("actual, embedded in sponge")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()
-        .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
-    Ok(())
+    use swab_host::charts::{write_svg, Chart, Layer, LegendAt, BLACK, BLUE, RED};
+    let chart = Chart::new(
+        "Embedded FSR: actual vs expected ADC (0-25 N ramp, 250 s)",
+        (900, 600),
+        0.0..opts.max_force_n,
+        0.0..4095.0,
+    )
+    .frame(22, 12, (45, 60))
+    .axes("applied force (N)", "ADC (counts)")
+    .layer(
+        Layer::line(rows.iter().map(|r| (r.force_n, r.expected_adc)), BLACK)
+            .width(2)
+            .labelled("expected (bare, noiseless)"),
+    )
+    .layer(
+        Layer::line(rows.iter().map(|r| (r.force_n, r.bare_adc as f64)), BLUE)
+            .labelled("actual, bare sensor"),
+    )
+    .layer(
+        Layer::line(rows.iter().map(|r| (r.force_n, r.embedded_adc as f64)), RED)
+            .labelled("actual, embedded in sponge"),
+    )
+    .legend(LegendAt::LowerRight);
+    write_svg(&chart, path)
+        .map_err(|e| SimError::Plot { path: path.display().to_string(), message: e.to_string() })
 }

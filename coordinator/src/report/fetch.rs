@@ -54,10 +54,7 @@ pub async fn fetch_round_report(
         .map_err(|e| ReportError::InvalidRound { round_id: round_id.to_string(), why: e.to_string() })?;
     let data: RoundData = api.round_data(round_id).await?;
     if data.round_id != round_id {
-        return Err(ReportError::Zenoh(format!(
-            "asked for round {round_id}, the coordinator sent {}",
-            data.round_id
-        )));
+        return Err(ReportError::WrongRound { asked: round_id.to_string(), sent: data.round_id });
     }
     let recordings_dir = out_dir.join("recordings");
     std::fs::create_dir_all(&recordings_dir)
@@ -74,7 +71,7 @@ pub async fn fetch_round_report(
     let (mut fetched, mut reused, mut failed) = (Vec::new(), Vec::new(), Vec::new());
     for (task_id, plant, cell) in with_result {
         // Task ids are checked by the recording path: no separators, no `..`.
-        let path = match swab_agent::record::recording_path(&recordings_dir, &task_id) {
+        let path = match swab_host::recording::recording_path(&recordings_dir, &task_id) {
             Ok(p) => p,
             Err(e) => {
                 failed.push((task_id.clone(), FetchError::BadTask(e.to_string())));

@@ -1,10 +1,10 @@
-//! Round reports: one self-contained HTML file per round (inline SVG plots by plotters, no external assets):
+//! Round reports: one self-contained HTML file per round (inline SVG plots, no external assets):
 //! a results table, the faults and incomplete swabs, and per site a coverage heat map, force tracking
 //! against the reference and the centroid error over time.
 //!
 //! Inputs: a round's [`RoundData`] (tasks, sites, results: from the [`Store`] with [`round_data`], or
 //! over Zenoh from [`serve`]) and a directory of recordings fetched from the agents, one `<task_id>.mcap`
-//! per task (`swab_agent::record::recording_path`). A missing or unreadable recording is reported for its
+//! per task (`swab_host::recording::recording_path`). A missing or unreadable recording is reported for its
 //! task; it never fails the report. [`fetch_round_report`] is `swabctl report`: round data from the
 //! coordinator, recordings from the agents, then the HTML.
 
@@ -19,9 +19,9 @@ use crate::store::{Store, StoreError};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use swab_agent::cell::swab::Phase;
-use swab_agent::record::{Recording, SwabSeries};
 use swab_common::proto::{Outcome, RoundData, RoundTask, Site, StoredResult, TaskLocation};
+use swab_common::trace::Phase;
+use swab_host::recording::{Recording, SwabSeries};
 
 /// Report errors.
 #[derive(Debug, thiserror::Error)]
@@ -36,14 +36,22 @@ pub enum ReportError {
     InvalidTask { task_id: String, why: String },
     #[error("coordinator: {0}")]
     Api(#[from] crate::client::ClientError),
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error("zenoh: {what}: {source}")]
+    Zenoh {
+        what: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("report query refused: {0}")]
+    BadQuery(#[source] swab_common::proto::ProtoError),
+    #[error("asked the coordinator for round {asked}, it sent round {sent}")]
+    WrongRound { asked: String, sent: String },
     #[error("invalid round id {round_id:?}: {why}")]
     InvalidRound { round_id: String, why: String },
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
-    #[error("plotting {what}: {message}")]
-    Plot { what: String, message: String },
+    #[error(transparent)]
+    Chart(#[from] swab_host::charts::ChartError),
 }
 
 /// What [`write_round_report`] wrote.

@@ -1,12 +1,7 @@
-//! The report's SVG plots (plotters, SVG backend into a string, inlined into the HTML).
+//! The report's SVG plots (drawn by `swab_host::charts` into strings, inlined into the HTML).
 
 use super::ReportError;
-use plotters::prelude::*;
-use swab_agent::experiments::plots::span;
-
-fn perr(what: &str) -> impl Fn(&dyn std::fmt::Display) -> ReportError + '_ {
-    move |e| ReportError::Plot { what: what.to_string(), message: e.to_string() }
-}
+use swab_host::charts::{render_svg, span, Chart, Layer, LegendAt, RGBColor, BLACK, BLUE, RED};
 
 /// A perceptually ordered dark-blue to yellow ramp (viridis anchors), v in 0..1.
 fn ramp(v: f64) -> RGBColor {
@@ -21,42 +16,26 @@ fn ramp(v: f64) -> RGBColor {
 
 /// 16x16 heat map of `dose[row][col]` (row = pad y, drawn upwards; col = pad x), normalised to its maximum.
 pub(super) fn heat_map(title: &str, dose: &[[f64; 16]; 16]) -> Result<String, ReportError> {
-    let err = perr(title);
     let max = dose.iter().flatten().copied().fold(0.0, f64::max);
     let covered = dose.iter().flatten().filter(|v| **v > 0.0).count();
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (460, 440)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(&e))?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(format!("{title} ({covered}/256 cells touched)"), ("sans-serif", 16))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(40)
-            .build_cartesian_2d(0.0..100.0, 0.0..100.0)
-            .map_err(|e| err(&e))?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc("site x (mm)")
-            .y_desc("site y (mm)")
-            .draw()
-            .map_err(|e| err(&e))?;
-        let cell = 100.0 / 16.0;
-        chart
-            .draw_series(dose.iter().enumerate().flat_map(|(r, row)| {
-                row.iter().enumerate().map(move |(c, v)| {
-                    let colour = if max > 0.0 { ramp(v / max) } else { ramp(0.0) };
-                    Rectangle::new(
-                        [(c as f64 * cell, r as f64 * cell), ((c + 1) as f64 * cell, (r + 1) as f64 * cell)],
-                        colour.filled(),
-                    )
-                })
-            }))
-            .map_err(|e| err(&e))?;
-        root.present().map_err(|e| err(&e))?;
-    }
-    Ok(svg)
+    let cell = 100.0 / 16.0;
+    let boxes = dose
+        .iter()
+        .enumerate()
+        .flat_map(|(r, row)| {
+            row.iter().enumerate().map(move |(c, v)| {
+                let colour = if max > 0.0 { ramp(v / max) } else { ramp(0.0) };
+                ([(c as f64 * cell, r as f64 * cell), ((c + 1) as f64 * cell, (r + 1) as f64 * cell)], colour)
+            })
+        })
+        .collect();
+    let mut chart =
+        Chart::new(format!("{title} ({covered}/256 cells touched)"), (460, 440), 0.0..100.0, 0.0..100.0)
+            .frame(16, 10, (35, 40))
+            .axes("site x (mm)", "site y (mm)")
+            .layer(Layer::Boxes(boxes));
+    chart.grid = false;
+    Ok(render_svg(&chart)?)
 }
 
 /// Measured force and reference over the swab, with the tracking phase shaded.
@@ -65,86 +44,34 @@ pub(super) fn force_tracking(
     samples: &[(f64, f64, f64)],
     track: &Option<(f64, f64)>,
 ) -> Result<String, ReportError> {
-    let err = perr(title);
     let t_max = samples.last().map(|s| s.0).unwrap_or(0.0).max(0.1);
     let (lo, hi) = span(samples.iter().flat_map(|s| [s.1, s.2]));
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (720, 400)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(&e))?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0.0..t_max, lo..hi)
-            .map_err(|e| err(&e))?;
-        chart
-            .configure_mesh()
-            .x_desc("time since swab start (s)")
-            .y_desc("FSR force (N)")
-            .draw()
-            .map_err(|e| err(&e))?;
-        if let Some((a, b)) = track {
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(*a, lo), (*b, hi)],
-                    RGBColor(230, 240, 255).filled(),
-                )))
-                .map_err(|e| err(&e))?;
-        }
-        chart
-            .draw_series(LineSeries::new(samples.iter().map(|s| (s.0, s.2)), BLACK.stroke_width(2)))
-            .map_err(|e| err(&e))?
-            .label("reference")
-            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK));
-        chart
-            .draw_series(LineSeries::new(samples.iter().map(|s| (s.0, s.1)), RED))
-            .map_err(|e| err(&e))?
-            .label("measured")
-            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED));
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| err(&e))?;
-        root.present().map_err(|e| err(&e))?;
+    let mut chart = Chart::new(title, (720, 400), 0.0..t_max, lo..hi)
+        .frame(18, 10, (40, 50))
+        .axes("time since swab start (s)", "FSR force (N)")
+        .legend(LegendAt::UpperRight);
+    if let Some((a, b)) = track {
+        chart = chart.layer(Layer::Boxes(vec![([(*a, lo), (*b, hi)], RGBColor(230, 240, 255))]));
     }
-    Ok(svg)
+    let chart = chart
+        .layer(Layer::line(samples.iter().map(|s| (s.0, s.2)), BLACK).width(2).labelled("reference"))
+        .layer(Layer::line(samples.iter().map(|s| (s.0, s.1)), RED).labelled("measured"));
+    Ok(render_svg(&chart)?)
 }
 
 /// Centroid error D (mm) over time.
 pub(super) fn centroid_error(title: &str, samples: &[(f64, f64)]) -> Result<String, ReportError> {
-    let err = perr(title);
     let (t0, t1) = match (samples.first(), samples.last()) {
         (Some(a), Some(b)) if b.0 > a.0 => (a.0, b.0),
         (Some(a), _) => (a.0, a.0 + 1.0),
         _ => (0.0, 1.0),
     };
     let (_, hi) = span(samples.iter().map(|s| s.1));
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (720, 300)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(&e))?;
-        let caption =
-            if samples.is_empty() { format!("{title}: no pad contact recorded") } else { title.to_string() };
-        let mut chart = ChartBuilder::on(&root)
-            .caption(caption, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(t0..t1, 0.0..hi.max(0.1))
-            .map_err(|e| err(&e))?;
-        chart
-            .configure_mesh()
-            .x_desc("time since swab start (s)")
-            .y_desc("D (mm)")
-            .draw()
-            .map_err(|e| err(&e))?;
-        chart.draw_series(LineSeries::new(samples.iter().copied(), BLUE)).map_err(|e| err(&e))?;
-        root.present().map_err(|e| err(&e))?;
-    }
-    Ok(svg)
+    let caption =
+        if samples.is_empty() { format!("{title}: no pad contact recorded") } else { title.to_string() };
+    let chart = Chart::new(caption, (720, 300), t0..t1, 0.0..hi.max(0.1))
+        .frame(18, 10, (40, 50))
+        .axes("time since swab start (s)", "D (mm)")
+        .layer(Layer::line(samples.iter().copied(), BLUE));
+    Ok(render_svg(&chart)?)
 }

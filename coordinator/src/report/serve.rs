@@ -27,7 +27,7 @@ pub fn answer(store: &Store, payload: &[u8]) -> Vec<u8> {
         Ok(ReportRequest { query: ReportQuery::Task { task_id }, .. }) => {
             reply(task_location(store, &task_id))
         }
-        Err(e) => reply::<()>(Err(ReportError::Zenoh(format!("report query refused: {e}")))),
+        Err(e) => reply::<()>(Err(ReportError::BadQuery(e))),
     }
 }
 
@@ -38,7 +38,10 @@ pub async fn serve(
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<(), ReportError> {
     let key = proto::coord_key(CoordEndpoint::Report);
-    let queryable = session.declare_queryable(&key).await.map_err(|e| ReportError::Zenoh(e.to_string()))?;
+    let queryable = session
+        .declare_queryable(&key)
+        .await
+        .map_err(|source| ReportError::Zenoh { what: format!("declaring {key}"), source })?;
     loop {
         tokio::select! {
             _ = shutdown.changed() => return Ok(()),

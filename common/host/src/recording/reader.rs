@@ -2,8 +2,8 @@
 //! (no data-end record, no end magic) is read up to its last complete chunk and reported as truncated.
 
 use super::messages::*;
-use super::writer::RecordingMeta;
 use super::RecordError;
+use super::RecordingMeta;
 use serde::de::DeserializeOwned;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;

@@ -16,7 +16,8 @@ use swab_common::settings::{logging::init_logging, Override, Progress};
 use swab_coordinator::client::{ApiClient, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::settings::SwabctlSettings;
-use swab_coordinator::{demo, tables};
+use swab_coordinator::tables;
+use swabctl::demo;
 
 #[derive(Parser)]
 #[command(name = "swabctl", about = "Swabfleet plant-manager CLI")]
@@ -102,9 +103,13 @@ enum Cmd {
         /// Simulated cells in all, spread over the plants.
         #[arg(long, default_value_t = 6)]
         agents: usize,
-        /// Where the store, keys, agent state, recordings and report go (emptied first).
+        /// Where the store, keys, agent state, recordings and report go (emptied first if an earlier demo
+        /// made it; any other non-empty folder is refused without --force).
         #[arg(long, default_value = "out/demo")]
         dir: PathBuf,
+        /// Empty --dir even though the demo did not make it.
+        #[arg(long)]
+        force: bool,
         /// Print a JSON summary instead of tables.
         #[arg(long)]
         json: bool,
@@ -191,8 +196,8 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     init_logging(&settings.values().log)?;
-    if let Cmd::Demo { plants, agents, dir, json } = args.cmd {
-        let opts = demo::DemoOptions { plants, agents, dir, json, ..demo::DemoOptions::default() };
+    if let Cmd::Demo { plants, agents, dir, force, json } = args.cmd {
+        let opts = demo::DemoOptions { plants, agents, dir, force, json, ..demo::DemoOptions::default() };
         return demo::run(opts).await;
     }
     let session = zenoh::open(settings.zenoh_config()?)

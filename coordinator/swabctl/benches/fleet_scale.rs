@@ -1,10 +1,12 @@
 //! Fleet scale (issue 6): `agents` simulated cells in `plants` plants against one coordinator process.
 //!
 //! ```text
-//! cargo bench -p swab-coordinator --bench fleet_scale -- [--agents 100] [--plants 3] [--swabs 300] [--small]
+//! cargo build --release -p swab-coordinator
+//! cargo bench -p swabctl --bench fleet_scale -- [--agents 100] [--plants 3] [--swabs 300] [--small]
 //! ```
 //!
-//! The coordinator is the real `swab-coordinator` binary in a child process, so that its peak memory
+//! The coordinator is the real `swab-coordinator` binary (next to this benchmark's `deps/` folder, or
+//! `SWAB_COORDINATOR_BIN`) in a child process, so that its peak memory
 //! (`VmHWM` from `/proc/<pid>/status`) is its own. The agents are the real fleet link
 //! ([`swab_agent::fleet::run`]), each with its own Zenoh session on loopback, each running real SA-KLQR swabs
 //! on its own simulated cell ([`CellExecutor`] over [`SimRig`], virtual time, telemetry on, recordings off),
@@ -36,8 +38,8 @@ use swab_common::proto::{
     PROTO_VERSION,
 };
 use swab_coordinator::client::ApiClient;
-use swab_coordinator::demo::wait_for;
 use swab_coordinator::net;
+use swabctl::demo::wait_for;
 use tokio::sync::watch;
 
 const TOOL: &str = "sponge-std";
@@ -416,9 +418,31 @@ async fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The `swab-coordinator` binary: `SWAB_COORDINATOR_BIN`, else the one in this profile's target folder
+/// (another package's binary, so cargo does not build it for this benchmark).
+fn coordinator_binary() -> anyhow::Result<PathBuf> {
+    if let Some(p) = std::env::var_os("SWAB_COORDINATOR_BIN") {
+        return Ok(PathBuf::from(p));
+    }
+    let exe = std::env::current_exe().context("locating the benchmark binary")?;
+    let bin = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(|profile_dir| profile_dir.join("swab-coordinator"))
+        .filter(|p| p.is_file());
+    match bin {
+        Some(p) => Ok(p),
+        None => bail!(
+            "no swab-coordinator binary next to {}: build it first (cargo build --release -p swab-coordinator) \
+             or set SWAB_COORDINATOR_BIN",
+            exe.display()
+        ),
+    }
+}
+
 fn start_coordinator(root: &Path, endpoint: &str) -> anyhow::Result<CoordinatorProcess> {
     let log: PathBuf = root.join("coordinator.log");
-    let child = Command::new(env!("CARGO_BIN_EXE_swab-coordinator"))
+    let child = Command::new(coordinator_binary()?)
         .arg("--db")
         .arg(root.join("coordinator.db"))
         .args(["--listen", endpoint])

@@ -10,7 +10,7 @@
 //! takes a fraction of a second.
 
 use std::net::TcpListener;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -30,8 +30,8 @@ use swab_common::proto::{
 use swab_common::settings::Progress;
 use tokio::sync::watch;
 
-use crate::client::ApiClient;
-use crate::{net, tables, CoordinatorConfig, Store};
+use swab_coordinator::client::ApiClient;
+use swab_coordinator::{net, tables, CoordinatorConfig, Store};
 
 /// What the demo runs.
 #[derive(Debug, Clone)]
@@ -41,7 +41,10 @@ pub struct DemoOptions {
     pub agents: usize,
     pub sites_per_plant: usize,
     pub rounds: usize,
+    /// Emptied first, if the demo made it (see [`prepare_dir`]) or `force` is set.
     pub dir: PathBuf,
+    /// Empty `dir` even if the demo did not make it.
+    pub force: bool,
     pub json: bool,
     pub target_force_n: f64,
     pub tool_type: String,
@@ -55,6 +58,7 @@ impl Default for DemoOptions {
             sites_per_plant: 6,
             rounds: 3,
             dir: PathBuf::from("out/demo"),
+            force: false,
             json: false,
             target_force_n: 10.0,
             tool_type: "sponge-std".into(),
@@ -91,6 +95,34 @@ where
     }
 }
 
+/// The file the demo leaves in each folder it makes: a later run may empty a folder that has it.
+pub const DEMO_MARKER: &str = ".swabctl-demo";
+
+/// Makes `dir` an empty folder for a run, marked as the demo's. An existing folder is emptied only when it
+/// is empty already, holds [`DEMO_MARKER`] or `force` is set; anything else is refused, naming the folder.
+pub fn prepare_dir(dir: &Path, force: bool) -> anyhow::Result<()> {
+    if dir.exists() {
+        let ours = dir.join(DEMO_MARKER).is_file();
+        let empty = dir.is_dir()
+            && std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?.next().is_none();
+        if !(ours || empty || force) {
+            bail!(
+                "{} exists and was not made by `swabctl demo` (it has no {DEMO_MARKER}): refusing to empty it. \
+                 Choose another --dir, or pass --force to empty it anyway",
+                dir.display()
+            );
+        }
+        std::fs::remove_dir_all(dir).with_context(|| format!("emptying {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(
+        dir.join(DEMO_MARKER),
+        "Made by `swabctl demo`: the next demo run with this --dir empties this folder.\n",
+    )
+    .with_context(|| format!("marking {}", dir.display()))?;
+    Ok(())
+}
+
 fn say(json: bool, text: &str) {
     if !json {
         println!("{text}");
@@ -108,10 +140,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     }
     let t_start = Instant::now();
     let dir = &opts.dir;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).with_context(|| format!("emptying {}", dir.display()))?;
-    }
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    prepare_dir(dir, opts.force)?;
 
     // 1. Identify the cell's models on the simulated cell.
     say(
@@ -157,16 +186,13 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     let store = Store::open(&dir.join("coordinator.db"))?;
     // Demo-sized learning: refit once most of the first round's contact is pooled (measured: a 150k threshold
     // was only reached in the third round).
-    let learning = crate::learning::LearningConfig { refit_after_samples: 40_000, ..Default::default() };
-    let cfg = CoordinatorConfig {
-        signing_key: Some(key.clone()),
-        publish_key: Some(key.verifying_key()),
-        dispatch_period: Duration::from_millis(200),
-        learning,
-        ..CoordinatorConfig::default()
-    };
+    let mut cfg = CoordinatorConfig::default();
+    cfg.learning.refit_after_samples = 40_000;
+    cfg.signing_key = Some(key.clone());
+    cfg.publish_key = Some(key.verifying_key());
+    cfg.dispatch_period = Duration::from_millis(200);
     let (coord_stop, coord_rx) = watch::channel(false);
-    let coordinator = tokio::spawn(crate::run(coord_session.clone(), store, cfg, coord_rx));
+    let coordinator = tokio::spawn(swab_coordinator::run(coord_session.clone(), store, cfg, coord_rx));
     say(
         opts.json,
         &format!("coordinator listening on {endpoint} (store {})", dir.join("coordinator.db").display()),
@@ -291,7 +317,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             println!("{n} results in {secs:.1} s ({done} with metrics)");
         }
         let report_store = Store::open(&dir.join("coordinator.db"))?;
-        match crate::report::write_round_report(
+        match swab_coordinator::report::write_round_report(
             &report_store,
             &round_id,
             &dir.join("recordings"),
@@ -403,4 +429,36 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     let _ = client.session().close().await;
     let _ = coord_session.close().await;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_folder_the_demo_did_not_make_is_emptied_only_with_force() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = root.path().join("d");
+        std::fs::create_dir(&dir).unwrap();
+        std::fs::write(dir.join("thesis.tex"), "precious").unwrap();
+        let refused = prepare_dir(&dir, false).unwrap_err().to_string();
+        assert!(refused.contains("--force") && refused.contains(DEMO_MARKER), "{refused}");
+        assert!(dir.join("thesis.tex").is_file(), "nothing is removed when refused");
+        prepare_dir(&dir, true).unwrap();
+        assert!(!dir.join("thesis.tex").exists() && dir.join(DEMO_MARKER).is_file());
+    }
+
+    #[test]
+    fn the_demos_own_folder_an_empty_one_and_a_new_one_are_used() {
+        let root = tempfile::tempdir().unwrap();
+        let fresh = root.path().join("new/deeper");
+        prepare_dir(&fresh, false).unwrap();
+        std::fs::write(fresh.join("coordinator.db"), "old run").unwrap();
+        prepare_dir(&fresh, false).unwrap();
+        assert!(!fresh.join("coordinator.db").exists() && fresh.join(DEMO_MARKER).is_file());
+        let empty = root.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        prepare_dir(&empty, false).unwrap();
+        assert!(empty.join(DEMO_MARKER).is_file());
+    }
 }

@@ -3,10 +3,10 @@
 //! the faults, the missing-recording note and well-formed inline SVGs.
 
 use swab_agent::cell::safety::{Fault, Source};
-use swab_agent::cell::swab::{ControlMode, Phase, TraceRow};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
 use swab_agent::record::{recording_path, tap, RecorderConfig, RecordingMeta, RecordingWriter};
 use swab_common::proto::{Outcome, ResultReport, Site, SwabMetrics, PROTO_VERSION};
+use swab_common::trace::{ControlMode, Phase, TraceRow};
 use swab_coordinator::report::{write_round_report, ReportError};
 use swab_coordinator::Store;
 

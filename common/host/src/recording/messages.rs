@@ -6,8 +6,8 @@
 //! (3D, Image, Log). Every custom message carries `timestamp` (wall time of the sample) and `t_s` (seconds
 //! since the swab's first cycle) so the Plot panel can use either as its x axis.
 
-use crate::cell::swab::{ControlMode, Phase};
 use serde::{Deserialize, Serialize};
+use swab_common::trace::{ControlMode, Phase};
 
 pub const TOPIC_FORCE: &str = "/swab/force";
 pub const TOPIC_ROLL: &str = "/swab/roll";
@@ -213,27 +213,6 @@ pub fn mode_id(m: ControlMode) -> u8 {
         ControlMode::Position => 0,
         ControlMode::Force => 1,
         ControlMode::Hybrid => 2,
-    }
-}
-
-/// A fault's kind (its variant name) and a reason code that stays fixed across releases, so dashboards and
-/// the coordinator can group faults without parsing messages.
-pub fn fault_code(f: &crate::cell::safety::Fault) -> (&'static str, u16) {
-    use crate::cell::safety::Fault::*;
-    match f {
-        Stale { .. } => ("Stale", 1),
-        NonFinite { .. } => ("NonFinite", 2),
-        ForceLimit { .. } => ("ForceLimit", 3),
-        RollLimit { .. } => ("RollLimit", 4),
-        Workspace { .. } => ("Workspace", 5),
-        Saturated { .. } => ("Saturated", 6),
-        ModelMismatch { .. } => ("ModelMismatch", 7),
-        RobotSafety { .. } => ("RobotSafety", 8),
-        Device { .. } => ("Device", 9),
-        NoContact => ("NoContact", 10),
-        AlignmentTimeout => ("AlignmentTimeout", 11),
-        Controller => ("Controller", 12),
-        Aborted => ("Aborted", 13),
     }
 }
 

@@ -1,0 +1,135 @@
+//! The coordinator's SQLite store (WAL): plants, cells, sites, rounds, tasks, attempts, results, bundles,
+//! learning pools and rollouts. One file per table family: [`cells`] (plants, cells, sites), [`tasks`]
+//! (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`] (learning pools and canaries);
+//! [`states`] holds the typed state columns.
+
+mod bundles;
+mod cells;
+mod results;
+mod rollouts;
+mod states;
+mod tasks;
+#[cfg(test)]
+mod tests;
+
+use std::path::Path;
+
+use rusqlite::{params, Connection};
+use swab_common::proto::BundleListing;
+
+pub use bundles::BundleRow;
+pub use cells::CellRow;
+pub use rollouts::RolloutRow;
+pub use states::{AttemptState, Pool, RolloutState, TaskState};
+pub use tasks::PendingTask;
+
+/// Store errors.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("sqlite: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("corrupt row in {table}: {source}")]
+    Corrupt {
+        table: &'static str,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{what} does not encode as JSON: {source}")]
+    Encode {
+        what: &'static str,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub struct Store {
+    conn: Connection,
+}
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS plants (id TEXT PRIMARY KEY);
+CREATE TABLE IF NOT EXISTS cells (
+  plant TEXT NOT NULL REFERENCES plants(id), id TEXT NOT NULL, live INTEGER NOT NULL DEFAULT 0,
+  status TEXT, PRIMARY KEY (plant, id));
+CREATE TABLE IF NOT EXISTS sites (
+  plant TEXT NOT NULL REFERENCES plants(id), id TEXT NOT NULL,
+  zone INTEGER NOT NULL CHECK (zone BETWEEN 1 AND 4), location TEXT NOT NULL, area_cm2 REAL NOT NULL,
+  PRIMARY KEY (plant, id));
+CREATE TABLE IF NOT EXISTS rounds (id TEXT PRIMARY KEY, created_ms INTEGER NOT NULL, request TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS tasks (
+  id TEXT PRIMARY KEY, round_id TEXT NOT NULL REFERENCES rounds(id), plant TEXT NOT NULL, site_id TEXT NOT NULL,
+  tool_type TEXT NOT NULL, target_force_n REAL NOT NULL, plan TEXT NOT NULL, min_bundle_version INTEGER,
+  state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0);
+CREATE INDEX IF NOT EXISTS tasks_state ON tasks(state);
+CREATE TABLE IF NOT EXISTS attempts (
+  idempotency_key TEXT PRIMARY KEY, task_id TEXT NOT NULL REFERENCES tasks(id), attempt INTEGER NOT NULL,
+  plant TEXT NOT NULL, cell TEXT NOT NULL, state TEXT NOT NULL, refusal TEXT, created_ms INTEGER NOT NULL);
+CREATE INDEX IF NOT EXISTS attempts_cell ON attempts(plant, cell, state);
+CREATE TABLE IF NOT EXISTS results (
+  idempotency_key TEXT PRIMARY KEY, task_id TEXT NOT NULL, attempt INTEGER NOT NULL, round_id TEXT NOT NULL,
+  plant TEXT NOT NULL, cell TEXT NOT NULL, site_id TEXT NOT NULL, sample_id TEXT NOT NULL, complete INTEGER NOT NULL,
+  superseded INTEGER NOT NULL, report TEXT NOT NULL, received_ms INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS bundles (
+  tool_type TEXT NOT NULL, version INTEGER NOT NULL, payload_sha256 TEXT NOT NULL, created_unix_s INTEGER NOT NULL,
+  expires_unix_s INTEGER NOT NULL, envelope BLOB NOT NULL, promoted_ms INTEGER, PRIMARY KEY (tool_type, version));
+CREATE TABLE IF NOT EXISTS bundle_runs (tool_type TEXT NOT NULL, version INTEGER NOT NULL, PRIMARY KEY (tool_type, version));
+CREATE TABLE IF NOT EXISTS bundle_current (tool_type TEXT PRIMARY KEY, version INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS learning_seen (idempotency_key TEXT PRIMARY KEY, received_ms INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS learning_pools (
+  tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, pool TEXT NOT NULL CHECK (pool IN ('train', 'held_out')),
+  samples INTEGER NOT NULL, stats TEXT NOT NULL, PRIMARY KEY (tool_type, lifting_sha256, pool));
+CREATE TABLE IF NOT EXISTS learning_refits (
+  tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, samples_at_refit INTEGER NOT NULL,
+  PRIMARY KEY (tool_type, lifting_sha256));
+CREATE TABLE IF NOT EXISTS rollouts (
+  tool_type TEXT NOT NULL, version INTEGER NOT NULL, from_version INTEGER NOT NULL, plant TEXT NOT NULL,
+  cell TEXT NOT NULL, state TEXT NOT NULL CHECK (state IN ('canary', 'promoted', 'rolled_back')),
+  baseline_rmse_n REAL, started_ms INTEGER NOT NULL, decided_ms INTEGER, note TEXT NOT NULL DEFAULT '',
+  PRIMARY KEY (tool_type, version));
+";
+
+fn corrupt(table: &'static str) -> impl Fn(serde_json::Error) -> StoreError {
+    move |source| StoreError::Corrupt { table, source }
+}
+
+fn encode(what: &'static str) -> impl Fn(serde_json::Error) -> StoreError {
+    move |source| StoreError::Encode { what, source }
+}
+
+/// Inserts a bundle row; `Ok(false)` when that tool type and version is already stored.
+fn insert_bundle(conn: &Connection, listing: &BundleListing, envelope: &[u8]) -> Result<bool, StoreError> {
+    let n = conn.execute(
+        "INSERT OR IGNORE INTO bundles(tool_type, version, payload_sha256, created_unix_s, expires_unix_s, envelope)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+        params![
+            listing.tool_type,
+            listing.version,
+            listing.payload_sha256,
+            listing.created_unix_s,
+            listing.expires_unix_s,
+            envelope
+        ],
+    )?;
+    Ok(n > 0)
+}
+
+impl Store {
+    /// Opens (or creates) the store file in WAL mode.
+    pub fn open(path: &Path) -> Result<Self, StoreError> {
+        let conn = Connection::open(path)?;
+        conn.pragma_update(None, "journal_mode", "WAL")?;
+        // FULL: a commit is on disk when it returns, so an acknowledged result survives a power cut.
+        conn.pragma_update(None, "synchronous", "FULL")?;
+        conn.pragma_update(None, "foreign_keys", "ON")?;
+        conn.execute_batch(SCHEMA)?;
+        Ok(Store { conn })
+    }
+
+    pub fn journal_mode(&self) -> Result<String, StoreError> {
+        Ok(self.conn.query_row("PRAGMA journal_mode", [], |r| r.get(0))?)
+    }
+}

@@ -1,0 +1,179 @@
+//! Fleet learning's tables: the merged statistics pools, the last refit per pool, and the canary
+//! rollouts of refitted bundles.
+
+use rusqlite::{params, OptionalExtension};
+use swab_common::proto::BundleListing;
+
+use super::{insert_bundle, Pool, RolloutState, Store, StoreError};
+
+/// A rollout row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutRow {
+    pub tool_type: String,
+    pub version: u64,
+    pub from_version: u64,
+    pub plant: String,
+    pub cell: String,
+    pub state: RolloutState,
+    pub baseline_rmse_n: Option<f64>,
+    pub note: String,
+}
+
+impl Store {
+    /// Merges one swab's statistics into a pool, once per attempt: false when this attempt was seen before.
+    /// `merge(old, new)` returns the merged JSON and its sample count.
+    pub fn merge_learning(
+        &mut self,
+        idempotency_key: &str,
+        tool_type: &str,
+        lifting_sha256: &str,
+        pool: Pool,
+        now_ms: u64,
+        merge: impl FnOnce(Option<&str>) -> Result<(String, u64), String>,
+    ) -> Result<bool, StoreError> {
+        let tx = self.conn.transaction()?;
+        let fresh = tx.execute(
+            "INSERT OR IGNORE INTO learning_seen(idempotency_key, received_ms) VALUES (?1, ?2)",
+            params![idempotency_key, now_ms],
+        )? == 1;
+        if !fresh {
+            return Ok(false);
+        }
+        let old: Option<String> = tx
+            .query_row(
+                "SELECT stats FROM learning_pools WHERE tool_type = ?1 AND lifting_sha256 = ?2 AND pool = ?3",
+                params![tool_type, lifting_sha256, pool],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let (stats, samples) = merge(old.as_deref()).map_err(StoreError::Invalid)?;
+        tx.execute(
+            "INSERT INTO learning_pools(tool_type, lifting_sha256, pool, samples, stats) VALUES (?1, ?2, ?3, ?4, ?5)
+             ON CONFLICT(tool_type, lifting_sha256, pool) DO UPDATE SET samples = ?4, stats = ?5",
+            params![tool_type, lifting_sha256, pool, samples, stats],
+        )?;
+        tx.commit()?;
+        Ok(true)
+    }
+
+    /// A pool's statistics (JSON) and sample count.
+    pub fn learning_pool(
+        &self,
+        tool_type: &str,
+        lifting_sha256: &str,
+        pool: Pool,
+    ) -> Result<Option<(String, u64)>, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT stats, samples FROM learning_pools WHERE tool_type = ?1 AND lifting_sha256 = ?2 AND pool = ?3",
+                params![tool_type, lifting_sha256, pool],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()?)
+    }
+
+    /// Training samples the last refit of this pool used (0 before the first).
+    pub fn samples_at_refit(&self, tool_type: &str, lifting_sha256: &str) -> Result<u64, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT samples_at_refit FROM learning_refits WHERE tool_type = ?1 AND lifting_sha256 = ?2",
+                params![tool_type, lifting_sha256],
+                |r| r.get(0),
+            )
+            .optional()?
+            .unwrap_or(0))
+    }
+
+    pub fn set_samples_at_refit(
+        &self,
+        tool_type: &str,
+        lifting_sha256: &str,
+        samples: u64,
+    ) -> Result<(), StoreError> {
+        self.conn.execute(
+            "INSERT INTO learning_refits(tool_type, lifting_sha256, samples_at_refit) VALUES (?1, ?2, ?3)
+             ON CONFLICT(tool_type, lifting_sha256) DO UPDATE SET samples_at_refit = ?3",
+            params![tool_type, lifting_sha256, samples],
+        )?;
+        Ok(())
+    }
+
+    /// Stores a refitted bundle and starts its canary on one cell, in one transaction.
+    pub fn start_canary(
+        &mut self,
+        listing: &BundleListing,
+        envelope: &[u8],
+        from_version: u64,
+        canary: (&str, &str),
+        baseline_rmse_n: Option<f64>,
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
+        let tx = self.conn.transaction()?;
+        if !insert_bundle(&tx, listing, envelope)? {
+            return Err(StoreError::Invalid(format!(
+                "bundle {} v{} already stored: a refit needs a new version",
+                listing.tool_type, listing.version
+            )));
+        }
+        tx.execute(
+            "INSERT INTO rollouts(tool_type, version, from_version, plant, cell, state, baseline_rmse_n, started_ms)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+            params![
+                listing.tool_type,
+                listing.version,
+                from_version,
+                canary.0,
+                canary.1,
+                RolloutState::Canary,
+                baseline_rmse_n,
+                now_ms
+            ],
+        )?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Ends a canary: promoted or rolled back, with the reason.
+    pub fn decide_rollout(
+        &self,
+        tool_type: &str,
+        version: u64,
+        state: RolloutState,
+        note: &str,
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
+        self.conn.execute(
+            "UPDATE rollouts SET state = ?3, note = ?4, decided_ms = ?5 WHERE tool_type = ?1 AND version = ?2",
+            params![tool_type, version, state, note, now_ms],
+        )?;
+        Ok(())
+    }
+
+    /// The running canary of a tool type, if any.
+    pub fn active_canary(&self, tool_type: &str) -> Result<Option<RolloutRow>, StoreError> {
+        Ok(self.rollouts()?.into_iter().find(|r| r.tool_type == tool_type && r.state == RolloutState::Canary))
+    }
+
+    /// Every rollout, newest first.
+    pub fn rollouts(&self) -> Result<Vec<RolloutRow>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT tool_type, version, from_version, plant, cell, state, baseline_rmse_n, note FROM rollouts
+             ORDER BY started_ms DESC, version DESC",
+        )?;
+        let rows = st.query_map([], |r| {
+            Ok(RolloutRow {
+                tool_type: r.get(0)?,
+                version: r.get(1)?,
+                from_version: r.get(2)?,
+                plant: r.get(3)?,
+                cell: r.get(4)?,
+                state: r.get(5)?,
+                baseline_rmse_n: r.get(6)?,
+                note: r.get(7)?,
+            })
+        })?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+}

@@ -1,0 +1,328 @@
+//! Rounds, their tasks (one per site) and the tasks' attempts: creation, offers and their answers,
+//! supersede on a lost cell, the manager's retry.
+
+use rusqlite::{params, OptionalExtension, Transaction};
+use swab_common::proto::{idempotency_key, Refusal, Site, TaskAssignment, PROTO_VERSION};
+
+use super::{corrupt, encode, AttemptState, Store, StoreError, TaskState};
+
+/// A task ready to be offered.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PendingTask {
+    pub task_id: String,
+    pub round_id: String,
+    pub plant: String,
+    pub site: Site,
+    pub tool_type: String,
+    pub target_force_n: f64,
+    pub plan: swab_common::plan::ZigzagSpec,
+    pub min_bundle_version: Option<u64>,
+    pub next_attempt: u32,
+}
+
+impl PendingTask {
+    pub fn assignment(&self, cell: &str) -> TaskAssignment {
+        TaskAssignment {
+            proto: PROTO_VERSION,
+            task_id: self.task_id.clone(),
+            attempt: self.next_attempt,
+            idempotency_key: idempotency_key(&self.task_id, self.next_attempt),
+            round_id: self.round_id.clone(),
+            plant: self.plant.clone(),
+            cell: cell.to_string(),
+            site: self.site.clone(),
+            plan: self.plan.clone(),
+            target_force_n: self.target_force_n,
+            tool_type: self.tool_type.clone(),
+            min_bundle_version: self.min_bundle_version,
+        }
+    }
+}
+
+/// The task of attempt `key` goes back to pending if it was assigned (a refusal, a supersede).
+fn reopen_task_of(tx: &Transaction<'_>, key: &str) -> Result<(), StoreError> {
+    tx.execute(
+        "UPDATE tasks SET state = ?2 WHERE state = ?3
+         AND id = (SELECT task_id FROM attempts WHERE idempotency_key = ?1)",
+        params![key, TaskState::Pending, TaskState::Assigned],
+    )?;
+    Ok(())
+}
+
+impl Store {
+    /// Creates a round and its tasks (one per site) in one transaction.
+    #[allow(clippy::too_many_arguments)]
+    pub fn create_round(
+        &mut self,
+        round_id: &str,
+        request_json: &str,
+        sites: &[(String, Site)],
+        tool_type: &str,
+        target_force_n: f64,
+        plan: &swab_common::plan::ZigzagSpec,
+        min_bundle_version: Option<u64>,
+        now_ms: u64,
+    ) -> Result<usize, StoreError> {
+        let tx = self.conn.transaction()?;
+        let exists: bool = tx
+            .query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round_id], |r| r.get::<_, i64>(0))?
+            > 0;
+        if exists {
+            return Err(StoreError::Invalid(format!("round {round_id} already exists")));
+        }
+        tx.execute(
+            "INSERT INTO rounds(id, created_ms, request) VALUES (?1, ?2, ?3)",
+            params![round_id, now_ms, request_json],
+        )?;
+        let plan = serde_json::to_string(plan).map_err(encode("the round's plan"))?;
+        for (n, (plant, site)) in sites.iter().enumerate() {
+            tx.execute(
+                "INSERT INTO tasks(id, round_id, plant, site_id, tool_type, target_force_n, plan, min_bundle_version, state)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                params![
+                    format!("{round_id}-{n:04}"),
+                    round_id,
+                    plant,
+                    site.id,
+                    tool_type,
+                    target_force_n,
+                    plan,
+                    min_bundle_version,
+                    TaskState::Pending
+                ],
+            )?;
+        }
+        tx.commit()?;
+        Ok(sites.len())
+    }
+
+    pub fn pending_tasks(&self) -> Result<Vec<PendingTask>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT id, round_id, plant, site_id, tool_type, target_force_n, plan, min_bundle_version, attempts
+             FROM tasks WHERE state = ?1 ORDER BY id",
+        )?;
+        let rows = st
+            .query_map([TaskState::Pending], |r| {
+                Ok((
+                    r.get::<_, String>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                    r.get::<_, String>(3)?,
+                    r.get::<_, String>(4)?,
+                    r.get::<_, f64>(5)?,
+                    r.get::<_, String>(6)?,
+                    r.get::<_, Option<u64>>(7)?,
+                    r.get::<_, u32>(8)?,
+                ))
+            })?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter()
+            .map(
+                |(
+                    task_id,
+                    round_id,
+                    plant,
+                    site_id,
+                    tool_type,
+                    target_force_n,
+                    plan,
+                    min_bundle_version,
+                    attempts,
+                )| {
+                    Ok(PendingTask {
+                        site: self.site(&plant, &site_id)?,
+                        task_id,
+                        round_id,
+                        plant,
+                        tool_type,
+                        target_force_n,
+                        plan: serde_json::from_str(&plan).map_err(corrupt("tasks"))?,
+                        min_bundle_version,
+                        next_attempt: attempts,
+                    })
+                },
+            )
+            .collect()
+    }
+
+    pub fn count_tasks(&self, state: TaskState) -> Result<usize, StoreError> {
+        Ok(self
+            .conn
+            .query_row("SELECT COUNT(*) FROM tasks WHERE state = ?1", [state], |r| r.get::<_, i64>(0))?
+            as usize)
+    }
+
+    /// Records an offer before it is sent (the attempt number is consumed), moving the task to `assigned`.
+    pub fn record_offer(&mut self, task: &TaskAssignment, now_ms: u64) -> Result<(), StoreError> {
+        let tx = self.conn.transaction()?;
+        tx.execute(
+            "INSERT INTO attempts(idempotency_key, task_id, attempt, plant, cell, state, created_ms)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                task.idempotency_key,
+                task.task_id,
+                task.attempt,
+                task.plant,
+                task.cell,
+                AttemptState::Offered,
+                now_ms
+            ],
+        )?;
+        tx.execute(
+            "UPDATE tasks SET state = ?3, attempts = ?2 WHERE id = ?1",
+            params![task.task_id, task.attempt + 1, TaskState::Assigned],
+        )?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    pub fn record_accepted(&self, key: &str) -> Result<(), StoreError> {
+        self.conn.execute(
+            "UPDATE attempts SET state = ?2 WHERE idempotency_key = ?1 AND state = ?3",
+            params![key, AttemptState::Accepted, AttemptState::Offered],
+        )?;
+        Ok(())
+    }
+
+    /// A refusal: the attempt is closed and the task waits for another cell.
+    pub fn record_refused(&mut self, key: &str, refusal: &Refusal) -> Result<(), StoreError> {
+        let tx = self.conn.transaction()?;
+        let reason = serde_json::to_string(refusal).map_err(encode("the refusal"))?;
+        tx.execute(
+            "UPDATE attempts SET state = ?3, refusal = ?2 WHERE idempotency_key = ?1 AND state = ?4",
+            params![key, reason, AttemptState::Refused, AttemptState::Offered],
+        )?;
+        reopen_task_of(&tx, key)?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// The cell said (in its status) that this attempt is in flight.
+    pub fn record_started(
+        &self,
+        plant: &str,
+        cell: &str,
+        task_id: &str,
+        attempt: u32,
+    ) -> Result<(), StoreError> {
+        self.conn.execute(
+            "UPDATE attempts SET state = ?4 WHERE idempotency_key = ?1 AND plant = ?2 AND cell = ?3
+             AND state IN (?5, ?6)",
+            params![
+                idempotency_key(task_id, attempt),
+                plant,
+                cell,
+                AttemptState::Started,
+                AttemptState::Offered,
+                AttemptState::Accepted
+            ],
+        )?;
+        Ok(())
+    }
+
+    /// Open (offered or accepted, not started) attempts of a cell: candidates for re-dispatch.
+    pub fn unstarted_attempts(&self, plant: &str, cell: &str) -> Result<Vec<(String, String)>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT idempotency_key, task_id FROM attempts WHERE plant = ?1 AND cell = ?2 AND state IN (?3, ?4)",
+        )?;
+        let rows = st
+            .query_map(params![plant, cell, AttemptState::Offered, AttemptState::Accepted], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// (plant, site id, tool type) of a task.
+    pub fn task_target(&self, task_id: &str) -> Result<(String, String, String), StoreError> {
+        self.conn
+            .query_row("SELECT plant, site_id, tool_type FROM tasks WHERE id = ?1", [task_id], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })
+            .optional()?
+            .ok_or_else(|| StoreError::NotFound(format!("task {task_id}")))
+    }
+
+    /// The tool type of a task.
+    pub fn task_tool_type(&self, task_id: &str) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .conn
+            .query_row("SELECT tool_type FROM tasks WHERE id = ?1", [task_id], |r| r.get(0))
+            .optional()?)
+    }
+
+    /// Supersedes an unstarted attempt and puts its task back to `pending`.
+    pub fn supersede(&mut self, key: &str) -> Result<bool, StoreError> {
+        let tx = self.conn.transaction()?;
+        let n = tx.execute(
+            "UPDATE attempts SET state = ?2 WHERE idempotency_key = ?1 AND state IN (?3, ?4)",
+            params![key, AttemptState::Superseded, AttemptState::Offered, AttemptState::Accepted],
+        )?;
+        if n > 0 {
+            reopen_task_of(&tx, key)?;
+        }
+        tx.commit()?;
+        Ok(n > 0)
+    }
+
+    /// The plant manager's retry: the named tasks, plus every incomplete task of `round_id`, go back to
+    /// pending (the next offer is a new attempt). All or nothing: an unknown task, or one that is not
+    /// incomplete, refuses the whole request and changes nothing. Returns the retried task ids.
+    pub fn retry_incomplete(
+        &mut self,
+        round_id: Option<&str>,
+        task_ids: &[String],
+    ) -> Result<Vec<String>, StoreError> {
+        let tx = self.conn.transaction()?;
+        let mut ids: Vec<String> = Vec::new();
+        if let Some(round) = round_id {
+            let known: i64 =
+                tx.query_row("SELECT COUNT(*) FROM rounds WHERE id = ?1", [round], |r| r.get(0))?;
+            if known == 0 {
+                return Err(StoreError::NotFound(format!("no round {round}")));
+            }
+            let mut st = tx.prepare("SELECT id FROM tasks WHERE round_id = ?1 AND state = ?2 ORDER BY id")?;
+            ids.extend(
+                st.query_map(params![round, TaskState::Incomplete], |r| r.get::<_, String>(0))?
+                    .collect::<Result<Vec<_>, _>>()?,
+            );
+        }
+        for id in task_ids {
+            let state: Option<TaskState> =
+                tx.query_row("SELECT state FROM tasks WHERE id = ?1", [id], |r| r.get(0)).optional()?;
+            match state {
+                None => return Err(StoreError::NotFound(format!("no task {id}"))),
+                Some(TaskState::Incomplete) => {
+                    if !ids.contains(id) {
+                        ids.push(id.clone());
+                    }
+                }
+                Some(other) => {
+                    return Err(StoreError::Invalid(format!(
+                        "task {id} is {other}, not incomplete: only a swab cut short can be retried"
+                    )))
+                }
+            }
+        }
+        for id in &ids {
+            tx.execute(
+                "UPDATE tasks SET state = ?2 WHERE id = ?1 AND state = ?3",
+                params![id, TaskState::Pending, TaskState::Incomplete],
+            )?;
+        }
+        tx.commit()?;
+        Ok(ids)
+    }
+
+    /// Which of these keys (queued on a cell) were superseded.
+    pub fn superseded_among(&self, keys: &[String]) -> Result<Vec<String>, StoreError> {
+        let mut out = Vec::new();
+        let mut st = self.conn.prepare("SELECT state FROM attempts WHERE idempotency_key = ?1")?;
+        for k in keys {
+            let state: Option<AttemptState> = st.query_row([k], |r| r.get(0)).optional()?;
+            if state == Some(AttemptState::Superseded) {
+                out.push(k.clone());
+            }
+        }
+        Ok(out)
+    }
+}
