@@ -40,24 +40,16 @@ pub(crate) enum Request {
     Bundles(BundleCommandRequest),
 }
 
-/// What a key under `swab/_coord/` asks for.
-#[derive(Debug)]
-pub(crate) enum Parsed {
-    Request(Request),
-    /// The round report's endpoint: not ours to answer.
-    Report,
-}
-
 impl Request {
-    /// Parses a query on `key` with `payload`. An unknown key or a payload that does not decode is refused
-    /// with the reason.
-    pub(crate) fn parse(key: &str, payload: &[u8]) -> Result<Parsed, CoordError> {
+    /// Parses a query on `key` with `payload`; `None` for the round report's endpoint (not ours to
+    /// answer). An unknown key or a payload that does not decode is refused with the reason.
+    pub(crate) fn parse(key: &str, payload: &[u8]) -> Result<Option<Request>, CoordError> {
         let endpoint = ENDPOINTS
             .into_iter()
             .find(|e| proto::coord_key(*e) == key)
             .ok_or_else(|| CoordError::Request(format!("unknown endpoint {key}")))?;
-        Ok(Parsed::Request(match endpoint {
-            CoordEndpoint::Report => return Ok(Parsed::Report),
+        Ok(Some(match endpoint {
+            CoordEndpoint::Report => return Ok(None),
             CoordEndpoint::Dispatch => Request::Dispatch(proto::decode(payload)?),
             CoordEndpoint::Status => Request::Status,
             CoordEndpoint::Results => Request::Results(proto::decode(payload)?),
@@ -91,8 +83,8 @@ impl Request {
 pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::query::Query) {
     let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let body = match Request::parse(q.key_expr().as_str(), &payload) {
-        Ok(Parsed::Report) => return,
-        Ok(Parsed::Request(r)) => r.apply(core, session).await,
+        Ok(None) => return,
+        Ok(Some(r)) => r.apply(core, session).await,
         // A reconcile that does not parse gets no reply, like one that cannot be answered.
         Err(e) if q.key_expr().as_str() == proto::coord_key(CoordEndpoint::Reconcile) => {
             tracing::warn!("reconcile refused: {e}");
