@@ -1,5 +1,6 @@
 //! The binaries' side of Swabfleet, shared by the agent, the coordinator and `swabctl`: what reads files
-//! and the environment at start-up and talks to the terminal. `swab-common` stays maths and wire types.
+//! and the environment, talks to the terminal, draws charts and reads recordings. `swab-common` stays maths
+//! and wire types.
 //!
 //! Layout:
 //! - [`settings`]: layered settings (defaults, TOML file, `SWAB__*` environment, command-line flags), the
@@ -7,10 +8,14 @@
 //! - [`logging`]: the stderr subscriber (zenoh quiet at default verbosity) and terminal progress bars.
 //! - [`hash`]: the sha256 of a file, streamed.
 //! - [`cli`]: process setup a command-line tool makes first thing in `main`.
+//! - [`charts`]: the SVG charts of the experiments, the round reports and the FSR characterisation.
+//! - [`recording`]: the swab recording format (MCAP channels, JSON messages) and its reader.
 
+pub mod charts;
 pub mod cli;
 pub mod hash;
 pub mod logging;
+pub mod recording;
 pub mod settings;
 
 pub use logging::{init_logging, Progress};

@@ -1,5 +1,4 @@
-//! Integration tests of swab-coordinator: the rollout of bundles and the reports.
+//! Integration tests of swab-coordinator: the rollout of bundles.
 //! One module per concern; `cargo test -p swab-coordinator rollout` runs one of them.
 
-mod report;
 mod rollout;
