@@ -188,6 +188,7 @@ fn with_fault(kind: FaultKind) -> (swab_agent::cell::swab::SwabOutcome, SimCell)
         SafetyConfig::default(),
         period,
     )
+    .expect("a valid swab configuration")
     .with_pad_origin(sim.site.pad_origin_m);
     let out = swab_agent::cell::rt::run_to_completion(
         &mut cell,
@@ -195,7 +196,8 @@ fn with_fault(kind: FaultKind) -> (swab_agent::cell::swab::SwabOutcome, SimCell)
         period,
         &std::sync::atomic::AtomicBool::new(false),
         &Default::default(),
-    );
+    )
+    .expect("the swab starts");
     (out, cell)
 }
 
@@ -248,9 +250,10 @@ fn the_cycle_does_not_allocate() {
         SafetyConfig::default(),
         period,
     )
+    .expect("a valid swab configuration")
     .with_pad_origin(sim.site.pad_origin_m);
     let mut now = cell.now();
-    task.start(&mut cell, now);
+    task.start(&mut cell, now).expect("the swab starts");
     let before = ALLOCS.load(Ordering::Relaxed);
     let mut cycles = 0u64;
     // 15,000 cycles = 30 s: transit, approach, alignment and a good part of the zigzag.

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use nalgebra::{UnitQuaternion, Vector3};
 use swab_agent::drivers::rtde::{RtdeArm, RtdeConfig, RtdeSimConfig, RtdeSimServer};
 use swab_agent::drivers::serial::{FsrSerial, FsrSimulator, PadSerial, PadSimulator, SerialConfig};
-use swab_agent::drivers::MonotonicClock;
+use swab_agent::hal::WallClock;
 use swab_agent::hal::{Arm, ArmError, ArmState, ForceCell, Pose, PressurePad, RobotMode, SafetyMode};
 
 struct Counting;
@@ -65,7 +65,7 @@ impl Arm for Hold {
 
 #[test]
 fn per_cycle_calls_do_not_allocate() {
-    let clock = MonotonicClock::default();
+    let clock = WallClock::default();
     let server = RtdeSimServer::spawn(Hold, RtdeSimConfig::default()).unwrap();
     let mut cfg = RtdeConfig::new(server.addr());
     cfg.stale_after = Duration::from_secs(2);

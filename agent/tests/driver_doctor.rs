@@ -192,7 +192,7 @@ fn doctor_refuses_a_bad_calibration_file_naming_the_file_and_the_fault() {
 
     // In the library: the setting, the file and the point.
     let settings = Settings::load_from(Some(&file), Vec::new()).unwrap();
-    let e = DoctorConfig::resolve(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(10))
+    let e = swab_agent::settings::doctor_config(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(10))
         .unwrap_err();
     let DoctorSetupError::Settings(SettingsError::BadValue { key, detail, .. }) = &e else { panic!("{e:?}") };
     assert_eq!(key, "hardware.fsr_calibration");
@@ -202,7 +202,7 @@ fn doctor_refuses_a_bad_calibration_file_naming_the_file_and_the_fault() {
     let pad_bad = dir.path().join("pad.json");
     std::fs::write(&pad_bad, "{\"gain\": [[1.0]], \"offset\": [[0.0]]}").unwrap();
     let o = DoctorOverrides { pad_calibration: Some(pad_bad.clone()), ..DoctorOverrides::default() };
-    let e = DoctorConfig::resolve(None, &o, Duration::from_millis(10)).unwrap_err();
+    let e = swab_agent::settings::doctor_config(None, &o, Duration::from_millis(10)).unwrap_err();
     assert!(
         matches!(&e, DoctorSetupError::Calibration { flag: "--pad-calibration", source: DriverError::BadCalibrationFile { path, .. } }
             if path == &pad_bad.display().to_string()),
@@ -210,7 +210,7 @@ fn doctor_refuses_a_bad_calibration_file_naming_the_file_and_the_fault() {
     );
     assert!(e.to_string().contains("16x16"), "{e}");
     // Nothing configured and no flag: said so.
-    let e = DoctorConfig::resolve(None, &DoctorOverrides::default(), Duration::from_millis(10)).unwrap_err();
+    let e = swab_agent::settings::doctor_config(None, &DoctorOverrides::default(), Duration::from_millis(10)).unwrap_err();
     assert_eq!(e, DoctorSetupError::NothingToProbe);
 
     // On the command line: refused before probing anything, with the same facts.

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{UnitQuaternion, Vector3};
 use swab_agent::drivers::rtde::{RtdeArm, RtdeConfig, RtdeSimConfig, RtdeSimServer};
-use swab_agent::drivers::MonotonicClock;
+use swab_agent::hal::WallClock;
 use swab_agent::hal::{Arm, ArmError, ArmState, Pose, RobotMode, SafetyMode};
 
 /// A kinematic arm: the TCP tracks the last servo target with a first-order lag (tau = 20 ms) on wall
@@ -83,7 +83,7 @@ fn client(server: &RtdeSimServer<KinematicArm>) -> RtdeArm {
     let mut cfg = RtdeConfig::new(server.addr());
     // Generous staleness for a loaded 2-core CI machine; the stall test below shortens it.
     cfg.stale_after = Duration::from_millis(200);
-    RtdeArm::connect(cfg, MonotonicClock::default()).expect("handshake with the simulator")
+    RtdeArm::connect(cfg, WallClock::default()).expect("handshake with the simulator")
 }
 
 /// Polls `f` every millisecond until it returns Some, or panics after `secs` seconds.
@@ -176,7 +176,7 @@ fn stalled_stream_is_visible_as_timeout_and_frozen_stamps() {
     let mut cfg = RtdeConfig::new(server.addr());
     cfg.stale_after = Duration::from_millis(30);
     cfg.reconnect_after_silence = Duration::from_secs(30);
-    let mut arm = RtdeArm::connect(cfg, MonotonicClock::default()).unwrap();
+    let mut arm = RtdeArm::connect(cfg, WallClock::default()).unwrap();
     wait_for(5, "a first state", || arm.read_state().ok());
     server.set_stalled(true);
     let err = wait_for(5, "the stall to be reported", || arm.read_state().err());
@@ -233,7 +233,7 @@ fn connecting_to_a_closed_port_fails_with_a_typed_error() {
     // Bind then drop a listener to get a loopback port nobody serves.
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let cfg = RtdeConfig::new(format!("127.0.0.1:{port}").parse().unwrap());
-    let err = RtdeArm::connect(cfg, MonotonicClock::default()).err().expect("no server");
+    let err = RtdeArm::connect(cfg, WallClock::default()).err().expect("no server");
     assert!(matches!(err, swab_agent::drivers::DriverError::Io { .. }), "{err:?}");
 }
 
@@ -270,7 +270,7 @@ fn scripted_controller(reply: fn(u8) -> Vec<u8>) -> std::net::SocketAddr {
 #[test]
 fn refused_protocol_version_is_a_typed_error() {
     let addr = scripted_controller(|kind| if kind == b'V' { vec![0] } else { vec![] });
-    let err = RtdeArm::connect(RtdeConfig::new(addr), MonotonicClock::default()).err().unwrap();
+    let err = RtdeArm::connect(RtdeConfig::new(addr), WallClock::default()).err().unwrap();
     assert_eq!(err, swab_agent::drivers::DriverError::VersionRefused { version: 2 });
 }
 
@@ -283,7 +283,7 @@ fn missing_output_variable_is_named() {
         b'O' => [&[1u8][..], b"DOUBLE,VECTOR6D,VECTOR6D,INT32,NOT_FOUND,UINT32,INT32,INT32"].concat(),
         _ => vec![],
     });
-    let err = RtdeArm::connect(RtdeConfig::new(addr), MonotonicClock::default()).err().unwrap();
+    let err = RtdeArm::connect(RtdeConfig::new(addr), WallClock::default()).err().unwrap();
     assert_eq!(
         err,
         swab_agent::drivers::DriverError::VariableNotFound { index: 4, name: "safety_status".into() }
@@ -299,7 +299,7 @@ fn input_registers_held_by_another_client_are_named() {
         b'I' => [&[0u8][..], b"IN_USE,INT32,DOUBLE,DOUBLE,DOUBLE,DOUBLE,DOUBLE,DOUBLE"].concat(),
         _ => vec![],
     });
-    let err = RtdeArm::connect(RtdeConfig::new(addr), MonotonicClock::default()).err().unwrap();
+    let err = RtdeArm::connect(RtdeConfig::new(addr), WallClock::default()).err().unwrap();
     assert_eq!(
         err,
         swab_agent::drivers::DriverError::InputInUse { index: 0, name: "input_int_register_24".into() }
@@ -314,7 +314,7 @@ fn controller_restart_is_survived_with_back_off() {
     cfg.stale_after = Duration::from_millis(200);
     cfg.backoff_initial = Duration::from_millis(10);
     cfg.backoff_max = Duration::from_millis(80);
-    let mut arm = RtdeArm::connect(cfg, MonotonicClock::default()).unwrap();
+    let mut arm = RtdeArm::connect(cfg, WallClock::default()).unwrap();
     wait_for(5, "a first state", || arm.read_state().ok());
     drop(server); // the controller goes away entirely
     assert_eq!(wait_for(5, "the loss", || arm.read_state().err()), ArmError::Disconnected);

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use swab_agent::drivers::serial::{
     FsrSerial, FsrSimulator, Injection, PadSerial, PadSimulator, SerialConfig,
 };
-use swab_agent::drivers::MonotonicClock;
+use swab_agent::hal::WallClock;
 use swab_agent::hal::{Clock, ForceCell, PressurePad, SensorError, PAD_CELLS};
 
 /// The FSR simulator's signal: a ramp, so every sample's value is checkable against its sequence number.
@@ -32,7 +32,7 @@ fn wait_for<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
 #[test]
 fn fsr_faults_are_counted_and_never_passed_on() {
     let sim = FsrSimulator::spawn(Duration::from_millis(1), adc_of).expect("pty simulator");
-    let clock = MonotonicClock::default();
+    let clock = WallClock::default();
     let mut cfg = SerialConfig::fsr(sim.path());
     // Generous on a loaded CI machine: this test is about framing, the staleness test below about time.
     cfg.stale_after = Duration::from_millis(500);
@@ -80,7 +80,7 @@ fn fsr_faults_are_counted_and_never_passed_on() {
 #[test]
 fn fsr_going_quiet_raises_a_staleness_fault_and_recovers() {
     let sim = FsrSimulator::spawn(Duration::from_millis(1), adc_of).expect("pty simulator");
-    let clock = MonotonicClock::default();
+    let clock = WallClock::default();
     let cfg = SerialConfig::fsr(sim.path());
     let stale_after = cfg.stale_after.as_nanos() as u64;
     assert_eq!(stale_after, 20_000_000, "the backstop: 10 control cycles of 2 ms");
@@ -120,7 +120,7 @@ fn unplugged_device_reports_disconnected() {
     let sim = FsrSimulator::spawn(Duration::from_millis(1), adc_of).expect("pty simulator");
     let mut cfg = SerialConfig::fsr(sim.path());
     cfg.stale_after = Duration::from_millis(500);
-    let mut fsr = FsrSerial::open(cfg, MonotonicClock::default()).expect("open the pty slave");
+    let mut fsr = FsrSerial::open(cfg, WallClock::default()).expect("open the pty slave");
     wait_for(5, "a fresh sample", || fsr.read_force().ok());
     drop(sim); // closes the pty master: the line hangs up
     wait_for(5, "the link loss", || fsr.stats().link_lost.then_some(()));
@@ -139,7 +139,7 @@ fn pad_frames_arrive_intact_and_faults_are_skipped() {
     .expect("pty simulator");
     let mut cfg = SerialConfig::pad(sim.path());
     cfg.stale_after = Duration::from_millis(500);
-    let mut pad = PadSerial::open(cfg, MonotonicClock::default()).expect("open the pty slave");
+    let mut pad = PadSerial::open(cfg, WallClock::default()).expect("open the pty slave");
     let first = wait_for(5, "a first frame", || pad.read_frame().ok());
     let base = pad.stats();
     for _ in 0..3 {
@@ -176,7 +176,7 @@ fn pad_staleness_backstop_is_five_frame_periods() {
         PadSimulator::spawn(Duration::from_millis(10), |_, cells| cells[0][0] = 1).expect("pty simulator");
     let cfg = SerialConfig::pad(sim.path());
     assert_eq!(cfg.stale_after, Duration::from_millis(50));
-    let mut pad = PadSerial::open(cfg, MonotonicClock::default()).expect("open the pty slave");
+    let mut pad = PadSerial::open(cfg, WallClock::default()).expect("open the pty slave");
     wait_for(5, "a first frame", || pad.read_frame().ok());
     sim.set_paused(true);
     assert_eq!(wait_for(5, "the staleness fault", || pad.read_frame().err()), SensorError::Stale);
@@ -186,7 +186,7 @@ fn pad_staleness_backstop_is_five_frame_periods() {
 #[test]
 fn opening_a_missing_device_is_a_typed_error() {
     let err =
-        FsrSerial::open(SerialConfig::fsr("/nonexistent/ttyFSR"), MonotonicClock::default()).err().unwrap();
+        FsrSerial::open(SerialConfig::fsr("/nonexistent/ttyFSR"), WallClock::default()).err().unwrap();
     assert!(
         matches!(err, swab_agent::drivers::DriverError::Serial { ref path, .. } if path == "/nonexistent/ttyFSR")
     );

@@ -1,6 +1,6 @@
 //! The cell loop over the real transports: the same `cell::rt::spawn` + `SwabTask` that swabs the
 //! simulated cell swabs it through the RTDE driver (a TCP socket on 127.0.0.1) and the FSR and pad drivers
-//! (two pseudo-terminals), against [`SimRig`]: one simulated cell's physics on the wall clock behind the
+//! (two pseudo-terminals), against [`EmulatedCell`]: one simulated cell's physics on the wall clock behind the
 //! protocol-level simulators. Faults on the wire fault the loop, retract or stop, latch, and are reported.
 //!
 //! Wall-clock tests on a shared 2-core machine: they run one at a time (a process-wide lock), wait with
@@ -28,9 +28,9 @@ use swab_agent::cell::rt::{self, RtHandle};
 use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutcome, SwabTask};
 use swab_agent::drivers::calibration::PadCalibration;
-use swab_agent::drivers::doctor::{Doctor, DoctorConfig, DoctorOverrides, Probe};
+use swab_agent::drivers::doctor::{Doctor, DoctorOverrides, Probe};
 use swab_agent::drivers::hardware::UrCell;
-use swab_agent::drivers::rig::{RigTruth, SimRig, SimRigConfig};
+use swab_agent::drivers::rig::{RigTruth, EmulatedCell, EmulatedCellConfig};
 use swab_agent::drivers::rtde::RtdeSimProbe;
 use swab_agent::drivers::serial::{Injection, SimProbe};
 use swab_agent::experiments::tracking::law;
@@ -206,7 +206,7 @@ struct LockStep {
 const LOCK_STEP_MAX_WAIT: Duration = Duration::from_millis(40);
 
 impl LockStep {
-    fn new(rig: &SimRig) -> Self {
+    fn new(rig: &EmulatedCell) -> Self {
         Self {
             fsr: rig.fsr().probe(),
             pad: rig.pad().probe(),
@@ -296,8 +296,8 @@ fn hold(f: f64, secs: f64) -> Motion {
 }
 
 struct Running {
-    rig: SimRig,
-    handle: RtHandle<Watch<UrCell>, SwabOutcome>,
+    rig: EmulatedCell,
+    handle: RtHandle<Watch<UrCell>, Result<SwabOutcome, swab_agent::cell::swab::SwabError>>,
 }
 
 /// The widened staleness limit for devices a test is not about: 200 ms, about twice the longest stall of
@@ -318,7 +318,7 @@ enum Strict {
 fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
     let id = ident();
     let sim = SimConfig::default();
-    let rig = SimRig::spawn(SimRigConfig::new(sim.clone())).expect("the simulated rig starts");
+    let rig = EmulatedCell::spawn(EmulatedCellConfig::new(sim.clone())).expect("the simulated rig starts");
     let mut hc = rig.hardware_config();
     let mut safety = SafetyConfig::default();
     // Backstops above the loop's limits, so the loop's own stamp check decides (see the module doc).
@@ -346,6 +346,7 @@ fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
         safety.clone(),
         period,
     )
+    .expect("a valid swab configuration")
     .with_pad_origin(sim.site.pad_origin_m);
     let watch = Watch::new(hw, period, &safety, LockStep::new(&rig));
     let handle = rt::spawn("wire", watch, task, period).expect("the RT thread");
@@ -354,12 +355,13 @@ fn start(motion: Motion, cfg: SwabConfig, strict: Strict) -> Running {
 
 impl Running {
     /// Waits for the swab to end (bounded), then gives back the hardware and the outcome.
-    fn finish(self, secs: f64) -> (SimRig, Watch<UrCell>, SwabOutcome, (u64, u64)) {
+    fn finish(self, secs: f64) -> (EmulatedCell, Watch<UrCell>, SwabOutcome, (u64, u64)) {
         let deadline = Instant::now() + Duration::from_secs_f64(secs);
         while !self.handle.is_finished() {
             if Instant::now() > deadline {
                 self.handle.abort();
                 let (_, o) = self.handle.join().expect("the RT thread");
+                let o = o.expect("the swab started");
                 panic!("the swab did not end in {secs} s (aborted: {:?} in {:?})", o.fault, o.last_phase);
             }
             std::thread::sleep(Duration::from_millis(10));
@@ -370,6 +372,7 @@ impl Running {
             st.overruns.load(std::sync::atomic::Ordering::Relaxed),
         );
         let (hw, out) = self.handle.join().expect("the RT thread");
+        let out = out.expect("the swab started");
         (self.rig, hw, out, counts)
     }
 
@@ -412,7 +415,7 @@ impl Running {
 
 /// The link and scheduling figures behind a run, for the log (and a failure's message): where a gap
 /// between samples arose, on the simulator's side (plant, device writes) or in transport and reader.
-fn diagnostics(rig: &SimRig, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64)) -> String {
+fn diagnostics(rig: &EmulatedCell, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64)) -> String {
     let st = hw.hw.stats();
     let ms = |ns: u64| ns as f64 * 1e-6;
     format!(
@@ -444,15 +447,15 @@ fn diagnostics(rig: &SimRig, hw: &Watch<UrCell>, (cycles, overruns): (u64, u64))
 
 // Polled through the plant's lock-free snapshot: this thread runs at normal priority, and holding the
 // cell's lock while descheduled would stall the physics and every device behind it.
-fn truth(rig: &SimRig) -> RigTruth {
+fn truth(rig: &EmulatedCell) -> RigTruth {
     rig.truth().expect("the plant has stepped")
 }
 
-fn contact_force(rig: &SimRig) -> f64 {
+fn contact_force(rig: &EmulatedCell) -> f64 {
     truth(rig).truth.contact_force_n
 }
 
-fn robot_safety(rig: &SimRig) -> SafetyMode {
+fn robot_safety(rig: &EmulatedCell) -> SafetyMode {
     truth(rig).safety_mode
 }
 
@@ -629,7 +632,7 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
     let run = run.wait_for_tracking(2.5);
     // The robot's safety system stops the arm (a bumped cell, a force limit on the controller). Through
     // the rig's request flag, applied by the plant's own thread: this test thread, at normal priority,
-    // must not hold the cell's lock (see `SimRig::protective_stop`).
+    // must not hold the cell's lock (see `EmulatedCell::protective_stop`).
     run.rig.protective_stop();
     let (rig, mut hw, out, counts) = run.finish(15.0);
     eprintln!("{}", diagnostics(&rig, &hw, counts));
@@ -700,7 +703,7 @@ fn a_silent_pad_raises_a_staleness_fault() {
 /// An agent settings file for the rig, as a commissioning engineer writes `/etc/swabfleet/swab-agent.toml`
 /// (identity and key as `swab-agent run` needs them; `[hardware]` naming the rig's endpoints and the
 /// calibration files).
-fn agent_settings_for(dir: &Path, rig: &SimRig, fsr_csv: &Path, pad_json: &Path) -> PathBuf {
+fn agent_settings_for(dir: &Path, rig: &EmulatedCell, fsr_csv: &Path, pad_json: &Path) -> PathBuf {
     let key = dir.join("bundle.pub");
     let signer = ed25519_dalek::SigningKey::from_bytes(&[7; 32]);
     std::fs::write(&key, swab_common::bundle::verifying_key_file_text(&signer.verifying_key())).unwrap();
@@ -720,7 +723,7 @@ fn agent_settings_for(dir: &Path, rig: &SimRig, fsr_csv: &Path, pad_json: &Path)
 fn doctor_reads_the_physics_driven_rig_with_the_agents_settings() {
     let _g = serial_guard();
     let id = ident();
-    let rig = SimRig::spawn(SimRigConfig::new(SimConfig::default())).expect("the simulated rig starts");
+    let rig = EmulatedCell::spawn(EmulatedCellConfig::new(SimConfig::default())).expect("the simulated rig starts");
     let dir = tempfile::tempdir().unwrap();
     // The sponge's characterisation table (the identified cell's) and a per-cell pad calibration.
     let fsr_csv = dir.path().join("fsr-sponge-7.csv");
@@ -735,7 +738,7 @@ fn doctor_reads_the_physics_driven_rig_with_the_agents_settings() {
     let file = agent_settings_for(dir.path(), &rig, &fsr_csv, &pad_json);
 
     let settings = Settings::load_from(Some(&file), Vec::new()).expect("the agent's settings");
-    let cfg = DoctorConfig::resolve(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(800))
+    let cfg = swab_agent::settings::doctor_config(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(800))
         .expect("the doctor's config from the settings");
     let hw = rig.hardware_config();
     assert_eq!(cfg.arm.as_ref().map(|a| a.addr), Some(hw.rtde.addr));

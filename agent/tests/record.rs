@@ -82,6 +82,7 @@ fn task(sim: &SimConfig, cell: &SimCell, hold_s: f64) -> SwabTask {
         SafetyConfig::default(),
         secs_to_nanos(sim.control_period_s),
     )
+    .expect("a valid swab configuration")
     .with_pad_origin(sim.site.pad_origin_m)
 }
 
@@ -94,6 +95,7 @@ fn run(sim: &SimConfig, task: &mut SwabTask) -> SwabOutcome {
         &AtomicBool::new(false),
         &Default::default(),
     )
+    .expect("the swab starts")
 }
 
 /// The whole swab fits the queue (a 2 s hold is ~3 000 cycles plus ~600 pad frames), so nothing may drop.
@@ -433,7 +435,7 @@ fn the_cycle_with_a_tap_does_not_allocate() {
     let (tx, _rx) = tap(256);
     let mut t = task(&sim, &cell, 2.0).with_tap(tx);
     let mut now = cell.now();
-    t.start(&mut cell, now);
+    t.start(&mut cell, now).expect("the swab starts");
     let before = ALLOCS.load(Ordering::Relaxed);
     // 2 000 cycles = 4 s: transit, approach, alignment and the hold.
     for _ in 0..2_000 {

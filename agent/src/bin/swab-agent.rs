@@ -222,8 +222,8 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Command::Doctor { config, rtde, fsr, pad, fsr_calibration, pad_calibration, seconds } => {
-            use swab_agent::drivers::doctor::{probe, DoctorConfig, DoctorOverrides};
-            use swab_agent::settings::{Settings, BINARY};
+            use swab_agent::drivers::doctor::{probe, DoctorOverrides};
+            use swab_agent::settings::{doctor_config, Settings, BINARY};
             if !(seconds.is_finite() && seconds > 0.0) {
                 anyhow::bail!("--seconds must be a positive number, got {seconds}");
             }
@@ -234,7 +234,7 @@ fn main() -> anyhow::Result<()> {
             };
             let overrides = DoctorOverrides { rtde, fsr, pad, fsr_calibration, pad_calibration };
             let observe = std::time::Duration::from_secs_f64(seconds);
-            let cfg = DoctorConfig::resolve(settings.as_ref(), &overrides, observe)?;
+            let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
             print!("{}", probe(&cfg));
         }
         Command::Experiments { out, config } => {

@@ -17,8 +17,11 @@ pub enum Cycle<O> {
 /// A unit of cell work driven one control period at a time (a swab, an identification run, ...).
 pub trait CycleTask<H: CellHardware> {
     type Outcome;
-    /// Heavy preparation, before the first cycle (allocate buffers here, not in `cycle`).
-    fn start(&mut self, hw: &mut H, now: Nanos);
+    /// Why the task could not start.
+    type Error;
+    /// Heavy preparation, before the first cycle (allocate buffers here, not in `cycle`). An error ends
+    /// the task before any cycle runs.
+    fn start(&mut self, hw: &mut H, now: Nanos) -> Result<(), Self::Error>;
     /// One control period. `abort` is true once the agent asked to stop: the task must then retract and end.
     fn cycle(&mut self, hw: &mut H, now: Nanos, abort: bool) -> Cycle<Self::Outcome>;
 }
@@ -32,27 +35,27 @@ pub struct RtStats {
 }
 
 /// Runs `task` to completion on the calling thread: the loop body of [`spawn`], usable directly in
-/// experiments and tests.
+/// experiments and tests. `Err` when the task refused to start (no cycle ran).
 pub fn run_to_completion<H, T>(
     hw: &mut H,
     task: &mut T,
     period: Nanos,
     abort: &AtomicBool,
     stats: &RtStats,
-) -> T::Outcome
+) -> Result<T::Outcome, T::Error>
 where
     H: CellHardware,
     T: CycleTask<H>,
 {
     let period = period.max(1);
     let mut next = hw.now();
-    task.start(hw, next);
+    task.start(hw, next)?;
     loop {
         let now = hw.now();
         let outcome = task.cycle(hw, now, abort.load(Ordering::Relaxed));
         stats.cycles.fetch_add(1, Ordering::Relaxed);
         if let Cycle::Done(o) = outcome {
-            return o;
+            return Ok(o);
         }
         next += period;
         if hw.now() > next {
@@ -96,11 +99,12 @@ pub fn spawn<H, T>(
     mut hw: H,
     mut task: T,
     period: Nanos,
-) -> std::io::Result<RtHandle<H, T::Outcome>>
+) -> std::io::Result<RtHandle<H, Result<T::Outcome, T::Error>>>
 where
     H: CellHardware + Send + 'static,
     T: CycleTask<H> + Send + 'static,
     T::Outcome: Send + 'static,
+    T::Error: Send + 'static,
 {
     let abort = Arc::new(AtomicBool::new(false));
     let stats = Arc::new(RtStats::default());
@@ -158,8 +162,10 @@ mod tests {
     }
     impl CycleTask<NullCell> for CountTo {
         type Outcome = (u32, Vec<Nanos>);
-        fn start(&mut self, _: &mut NullCell, _: Nanos) {
+        type Error = std::convert::Infallible;
+        fn start(&mut self, _: &mut NullCell, _: Nanos) -> Result<(), Self::Error> {
             self.stamps.reserve(self.n.min(10_000) as usize);
+            Ok(())
         }
         fn cycle(&mut self, _: &mut NullCell, now: Nanos, abort: bool) -> Cycle<Self::Outcome> {
             self.stamps.push(now);
@@ -175,7 +181,7 @@ mod tests {
     fn runs_on_virtual_time_one_period_apart() {
         let h = spawn("t", NullCell(VirtualClock::default()), CountTo { n: 1000, stamps: vec![] }, 2_000_000)
             .unwrap();
-        let (cell, (n, stamps)) = h.join().unwrap();
+        let (cell, Ok((n, stamps))) = h.join().unwrap();
         assert_eq!(n, 1000);
         assert!(stamps.windows(2).all(|w| w[1] - w[0] == 2_000_000));
         assert_eq!(cell.now(), 999 * 2_000_000);
@@ -186,7 +192,7 @@ mod tests {
         let abort = AtomicBool::new(true);
         let mut cell = NullCell(VirtualClock::default());
         let mut t = CountTo { n: u32::MAX, stamps: vec![] };
-        let (n, _) = run_to_completion(&mut cell, &mut t, 2_000_000, &abort, &RtStats::default());
+        let Ok((n, _)) = run_to_completion(&mut cell, &mut t, 2_000_000, &abort, &RtStats::default());
         assert_eq!(n, 1);
     }
 }

@@ -2,9 +2,10 @@
 //! commissioning a cell needs at hand — robot mode and safety status, the script's state, stream rates,
 //! stale and dropped frames, and the calibration in use — with a verdict per device.
 //!
-//! What to probe comes from the agent's own settings (`[hardware]`: addresses, devices, calibration files;
-//! [`DoctorConfig::resolve`]), each overridden by a command-line flag, so the report shows the hardware
-//! and the calibration the agent would actually use.
+//! What to probe is a [`DoctorConfig`]: the binary builds it from the agent's own settings (`[hardware]`:
+//! addresses, devices, calibration files; `crate::settings::doctor_config`) and
+//! [`DoctorConfig::with_overrides`] applies the command-line flags, so the report shows the hardware and the
+//! calibration the agent would actually use. The doctor itself knows nothing of the settings files.
 //!
 //! The observation runs on its own thread at the control loop's real-time priority (best effort): the
 //! doctor then sees the streams as the loop would, and a probe starved by a busy machine is not reported
@@ -19,7 +20,8 @@ use crate::drivers::calibration::{ForceCalibration, PadCalibration};
 use crate::drivers::realtime::{elevate_current_thread, LOOP_THREAD_FIFO};
 use crate::drivers::rtde::{ControllerVersion, RtdeArm, RtdeConfig, RtdeStats};
 use crate::drivers::serial::{FsrSerial, PadSerial, SerialConfig, SerialStats};
-use crate::drivers::{DriverError, MonotonicClock};
+use crate::drivers::DriverError;
+use crate::hal::WallClock;
 use crate::hal::{Arm, ForceCell, Nanos, PressurePad, RobotMode, SafetyMode, PAD_CELLS};
 
 /// Nominal rates below which the doctor flags a device (90% of the design rates: RTDE 500 Hz, FSR
@@ -66,31 +68,11 @@ pub enum DoctorSetupError {
 }
 
 impl DoctorConfig {
-    /// The devices and calibrations to probe: the `[hardware]` section of the agent's `settings` when
-    /// given (mode `rtde`: the controller's address and both serial devices with their line rate; the
-    /// calibration files in any mode), each replaced by the override that is set. Calibration files are
-    /// read and checked here: a bad one is refused naming the file and what is wrong with it.
-    pub fn resolve(
-        settings: Option<&crate::settings::Settings>,
-        o: &DoctorOverrides,
-        observe: Duration,
-    ) -> Result<Self, DoctorSetupError> {
-        let mut cfg = DoctorConfig { observe, ..DoctorConfig::default() };
-        if let Some(s) = settings {
-            if let crate::settings::Hardware::Rtde { arm, fsr, pad } = s.hardware()? {
-                (cfg.arm, cfg.force, cfg.pad) = (Some(arm), Some(fsr), Some(pad));
-            }
-            if o.fsr_calibration.is_none() {
-                if let Some((file, c)) = s.fsr_calibration()? {
-                    (cfg.force_calibration_file, cfg.force_calibration) = (Some(file), Some(c));
-                }
-            }
-            if o.pad_calibration.is_none() {
-                if let Some((file, c)) = s.pad_calibration()? {
-                    (cfg.pad_calibration_file, cfg.pad_calibration) = (Some(file), Some(c));
-                }
-            }
-        }
+    /// `self` (what the settings name, or nothing) with each override that is set applied. Calibration
+    /// files given as flags are read and checked here: a bad one is refused naming the flag and what is
+    /// wrong with it. Refused when nothing is left to probe.
+    pub fn with_overrides(self, o: &DoctorOverrides) -> Result<Self, DoctorSetupError> {
+        let mut cfg = self;
         // A flag replaces the address or the device path; a device's other settings (line rate) stay.
         if let Some(addr) = o.rtde {
             match cfg.arm.as_mut() {
@@ -398,7 +380,7 @@ impl Doctor {
     /// Connects to every configured device and lets the first samples arrive (200 ms at most), so that
     /// start-up is not counted as a gap or a fault.
     pub fn open(cfg: &DoctorConfig) -> Self {
-        let clock = MonotonicClock::default();
+        let clock = WallClock::default();
         let arm = cfg.arm.as_ref().map(|c| RtdeArm::connect(c.clone(), clock));
         let force = cfg.force.as_ref().map(|c| FsrSerial::open(c.clone(), clock));
         let pad = cfg.pad.as_ref().map(|c| PadSerial::open(c.clone(), clock));

@@ -23,7 +23,8 @@ use std::time::Duration;
 use super::realtime::{elevate_current_thread, Priority, LOOP_THREAD_FIFO};
 use super::rtde::{RtdeArm, RtdeConfig, RtdeStats};
 use super::serial::{FsrSerial, PadSerial, SerialConfig, SerialStats};
-use super::{DriverError, MonotonicClock};
+use super::DriverError;
+use crate::hal::WallClock;
 use crate::hal::{
     Arm, ArmError, ArmState, Clock, ForceCell, ForceSample, Nanos, PadFrame, Pose, PressurePad, SensorError,
 };
@@ -64,7 +65,7 @@ pub struct UrCell {
     arm: RtdeArm,
     force: FsrSerial,
     pad: PadSerial,
-    clock: MonotonicClock,
+    clock: WallClock,
     loop_priority: Option<Priority>,
     catch_up_after: Nanos,
     catch_up: Nanos,
@@ -76,7 +77,7 @@ impl UrCell {
     /// Connects to the controller (handshake, recipes, start) and opens both serial devices, all on one
     /// new monotonic clock.
     pub fn open(cfg: &HardwareConfig) -> Result<Self, DriverError> {
-        let clock = MonotonicClock::default();
+        let clock = WallClock::default();
         let arm = RtdeArm::connect(cfg.rtde.clone(), clock)?;
         let force = FsrSerial::open(cfg.fsr.clone(), clock)?;
         let pad = PadSerial::open(cfg.pad.clone(), clock)?;
@@ -107,7 +108,7 @@ impl UrCell {
     }
 
     /// The clock every stamp is on.
-    pub fn clock(&self) -> MonotonicClock {
+    pub fn clock(&self) -> WallClock {
         self.clock
     }
 

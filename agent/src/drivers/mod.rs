@@ -13,7 +13,7 @@
 //! - [`hardware`]: [`hardware::UrCell`], the three drivers on one clock as a `CellHardware`: the same cell
 //!   loop that swabs the simulated cell swabs a real one.
 //! - [`realtime`]: best-effort `SCHED_FIFO` (or nice) for the loop and the threads that feed it.
-//! - [`rig`]: [`rig::SimRig`], one simulated cell's physics on the wall clock behind the RTDE controller
+//! - [`rig`]: [`rig::EmulatedCell`], one simulated cell's physics on the wall clock behind the RTDE controller
 //!   simulator and both device simulators, so the whole loop is tested over a socket and two ptys.
 //!
 //! Every driver runs its I/O on its own thread and publishes the latest sample through [`Latest`], so the
@@ -44,8 +44,6 @@ pub mod serial;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, TryLockError};
 use std::time::Instant;
-
-use crate::hal::{Clock, Nanos};
 
 /// What went wrong setting up or running a driver (the per-cycle trait errors stay the small
 /// [`crate::hal::ArmError`] / [`crate::hal::SensorError`]).
@@ -105,31 +103,6 @@ pub(crate) fn epoch_stamp() -> u64 {
 /// Time since an [`epoch_stamp`] (`None` for 0, "never").
 pub(crate) fn since_epoch_stamp(stamp: u64) -> Option<std::time::Duration> {
     (stamp != 0).then(|| std::time::Duration::from_nanos(epoch_stamp().saturating_sub(stamp)))
-}
-
-/// A copyable monotonic clock for drivers: every driver and the cell loop can hold a copy of the same
-/// origin, so sample stamps and the loop's `now` are on one time base (`hal::WallClock` is not `Copy`).
-#[derive(Debug, Clone, Copy)]
-pub struct MonotonicClock {
-    origin: Instant,
-}
-
-impl Default for MonotonicClock {
-    fn default() -> Self {
-        Self { origin: Instant::now() }
-    }
-}
-
-impl Clock for MonotonicClock {
-    fn now(&self) -> Nanos {
-        self.origin.elapsed().as_nanos() as Nanos
-    }
-    fn sleep_until(&mut self, t: Nanos) {
-        let now = self.now();
-        if t > now {
-            std::thread::sleep(std::time::Duration::from_nanos(t - now));
-        }
-    }
 }
 
 /// The latest value published by an I/O thread, read without blocking.

@@ -1,4 +1,4 @@
-//! [`SimRig`]: the simulated cell's physics behind the real protocols, on wall-clock time.
+//! [`EmulatedCell`]: the simulated cell's physics behind the real protocols, on wall-clock time.
 //!
 //! One [`SimCell`] is shared by three protocol-level simulators, so a driver (or the whole cell loop) on
 //! the other side of a TCP socket and two pseudo-terminals sees one consistent physical world:
@@ -13,8 +13,8 @@
 //!
 //! Faults of the sim's own schedule ([`crate::sim::FaultEvent`]) carry over: a sensor dropout makes its
 //! device go silent, a protective stop shows in the safety status. The protocol-level faults (a stalled
-//! stream, a dropped client, corrupt frames, a silent device) are injected through [`SimRig::rtde`],
-//! [`SimRig::fsr`] and [`SimRig::pad`].
+//! stream, a dropped client, corrupt frames, a silent device) are injected through [`EmulatedCell::rtde`],
+//! [`EmulatedCell::fsr`] and [`EmulatedCell::pad`].
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -34,7 +34,7 @@ use crate::sim::{GroundTruth, SimCell, SimConfig};
 /// Settings of the rig.
 #[derive(Debug, Clone)]
 #[non_exhaustive]
-pub struct SimRigConfig {
+pub struct EmulatedCellConfig {
     /// The simulated cell.
     pub sim: SimConfig,
     /// The RTDE controller (port, watchdog window, reported version).
@@ -47,7 +47,7 @@ pub struct SimRigConfig {
     pub pad_poll: Duration,
 }
 
-impl SimRigConfig {
+impl EmulatedCellConfig {
     /// Defaults around a simulated cell: physics every 1 ms, FSR at 1 kHz, pad polled every 2 ms.
     pub fn new(sim: SimConfig) -> Self {
         Self {
@@ -131,7 +131,7 @@ struct PlantShared {
     /// observer on a normal-priority thread reads the world without taking the cell's lock: a holder of
     /// that lock descheduled by the machine's load would stall the physics and all three devices.
     truth: Mutex<Option<RigTruth>>,
-    /// A protective stop requested by [`SimRig::protective_stop`], applied by the plant at its next step.
+    /// A protective stop requested by [`EmulatedCell::protective_stop`], applied by the plant at its next step.
     stop_request: AtomicBool,
     shutdown: AtomicBool,
     steps: AtomicU64,
@@ -173,7 +173,7 @@ fn plant_loop(cell: Arc<Mutex<SimCell>>, shared: Arc<PlantShared>, period: Durat
         shared.max_lock_wait.fetch_max(before.elapsed().as_nanos() as u64, Ordering::Relaxed);
         c.sleep_until(t);
         if shared.stop_request.swap(false, Ordering::AcqRel) {
-            // The robot's safety system acts now, on the physics' own thread (see `SimRig::protective_stop`).
+            // The robot's safety system acts now, on the physics' own thread (see `EmulatedCell::protective_stop`).
             let _ = c.protective_stop();
         }
         if let Ok(mut slot) = shared.truth.try_lock() {
@@ -188,7 +188,7 @@ fn plant_loop(cell: Arc<Mutex<SimCell>>, shared: Arc<PlantShared>, period: Durat
 }
 
 /// The simulated cell behind an RTDE controller on 127.0.0.1 and two device ptys.
-pub struct SimRig {
+pub struct EmulatedCell {
     // Declaration order is drop order: the servers stop before the plant.
     rtde: RtdeSimServer<SharedSimArm>,
     fsr: DeviceSim,
@@ -199,9 +199,9 @@ pub struct SimRig {
     sim: SimConfig,
 }
 
-impl SimRig {
+impl EmulatedCell {
     /// Builds the cell, starts its physics on the wall clock and the three device simulators.
-    pub fn spawn(cfg: SimRigConfig) -> Result<Self, DriverError> {
+    pub fn spawn(cfg: EmulatedCellConfig) -> Result<Self, DriverError> {
         cfg.validate()?;
         let cell = SimCell::new(cfg.sim.clone())
             .map_err(|e| DriverError::InvalidConfig { field: "sim", reason: e.to_string() })?;
@@ -276,7 +276,7 @@ impl SimRig {
 
     /// Runs `f` on the simulated cell. Hold it briefly: the physics and all three devices wait meanwhile,
     /// and on a loaded machine a caller on a normal-priority thread can be descheduled holding it; while
-    /// the loop runs, poll [`SimRig::truth`] and stop the arm with [`SimRig::protective_stop`].
+    /// the loop runs, poll [`EmulatedCell::truth`] and stop the arm with [`EmulatedCell::protective_stop`].
     pub fn with_cell<R>(&self, f: impl FnOnce(&mut SimCell) -> R) -> R {
         f(&mut lock(&self.cell))
     }
@@ -314,10 +314,10 @@ mod tests {
 
     #[test]
     fn config_validation_names_the_field() {
-        let mut c = SimRigConfig::new(SimConfig::default());
+        let mut c = EmulatedCellConfig::new(SimConfig::default());
         c.fsr_period = Duration::ZERO;
         assert!(matches!(c.validate(), Err(DriverError::InvalidConfig { field: "fsr_period", .. })));
-        let mut c = SimRigConfig::new(SimConfig::default());
+        let mut c = EmulatedCellConfig::new(SimConfig::default());
         c.physics_period = Duration::from_millis(3);
         assert!(matches!(c.validate(), Err(DriverError::InvalidConfig { field: "physics_period", .. })));
     }

@@ -14,7 +14,7 @@ pub mod wet;
 use crate::cell::force::ForceLaw;
 use crate::cell::rt::{run_to_completion, Cycle, CycleTask, RtStats};
 use crate::cell::safety::SafetyConfig;
-use crate::cell::swab::{Motion, SwabConfig, SwabOutcome, SwabTask};
+use crate::cell::swab::{Motion, SwabConfig, SwabError, SwabOutcome, SwabTask};
 use crate::hal::secs_to_nanos;
 use crate::identify::{identify, Identified, IdentifyConfig, IdentifyError};
 use crate::sim::{SimCell, SimConfig, SimCounters};
@@ -37,6 +37,8 @@ pub enum ExperimentError {
     Identify(#[from] IdentifyError),
     #[error("simulated cell: {0}")]
     Sim(#[from] crate::sim::SimError),
+    #[error("swab: {0}")]
+    Swab(#[from] SwabError),
     #[error("koopman: {0}")]
     Koopman(#[from] swab_common::koopman::KoopmanError),
     #[error("zigzag plan: {0}")]
@@ -78,12 +80,19 @@ pub fn run_swab_observed(
     let mut cell = SimCell::new(sim.clone())?;
     let period = secs_to_nanos(sim.control_period_s);
     let geometry = *cell.geometry();
-    let task =
-        SwabTask::new(cfg, motion, law, ident.calibration.clone(), geometry, SafetyConfig::default(), period)
-            .with_pad_origin(sim.site.pad_origin_m);
+    let task = SwabTask::new(
+        cfg,
+        motion,
+        law,
+        ident.calibration.clone(),
+        geometry,
+        SafetyConfig::default(),
+        period,
+    )?
+    .with_pad_origin(sim.site.pad_origin_m);
     let mut observed = WithTruth { task, t0: 0, truth: Vec::new() };
     let out =
-        run_to_completion(&mut cell, &mut observed, period, &AtomicBool::new(false), &RtStats::default());
+        run_to_completion(&mut cell, &mut observed, period, &AtomicBool::new(false), &RtStats::default())?;
     Ok((out, cell.counters(), observed.truth))
 }
 
@@ -99,9 +108,10 @@ struct WithTruth {
 
 impl CycleTask<SimCell> for WithTruth {
     type Outcome = SwabOutcome;
-    fn start(&mut self, hw: &mut SimCell, now: crate::hal::Nanos) {
+    type Error = SwabError;
+    fn start(&mut self, hw: &mut SimCell, now: crate::hal::Nanos) -> Result<(), SwabError> {
         self.t0 = now;
-        self.task.start(hw, now);
+        self.task.start(hw, now)
     }
     fn cycle(&mut self, hw: &mut SimCell, now: crate::hal::Nanos, abort: bool) -> Cycle<SwabOutcome> {
         let c = self.task.cycle(hw, now, abort);

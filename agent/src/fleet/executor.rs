@@ -147,6 +147,7 @@ impl<R: CellRig> CellExecutor<R> {
             self.safety.clone(),
             period,
         )
+        .map_err(|e| format!("swab settings: {e}"))?
         .with_pad_origin(task.plan.site_origin);
         let mut swab = match &self.pad_calibration {
             Some(cal) => swab.with_pad_calibration(cal.clone()),
@@ -187,6 +188,7 @@ impl<R: CellRig> CellExecutor<R> {
             rt::spawn(self.rig.name(), hw, swab, period).map_err(|e| format!("real-time thread: {e}"))?;
         let (hw, out) = handle.join().map_err(|_| "the real-time thread panicked".to_string())?;
         self.rig.give_back(hw);
+        let out = out.map_err(|e| format!("swab settings: {e}"))?;
         if let Some(rec) = recorder {
             // A recording that fails is reported in the log; the swab's result stands on its own.
             if let Err(e) = rec.finish(Some(&out)) {

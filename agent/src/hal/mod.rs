@@ -215,52 +215,13 @@ pub trait Clock {
 }
 
 /// Everything a cell loop needs: an arm, the embedded FSR, the pad and a clock.
-/// Implemented by the simulated cell, and by [`Composite`] for separate drivers.
+/// Implemented by the simulated cell and by the real one (`drivers::hardware::UrCell`).
 pub trait CellHardware: Arm + ForceCell + PressurePad + Clock {}
 impl<T: Arm + ForceCell + PressurePad + Clock> CellHardware for T {}
 
-/// Four separate devices combined into one [`CellHardware`].
-pub struct Composite<A, F, P, C> {
-    pub arm: A,
-    pub force: F,
-    pub pad: P,
-    pub clock: C,
-}
-
-impl<A: Arm, F, P, C> Arm for Composite<A, F, P, C> {
-    fn read_state(&mut self) -> Result<ArmState, ArmError> {
-        self.arm.read_state()
-    }
-    fn servo(&mut self, target: &Pose) -> Result<(), ArmError> {
-        self.arm.servo(target)
-    }
-    fn protective_stop(&mut self) -> Result<(), ArmError> {
-        self.arm.protective_stop()
-    }
-    fn clear_stop(&mut self) -> Result<(), ArmError> {
-        self.arm.clear_stop()
-    }
-}
-impl<A, F: ForceCell, P, C> ForceCell for Composite<A, F, P, C> {
-    fn read_force(&mut self) -> Result<ForceSample, SensorError> {
-        self.force.read_force()
-    }
-}
-impl<A, F, P: PressurePad, C> PressurePad for Composite<A, F, P, C> {
-    fn read_frame(&mut self) -> Result<PadFrame, SensorError> {
-        self.pad.read_frame()
-    }
-}
-impl<A, F, P, C: Clock> Clock for Composite<A, F, P, C> {
-    fn now(&self) -> Nanos {
-        self.clock.now()
-    }
-    fn sleep_until(&mut self, t: Nanos) {
-        self.clock.sleep_until(t)
-    }
-}
-
-/// The wall clock for hardware: monotonic time since construction.
+/// The wall clock for hardware: monotonic time since construction. `Copy`, so every driver and the cell
+/// loop can hold a copy of the same origin: sample stamps and the loop's `now` are on one time base.
+#[derive(Debug, Clone, Copy)]
 pub struct WallClock {
     origin: std::time::Instant,
 }

@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 
 use super::proto::{self, FieldType, PackageStream, Reader};
 use super::{INPUT_RECIPE, MODE_IDLE, MODE_SERVO, MODE_STOP, OUTPUT_RECIPE};
-use crate::drivers::{DriverError, Latest, MonotonicClock};
+use crate::drivers::{DriverError, Latest};
+use crate::hal::WallClock;
 use crate::hal::{secs_to_nanos, Arm, ArmError, ArmState, Clock, Nanos, Pose};
 
 /// Client settings.
@@ -160,7 +161,7 @@ struct Session {
 /// The UR e-Series arm over RTDE.
 pub struct RtdeArm {
     cfg: RtdeConfig,
-    clock: MonotonicClock,
+    clock: WallClock,
     shared: Arc<Shared>,
     writer: Arc<Mutex<Option<Conn>>>,
     thread: Option<JoinHandle<()>>,
@@ -172,7 +173,7 @@ pub struct RtdeArm {
 
 impl RtdeArm {
     /// Connects, negotiates protocol v2, sets up both recipes, starts streaming and spawns the reader.
-    pub fn connect(cfg: RtdeConfig, clock: MonotonicClock) -> Result<Self, DriverError> {
+    pub fn connect(cfg: RtdeConfig, clock: WallClock) -> Result<Self, DriverError> {
         cfg.validate()?;
         let shared = Arc::new(Shared::default());
         let writer = Arc::new(Mutex::new(None));
@@ -546,7 +547,7 @@ fn decode_data(payload: &[u8], recipe: u8) -> Result<(f64, ArmState, u32, i32, i
 /// The reader/supervisor thread: stream packages, reconnect on loss or silence.
 fn supervise(
     cfg: RtdeConfig,
-    clock: MonotonicClock,
+    clock: WallClock,
     shared: Arc<Shared>,
     writer: Arc<Mutex<Option<Conn>>>,
     mut ps: PackageStream,

@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 
 use super::frame::{self, Decoded, FrameDecoder};
 use super::port;
-use crate::drivers::{DriverError, Latest, MonotonicClock};
+use crate::drivers::{DriverError, Latest};
+use crate::hal::WallClock;
 use crate::hal::{Clock, ForceCell, ForceSample, Nanos, PadFrame, PressurePad, SensorError, PAD_CELLS};
 
 /// Settings of one serial device.
@@ -150,7 +151,7 @@ struct Counters {
 /// A framed serial device: [`FsrSerial`] or [`PadSerial`].
 pub struct SerialDevice<T: Sample> {
     cfg: SerialConfig,
-    clock: MonotonicClock,
+    clock: WallClock,
     latest: Arc<Latest<T>>,
     counters: Arc<Counters>,
     thread: Option<JoinHandle<()>>,
@@ -166,7 +167,7 @@ pub type PadSerial = SerialDevice<PadFrame>;
 
 impl<T: Sample> SerialDevice<T> {
     /// Opens the device in raw mode and starts its reader thread.
-    pub fn open(cfg: SerialConfig, clock: MonotonicClock) -> Result<Self, DriverError> {
+    pub fn open(cfg: SerialConfig, clock: WallClock) -> Result<Self, DriverError> {
         cfg.validate()?;
         let file = port::open_raw(&cfg.path, cfg.baud)?;
         let latest = Arc::new(Latest::default());
@@ -270,7 +271,7 @@ impl<T: Sample> Drop for SerialDevice<T> {
 fn handle_event<T: Sample>(
     ev: Decoded,
     dec: &FrameDecoder,
-    clock: &MonotonicClock,
+    clock: &WallClock,
     latest: &Latest<T>,
     c: &Counters,
     last_seq: &mut Option<u32>,
@@ -312,7 +313,7 @@ fn handle_event<T: Sample>(
 fn read_loop<T: Sample>(
     file: std::fs::File,
     cfg: SerialConfig,
-    clock: MonotonicClock,
+    clock: WallClock,
     latest: Arc<Latest<T>>,
     c: Arc<Counters>,
 ) {
