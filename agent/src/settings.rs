@@ -384,6 +384,33 @@ pub fn zenoh_config<T: Serialize + serde::de::DeserializeOwned + Default>(
     Ok(c)
 }
 
+/// What `swab-agent doctor` probes: the `[hardware]` section of `settings` when given (mode `rtde`: the
+/// controller's address and both serial devices with their line rate; the calibration files in any mode,
+/// each read unless its flag replaces it), then the flags ([`DoctorConfig::with_overrides`]).
+pub fn doctor_config(
+    settings: Option<&Settings>,
+    o: &DoctorOverrides,
+    observe: Duration,
+) -> Result<DoctorConfig, DoctorSetupError> {
+    let mut cfg = DoctorConfig { observe, ..DoctorConfig::default() };
+    if let Some(s) = settings {
+        if let Hardware::Rtde { arm, fsr, pad } = s.hardware()? {
+            (cfg.arm, cfg.force, cfg.pad) = (Some(arm), Some(fsr), Some(pad));
+        }
+        if o.fsr_calibration.is_none() {
+            if let Some((file, c)) = s.fsr_calibration()? {
+                (cfg.force_calibration_file, cfg.force_calibration) = (Some(file), Some(c));
+            }
+        }
+        if o.pad_calibration.is_none() {
+            if let Some((file, c)) = s.pad_calibration()? {
+                (cfg.pad_calibration_file, cfg.pad_calibration) = (Some(file), Some(c));
+            }
+        }
+    }
+    cfg.with_overrides(o)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -583,31 +610,4 @@ mod tests {
             "{e}"
         );
     }
-}
-
-/// What `swab-agent doctor` probes: the `[hardware]` section of `settings` when given (mode `rtde`: the
-/// controller's address and both serial devices with their line rate; the calibration files in any mode,
-/// each read unless its flag replaces it), then the flags ([`DoctorConfig::with_overrides`]).
-pub fn doctor_config(
-    settings: Option<&Settings>,
-    o: &DoctorOverrides,
-    observe: Duration,
-) -> Result<DoctorConfig, DoctorSetupError> {
-    let mut cfg = DoctorConfig { observe, ..DoctorConfig::default() };
-    if let Some(s) = settings {
-        if let Hardware::Rtde { arm, fsr, pad } = s.hardware()? {
-            (cfg.arm, cfg.force, cfg.pad) = (Some(arm), Some(fsr), Some(pad));
-        }
-        if o.fsr_calibration.is_none() {
-            if let Some((file, c)) = s.fsr_calibration()? {
-                (cfg.force_calibration_file, cfg.force_calibration) = (Some(file), Some(c));
-            }
-        }
-        if o.pad_calibration.is_none() {
-            if let Some((file, c)) = s.pad_calibration()? {
-                (cfg.pad_calibration_file, cfg.pad_calibration) = (Some(file), Some(c));
-            }
-        }
-    }
-    cfg.with_overrides(o)
 }

@@ -93,13 +93,11 @@ impl<H, O> RtHandle<H, O> {
     }
 }
 
+/// The handle of a spawned task: it gives back the hardware and the task's outcome, or why it did not start.
+pub type TaskHandle<H, T> = RtHandle<H, Result<<T as CycleTask<H>>::Outcome, <T as CycleTask<H>>::Error>>;
+
 /// Spawns the task on a dedicated thread named after the cell.
-pub fn spawn<H, T>(
-    name: &str,
-    mut hw: H,
-    mut task: T,
-    period: Nanos,
-) -> std::io::Result<RtHandle<H, Result<T::Outcome, T::Error>>>
+pub fn spawn<H, T>(name: &str, mut hw: H, mut task: T, period: Nanos) -> std::io::Result<TaskHandle<H, T>>
 where
     H: CellHardware + Send + 'static,
     T: CycleTask<H> + Send + 'static,

@@ -25,6 +25,7 @@
 //! - [`excitation`]: the FSR calibration and the excitation runs on a pressed cell (steps 1-2);
 //! - [`design`]: the shared lifting, per-region EDMD and the tracking LQR (steps 3-4);
 //! - [`baselines`]: the PID and SMC baselines' tuning (step 5).
+//!
 //! The SA-KLQR law built from a model set is the cell loop's ([`crate::cell::force::saklqr_law`]).
 
 mod baselines;
