@@ -53,6 +53,8 @@ pub enum ExecutorError {
     RecordingPath(#[source] RecordError),
     #[error("recording: {0}")]
     Recording(#[source] RecordError),
+    #[error("swab settings: {0}")]
+    Swab(#[source] crate::cell::swab::SwabError),
     #[error("real-time thread: {0}")]
     RtSpawn(#[source] std::io::Error),
     #[error("the real-time thread panicked")]
@@ -156,6 +158,7 @@ impl<R: CellRig> CellExecutor<R> {
             self.safety.clone(),
             period,
         )
+        .map_err(ExecutorError::Swab)?
         .with_pad_origin(task.plan.site_origin);
         let mut swab = match &self.pad_calibration {
             Some(cal) => swab.with_pad_calibration(cal.clone()),
@@ -196,6 +199,7 @@ impl<R: CellRig> CellExecutor<R> {
         let handle = rt::spawn(self.rig.name(), hw, swab, period).map_err(ExecutorError::RtSpawn)?;
         let (hw, out) = handle.join().map_err(|_| ExecutorError::RtPanicked)?;
         self.rig.give_back(hw);
+        let out = out.map_err(ExecutorError::Swab)?;
         if let Some(rec) = recorder {
             // A recording that fails is reported in the log; the swab's result stands on its own.
             if let Err(e) = rec.finish(Some(&out)) {

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use nalgebra::{UnitQuaternion, Vector3};
 use swab_agent::drivers::rtde::{RtdeArm, RtdeConfig, RtdeSimConfig, RtdeSimServer};
 use swab_agent::drivers::serial::{FsrSerial, FsrSimulator, PadSerial, PadSimulator, SerialConfig};
-use swab_agent::drivers::MonotonicClock;
+use swab_agent::hal::WallClock;
 use swab_agent::hal::{Arm, ForceCell, Pose, PressurePad, SafetyMode};
 use swab_test_support::allocations;
 
@@ -14,7 +14,7 @@ use crate::common::StillArm;
 
 #[test]
 fn per_cycle_calls_do_not_allocate() {
-    let clock = MonotonicClock::default();
+    let clock = WallClock::default();
     let server = RtdeSimServer::spawn(StillArm(SafetyMode::Normal), RtdeSimConfig::default()).unwrap();
     let mut cfg = RtdeConfig::new(server.addr());
     cfg.stale_after = Duration::from_secs(2);
