@@ -12,10 +12,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use swab_common::bundle::VerifiedBundle;
-use swab_common::region_stats::{LearningError, SwabLearning};
 use swab_common::models::CellModelSet;
 use swab_common::plan::{PlanError, ZigzagPlan};
 use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
+use swab_common::region_stats::{LearningError, SwabLearning};
 
 use super::{Live, SwabExecutor, TaskOutcome};
 use crate::cell::force::saklqr_law;
@@ -26,9 +26,9 @@ use crate::cell::swab::{Motion, Phase, SwabConfig, SwabTask, TraceRow};
 use crate::drivers::calibration::ForceCalibration;
 use crate::drivers::hardware::{HardwareConfig, UrCell};
 use crate::drivers::DriverError;
+use crate::hal::ToolGeometry;
 use crate::hal::{secs_to_nanos, CellHardware, Nanos};
 use crate::record::RecordError;
-use crate::hal::ToolGeometry;
 
 /// Why a swab could not be built or run; the task is reported incomplete with this as the reason.
 #[derive(Debug, thiserror::Error)]

@@ -167,8 +167,12 @@ fn doctor_refuses_a_bad_calibration_file_naming_the_file_and_the_fault() {
 
     // In the library: the setting, the file and the point.
     let settings = Settings::load_from(Some(&file), Vec::new()).unwrap();
-    let e = swab_agent::settings::doctor_config(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(10))
-        .unwrap_err();
+    let e = swab_agent::settings::doctor_config(
+        Some(&settings),
+        &DoctorOverrides::default(),
+        Duration::from_millis(10),
+    )
+    .unwrap_err();
     let DoctorSetupError::Settings(SettingsError::BadValue { key, detail, .. }) = &e else { panic!("{e:?}") };
     assert_eq!(key, "hardware.fsr_calibration");
     assert!(detail.contains(&cal.display().to_string()), "{e}");
@@ -185,7 +189,8 @@ fn doctor_refuses_a_bad_calibration_file_naming_the_file_and_the_fault() {
     );
     assert!(e.to_string().contains("16x16"), "{e}");
     // Nothing configured and no flag: said so.
-    let e = swab_agent::settings::doctor_config(None, &DoctorOverrides::default(), Duration::from_millis(10)).unwrap_err();
+    let e = swab_agent::settings::doctor_config(None, &DoctorOverrides::default(), Duration::from_millis(10))
+        .unwrap_err();
     assert_eq!(e, DoctorSetupError::NothingToProbe);
 
     // On the command line: refused before probing anything, with the same facts.

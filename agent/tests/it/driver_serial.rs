@@ -176,8 +176,7 @@ fn pad_staleness_backstop_is_five_frame_periods() {
 
 #[test]
 fn opening_a_missing_device_is_a_typed_error() {
-    let err =
-        FsrSerial::open(SerialConfig::fsr("/nonexistent/ttyFSR"), WallClock::default()).err().unwrap();
+    let err = FsrSerial::open(SerialConfig::fsr("/nonexistent/ttyFSR"), WallClock::default()).err().unwrap();
     assert!(
         matches!(err, swab_agent::drivers::DriverError::Serial { ref path, .. } if path == "/nonexistent/ttyFSR")
     );

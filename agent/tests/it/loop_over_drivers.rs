@@ -29,7 +29,7 @@ use swab_agent::cell::swab::{ForceReference, Motion, Phase, SwabConfig, SwabOutc
 use swab_agent::drivers::calibration::PadCalibration;
 use swab_agent::drivers::doctor::{Doctor, DoctorOverrides, Probe};
 use swab_agent::drivers::hardware::UrCell;
-use swab_agent::drivers::rig::{RigTruth, EmulatedCell, EmulatedCellConfig};
+use swab_agent::drivers::rig::{EmulatedCell, EmulatedCellConfig, RigTruth};
 use swab_agent::drivers::rtde::RtdeSimProbe;
 use swab_agent::drivers::serial::{Injection, SimProbe};
 use swab_agent::experiments::tracking::law;
@@ -710,7 +710,8 @@ fn agent_settings_for(dir: &Path, rig: &EmulatedCell, fsr_csv: &Path, pad_json: 
 fn doctor_reads_the_physics_driven_rig_with_the_agents_settings() {
     let _g = wall_clock_guard();
     let id = ident();
-    let rig = EmulatedCell::spawn(EmulatedCellConfig::new(SimConfig::default())).expect("the simulated rig starts");
+    let rig =
+        EmulatedCell::spawn(EmulatedCellConfig::new(SimConfig::default())).expect("the simulated rig starts");
     let dir = tempfile::tempdir().unwrap();
     // The sponge's characterisation table (the identified cell's) and a per-cell pad calibration.
     let fsr_csv = dir.path().join("fsr-sponge-7.csv");
@@ -725,8 +726,12 @@ fn doctor_reads_the_physics_driven_rig_with_the_agents_settings() {
     let file = agent_settings_for(dir.path(), &rig, &fsr_csv, &pad_json);
 
     let settings = Settings::load_from(Some(&file), Vec::new()).expect("the agent's settings");
-    let cfg = swab_agent::settings::doctor_config(Some(&settings), &DoctorOverrides::default(), Duration::from_millis(800))
-        .expect("the doctor's config from the settings");
+    let cfg = swab_agent::settings::doctor_config(
+        Some(&settings),
+        &DoctorOverrides::default(),
+        Duration::from_millis(800),
+    )
+    .expect("the doctor's config from the settings");
     let hw = rig.hardware_config();
     assert_eq!(cfg.arm.as_ref().map(|a| a.addr), Some(hw.rtde.addr));
     assert_eq!(cfg.force.as_ref().map(|f| f.path.clone()), Some(hw.fsr.path.clone()));

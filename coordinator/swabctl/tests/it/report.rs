@@ -5,7 +5,7 @@
 use swab_agent::cell::safety::{Fault, Source};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
 use swab_agent::record::{recording_path, tap, RecorderConfig, RecordingMeta, RecordingWriter};
-use swab_common::proto::{Outcome, ResultReport, Site, ResultMetrics, PROTO_VERSION};
+use swab_common::proto::{Outcome, ResultMetrics, ResultReport, Site, PROTO_VERSION};
 use swab_common::trace::{ControlMode, Phase, TraceRow};
 use swab_coordinator::report::{write_round_report, ReportError};
 use swab_coordinator::Store;
