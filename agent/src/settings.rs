@@ -183,6 +183,9 @@ pub struct Settings {
 impl BinarySettings for Settings {
     type Values = AgentSettings;
     const BINARY: &'static str = BINARY;
+    fn layered(&self) -> &Layered<AgentSettings> {
+        &self.layered
+    }
     fn from_layered(layered: Layered<AgentSettings>) -> Result<Self, SettingsError> {
         let s = Settings { layered };
         s.validate()?;
@@ -194,23 +197,6 @@ impl Settings {
     /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-agent.toml`, then `SWAB__*`.
     pub fn load(explicit: Option<&Path>) -> Result<Self, SettingsError> {
         layered::load(explicit, Vec::new())
-    }
-
-    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
-    pub fn load_from(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-    ) -> Result<Self, SettingsError> {
-        layered::load_from(file, env, Vec::new())
-    }
-
-    pub fn values(&self) -> &AgentSettings {
-        &self.layered.values
-    }
-
-    /// Where `key` (e.g. `safety.max_force_n`) came from.
-    pub fn origin(&self, key: &str) -> layered::Origin {
-        self.layered.origin(key)
     }
 
     fn validate(&self) -> Result<(), SettingsError> {

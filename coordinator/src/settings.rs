@@ -11,10 +11,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use swab_common::bundle::{parse_signing_key, parse_verifying_key};
-use swab_host::settings::{
-    self as layered, zenoh_config, BinarySettings, Layered, LogSettings, Override, SettingsError,
-    ZenohSettings,
-};
+use swab_host::settings::{zenoh_config, BinarySettings, Layered, LogSettings, SettingsError, ZenohSettings};
 
 use crate::CoordinatorConfig;
 
@@ -227,6 +224,9 @@ fn read_key<T, E: std::fmt::Display>(
 impl BinarySettings for Settings {
     type Values = CoordinatorSettings;
     const BINARY: &'static str = COORDINATOR_BINARY;
+    fn layered(&self) -> &Layered<CoordinatorSettings> {
+        &self.layered
+    }
     fn from_layered(layered: Layered<CoordinatorSettings>) -> Result<Self, SettingsError> {
         let v = &layered.values;
         for (key, ms) in [
@@ -248,28 +248,6 @@ impl BinarySettings for Settings {
 }
 
 impl Settings {
-    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swab-coordinator.toml`, then
-    /// `SWAB__*`, then the command-line flags (`overrides`) over everything.
-    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
-        layered::load(explicit, overrides)
-    }
-
-    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
-    pub fn load_from(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-    ) -> Result<Self, SettingsError> {
-        layered::load_from(file, env, Vec::new())
-    }
-
-    pub fn values(&self) -> &CoordinatorSettings {
-        &self.layered.values
-    }
-
-    pub fn origin(&self, key: &str) -> layered::Origin {
-        self.layered.origin(key)
-    }
-
     /// The SQLite store's path.
     pub fn store_path(&self) -> &Path {
         &self.layered.values.coordinator.db
@@ -304,10 +282,6 @@ impl Settings {
         zenoh_config(&self.layered, &self.layered.values.zenoh)
     }
 
-    pub fn render(&self) -> String {
-        self.layered.render()
-    }
-
     /// `swabctl config check` / `swab-coordinator config check`: every conversion, then the rendering.
     pub fn check(&self) -> Result<String, SettingsError> {
         self.coordinator_config()?;
@@ -325,6 +299,9 @@ pub struct SwabctlSettings {
 impl BinarySettings for SwabctlSettings {
     type Values = CtlSettings;
     const BINARY: &'static str = CTL_BINARY;
+    fn layered(&self) -> &Layered<CtlSettings> {
+        &self.layered
+    }
     fn from_layered(layered: Layered<CtlSettings>) -> Result<Self, SettingsError> {
         if layered.values.ctl.timeout_ms == 0 {
             return Err(layered.bad("ctl.timeout_ms", "must be at least 1 ms"));
@@ -335,24 +312,6 @@ impl BinarySettings for SwabctlSettings {
 }
 
 impl SwabctlSettings {
-    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/swabctl.toml`, then `SWAB__*`,
-    /// then the command-line flags (`overrides`) over everything.
-    pub fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
-        layered::load(explicit, overrides)
-    }
-
-    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked.
-    pub fn load_from(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-    ) -> Result<Self, SettingsError> {
-        layered::load_from(file, env, Vec::new())
-    }
-
-    pub fn values(&self) -> &CtlSettings {
-        &self.layered.values
-    }
-
     pub fn timeout(&self) -> Duration {
         Duration::from_millis(self.layered.values.ctl.timeout_ms)
     }
@@ -403,7 +362,7 @@ mod tests {
     fn learning_settings_are_checked_and_reach_the_coordinator() {
         let e = Settings::load_from(None, env(&[("SWAB__LEARNING__HELD_OUT_EVERY", "1")])).unwrap_err();
         assert!(
-            matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { .. }, .. }
+            matches!(&e, SettingsError::BadValue { key, origin: swab_host::settings::Origin::Env { .. }, .. }
             if key == "learning.held_out_every"),
             "{e}"
         );
@@ -434,7 +393,7 @@ mod tests {
             .unwrap();
         let e = s.coordinator_config().unwrap_err();
         assert!(
-            matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { var }, .. }
+            matches!(&e, SettingsError::BadValue { key, origin: swab_host::settings::Origin::Env { var }, .. }
             if key == "coordinator.publish_key" && var == "SWAB__COORDINATOR__PUBLISH_KEY"),
             "{e}"
         );

@@ -1,6 +1,7 @@
 //! `swab-agent`: one robot cell. Parses arguments and hands over to the library.
 
 use std::path::PathBuf;
+use swab_host::settings::BinarySettings;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+use swab_host::settings::BinarySettings;
 
 use swab_agent::drivers::calibration::{ForceCalibration, PadCalibration};
 use swab_agent::drivers::doctor::{probe, DoctorConfig, DoctorOverrides, DoctorSetupError, Probe};

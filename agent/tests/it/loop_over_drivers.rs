@@ -22,6 +22,7 @@
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+use swab_host::settings::BinarySettings;
 
 use swab_agent::cell::rt::{self, RtHandle};
 use swab_agent::cell::safety::{Fault, SafetyConfig, Source};

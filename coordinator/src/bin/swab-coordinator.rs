@@ -6,6 +6,7 @@
 //! effective settings with the source of each.
 
 use std::path::PathBuf;
+use swab_host::settings::BinarySettings;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};

@@ -10,6 +10,7 @@ use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+use swab_host::settings::BinarySettings;
 
 use swab_agent::settings::Settings as AgentSettings;
 use swab_common::bundle::parse_signing_key;

@@ -3,6 +3,7 @@
 //! Needs openssl (the script's one tool); no router.
 
 use std::path::{Path, PathBuf};
+use swab_host::settings::BinarySettings;
 
 use swab_agent::settings::{Hardware, Settings as AgentSettings};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};

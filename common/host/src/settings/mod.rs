@@ -132,6 +132,37 @@ pub trait BinarySettings: Sized {
     const BINARY: &'static str;
     /// The checks beyond the schema (ranges, files, keys), each error naming the key and its source.
     fn from_layered(layered: Layered<Self::Values>) -> Result<Self, SettingsError>;
+    /// The layers these settings were built from.
+    fn layered(&self) -> &Layered<Self::Values>;
+
+    /// The process's settings: `--config` (`explicit`) or `/etc/swabfleet/<BINARY>.toml`, then `SWAB__*`,
+    /// then the command-line flags (`overrides`) over everything ([`load`]).
+    fn load_with(explicit: Option<&Path>, overrides: Vec<Override>) -> Result<Self, SettingsError> {
+        load(explicit, overrides)
+    }
+
+    /// Defaults, then `file`, then the `SWAB__*` entries of `env`; checked ([`load_from`]).
+    fn load_from(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, SettingsError> {
+        load_from(file, env, Vec::new())
+    }
+
+    /// The effective values.
+    fn values(&self) -> &Self::Values {
+        &self.layered().values
+    }
+
+    /// Where `key` (e.g. `safety.max_force_n`) came from.
+    fn origin(&self, key: &str) -> Origin {
+        self.layered().origin(key)
+    }
+
+    /// Every effective setting with its origin (`config check`).
+    fn render(&self) -> String {
+        self.layered().render()
+    }
 }
 
 /// The process's settings of binary `S`: defaults, the settings file (`explicit`, i.e. `--config`, else

@@ -5,6 +5,7 @@
 //! variables; `--connect` and `--timeout-ms` override both. `swabctl config check` prints them.
 
 use std::path::PathBuf;
+use swab_host::settings::BinarySettings;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
