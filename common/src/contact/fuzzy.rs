@@ -197,41 +197,14 @@ impl Templates {
     }
 }
 
-// e^x for x <= 0, lane by lane (the method of `koopman::fastexp`, kept here so that the contact module
-// stands alone): Cody & Waite range reduction with fdlibm's split ln 2, `x = k ln2 + s`, `|s| <= ln2 / 2`,
+// e^x for x <= 0, lane by lane, with `koopman::fastexp`'s range reduction and coefficients: Cody & Waite range reduction with fdlibm's split ln 2, `x = k ln2 + s`, `|s| <= ln2 / 2`,
 // then the degree-13 Taylor polynomial (truncation < 5e-18 relative) by Estrin's scheme, whose depth of 4
 // multiplies instead of Horner's 13 lets a kernel step's four exponentials overlap. Within 2 ulp of libm.
 // Results below 2^-1022 (x < -708.39) flush to 0: a membership that small says "no similarity", and the
 // empty slots' x = -inf must give exactly 0. Only IEEE + - *, comparisons and integer bit operations.
-const LOG2E: f64 = std::f64::consts::LOG2_E;
-const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
-const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
-/// `1.5 * 2^52`: adding it rounds to the nearest integer and leaves that integer in the low mantissa bits.
-const SHIFT: f64 = 6_755_399_441_055_744.0;
+pub(super) use crate::koopman::fastexp::{pow2, C as TAYLOR, LN2_HI, LN2_LO, LOG2E, SHIFT};
 /// Above ln 2^-1022 = -708.3964: from here up k >= -1022 and e^x is normal.
 const X_FLUSH: f64 = -708.39;
-/// `1 / j!` for j = 2..=13.
-const TAYLOR: [f64; 12] = [
-    1.0 / 2.0,
-    1.0 / 6.0,
-    1.0 / 24.0,
-    1.0 / 120.0,
-    1.0 / 720.0,
-    1.0 / 5040.0,
-    1.0 / 40320.0,
-    1.0 / 362880.0,
-    1.0 / 3628800.0,
-    1.0 / 39916800.0,
-    1.0 / 479001600.0,
-    1.0 / 6227020800.0,
-];
-
-/// 2^k for an integer-valued k in [-1022, 1023], from the bits of k + SHIFT.
-#[inline(always)]
-fn pow2(k: f64) -> f64 {
-    let bits = (k + SHIFT).to_bits().wrapping_sub(SHIFT.to_bits());
-    f64::from_bits(bits.wrapping_add(1023) << 52)
-}
 
 /// e^s on |s| <= ln2 / 2 (Estrin's scheme; the AVX2 kernel evaluates the same tree with FMA).
 #[inline(always)]

@@ -9,18 +9,18 @@
 //! float-to-int conversion), so the scalar and the vectorised code give the same bits, which keeps
 //! [`super::Lifting::lift_into`] and the block lifting of the EDMD batch path bitwise identical.
 
-const LOG2E: f64 = std::f64::consts::LOG2_E;
+pub(crate) const LOG2E: f64 = std::f64::consts::LOG2_E;
 /// fdlibm's `ln2_hi` (trailing mantissa bits zero, so `n * LN2_HI` is exact for `|n| < 2^11`) and `ln2_lo`.
-const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // 6.93147180369123816490e-01
-const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // 1.90821492927058770002e-10
+pub(crate) const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // 6.93147180369123816490e-01
+pub(crate) const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // 1.90821492927058770002e-10
 /// `1.5 * 2^52`: adding it rounds to the nearest integer and leaves that integer in the low mantissa bits.
-const SHIFT: f64 = 6_755_399_441_055_744.0;
+pub(crate) const SHIFT: f64 = 6_755_399_441_055_744.0;
 /// Below this `e^x` rounds to 0, above this it overflows; clamping keeps `n` in `[-1076, 1024]`.
 const X_MIN: f64 = -746.0;
 const X_MAX: f64 = 710.0;
 
 /// `1 / k!` for `k = 2..=13` (Taylor coefficients of `e^r` after `1 + r`).
-const C: [f64; 12] = [
+pub(crate) const C: [f64; 12] = [
     1.0 / 2.0,
     1.0 / 6.0,
     1.0 / 24.0,
@@ -37,7 +37,7 @@ const C: [f64; 12] = [
 
 /// `2^k` for an integer-valued `k` in `[-1022, 1023]`, from the bits of `k + SHIFT`.
 #[inline(always)]
-fn pow2(k: f64) -> f64 {
+pub(crate) fn pow2(k: f64) -> f64 {
     let bits = (k + SHIFT).to_bits().wrapping_sub(SHIFT.to_bits());
     f64::from_bits(bits.wrapping_add(1023) << 52)
 }

@@ -12,7 +12,7 @@
 
 pub mod centres;
 pub mod edmd;
-mod fastexp;
+pub(crate) mod fastexp;
 pub mod metrics;
 pub mod observables;
 pub mod sindy;
