@@ -271,11 +271,12 @@ pub fn result_for(
 }
 
 #[cfg(test)]
-mod tests {
+pub(in crate::fleet) mod tests {
     use super::*;
     use swab_common::proto::{idempotency_key, Site};
 
-    fn task(n: u32) -> TaskAssignment {
+    /// A queued task `t<n>` for cell `p/c` (shared with the handlers' tests).
+    pub(in crate::fleet) fn task(n: u32) -> TaskAssignment {
         TaskAssignment {
             proto: PROTO_VERSION,
             task_id: format!("t{n}"),

@@ -127,7 +127,6 @@ mod tests {
     use ed25519_dalek::SigningKey;
     use serde::{Deserialize, Serialize};
     use swab_common::bundle::{BundleSpec, SignedBundle};
-    use swab_common::proto::{idempotency_key, Site};
 
     use super::*;
     use crate::fleet::durable::DurableState;
@@ -144,22 +143,7 @@ mod tests {
         }
     }
 
-    fn task(n: u32) -> TaskAssignment {
-        TaskAssignment {
-            proto: PROTO_VERSION,
-            task_id: format!("t{n}"),
-            attempt: 0,
-            idempotency_key: idempotency_key(&format!("t{n}"), 0),
-            round_id: "r".into(),
-            plant: "p".into(),
-            cell: "c".into(),
-            site: Site { id: "s".into(), zone: 2, location: "wall".into(), area_cm2: 100.0 },
-            plan: swab_common::plan::ZigzagSpec::default(),
-            target_force_n: 5.0,
-            tool_type: "sponge".into(),
-            min_bundle_version: None,
-        }
-    }
+    use crate::fleet::durable::tests::task;
 
     /// A cell `p/c` with tool `sponge`, site `s`, and a verified bundle v1.
     fn shared(dir: &std::path::Path) -> Shared<Gain> {
