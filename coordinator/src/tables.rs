@@ -75,6 +75,7 @@ pub fn results_table(results: &[StoredResult], csv: bool) -> String {
         let outcome = match &x.outcome {
             Outcome::Complete => "complete".to_string(),
             Outcome::Incomplete { reason } => format!("incomplete: {reason}"),
+            Outcome::HandedBack { reason } => format!("handed back: {reason}"),
         };
         rows.push(vec![
             x.task_id.clone(),

@@ -6,7 +6,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use swab_common::bundle::BundlePayload;
-use swab_common::proto::{LearningStats, TaskRef, PROTO_VERSION};
+#[cfg(test)]
+use swab_common::bundle::VerifiedBundle;
+use swab_common::proto::{LearningStats, Outcome, TaskRef, PROTO_VERSION};
 use tokio::sync::mpsc;
 
 use super::durable::result_for;
@@ -42,6 +44,17 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             }
             b.current.as_ref().map(|(v, _)| v.clone())
         };
+        // A latched fault stops the cell's work: no swab starts until a person clears the fault (the
+        // queue stays on disk and the status says faulted).
+        if let Some(fault) = lock(&shared.fault).clone() {
+            if hand_back_queue(&shared, &fault)? > 0 {
+                let _ = events.send(WorkerEvent::ResultReady);
+                let _ = events.send(WorkerEvent::StatusChanged);
+            }
+            let s = lock(&shared.state);
+            let _ = shared.wake.wait_timeout(s, Duration::from_millis(100));
+            continue;
+        }
         let next = {
             let s = lock(&shared.state);
             let next = if shared.started.load(Ordering::SeqCst) { s.next_unstarted().cloned() } else { None };
@@ -73,6 +86,13 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         lock(&shared.state).finish(next.seq, report)?;
         *lock(&shared.in_flight) = None;
         if let Some(fault) = out.fault {
+            let queued = lock(&shared.state).queue_len();
+            tracing::error!(
+                plant = %shared.cfg.plant, cell = %shared.cfg.cell, task = %task_ref.task_id,
+                attempt = task_ref.attempt, queued,
+                "fault latched: {fault}; the cell starts no further swab until a person clears the fault \
+                 (inspect the cell, then restart the agent)"
+            );
             *lock(&shared.fault) = Some(fault);
         }
         if let Some(stats) = out.learning {
@@ -88,5 +108,95 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         }
         let _ = events.send(WorkerEvent::ResultReady);
         let _ = events.send(WorkerEvent::StatusChanged);
+    }
+}
+
+/// Gives every unstarted task of the queue back to the coordinator (an outbox entry `HandedBack` each, so
+/// it is offered to another cell); returns how many.
+fn hand_back_queue<P: BundlePayload>(shared: &Shared<P>, fault: &str) -> Result<usize, FleetError> {
+    let mut s = lock(&shared.state);
+    let mut n = 0;
+    while let Some(entry) = s.next_unstarted().cloned() {
+        let reason = format!("not started: the cell's fault latched ({fault})");
+        let report = result_for(&entry.task, None, now_ms(), None, None, Outcome::HandedBack { reason });
+        s.finish(entry.seq, report)?;
+        tracing::warn!(
+            plant = %shared.cfg.plant, cell = %shared.cfg.cell, task = %entry.task.task_id,
+            attempt = entry.task.attempt, "task handed back to the coordinator: the cell is faulted"
+        );
+        n += 1;
+    }
+    Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::AtomicUsize;
+
+    use swab_common::proto::{TaskAssignment, Validate};
+
+    use super::*;
+    use crate::fleet::durable::tests::task;
+    use crate::fleet::handlers::assign::tests::{shared, Gain};
+    use crate::fleet::TaskOutcome;
+
+    /// Faults on its first swab, completes any other; counts the swabs it was asked to run.
+    struct FaultsFirst(Arc<AtomicUsize>);
+
+    impl SwabExecutor<Gain> for FaultsFirst {
+        fn execute(&mut self, _: &TaskAssignment, _: Option<&VerifiedBundle<Gain>>, _: &Live) -> TaskOutcome {
+            let n = self.0.fetch_add(1, Ordering::SeqCst);
+            let fault = (n == 0).then(|| "force 31.2 N exceeds the limit 25.0 N (in Track)".to_string());
+            TaskOutcome {
+                outcome: match &fault {
+                    Some(f) => Outcome::Incomplete { reason: f.clone() },
+                    None => Outcome::Incomplete { reason: "test swab".into() },
+                },
+                metrics: None,
+                learning: None,
+                fault,
+            }
+        }
+    }
+
+    #[test]
+    fn a_latched_fault_stops_the_queue() {
+        let dir = tempfile::tempdir().unwrap();
+        let shared = Arc::new(shared(dir.path()));
+        {
+            let mut s = lock(&shared.state);
+            for n in 0..3 {
+                s.enqueue(task(n)).unwrap();
+            }
+        }
+        shared.started.store(true, Ordering::SeqCst);
+        let runs = Arc::new(AtomicUsize::new(0));
+        let (tx, _rx) = mpsc::unbounded_channel();
+        let worker = {
+            let (shared, runs) = (shared.clone(), runs.clone());
+            std::thread::spawn(move || run(shared, FaultsFirst(runs), tx, Live::none()))
+        };
+        // The first swab faults; give the worker ample time (many 100 ms polls) to start another.
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while lock(&shared.fault).is_none() && std::time::Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(600));
+        shared.abort.store(true, Ordering::SeqCst);
+        shared.wake.notify_all();
+        worker.join().unwrap().unwrap();
+        assert!(lock(&shared.fault).is_some(), "the fault latched");
+        assert_eq!(runs.load(Ordering::SeqCst), 1, "no swab may start on a latched cell");
+        let s = lock(&shared.state);
+        assert_eq!(s.queue_len(), 0, "the unstarted tasks left the queue");
+        let handed: Vec<_> = s
+            .outbox()
+            .filter(|r| matches!(r.outcome, Outcome::HandedBack { .. }))
+            .map(|r| &r.task_id)
+            .collect();
+        assert_eq!(handed, ["t1", "t2"], "each unstarted task handed back once, in order");
+        assert!(s.outbox().all(|r| r.validate().is_ok()), "every outbox entry is a valid report");
+        drop(s);
+        assert!(matches!(shared.status().state, swab_common::proto::CellState::Faulted { .. }));
     }
 }

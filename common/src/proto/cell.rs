@@ -266,6 +266,11 @@ pub enum Outcome {
     Incomplete {
         reason: String,
     },
+    /// Never started: the cell gives the task back (its fault latched before the swab began), so the
+    /// coordinator offers it again to a cell that can take it. Carries no metrics and no start time.
+    HandedBack {
+        reason: String,
+    },
 }
 
 /// The result of one attempt: kept in the agent's outbox until the coordinator acknowledges it.
@@ -312,6 +317,15 @@ impl Validate for ResultReport {
                 })
             }
             (Outcome::Incomplete { reason }, _) => non_empty("outcome.reason", reason)?,
+            (Outcome::HandedBack { reason }, metrics) => {
+                non_empty("outcome.reason", reason)?;
+                if metrics.is_some() || self.started_at_ms.is_some() {
+                    return Err(ProtoError::BadField {
+                        field: "outcome",
+                        why: "a task handed back was never started: no metrics, no start time".into(),
+                    });
+                }
+            }
             _ => {}
         }
         if let Some(m) = &self.metrics {

@@ -255,6 +255,8 @@ fn status(v: &TaskView) -> (&'static str, String) {
         Some(r) => match &r.report.outcome {
             Outcome::Complete => ("done", "complete".to_string()),
             Outcome::Incomplete { reason } => ("incomplete", format!("incomplete: {reason}")),
+            // Never stored (the task is offered again), but named if one ever reaches a report.
+            Outcome::HandedBack { reason } => ("pending", format!("handed back: {reason}")),
         },
     }
 }

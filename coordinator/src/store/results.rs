@@ -26,6 +26,23 @@ impl Store {
         let Some(attempt_state) = attempt_state else {
             return Err(StoreError::NotFound(format!("no attempt {} was dispatched", r.idempotency_key)));
         };
+        if matches!(r.outcome, Outcome::HandedBack { .. }) {
+            // Not a sample: the attempt ends unstarted and its task is offered again (to another cell).
+            let n = tx.execute(
+                "UPDATE attempts SET state = ?2 WHERE idempotency_key = ?1 AND state IN (?3, ?4)",
+                params![
+                    r.idempotency_key,
+                    AttemptState::Superseded,
+                    AttemptState::Offered,
+                    AttemptState::Accepted
+                ],
+            )?;
+            if n > 0 {
+                super::tasks::reopen_task_of(&tx, &r.idempotency_key)?;
+            }
+            tx.commit()?;
+            return Ok(n > 0);
+        }
         let superseded = attempt_state == AttemptState::Superseded;
         let complete = matches!(r.outcome, Outcome::Complete);
         tx.execute(

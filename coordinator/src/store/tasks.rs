@@ -40,7 +40,7 @@ impl PendingTask {
 }
 
 /// The task of attempt `key` goes back to pending if it was assigned (a refusal, a supersede).
-fn reopen_task_of(tx: &Transaction<'_>, key: &str) -> Result<(), StoreError> {
+pub(super) fn reopen_task_of(tx: &Transaction<'_>, key: &str) -> Result<(), StoreError> {
     tx.execute(
         "UPDATE tasks SET state = ?2 WHERE state = ?3
          AND id = (SELECT task_id FROM attempts WHERE idempotency_key = ?1)",

@@ -127,3 +127,34 @@ fn refusal_and_supersede_return_the_task_to_pending_and_unknown_results_are_refu
     stray.attempt = 0;
     assert!(matches!(s.ingest_result(&stray, 4), Err(StoreError::NotFound(_))));
 }
+
+#[test]
+fn a_task_handed_back_by_a_faulted_cell_is_offered_again_and_stores_no_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = Store::open(&dir.path().join("c.db")).unwrap();
+    s.upsert_site("p1", &site("a", 1)).unwrap();
+    s.create_round(
+        "r1",
+        "{}",
+        &[("p1".into(), site("a", 1))],
+        "sponge",
+        8.0,
+        &swab_common::plan::ZigzagSpec::default(),
+        None,
+        0,
+    )
+    .unwrap();
+    let t = s.pending_tasks().unwrap()[0].assignment("c1");
+    s.record_offer(&t, 1).unwrap();
+    s.record_accepted(&t.idempotency_key).unwrap();
+    assert_eq!(s.count_tasks(TaskState::Pending).unwrap(), 0);
+    let mut back = report(&t, false);
+    back.outcome = Outcome::HandedBack { reason: "not started: the cell's fault latched".into() };
+    (back.metrics, back.started_at_ms, back.bundle_version) = (None, None, None);
+    assert!(s.ingest_result(&back, 3).unwrap(), "the hand-back is taken once");
+    assert!(!s.ingest_result(&back, 4).unwrap(), "a repeated hand-back changes nothing");
+    assert!(s.results(None).unwrap().is_empty(), "a task never started is not a sample");
+    let again = s.pending_tasks().unwrap();
+    assert_eq!(again.len(), 1, "the task is offered again");
+    assert_eq!(again[0].next_attempt, 1, "as a new attempt");
+}

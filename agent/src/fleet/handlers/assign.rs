@@ -121,7 +121,7 @@ fn decide<P: BundlePayload>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(in crate::fleet) mod tests {
     use std::sync::Arc;
 
     use ed25519_dalek::SigningKey;
@@ -134,7 +134,7 @@ mod tests {
     use crate::fleet::{now_ms, now_s, AgentConfig};
 
     #[derive(Serialize, Deserialize)]
-    struct Gain(f64);
+    pub(in crate::fleet) struct Gain(f64);
 
     impl BundlePayload for Gain {
         const PAYLOAD_TYPE: &'static str = "gain/1";
@@ -146,7 +146,7 @@ mod tests {
     use crate::fleet::durable::tests::task;
 
     /// A cell `p/c` with tool `sponge`, site `s`, and a verified bundle v1.
-    fn shared(dir: &std::path::Path) -> Shared<Gain> {
+    pub(in crate::fleet) fn shared(dir: &std::path::Path) -> Shared<Gain> {
         let key = SigningKey::from_bytes(&[7; 32]);
         let cfg =
             AgentConfig::new("p", "c", "sponge", vec!["s".into()], dir.to_path_buf(), key.verifying_key());

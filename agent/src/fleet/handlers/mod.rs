@@ -5,7 +5,7 @@
 //! ([`super::link::Link::handle`]); it never stops the link.
 
 mod ack;
-mod assign;
+pub(super) mod assign;
 pub(super) mod bundle;
 mod publish;
 pub(super) mod reconcile;
