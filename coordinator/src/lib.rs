@@ -45,6 +45,48 @@ pub struct CoordinatorConfig {
     pub publish_key: Option<VerifyingKey>,
     /// Fleet learning and canary rollout (needs `signing_key`).
     pub learning: learning::LearningConfig,
+    /// What a sampling round may ask of the cells.
+    pub dispatch: DispatchLimits,
+}
+
+/// Bounds on a plant manager's sampling round, checked before anything is stored: a robot is never sent
+/// a force it was not identified for, and a round cannot flood the store and the cells.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DispatchLimits {
+    /// The contact force range a round may ask for, N. The default 1..15 N covers the forces the cell's
+    /// models are identified over (1..13.5 N sweeps around the paper's 10 N) and stays well inside the
+    /// safety envelope's 25 N fault limit.
+    pub min_target_force_n: f64,
+    pub max_target_force_n: f64,
+    /// Tasks (sites) in one round.
+    pub max_round_tasks: usize,
+}
+
+impl Default for DispatchLimits {
+    fn default() -> Self {
+        DispatchLimits { min_target_force_n: 1.0, max_target_force_n: 15.0, max_round_tasks: 500 }
+    }
+}
+
+impl DispatchLimits {
+    /// The refusal of a round asking `force_n` over `tasks` sites, or `None` when it is within bounds.
+    pub fn refusal(&self, force_n: f64, tasks: usize) -> Option<String> {
+        if !(force_n >= self.min_target_force_n && force_n <= self.max_target_force_n) {
+            return Some(format!(
+                "target force {force_n} N is outside the dispatch range {}..{} N ([dispatch] \
+                 min_target_force_n / max_target_force_n); nothing was dispatched",
+                self.min_target_force_n, self.max_target_force_n
+            ));
+        }
+        if tasks > self.max_round_tasks {
+            return Some(format!(
+                "the round has {tasks} sites, more than the limit of {} ([dispatch] max_round_tasks); split it \
+                 into smaller rounds; nothing was dispatched",
+                self.max_round_tasks
+            ));
+        }
+        None
+    }
 }
 
 impl Default for CoordinatorConfig {
@@ -56,6 +98,7 @@ impl Default for CoordinatorConfig {
             signing_key: None,
             publish_key: None,
             learning: learning::LearningConfig::default(),
+            dispatch: DispatchLimits::default(),
         }
     }
 }

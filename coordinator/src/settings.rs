@@ -53,6 +53,31 @@ impl Default for CoordTimings {
     }
 }
 
+/// `[dispatch]`: what a sampling round may ask of the cells ([`crate::DispatchLimits`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DispatchSection {
+    /// Contact force range a round may ask for, N (the safety envelope faults at 25 N).
+    pub min_target_force_n: f64,
+    pub max_target_force_n: f64,
+    /// Sites in one round.
+    pub max_round_tasks: usize,
+}
+
+impl Default for DispatchSection {
+    fn default() -> Self {
+        let d = crate::DispatchLimits::default();
+        DispatchSection {
+            min_target_force_n: d.min_target_force_n,
+            max_target_force_n: d.max_target_force_n,
+            max_round_tasks: d.max_round_tasks,
+        }
+    }
+}
+
+/// The safety envelope's default force fault limit, N: no round may ask for it or more.
+const ENVELOPE_FORCE_LIMIT_N: f64 = 25.0;
+
 /// `[learning]`: fleet learning and canary rollout ([`crate::learning`]): when the cells' pooled statistics
 /// have grown enough, refit, sign, send to one canary cell, and promote or roll back from its swabs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -155,6 +180,7 @@ pub struct CoordinatorSettings {
     pub zenoh: ZenohSettings,
     pub timings: CoordTimings,
     pub learning: LearningSection,
+    pub dispatch: DispatchSection,
     pub log: LogSettings,
 }
 
@@ -166,6 +192,7 @@ impl Default for CoordinatorSettings {
             zenoh: ZenohSettings { listen: vec!["tcp/127.0.0.1:7447".into()], ..Default::default() },
             timings: CoordTimings::default(),
             learning: LearningSection::default(),
+            dispatch: DispatchSection::default(),
             log: LogSettings::default(),
         }
     }
@@ -238,6 +265,23 @@ impl BinarySettings for Settings {
                 return Err(layered.bad(key, "must be at least 1 ms"));
             }
         }
+        let d = &v.dispatch;
+        if !(d.min_target_force_n > 0.0 && d.min_target_force_n.is_finite()) {
+            return Err(layered.bad("dispatch.min_target_force_n", "must be a force above 0 N"));
+        }
+        if !(d.max_target_force_n >= d.min_target_force_n && d.max_target_force_n < ENVELOPE_FORCE_LIMIT_N) {
+            return Err(layered.bad(
+                "dispatch.max_target_force_n",
+                format!(
+                    "must be at least dispatch.min_target_force_n ({} N) and below the safety envelope's \
+                     {ENVELOPE_FORCE_LIMIT_N} N fault limit",
+                    d.min_target_force_n
+                ),
+            ));
+        }
+        if d.max_round_tasks == 0 || d.max_round_tasks > 100_000 {
+            return Err(layered.bad("dispatch.max_round_tasks", "must be 1..100000"));
+        }
         if v.coordinator.db.as_os_str().is_empty() {
             return Err(layered.missing("coordinator.db"));
         }
@@ -261,6 +305,11 @@ impl Settings {
             offer_timeout: Duration::from_millis(v.timings.offer_timeout_ms),
             liveness_grace: Duration::from_millis(v.timings.liveness_grace_ms),
             learning: v.learning.config(),
+            dispatch: crate::DispatchLimits {
+                min_target_force_n: v.dispatch.min_target_force_n,
+                max_target_force_n: v.dispatch.max_target_force_n,
+                max_round_tasks: v.dispatch.max_round_tasks,
+            },
             ..Default::default()
         };
         if let Some(p) = &v.coordinator.signing_key {
@@ -356,6 +405,25 @@ mod tests {
         assert_eq!(c.signing_key.unwrap().to_bytes(), [9; 32]);
         assert!(c.publish_key.is_none());
         assert_eq!(s.store_path(), Path::new("swabfleet.db"));
+    }
+
+    #[test]
+    fn dispatch_limits_are_bounded_by_the_safety_envelope_and_reach_the_coordinator() {
+        for (var, value, key) in [
+            ("SWAB__DISPATCH__MAX_TARGET_FORCE_N", "250", "dispatch.max_target_force_n"),
+            ("SWAB__DISPATCH__MIN_TARGET_FORCE_N", "0", "dispatch.min_target_force_n"),
+            ("SWAB__DISPATCH__MAX_ROUND_TASKS", "0", "dispatch.max_round_tasks"),
+        ] {
+            let e = Settings::load_from(None, env(&[(var, value)])).unwrap_err();
+            assert!(matches!(&e, SettingsError::BadValue { key: k, .. } if k == key), "{var}={value}: {e}");
+        }
+        let s = Settings::load_from(None, env(&[("SWAB__DISPATCH__MAX_TARGET_FORCE_N", "12.5")])).unwrap();
+        let c = s.coordinator_config().unwrap();
+        assert_eq!(c.dispatch.max_target_force_n, 12.5);
+        assert_eq!(
+            Settings::load_from(None, env(&[])).unwrap().coordinator_config().unwrap().dispatch,
+            crate::DispatchLimits::default()
+        );
     }
 
     #[test]

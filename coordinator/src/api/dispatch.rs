@@ -8,15 +8,11 @@ use crate::CoordError;
 pub(super) fn handle(core: &Core, req: DispatchRoundRequest) -> Result<DispatchRoundReply, CoordError> {
     let mut store = lock(&core.store);
     let round_id = req.round_id.clone().unwrap_or_else(|| format!("r{}", now_ms()));
+    // Every plant's sites first, so that a round out of bounds changes nothing.
     let mut sites = Vec::new();
     for p in &req.plants {
         let chosen = match &p.selection {
-            SiteSelection::Sites { sites } => {
-                for s in sites {
-                    store.upsert_site(&p.plant, s)?;
-                }
-                sites.clone()
-            }
+            SiteSelection::Sites { sites } => sites.clone(),
             SiteSelection::Zone { zone } => store.sites(&p.plant, Some(*zone))?,
             SiteSelection::All => store.sites(&p.plant, None)?,
         };
@@ -27,6 +23,17 @@ pub(super) fn handle(core: &Core, req: DispatchRoundRequest) -> Result<DispatchR
             )));
         }
         sites.extend(chosen.into_iter().map(|s| (p.plant.clone(), s)));
+    }
+    if let Some(why) = core.cfg.dispatch.refusal(req.target_force_n, sites.len()) {
+        tracing::warn!(round = %round_id, "round refused: {why}");
+        return Err(CoordError::Request(why));
+    }
+    for p in &req.plants {
+        if let SiteSelection::Sites { sites } = &p.selection {
+            for s in sites {
+                store.upsert_site(&p.plant, s)?;
+            }
+        }
     }
     let request_json = serde_json::to_string(&req).unwrap_or_default();
     let tasks = store.create_round(
@@ -42,4 +49,22 @@ pub(super) fn handle(core: &Core, req: DispatchRoundRequest) -> Result<DispatchR
     drop(store);
     core.kick.notify_one();
     Ok(DispatchRoundReply { round_id, tasks })
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::DispatchLimits;
+
+    #[test]
+    fn a_round_outside_the_limits_is_refused_with_the_setting_to_change() {
+        let l = DispatchLimits::default();
+        assert_eq!(l.refusal(10.0, 12), None);
+        assert_eq!(l.refusal(l.max_target_force_n, l.max_round_tasks), None);
+        for bad in [40.0, 0.5, -3.0, f64::NAN, f64::INFINITY] {
+            let why = l.refusal(bad, 1).expect("refused");
+            assert!(why.contains("max_target_force_n"), "{why}");
+        }
+        let why = l.refusal(10.0, 3000).expect("refused");
+        assert!(why.contains("3000 sites") && why.contains("max_round_tasks"), "{why}");
+    }
 }
