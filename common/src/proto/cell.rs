@@ -502,9 +502,9 @@ mod tests {
         assert!(matches!(decode::<TaskAssignment>(b"{not json"), Err(ProtoError::Malformed { .. })));
     }
 
-    #[test]
-    fn results_need_metrics_when_complete() {
-        let mut r = ResultReport {
+    /// Task `t`'s first attempt on cell `p/c`, started at 1 ms and finished at 2 ms.
+    fn result(metrics: Option<ResultMetrics>, outcome: Outcome) -> ResultReport {
+        ResultReport {
             proto: PROTO_VERSION,
             task_id: "t".into(),
             attempt: 0,
@@ -517,9 +517,14 @@ mod tests {
             bundle_version: Some(1),
             started_at_ms: Some(1),
             finished_at_ms: 2,
-            metrics: None,
-            outcome: Outcome::Complete,
-        };
+            metrics,
+            outcome,
+        }
+    }
+
+    #[test]
+    fn results_need_metrics_when_complete() {
+        let mut r = result(None, Outcome::Complete);
         assert!(matches!(
             decode::<ResultReport>(&encode(&r)),
             Err(ProtoError::BadField { field: "metrics", .. })
@@ -537,29 +542,31 @@ mod tests {
     }
 
     #[test]
+    fn a_task_handed_back_was_never_started() {
+        let reason = "not started: the cell's fault latched".to_string();
+        let mut r = result(None, Outcome::HandedBack { reason });
+        assert!(matches!(
+            decode::<ResultReport>(&encode(&r)),
+            Err(ProtoError::BadField { field: "outcome", .. })
+        ));
+        r.started_at_ms = None;
+        assert_eq!(decode::<ResultReport>(&encode(&r)).unwrap(), r);
+        r.outcome = Outcome::HandedBack { reason: String::new() };
+        assert!(decode::<ResultReport>(&encode(&r)).is_err(), "a hand-back names its reason");
+    }
+
+    #[test]
     fn a_result_keeps_its_wire_form() {
-        let r = ResultReport {
-            proto: PROTO_VERSION,
-            task_id: "t".into(),
-            attempt: 0,
-            idempotency_key: idempotency_key("t", 0),
-            round_id: "r".into(),
-            plant: "p".into(),
-            cell: "c".into(),
-            site_id: "s".into(),
-            sample_id: "p-c-t-0".into(),
-            bundle_version: Some(1),
-            started_at_ms: Some(1),
-            finished_at_ms: 2,
-            metrics: Some(ResultMetrics {
+        let r = result(
+            Some(ResultMetrics {
                 coverage_pct: 90.0,
                 force_rmse_n: 0.1,
                 centroid_error_mm: 1.0,
                 fuzzy_en: 0.2,
                 duration_s: 9.0,
             }),
-            outcome: Outcome::Complete,
-        };
+            Outcome::Complete,
+        );
         let expected = concat!(
             r#"{"proto":1,"task_id":"t","attempt":0,"idempotency_key":"t#0","round_id":"r","plant":"p","#,
             r#""cell":"c","site_id":"s","sample_id":"p-c-t-0","bundle_version":1,"started_at_ms":1,"#,

@@ -33,6 +33,24 @@ fn report(t: &TaskAssignment, complete: bool) -> ResultReport {
     }
 }
 
+/// A store in `dir` with round `r1`: one task, site `a` of plant `p1`.
+fn one_site_round(dir: &std::path::Path) -> Store {
+    let mut s = Store::open(&dir.join("c.db")).unwrap();
+    s.upsert_site("p1", &site("a", 1)).unwrap();
+    s.create_round(
+        "r1",
+        "{}",
+        &[("p1".into(), site("a", 1))],
+        "sponge",
+        8.0,
+        &swab_common::plan::ZigzagSpec::default(),
+        None,
+        0,
+    )
+    .unwrap();
+    s
+}
+
 #[test]
 fn round_offer_ingest_is_idempotent_and_survives_reopen() {
     let dir = tempfile::tempdir().unwrap();
@@ -89,19 +107,7 @@ fn round_offer_ingest_is_idempotent_and_survives_reopen() {
 #[test]
 fn refusal_and_supersede_return_the_task_to_pending_and_unknown_results_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let mut s = Store::open(&dir.path().join("c.db")).unwrap();
-    s.upsert_site("p1", &site("a", 1)).unwrap();
-    s.create_round(
-        "r1",
-        "{}",
-        &[("p1".into(), site("a", 1))],
-        "sponge",
-        8.0,
-        &swab_common::plan::ZigzagSpec::default(),
-        None,
-        0,
-    )
-    .unwrap();
+    let mut s = one_site_round(dir.path());
     let t = s.pending_tasks().unwrap()[0].assignment("c1");
     s.record_offer(&t, 1).unwrap();
     s.record_refused(&t.idempotency_key, &Refusal::Busy { queue_len: 4, capacity: 4 }).unwrap();
@@ -131,19 +137,7 @@ fn refusal_and_supersede_return_the_task_to_pending_and_unknown_results_are_refu
 #[test]
 fn a_task_handed_back_by_a_faulted_cell_is_offered_again_and_stores_no_result() {
     let dir = tempfile::tempdir().unwrap();
-    let mut s = Store::open(&dir.path().join("c.db")).unwrap();
-    s.upsert_site("p1", &site("a", 1)).unwrap();
-    s.create_round(
-        "r1",
-        "{}",
-        &[("p1".into(), site("a", 1))],
-        "sponge",
-        8.0,
-        &swab_common::plan::ZigzagSpec::default(),
-        None,
-        0,
-    )
-    .unwrap();
+    let mut s = one_site_round(dir.path());
     let t = s.pending_tasks().unwrap()[0].assignment("c1");
     s.record_offer(&t, 1).unwrap();
     s.record_accepted(&t.idempotency_key).unwrap();
