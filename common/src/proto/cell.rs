@@ -13,7 +13,8 @@ wire_messages!(
     AgentStatus,
     ResultReport,
     ResultAck,
-    LearningStats,
+    // One swab's EDMD sums per region as JSON: ~0.3 MiB today.
+    LearningStats = 8 << 20,
     TelemetrySample,
     ReconcileRequest,
     ReconcileReply
@@ -114,6 +115,13 @@ pub struct AssignRequest {
 
 impl Validate for AssignRequest {
     fn validate(&self) -> Result<(), ProtoError> {
+        if self.task.proto != super::PROTO_VERSION {
+            return Err(ProtoError::Version {
+                message: "TaskAssignment (in AssignRequest)",
+                found: self.task.proto,
+                expected: super::PROTO_VERSION,
+            });
+        }
         self.task.validate()
     }
 }
@@ -433,7 +441,9 @@ impl Validate for ReconcileReply {}
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::proto::{all_cells_key, cell_key, decode, encode, parse_cell_key, Channel, PROTO_VERSION};
+    use crate::proto::{
+        all_cells_key, cell_key, decode, encode, parse_cell_key, Channel, DEFAULT_MAX_BYTES, PROTO_VERSION,
+    };
 
     fn task() -> TaskAssignment {
         TaskAssignment {
@@ -539,6 +549,22 @@ mod tests {
             duration_s: 9.0,
         });
         assert!(decode::<ResultReport>(&encode(&r)).is_err());
+    }
+
+    #[test]
+    fn oversized_payloads_are_refused_unread_and_inner_versions_checked() {
+        let huge = vec![b' '; DEFAULT_MAX_BYTES + 1];
+        assert!(matches!(decode::<AssignRequest>(&huge), Err(ProtoError::TooLarge { .. })));
+        assert!(
+            matches!(decode::<LearningStats>(&huge), Err(ProtoError::Malformed { .. })),
+            "a larger limit"
+        );
+        let mut inner = task();
+        inner.proto = 7;
+        let req = AssignRequest { proto: PROTO_VERSION, task: inner };
+        assert!(matches!(decode::<AssignRequest>(&encode(&req)), Err(ProtoError::Version { found: 7, .. })));
+        let ok = AssignRequest { proto: PROTO_VERSION, task: task() };
+        assert_eq!(decode::<AssignRequest>(&encode(&ok)).unwrap(), ok);
     }
 
     #[test]

@@ -51,6 +51,8 @@ pub enum ProtoError {
     BadId { field: &'static str, value: String, why: &'static str },
     #[error("invalid field {field}: {why}")]
     BadField { field: &'static str, why: String },
+    #[error("{message} of {size} bytes refused unread: the limit is {limit} bytes")]
+    TooLarge { message: &'static str, size: usize, limit: usize },
 }
 
 /// Field-level checks of a message beyond what serde enforces (none by default).
@@ -67,13 +69,21 @@ pub trait WireMessage: Serialize + DeserializeOwned + Validate {
     const NAME: &'static str;
     /// The `proto` field.
     fn proto(&self) -> u32;
+    /// The largest encoding [`decode`] parses; anything longer is refused before parsing.
+    const MAX_BYTES: usize = DEFAULT_MAX_BYTES;
 }
 
+/// A message's size limit unless it states its own: every message but the learning statistics is a few KiB
+/// (a 500-site round request ~60 KiB).
+pub const DEFAULT_MAX_BYTES: usize = 1 << 20;
+
 /// Implements [`WireMessage`] for message structs: the name is the type's, the version its `proto` field.
+/// `Type = LIMIT` states the message's own size limit in bytes.
 macro_rules! wire_messages {
-    ($($ty:ident),+ $(,)?) => {
+    ($($ty:ident $(= $max:expr)?),+ $(,)?) => {
         $(impl $crate::proto::WireMessage for $ty {
             const NAME: &'static str = stringify!($ty);
+            $(const MAX_BYTES: usize = $max;)?
             fn proto(&self) -> u32 {
                 self.proto
             }
@@ -104,6 +114,9 @@ pub fn encode<M: WireMessage>(message: &M) -> Vec<u8> {
 
 /// Decodes and validates a message; the error says what was wrong.
 pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, ProtoError> {
+    if bytes.len() > M::MAX_BYTES {
+        return Err(ProtoError::TooLarge { message: M::NAME, size: bytes.len(), limit: M::MAX_BYTES });
+    }
     let message: M = serde_json::from_slice(bytes)
         .map_err(|e| ProtoError::Malformed { message: M::NAME, detail: e.to_string() })?;
     if message.proto() != PROTO_VERSION {
