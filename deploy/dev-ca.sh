@@ -11,8 +11,10 @@
 #   coordinator.{pem,key}                 CN coordinator: the only subject the ACLs let put bundles
 #   operator.{pem,key}                    CN operator: swabctl
 #   cell-<plant>-<cell>.{pem,key}         CN cell:<plant>:<cell>: the ACLs let it put only on swab/<plant>/<cell>/**
-#   bundle-signing.key, bundle-signing.pub  the ed25519 bundle-signing pair, as the code reads it:
-#                                         32-byte secret seed / public key in hex (common::bundle key files)
+#   bundle-signing.key, bundle-signing.pub  the coordinator's ed25519 pair (signs bundles, seals messages),
+#                                         as the code reads it: 32-byte secret seed / public key in hex
+#   cell-<plant>-<cell>.identity.{key,pub}  each cell's ed25519 identity pair (seals its messages; the
+#                                         coordinator enrols the .pub)
 # The routers' ACLs (deploy/zenohd/*.json5) name clients by these common names.
 set -euo pipefail
 
@@ -79,15 +81,27 @@ for pc in "${cells[@]}"; do
     leaf "cell-${pc%%:*}-${pc#*:}" "cell:${pc%%:*}:${pc#*:}"
 done
 
-# The bundle-signing pair: the last 32 bytes of the PKCS#8 (private) and SPKI (public) DER encodings of an
-# ed25519 key are the raw seed and public key.
-if [[ ! -f bundle-signing.key ]]; then
-    openssl genpkey -algorithm ed25519 -out "$tmp/bundle.pem"
-    seed=$(openssl pkey -in "$tmp/bundle.pem" -outform DER | tail -c 32 | od -An -v -tx1 | tr -d ' \n')
-    pub=$(openssl pkey -in "$tmp/bundle.pem" -pubout -outform DER | tail -c 32 | od -An -v -tx1 | tr -d ' \n')
-    printf '# swabfleet ed25519 signing key (secret seed, hex), made by dev-ca.sh\n%s\n' "$seed" >bundle-signing.key
-    printf '# swabfleet ed25519 public key (hex), made by dev-ca.sh\n%s\n' "$pub" >bundle-signing.pub
-fi
-chmod 644 ./*.pem bundle-signing.pub
+# ed25519 pairs as the code reads them: the last 32 bytes of the PKCS#8 (private) and SPKI (public) DER
+# encodings of an ed25519 key are the raw seed and public key. `pair NAME WHAT` makes NAME.key and NAME.pub
+# unless NAME.key exists.
+pair() {
+    local name=$1 what=$2
+    [[ -f "$name.key" ]] && return 0
+    openssl genpkey -algorithm ed25519 -out "$tmp/$name.pem"
+    local seed pub
+    seed=$(openssl pkey -in "$tmp/$name.pem" -outform DER | tail -c 32 | od -An -v -tx1 | tr -d ' \n')
+    pub=$(openssl pkey -in "$tmp/$name.pem" -pubout -outform DER | tail -c 32 | od -An -v -tx1 | tr -d ' \n')
+    printf '# swabfleet ed25519 signing key (secret seed, hex): %s, made by dev-ca.sh\n%s\n' "$what" "$seed" >"$name.key"
+    printf '# swabfleet ed25519 public key (hex): %s, made by dev-ca.sh\n%s\n' "$what" "$pub" >"$name.pub"
+    chmod 600 "$name.key"
+}
+# The coordinator's key: signs bundles and seals everything the coordinator says; the cells pin its .pub.
+pair bundle-signing "the coordinator (bundles and message seals)"
+# Each cell's identity: seals everything the cell says; enrol its .pub with
+# `swab-coordinator cells enroll PLANT CELL --key cell-PLANT-CELL.identity.pub`.
+for pc in "${cells[@]}"; do
+    pair "cell-${pc%%:*}-${pc#*:}.identity" "cell ${pc%%:*}/${pc#*:}"
+done
+chmod 644 ./*.pem ./*.pub
 rm -f ca.srl
-echo "development PKI in $(pwd): CA, routers, coordinator, operator, ${#cells[@]} cell(s), bundle-signing pair"
+echo "development PKI in $(pwd): CA, routers, coordinator, operator, ${#cells[@]} cell(s) with identity pairs, bundle-signing pair"

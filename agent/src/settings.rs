@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
-use swab_common::bundle::parse_verifying_key;
+use swab_common::bundle::{parse_signing_key, parse_verifying_key};
 use swab_common::proto;
 use swab_host::settings::{
     self as layered, zenoh_config, BinarySettings, Layered, LogSettings, SettingsError, ZenohSettings,
@@ -44,8 +44,13 @@ pub struct CellSection {
     pub sites: Vec<String>,
     /// Durable queue, outbox and current bundle.
     pub state_dir: PathBuf,
-    /// Hex ed25519 public key of the bundle signer, pinned (required; `deploy/dev-ca.sh` makes one).
+    /// Hex ed25519 public key of the coordinator, pinned: it signs bundles and seals assignments and
+    /// acknowledgements (required; `deploy/dev-ca.sh` makes one).
     pub pinned_key: Option<PathBuf>,
+    /// Hex ed25519 secret key of this cell: it seals everything the cell sends; the coordinator enrols its
+    /// public half (required; `swab-agent keygen` or `deploy/dev-ca.sh` makes one). Readable by the
+    /// service's user only.
+    pub identity_key: Option<PathBuf>,
     pub queue_capacity: usize,
 }
 
@@ -58,6 +63,7 @@ impl Default for CellSection {
             sites: Vec::new(),
             state_dir: PathBuf::from("/var/lib/swabfleet/agent"),
             pinned_key: None,
+            identity_key: None,
             queue_capacity: 64,
         }
     }
@@ -218,6 +224,9 @@ impl Settings {
         if v.agent.pinned_key.is_none() {
             return Err(l.missing("agent.pinned_key"));
         }
+        if v.agent.identity_key.is_none() {
+            return Err(l.missing("agent.identity_key"));
+        }
         if v.agent.queue_capacity == 0 {
             return Err(l.bad("agent.queue_capacity", "must be at least 1"));
         }
@@ -253,15 +262,25 @@ impl Settings {
         Ok(())
     }
 
-    /// The fleet link's config; reads and parses the pinned public key.
-    pub fn agent_config(&self) -> Result<AgentConfig, SettingsError> {
-        let v = &self.layered.values;
-        let key = "agent.pinned_key";
-        let path = v.agent.pinned_key.as_ref().ok_or_else(|| self.layered.missing(key))?;
+    /// Reads the key file the setting `key` names and parses it with `parse`.
+    fn key_file<K, E: std::fmt::Display>(
+        &self,
+        key: &str,
+        path: Option<&PathBuf>,
+        parse: impl FnOnce(&str) -> Result<K, E>,
+    ) -> Result<K, SettingsError> {
+        let path = path.ok_or_else(|| self.layered.missing(key))?;
         let text = std::fs::read_to_string(path)
             .map_err(|e| self.layered.bad(key, format!("cannot read {}: {e}", path.display())))?;
-        let pinned = parse_verifying_key(&text)
-            .map_err(|e| self.layered.bad(key, format!("{}: {e}", path.display())))?;
+        parse(&text).map_err(|e| self.layered.bad(key, format!("{}: {e}", path.display())))
+    }
+
+    /// The fleet link's config; reads and parses the pinned public key and the cell's identity key.
+    pub fn agent_config(&self) -> Result<AgentConfig, SettingsError> {
+        let v = &self.layered.values;
+        let pinned = self.key_file("agent.pinned_key", v.agent.pinned_key.as_ref(), parse_verifying_key)?;
+        let identity =
+            self.key_file("agent.identity_key", v.agent.identity_key.as_ref(), parse_signing_key)?;
         let mut c = AgentConfig::new(
             &v.agent.plant,
             &v.agent.cell,
@@ -269,6 +288,7 @@ impl Settings {
             v.agent.sites.clone(),
             v.agent.state_dir.clone(),
             pinned,
+            identity,
         );
         let ms = Duration::from_millis;
         c.queue_capacity = v.agent.queue_capacity;
@@ -396,12 +416,14 @@ pub fn doctor_config(
 mod tests {
     use super::*;
     use ed25519_dalek::SigningKey;
-    use swab_common::bundle::verifying_key_file_text;
+    use swab_common::bundle::{signing_key_file_text, verifying_key_file_text};
 
     fn with_key() -> (tempfile::TempDir, PathBuf) {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("bundle.pub");
         std::fs::write(&p, verifying_key_file_text(&SigningKey::from_bytes(&[7; 32]).verifying_key()))
+            .unwrap();
+        std::fs::write(d.path().join("cell.key"), signing_key_file_text(&SigningKey::from_bytes(&[8; 32])))
             .unwrap();
         (d, p)
     }
@@ -412,6 +434,7 @@ mod tests {
             ("SWAB__AGENT__CELL".into(), "c1".into()),
             ("SWAB__AGENT__TOOL_TYPE".into(), "sponge-std".into()),
             ("SWAB__AGENT__PINNED_KEY".into(), key.display().to_string()),
+            ("SWAB__AGENT__IDENTITY_KEY".into(), key.with_file_name("cell.key").display().to_string()),
         ];
         v.extend(extra.iter().map(|(k, x)| (k.to_string(), x.to_string())));
         v
@@ -422,7 +445,15 @@ mod tests {
         let (_d, key) = with_key();
         let s = Settings::load_from(None, env(&key, &[])).unwrap();
         let c = s.agent_config().unwrap();
-        let reference = AgentConfig::new("p1", "c1", "sponge-std", vec![], PathBuf::new(), c.pinned_key);
+        let reference = AgentConfig::new(
+            "p1",
+            "c1",
+            "sponge-std",
+            vec![],
+            PathBuf::new(),
+            c.pinned_key,
+            c.identity.clone(),
+        );
         assert_eq!(
             (
                 c.status_period,
@@ -442,6 +473,7 @@ mod tests {
             )
         );
         assert_eq!(c.pinned_key, SigningKey::from_bytes(&[7; 32]).verifying_key());
+        assert_eq!(c.identity.to_bytes(), [8; 32]);
         assert_eq!(s.safety_config(), SafetyConfig::default());
     }
 

@@ -13,6 +13,7 @@ use swab_common::proto::{
 use tokio::sync::Notify;
 use zenoh::bytes::Encoding;
 
+use crate::auth::Auth;
 use crate::{learning, CoordError, CoordinatorConfig, Store};
 
 pub(crate) fn now_ms() -> u64 {
@@ -33,11 +34,14 @@ pub(crate) struct Core {
     pub(crate) uncertain: Mutex<Vec<TaskAssignment>>,
     pub(crate) cfg: CoordinatorConfig,
     pub(crate) kick: Notify,
+    /// Seals what the coordinator says; checks what the cells say.
+    pub(crate) auth: Auth,
 }
 
 impl Core {
-    pub(crate) fn new(store: Store, cfg: CoordinatorConfig) -> Self {
+    pub(crate) fn new(store: Store, cfg: CoordinatorConfig, auth: Auth) -> Self {
         Core {
+            auth,
             store: Mutex::new(store),
             statuses: Mutex::new(HashMap::new()),
             live: Mutex::new(HashSet::new()),
@@ -177,19 +181,26 @@ impl Core {
     /// Announces the current bundle of `tool_type`, if it has one; a failure is logged.
     pub(crate) async fn announce_current(&self, session: &zenoh::Session, tool_type: &str) {
         match self.announcement(tool_type) {
-            Ok(Some(a)) => announce(session, &a).await,
+            Ok(Some(a)) => announce(self, session, &a).await,
             Ok(None) => {}
             Err(e) => tracing::warn!("bundle announcement of {tool_type} not sent: {e}"),
+        }
+    }
+
+    /// Puts `bytes` on `key` sealed by the coordinator; a failed put is logged (its owner retries).
+    pub(crate) async fn put_sealed(&self, session: &zenoh::Session, key: &str, bytes: Vec<u8>) {
+        let (seal, _) = self.auth.seal(proto::SealContext::Put(key), &bytes);
+        if let Err(e) = session.put(key, bytes).encoding(Encoding::APPLICATION_JSON).attachment(seal).await {
+            tracing::warn!("put on {key} failed: {e}");
         }
     }
 }
 
 /// Puts a bundle announcement; a failure is logged (agents also ask at start).
-pub(crate) async fn announce(session: &zenoh::Session, a: &BundleAnnouncement) {
+pub(crate) async fn announce(core: &Core, session: &zenoh::Session, a: &BundleAnnouncement) {
     let key = proto::bundle_announce_key(&a.tool_type);
-    if let Err(e) = session.put(key, proto::encode(a)).encoding(Encoding::APPLICATION_JSON).await {
-        tracing::warn!("bundle announcement failed: {e}");
-    }
+    tracing::info!(tool_type = %a.tool_type, version = a.version, canary = ?a.canary, "bundle announced");
+    core.put_sealed(session, &key, proto::encode(a)).await;
 }
 
 /// The store's listing of a signed bundle (not current until promoted).

@@ -5,27 +5,63 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use swab_common::proto::{
-    self, AssignDecision, AssignReply, AssignRequest, Channel, TaskAssignment, PROTO_VERSION,
+    self, AssignDecision, AssignReply, AssignRequest, Channel, SealContext, TaskAssignment, PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 
 use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
-/// Offers one assignment to its cell; `None` when no reply came in time.
-async fn offer(session: &zenoh::Session, task: &TaskAssignment, timeout: Duration) -> Option<AssignReply> {
-    let req = AssignRequest { proto: PROTO_VERSION, task: task.clone() };
+/// Offers one assignment to its cell, sealed; `None` when no reply came in time. Only a reply sealed by the
+/// cell's enrolled key for this very query, about this attempt, counts: anything else is logged and ignored
+/// (so an impostor answering on the cell's key cannot take the task).
+async fn offer(
+    core: &Core,
+    session: &zenoh::Session,
+    task: &TaskAssignment,
+    timeout: Duration,
+) -> Option<AssignReply> {
+    let req = proto::encode(&AssignRequest { proto: PROTO_VERSION, task: task.clone() });
     let key = proto::cell_key(&task.plant, &task.cell, Channel::Assign);
+    let (seal, request_seq) = core.auth.seal(SealContext::Query(&key), &req);
     let replies = session
-        .get(key)
-        .payload(proto::encode(&req))
+        .get(&key)
+        .payload(req)
         .encoding(Encoding::APPLICATION_JSON)
+        .attachment(seal)
         .timeout(timeout)
         .await
         .ok()?;
     while let Ok(r) = replies.recv_async().await {
-        if let Ok(sample) = r.result() {
-            return proto::decode::<AssignReply>(&sample.payload().to_bytes()).ok();
+        let Ok(sample) = r.result() else { continue };
+        let payload = sample.payload().to_bytes();
+        let checked = proto::decode::<AssignReply>(&payload).map_err(CoordError::from).and_then(|reply| {
+            let context = SealContext::Reply { key: &key, request_seq };
+            core.auth.check_cell_seal(
+                &core.store,
+                &task.plant,
+                &task.cell,
+                context,
+                sample.attachment(),
+                &payload,
+            )?;
+            if reply.idempotency_key != task.idempotency_key {
+                return Err(CoordError::Impersonation(format!(
+                    "a reply about {} to the offer of {}",
+                    reply.idempotency_key, task.idempotency_key
+                )));
+            }
+            Ok(reply)
+        });
+        match checked {
+            Ok(reply) => return Some(reply),
+            Err(e) => tracing::warn!(
+                plant = %task.plant,
+                cell = %task.cell,
+                task = %task.idempotency_key,
+                "reply to the offer of {} ignored: {e}",
+                task.idempotency_key
+            ),
         }
     }
     None
@@ -36,7 +72,7 @@ async fn offer(session: &zenoh::Session, task: &TaskAssignment, timeout: Duratio
 pub(crate) async fn dispatch_pass(core: &Core, session: &zenoh::Session) -> Result<(), CoordError> {
     let uncertain = std::mem::take(&mut *lock(&core.uncertain));
     for task in uncertain {
-        apply_offer(core, &task, offer(session, &task, core.cfg.offer_timeout).await)?;
+        apply_offer(core, &task, offer(core, session, &task, core.cfg.offer_timeout).await)?;
     }
     let pending = lock(&core.store).pending_tasks()?;
     if pending.is_empty() {
@@ -53,7 +89,7 @@ pub(crate) async fn dispatch_pass(core: &Core, session: &zenoh::Session) -> Resu
             t.next_attempt = attempt;
             let assignment = t.assignment(&cell.1);
             lock(&core.store).record_offer(&assignment, now_ms())?;
-            let reply = offer(session, &assignment, core.cfg.offer_timeout).await;
+            let reply = offer(core, session, &assignment, core.cfg.offer_timeout).await;
             let accepted =
                 matches!(reply.as_ref().map(|r| &r.decision), Some(AssignDecision::Accepted { .. }) | None);
             apply_offer(core, &assignment, reply)?;

@@ -1,7 +1,7 @@
 //! The coordinator's errors: what went wrong, with the failing layer's error as the source.
 
 use swab_common::bundle::BundleError;
-use swab_common::proto::ProtoError;
+use swab_common::proto::{ProtoError, SealError};
 
 use crate::store::StoreError;
 
@@ -28,6 +28,24 @@ pub enum CoordError {
     Proto(#[from] ProtoError),
     #[error("{0}")]
     Bundle(#[from] BundleError),
+    /// A message whose seal does not verify, or comes from a key that may not send it.
+    #[error("seal refused: {0}")]
+    Seal(#[from] SealError),
+    /// A message from (or about) a cell that is not enrolled: nothing it says is believed.
+    #[error(
+        "{plant}/{cell} is not enrolled: its messages are refused (enrol its public key with \
+         `swab-coordinator cells enroll {plant} {cell} --key CELL.pub`)"
+    )]
+    NotEnrolled { plant: String, cell: String },
+    /// A sealed message that claims to be about someone or something its signer has no say over.
+    #[error("refused: {0}")]
+    Impersonation(String),
+    /// `run` without `coordinator.signing_key`.
+    #[error(
+        "the coordinator needs its signing key (coordinator.signing_key): it seals every assignment and \
+         acknowledgement, and the cells pin its public key"
+    )]
+    NoSigningKey,
     /// A well-formed request the coordinator refuses; the text says why and what to do.
     #[error("{0}")]
     Request(String),

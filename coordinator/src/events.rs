@@ -1,22 +1,68 @@
 //! What the cells publish, one handler per kind: liveliness, status, results (acknowledged after the
 //! commit), learning statistics, bundle queries. Each handler contains its own errors: a store error on
 //! one event is logged with the cell and task it concerns, and the coordinator goes on with the next.
+//!
+//! Nothing a cell sends is believed unless it is sealed by the key that cell is enrolled with, on that
+//! cell's own key, and says nothing about another cell ([`crate::auth`]); a liveliness token (which cannot
+//! be sealed) counts only for an enrolled cell, and an offer counts as accepted only on a sealed reply.
 
 use swab_common::proto::{
-    self, AgentStatus, BundleQuery, CellState, Channel, LearningStats, ResultAck, ResultReport, PROTO_VERSION,
+    self, AgentStatus, BundleQuery, CellState, Channel, LearningStats, ResultAck, ResultReport, SealContext,
+    WireMessage, PROTO_VERSION,
 };
-use zenoh::bytes::Encoding;
 use zenoh::sample::{Sample, SampleKind};
 
 use crate::api::reply;
+use crate::auth::same_cell;
 use crate::core::{announce, lock, now_ms, Core};
 use crate::{learning, CoordError};
+
+/// A message a cell put on its own key `swab/<plant>/<cell>/<channel>`: decoded (within its size limit),
+/// sealed by that cell's enrolled key, fresh. Returns the key's plant and cell with the message.
+fn from_cell<M: WireMessage>(core: &Core, sample: &Sample) -> Result<(String, String, M), CoordError> {
+    let key = sample.key_expr().as_str();
+    let (plant, cell, _) = proto::parse_cell_key(key)?;
+    let payload = sample.payload().to_bytes();
+    let message = proto::decode::<M>(&payload)?;
+    core.auth.check_cell_seal(
+        &core.store,
+        &plant,
+        &cell,
+        SealContext::Put(key),
+        sample.attachment(),
+        &payload,
+    )?;
+    Ok((plant, cell, message))
+}
+
+/// Whether `plant/cell` is enrolled; a store error counts as not (and is logged).
+fn enrolled(core: &Core, plant: &str, cell: &str) -> bool {
+    match lock(&core.store).enrolled_key(plant, cell) {
+        Ok(k) => k.is_some(),
+        Err(e) => {
+            tracing::warn!(plant, cell, "enrolment of {plant}/{cell} not readable: {e}");
+            false
+        }
+    }
+}
 
 /// A cell's liveliness token appeared or vanished.
 pub(crate) fn on_alive(core: &Core, sample: &Sample) {
     let Ok((plant, cell, _)) = proto::parse_cell_key(sample.key_expr().as_str()) else { return };
+    if !enrolled(core, &plant, &cell) {
+        if sample.kind() == SampleKind::Put {
+            tracing::warn!(
+                plant,
+                cell,
+                "{plant}/{cell} announced itself but is not enrolled: ignored, never listed (enrol its key \
+                 with `swab-coordinator cells enroll {plant} {cell} --key CELL.pub`)"
+            );
+        }
+        return;
+    }
     match sample.kind() {
         SampleKind::Put => {
+            tracing::info!(plant, cell, "{plant}/{cell} connected");
             lock(&core.live).insert((plant.clone(), cell.clone()));
             if let Err(e) = lock(&core.store).set_live(&plant, &cell, true) {
                 tracing::warn!("{plant}/{cell} is live, but the store did not record it: {e}");
@@ -53,7 +99,11 @@ pub(crate) fn on_grace_over(core: &Core) {
 
 /// A cell's periodic status.
 pub(crate) fn on_status(core: &Core, sample: &Sample) {
-    let status = match proto::decode::<AgentStatus>(&sample.payload().to_bytes()) {
+    let checked = from_cell::<AgentStatus>(core, sample).and_then(|(plant, cell, status)| {
+        same_cell("status", (&plant, &cell), (&status.plant, &status.cell))?;
+        Ok(status)
+    });
+    let status = match checked {
         Ok(s) => s,
         Err(e) => {
             tracing::warn!("status on {} refused: {e}", sample.key_expr());
@@ -72,7 +122,12 @@ pub(crate) fn on_status(core: &Core, sample: &Sample) {
 
 /// A swab's result: committed, then acknowledged; a new one may decide a running canary.
 pub(crate) async fn on_result(core: &Core, session: &zenoh::Session, sample: &Sample) {
-    let report: ResultReport = match proto::decode(&sample.payload().to_bytes()) {
+    let checked = from_cell::<ResultReport>(core, sample).and_then(|(plant, cell, report)| {
+        same_cell("result", (&plant, &cell), (&report.plant, &report.cell))?;
+        ran_it(core, &plant, &cell, &report.idempotency_key, "result")?;
+        Ok(report)
+    });
+    let report = match checked {
         Ok(r) => r,
         Err(e) => {
             tracing::warn!("result on {} refused: {e}", sample.key_expr());
@@ -97,9 +152,7 @@ pub(crate) async fn on_result(core: &Core, session: &zenoh::Session, sample: &Sa
     let ack =
         ResultAck { proto: PROTO_VERSION, idempotency_key: report.idempotency_key.clone(), newly_stored };
     let key = proto::cell_key(&report.plant, &report.cell, Channel::ResultAck);
-    if let Err(e) = session.put(key, proto::encode(&ack)).encoding(Encoding::APPLICATION_JSON).await {
-        tracing::debug!("ack put failed: {e}");
-    }
+    core.put_sealed(session, &key, proto::encode(&ack)).await;
     if !newly_stored {
         return;
     }
@@ -118,7 +171,7 @@ pub(crate) async fn on_result(core: &Core, session: &zenoh::Session, sample: &Sa
                 | learning::RolloutDecision::RolledBack { tool_type, .. } => tool_type.clone(),
             };
             if let Ok(Some(a)) = core.announcement(&tool) {
-                announce(session, &a).await;
+                announce(core, session, &a).await;
             }
         }
         Ok(None) => {}
@@ -128,9 +181,15 @@ pub(crate) async fn on_result(core: &Core, session: &zenoh::Session, sample: &Sa
 
 /// One swab's learning statistics.
 pub(crate) async fn on_learning(core: &Core, session: &zenoh::Session, sample: &Sample) {
-    match proto::decode::<LearningStats>(&sample.payload().to_bytes()) {
+    let checked = from_cell::<LearningStats>(core, sample).and_then(|(plant, cell, stats)| {
+        same_cell("learning statistics", (&plant, &cell), (&stats.plant, &stats.cell))?;
+        let key = proto::idempotency_key(&stats.task.task_id, stats.task.attempt);
+        ran_it(core, &plant, &cell, &key, "learning statistics")?;
+        Ok(stats)
+    });
+    match checked {
         Ok(stats) => match core.on_learning(stats) {
-            Ok(Some(a)) => announce(session, &a).await,
+            Ok(Some(a)) => announce(core, session, &a).await,
             Ok(None) => {}
             Err(e) => tracing::warn!("learning statistics on {} refused: {e}", sample.key_expr()),
         },
@@ -138,12 +197,40 @@ pub(crate) async fn on_learning(core: &Core, session: &zenoh::Session, sample: &
     }
 }
 
-/// `swab/_bundles/<tool>/current`: a canary cell gets the canary; everyone else the current bundle.
+/// Refuses a message about attempt `key` from a cell the attempt was not offered to.
+fn ran_it(core: &Core, plant: &str, cell: &str, key: &str, what: &str) -> Result<(), CoordError> {
+    match lock(&core.store).attempt_cell(key)? {
+        Some((p, c)) if (p.as_str(), c.as_str()) == (plant, cell) => Ok(()),
+        Some((p, c)) => Err(CoordError::Impersonation(format!(
+            "{what} for attempt {key} from {plant}/{cell}, but that attempt was offered to {p}/{c}"
+        ))),
+        None => {
+            Err(CoordError::Impersonation(format!("{what} for attempt {key}, which was never dispatched")))
+        }
+    }
+}
+
+/// `swab/_bundles/<tool>/current`: a canary cell gets the canary; everyone else the current bundle. Only an
+/// asker whose query is sealed by its enrolled key is served a canary.
 pub(crate) async fn on_bundle_query(core: &Core, q: &zenoh::query::Query) {
-    let tool = q.key_expr().as_str().split('/').nth(2).unwrap_or_default().to_string();
-    let asker = q.payload().and_then(|p| proto::decode::<BundleQuery>(&p.to_bytes()).ok());
+    let key = q.key_expr().as_str().to_string();
+    let tool = key.split('/').nth(2).unwrap_or_default().to_string();
+    let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let asker = proto::decode::<BundleQuery>(&payload).ok().filter(|a| {
+        core.auth
+            .check_cell_seal(
+                &core.store,
+                &a.plant,
+                &a.cell,
+                SealContext::Query(&key),
+                q.attachment(),
+                &payload,
+            )
+            .map_err(|e| tracing::warn!("bundle query on {key} from {}/{}: {e}", a.plant, a.cell))
+            .is_ok()
+    });
     match bundle_for(core, &tool, asker.as_ref()) {
-        Ok(Some(e)) => reply(q, e).await,
+        Ok(Some(e)) => reply(core, q, e).await,
         Ok(None) => {}
         Err(e) => tracing::warn!("bundle lookup of {tool} failed: {e}"),
     }

@@ -8,6 +8,7 @@
 //! into this library.
 
 mod api;
+mod auth;
 pub mod client;
 mod core;
 mod dispatch;
@@ -39,7 +40,8 @@ pub struct CoordinatorConfig {
     pub offer_timeout: Duration,
     /// After start, how long to wait for liveliness tokens before treating absent cells as gone.
     pub liveness_grace: Duration,
-    /// Signs re-issued bundles (rollback); without it, rollback is refused.
+    /// The coordinator's key: seals everything it tells the cells (they pin its public key) and signs
+    /// refits and re-issued bundles. [`run`] refuses to start without it.
     pub signing_key: Option<SigningKey>,
     /// When set, published envelopes must carry a valid signature by this key.
     pub publish_key: Option<VerifyingKey>,
@@ -121,8 +123,9 @@ pub async fn run(
     config: CoordinatorConfig,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<(), CoordError> {
+    let sealer = proto::Sealer::new(config.signing_key.clone().ok_or(CoordError::NoSigningKey)?);
     store.reset_liveness()?;
-    let core = Arc::new(core::Core::new(store, config.clone()));
+    let core = Arc::new(core::Core::new(store, config.clone(), auth::Auth::new(sealer)));
     let alive = session
         .liveliness()
         .declare_subscriber(proto::all_cells_key(Channel::Alive))

@@ -91,6 +91,25 @@ pub fn signing_key() -> SigningKey {
     SigningKey::from_bytes(&[42; 32])
 }
 
+/// A cell's identity key in the tests: derived from its name, so tests and stores agree without plumbing.
+pub fn cell_identity(plant: &str, cell: &str) -> SigningKey {
+    let mut seed = [0u8; 32];
+    for (i, chunk) in seed.chunks_mut(8).enumerate() {
+        chunk.copy_from_slice(
+            &swab_common::proto::stable_hash(&format!("test-cell-{i}:{plant}/{cell}")).to_le_bytes(),
+        );
+    }
+    SigningKey::from_bytes(&seed)
+}
+
+/// Enrols `plant/cell` (with [`cell_identity`]) in the coordinator's store at `db`, created if absent.
+pub fn enroll(db: &Path, plant: &str, cell: &str) {
+    Store::open(db)
+        .expect("store")
+        .enroll_cell(plant, cell, &cell_identity(plant, cell).verifying_key(), "test", fleet::now_ms())
+        .expect("enrol");
+}
+
 pub fn now_s() -> i64 {
     (fleet::now_ms() / 1000) as i64
 }
@@ -146,9 +165,11 @@ impl Coordinator {
 }
 
 /// An agent config with the tests' quick timings (status and outbox retry every 300 ms, bundle poll and
-/// query timeouts 1 s), pinned to [`signing_key`].
+/// query timeouts 1 s), pinned to [`signing_key`], with the identity [`cell_identity`].
 pub fn agent_config(plant: &str, cell: &str, sites: Vec<String>, state_dir: PathBuf) -> AgentConfig {
-    let mut cfg = AgentConfig::new(plant, cell, TOOL, sites, state_dir, signing_key().verifying_key());
+    let identity = cell_identity(plant, cell);
+    let mut cfg =
+        AgentConfig::new(plant, cell, TOOL, sites, state_dir, signing_key().verifying_key(), identity);
     cfg.status_period = Duration::from_millis(300);
     cfg.outbox_retry = Duration::from_millis(300);
     cfg.bundle_poll = Duration::from_secs(1);

@@ -25,6 +25,14 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Makes this cell's identity key pair: OUT (the secret key, mode 0600; `[agent] identity_key`) and
+    /// OUT with extension `.pub` (the public key, which the coordinator enrols:
+    /// `swab-coordinator cells enroll PLANT CELL --key OUT.pub`). Refuses to overwrite an existing key.
+    Keygen {
+        /// The secret key file to write, e.g. /etc/swabfleet/keys/cell-identity.key.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The agent's settings.
     Config {
         #[command(subcommand)]
@@ -198,13 +206,41 @@ fn init_tool_logging() {
     }
 }
 
+fn keygen(out: &std::path::Path) -> anyhow::Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    use swab_common::bundle::{key_id, signing_key_file_text, verifying_key_file_text};
+    let key = ed25519_dalek::SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+    let public = out.with_extension("pub");
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(out)
+        .with_context(|| format!("creating {} (an existing key is never overwritten)", out.display()))?;
+    f.write_all(signing_key_file_text(&key).as_bytes())?;
+    f.sync_all()?;
+    std::fs::write(&public, verifying_key_file_text(&key.verifying_key()))
+        .with_context(|| format!("writing {}", public.display()))?;
+    println!(
+        "identity key {} written to {} (secret, 0600) and {} (public): enrol it with `swab-coordinator cells \
+         enroll PLANT CELL --key {}`",
+        key_id(&key.verifying_key()),
+        out.display(),
+        public.display(),
+        public.display()
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    if !matches!(cli.command, Command::Run { .. } | Command::Config { .. }) {
+    if !matches!(cli.command, Command::Run { .. } | Command::Config { .. } | Command::Keygen { .. }) {
         init_tool_logging();
     }
     match cli.command {
         Command::Run { config } => run(config)?,
+        Command::Keygen { out } => keygen(&out)?,
         Command::Config { command: ConfigCommand::Check { config } } => {
             let settings = swab_agent::settings::Settings::load(config.as_deref())?;
             print!("{}", settings.check()?);

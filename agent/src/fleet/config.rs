@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use ed25519_dalek::VerifyingKey;
+use ed25519_dalek::{SigningKey, VerifyingKey};
 use swab_common::proto;
 
 use super::error::ConfigError;
@@ -20,8 +20,12 @@ pub struct AgentConfig {
     pub sites: Vec<String>,
     pub state_dir: PathBuf,
     pub queue_capacity: usize,
-    /// The bundle signer's public key, pinned.
+    /// The coordinator's public key, pinned: it signs the bundles and seals every assignment,
+    /// acknowledgement and reply; nothing else is believed.
     pub pinned_key: VerifyingKey,
+    /// This cell's own key: it seals everything the cell sends (status, results, learning statistics,
+    /// replies). Its public half is what the coordinator enrols the cell with.
+    pub identity: SigningKey,
     pub status_period: Duration,
     pub outbox_retry: Duration,
     pub bundle_poll: Duration,
@@ -42,6 +46,7 @@ impl AgentConfig {
         sites: Vec<String>,
         state_dir: PathBuf,
         pinned_key: VerifyingKey,
+        identity: SigningKey,
     ) -> Self {
         AgentConfig {
             plant: plant.into(),
@@ -52,6 +57,7 @@ impl AgentConfig {
             state_dir,
             queue_capacity: 64,
             pinned_key,
+            identity,
             status_period: Duration::from_secs(1),
             outbox_retry: Duration::from_millis(500),
             bundle_poll: Duration::from_secs(5),

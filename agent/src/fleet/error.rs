@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use swab_common::proto::ProtoError;
+use swab_common::proto::{ProtoError, SealError};
 
 /// Errors that stop the fleet link.
 #[derive(Debug, thiserror::Error)]
@@ -70,6 +70,9 @@ pub(crate) enum HandlerError {
     State(#[from] FleetError),
     #[error("cannot send the reply: {0}")]
     Reply(#[source] zenoh::Error),
+    /// Not sealed by the pinned coordinator key, or a replay: ignored, never answered.
+    #[error("not believed: {0}")]
+    Seal(#[from] SealError),
 }
 
 impl HandlerError {

@@ -7,14 +7,17 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use swab_common::bundle::BundlePayload;
-use swab_common::proto::{self, BundleQuery, Channel, TelemetrySample, PROTO_VERSION};
+use swab_common::proto::{
+    self, BundleQuery, Channel, ReplayGuard, Seal, SealContext, TelemetrySample, PROTO_VERSION,
+};
 use tokio::sync::{mpsc, watch};
-use zenoh::bytes::Encoding;
+use zenoh::bytes::{Encoding, ZBytes};
 
 use super::durable::DurableState;
 use super::handlers::{bundle, reconcile, Ack, Announce, Assign, Request};
 use super::shared::{lock, Shared};
 use super::{now_ms, recordings, worker, AgentConfig, FleetError, Live, Shutdown, SwabExecutor};
+use swab_common::proto::SealError;
 
 /// Telemetry samples buffered between the worker and the publisher (a simulated swab, whose virtual-time
 /// run hands over all its samples at once: 95 s at 50 Hz).
@@ -38,6 +41,37 @@ pub(super) struct Link<P> {
     bundle_query: Vec<u8>,
     pub publish_status: bool,
     pub flush_outbox: bool,
+    /// Refuses replayed coordinator messages.
+    guard: ReplayGuard,
+}
+
+/// A message as it arrived: its key, payload and seal attachment, checked by [`Link::check_coordinator_seal`].
+pub(super) struct Inbound {
+    pub key: String,
+    pub payload: Vec<u8>,
+    pub attachment: Option<Vec<u8>>,
+}
+
+impl Inbound {
+    pub fn of_sample(sample: &zenoh::sample::Sample) -> Self {
+        Inbound {
+            key: sample.key_expr().as_str().to_string(),
+            payload: sample.payload().to_bytes().into_owned(),
+            attachment: sample.attachment().map(attachment_bytes),
+        }
+    }
+
+    pub fn of_query(query: &zenoh::query::Query) -> Self {
+        Inbound {
+            key: query.key_expr().as_str().to_string(),
+            payload: query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default(),
+            attachment: query.attachment().map(attachment_bytes),
+        }
+    }
+}
+
+fn attachment_bytes(a: &ZBytes) -> Vec<u8> {
+    a.to_bytes().into_owned()
 }
 
 impl<P: BundlePayload> Link<P> {
@@ -53,26 +87,68 @@ impl<P: BundlePayload> Link<P> {
         };
         let bundle_query =
             proto::encode(&BundleQuery { proto: PROTO_VERSION, plant: plant.into(), cell: cell.into() });
-        Link { session, shared, keys, bundle_query, publish_status: true, flush_outbox: true }
+        Link {
+            session,
+            shared,
+            keys,
+            bundle_query,
+            publish_status: true,
+            flush_outbox: true,
+            guard: ReplayGuard::default(),
+        }
     }
 
-    /// Publishes on `key`; a lost put is retried by its owner (status: next tick; results: outbox retry).
+    /// Seals `payload` for `context` with the cell's key: the attachment and its sequence number.
+    pub fn seal(&self, context: SealContext<'_>, payload: &[u8]) -> (Vec<u8>, u64) {
+        self.shared.sealer.seal(context, payload, now_ms())
+    }
+
+    /// Checks that `m` was sealed by the pinned coordinator key for `context`, and is no replay.
+    pub fn check_coordinator_seal(
+        &mut self,
+        context: SealContext<'_>,
+        m: &Inbound,
+    ) -> Result<Seal, SealError> {
+        let seal = proto::unseal(m.attachment.as_deref(), context, &m.payload)?;
+        seal.expect_signer(&self.shared.cfg.pinned_key)?;
+        self.guard.check(&seal, context, now_ms())?;
+        Ok(seal)
+    }
+
+    /// Publishes on `key`, sealed; a lost put is retried by its owner (status: next tick; results: outbox
+    /// retry).
     pub async fn put(&self, key: &str, bytes: Vec<u8>) {
-        if let Err(e) = self.session.put(key, bytes).encoding(Encoding::APPLICATION_JSON).await {
+        let (seal, _) = self.seal(SealContext::Put(key), &bytes);
+        if let Err(e) =
+            self.session.put(key, bytes).encoding(Encoding::APPLICATION_JSON).attachment(seal).await
+        {
             tracing::debug!("put on {key} failed: {e}");
         }
     }
 
-    /// Queries `key` and returns the first successful reply's payload.
+    /// Queries `key` (sealed) and returns the first reply sealed by the coordinator for this query; other
+    /// replies are logged and ignored.
     pub async fn get_first(&self, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Option<Vec<u8>> {
-        let mut builder = self.session.get(key).timeout(timeout);
-        if let Some(p) = payload {
-            builder = builder.payload(p).encoding(Encoding::APPLICATION_JSON);
+        let payload = payload.unwrap_or_default();
+        let (seal, request_seq) = self.seal(SealContext::Query(key), &payload);
+        let mut builder = self.session.get(key).timeout(timeout).attachment(seal);
+        if !payload.is_empty() {
+            builder = builder.payload(payload).encoding(Encoding::APPLICATION_JSON);
         }
         let replies = builder.await.ok()?;
         while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                return Some(sample.payload().to_bytes().into_owned());
+            let Ok(sample) = reply.result() else { continue };
+            let bytes = sample.payload().to_bytes().into_owned();
+            let attachment = sample.attachment().map(attachment_bytes);
+            let checked =
+                proto::unseal(attachment.as_deref(), SealContext::Reply { key, request_seq }, &bytes)
+                    .and_then(|s| s.expect_signer(&self.shared.cfg.pinned_key));
+            match checked {
+                Ok(()) => return Some(bytes),
+                Err(e) => {
+                    let cfg = &self.shared.cfg;
+                    tracing::warn!(plant = %cfg.plant, cell = %cfg.cell, "reply on {key} ignored: {e}");
+                }
             }
         }
         None

@@ -5,7 +5,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use swab_common::bundle::{BundlePayload, VerifiedBundle};
-use swab_common::proto::{AgentStatus, BundleRef, BundleRefusalReport, CellState, TaskRef, PROTO_VERSION};
+use swab_common::proto::{
+    AgentStatus, BundleRef, BundleRefusalReport, CellState, Sealer, TaskRef, PROTO_VERSION,
+};
 
 use super::durable::DurableState;
 use super::{now_ms, AgentConfig};
@@ -39,6 +41,8 @@ pub(super) struct Shared<P> {
     pub graceful: AtomicBool,
     /// Set once the start is reconciled with the coordinator (or it did not answer): the worker may run.
     pub started: AtomicBool,
+    /// Seals what this cell sends with its own key.
+    pub sealer: Sealer,
     seq: AtomicU64,
 }
 
@@ -50,6 +54,7 @@ pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 impl<P: BundlePayload> Shared<P> {
     pub fn new(cfg: AgentConfig, state: DurableState, bundles: Bundles<P>) -> Self {
         Shared {
+            sealer: Sealer::new(cfg.identity.clone()),
             cfg,
             state: Mutex::new(state),
             wake: Condvar::new(),

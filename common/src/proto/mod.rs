@@ -25,7 +25,8 @@
 //! messages that fail their own validation, naming the reason, so a bad message is refused alone.
 //!
 //! Layout: [`keys`] (key expressions), [`cell`] (agent and coordinator about one cell), [`bundle`]
-//! (model bundles), [`api`] (the coordinator's API), [`recording`] (recordings), [`report`] (round reports).
+//! (model bundles), [`api`] (the coordinator's API), [`recording`] (recordings), [`report`] (round reports),
+//! [`seal`] (who sent a message: the ed25519 seal in a state-changing message's attachment).
 //! Every item is re-exported here: callers write `proto::X`.
 
 use serde::de::DeserializeOwned;
@@ -97,6 +98,7 @@ mod cell;
 mod keys;
 mod recording;
 mod report;
+mod seal;
 
 pub use api::*;
 pub use bundle::*;
@@ -104,6 +106,7 @@ pub use cell::*;
 pub use keys::*;
 pub use recording::*;
 pub use report::*;
+pub use seal::*;
 
 /// Encodes a message as JSON bytes.
 pub fn encode<M: WireMessage>(message: &M) -> Vec<u8> {

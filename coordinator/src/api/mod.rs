@@ -82,8 +82,21 @@ impl Request {
 /// Serves one query under `swab/_coord/`.
 pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::query::Query) {
     let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    let body = match Request::parse(q.key_expr().as_str(), &payload) {
+    let key = q.key_expr().as_str();
+    let body = match Request::parse(key, &payload) {
         Ok(None) => return,
+        // A cell's reconciliation is believed only when sealed by that cell's enrolled key.
+        Ok(Some(Request::Reconcile(r))) => {
+            let context = proto::SealContext::Query(key);
+            match core.auth.check_cell_seal(&core.store, &r.plant, &r.cell, context, q.attachment(), &payload)
+            {
+                Ok(_) => Request::Reconcile(r).apply(core, session).await,
+                Err(e) => {
+                    tracing::warn!(plant = %r.plant, cell = %r.cell, "reconcile of {}/{} refused: {e}", r.plant, r.cell);
+                    None
+                }
+            }
+        }
         Ok(Some(r)) => r.apply(core, session).await,
         // A reconcile that does not parse gets no reply, like one that cannot be answered.
         Err(e) if q.key_expr().as_str() == proto::coord_key(CoordEndpoint::Reconcile) => {
@@ -93,7 +106,7 @@ pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::quer
         Err(e) => Some(api::<()>(Err(e))),
     };
     if let Some(bytes) = body {
-        reply(q, bytes).await;
+        reply(core, q, bytes).await;
     }
 }
 
@@ -106,9 +119,19 @@ fn api<T: serde::Serialize>(r: Result<T, CoordError>) -> Vec<u8> {
     serde_json::to_vec(&reply).unwrap_or_default()
 }
 
-/// Replies to a query; a failed reply is the asker's timeout, logged at debug.
-pub(crate) async fn reply(q: &zenoh::query::Query, bytes: Vec<u8>) {
-    if let Err(e) = q.reply(q.key_expr().clone(), bytes).encoding(Encoding::APPLICATION_JSON).await {
+/// Replies to a query, sealed for it (bound to the query's own seal, when it has one); a failed reply is
+/// the asker's timeout, logged at debug.
+pub(crate) async fn reply(core: &Core, q: &zenoh::query::Query, bytes: Vec<u8>) {
+    let key = q.key_expr().as_str();
+    let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let request_seq = q
+        .attachment()
+        .and_then(|a| proto::unseal(Some(&a.to_bytes()), proto::SealContext::Query(key), &payload).ok())
+        .map_or(0, |s| s.seq);
+    let (seal, _) = core.auth.seal(proto::SealContext::Reply { key, request_seq }, &bytes);
+    if let Err(e) =
+        q.reply(q.key_expr().clone(), bytes).encoding(Encoding::APPLICATION_JSON).attachment(seal).await
+    {
         tracing::debug!("reply failed: {e}");
     }
 }

@@ -10,6 +10,7 @@ use swab_host::settings::BinarySettings;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use swab_common::bundle::{key_id, parse_verifying_key};
 use swab_coordinator::settings::Settings;
 use swab_coordinator::{report, run, Store};
 use swab_host::{init_logging, settings::Override};
@@ -79,6 +80,38 @@ enum Command {
         #[command(subcommand)]
         command: ConfigCommand,
     },
+    /// Cell enrolment, in the store (`coordinator.db`): the public key each cell seals its messages with.
+    /// A cell that is not enrolled is never listed and nothing it sends is believed.
+    Cells {
+        #[command(subcommand)]
+        command: CellsCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum CellsCommand {
+    /// Enrols PLANT/CELL with the public key in `--key` (replacing an earlier key: a re-keyed cell).
+    Enroll {
+        /// Plant id (1-64 of A-Z a-z 0-9 _ - .).
+        plant: String,
+        /// Cell id within the plant.
+        cell: String,
+        /// The cell's public-key file (hex ed25519, as `swab-agent keygen` writes it).
+        #[arg(long)]
+        key: PathBuf,
+        /// Who enrols it and why, kept with the enrolment.
+        #[arg(long, default_value = "")]
+        note: String,
+    },
+    /// Lists the enrolled cells with their key ids.
+    List,
+    /// Revokes PLANT/CELL: from now on nothing it sends is believed, and it is no longer offered work.
+    Revoke {
+        /// Plant id.
+        plant: String,
+        /// Cell id within the plant.
+        cell: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -96,12 +129,57 @@ fn main() -> anyhow::Result<()> {
             print!("{}", settings.check()?);
             Ok(())
         }
+        Command::Cells { command } => cells(&settings, command),
         Command::Run => {
             init_logging(&settings.values().log)?;
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
             rt.block_on(serve(settings))
         }
     }
+}
+
+fn cells(settings: &Settings, command: CellsCommand) -> anyhow::Result<()> {
+    let db = settings.store_path();
+    let store = Store::open(db).with_context(|| format!("opening the store {}", db.display()))?;
+    let now_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_millis() as u64;
+    match command {
+        CellsCommand::Enroll { plant, cell, key, note } => {
+            let text = std::fs::read_to_string(&key).with_context(|| format!("reading {}", key.display()))?;
+            let public =
+                parse_verifying_key(&text).with_context(|| format!("the key file {}", key.display()))?;
+            let before = store.enroll_cell(&plant, &cell, &public, &note, now_ms)?;
+            match before {
+                Some(old) if old != public => {
+                    println!("{plant}/{cell} re-keyed: key {} replaces {}", key_id(&public), key_id(&old))
+                }
+                Some(_) => println!("{plant}/{cell} was already enrolled with key {}", key_id(&public)),
+                None => println!("{plant}/{cell} enrolled with key {}", key_id(&public)),
+            }
+        }
+        CellsCommand::List => {
+            let all = store.enrolments()?;
+            if all.is_empty() {
+                println!("no cell is enrolled (swab-coordinator cells enroll PLANT CELL --key CELL.pub)");
+            }
+            for e in all {
+                println!(
+                    "{}/{}\tkey {}\tenrolled at {} ms\t{}",
+                    e.plant,
+                    e.cell,
+                    e.key_id(),
+                    e.enrolled_ms,
+                    e.note
+                );
+            }
+        }
+        CellsCommand::Revoke { plant, cell } => {
+            if !store.revoke_cell(&plant, &cell)? {
+                anyhow::bail!("{plant}/{cell} is not enrolled: nothing revoked");
+            }
+            println!("{plant}/{cell} revoked: nothing it sends is believed from now on");
+        }
+    }
+    Ok(())
 }
 
 async fn serve(settings: Settings) -> anyhow::Result<()> {

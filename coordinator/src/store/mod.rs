@@ -1,10 +1,11 @@
 //! The coordinator's SQLite store (WAL): plants, cells, sites, rounds, tasks, attempts, results, bundles,
-//! learning pools and rollouts. One file per table family: [`cells`] (plants, cells, sites), [`tasks`]
-//! (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`] (learning pools and canaries);
-//! [`states`] holds the typed state columns.
+//! learning pools and rollouts. One file per table family: [`cells`] (plants, cells, sites), [`enrolment`]
+//! (the cells' public keys), [`tasks`] (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`]
+//! (learning pools and canaries); [`states`] holds the typed state columns.
 
 mod bundles;
 mod cells;
+mod enrolment;
 mod results;
 mod rollouts;
 mod states;
@@ -19,6 +20,7 @@ use swab_common::proto::BundleListing;
 
 pub use bundles::BundleRow;
 pub use cells::CellRow;
+pub use enrolment::Enrolment;
 pub use rollouts::RolloutRow;
 pub use states::{AttemptState, Pool, RolloutState, TaskState};
 pub use tasks::PendingTask;
@@ -55,6 +57,9 @@ CREATE TABLE IF NOT EXISTS plants (id TEXT PRIMARY KEY);
 CREATE TABLE IF NOT EXISTS cells (
   plant TEXT NOT NULL REFERENCES plants(id), id TEXT NOT NULL, live INTEGER NOT NULL DEFAULT 0,
   status TEXT, PRIMARY KEY (plant, id));
+CREATE TABLE IF NOT EXISTS enrolled_cells (
+  plant TEXT NOT NULL, cell TEXT NOT NULL, public_key TEXT NOT NULL, enrolled_ms INTEGER NOT NULL,
+  note TEXT NOT NULL DEFAULT '', PRIMARY KEY (plant, cell));
 CREATE TABLE IF NOT EXISTS sites (
   plant TEXT NOT NULL REFERENCES plants(id), id TEXT NOT NULL,
   zone INTEGER NOT NULL CHECK (zone BETWEEN 1 AND 4), location TEXT NOT NULL, area_cm2 REAL NOT NULL,

@@ -31,7 +31,9 @@ use swab_agent::fleet::{self, AgentConfig, Live, Shutdown, SwabExecutor, TaskOut
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
-use swab_common::bundle::{verifying_key_file_text, BundleSpec, SignedBundle, VerifiedBundle};
+use swab_common::bundle::{
+    signing_key_file_text, verifying_key_file_text, BundleSpec, SignedBundle, VerifiedBundle,
+};
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
@@ -208,6 +210,7 @@ async fn main() -> anyhow::Result<()> {
     let root = dir.path();
     let key = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
     std::fs::write(root.join("publish.pub"), verifying_key_file_text(&key.verifying_key()))?;
+    std::fs::write(root.join("signing.key"), signing_key_file_text(&key))?;
 
     let sim = SimConfig::default();
     let t = Instant::now();
@@ -259,6 +262,21 @@ async fn main() -> anyhow::Result<()> {
     };
     eprintln!("one swab alone: {solo_cpu_s:.3} s of CPU");
 
+    // Every cell's identity, enrolled in the store before the coordinator opens it.
+    let plants: Vec<String> = (0..o.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
+    let cell_of = |i: usize| (i % o.plants, format!("cell-{:03}", 1 + i / o.plants));
+    let identities: Vec<SigningKey> = {
+        let store = swab_coordinator::Store::open(&root.join("coordinator.db"))?;
+        (0..o.agents)
+            .map(|i| {
+                let (p, cell) = cell_of(i);
+                let identity = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+                store.enroll_cell(&plants[p], &cell, &identity.verifying_key(), "fleet_scale", 0)?;
+                Ok(identity)
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let coordinator = start_coordinator(root, &endpoint)?;
@@ -268,7 +286,6 @@ async fn main() -> anyhow::Result<()> {
     wait_for("the coordinator", Duration::from_secs(30), || async { client.status().await.ok() }).await?;
 
     // The plants' sites: `swabs` of them spread over the plants, every agent reaching all of its plant's.
-    let plants: Vec<String> = (0..o.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
     let sites: Vec<Vec<Site>> = (0..o.plants)
         .map(|p| {
             (0..o.swabs)
@@ -288,9 +305,8 @@ async fn main() -> anyhow::Result<()> {
     let cpus = Arc::new(Cpus { free: std::sync::Mutex::new(swab_cpus), freed: std::sync::Condvar::new() });
     let t = Instant::now();
     let mut agents = Vec::new();
-    for i in 0..o.agents {
-        let p = i % o.plants;
-        let cell = format!("cell-{:03}", 1 + i / o.plants);
+    for (i, identity) in identities.into_iter().enumerate() {
+        let (p, cell) = cell_of(i);
         let session = net::open_peer(&[], std::slice::from_ref(&endpoint)).await?;
         let mut cfg = AgentConfig::new(
             &plants[p],
@@ -299,6 +315,7 @@ async fn main() -> anyhow::Result<()> {
             sites[p].iter().map(|s| s.id.clone()).collect(),
             root.join("agents").join(format!("{}-{cell}", plants[p])),
             key.verifying_key(),
+            identity,
         );
         cfg.queue_capacity = o.swabs;
         let rig =
@@ -450,6 +467,8 @@ fn start_coordinator(root: &Path, endpoint: &str) -> anyhow::Result<CoordinatorP
         .args(["--listen", endpoint])
         .arg("--publish-key")
         .arg(root.join("publish.pub"))
+        .arg("--signing-key")
+        .arg(root.join("signing.key"))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(&log)?)

@@ -166,7 +166,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         ),
     );
 
-    // 2. The demo's signing key, pinned by every agent.
+    // 2. The demo coordinator's signing key, pinned by every agent.
     let key = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
     std::fs::write(dir.join("bundle-signing.key"), signing_key_file_text(&key))?;
     std::fs::write(dir.join("bundle-signing.pub"), verifying_key_file_text(&key.verifying_key()))?;
@@ -185,6 +185,17 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let coord_session = net::open_peer(std::slice::from_ref(&endpoint), &[]).await?;
     let store = Store::open(&dir.join("coordinator.db"))?;
+    // Each cell's identity key, enrolled before the coordinator starts (as `swab-coordinator cells enroll`).
+    let plants: Vec<String> =
+        (0..opts.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
+    let cell_of = |i: usize| (i % opts.plants, format!("cell-{}", 1 + i / opts.plants));
+    let mut identities = Vec::with_capacity(opts.agents);
+    for i in 0..opts.agents {
+        let (p, cell) = cell_of(i);
+        let identity = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+        store.enroll_cell(&plants[p], &cell, &identity.verifying_key(), "swabctl demo", fleet::now_ms())?;
+        identities.push(identity);
+    }
     // Demo-sized learning: refit once most of the first round's contact is pooled (measured: a 150k threshold
     // was only reached in the third round).
     let mut cfg = CoordinatorConfig::default();
@@ -200,8 +211,6 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     );
 
     // 4. The cells.
-    let plants: Vec<String> =
-        (0..opts.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
     let mut sites: Vec<(String, Vec<Site>)> = Vec::new();
     for (pi, plant) in plants.iter().enumerate() {
         let s = (0..opts.sites_per_plant)
@@ -215,10 +224,9 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         sites.push((plant.clone(), s));
     }
     let mut agents = Vec::new();
-    for i in 0..opts.agents {
-        let p = i % opts.plants;
+    for (i, identity) in identities.into_iter().enumerate() {
+        let (p, cell) = cell_of(i);
         let plant = &plants[p];
-        let cell = format!("cell-{}", 1 + i / opts.plants);
         let session = net::open_peer(&[], std::slice::from_ref(&endpoint)).await?;
         let site_ids = sites[p].1.iter().map(|s| s.id.clone()).collect();
         let mut acfg = AgentConfig::new(
@@ -228,6 +236,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             site_ids,
             dir.join("agents").join(format!("{plant}-{cell}")),
             key.verifying_key(),
+            identity,
         );
         acfg.bundle_poll = Duration::from_secs(1);
         acfg.status_period = Duration::from_millis(500);

@@ -7,7 +7,9 @@ use std::time::Duration;
 use swab_common::proto::{CellState, Outcome, StoredResult};
 use swab_tests::*;
 
+/// An agent's spec, the cell enrolled in the store `c.db` under `dir`.
 fn spec(dir: &std::path::Path, plant: &str, cell: &str, sites: &[String], swab_ms: u64) -> AgentSpec {
+    enroll(&dir.join("c.db"), plant, cell);
     AgentSpec {
         plant: plant.into(),
         cell: cell.into(),

@@ -20,7 +20,7 @@ use swab_common::proto::{
 use swab_coordinator::learning::LearningConfig;
 use swab_coordinator::{net, CoordinatorConfig};
 use swab_tests::{
-    agent_config, free_port, now_s, signing_key, site, within, Client, Coordinator, STEP, TOOL,
+    agent_config, enroll, free_port, now_s, signing_key, site, within, Client, Coordinator, STEP, TOOL,
 };
 use tokio::sync::watch;
 
@@ -94,6 +94,7 @@ async fn a_refit_from_the_cells_statistics_goes_to_one_canary_and_is_decided_fro
         let session = within(STEP, "agent session", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]))
             .await
             .unwrap();
+        enroll(&dir.path().join("c.db"), PLANT, cell);
         let acfg = agent_config(PLANT, cell, sites.clone(), dir.path().join(cell));
         let rig = SimCellRig::new(sim.clone(), cell).unwrap();
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();

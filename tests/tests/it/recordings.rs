@@ -18,7 +18,7 @@ use swab_coordinator::client::{ApiClient, FetchError, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::{net, report, Store};
 use swab_tests::{
-    agent_config, bundle, free_port, signing_key, site, within, Client, Coordinator, TestModel, STEP,
+    agent_config, bundle, enroll, free_port, signing_key, site, within, Client, Coordinator, TestModel, STEP,
 };
 use tokio::sync::watch;
 
@@ -154,6 +154,8 @@ async fn recordings_are_fetched_in_chunks_and_reports_are_written_from_the_fleet
         Store::open(&db).expect("report store"),
         report_rx,
     ));
+    enroll(&db, "p1", "c1");
+    enroll(&db, "p1", "c2");
     let a1 = RecordingAgent::start(port, "c1", &["s1", "s2"], dir.path().join("a1")).await;
     let a2 = RecordingAgent::start(port, "c2", &["s3"], dir.path().join("a2")).await;
     let client = Client::connect(port).await;

@@ -16,6 +16,7 @@ use swab_agent::settings::Settings as AgentSettings;
 use swab_common::bundle::parse_signing_key;
 use swab_common::proto::{self, Channel};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
+use swab_coordinator::Store;
 use swab_tests::{bundle, free_port, site, within, Agent, Client, Coordinator, STEP};
 
 use crate::common::{dev_ca, repo};
@@ -153,7 +154,19 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
     let coord_cfg = coord_settings.coordinator_config().expect("coordinator config");
     let coord_session =
         open(coord_settings.zenoh_config().expect("zenoh config"), "coordinator session").await;
-    let coordinator = Coordinator::start_on(coord_session, &dir.path().join("coord.db"), coord_cfg).await;
+    // The cells' identity keys (dev-ca.sh's pairs), enrolled as `swab-coordinator cells enroll` does.
+    let db = dir.path().join("coord.db");
+    for cell in ["cell-1", "cell-2"] {
+        let text =
+            std::fs::read_to_string(pki.join(format!("cell-plant-a-{cell}.identity.pub"))).expect("identity");
+        let public =
+            swab_common::bundle::parse_verifying_key(&text).expect("dev-ca.sh writes the key format");
+        Store::open(&db)
+            .expect("store")
+            .enroll_cell("plant-a", cell, &public, "dev-ca.sh", 0)
+            .expect("enrol");
+    }
+    let coordinator = Coordinator::start_on(coord_session, &db, coord_cfg).await;
 
     // Two agents from the shipped example, each with its own certificate, state and identity.
     let mut agents = Vec::new();
@@ -164,6 +177,10 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
             ("SWAB__AGENT__CELL".to_string(), cell.to_string()),
             ("SWAB__AGENT__STATE_DIR".into(), state.display().to_string()),
             ("SWAB__AGENT__PINNED_KEY".into(), pki.join("bundle-signing.pub").display().to_string()),
+            (
+                "SWAB__AGENT__IDENTITY_KEY".into(),
+                pki.join(format!("cell-plant-a-{cell}.identity.key")).display().to_string(),
+            ),
             ("SWAB__HARDWARE__MODE".into(), "sim".into()),
             ("SWAB__TIMINGS__STATUS_PERIOD_MS".into(), "300".into()),
             ("SWAB__TIMINGS__OUTBOX_RETRY_MS".into(), "300".into()),

@@ -36,6 +36,8 @@ fn the_example_agent_settings_load_and_give_a_tls_zenoh_config() {
     let file = repo().join("deploy/config/swab-agent.toml");
     let mut env = tls_env(&pki, "cell-plant-a-cell-1");
     env.push(("SWAB__AGENT__PINNED_KEY".into(), pki.join("bundle-signing.pub").display().to_string()));
+    let identity = pki.join("cell-plant-a-cell-1.identity.key").display().to_string();
+    env.push(("SWAB__AGENT__IDENTITY_KEY".into(), identity));
     env.push(("SWAB__SAFETY__MAX_FORCE_N".into(), "20".into()));
     let s = AgentSettings::load_from(Some(&file), env).expect("the example loads");
 

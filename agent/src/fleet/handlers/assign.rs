@@ -3,13 +3,14 @@
 
 use swab_common::bundle::BundlePayload;
 use swab_common::proto::{
-    self, AssignDecision, AssignReply, AssignRequest, ProtoError, Refusal, TaskAssignment, PROTO_VERSION,
+    self, AssignDecision, AssignReply, AssignRequest, ProtoError, Refusal, SealContext, TaskAssignment,
+    PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 use zenoh::query::Query;
 
 use crate::fleet::error::HandlerError;
-use crate::fleet::link::Link;
+use crate::fleet::link::{Inbound, Link};
 use crate::fleet::shared::{lock, Shared};
 
 /// An assignment query, its task parsed (or the idempotency key a malformed one still names).
@@ -33,9 +34,12 @@ impl Assign {
         (!key.is_empty()).then_some(key)
     }
 
-    /// Decides, answers the query, and asks for a status publish; the answer goes out even when the
-    /// request is malformed or cannot be persisted (then refused, and the error returned for the log).
+    /// Decides, answers the query (sealed for it), and asks for a status publish; the answer goes out even
+    /// when the request is malformed or cannot be persisted (then refused, and the error returned for the
+    /// log). An offer not sealed by the pinned coordinator key is never answered nor queued.
     pub async fn apply<P: BundlePayload>(self, link: &mut Link<P>) -> Result<(), HandlerError> {
+        let inbound = Inbound::of_query(&self.query);
+        let seal = link.check_coordinator_seal(SealContext::Query(&inbound.key), &inbound)?;
         let (key, decided) = match self.task {
             Ok(task) => (task.idempotency_key.clone(), decide(&link.shared, task)),
             Err((key, e)) => (key, Err(HandlerError::malformed("assignment request")(e))),
@@ -44,11 +48,26 @@ impl Assign {
             Ok(d) => d.clone(),
             Err(e) => AssignDecision::Refused(refusal(e)),
         };
-        let reply = AssignReply { proto: PROTO_VERSION, idempotency_key: key, decision };
+        let cfg = &link.shared.cfg;
+        match &decision {
+            AssignDecision::Accepted { duplicate: false, queue_len } => {
+                tracing::info!(plant = %cfg.plant, cell = %cfg.cell, task = %key, queue_len, "task received and queued")
+            }
+            AssignDecision::Accepted { duplicate: true, .. } => {
+                tracing::debug!(plant = %cfg.plant, cell = %cfg.cell, task = %key, "task offered again (already held)")
+            }
+            AssignDecision::Refused(why) => {
+                tracing::info!(plant = %cfg.plant, cell = %cfg.cell, task = %key, "task refused: {why:?}")
+            }
+        }
+        let reply = proto::encode(&AssignReply { proto: PROTO_VERSION, idempotency_key: key, decision });
+        let (attachment, _) =
+            link.seal(SealContext::Reply { key: &inbound.key, request_seq: seal.seq }, &reply);
         let sent = self
             .query
-            .reply(self.query.key_expr().clone(), proto::encode(&reply))
+            .reply(self.query.key_expr().clone(), reply)
             .encoding(Encoding::APPLICATION_JSON)
+            .attachment(attachment)
             .await;
         link.publish_status = true;
         decided?;
@@ -73,6 +92,7 @@ fn refusal(e: &HandlerError) -> Refusal {
         HandlerError::Malformed { source, .. } => Refusal::Malformed { detail: source.to_string() },
         HandlerError::State(e) => Refusal::Faulted { fault: format!("cannot persist the task: {e}") },
         HandlerError::Reply(e) => Refusal::Faulted { fault: e.to_string() },
+        HandlerError::Seal(e) => Refusal::Malformed { detail: e.to_string() },
     }
 }
 
@@ -148,8 +168,15 @@ pub(in crate::fleet) mod tests {
     /// A cell `p/c` with tool `sponge`, site `s`, and a verified bundle v1.
     pub(in crate::fleet) fn shared(dir: &std::path::Path) -> Shared<Gain> {
         let key = SigningKey::from_bytes(&[7; 32]);
-        let cfg =
-            AgentConfig::new("p", "c", "sponge", vec!["s".into()], dir.to_path_buf(), key.verifying_key());
+        let cfg = AgentConfig::new(
+            "p",
+            "c",
+            "sponge",
+            vec!["s".into()],
+            dir.to_path_buf(),
+            key.verifying_key(),
+            SigningKey::from_bytes(&[8; 32]),
+        );
         let spec = BundleSpec {
             tool_type: "sponge".into(),
             version: 1,

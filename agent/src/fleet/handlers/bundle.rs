@@ -5,25 +5,29 @@
 use std::sync::Arc;
 
 use swab_common::bundle::{BundlePayload, SignedBundle};
-use swab_common::proto::{self, BundleAnnouncement, BundleRefusalReport, ProtoError};
+use swab_common::proto::{self, BundleAnnouncement, BundleRefusalReport, ProtoError, SealContext};
 use zenoh::sample::Sample;
 
 use crate::fleet::durable::DurableState;
 use crate::fleet::error::{FleetError, HandlerError};
-use crate::fleet::link::Link;
+use crate::fleet::link::{Inbound, Link};
 use crate::fleet::shared::{lock, Bundles, Shared};
 use crate::fleet::{now_ms, now_s, AgentConfig};
 
 /// One announcement sample, parsed.
-pub(crate) struct Announce(Result<BundleAnnouncement, ProtoError>);
+pub(crate) struct Announce {
+    inbound: Inbound,
+    announcement: Result<BundleAnnouncement, ProtoError>,
+}
 
 impl Announce {
     pub fn parse(sample: &Sample) -> Self {
-        Announce(proto::decode(&sample.payload().to_bytes()))
+        let inbound = Inbound::of_sample(sample);
+        Announce { announcement: proto::decode(&inbound.payload), inbound }
     }
 
     pub fn version(&self) -> Option<u64> {
-        self.0.as_ref().ok().map(|a| a.version)
+        self.announcement.as_ref().ok().map(|a| a.version)
     }
 
     /// Fetches the announced bundle unless it is another cell's canary or the very bundle we run.
@@ -31,7 +35,8 @@ impl Announce {
         self,
         link: &mut Link<P>,
     ) -> Result<(), HandlerError> {
-        let a = self.0.map_err(HandlerError::malformed("bundle announcement"))?;
+        link.check_coordinator_seal(SealContext::Put(&self.inbound.key), &self.inbound)?;
+        let a = self.announcement.map_err(HandlerError::malformed("bundle announcement"))?;
         let cfg = &link.shared.cfg;
         // A canary for another cell: ours stays until the rollout reaches us.
         if a.canary.as_ref().is_some_and(|c| (&c.plant, &c.cell) != (&cfg.plant, &cfg.cell)) {
