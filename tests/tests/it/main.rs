@@ -1,6 +1,7 @@
 //! End-to-end tests: fleets of simulated agents and a coordinator on loopback, recordings, zenohd deployments.
 //! One module per concern; `cargo test -p swab-tests fleet` runs one of them.
 
+mod attacks;
 mod common;
 mod fleet;
 mod fleet_learning;
