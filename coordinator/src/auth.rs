@@ -49,6 +49,36 @@ impl Auth {
     }
 }
 
+impl Auth {
+    /// The enrolled operator who sealed the API query `payload` on `key`; the query must be fresh.
+    pub(crate) fn operator(
+        &self,
+        store: &Mutex<Store>,
+        key: &str,
+        attachment: Option<&ZBytes>,
+        payload: &[u8],
+    ) -> Result<String, CoordError> {
+        let bytes = attachment.map(|a| a.to_bytes());
+        let context = SealContext::Query(key);
+        let seal = proto::unseal(bytes.as_deref(), context, payload).map_err(|e| match e {
+            proto::SealError::Missing => CoordError::NotOperator(
+                "the command is unsigned: it changes the fleet, so it must be sealed by an enrolled operator's key \
+                 (swabctl: [ctl] operator_key; enrol it with `swab-coordinator operators enroll NAME --key FILE.pub`)"
+                    .into(),
+            ),
+            e => e.into(),
+        })?;
+        let name = lock(store).operator_with_key(&seal.signer)?.ok_or_else(|| {
+            CoordError::NotOperator(format!(
+                "key {} is not an enrolled operator's (swab-coordinator operators enroll NAME --key FILE.pub)",
+                seal.signer_id()
+            ))
+        })?;
+        lock(&self.guard).check_once(&seal, now_ms())?;
+        Ok(name)
+    }
+}
+
 /// Refuses a message whose body names another plant or cell than the key it arrived on (and was sealed for).
 pub(crate) fn same_cell(what: &str, key: (&str, &str), body: (&str, &str)) -> Result<(), CoordError> {
     if key == body {

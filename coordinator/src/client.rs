@@ -27,16 +27,25 @@ pub enum ClientError {
     Refused(String),
 }
 
-/// A client of the coordinator's API on a Zenoh session.
+/// A client of the coordinator's API on a Zenoh session. Commands that change the fleet (dispatch, retry,
+/// bundle publish, promote and rollback) are obeyed only when sealed by an enrolled operator's key
+/// ([`ApiClient::with_operator`]); reads need no key.
 #[derive(Clone)]
 pub struct ApiClient {
     session: zenoh::Session,
     timeout: Duration,
+    operator: Option<std::sync::Arc<proto::Sealer>>,
 }
 
 impl ApiClient {
     pub fn new(session: zenoh::Session, timeout: Duration) -> Self {
-        Self { session, timeout }
+        Self { session, timeout, operator: None }
+    }
+
+    /// Seals every query with the operator's key.
+    pub fn with_operator(mut self, key: ed25519_dalek::SigningKey) -> Self {
+        self.operator = Some(std::sync::Arc::new(proto::Sealer::new(key)));
+        self
     }
 
     pub fn session(&self) -> &zenoh::Session {
@@ -49,11 +58,16 @@ impl ApiClient {
         payload: Vec<u8>,
     ) -> Result<T, ClientError> {
         let key = proto::coord_key(endpoint);
-        let replies = self
-            .session
-            .get(&key)
+        let mut query = self.session.get(&key).timeout(self.timeout);
+        if let Some(s) = &self.operator {
+            let now_ms = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_millis() as u64)
+                .unwrap_or(0);
+            query = query.attachment(s.seal(proto::SealContext::Query(&key), &payload, now_ms).0);
+        }
+        let replies = query
             .payload(payload)
-            .timeout(self.timeout)
             .await
             .map_err(|e| ClientError::Zenoh { key: key.clone(), detail: e.to_string() })?;
         while let Ok(r) = replies.recv_async().await {

@@ -40,6 +40,9 @@ pub enum CoordError {
     /// A sealed message that claims to be about someone or something its signer has no say over.
     #[error("refused: {0}")]
     Impersonation(String),
+    /// A state-changing API command not sealed by an enrolled operator.
+    #[error("refused: {0}")]
+    NotOperator(String),
     /// `run` without `coordinator.signing_key`.
     #[error(
         "the coordinator needs its signing key (coordinator.signing_key): it seals every assignment and \

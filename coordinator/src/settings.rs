@@ -204,11 +204,14 @@ impl Default for CoordinatorSettings {
 pub struct CtlSection {
     /// How long `swabctl` waits for the coordinator's reply, milliseconds.
     pub timeout_ms: u64,
+    /// The operator's ed25519 secret key (hex, `swabctl keygen`): seals the commands that change the fleet
+    /// (dispatch, retry, bundles). Reads (status, results, reports) need none.
+    pub operator_key: Option<PathBuf>,
 }
 
 impl Default for CtlSection {
     fn default() -> Self {
-        CtlSection { timeout_ms: 3000 }
+        CtlSection { timeout_ms: 3000, operator_key: None }
     }
 }
 
@@ -365,6 +368,17 @@ impl SwabctlSettings {
         Duration::from_millis(self.layered.values.ctl.timeout_ms)
     }
 
+    /// The operator's key, when `ctl.operator_key` names one; read and parsed.
+    pub fn operator_key(&self) -> Result<Option<ed25519_dalek::SigningKey>, SettingsError> {
+        self.layered
+            .values
+            .ctl
+            .operator_key
+            .as_ref()
+            .map(|p| read_key(&self.layered, "ctl.operator_key", p, parse_signing_key))
+            .transpose()
+    }
+
     pub fn zenoh_config(&self) -> Result<zenoh::Config, SettingsError> {
         zenoh_config(&self.layered, &self.layered.values.zenoh)
     }
@@ -375,6 +389,7 @@ impl SwabctlSettings {
 
     pub fn check(&self) -> Result<String, SettingsError> {
         self.zenoh_config()?;
+        self.operator_key()?;
         Ok(self.render())
     }
 }

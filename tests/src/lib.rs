@@ -102,6 +102,20 @@ pub fn cell_identity(plant: &str, cell: &str) -> SigningKey {
     SigningKey::from_bytes(&seed)
 }
 
+/// The tests' operator key, enrolled by [`Coordinator::start`] and [`Coordinator::start_on`] as `tester`
+/// and used by [`Client`].
+pub fn operator_key() -> SigningKey {
+    SigningKey::from_bytes(&[43; 32])
+}
+
+/// Enrols the tests' operator in the store at `db`.
+pub fn enroll_operator(db: &Path) {
+    Store::open(db)
+        .expect("store")
+        .enroll_operator("tester", &operator_key().verifying_key(), "test", fleet::now_ms())
+        .expect("enrol the operator");
+}
+
 /// Enrols `plant/cell` (with [`cell_identity`]) in the coordinator's store at `db`, created if absent.
 pub fn enroll(db: &Path, plant: &str, cell: &str) {
     Store::open(db)
@@ -136,6 +150,7 @@ impl Coordinator {
             within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
                 .await
                 .expect("coordinator session");
+        enroll_operator(db);
         let store = Store::open(db).expect("store");
         let mut cfg = CoordinatorConfig::default();
         cfg.dispatch_period = Duration::from_millis(200);
@@ -149,6 +164,7 @@ impl Coordinator {
     /// Starts a coordinator on a session the caller opened (e.g. a TLS client of a zenohd router), with
     /// the caller's config.
     pub async fn start_on(session: zenoh::Session, db: &Path, cfg: CoordinatorConfig) -> Coordinator {
+        enroll_operator(db);
         let store = Store::open(db).expect("store");
         let (stop, rx) = watch::channel(false);
         let handle = tokio::spawn(swab_coordinator::run(session.clone(), store, cfg, rx));
@@ -250,7 +266,10 @@ impl Client {
 
     /// A client on a session the caller opened.
     pub fn on(session: zenoh::Session) -> Client {
-        Client { api: ApiClient::new(session.clone(), Duration::from_secs(3)), session }
+        Client {
+            api: ApiClient::new(session.clone(), Duration::from_secs(3)).with_operator(operator_key()),
+            session,
+        }
     }
 
     pub async fn dispatch(

@@ -207,25 +207,10 @@ fn init_tool_logging() {
 }
 
 fn keygen(out: &std::path::Path) -> anyhow::Result<()> {
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
-    use swab_common::bundle::{key_id, signing_key_file_text, verifying_key_file_text};
-    let key = ed25519_dalek::SigningKey::from_bytes(&rand::random::<[u8; 32]>());
-    let public = out.with_extension("pub");
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .mode(0o600)
-        .open(out)
-        .with_context(|| format!("creating {} (an existing key is never overwritten)", out.display()))?;
-    f.write_all(signing_key_file_text(&key).as_bytes())?;
-    f.sync_all()?;
-    std::fs::write(&public, verifying_key_file_text(&key.verifying_key()))
-        .with_context(|| format!("writing {}", public.display()))?;
+    let (public, id) = swab_host::keys::write_key_pair(out)?;
     println!(
-        "identity key {} written to {} (secret, 0600) and {} (public): enrol it with `swab-coordinator cells \
+        "identity key {id} written to {} (secret, 0600) and {} (public): enrol it with `swab-coordinator cells \
          enroll PLANT CELL --key {}`",
-        key_id(&key.verifying_key()),
         out.display(),
         public.display(),
         public.display()

@@ -7,6 +7,7 @@
 //!   one generic loader ([`settings::load`]) and the `[zenoh]` section with its `zenoh::Config`.
 //! - [`logging`]: the stderr subscriber (zenoh quiet at default verbosity) and terminal progress bars.
 //! - [`hash`]: the sha256 of a file, streamed.
+//! - [`keys`]: new ed25519 key pairs written as the binaries read them.
 //! - [`cli`]: process setup a command-line tool makes first thing in `main`.
 //! - [`charts`]: the SVG charts of the experiments, the round reports and the FSR characterisation.
 //! - [`recording`]: the swab recording format (MCAP channels, JSON messages) and its reader.
@@ -14,6 +15,7 @@
 pub mod charts;
 pub mod cli;
 pub mod hash;
+pub mod keys;
 pub mod logging;
 pub mod recording;
 pub mod settings;

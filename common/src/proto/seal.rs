@@ -200,6 +200,8 @@ pub fn unseal(
 pub struct ReplayGuard {
     window_ms: u64,
     last: HashMap<([u8; 32], String), u64>,
+    /// For [`ReplayGuard::check_once`]: (signer, seq) seen within the window, with their `sent_ms`.
+    seen: HashMap<([u8; 32], u64), u64>,
 }
 
 impl Default for ReplayGuard {
@@ -210,7 +212,22 @@ impl Default for ReplayGuard {
 
 impl ReplayGuard {
     pub fn new(window_ms: u64) -> Self {
-        ReplayGuard { window_ms, last: HashMap::new() }
+        ReplayGuard { window_ms, last: HashMap::new(), seen: HashMap::new() }
+    }
+
+    /// Accepts `seal` once within the window, in any order: for senders that may run several processes at
+    /// once under one key (an operator's commands), where sequence numbers need not arrive in order.
+    pub fn check_once(&mut self, seal: &Seal, now_ms: u64) -> Result<(), SealError> {
+        let skew_ms = now_ms.abs_diff(seal.sent_ms);
+        if skew_ms > self.window_ms {
+            return Err(SealError::OutOfWindow { sent_ms: seal.sent_ms, skew_ms, window_ms: self.window_ms });
+        }
+        let window = self.window_ms;
+        self.seen.retain(|_, sent| now_ms.abs_diff(*sent) <= window);
+        if self.seen.insert((seal.signer.to_bytes(), seal.seq), seal.sent_ms).is_some() {
+            return Err(SealError::Replayed { seq: seal.seq, last: seal.seq });
+        }
+        Ok(())
     }
 
     /// Accepts `seal` on `context` at `now_ms` (and remembers it), or says why not.
@@ -307,6 +324,12 @@ mod tests {
         // Another context has its own high-water mark: b1 was sealed before a2 but arrives after it.
         assert!(g.check(&open(&b1, SealContext::Put("b")), SealContext::Put("b"), NOW).is_ok());
         assert!(matches!(g.check(&seal_a1, SealContext::Put("a"), NOW), Err(SealError::Replayed { .. })));
+        // check_once: any order, but each seal once.
+        let (q1, _) = s.seal(SealContext::Query("q"), b"m", NOW);
+        let (q2, _) = s.seal(SealContext::Query("q"), b"m", NOW);
+        let (s1, s2) = (open(&q1, SealContext::Query("q")), open(&q2, SealContext::Query("q")));
+        assert!(g.check_once(&s2, NOW).is_ok() && g.check_once(&s1, NOW).is_ok());
+        assert!(matches!(g.check_once(&s1, NOW), Err(SealError::Replayed { .. })));
         let (old, _) = s.seal(SealContext::Put("c"), b"m", NOW - 61_000);
         assert!(matches!(
             g.check(&open(&old, SealContext::Put("c")), SealContext::Put("c"), NOW),

@@ -10,12 +10,12 @@ mod retry;
 mod status;
 
 use swab_common::proto::{
-    self, ApiReply, BundleCommandRequest, CoordEndpoint, DispatchRoundRequest, ReconcileRequest,
-    ResultsQuery, RetryRequest, PROTO_VERSION,
+    self, ApiReply, BundleCommand, BundleCommandRequest, CoordEndpoint, DispatchRoundRequest,
+    ReconcileRequest, ResultsQuery, RetryRequest, PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 
-use crate::core::Core;
+use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
 /// The endpoints [`Request::parse`] knows, with the report's (served elsewhere).
@@ -41,6 +41,41 @@ pub(crate) enum Request {
 }
 
 impl Request {
+    /// What the request does to the fleet, for the audit trail; `None` for a read, which anyone who reaches
+    /// the API may make. Every other request must be sealed by an enrolled operator.
+    fn action(&self) -> Option<(&'static str, String)> {
+        match self {
+            Request::Dispatch(r) => Some((
+                "round dispatch",
+                format!(
+                    "round {} at {} N over {} plant(s)",
+                    r.round_id.as_deref().unwrap_or("(new)"),
+                    r.target_force_n,
+                    r.plants.len()
+                ),
+            )),
+            Request::Retry(r) => {
+                Some(("round retry", format!("round {:?}, tasks {:?}", r.round_id, r.task_ids)))
+            }
+            Request::Bundles(BundleCommandRequest { command, .. }) => match command {
+                BundleCommand::List => None,
+                BundleCommand::Publish { envelope } => Some((
+                    "bundle publish",
+                    format!(
+                        "{} v{}",
+                        envelope["manifest"]["tool_type"].as_str().unwrap_or("?"),
+                        envelope["manifest"]["version"]
+                    ),
+                )),
+                BundleCommand::Promote { tool_type, version } => {
+                    Some(("bundle promote", format!("{tool_type} v{version}")))
+                }
+                BundleCommand::Rollback { tool_type } => Some(("bundle rollback", tool_type.clone())),
+            },
+            Request::Status | Request::Results(_) | Request::Reconcile(_) => None,
+        }
+    }
+
     /// Parses a query on `key` with `payload`; `None` for the round report's endpoint (not ours to
     /// answer). An unknown key or a payload that does not decode is refused with the reason.
     pub(crate) fn parse(key: &str, payload: &[u8]) -> Result<Option<Request>, CoordError> {
@@ -97,7 +132,28 @@ pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::quer
                 }
             }
         }
-        Ok(Some(r)) => r.apply(core, session).await,
+        Ok(Some(r)) => match r.action() {
+            None => r.apply(core, session).await,
+            Some((action, detail)) => match core.auth.operator(&core.store, key, q.attachment(), &payload) {
+                Ok(operator) => {
+                    tracing::info!(operator, action, "operator {operator}: {action} {detail}");
+                    let reply = r.apply(core, session).await;
+                    let outcome =
+                        match reply.as_deref().map(serde_json::from_slice::<ApiReply<serde_json::Value>>) {
+                            Some(Ok(ApiReply::Err { error, .. })) => format!("{detail}: refused: {error}"),
+                            _ => detail,
+                        };
+                    if let Err(e) = lock(&core.store).record_audit(&operator, action, &outcome, now_ms()) {
+                        tracing::warn!(operator, action, "audit entry not recorded: {e}");
+                    }
+                    reply
+                }
+                Err(e) => {
+                    tracing::warn!(action, "{action} refused: {e}");
+                    Some(api::<()>(Err(e)))
+                }
+            },
+        },
         // A reconcile that does not parse gets no reply, like one that cannot be answered.
         Err(e) if q.key_expr().as_str() == proto::coord_key(CoordEndpoint::Reconcile) => {
             tracing::warn!("reconcile refused: {e}");

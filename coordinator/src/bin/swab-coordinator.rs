@@ -86,6 +86,39 @@ enum Command {
         #[command(subcommand)]
         command: CellsCommand,
     },
+    /// Operator enrolment, in the store: whose sealed commands (dispatch, retry, bundles) are obeyed.
+    Operators {
+        #[command(subcommand)]
+        command: OperatorsCommand,
+    },
+    /// The audit trail: every operator command with who, when and what came of it, newest first.
+    Audit {
+        /// At most this many entries.
+        #[arg(long, default_value_t = 50)]
+        limit: usize,
+    },
+}
+
+#[derive(Subcommand)]
+enum OperatorsCommand {
+    /// Enrols operator NAME with the public key in `--key` (from `swabctl keygen`), replacing an earlier key.
+    Enroll {
+        /// The operator's name as the audit trail records it (1-64 of A-Z a-z 0-9 _ - .).
+        name: String,
+        /// The operator's public-key file (hex ed25519).
+        #[arg(long)]
+        key: PathBuf,
+        /// Who enrols them and why.
+        #[arg(long, default_value = "")]
+        note: String,
+    },
+    /// Lists the enrolled operators with their key ids.
+    List,
+    /// Revokes operator NAME: their commands are refused from now on.
+    Revoke {
+        /// The operator's name.
+        name: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -130,6 +163,14 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Cells { command } => cells(&settings, command),
+        Command::Operators { command } => operators(&settings, command),
+        Command::Audit { limit } => {
+            let store = open_store(&settings)?;
+            for (at_ms, operator, action, detail) in store.audit(limit)? {
+                println!("{at_ms}\t{operator}\t{action}\t{detail}");
+            }
+            Ok(())
+        }
         Command::Run => {
             init_logging(&settings.values().log)?;
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
@@ -138,15 +179,57 @@ fn main() -> anyhow::Result<()> {
     }
 }
 
-fn cells(settings: &Settings, command: CellsCommand) -> anyhow::Result<()> {
+fn open_store(settings: &Settings) -> anyhow::Result<Store> {
     let db = settings.store_path();
-    let store = Store::open(db).with_context(|| format!("opening the store {}", db.display()))?;
-    let now_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_millis() as u64;
+    Store::open(db).with_context(|| format!("opening the store {}", db.display()))
+}
+
+fn now_ms() -> anyhow::Result<u64> {
+    Ok(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_millis() as u64)
+}
+
+fn public_key_file(path: &std::path::Path) -> anyhow::Result<ed25519_dalek::VerifyingKey> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    parse_verifying_key(&text).with_context(|| format!("the key file {}", path.display()))
+}
+
+fn operators(settings: &Settings, command: OperatorsCommand) -> anyhow::Result<()> {
+    let store = open_store(settings)?;
+    match command {
+        OperatorsCommand::Enroll { name, key, note } => {
+            let public = public_key_file(&key)?;
+            match store.enroll_operator(&name, &public, &note, now_ms()?)? {
+                Some(old) if old != public => {
+                    println!("operator {name} re-keyed: key {} replaces {}", key_id(&public), key_id(&old))
+                }
+                _ => println!("operator {name} enrolled with key {}", key_id(&public)),
+            }
+        }
+        OperatorsCommand::List => {
+            let all = store.operators()?;
+            if all.is_empty() {
+                println!("no operator is enrolled (swab-coordinator operators enroll NAME --key FILE.pub)");
+            }
+            for o in all {
+                println!("{}\tkey {}\tenrolled at {} ms\t{}", o.name, key_id(&o.key), o.enrolled_ms, o.note);
+            }
+        }
+        OperatorsCommand::Revoke { name } => {
+            if !store.revoke_operator(&name)? {
+                anyhow::bail!("operator {name} is not enrolled: nothing revoked");
+            }
+            println!("operator {name} revoked: their commands are refused from now on");
+        }
+    }
+    Ok(())
+}
+
+fn cells(settings: &Settings, command: CellsCommand) -> anyhow::Result<()> {
+    let store = open_store(settings)?;
+    let now_ms = now_ms()?;
     match command {
         CellsCommand::Enroll { plant, cell, key, note } => {
-            let text = std::fs::read_to_string(&key).with_context(|| format!("reading {}", key.display()))?;
-            let public =
-                parse_verifying_key(&text).with_context(|| format!("the key file {}", key.display()))?;
+            let public = public_key_file(&key)?;
             let before = store.enroll_cell(&plant, &cell, &public, &note, now_ms)?;
             match before {
                 Some(old) if old != public => {

@@ -1,6 +1,8 @@
-//! Enrolled cells: the ed25519 public key each cell seals its messages with. A cell that is not enrolled is
-//! never listed and nothing it sends is believed; enrolling is an administrator's act on the coordinator's
-//! host (`swab-coordinator cells enroll`).
+//! Enrolled cells and operators: the ed25519 public key each cell seals its messages with, and each
+//! operator their commands. A cell that is not enrolled is never listed and nothing it sends is believed;
+//! a state-changing command from anyone but an enrolled operator is refused. Enrolling is an
+//! administrator's act on the coordinator's host (`swab-coordinator cells enroll`, `operators enroll`).
+//! Every operator command is recorded in the audit trail with who and when.
 
 use ed25519_dalek::VerifyingKey;
 use rusqlite::{params, OptionalExtension};
@@ -112,5 +114,98 @@ impl Store {
                 |r| Ok((r.get(0)?, r.get(1)?)),
             )
             .optional()?)
+    }
+}
+
+/// An enrolled operator (a plant manager or engineer whose commands the coordinator obeys).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Operator {
+    pub name: String,
+    pub key: VerifyingKey,
+    pub enrolled_ms: u64,
+    pub note: String,
+}
+
+impl Store {
+    /// Enrols operator `name` with `key` (replacing an earlier key). Returns the key it replaced, if any.
+    pub fn enroll_operator(
+        &self,
+        name: &str,
+        key: &VerifyingKey,
+        note: &str,
+        now_ms: u64,
+    ) -> Result<Option<VerifyingKey>, StoreError> {
+        swab_common::proto::validate_id("operator", name).map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let before = self.operators()?.into_iter().find(|o| o.name == name).map(|o| o.key);
+        self.conn.execute(
+            "INSERT INTO operators(name, public_key, enrolled_ms, note) VALUES (?1, ?2, ?3, ?4)
+             ON CONFLICT(name) DO UPDATE SET public_key = ?2, enrolled_ms = ?3, note = ?4",
+            params![name, hex::encode(key.as_bytes()), now_ms, note],
+        )?;
+        Ok(before)
+    }
+
+    /// Removes an operator: from now on their commands are refused. `false` when there was none.
+    pub fn revoke_operator(&self, name: &str) -> Result<bool, StoreError> {
+        Ok(self.conn.execute("DELETE FROM operators WHERE name = ?1", [name])? > 0)
+    }
+
+    /// The enrolled operator holding `key`, if any.
+    pub fn operator_with_key(&self, key: &VerifyingKey) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT name FROM operators WHERE public_key = ?1",
+                [hex::encode(key.as_bytes())],
+                |r| r.get(0),
+            )
+            .optional()?)
+    }
+
+    pub fn operators(&self) -> Result<Vec<Operator>, StoreError> {
+        let mut st =
+            self.conn.prepare("SELECT name, public_key, enrolled_ms, note FROM operators ORDER BY name")?;
+        let rows = st
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, String>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, i64>(2)?,
+                    r.get::<_, String>(3)?,
+                ))
+            })?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter()
+            .map(|(name, k, ms, note)| {
+                let key = parse_key("operator", &name, &k)?;
+                Ok(Operator { name, key, enrolled_ms: ms as u64, note })
+            })
+            .collect()
+    }
+
+    /// Records what an operator did (the audit trail).
+    pub fn record_audit(
+        &self,
+        operator: &str,
+        action: &str,
+        detail: &str,
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
+        self.conn.execute(
+            "INSERT INTO audit(at_ms, operator, action, detail) VALUES (?1, ?2, ?3, ?4)",
+            params![now_ms, operator, action, detail],
+        )?;
+        Ok(())
+    }
+
+    /// The audit trail, newest first, at most `limit` entries: (at_ms, operator, action, detail).
+    pub fn audit(&self, limit: usize) -> Result<Vec<(u64, String, String, String)>, StoreError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT at_ms, operator, action, detail FROM audit ORDER BY id DESC LIMIT ?1")?;
+        let rows = st.query_map([limit as i64], |r| {
+            Ok((r.get::<_, i64>(0)? as u64, r.get(1)?, r.get(2)?, r.get(3)?))
+        })?;
+        Ok(rows.collect::<Result<_, _>>()?)
     }
 }

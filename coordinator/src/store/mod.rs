@@ -1,6 +1,6 @@
 //! The coordinator's SQLite store (WAL): plants, cells, sites, rounds, tasks, attempts, results, bundles,
 //! learning pools and rollouts. One file per table family: [`cells`] (plants, cells, sites), [`enrolment`]
-//! (the cells' public keys), [`tasks`] (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`]
+//! (the cells' and operators' public keys, the audit trail), [`tasks`] (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`]
 //! (learning pools and canaries); [`states`] holds the typed state columns.
 
 mod bundles;
@@ -20,7 +20,7 @@ use swab_common::proto::BundleListing;
 
 pub use bundles::BundleRow;
 pub use cells::CellRow;
-pub use enrolment::Enrolment;
+pub use enrolment::{Enrolment, Operator};
 pub use rollouts::RolloutRow;
 pub use states::{AttemptState, Pool, RolloutState, TaskState};
 pub use tasks::PendingTask;
@@ -60,6 +60,11 @@ CREATE TABLE IF NOT EXISTS cells (
 CREATE TABLE IF NOT EXISTS enrolled_cells (
   plant TEXT NOT NULL, cell TEXT NOT NULL, public_key TEXT NOT NULL, enrolled_ms INTEGER NOT NULL,
   note TEXT NOT NULL DEFAULT '', PRIMARY KEY (plant, cell));
+CREATE TABLE IF NOT EXISTS operators (
+  name TEXT PRIMARY KEY, public_key TEXT NOT NULL UNIQUE, enrolled_ms INTEGER NOT NULL, note TEXT NOT NULL DEFAULT '');
+CREATE TABLE IF NOT EXISTS audit (
+  id INTEGER PRIMARY KEY AUTOINCREMENT, at_ms INTEGER NOT NULL, operator TEXT NOT NULL, action TEXT NOT NULL,
+  detail TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS sites (
   plant TEXT NOT NULL REFERENCES plants(id), id TEXT NOT NULL,
   zone INTEGER NOT NULL CHECK (zone BETWEEN 1 AND 4), location TEXT NOT NULL, area_cm2 REAL NOT NULL,

@@ -276,13 +276,21 @@ async fn main() -> anyhow::Result<()> {
             })
             .collect::<anyhow::Result<_>>()?
     };
+    let operator = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+    swab_coordinator::Store::open(&root.join("coordinator.db"))?.enroll_operator(
+        "bench",
+        &operator.verifying_key(),
+        "fleet_scale",
+        0,
+    )?;
 
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let coordinator = start_coordinator(root, &endpoint)?;
     let pid = coordinator.0.id();
     let client =
-        ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(10));
+        ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(10))
+            .with_operator(operator);
     wait_for("the coordinator", Duration::from_secs(30), || async { client.status().await.ok() }).await?;
 
     // The plants' sites: `swabs` of them spread over the plants, every agent reaching all of its plant's.

@@ -189,6 +189,9 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     let plants: Vec<String> =
         (0..opts.plants).map(|p| format!("plant-{}", (b'a' + p as u8) as char)).collect();
     let cell_of = |i: usize| (i % opts.plants, format!("cell-{}", 1 + i / opts.plants));
+    // The demo's operator: the manager whose commands below the coordinator obeys and audits.
+    let operator = SigningKey::from_bytes(&rand::random::<[u8; 32]>());
+    store.enroll_operator("demo-manager", &operator.verifying_key(), "swabctl demo", fleet::now_ms())?;
     let mut identities = Vec::with_capacity(opts.agents);
     for i in 0..opts.agents {
         let (p, cell) = cell_of(i);
@@ -251,7 +254,8 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         agents.push(DemoAgent { stop, handle, session });
     }
     let client =
-        ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(5));
+        ApiClient::new(net::open_peer(&[], std::slice::from_ref(&endpoint)).await?, Duration::from_secs(5))
+            .with_operator(operator);
     let n_agents = opts.agents;
     wait_for("every cell to report", Duration::from_secs(30), || async {
         let s = client.status().await.ok()?;

@@ -300,3 +300,57 @@ async fn forged_messages_without_the_acl_are_refused_by_their_receivers() {
     c2.stop().await;
     coord.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn only_an_enrolled_operator_changes_the_fleet_and_every_command_is_audited() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    let session = peer_of(port).await;
+    let api = |key: Option<SigningKey>| {
+        let c = swab_coordinator::client::ApiClient::new(session.clone(), Duration::from_secs(3));
+        match key {
+            Some(k) => c.with_operator(k),
+            None => c,
+        }
+    };
+    let req = |round: &str| proto::DispatchRoundRequest {
+        proto: PROTO_VERSION,
+        round_id: Some(round.into()),
+        plants: vec![proto::PlantSelection {
+            plant: PLANT.into(),
+            selection: proto::SiteSelection::Sites { sites: vec![site("s1")] },
+        }],
+        tool_type: TOOL.into(),
+        target_force_n: 8.0,
+        plan: swab_common::plan::ZigzagSpec::default(),
+        min_bundle_version: None,
+    };
+    // Reads need no key.
+    within(STEP, "status", api(None).status()).await.expect("an unsigned read is answered");
+    let unsigned = within(STEP, "dispatch", api(None).dispatch(&req("r-unsigned"))).await;
+    assert!(unsigned.as_ref().is_err_and(|e| e.to_string().contains("unsigned")), "{unsigned:?}");
+    let stranger = SigningKey::from_bytes(&[66; 32]);
+    let forged = within(STEP, "dispatch", api(Some(stranger)).dispatch(&req("r-stranger"))).await;
+    assert!(forged.as_ref().is_err_and(|e| e.to_string().contains("not an enrolled operator")), "{forged:?}");
+    let ok = within(STEP, "dispatch", api(Some(operator_key())).dispatch(&req("r-ok"))).await;
+    assert!(ok.is_ok(), "{ok:?}");
+    let rounds: Vec<String> = within(STEP, "results", api(None).results(None))
+        .await
+        .expect("results")
+        .results
+        .into_iter()
+        .map(|r| r.report.round_id)
+        .collect();
+    assert!(rounds.is_empty(), "no swab ran: {rounds:?}");
+    let audit = swab_coordinator::Store::open(&db).unwrap().audit(10).unwrap();
+    assert_eq!(audit.len(), 1, "only the obeyed command is in the trail: {audit:?}");
+    assert_eq!((audit[0].1.as_str(), audit[0].2.as_str()), ("tester", "round dispatch"));
+    assert!(audit[0].3.contains("r-ok"), "{audit:?}");
+    coord.stop().await;
+}
+
+async fn peer_of(port: u16) -> zenoh::Session {
+    within(STEP, "peer", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")])).await.expect("peer")
+}

@@ -49,7 +49,8 @@ async fn dispatch(client: &Client, round: &str, sites: &[String]) {
         plan: ZigzagSpec::pulling(),
         min_bundle_version: None,
     };
-    let api = swab_coordinator::client::ApiClient::new(client.session.clone(), Duration::from_secs(5));
+    let api = swab_coordinator::client::ApiClient::new(client.session.clone(), Duration::from_secs(5))
+        .with_operator(swab_tests::operator_key());
     let r = within(STEP, "dispatch", api.dispatch(&req)).await.expect("dispatched");
     assert_eq!(r.tasks, sites.len());
 }

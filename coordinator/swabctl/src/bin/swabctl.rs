@@ -33,6 +33,9 @@ struct Args {
     /// How long to wait for each reply, milliseconds (`ctl.timeout_ms`).
     #[arg(long, global = true)]
     timeout_ms: Option<u64>,
+    /// The operator's secret key file (`ctl.operator_key`): seals dispatch, retry and bundle commands.
+    #[arg(long, global = true)]
+    operator_key: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -46,12 +49,23 @@ impl Args {
         if let Some(t) = self.timeout_ms {
             o.push(Override::text("ctl.timeout_ms", "--timeout-ms", t.to_string()));
         }
+        if let Some(p) = &self.operator_key {
+            o.push(Override::text("ctl.operator_key", "--operator-key", p.display().to_string()));
+        }
         o
     }
 }
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Makes an operator key pair: OUT (secret, mode 0600; `[ctl] operator_key`) and OUT with extension
+    /// `.pub`, which the coordinator's administrator enrols (`swab-coordinator operators enroll NAME --key
+    /// OUT.pub`). Refuses to overwrite an existing key.
+    Keygen {
+        /// The secret key file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Sampling rounds.
     Round {
         #[command(subcommand)]
@@ -198,6 +212,17 @@ async fn main() -> anyhow::Result<()> {
         print!("{}", settings.check()?);
         return Ok(());
     }
+    if let Cmd::Keygen { out } = &args.cmd {
+        let (public, id) = swab_host::keys::write_key_pair(out)?;
+        println!(
+            "operator key {id} written to {} (secret, 0600) and {} (public): have it enrolled with \
+             `swab-coordinator operators enroll NAME --key {}`",
+            out.display(),
+            public.display(),
+            public.display()
+        );
+        return Ok(());
+    }
     init_logging(&settings.values().log)?;
     if let Cmd::Demo { plants, agents, dir, force, json } = args.cmd {
         let opts = demo::DemoOptions { plants, agents, dir, force, json, ..demo::DemoOptions::default() };
@@ -206,7 +231,10 @@ async fn main() -> anyhow::Result<()> {
     let session = zenoh::open(settings.zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
-    let client = ApiClient::new(session.clone(), settings.timeout());
+    let mut client = ApiClient::new(session.clone(), settings.timeout());
+    if let Some(key) = settings.operator_key()? {
+        client = client.with_operator(key);
+    }
     let result = command(args.cmd, &client, &settings).await;
     session.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     result
@@ -214,7 +242,7 @@ async fn main() -> anyhow::Result<()> {
 
 async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> anyhow::Result<()> {
     match cmd {
-        Cmd::Demo { .. } | Cmd::Config { .. } => unreachable!("handled in main"),
+        Cmd::Demo { .. } | Cmd::Config { .. } | Cmd::Keygen { .. } => unreachable!("handled in main"),
         Cmd::Recordings { cmd: RecordingsCmd::Get { task, out } } => {
             let out = out.unwrap_or_else(|| PathBuf::from(format!("{task}.mcap")));
             let fetcher = RecordingFetcher::new(client.session().clone(), settings.timeout());
