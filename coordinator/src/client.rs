@@ -100,6 +100,22 @@ impl ApiClient {
         self.call(CoordEndpoint::Bundles, proto::encode(&req)).await
     }
 
+    /// Clears a cell's latched fault (an operator's act, with a reason, recorded in the audit trail).
+    pub async fn clear_fault(
+        &self,
+        plant: &str,
+        cell: &str,
+        reason: &str,
+    ) -> Result<proto::ClearFaultReply, ClientError> {
+        let req = proto::ClearFaultRequest {
+            proto: PROTO_VERSION,
+            plant: plant.into(),
+            cell: cell.into(),
+            reason: reason.into(),
+        };
+        self.call(CoordEndpoint::ClearFault, proto::encode(&req)).await
+    }
+
     /// Retries incomplete tasks (named, or every incomplete task of `round`) as new attempts.
     pub async fn retry(&self, round: Option<&str>, task_ids: &[String]) -> Result<RetryReply, ClientError> {
         let req = RetryRequest {

@@ -187,6 +187,51 @@ impl Core {
         }
     }
 
+    /// Queries a cell's `channel` with `request`, sealed, and returns the first reply sealed by that cell's
+    /// enrolled key for this very query that decodes; replies that fail are logged and ignored (so an
+    /// impostor answering on the cell's key changes nothing). `Ok(None)`: no such reply in `timeout`.
+    pub(crate) async fn query_cell<M: proto::WireMessage>(
+        &self,
+        session: &zenoh::Session,
+        plant: &str,
+        cell: &str,
+        channel: proto::Channel,
+        request: Vec<u8>,
+        timeout: std::time::Duration,
+    ) -> Result<Option<M>, CoordError> {
+        let key = proto::cell_key(plant, cell, channel);
+        let (seal, request_seq) = self.auth.seal(proto::SealContext::Query(&key), &request);
+        let replies = session
+            .get(&key)
+            .payload(request)
+            .encoding(Encoding::APPLICATION_JSON)
+            .attachment(seal)
+            .timeout(timeout)
+            .await
+            .map_err(CoordError::zenoh(format!("querying {key}")))?;
+        while let Ok(r) = replies.recv_async().await {
+            let Ok(sample) = r.result() else { continue };
+            let payload = sample.payload().to_bytes();
+            let context = proto::SealContext::Reply { key: &key, request_seq };
+            let checked = proto::decode::<M>(&payload).map_err(CoordError::from).and_then(|m| {
+                self.auth.check_cell_seal(
+                    &self.store,
+                    plant,
+                    cell,
+                    context,
+                    sample.attachment(),
+                    &payload,
+                )?;
+                Ok(m)
+            });
+            match checked {
+                Ok(m) => return Ok(Some(m)),
+                Err(e) => tracing::warn!(plant, cell, "reply on {key} ignored: {e}"),
+            }
+        }
+        Ok(None)
+    }
+
     /// Puts `bytes` on `key` sealed by the coordinator; a failed put is logged (its owner retries).
     pub(crate) async fn put_sealed(&self, session: &zenoh::Session, key: &str, bytes: Vec<u8>) {
         let (seal, _) = self.auth.seal(proto::SealContext::Put(key), &bytes);

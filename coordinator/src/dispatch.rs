@@ -5,16 +5,14 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use swab_common::proto::{
-    self, AssignDecision, AssignReply, AssignRequest, Channel, SealContext, TaskAssignment, PROTO_VERSION,
+    self, AssignDecision, AssignReply, AssignRequest, Channel, TaskAssignment, PROTO_VERSION,
 };
-use zenoh::bytes::Encoding;
 
 use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
 /// Offers one assignment to its cell, sealed; `None` when no reply came in time. Only a reply sealed by the
-/// cell's enrolled key for this very query, about this attempt, counts: anything else is logged and ignored
-/// (so an impostor answering on the cell's key cannot take the task).
+/// cell's enrolled key for this very query, about this attempt, counts ([`Core::query_cell`]).
 async fn offer(
     core: &Core,
     session: &zenoh::Session,
@@ -22,49 +20,22 @@ async fn offer(
     timeout: Duration,
 ) -> Option<AssignReply> {
     let req = proto::encode(&AssignRequest { proto: PROTO_VERSION, task: task.clone() });
-    let key = proto::cell_key(&task.plant, &task.cell, Channel::Assign);
-    let (seal, request_seq) = core.auth.seal(SealContext::Query(&key), &req);
-    let replies = session
-        .get(&key)
-        .payload(req)
-        .encoding(Encoding::APPLICATION_JSON)
-        .attachment(seal)
-        .timeout(timeout)
-        .await
-        .ok()?;
-    while let Ok(r) = replies.recv_async().await {
-        let Ok(sample) = r.result() else { continue };
-        let payload = sample.payload().to_bytes();
-        let checked = proto::decode::<AssignReply>(&payload).map_err(CoordError::from).and_then(|reply| {
-            let context = SealContext::Reply { key: &key, request_seq };
-            core.auth.check_cell_seal(
-                &core.store,
-                &task.plant,
-                &task.cell,
-                context,
-                sample.attachment(),
-                &payload,
-            )?;
-            if reply.idempotency_key != task.idempotency_key {
-                return Err(CoordError::Impersonation(format!(
-                    "a reply about {} to the offer of {}",
-                    reply.idempotency_key, task.idempotency_key
-                )));
-            }
-            Ok(reply)
-        });
-        match checked {
-            Ok(reply) => return Some(reply),
-            Err(e) => tracing::warn!(
-                plant = %task.plant,
-                cell = %task.cell,
-                task = %task.idempotency_key,
-                "reply to the offer of {} ignored: {e}",
-                task.idempotency_key
-            ),
+    let (plant, cell) = (&task.plant, &task.cell);
+    match core.query_cell::<AssignReply>(session, plant, cell, Channel::Assign, req, timeout).await {
+        Ok(Some(reply)) if reply.idempotency_key == task.idempotency_key => Some(reply),
+        Ok(Some(reply)) => {
+            tracing::warn!(
+                plant = %plant, cell = %cell, task = %task.idempotency_key,
+                "reply about {} to the offer of {} ignored", reply.idempotency_key, task.idempotency_key
+            );
+            None
+        }
+        Ok(None) => None,
+        Err(e) => {
+            tracing::debug!(plant = %plant, cell = %cell, task = %task.idempotency_key, "offer not sent: {e}");
+            None
         }
     }
-    None
 }
 
 /// One dispatch pass: re-send uncertain offers, then offer every pending task to the least-loaded capable

@@ -13,7 +13,7 @@ pub fn status_table(s: &FleetStatus) -> String {
         let state = st.map(|s| match &s.state {
             proto::CellState::Idle => "idle".to_string(),
             proto::CellState::Busy { .. } => "busy".to_string(),
-            proto::CellState::Faulted { fault } => format!("FAULT {fault}"),
+            proto::CellState::Faulted { fault, .. } => format!("FAULT {fault}"),
         });
         out += &format!(
             "{:<12} {:<12} {:<5} {:<10} {:>5} {:>6} {:>7}  {}\n",

@@ -56,7 +56,8 @@ impl BundlePayload for TestModel {
     }
 }
 
-/// Test double for the simulated cell: sleeps `swab_time` and returns numbers derived from the task.
+/// Test double for the simulated cell: sleeps `swab_time` and returns numbers derived from the task. A swab
+/// of a site whose id starts with `faulty-` ends in a safety fault, which latches the cell.
 pub struct SleepExecutor {
     pub swab_time: Duration,
     pub executed: Arc<AtomicUsize>,
@@ -72,6 +73,15 @@ impl SwabExecutor<TestModel> for SleepExecutor {
         std::thread::sleep(self.swab_time);
         self.executed.fetch_add(1, Ordering::SeqCst);
         let gain = bundle.map(|b| b.payload.a[0][0]).unwrap_or(0.0);
+        if task.site.id.starts_with("faulty-") {
+            let fault = "force 31.2 N exceeds the limit 25.0 N (in Track)".to_string();
+            return TaskOutcome {
+                outcome: Outcome::Incomplete { reason: fault.clone() },
+                metrics: None,
+                learning: None,
+                fault: Some(fault),
+            };
+        }
         TaskOutcome {
             outcome: Outcome::Complete,
             metrics: Some(ResultMetrics {

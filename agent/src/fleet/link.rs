@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, watch};
 use zenoh::bytes::{Encoding, ZBytes};
 
 use super::durable::DurableState;
-use super::handlers::{bundle, reconcile, Ack, Announce, Assign, Request};
+use super::handlers::{bundle, reconcile, Ack, Announce, Assign, Clear, Request};
 use super::shared::{lock, Shared};
 use super::{now_ms, recordings, worker, AgentConfig, FleetError, Live, Shutdown, SwabExecutor};
 use swab_common::proto::SealError;
@@ -240,6 +240,10 @@ where
         .declare_queryable(proto::cell_key(plant, cell, Channel::Assign))
         .await
         .map_err(FleetError::zenoh("declare the assignment queryable"))?;
+    let clears = session
+        .declare_queryable(proto::cell_key(plant, cell, Channel::Clear))
+        .await
+        .map_err(FleetError::zenoh("declare the fault-clearing queryable"))?;
     let acks = session
         .declare_subscriber(proto::cell_key(plant, cell, Channel::ResultAck))
         .await
@@ -291,6 +295,10 @@ where
             }
             q = assign.recv_async() => match q {
                 Ok(query) => Request::Assign(Box::new(Assign::parse(query))),
+                Err(_) => break,
+            },
+            q = clears.recv_async() => match q {
+                Ok(query) => Request::Clear(Box::new(Clear::parse(query))),
                 Err(_) => break,
             },
             s = acks.recv_async() => match s {

@@ -6,7 +6,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use swab_common::bundle::{BundlePayload, VerifiedBundle};
 use swab_common::proto::{
-    AgentStatus, BundleRef, BundleRefusalReport, CellState, Sealer, TaskRef, PROTO_VERSION,
+    AgentStatus, BundleRef, BundleRefusalReport, CellState, Sealer, TaskRef, FAULT_NEXT_STEP, PROTO_VERSION,
 };
 
 use super::durable::DurableState;
@@ -29,6 +29,14 @@ impl<P> Bundles<P> {
     }
 }
 
+/// A safety fault that latched: what, when and in which swab. Only a person clears it.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct LatchedFault {
+    pub fault: String,
+    pub since_ms: u64,
+    pub task: TaskRef,
+}
+
 pub(super) struct Shared<P> {
     pub cfg: AgentConfig,
     pub state: Mutex<DurableState>,
@@ -36,7 +44,7 @@ pub(super) struct Shared<P> {
     pub wake: Condvar,
     pub bundles: Mutex<Bundles<P>>,
     pub in_flight: Mutex<Option<TaskRef>>,
-    pub fault: Mutex<Option<String>>,
+    pub fault: Mutex<Option<LatchedFault>>,
     pub abort: AtomicBool,
     pub graceful: AtomicBool,
     /// Set once the start is reconciled with the coordinator (or it did not answer): the worker may run.
@@ -79,7 +87,12 @@ impl<P: BundlePayload> Shared<P> {
         };
         let b = lock(&self.bundles);
         let state = match (lock(&self.fault).clone(), lock(&self.in_flight).clone()) {
-            (Some(fault), _) => CellState::Faulted { fault },
+            (Some(f), _) => CellState::Faulted {
+                fault: f.fault,
+                since_ms: Some(f.since_ms),
+                task: Some(f.task),
+                next_step: Some(FAULT_NEXT_STEP.into()),
+            },
             (None, Some(task)) => CellState::Busy { task },
             (None, None) => CellState::Idle,
         };

@@ -12,7 +12,7 @@ use swab_common::proto::{LearningStats, Outcome, TaskRef, PROTO_VERSION};
 use tokio::sync::mpsc;
 
 use super::durable::result_for;
-use super::shared::{lock, Shared};
+use super::shared::{lock, LatchedFault, Shared};
 use super::{now_ms, FleetError, Live, SwabExecutor};
 
 /// What the worker tells the link.
@@ -46,8 +46,8 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         };
         // A latched fault stops the cell's work: no swab starts until a person clears the fault (the
         // queue stays on disk and the status says faulted).
-        if let Some(fault) = lock(&shared.fault).clone() {
-            if hand_back_queue(&shared, &fault)? > 0 {
+        if let Some(latched) = lock(&shared.fault).clone() {
+            if hand_back_queue(&shared, &latched.fault)? > 0 {
                 let _ = events.send(WorkerEvent::ResultReady);
                 let _ = events.send(WorkerEvent::StatusChanged);
             }
@@ -91,9 +91,10 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
                 plant = %shared.cfg.plant, cell = %shared.cfg.cell, task = %task_ref.task_id,
                 attempt = task_ref.attempt, queued,
                 "fault latched: {fault}; the cell starts no further swab until a person clears the fault \
-                 (inspect the cell, then restart the agent)"
+                 (inspect the cell, then `swabctl cell clear {} {} --reason TEXT`, or restart the agent)",
+                shared.cfg.plant, shared.cfg.cell
             );
-            *lock(&shared.fault) = Some(fault);
+            *lock(&shared.fault) = Some(LatchedFault { fault, since_ms: now_ms(), task: task_ref.clone() });
         }
         if let Some(stats) = out.learning {
             let _ = events.send(WorkerEvent::Learning(LearningStats {

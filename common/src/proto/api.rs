@@ -7,7 +7,7 @@ use super::{
 };
 use crate::plan::ZigzagSpec;
 
-wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery);
+wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery, ClearFaultRequest);
 
 /// Which sites a round covers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -106,6 +106,25 @@ pub struct RetryRequest {
     pub round_id: Option<String>,
     #[serde(default)]
     pub task_ids: Vec<String>,
+}
+
+/// `swabctl cell clear`: an operator clears a cell's latched fault, with a reason (recorded). The reply body
+/// is the cell's [`super::ClearFaultReply`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClearFaultRequest {
+    pub proto: u32,
+    pub plant: String,
+    pub cell: String,
+    pub reason: String,
+}
+
+impl Validate for ClearFaultRequest {
+    fn validate(&self) -> Result<(), ProtoError> {
+        super::validate_id("plant", &self.plant)?;
+        super::validate_id("cell", &self.cell)?;
+        super::cell::bounded_reason(&self.reason)
+    }
 }
 
 impl Validate for RetryRequest {

@@ -17,7 +17,9 @@ wire_messages!(
     LearningStats = 8 << 20,
     TelemetrySample,
     ReconcileRequest,
-    ReconcileReply
+    ReconcileReply,
+    ClearFaultCommand,
+    ClearFaultReply
 );
 
 /// A sampling site: a 10x10 cm surface in a plant.
@@ -190,9 +192,28 @@ pub struct BundleRefusalReport {
 #[serde(tag = "state", rename_all = "snake_case")]
 pub enum CellState {
     Idle,
-    Busy { task: TaskRef },
-    Faulted { fault: String },
+    Busy {
+        task: TaskRef,
+    },
+    /// A safety fault latched: the cell starts no swab (its queue is handed back) until a person clears it.
+    Faulted {
+        fault: String,
+        /// When it latched, Unix ms.
+        #[serde(default)]
+        since_ms: Option<u64>,
+        /// The swab it latched in.
+        #[serde(default)]
+        task: Option<TaskRef>,
+        /// What a person should do.
+        #[serde(default)]
+        next_step: Option<String>,
+    },
 }
+
+/// What the status of a faulted cell tells a person to do.
+pub const FAULT_NEXT_STEP: &str =
+    "inspect the cell and the tool (the swab's recording shows what happened); \
+     when it is safe, clear the fault: swabctl cell clear PLANT CELL --reason TEXT (or restart the agent)";
 
 /// A cell's status: published on change and at 1 Hz.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -408,6 +429,54 @@ impl Validate for TelemetrySample {
             finite("centroid_mm[1]", c[1])?;
         }
         finite("roll_rad", self.roll_rad)
+    }
+}
+
+/// The coordinator relays an operator's clearing of a cell's latched fault (a query on
+/// `swab/<plant>/<cell>/clear`, sealed by the coordinator; the reply is a [`ClearFaultReply`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClearFaultCommand {
+    pub proto: u32,
+    pub plant: String,
+    pub cell: String,
+    /// The enrolled operator who asked, as the coordinator verified.
+    pub operator: String,
+    pub reason: String,
+}
+
+impl Validate for ClearFaultCommand {
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("plant", &self.plant)?;
+        validate_id("cell", &self.cell)?;
+        validate_id("operator", &self.operator)?;
+        bounded_reason(&self.reason)
+    }
+}
+
+/// A person's reason for an action: 1 to 500 characters.
+pub(super) fn bounded_reason(reason: &str) -> Result<(), ProtoError> {
+    if reason.trim().is_empty() || reason.chars().count() > 500 {
+        return Err(ProtoError::BadField { field: "reason", why: "must be 1 to 500 characters".into() });
+    }
+    Ok(())
+}
+
+/// The cell's answer to a [`ClearFaultCommand`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClearFaultReply {
+    pub proto: u32,
+    pub plant: String,
+    pub cell: String,
+    /// The fault that was cleared; `None` when the cell was not faulted.
+    pub cleared: Option<String>,
+}
+
+impl Validate for ClearFaultReply {
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("plant", &self.plant)?;
+        validate_id("cell", &self.cell)
     }
 }
 

@@ -59,10 +59,12 @@ pub enum Channel {
     Result,
     ResultAck,
     Learning,
+    /// Queryable on the agent: the coordinator relays an operator's fault clearing ([`super::ClearFaultCommand`]).
+    Clear,
 }
 
 impl Channel {
-    const ALL: [Channel; 7] = [
+    const ALL: [Channel; 8] = [
         Channel::Alive,
         Channel::Status,
         Channel::Assign,
@@ -70,6 +72,7 @@ impl Channel {
         Channel::Result,
         Channel::ResultAck,
         Channel::Learning,
+        Channel::Clear,
     ];
 
     pub fn suffix(self) -> &'static str {
@@ -81,6 +84,7 @@ impl Channel {
             Channel::Result => "result",
             Channel::ResultAck => "result_ack",
             Channel::Learning => "learning",
+            Channel::Clear => "clear",
         }
     }
 
@@ -106,6 +110,8 @@ pub enum CoordEndpoint {
     Retry,
     /// Query [`ReportRequest`], reply [`RoundData`] or [`TaskLocation`] (what a round report needs).
     Report,
+    /// Query [`super::ClearFaultRequest`] from an operator, reply [`super::ClearFaultReply`].
+    ClearFault,
 }
 
 impl CoordEndpoint {
@@ -118,6 +124,7 @@ impl CoordEndpoint {
             CoordEndpoint::Reconcile => "reconcile",
             CoordEndpoint::Retry => "round/retry",
             CoordEndpoint::Report => "report",
+            CoordEndpoint::ClearFault => "cell/clear",
         }
     }
 }

@@ -11,6 +11,7 @@
 //! | `swab/<p>/<c>/result`        | put, retried until acked  | [`ResultReport`]                         |
 //! | `swab/<p>/<c>/result_ack`    | put (by the coordinator)  | [`ResultAck`]                            |
 //! | `swab/<p>/<c>/learning`      | put, after each swab      | [`LearningStats`]                        |
+//! | `swab/<p>/<c>/clear`         | queryable (on the agent)  | query [`ClearFaultCommand`], reply [`ClearFaultReply`] |
 //!
 //! Per tool type, under `swab/_bundles/<tool>/`: `announce` (put, [`BundleAnnouncement`]) and `current`
 //! (queryable on the coordinator; the reply is the signed bundle envelope of [`crate::bundle`]).

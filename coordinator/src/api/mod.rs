@@ -3,6 +3,7 @@
 //! endpoint is served by [`crate::report::serve`] on its own store connection.
 
 mod bundles;
+mod clear;
 mod dispatch;
 mod reconcile;
 mod results;
@@ -10,8 +11,8 @@ mod retry;
 mod status;
 
 use swab_common::proto::{
-    self, ApiReply, BundleCommand, BundleCommandRequest, CoordEndpoint, DispatchRoundRequest,
-    ReconcileRequest, ResultsQuery, RetryRequest, PROTO_VERSION,
+    self, ApiReply, BundleCommand, BundleCommandRequest, ClearFaultRequest, CoordEndpoint,
+    DispatchRoundRequest, ReconcileRequest, ResultsQuery, RetryRequest, PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 
@@ -19,7 +20,7 @@ use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
 /// The endpoints [`Request::parse`] knows, with the report's (served elsewhere).
-const ENDPOINTS: [CoordEndpoint; 7] = [
+const ENDPOINTS: [CoordEndpoint; 8] = [
     CoordEndpoint::Dispatch,
     CoordEndpoint::Status,
     CoordEndpoint::Results,
@@ -27,6 +28,7 @@ const ENDPOINTS: [CoordEndpoint; 7] = [
     CoordEndpoint::Reconcile,
     CoordEndpoint::Retry,
     CoordEndpoint::Report,
+    CoordEndpoint::ClearFault,
 ];
 
 /// One API request, parsed.
@@ -38,6 +40,7 @@ pub(crate) enum Request {
     Reconcile(ReconcileRequest),
     Retry(RetryRequest),
     Bundles(BundleCommandRequest),
+    ClearFault(ClearFaultRequest),
 }
 
 impl Request {
@@ -72,6 +75,7 @@ impl Request {
                 }
                 BundleCommand::Rollback { tool_type } => Some(("bundle rollback", tool_type.clone())),
             },
+            Request::ClearFault(r) => Some(("cell clear", format!("{}/{}: {:?}", r.plant, r.cell, r.reason))),
             Request::Status | Request::Results(_) | Request::Reconcile(_) => None,
         }
     }
@@ -91,13 +95,24 @@ impl Request {
             CoordEndpoint::Reconcile => Request::Reconcile(proto::decode(payload)?),
             CoordEndpoint::Retry => Request::Retry(proto::decode(payload)?),
             CoordEndpoint::Bundles => Request::Bundles(proto::decode(payload)?),
+            CoordEndpoint::ClearFault => Request::ClearFault(proto::decode(payload)?),
         }))
     }
 
     /// Answers the request; `None`: no reply is sent (a reconcile the coordinator cannot answer, so the
     /// agent keeps its queue and asks again at its next start).
-    pub(crate) async fn apply(self, core: &Core, session: &zenoh::Session) -> Option<Vec<u8>> {
+    /// `operator`: who sealed it, for the requests that need one ([`Request::action`]).
+    pub(crate) async fn apply(
+        self,
+        core: &Core,
+        session: &zenoh::Session,
+        operator: Option<&str>,
+    ) -> Option<Vec<u8>> {
         Some(match self {
+            Request::ClearFault(r) => match operator {
+                Some(op) => api(clear::handle(core, session, op, r).await),
+                None => api::<()>(Err(CoordError::NotOperator("clearing a fault needs an operator".into()))),
+            },
             Request::Dispatch(r) => api(dispatch::handle(core, r)),
             Request::Status => api(status::handle(core)),
             Request::Results(r) => api(results::handle(core, r)),
@@ -125,7 +140,7 @@ pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::quer
             let context = proto::SealContext::Query(key);
             match core.auth.check_cell_seal(&core.store, &r.plant, &r.cell, context, q.attachment(), &payload)
             {
-                Ok(_) => Request::Reconcile(r).apply(core, session).await,
+                Ok(_) => Request::Reconcile(r).apply(core, session, None).await,
                 Err(e) => {
                     tracing::warn!(plant = %r.plant, cell = %r.cell, "reconcile of {}/{} refused: {e}", r.plant, r.cell);
                     None
@@ -133,11 +148,11 @@ pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::quer
             }
         }
         Ok(Some(r)) => match r.action() {
-            None => r.apply(core, session).await,
+            None => r.apply(core, session, None).await,
             Some((action, detail)) => match core.auth.operator(&core.store, key, q.attachment(), &payload) {
                 Ok(operator) => {
                     tracing::info!(operator, action, "operator {operator}: {action} {detail}");
-                    let reply = r.apply(core, session).await;
+                    let reply = r.apply(core, session, Some(&operator)).await;
                     let outcome =
                         match reply.as_deref().map(serde_json::from_slice::<ApiReply<serde_json::Value>>) {
                             Some(Ok(ApiReply::Err { error, .. })) => format!("{detail}: refused: {error}"),

@@ -156,7 +156,8 @@ async fn forged_messages_without_the_acl_are_refused_by_their_receivers() {
     // cell-1 claiming that cell-2 is faulted, on cell-1's key and on cell-2's.
     let mut faulted = ghost.clone();
     faulted.cell = "c2".into();
-    faulted.state = CellState::Faulted { fault: "forged".into() };
+    faulted.state =
+        CellState::Faulted { fault: "forged".into(), since_ms: None, task: None, next_step: None };
     for on in ["c1", "c2"] {
         put(&rogue, &proto::cell_key(PLANT, on, Channel::Status), proto::encode(&faulted), Some(&c1_key))
             .await;
@@ -353,4 +354,79 @@ async fn only_an_enrolled_operator_changes_the_fleet_and_every_command_is_audite
 
 async fn peer_of(port: u16) -> zenoh::Session {
     within(STEP, "peer", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")])).await.expect("peer")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_latched_fault_is_cleared_only_by_an_enrolled_operator_with_a_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    enroll(&db, PLANT, "c1");
+    let cfg = agent_config(PLANT, "c1", vec!["faulty-1".into(), "s1".into()], dir.path().join("c1"));
+    let agent = Agent::start_on(peer_of(port).await, cfg, Duration::from_millis(100)).await;
+    let client = Client::connect(port).await;
+    client.wait_status("c1 live", STEP, |s| s.cells.iter().any(|c| c.live && c.last_status.is_some())).await;
+    client.roll_out(&bundle(1, [[0.5, 0.1], [0.0, 0.8]], &signing_key())).await.expect("roll out");
+    client.dispatch("r1", vec![(PLANT.into(), vec![site("faulty-1")])]).await.expect("dispatch");
+    let faulted = client
+        .wait_status("c1 faulted", STEP, |s| {
+            s.cells
+                .iter()
+                .any(|c| matches!(c.last_status.as_ref().map(|s| &s.state), Some(CellState::Faulted { .. })))
+        })
+        .await;
+    let state = faulted.cells[0].last_status.as_ref().unwrap().state.clone();
+    let CellState::Faulted { fault, since_ms, task, next_step } = state else { unreachable!() };
+    assert!(fault.contains("31.2 N"), "{fault}");
+    assert!(since_ms.is_some_and(|t| t <= now_ms()), "since when: {since_ms:?}");
+    assert_eq!(task.map(|t| t.task_id), Some("r1-0000".to_string()));
+    assert!(next_step.is_some_and(|n| n.contains("swabctl cell clear")));
+
+    // Work for the faulted cell waits.
+    client.dispatch("r2", vec![(PLANT.into(), vec![site("s1")])]).await.expect("dispatch r2");
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    assert!(client.results(Some("r2")).await.unwrap().results.is_empty(), "a faulted cell swabbed");
+
+    // Not by a stranger: neither on the cell's key directly, nor through the coordinator's API.
+    let rogue = peer_of(port).await;
+    let key = proto::cell_key(PLANT, "c1", Channel::Clear);
+    let cmd = proto::encode(&proto::ClearFaultCommand {
+        proto: PROTO_VERSION,
+        plant: PLANT.into(),
+        cell: "c1".into(),
+        operator: "mallory".into(),
+        reason: "trust me".into(),
+    });
+    let mallory = Sealer::new(SigningKey::from_bytes(&[66; 32]));
+    let q = rogue
+        .get(&key)
+        .payload(cmd.clone())
+        .attachment(mallory.seal(SealContext::Query(&key), &cmd, now_ms()).0)
+        .timeout(Duration::from_millis(800));
+    let replies = within(STEP, "forged clear", q).await.unwrap();
+    while let Ok(r) = within(STEP, "reply", replies.recv_async()).await {
+        assert!(r.result().is_err(), "a forged clear was answered");
+    }
+    let unsigned = swab_coordinator::client::ApiClient::new(rogue.clone(), Duration::from_secs(3));
+    assert!(within(STEP, "clear", unsigned.clear_fault(PLANT, "c1", "trust me")).await.is_err());
+    let still = client.status().await.unwrap();
+    assert!(matches!(still.cells[0].last_status.as_ref().map(|s| &s.state), Some(CellState::Faulted { .. })));
+
+    // By the operator, with a reason: cleared, recorded, and the waiting work runs.
+    let api = swab_coordinator::client::ApiClient::new(rogue.clone(), Duration::from_secs(3))
+        .with_operator(operator_key());
+    let reply = within(STEP, "clear", api.clear_fault(PLANT, "c1", "tool inspected, sponge replaced"))
+        .await
+        .expect("cleared");
+    assert!(reply.cleared.is_some_and(|f| f.contains("31.2 N")));
+    let r2 = client.wait_results("r2", 1, Duration::from_secs(10)).await;
+    assert_eq!(r2.results[0].report.outcome, Outcome::Complete);
+    let audit = swab_coordinator::Store::open(&db).unwrap().audit(10).unwrap();
+    assert!(
+        audit.iter().any(|a| a.1 == "tester" && a.2 == "cell clear" && a.3.contains("sponge replaced")),
+        "{audit:?}"
+    );
+    agent.stop().await;
+    coord.stop().await;
 }

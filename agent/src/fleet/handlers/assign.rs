@@ -106,8 +106,8 @@ fn decide<P: BundlePayload>(
     if task.plant != cfg.plant || task.cell != cfg.cell {
         return refused(Refusal::WrongCell { plant: task.plant, cell: task.cell });
     }
-    if let Some(fault) = lock(&shared.fault).clone() {
-        return refused(Refusal::Faulted { fault });
+    if let Some(latched) = lock(&shared.fault).clone() {
+        return refused(Refusal::Faulted { fault: latched.fault });
     }
     if !cfg.sites.contains(&task.site.id) {
         return refused(Refusal::UnknownSite { site_id: task.site.id });

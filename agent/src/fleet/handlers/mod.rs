@@ -1,12 +1,13 @@
 //! What the fleet link receives, parsed into a [`Request`] and applied by one handler per file: an
-//! assignment query ([`assign`]), a result acknowledgement ([`ack`]), a bundle announcement or poll
-//! ([`bundle`]), the worker's news and the periodic ticks ([`publish`]); the start's reconciliation with
+//! assignment query ([`assign`]), a result acknowledgement ([`ack`]), a fault clearing ([`clear`]), a bundle
+//! announcement or poll ([`bundle`]), the worker's news and the periodic ticks ([`publish`]); the start's reconciliation with
 //! the coordinator is [`reconcile`]. A request that fails is refused and logged with the cell and the task
 //! ([`super::link::Link::handle`]); it never stops the link.
 
 mod ack;
 pub(super) mod assign;
 pub(super) mod bundle;
+mod clear;
 mod publish;
 pub(super) mod reconcile;
 
@@ -16,6 +17,7 @@ use swab_common::proto::TelemetrySample;
 pub(super) use ack::Ack;
 pub(super) use assign::Assign;
 pub(super) use bundle::Announce;
+pub(super) use clear::Clear;
 
 use super::error::HandlerError;
 use super::link::Link;
@@ -27,6 +29,8 @@ pub(super) enum Request {
     Assign(Box<Assign>),
     /// The coordinator committed a result.
     Ack(Ack),
+    /// An operator clears the latched fault (relayed by the coordinator).
+    Clear(Box<Clear>),
     /// A new bundle was announced for our tool type.
     Announce(Announce),
     /// Time to ask for the current bundle (announcements can be missed).
@@ -47,6 +51,7 @@ impl Request {
         match self {
             Request::Assign(_) => "assignment",
             Request::Ack(_) => "result ack",
+            Request::Clear(_) => "fault clear",
             Request::Announce(_) => "bundle announcement",
             Request::PollBundle => "bundle poll",
             Request::Worker(_) => "worker event",
@@ -66,7 +71,11 @@ impl Request {
                 Some(format!("{}#{}", s.task.task_id, s.task.attempt))
             }
             Request::Telemetry(s) => Some(format!("{}#{}", s.task.task_id, s.task.attempt)),
-            Request::PollBundle | Request::Worker(_) | Request::StatusTick | Request::OutboxTick => None,
+            Request::Clear(_)
+            | Request::PollBundle
+            | Request::Worker(_)
+            | Request::StatusTick
+            | Request::OutboxTick => None,
         }
     }
 
@@ -77,6 +86,7 @@ impl Request {
         match self {
             Request::Assign(cmd) => (*cmd).apply(link).await,
             Request::Ack(cmd) => cmd.apply(link),
+            Request::Clear(cmd) => (*cmd).apply(link).await,
             Request::Announce(cmd) => cmd.apply(link).await,
             Request::PollBundle => {
                 bundle::poll(link).await;

@@ -66,6 +66,11 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// One cell: clear its latched fault.
+    Cell {
+        #[command(subcommand)]
+        cmd: CellCmd,
+    },
     /// Sampling rounds.
     Round {
         #[command(subcommand)]
@@ -129,6 +134,21 @@ enum Cmd {
         /// Print a JSON summary instead of tables.
         #[arg(long)]
         json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum CellCmd {
+    /// Clears the cell's latched safety fault so that it takes work again: a person's act, after inspecting
+    /// the cell. Needs an enrolled operator key; the reason is recorded with the operator's name.
+    Clear {
+        /// Plant id.
+        plant: String,
+        /// Cell id within the plant.
+        cell: String,
+        /// What was inspected or done (1-500 characters), recorded in the audit trail.
+        #[arg(long)]
+        reason: String,
     },
 }
 
@@ -344,6 +364,13 @@ async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> an
             }
             let r = client.retry(round.as_deref(), &tasks).await?;
             println!("{} tasks pending again: {}", r.retried.len(), r.retried.join(" "));
+        }
+        Cmd::Cell { cmd: CellCmd::Clear { plant, cell, reason } } => {
+            let r = client.clear_fault(&plant, &cell, &reason).await?;
+            match r.cleared {
+                Some(fault) => println!("{plant}/{cell}: fault cleared ({fault}); the cell takes work again"),
+                None => println!("{plant}/{cell} was not faulted: nothing cleared"),
+            }
         }
         Cmd::Status { json } => {
             let s = client.status().await?;
