@@ -43,6 +43,10 @@ enum Command {
         /// Simulation config as JSON (defaults when omitted).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Overrides the config's `seed` (every random stream of the cell; identification and tuning draw
+        /// their own seeds from it).
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Identifies the cell's Koopman models (simulated cell), designs the regional LQR gains, validates the
     /// set and writes it as JSON: the payload of a model bundle.
@@ -240,8 +244,11 @@ fn main() -> anyhow::Result<()> {
             let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
             print!("{}", probe(&cfg));
         }
-        Command::Experiments { out, config } => {
-            let cfg = sim_config(config)?;
+        Command::Experiments { out, config, seed } => {
+            let mut cfg = sim_config(config)?;
+            if let Some(seed) = seed {
+                cfg.seed = seed;
+            }
             let (result, files) = write_suite(&cfg, &SuiteConfig::default(), &out)?;
             println!(
                 "wrote {}, {} and {} plots",

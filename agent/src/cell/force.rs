@@ -166,10 +166,64 @@ pub fn saklqr_law(models: &CellModelSet) -> Result<ForceLaw, ModelSetError> {
     Ok(ForceLaw::SaKlqr(Box::new(SaKlqrLaw::new(ctrl, lifting, rows, models.control_period_s))))
 }
 
+/// The classical law a control engineer would deploy on this cell (`pid-ff`): PID feedback around a static
+/// feedforward of the identified operating points, on a reference led by the loop's delay, with an
+/// anti-windup that sees the roll-rate limit.
+///
+///   theta_k = theta_0 + (g(r_k + T_lead r'_k) - g(F_0)) + u_PID,k,
+///
+/// with g the roll-for-force curve through the identified operating points (piecewise linear, extended by its
+/// end slopes), (F_0, theta_0) the force and roll at the bumpless start, and u_PID clamped each cycle to the
+/// window the rate limit `du_max` leaves around the previous command ([`Pid::step_within`]), so the law never
+/// asks for a roll step the safety envelope would cut and its integrator does not wind up while it slews.
+#[derive(Debug, Clone)]
+pub struct PidFf {
+    pub pid: Pid,
+    /// (force N, roll rad) of the identified operating points, strictly increasing in force (>= 2 points).
+    pub feedforward: Vec<(f64, f64)>,
+    /// Reference lead T_lead, s.
+    pub lead_s: f64,
+    /// Largest roll step per cycle, rad.
+    pub du_max: f64,
+    theta0: f64,
+    g0: f64,
+}
+
+impl PidFf {
+    /// Refuses a feedforward table that is not at least two finite points strictly increasing in force, a
+    /// negative or non-finite lead, or a non-positive rate bound.
+    pub fn new(pid: Pid, feedforward: Vec<(f64, f64)>, lead_s: f64, du_max: f64) -> Result<Self, String> {
+        if feedforward.len() < 2
+            || feedforward.iter().any(|(f, t)| !(f.is_finite() && t.is_finite()))
+            || feedforward.windows(2).any(|w| w[1].0 <= w[0].0)
+        {
+            return Err(format!(
+                "pid-ff feedforward needs >= 2 finite (force, roll) points strictly increasing in force, got {feedforward:?}"
+            ));
+        }
+        if !(lead_s.is_finite() && lead_s >= 0.0) {
+            return Err(format!("pid-ff reference lead {lead_s} s must be finite and >= 0"));
+        }
+        if !(du_max.is_finite() && du_max > 0.0) {
+            return Err(format!("pid-ff roll-rate bound {du_max} rad per cycle must be positive"));
+        }
+        Ok(Self { pid, feedforward, lead_s, du_max, theta0: 0.0, g0: 0.0 })
+    }
+
+    /// g(f): the roll the operating points put at force `f`, linear between them and beyond the ends.
+    pub fn roll_for(&self, f: f64) -> f64 {
+        let t = &self.feedforward;
+        let i = t.partition_point(|(x, _)| *x < f).clamp(1, t.len() - 1);
+        let ((f0, r0), (f1, r1)) = (t[i - 1], t[i]);
+        r0 + (r1 - r0) * (f - f0) / (f1 - f0)
+    }
+}
+
 /// The force laws of the experiments.
 pub enum ForceLaw {
     SaKlqr(Box<SaKlqrLaw>),
     Pid { pid: Pid, theta0: f64 },
+    PidFf(Box<PidFf>),
     Smc { smc: Smc, cfg: SmcConfig, theta0: f64 },
 }
 
@@ -178,6 +232,7 @@ impl ForceLaw {
         match self {
             ForceLaw::SaKlqr(_) => "sa-klqr",
             ForceLaw::Pid { .. } => "pid",
+            ForceLaw::PidFf(_) => "pid-ff",
             ForceLaw::Smc { .. } => "smc",
         }
     }
@@ -192,6 +247,11 @@ impl ForceLaw {
             ForceLaw::Pid { pid, theta0 } => {
                 pid.reset();
                 *theta0 = theta;
+            }
+            ForceLaw::PidFf(l) => {
+                l.pid.reset();
+                l.theta0 = theta;
+                l.g0 = l.roll_for(f);
             }
             ForceLaw::Smc { smc, cfg, theta0 } => {
                 // A fresh controller from the validated configuration: clears the integral and filters.
@@ -258,6 +318,22 @@ impl ForceLaw {
                     predicted_f: None,
                 })
             }
+            ForceLaw::PidFf(l) => {
+                let ff = l.theta0 + l.roll_for(inp.r + l.lead_s * inp.r_dot) - l.g0;
+                // The rate window around the previous command, as a window on the PID's own output.
+                let (lo, hi) = (inp.theta - l.du_max - ff, inp.theta + l.du_max - ff);
+                let mut c = ScalarCmd::default();
+                l.pid
+                    .step_within(&ScalarObs { r: inp.r, y: inp.f }, lo, hi, &mut c)
+                    .map_err(|_| Fault::Controller)?;
+                Ok(ForceOutput {
+                    theta: ff + c.u,
+                    saturated: c.saturated,
+                    region: 0,
+                    beta: 1.0,
+                    predicted_f: None,
+                })
+            }
             ForceLaw::Smc { smc, theta0, .. } => {
                 let mut c = ScalarCmd::default();
                 let obs = SmcObs { r: inp.r, r_dot: inp.r_dot, r_ddot: inp.r_ddot, y: inp.f };
@@ -277,6 +353,69 @@ impl ForceLaw {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn pid_ff(kp: f64) -> ForceLaw {
+        let pid = Pid::new(control::PidConfig {
+            gains: control::PidGains { kp, ki: 0.0, kd: 0.0 },
+            dt: 0.002,
+            derivative_filter_tau: 0.0,
+            u_min: -1.0,
+            u_max: 1.0,
+            tracking_time: 1.0,
+        })
+        .unwrap();
+        let table = vec![(2.0, 0.10), (6.0, 0.20), (10.0, 0.25)];
+        ForceLaw::PidFf(Box::new(PidFf::new(pid, table, 0.01, 0.003).unwrap()))
+    }
+
+    fn input(r: f64, r_dot: f64, f: f64, theta: f64) -> ForceInput<'static> {
+        ForceInput { r, r_dot, r_ddot: 0.0, r_future: &[], f, theta, orientation: Default::default() }
+    }
+
+    // The feedforward interpolates the operating points (and extends the end slopes), is relative to the
+    // bumpless start, leads the reference by T_lead r', and the command never moves faster than du_max.
+    #[test]
+    fn pid_ff_feeds_forward_the_operating_points_within_the_rate_bound() {
+        let ForceLaw::PidFf(l) = pid_ff(0.0) else { unreachable!() };
+        assert!((l.roll_for(4.0) - 0.15).abs() < 1e-12);
+        assert!((l.roll_for(14.0) - 0.30).abs() < 1e-12, "extended by the last slope");
+        assert!((l.roll_for(0.0) - 0.05).abs() < 1e-12, "extended by the first slope");
+        let mut law = pid_ff(0.0);
+        law.reset(2.0, 0.5);
+        // r = 2.0 with r' = 100 N/s leads to 3 N: g(3) - g(2) = 0.025 rad, more than the 3 mrad bound.
+        let out = law.step(&input(2.0, 100.0, 2.0, 0.5)).unwrap();
+        assert!((out.theta - 0.503).abs() < 1e-12, "rate-bounded: {}", out.theta);
+        assert!(out.saturated);
+        // With r' = 0 the feedforward falls back to the start's roll: from 0.525 the command comes down at the
+        // bound, not in one step.
+        let out = law.step(&input(2.0, 0.0, 2.0, 0.525)).unwrap();
+        assert!((out.theta - 0.522).abs() < 1e-12, "{}", out.theta);
+        let mut law = pid_ff(0.01);
+        law.reset(6.0, 0.2);
+        // Proportional feedback on top: 1 N short at the start's force is +0.01 rad.
+        let out = law.step(&input(6.0, 0.0, 5.0, 0.2)).unwrap();
+        assert!((out.theta - 0.203).abs() < 1e-12, "bounded at +3 mrad: {}", out.theta);
+        // Inside the bound: 0.2 N short is +2 mrad, less what the back-calculation took off the integral
+        // while the first step was clamped (dt / T_t (u - raw) = 0.002 x (0.003 - 0.01)).
+        let out = law.step(&input(6.0, 0.0, 5.8, 0.2)).unwrap();
+        let expected = 0.2 + 0.01 * (6.0 - 5.8) + 0.002 * (0.003 - 0.01);
+        assert!((out.theta - expected).abs() < 1e-12, "inside the bound: {}", out.theta);
+        assert!(PidFf::new(
+            Pid::new(control::PidConfig {
+                gains: control::PidGains { kp: 1.0, ki: 0.0, kd: 0.0 },
+                dt: 0.002,
+                derivative_filter_tau: 0.0,
+                u_min: -1.0,
+                u_max: 1.0,
+                tracking_time: 1.0,
+            })
+            .unwrap(),
+            vec![(2.0, 0.1), (2.0, 0.2)],
+            0.0,
+            0.003
+        )
+        .is_err());
+    }
     use swab_common::koopman::{LiftingSpec, Scaler};
 
     #[test]

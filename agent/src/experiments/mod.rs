@@ -1,6 +1,7 @@
 //! The paper's experiments reproduced on the simulated cell (`swab-agent experiments --out DIR`):
-//! the observables comparison, force tracking (SA-KLQR vs PID vs SMC), centroid regulation off and on over a
-//! full zigzag, the wet-sponge prediction and the sensor characterisation. Writes `metrics.json`, Markdown
+//! the observables comparison, force tracking (SA-KLQR vs PID, `pid-ff` and SMC, every law tuned alike on
+//! references and a seed disjoint from the test), robustness to a mismatched cell and a splash, centroid
+//! regulation off and on over a full zigzag, the wet-sponge prediction and the sensor characterisation. Writes `metrics.json`, Markdown
 //! tables and SVG plots. Every number is measured in the run; nothing is copied from the paper, and the
 //! paper's targets are checked against the measured numbers ([`report::targets`]).
 
@@ -8,6 +9,7 @@ pub mod centroid;
 pub mod observables;
 pub mod plots;
 pub mod report;
+pub mod robustness;
 pub mod tracking;
 pub mod wet;
 
@@ -25,9 +27,8 @@ use swab_common::plan::{ZigzagPlan, ZigzagSpec};
 pub use centroid::{centroid_regulation, CentroidRow, CentroidStudy};
 pub use observables::{observables_study, ObservableRow, ObservablesConfig};
 pub use report::{targets, Metrics, TargetCheck};
-pub use tracking::{
-    force_tracking, law, paper_cases, tune_baselines, tune_saklqr, TrackingCase, TrackingRow, TuningRow,
-};
+pub use robustness::{robustness, splash, RobustnessRow, SplashRow};
+pub use tracking::{force_tracking, law, paper_cases, tune_all, TrackingCase, TrackingRow, TuningRow};
 pub use wet::{wet_sponge, WetConfig, WetSponge};
 
 /// Errors of the experiments.
@@ -146,7 +147,10 @@ pub struct SuiteConfig {
     pub identify: IdentifyConfig,
     pub observables: ObservablesConfig,
     pub tracking_cases: Vec<TrackingCase>,
-    pub tuning_scales: Vec<f64>,
+    /// Candidate runs of every law's tuning ([`tune_all`]).
+    pub tuning_budget: usize,
+    /// Run the mismatch and splash tests.
+    pub robustness: bool,
     /// The zigzag of the centroid-regulation study.
     pub plan: ZigzagSpec,
     pub wet: WetConfig,
@@ -161,7 +165,8 @@ impl Default for SuiteConfig {
             identify: IdentifyConfig::default(),
             observables: ObservablesConfig::default(),
             tracking_cases: paper_cases(),
-            tuning_scales: tracking::TUNING_SCALES.to_vec(),
+            tuning_budget: tracking::TUNING_BUDGET,
+            robustness: true,
             plan: pulling_plan_spec(),
             wet: WetConfig::default(),
             characterize: true,
@@ -178,19 +183,32 @@ pub struct SuiteResult {
 
 /// Runs every experiment on the simulated cell `sim`.
 pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, ExperimentError> {
-    let progress = swab_host::Progress::new(6, "experiments");
+    let progress = swab_host::Progress::new(7, "experiments");
     progress.set_message("identification");
-    let mut ident = identify(sim, &cfg.identify)?;
+    let icfg = identification_for(sim, &cfg.identify);
+    let mut ident = identify(sim, &icfg)?;
     progress.inc(1);
     progress.set_message("observables");
     let observables = observables_study(&ident.sweeps, &cfg.observables)?;
     progress.inc(1);
-    progress.set_message("same-effort tuning");
-    let mut tuning = tune_baselines(sim, &mut ident, &cfg.tuning_scales)?;
-    tuning.extend(tracking::tune_saklqr(sim, &mut ident, &cfg.identify, &cfg.tuning_scales)?);
+    progress.set_message("same-budget tuning");
+    let tuning = tune_all(sim, &mut ident, &icfg, cfg.tuning_budget)?;
     progress.inc(1);
     progress.set_message("force tracking");
     let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
+    progress.inc(1);
+    progress.set_message("mismatch and splash");
+    let (robust, splashes) = if cfg.robustness {
+        let nominal = |c: &str, case: &TrackingCase| {
+            tracking
+                .iter()
+                .find(|r| r.controller == c && r.reference == case.shape.name() && r.frequency_hz == case.hz)
+                .map_or(f64::NAN, |r| r.true_rmse_n)
+        };
+        (robustness(sim, &ident, &cfg.tracking_cases, nominal)?, splash(sim, &ident)?)
+    } else {
+        (Vec::new(), Vec::new())
+    };
     progress.inc(1);
     progress.set_message("centroid regulation");
     let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
@@ -200,9 +218,20 @@ pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, Expe
     let wet = wet_sponge(sim, &ident, &cfg.identify, &cfg.observables, &cfg.wet)?;
     progress.inc(1);
     progress.finish("done");
-    let metrics =
+    let mut metrics =
         Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, &centroid, wet);
+    metrics.set_robustness(robust, splashes);
     Ok(SuiteResult { metrics, traces, centroid })
+}
+
+/// The identification settings for the cell `sim`: the configured ones with the runs' noise seed drawn from
+/// `sim.seed`, so each experiment seed identifies on its own noise (and never on the test's: the runs use
+/// seeds `seed + 1, seed + 2, ...` of this mix, the test `sim.seed` itself).
+pub fn identification_for(sim: &SimConfig, cfg: &IdentifyConfig) -> IdentifyConfig {
+    let mut c = cfg.clone();
+    // SplitMix64's increment: consecutive experiment seeds land far apart.
+    c.seed = cfg.seed ^ sim.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    c
 }
 
 /// Files the suite wrote.

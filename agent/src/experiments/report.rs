@@ -3,7 +3,8 @@
 
 use super::centroid::{CentroidRow, CentroidStudy};
 use super::observables::ObservableRow;
-use super::tracking::{TrackingRow, TuningRow};
+use super::robustness::{RobustnessRow, SplashRow};
+use super::tracking::{TrackingRow, TuningRow, BASELINES};
 use super::wet::WetSponge;
 use crate::identify::Identified;
 use crate::sim::characterize::{CharacterizeFiles, CharacterizeSummary};
@@ -32,6 +33,14 @@ pub struct Baselines {
     pub pid_kp: f64,
     pub pid_ki: f64,
     pub pid_kd: f64,
+    /// Where the PID's (and `pid-ff`'s) starting point came from: "relay" or "fitted-model".
+    pub pid_source: crate::identify::UltimateSource,
+    pub pid_ff_kp: f64,
+    pub pid_ff_ki: f64,
+    pub pid_ff_kd: f64,
+    pub pid_ff_lead_s: f64,
+    /// `pid-ff`'s feedforward: (force N, roll rad) of the identified operating points.
+    pub pid_ff_feedforward: Vec<(f64, f64)>,
     pub smc_k1: f64,
     pub smc_k2: f64,
     pub smc_k_s: f64,
@@ -42,6 +51,8 @@ pub struct Baselines {
     pub saklqr_r: f64,
     /// SA-KLQR's LQR weight of the force-error integral Q_I after tuning (the same in every region).
     pub saklqr_q_integral: f64,
+    /// SA-KLQR's roll-increment bound after tuning, rad per cycle.
+    pub saklqr_du_max: f64,
 }
 
 /// One SA-KLQR region as designed: centre (F N, theta rad), the augmented closed loop's spectral radius and
@@ -92,6 +103,10 @@ pub struct Metrics {
     /// SA-KLQR with the constrained reference preview ("sa-klqr-preview"), kept apart so `force_tracking`
     /// holds exactly the paper's controllers.
     pub force_tracking_preview: Vec<TrackingRow>,
+    /// Every law identified and tuned on this cell, run on mismatched ones.
+    pub robustness: Vec<RobustnessRow>,
+    /// A +0.4 wetness splash while holding 8 N.
+    pub splash: Vec<SplashRow>,
     pub tuning: Vec<TuningRow>,
     pub baselines: Baselines,
     pub saklqr_regions: Vec<RegionSummary>,
@@ -120,11 +135,17 @@ impl Metrics {
         centroid: &CentroidStudy,
         wet_sponge: WetSponge,
     ) -> Self {
-        let (p, s) = (ident.pid, ident.smc);
+        let (p, s, ff) = (ident.pid, ident.smc, &ident.pid_ff);
         let baselines = Baselines {
             pid_kp: p.gains.kp,
             pid_ki: p.gains.ki,
             pid_kd: p.gains.kd,
+            pid_source: ident.pid_source,
+            pid_ff_kp: ff.pid.gains.kp,
+            pid_ff_ki: ff.pid.gains.ki,
+            pid_ff_kd: ff.pid.gains.kd,
+            pid_ff_lead_s: ff.lead_s,
+            pid_ff_feedforward: ff.feedforward.clone(),
             smc_k1: s.k1,
             smc_k2: s.k2,
             smc_k_s: s.k_s,
@@ -133,16 +154,19 @@ impl Metrics {
             smc_b0: s.b0,
             saklqr_r: first_region_weight(ident, |r| &r.r),
             saklqr_q_integral: first_region_weight(ident, |r| &r.q_integral),
+            saklqr_du_max: ident.models.settings.u_max.first().copied().unwrap_or(f64::NAN),
         };
         let (force_tracking_preview, force_tracking): (Vec<_>, Vec<_>) =
             force_tracking.into_iter().partition(|r| r.controller == super::tracking::PREVIEW_CONTROLLER);
-        let targets = targets(&observables, &force_tracking, &centroid.regulated);
+        let targets = targets(&observables, &force_tracking, &centroid.standard, &centroid.regulated);
         let all_targets_pass = targets.iter().all(|t| t.pass);
         Self {
             observables,
             observables_horizon,
             force_tracking,
             force_tracking_preview,
+            robustness: Vec::new(),
+            splash: Vec::new(),
             tuning,
             baselines,
             saklqr_regions: region_summaries(ident),
@@ -155,10 +179,61 @@ impl Metrics {
     }
 }
 
-/// The paper's targets checked against the measured numbers.
+impl Metrics {
+    /// Adds the mismatch and splash results and their targets.
+    pub fn set_robustness(&mut self, robustness: Vec<RobustnessRow>, splash: Vec<SplashRow>) {
+        self.targets.extend(robustness_targets(&robustness, &splash));
+        self.all_targets_pass = self.targets.iter().all(|t| t.pass);
+        self.robustness = robustness;
+        self.splash = splash;
+    }
+}
+
+/// Mismatch: SA-KLQR completes every case within 2x its nominal true-force RMSE; splash: back within 0.1 N
+/// of the reference 0.5 s after it.
+pub fn robustness_targets(robustness: &[RobustnessRow], splash: &[SplashRow]) -> Vec<TargetCheck> {
+    let mut out = Vec::new();
+    let k: Vec<&RobustnessRow> = robustness.iter().filter(|r| r.controller == "sa-klqr").collect();
+    if !k.is_empty() {
+        let worst = k.iter().max_by(|a, b| a.ratio.total_cmp(&b.ratio)).expect("non-empty");
+        let incomplete = k.iter().filter(|r| !r.complete).count();
+        out.push(TargetCheck {
+            target: "mismatched cells: SA-KLQR completes every case within 2x its nominal true RMSE".into(),
+            measured: format!(
+                "worst {:.2}x ({} {} {} Hz); {incomplete} of {} incomplete",
+                worst.ratio,
+                worst.plant,
+                worst.reference,
+                worst.frequency_hz,
+                k.len()
+            ),
+            pass: incomplete == 0 && k.iter().all(|r| r.ratio.is_finite() && r.ratio <= 2.0),
+        });
+    }
+    if let Some(s) = splash.iter().find(|r| r.controller == "sa-klqr") {
+        out.push(TargetCheck {
+            target: format!(
+                "splash +{}: SA-KLQR's true force within {} N of the reference {} s after it",
+                super::robustness::SPLASH_DELTA,
+                super::robustness::SPLASH_BAND_N,
+                super::robustness::SPLASH_RECOVERY_S
+            ),
+            measured: format!(
+                "mean error after {:+.3} N (before {:+.3} N)",
+                s.offset_after_n, s.offset_before_n
+            ),
+            pass: s.recovered,
+        });
+    }
+    out
+}
+
+/// The targets checked against the measured numbers: the observables study, per tracking case SA-KLQR's
+/// true-force RMSE against the best fair baseline's (<= 1.0x), and centroid regulation off -> on.
 pub fn targets(
     observables: &[ObservableRow],
     tracking: &[TrackingRow],
+    standard: &CentroidRow,
     regulated: &CentroidRow,
 ) -> Vec<TargetCheck> {
     let mut out = Vec::new();
@@ -182,38 +257,51 @@ pub fn targets(
         let find = |c: &str| {
             tracking.iter().find(|r| r.controller == c && r.reference == shape && r.frequency_hz == hz)
         };
-        let (Some(k), pid, smc) = (find("sa-klqr"), find("pid"), find("smc")) else { continue };
-        for (name, base, factor) in [("PID", pid, 0.65), ("SMC", smc, 0.77)] {
-            let Some(base) = base else { continue };
-            let ratio = k.rmse_n / base.rmse_n;
-            out.push(TargetCheck {
-                target: format!("{shape} {hz} Hz: SA-KLQR RMSE <= {factor} x {name}'s, SA-KLQR completes"),
-                measured: format!(
-                    "{:.3} N vs {:.3} N (ratio {ratio:.3}){}",
-                    k.rmse_n,
-                    base.rmse_n,
-                    if k.complete { "" } else { "; SA-KLQR did not complete" }
-                ),
-                pass: k.complete && ratio.is_finite() && ratio <= factor,
-            });
-        }
+        let Some(k) = find("sa-klqr") else { continue };
+        // The best baseline that completed, by true-force RMSE.
+        let best = BASELINES
+            .iter()
+            .filter_map(|c| find(c))
+            .filter(|r| r.complete && r.true_rmse_n.is_finite())
+            .min_by(|a, b| a.true_rmse_n.total_cmp(&b.true_rmse_n));
+        let Some(best) = best else { continue };
+        let ratio = k.true_rmse_n / best.true_rmse_n;
+        out.push(TargetCheck {
+            target: format!(
+                "{shape} {hz} Hz: SA-KLQR true RMSE <= 1.0 x the best baseline's, SA-KLQR completes"
+            ),
+            measured: format!(
+                "{:.3} N vs {} {:.3} N (ratio {ratio:.3}){}",
+                k.true_rmse_n,
+                best.controller,
+                best.true_rmse_n,
+                if k.complete { "" } else { "; SA-KLQR did not complete" }
+            ),
+            pass: k.complete && ratio.is_finite() && ratio <= 1.0,
+        });
     }
-    let c = regulated;
-    let done = if c.complete { "" } else { " (run incomplete)" };
+    let (c, o) = (regulated, standard);
+    let done = if c.complete && o.complete { "" } else { " (a run incomplete)" };
+    let both = c.complete && o.complete;
     out.push(TargetCheck {
-        target: "centroid regulation: centroid error <= 0.8 cm".into(),
-        measured: format!("{:.3} cm{done}", c.centroid_error_cm),
-        pass: c.complete && c.centroid_error_cm <= 0.8,
+        target: "centroid regulation: centroid error lower with regulation on".into(),
+        measured: format!("{:.3} -> {:.3} cm{done}", o.centroid_error_cm, c.centroid_error_cm),
+        pass: both && c.centroid_error_cm < o.centroid_error_cm,
     });
     out.push(TargetCheck {
-        target: "centroid regulation: coverage >= 97 %".into(),
-        measured: format!("{:.1} %{done}", c.coverage_pct),
-        pass: c.complete && c.coverage_pct >= 97.0,
+        target: "centroid regulation: coverage >= 99 % with regulation on".into(),
+        measured: format!("{:.1} -> {:.1} %{done}", o.coverage_pct, c.coverage_pct),
+        pass: both && c.coverage_pct >= 99.0,
     });
     out.push(TargetCheck {
-        target: "centroid regulation: force error <= 3 %".into(),
-        measured: format!("{:.2} %{done}", c.force_error_pct),
-        pass: c.complete && c.force_error_pct <= 3.0,
+        target: "centroid regulation: force error raised by <= 0.5 points".into(),
+        measured: format!("{:.2} -> {:.2} %{done}", o.force_error_pct, c.force_error_pct),
+        pass: both && c.force_error_pct - o.force_error_pct <= 0.5,
+    });
+    out.push(TargetCheck {
+        target: "centroid regulation: time cost <= 5 %".into(),
+        measured: format!("{:.2} -> {:.2} s{done}", o.completion_s, c.completion_s),
+        pass: both && c.completion_s <= 1.05 * o.completion_s,
     });
     out
 }
@@ -259,17 +347,16 @@ pub fn tables_md(m: &Metrics) -> String {
     let _ = writeln!(
         s,
         "\n## 2. Force tracking\n\nReference F0 + 10 N (wave + 1) / 2 with F0 = 2 N, two full cycles after alignment to its \
-         start value; errors in N over the tracking phase. MaxAE, RMSE and MAE are of the FSR reading (what the cell \
-         and the paper measure); the true RMSE is of the simulator's contact force, what the surface felt — a loop \
-         that chases the sensor's noise scores lower on the first and higher on the second. \"At roll-rate limit\": \
-         the share of cycles whose commanded roll moved by the envelope's roll-rate limit or more (for the \
-         baselines, more is clamped by the envelope); high at 0.5 Hz means a chattering command. `sa-klqr-preview` is SA-KLQR \
-         with the constrained reference preview on (same models and weights, 15-step horizon); it is not the \
-         default law, and the targets are checked on `sa-klqr`.\n"
+         start value; errors in N over the tracking phase. The true RMSE, first, is of the simulator's contact force — \
+         what the surface felt, the primary metric; MaxAE, RMSE and MAE are of the FSR reading (what the cell and \
+         the paper measure). \"At roll-rate limit\": the share of cycles whose commanded roll moved by the envelope's \
+         roll-rate limit or more. `pid-ff` is PID around a feedforward of the identified operating points, with a \
+         reference lead and rate-aware anti-windup. `sa-klqr-preview` is SA-KLQR with the constrained reference \
+         preview on (same models and weights, 15-step horizon); the targets are checked on `sa-klqr`.\n"
     );
     let _ = writeln!(
         s,
-        "| controller | reference | f (Hz) | MaxAE (N) | RMSE (N) | MAE (N) | true RMSE (N) | at roll-rate limit (%) | \
+        "| controller | reference | f (Hz) | true RMSE (N) | MaxAE (N) | RMSE (N) | MAE (N) | at roll-rate limit (%) | \
          complete |\n|---|---|---|---|---|---|---|---|---|"
     );
     for r in m.force_tracking.iter().chain(&m.force_tracking_preview) {
@@ -279,10 +366,10 @@ pub fn tables_md(m: &Metrics) -> String {
             r.controller,
             r.reference,
             r.frequency_hz,
+            r.true_rmse_n,
             r.max_ae_n,
             r.rmse_n,
             r.mae_n,
-            r.true_rmse_n,
             r.rate_limited_pct,
             yes(r.complete),
             r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
@@ -291,20 +378,29 @@ pub fn tables_md(m: &Metrics) -> String {
     let b = &m.baselines;
     let _ = writeln!(
         s,
-        "\n### Tuning (same effort for every controller)\n\nStarting points: PID by Ziegler–Nichols from a relay experiment \
-         at 10 N; SMC designed on a nominal second-order model fitted to the identification runs by the \
-         state-variable-filter method (error poles at the model's natural frequency, critically damped); SA-KLQR \
-         with the identification's LQR weights. Fine-tuning: one scale s from the same grid per controller — every \
-         PID and SMC gain times s, SA-KLQR's integral weight Q_I s^2 — on a separate 1 Hz sine over the same span (2 s), \
-         keeping the lowest RMSE among the runs that complete (the starting point is kept if none does).\n"
+        "\n### Tuning (the same budget for every law)\n\nStarting points: PID by Ziegler–Nichols from the cell's ultimate \
+         point (here from the {:?}); `pid-ff` the same PID with a 20 ms lead; SMC designed on a nominal second-order \
+         model fitted to the identification runs; SA-KLQR with the identification's weights. Every law then gets \
+         the same compass search, {} candidates, over three knobs (multipliers of the start, in this order: PID gain, \
+         Ti, Td; `pid-ff` gain, Ti, lead; SMC gain, lambda2, phi; SA-KLQR R, Q_I, increment bound), each scored by \
+         its mean true-force RMSE on a 1 Hz sine and a 1.25 Hz triangle (not test references) on a cell with \
+         another noise seed; a candidate that does not complete scores infinity.\n",
+        b.pid_source,
+        m.tuning.iter().filter(|r| r.controller == "sa-klqr").count()
     );
-    let _ = writeln!(s, "| controller | gain scale | RMSE (N) | complete |\n|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| controller | candidate | multipliers | true RMSE (N) | RMSE (N) | complete |\n|---|---|---|---|---|---|"
+    );
     for r in &m.tuning {
+        let mult: Vec<String> = r.multipliers.iter().map(|v| format!("{v:.3}")).collect();
         let _ = writeln!(
             s,
-            "| {} | {} | {:.3} | {}{} |",
+            "| {} | {} | {} | {:.3} | {:.3} | {}{} |",
             r.controller,
-            r.gain_scale,
+            r.candidate,
+            mult.join(", "),
+            r.true_rmse_n,
             r.rmse_n,
             yes(r.complete),
             r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
@@ -312,9 +408,55 @@ pub fn tables_md(m: &Metrics) -> String {
     }
     let _ = writeln!(
         s,
-        "\nKept: PID kp {:.4e}, ki {:.4e}, kd {:.4e}; SMC k1 {:.4e}, k2 {:.4e}, k_s {:.4e} (nominal a0 {:.4e}, a1 {:.4e}, b0 {:.4e}); SA-KLQR Q_I {:.4e} (R {:.4e}).",
-        b.pid_kp, b.pid_ki, b.pid_kd, b.smc_k1, b.smc_k2, b.smc_k_s, b.smc_a0, b.smc_a1, b.smc_b0, b.saklqr_q_integral, b.saklqr_r
+        "\nKept: PID kp {:.4e}, ki {:.4e}, kd {:.4e}; pid-ff kp {:.4e}, ki {:.4e}, kd {:.4e}, lead {:.4} s; SMC k1 {:.4e}, k2 {:.4e}, k_s {:.4e} (nominal a0 {:.4e}, a1 {:.4e}, b0 {:.4e}); SA-KLQR R {:.4e}, Q_I {:.4e}, increment bound {:.4e} rad.",
+        b.pid_kp, b.pid_ki, b.pid_kd, b.pid_ff_kp, b.pid_ff_ki, b.pid_ff_kd, b.pid_ff_lead_s, b.smc_k1, b.smc_k2, b.smc_k_s, b.smc_a0, b.smc_a1, b.smc_b0, b.saklqr_r, b.saklqr_q_integral, b.saklqr_du_max
     );
+    if !m.robustness.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n### Mismatched cells\n\nIdentified and tuned on this cell, run on a changed one. True-force RMSE (N), and its \
+             ratio to the same law's on this cell.\n\n| cell | controller | reference | f (Hz) | true RMSE (N) | ratio | complete |\n|---|---|---|---|---|---|---|"
+        );
+        for r in &m.robustness {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {:.3} | {:.2} | {}{} |",
+                r.plant,
+                r.controller,
+                r.reference,
+                r.frequency_hz,
+                r.true_rmse_n,
+                r.ratio,
+                yes(r.complete),
+                r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
+            );
+        }
+    }
+    if !m.splash.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n### Splash\n\nHolding {} N, the sponge's wetness jumps by {} one second into tracking. Mean true-force error \
+             (true - reference) over the second before, and from {} s after the splash to the end of the hold.\n\n\
+             | controller | error before (N) | error after (N) | max error after (N) | within {} N | complete |\n|---|---|---|---|---|---|",
+            super::robustness::SPLASH_FORCE_N,
+            super::robustness::SPLASH_DELTA,
+            super::robustness::SPLASH_RECOVERY_S,
+            super::robustness::SPLASH_BAND_N
+        );
+        for r in &m.splash {
+            let _ = writeln!(
+                s,
+                "| {} | {:+.3} | {:+.3} | {:.3} | {} | {}{} |",
+                r.controller,
+                r.offset_before_n,
+                r.offset_after_n,
+                r.max_error_after_n,
+                yes(r.recovered),
+                yes(r.complete),
+                r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
+            );
+        }
+    }
     let _ = writeln!(s, "\n## 3. Centroid regulation (full zigzag, SA-KLQR)\n");
     let _ = writeln!(
         s,

@@ -1,11 +1,12 @@
-//! Experiment 2, force tracking: SA-KLQR against PID and SMC on sine and triangle references, and the
-//! fair fine-tuning of the baselines (one gain scale per controller on a separate tuning reference).
+//! Experiment 2, force tracking: SA-KLQR against PID, `pid-ff` and SMC on sine and triangle references, and
+//! the tuning every law gets alike: the same budget of candidate runs of the same pattern search over three
+//! knobs per law, on tuning references and a noise seed disjoint from the test's ([`tune_all`]).
 
-use super::{run_swab, run_swab_observed, ExperimentError};
+use super::{run_swab_observed, ExperimentError};
 use crate::cell::force::saklqr_law;
 use crate::cell::force::ForceLaw;
 use crate::cell::swab::{ForceReference, Motion, Phase, SwabConfig};
-use crate::identify::{baseline_laws, design_models, Identified, IdentifyConfig, IdentifyError};
+use crate::identify::{baseline_laws, design_models, pid_ff_law, Identified, IdentifyConfig, IdentifyError};
 use crate::sim::SimConfig;
 use serde::Serialize;
 
@@ -35,8 +36,10 @@ pub struct TrackingRow {
 pub const TRACKING_F0_N: f64 = 2.0;
 pub const TRACKING_AMP_N: f64 = 10.0;
 
-/// The controllers compared, by their metrics names (the paper's three).
-pub const CONTROLLERS: [&str; 3] = ["sa-klqr", "pid", "smc"];
+/// The controllers compared, by their metrics names: the paper's three and `pid-ff`.
+pub const CONTROLLERS: [&str; 4] = ["sa-klqr", "pid", "pid-ff", "smc"];
+/// The classical baselines SA-KLQR is judged against.
+pub const BASELINES: [&str; 3] = ["pid", "pid-ff", "smc"];
 
 /// SA-KLQR with the constrained reference preview (`swab_common::control::preview`) switched on, same models
 /// and tuned weights: tracked beside the paper's three so every run shows what the preview does (it is not
@@ -45,8 +48,8 @@ pub const PREVIEW_CONTROLLER: &str = "sa-klqr-preview";
 /// Its horizon, control periods (30 ms): longer horizons were worse on every case measured (30 steps: 2 Hz
 /// sine 0.79 N against 0.48 N at 15, seed 1), the linear regional model's prediction being what limits it.
 pub const PREVIEW_HORIZON: usize = 15;
-/// Every controller the force-tracking table holds: the paper's three, then the preview variant.
-pub const TRACKED: [&str; 4] = ["sa-klqr", "pid", "smc", PREVIEW_CONTROLLER];
+/// Every controller the force-tracking table holds: [`CONTROLLERS`], then the preview variant.
+pub const TRACKED: [&str; 5] = ["sa-klqr", "pid", "pid-ff", "smc", PREVIEW_CONTROLLER];
 
 /// The force law of a controller name.
 pub fn law(ident: &Identified, controller: &str) -> Result<ForceLaw, ExperimentError> {
@@ -59,6 +62,7 @@ pub fn law(ident: &Identified, controller: &str) -> Result<ForceLaw, ExperimentE
             Ok(saklqr_law(&models).map_err(IdentifyError::from)?)
         }
         "pid" => Ok(pid),
+        "pid-ff" => Ok(pid_ff_law(&ident.pid_ff)?),
         "smc" => Ok(smc),
         other => Err(ExperimentError::InvalidParameter {
             name: "controller",
@@ -164,18 +168,10 @@ pub fn force_tracking(
     let mut traces = Vec::new();
     for case in cases {
         for controller in TRACKED {
-            let motion = Motion::Hold { duration_s: 2.0 / case.hz, reference: case.reference() };
-            let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
-            let (out, _, truth) = run_swab_observed(sim, ident, law(ident, controller)?, cfg, motion)?;
+            let run = run_case(sim, ident, law(ident, controller)?, case.reference(), 2.0 / case.hz)?;
+            let (out, true_force_n, true_rmse_n) = (run.outcome, run.true_force_n, run.true_rmse_n);
             let track: Vec<_> = out.trace.iter().filter(|r| r.phase == Phase::Track).collect();
             let t0 = track.first().map_or(0.0, |r| r.t_s);
-            let true_force_n: Vec<f64> = track.iter().map(|r| truth_at(&truth, r.t_s)).collect();
-            let (sum_e2, n) = track
-                .iter()
-                .zip(&true_force_n)
-                .filter(|(_, f)| f.is_finite())
-                .fold((0.0, 0usize), |(s, n), (r, f)| (s + (f - r.force_ref_n).powi(2), n + 1));
-            let true_rmse_n = (sum_e2 / n.max(1) as f64).sqrt();
             traces.push(TrackingTrace {
                 controller: controller.into(),
                 case: *case,
@@ -215,136 +211,255 @@ fn truth_at(truth: &[(f64, f64)], t_s: f64) -> f64 {
     }
 }
 
-/// One candidate of the baseline fine-tuning.
+/// One tuning candidate.
 #[derive(Debug, Clone, Serialize)]
 pub struct TuningRow {
     pub controller: String,
+    /// Candidate index in the law's search (0: the starting point).
+    pub candidate: usize,
+    /// The knobs' multipliers of the starting point, in the order of [`knobs`].
+    pub multipliers: Vec<f64>,
+    /// The first multiplier: the overall gain scale for the baselines, R's for SA-KLQR.
     pub gain_scale: f64,
+    /// Mean true-force RMSE over the tuning references, N (what the search minimises).
+    pub true_rmse_n: f64,
+    /// Mean FSR RMSE over them, N.
     pub rmse_n: f64,
     pub complete: bool,
-    /// Why the run stopped, when it did not complete.
+    /// Why a run stopped, when one did not complete.
     pub fault: Option<String>,
 }
 
-/// The tuning reference: a 1 Hz sine over the same 2..12 N span, distinct from the test references.
-pub fn tuning_reference() -> ForceReference {
-    ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: 1.0 }
+/// Candidate runs every law's tuning gets (the starting point included).
+pub const TUNING_BUDGET: usize = 16;
+/// Offset of the tuning runs' noise seed from the test's: tuning never sees the test's noise.
+pub const TUNING_SEED_OFFSET: u64 = 0x7E57_5EED;
+
+/// The tuning references: a 1 Hz sine and a 1.25 Hz triangle over the test's 2..12 N span, two cycles each —
+/// neither is a test reference (0.5 and 2 Hz), and between them they ask for both smooth and cornered motion.
+pub fn tuning_references() -> [(ForceReference, f64); 2] {
+    [
+        (ForceReference::Sine { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: 1.0 }, 2.0),
+        (ForceReference::Triangle { f0: TRACKING_F0_N, amp: TRACKING_AMP_N, hz: 1.25 }, 1.6),
+    ]
 }
 
-/// The gain scales of the fine-tuning, the same grid for every controller: 2^(k/2) from 4x down to 1/16x of the
-/// starting gains (half-octave steps, so the kept scale is within ~19 % of the grid's best).
-pub const TUNING_SCALES: [f64; 13] = [
-    4.0,
-    2.0 * std::f64::consts::SQRT_2,
-    2.0,
-    std::f64::consts::SQRT_2,
-    1.0,
-    std::f64::consts::FRAC_1_SQRT_2,
-    0.5,
-    0.353_553_390_593_273_8,
-    0.25,
-    0.176_776_695_296_636_9,
-    0.125,
-    0.088_388_347_648_318_4,
-    0.0625,
-];
+/// The three knobs of a law's tuning, each a multiplier of its starting value.
+pub fn knobs(controller: &str) -> [&'static str; 3] {
+    match controller {
+        "pid" => ["gain", "Ti", "Td"],
+        "pid-ff" => ["gain", "Ti", "lead"],
+        "smc" => ["gain", "lambda2", "phi"],
+        _ => ["R", "Q_I", "du_max"],
+    }
+}
 
-/// Fine-tunes the baselines after their model-free starting points (PID: Ziegler–Nichols from the relay;
-/// SMC: the nominal model fitted to the identification data), as the paper does: every gain of a controller
-/// is scaled by one factor from the same grid, on the same tuning run, and the scale with the lowest RMSE
-/// that completes is kept. Returns the tuned identification and the tuning log.
-pub fn tune_baselines(
+/// log2 bounds of the search: 1/64x .. 16x of every starting value; SA-KLQR's increment bound only down
+/// (its start is the safety envelope's roll-rate limit, which clamps anything above it).
+fn knob_bounds(controller: &str) -> ([f64; 3], [f64; 3]) {
+    if controller == "sa-klqr" {
+        ([-6.0, -6.0, -3.0], [4.0, 4.0, 0.0])
+    } else {
+        ([-6.0; 3], [4.0; 3])
+    }
+}
+
+/// Compass (pattern) search in log2 of the knobs (Kolda, Lewis & Torczon 2003): from the starting point,
+/// try +-step on each knob in turn, move to the first improvement, halve the step when none improves; stop
+/// after `budget` evaluations. Moves outside the bounds are skipped without spending budget. Returns the
+/// best point.
+fn pattern_search<E>(
+    budget: usize,
+    (lo, hi): ([f64; 3], [f64; 3]),
+    mut eval: impl FnMut(&[f64; 3]) -> Result<f64, E>,
+) -> Result<[f64; 3], E> {
+    let mut x = [0.0; 3];
+    let mut fx = eval(&x)?;
+    let (mut used, mut step) = (1, 1.0);
+    while used < budget && step >= 0.25 {
+        let mut improved = false;
+        'knobs: for i in 0..3 {
+            for sign in [1.0, -1.0] {
+                let mut y = x;
+                y[i] += sign * step;
+                if y[i] < lo[i] || y[i] > hi[i] {
+                    continue;
+                }
+                if used >= budget {
+                    break 'knobs;
+                }
+                let fy = eval(&y)?;
+                used += 1;
+                if fy < fx {
+                    (x, fx, improved) = (y, fy, true);
+                    break;
+                }
+            }
+        }
+        if !improved {
+            step *= 0.5;
+        }
+    }
+    Ok(x)
+}
+
+/// A candidate law of `controller` at knob multipliers `m` (and, for SA-KLQR, its redesigned models).
+fn candidate(
+    sim: &SimConfig,
+    ident: &Identified,
+    icfg: &IdentifyConfig,
+    controller: &str,
+    m: [f64; 3],
+) -> Result<(ForceLaw, Option<swab_common::models::CellModelSet>), ExperimentError> {
+    Ok(match controller {
+        "pid" => {
+            let p = scaled_pid(&ident.pid, m[0], m[1], m[2]);
+            (baseline_laws(&p, &ident.smc)?.0, None)
+        }
+        "pid-ff" => {
+            let mut c = ident.pid_ff.clone();
+            c.pid = scaled_pid(&c.pid, m[0], m[1], 1.0);
+            c.lead_s *= m[2];
+            (pid_ff_law(&c)?, None)
+        }
+        "smc" => {
+            let mut c = ident.smc;
+            c.k1 *= m[0];
+            c.k2 *= m[0];
+            c.k_s *= m[0];
+            c.epsilon *= m[0] * m[2];
+            c.phi *= m[2];
+            c.lambda2 *= m[1];
+            (baseline_laws(&ident.pid, &c)?.1, None)
+        }
+        _ => {
+            let mut c = icfg.clone();
+            c.r_roll_increment *= m[0];
+            c.q_integral *= m[1];
+            c.max_roll_increment_rad *= m[2];
+            let models = design_models(sim, &c, &ident.runs, ident.models.fsr_calibration.clone())?;
+            (saklqr_law(&models).map_err(IdentifyError::from)?, Some(models))
+        }
+    })
+}
+
+/// PID gains scaled: all by `gain`, the integral time by `ti`, the derivative time by `td`; the derivative
+/// filter (Td / 10) and the tracking time (Ti / 2) follow.
+fn scaled_pid(
+    p0: &swab_common::control::PidConfig,
+    gain: f64,
+    ti: f64,
+    td: f64,
+) -> swab_common::control::PidConfig {
+    let mut p = *p0;
+    p.gains.kp *= gain;
+    p.gains.ki *= gain / ti;
+    p.gains.kd *= gain * td;
+    p.derivative_filter_tau = (p.gains.kd / p.gains.kp.max(1e-12)) / 10.0;
+    p.tracking_time = (p.gains.kp / p.gains.ki.max(1e-12)).max(p.dt) / 2.0;
+    p
+}
+
+/// Tunes every law of [`CONTROLLERS`] alike: [`pattern_search`] over its three [`knobs`] with the same
+/// `budget` of candidates, each scored by its mean true-force RMSE over [`tuning_references`] on a cell whose
+/// noise seed is offset by [`TUNING_SEED_OFFSET`] from `sim`'s; a candidate that does not complete every
+/// reference scores infinity. The best candidate is kept in `ident` (SA-KLQR's redesigned models included).
+/// `icfg` is the identification's configuration (SA-KLQR's starting weights and bound). Returns the log.
+pub fn tune_all(
     sim: &SimConfig,
     ident: &mut Identified,
-    scales: &[f64],
+    icfg: &IdentifyConfig,
+    budget: usize,
 ) -> Result<Vec<TuningRow>, ExperimentError> {
+    if budget == 0 {
+        return Err(ExperimentError::InvalidParameter {
+            name: "tuning budget",
+            reason: "at least one candidate (the starting point) is needed".into(),
+        });
+    }
+    let mut tsim = sim.clone();
+    tsim.seed = sim.seed.wrapping_add(TUNING_SEED_OFFSET);
     let mut log = Vec::new();
-    let cfg = || SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
-    let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };
-    let (pid0, smc0) = (ident.pid, ident.smc);
-    let mut best_pid = (f64::INFINITY, pid0);
-    let mut best_smc = (f64::INFINITY, smc0);
-    for &s in scales {
-        let mut p = pid0;
-        p.gains.kp *= s;
-        p.gains.ki *= s;
-        p.gains.kd *= s;
-        let mut m = smc0;
-        m.k1 *= s;
-        m.k2 *= s;
-        m.k_s *= s;
-        m.epsilon *= s;
-        let (pl, ml) = baseline_laws(&p, &m)?;
-        for (name, law) in [("pid", pl), ("smc", ml)] {
-            let (out, _) = run_swab(sim, ident, law, cfg(), motion.clone())?;
-            let rmse = out.metrics.force_rmse_n;
-            log.push(TuningRow {
-                controller: name.into(),
-                gain_scale: s,
-                rmse_n: rmse,
-                complete: out.complete(),
-                fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
-            });
-            if out.complete() {
-                if name == "pid" && rmse < best_pid.0 {
-                    best_pid = (rmse, p);
+    for controller in CONTROLLERS {
+        let mut index = 0;
+        let best = pattern_search(budget, knob_bounds(controller), |x| {
+            let m = x.map(f64::exp2);
+            let (mut sum_true, mut sum_fsr, mut fault) = (0.0, 0.0, None);
+            for (reference, duration_s) in tuning_references() {
+                let (law, _) = candidate(sim, ident, icfg, controller, m)?;
+                let run = run_case(&tsim, ident, law, reference, duration_s)?;
+                sum_true += run.true_rmse_n;
+                sum_fsr += run.outcome.metrics.force_rmse_n;
+                if fault.is_none() {
+                    fault = run.outcome.fault.map(|f| format!("{f} (in {:?})", run.outcome.last_phase));
                 }
-                if name == "smc" && rmse < best_smc.0 {
-                    best_smc = (rmse, m);
+            }
+            let n = tuning_references().len() as f64;
+            let complete = fault.is_none();
+            let score = if complete { sum_true / n } else { f64::INFINITY };
+            log.push(TuningRow {
+                controller: controller.into(),
+                candidate: index,
+                multipliers: m.to_vec(),
+                gain_scale: m[0],
+                true_rmse_n: sum_true / n,
+                rmse_n: sum_fsr / n,
+                complete,
+                fault,
+            });
+            index += 1;
+            Ok::<f64, ExperimentError>(score)
+        })?;
+        let (law, models) = candidate(sim, ident, icfg, controller, best.map(f64::exp2))?;
+        match law {
+            ForceLaw::Pid { .. } => {
+                ident.pid = scaled_pid(&ident.pid, best[0].exp2(), best[1].exp2(), best[2].exp2())
+            }
+            ForceLaw::PidFf(_) => {
+                ident.pid_ff.pid = scaled_pid(&ident.pid_ff.pid, best[0].exp2(), best[1].exp2(), 1.0);
+                ident.pid_ff.lead_s *= best[2].exp2();
+            }
+            ForceLaw::Smc { cfg, .. } => ident.smc = cfg,
+            ForceLaw::SaKlqr(_) => {
+                if let Some(models) = models {
+                    ident.models = models;
                 }
             }
         }
     }
-    ident.pid = best_pid.1;
-    ident.smc = best_smc.1;
     Ok(log)
 }
 
-/// Fine-tunes SA-KLQR with the same effort as the baselines ([`tune_baselines`]): its one knob, the LQR weight
-/// of the force-error integral, is set to Q_I = Q_I0 s^2 for each scale s of the same grid (the integral gain
-/// grows roughly like Q_I^1/2, so s is comparable to the baselines' gain scale), every region redesigned from
-/// the same identified models, run on the same tuning reference; the lowest RMSE that completes is kept (Q_I0,
-/// the identification default, if none does). Why this knob and not the input weight R: scaling R (the first
-/// version of this tuning) left the RMSE flat over a 64x range, the loop's proportional bandwidth being far
-/// above what the arm delivers either way; the integral weight is what moves it. Returns the tuning log rows
-/// ("sa-klqr").
-pub fn tune_saklqr(
+/// One tracking run and what the surface felt during it.
+pub struct CaseRun {
+    pub outcome: crate::cell::swab::SwabOutcome,
+    /// The simulator's contact force at each tracking-phase trace row, N (NaN where none was logged).
+    pub true_force_n: Vec<f64>,
+    /// RMSE of that force against the reference over the tracking phase, N.
+    pub true_rmse_n: f64,
+}
+
+/// Holds `reference` for `duration_s` after alignment with `law` on a fresh cell `sim`.
+pub fn run_case(
     sim: &SimConfig,
-    ident: &mut Identified,
-    icfg: &IdentifyConfig,
-    scales: &[f64],
-) -> Result<Vec<TuningRow>, ExperimentError> {
+    ident: &Identified,
+    law: ForceLaw,
+    reference: ForceReference,
+    duration_s: f64,
+) -> Result<CaseRun, ExperimentError> {
+    let motion = Motion::Hold { duration_s, reference };
     let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
-    let motion = Motion::Hold { duration_s: 2.0, reference: tuning_reference() };
-    let table = ident.models.fsr_calibration.clone();
-    let mut log = Vec::new();
-    let mut best: Option<(f64, swab_common::models::CellModelSet)> = None;
-    for &s in scales {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(ExperimentError::InvalidParameter {
-                name: "tuning scale",
-                reason: format!("{s} is not a positive finite number"),
-            });
-        }
-        let mut c = icfg.clone();
-        c.q_integral = icfg.q_integral * s * s;
-        let models = design_models(sim, &c, &ident.runs, table.clone())?;
-        let law = saklqr_law(&models).map_err(IdentifyError::from)?;
-        let (out, _) = run_swab(sim, ident, law, cfg.clone(), motion.clone())?;
-        let rmse = out.metrics.force_rmse_n;
-        log.push(TuningRow {
-            controller: "sa-klqr".into(),
-            gain_scale: s,
-            rmse_n: rmse,
-            complete: out.complete(),
-            fault: out.fault.map(|f| format!("{f} (in {:?})", out.last_phase)),
-        });
-        if out.complete() && best.as_ref().is_none_or(|(b, _)| rmse < *b) {
-            best = Some((rmse, models));
-        }
-    }
-    if let Some((_, models)) = best {
-        ident.models = models;
-    }
-    Ok(log)
+    let (outcome, _, truth) = run_swab_observed(sim, ident, law, cfg, motion)?;
+    let true_force_n: Vec<f64> =
+        outcome.trace.iter().filter(|r| r.phase == Phase::Track).map(|r| truth_at(&truth, r.t_s)).collect();
+    let (sum_e2, n) = outcome
+        .trace
+        .iter()
+        .filter(|r| r.phase == Phase::Track)
+        .zip(&true_force_n)
+        .filter(|(_, f)| f.is_finite())
+        .fold((0.0, 0usize), |(s, n), (r, f)| (s + (f - r.force_ref_n).powi(2), n + 1));
+    // No tracking sample at all (a fault before tracking): no measured error, infinite.
+    let true_rmse_n = if n == 0 { f64::INFINITY } else { (sum_e2 / n as f64).sqrt() };
+    Ok(CaseRun { outcome, true_force_n, true_rmse_n })
 }

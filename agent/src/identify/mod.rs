@@ -17,14 +17,16 @@
 //!    k-means++ RBFs on the delay state x (`cell::force`), with a standardising scaler.
 //! 4. Per region: EDMD with control (Korda & Mezic 2018) on the first 75 % of its run, validation on the
 //!    rest, tracking LQR with integral action at the region's operating point.
-//! 5. The baselines for the experiments: PID from a Ziegler–Nichols relay experiment on the same cell, and
-//!    the sliding-mode controller with a nominal second-order model fitted to the same data.
+//! 5. The baselines for the experiments: PID by Ziegler–Nichols from a relay experiment on the same cell (or,
+//!    where the relay gives no consistent cycle, from the phase crossover of the fitted nominal model), `pid-ff`
+//!    (that PID around a feedforward of the operating points), and the sliding-mode controller with a nominal
+//!    second-order model fitted to the same data.
 //!
 //! # Layout
 //! - this file: settings, errors, [`identify`] (the whole procedure) and what it produced;
 //! - [`excitation`]: the FSR calibration and the excitation runs on a pressed cell (steps 1-2);
 //! - [`design`]: the shared lifting, per-region EDMD and the tracking LQR (steps 3-4);
-//! - [`baselines`]: the PID and SMC baselines' tuning (step 5).
+//! - [`baselines`]: the PID, `pid-ff` and SMC baselines' starting points (step 5).
 //!
 //! The SA-KLQR law built from a model set is the cell loop's ([`crate::cell::force::saklqr_law`]).
 
@@ -33,7 +35,10 @@ mod design;
 mod excitation;
 
 pub use crate::cell::force::saklqr_law;
-pub use baselines::{baseline_laws, tune_pid, tune_smc};
+pub use baselines::{
+    baseline_laws, model_ultimate_gain, pid_ff_law, tune_pid, tune_pid_ff, tune_smc, PidFfConfig,
+    UltimateSource, PID_FF_LEAD0_S,
+};
 pub use design::{cell_lifting, cell_rbf, design_models};
 pub use excitation::{embedded_calibration, excite, excite_sweep, ContactFixture, ExcitationRun};
 
@@ -144,17 +149,10 @@ impl Default for IdentifyConfig {
             prbs_hold_cycles: 6,
             rbf_centres: 8,
             q_force: 1.0,
-            // The integral weight is SA-KLQR's tuning knob (`experiments::tracking::tune_saklqr` scales it by
-            // s^2 on the same grid as the baselines' gains): it sets how hard the loop leans on its integrator to
-            // absorb model error, which is what limits tracking on this cell (the input weight R is not: the
-            // tracking RMSE is flat over R = 1e2 .. 1e4). 0.5 puts the grid's span, 8 .. 2e-3, across the useful
-            // range; the old default, 2e-3 (now the grid's bottom), left the low-frequency error to the
-            // regional models' feedforward and tracked a 0.5 Hz sine at 0.070 N RMSE against 0.032 N at 2.
+            // The starting values of SA-KLQR's three tuned knobs (Q_I, R, the increment bound); the experiments
+            // tune all three with the baselines' budget (`experiments::tracking::tune_all`). R = 2000 keeps the
+            // roll increment off its bound on the FSR noise at rest (at R = 20 it dithers at 250 Hz).
             q_integral: 0.5,
-            // R = 2000 (was 20): at 20 the loop is "cheap control" against a 3 mrad increment and chatters on the
-            // FSR noise — at 0.5 Hz the roll increment sat on its +-3 mrad limit in 55 % of cycles, flipping sign
-            // every other cycle (a 250 Hz dither of the wrist). At 2000 that is 15 %, and the 0.5 Hz RMSE is lower
-            // on every seed tried (1, 2, 3, 7: 0.030-0.034 N against 0.033-0.038 N).
             r_roll_increment: 2000.0,
             q_lifted: 1e-6,
             max_roll_increment_rad: 0.003,
@@ -173,6 +171,9 @@ pub struct Identified {
     pub sweeps: Vec<ExcitationRun>,
     pub calibration: ForceCalibration,
     pub pid: PidConfig,
+    /// Where the PID's ultimate point came from (the relay, or the fitted model where the relay failed).
+    pub pid_source: UltimateSource,
+    pub pid_ff: PidFfConfig,
     pub smc: SmcConfig,
 }
 
@@ -208,11 +209,12 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
     let models = design_models(sim, cfg, &runs, table)?;
     progress.inc(1);
     progress.set_message("baselines (relay, SMC model)");
-    let pid = tune_pid(sim, &calibration)?;
+    let (pid, pid_source) = tune_pid(sim, &calibration, &runs)?;
+    let pid_ff = tune_pid_ff(&pid, &runs, cfg.max_roll_increment_rad)?;
     let smc = tune_smc(sim.control_period_s, &runs);
     progress.inc(1);
     progress.finish(format!("{} regions", models.regions.len()));
-    Ok(Identified { models, runs, sweeps, calibration, pid, smc })
+    Ok(Identified { models, runs, sweeps, calibration, pid, pid_source, pid_ff, smc })
 }
 
 #[cfg(test)]

@@ -4,8 +4,8 @@
 
 use swab_agent::experiments::tracking::{Shape, PREVIEW_CONTROLLER, TRACKED};
 use swab_agent::experiments::{
-    force_tracking, observables::METHODS, observables_study, targets, tune_baselines, tune_saklqr,
-    ObservablesConfig, TrackingCase,
+    force_tracking, observables::METHODS, observables_study, targets, tune_all, ObservablesConfig,
+    TrackingCase,
 };
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimConfig;
@@ -48,18 +48,24 @@ fn reduced_suite_has_sane_numbers() {
         assert!(r.samples > 100, "{r:?}");
     }
 
-    let log = tune_baselines(&sim, &mut ident, &[1.0, 0.5]).expect("tuning");
-    assert_eq!(log.len(), 4, "one PID and one SMC run per scale");
-    // The model-based SMC design aligns and completes at its starting gains (the old fit did not).
-    assert!(log.iter().filter(|r| r.controller == "smc").all(|r| r.complete), "{log:?}");
-    // SA-KLQR gets the same effort: one redesign per scale (Q_I s^2), the kept models still validate.
+    // Every law gets the same budget: two candidates each (the start and one compass move).
     let qi0 = ident.models.regions[0].q_integral.data[0];
-    let klog = tune_saklqr(&sim, &mut ident, &icfg, &[2.0]).expect("SA-KLQR tuning");
-    assert_eq!(klog.len(), 1);
-    assert!(klog[0].controller == "sa-klqr" && klog[0].complete, "{klog:?}");
-    assert!((ident.models.regions[0].q_integral.data[0] - qi0 * 4.0).abs() < 1e-12, "Q_I s^2 kept for s = 2");
+    let log = tune_all(&sim, &mut ident, &icfg, 2).expect("tuning");
+    for c in ["sa-klqr", "pid", "pid-ff", "smc"] {
+        let rows: Vec<_> = log.iter().filter(|r| r.controller == c).collect();
+        assert_eq!(rows.len(), 2, "{c}: {log:?}");
+        assert_eq!(rows[0].multipliers, vec![1.0, 1.0, 1.0], "the first candidate is the starting point");
+        // The first compass move doubles the first knob.
+        assert_eq!(rows[1].multipliers, vec![2.0, 1.0, 1.0], "{c}");
+        assert!(rows.iter().all(|r| r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0), "{rows:?}");
+    }
+    // The model-based SMC design and the feedforward PID align and complete at their starting gains.
+    assert!(log.iter().filter(|r| r.controller == "smc" || r.controller == "pid-ff").all(|r| r.complete));
+    // SA-KLQR's kept models still validate, with R and Q_I the start's or the candidate's (Q_I untouched by
+    // the first move, which scales R).
+    assert!((ident.models.regions[0].q_integral.data[0] - qi0).abs() < 1e-12);
     ident.models.validate().expect("tuned models validate");
-    assert!(tune_saklqr(&sim, &mut ident, &icfg, &[f64::NAN]).is_err(), "a NaN scale is refused");
+    assert!(tune_all(&sim, &mut ident, &icfg, 0).is_err(), "a zero budget is refused");
     let case = TrackingCase { shape: Shape::Sine, hz: 2.0 };
     let (tracking, traces) = force_tracking(&sim, &ident, &[case]).expect("tracking");
     assert_eq!(tracking.len(), TRACKED.len());
@@ -92,7 +98,7 @@ fn reduced_suite_has_sane_numbers() {
 
     let regulated = swab_agent::experiments::CentroidRow {
         centroid_error_cm: 0.5,
-        coverage_pct: 98.0,
+        coverage_pct: 99.5,
         force_error_pct: 2.0,
         completion_s: 90.0,
         distortion_events: 0,
@@ -101,12 +107,24 @@ fn reduced_suite_has_sane_numbers() {
         complete: true,
         fault: None,
     };
-    let checks = targets(&rows, &tracking, &regulated);
-    // One observables check, two per tracking case, three centroid checks.
-    assert_eq!(checks.len(), 1 + 2 + 3);
-    assert!(checks[3..].iter().all(|c| c.pass), "the centroid row above meets every centroid target");
-    let bad = swab_agent::experiments::CentroidRow { coverage_pct: 96.9, ..regulated };
-    assert!(!targets(&rows, &tracking, &bad)[4].pass, "96.9 % coverage misses the 97 % target");
+    let standard = swab_agent::experiments::CentroidRow {
+        centroid_error_cm: 1.2,
+        coverage_pct: 88.0,
+        force_error_pct: 1.8,
+        completion_s: 88.0,
+        ..regulated.clone()
+    };
+    let checks = targets(&rows, &tracking, &standard, &regulated);
+    // One observables check, one per tracking case (against the best baseline), four centroid checks.
+    assert_eq!(checks.len(), 1 + 1 + 4);
+    assert!(checks[2..].iter().all(|c| c.pass), "the rows above meet every centroid target: {checks:?}");
+    let bad = swab_agent::experiments::CentroidRow { coverage_pct: 98.9, ..regulated.clone() };
+    assert!(!targets(&rows, &tracking, &standard, &bad)[3].pass, "98.9 % coverage misses the 99 % target");
+    // Regulation that costs 0.6 points of force error, or 6 % of time, misses.
+    let costly = swab_agent::experiments::CentroidRow { force_error_pct: 2.4, ..regulated.clone() };
+    assert!(!targets(&rows, &tracking, &standard, &costly)[4].pass);
+    let slow = swab_agent::experiments::CentroidRow { completion_s: 93.3, ..regulated };
+    assert!(!targets(&rows, &tracking, &standard, &slow)[5].pass);
 }
 
 /// Every row's true-force RMSE is finite, positive and differs from its FSR RMSE (different signals).

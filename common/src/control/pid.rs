@@ -90,8 +90,23 @@ impl Pid {
 
     /// One step; non-finite observations are a [`Fault`] and leave the state untouched.
     pub fn step(&mut self, obs: &ScalarObs, cmd: &mut ScalarCmd) -> Result<(), Fault> {
-        for (field, value) in [("r", obs.r), ("y", obs.y)] {
-            if !value.is_finite() {
+        self.step_within(obs, f64::NEG_INFINITY, f64::INFINITY, cmd)
+    }
+
+    /// One step whose output is clamped to `[lo, hi]` as well as to `[u_min, u_max]`, with the
+    /// back-calculation seeing that clamp: a caller whose actuator is rate-limited passes the window the
+    /// rate limit leaves this cycle, so the integrator does not wind up against the rate clamp either
+    /// (Åström & Hägglund 1995, sec. 3.5: anti-windup must see every limit the actuator imposes).
+    /// An empty window (`lo > hi`) is clamped to `hi`.
+    pub fn step_within(
+        &mut self,
+        obs: &ScalarObs,
+        lo: f64,
+        hi: f64,
+        cmd: &mut ScalarCmd,
+    ) -> Result<(), Fault> {
+        for (field, value) in [("r", obs.r), ("y", obs.y), ("lo", lo), ("hi", hi)] {
+            if value.is_nan() || (field != "lo" && field != "hi" && !value.is_finite()) {
                 return Err(Fault::NonFinite { field, index: 0, value });
             }
         }
@@ -101,7 +116,7 @@ impl Pid {
         self.derivative =
             (c.derivative_filter_tau * self.derivative - c.gains.kd * dy) / (c.derivative_filter_tau + c.dt);
         let raw = c.gains.kp * e + self.integral + self.derivative;
-        let u = raw.clamp(c.u_min, c.u_max);
+        let u = raw.max(c.u_min.max(lo)).min(c.u_max.min(hi));
         self.integral += c.gains.ki * c.dt * e + c.dt / c.tracking_time * (u - raw);
         self.y_prev = Some(obs.y);
         cmd.u = u;

@@ -116,6 +116,50 @@ fn pid_tracks_and_anti_windup_limits_overshoot() {
     assert!(matches!(Pid::new(bad), Err(ControlError::InvalidParameter { name: "dt", .. })));
 }
 
+// A rate-limited actuator: told the window the rate limit leaves (step_within), the integrator does not wind
+// up while the actuator slews, so a large step overshoots less than when the same PID's output is rate-clamped
+// behind its back; inside the window the two laws are the same.
+#[test]
+fn rate_aware_anti_windup_limits_the_overshoot_of_a_slewing_actuator() {
+    let dt = 0.01;
+    let ug = {
+        let mut p = ThirdOrder { x: [0.0; 3], dt };
+        relay_ultimate_gain(|u| p.step(u), 0.0, 0.0, 1.0, dt, 20_000).unwrap()
+    };
+    let gains = ziegler_nichols(ug, ZnRule::Pid);
+    let cfg = PidConfig {
+        gains,
+        dt,
+        derivative_filter_tau: gains.kd / gains.kp / 10.0,
+        u_min: -10.0,
+        u_max: 10.0,
+        tracking_time: (gains.kd / gains.ki).sqrt(),
+    };
+    // The actuator moves at most 0.01 per sample: a unit step takes 100 samples to slew.
+    let du = 0.01;
+    let run = |aware: bool| {
+        let mut pid = Pid::new(cfg).unwrap();
+        let mut plant = ThirdOrder { x: [0.0; 3], dt };
+        let (mut y, mut u_prev, mut peak, mut cmd) = (0.0, 0.0f64, 0.0f64, ScalarCmd::default());
+        for _ in 0..8000 {
+            let obs = ScalarObs { r: 1.0, y };
+            if aware {
+                pid.step_within(&obs, u_prev - du, u_prev + du, &mut cmd).unwrap();
+            } else {
+                pid.step(&obs, &mut cmd).unwrap();
+            }
+            u_prev += (cmd.u - u_prev).clamp(-du, du);
+            y = plant.step(u_prev);
+            peak = peak.max(y);
+        }
+        (y, peak)
+    };
+    let (y_aware, peak_aware) = run(true);
+    let (_, peak_blind) = run(false);
+    assert!((y_aware - 1.0).abs() < 1e-3, "steady state {y_aware}");
+    assert!(peak_aware < peak_blind - 0.05, "rate-aware peak {peak_aware} vs rate-blind {peak_blind}");
+}
+
 /// Force plant y'' = -a0 y - a1 y' + b u + d, semi-implicit Euler at dt.
 fn smc_run(phi: f64) -> (f64, usize) {
     let dt = 0.002;
