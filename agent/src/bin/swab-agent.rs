@@ -47,6 +47,10 @@ enum Command {
         /// their own seeds from it).
         #[arg(long)]
         seed: Option<u64>,
+        /// Identification, tuning, force tracking, mismatch and splash only: no zigzags, wet-sponge study or
+        /// sensor characterisation (the multi-seed family table's runs).
+        #[arg(long)]
+        tracking_only: bool,
     },
     /// Identifies the cell's Koopman models (simulated cell), designs the regional LQR gains, validates the
     /// set and writes it as JSON: the payload of a model bundle.
@@ -244,12 +248,17 @@ fn main() -> anyhow::Result<()> {
             let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
             print!("{}", probe(&cfg));
         }
-        Command::Experiments { out, config, seed } => {
+        Command::Experiments { out, config, seed, tracking_only } => {
             let mut cfg = sim_config(config)?;
             if let Some(seed) = seed {
                 cfg.seed = seed;
             }
-            let (result, files) = write_suite(&cfg, &SuiteConfig::default(), &out)?;
+            let mut suite = SuiteConfig::default();
+            if tracking_only {
+                suite.zigzag_and_wet = false;
+                suite.characterize = false;
+            }
+            let (result, files) = write_suite(&cfg, &suite, &out)?;
             println!(
                 "wrote {}, {} and {} plots",
                 files.metrics.display(),

@@ -26,7 +26,7 @@ use swab_common::plan::{ZigzagPlan, ZigzagSpec};
 
 pub use centroid::{centroid_regulation, CentroidRow, CentroidStudy};
 pub use observables::{observables_study, ObservableRow, ObservablesConfig};
-pub use report::{targets, Metrics, TargetCheck};
+pub use report::{centroid_targets, targets, Metrics, TargetCheck};
 pub use robustness::{robustness, splash, RobustnessRow, SplashRow};
 pub use tracking::{force_tracking, law, paper_cases, tune_all, TrackingCase, TrackingRow, TuningRow};
 pub use wet::{wet_sponge, WetConfig, WetSponge};
@@ -151,6 +151,9 @@ pub struct SuiteConfig {
     pub tuning_budget: usize,
     /// Run the mismatch and splash tests.
     pub robustness: bool,
+    /// Run the centroid-regulation zigzags and the wet-sponge prediction (off: a tracking-only run, as the
+    /// multi-seed family table uses; `metrics.json` then has no `centroid_regulation` and `wet_sponge`).
+    pub zigzag_and_wet: bool,
     /// The zigzag of the centroid-regulation study.
     pub plan: ZigzagSpec,
     pub wet: WetConfig,
@@ -167,6 +170,7 @@ impl Default for SuiteConfig {
             tracking_cases: paper_cases(),
             tuning_budget: tracking::TUNING_BUDGET,
             robustness: true,
+            zigzag_and_wet: true,
             plan: pulling_plan_spec(),
             wet: WetConfig::default(),
             characterize: true,
@@ -178,7 +182,7 @@ impl Default for SuiteConfig {
 pub struct SuiteResult {
     pub metrics: Metrics,
     pub traces: Vec<tracking::TrackingTrace>,
-    pub centroid: CentroidStudy,
+    pub centroid: Option<CentroidStudy>,
 }
 
 /// Runs every experiment on the simulated cell `sim`.
@@ -210,16 +214,21 @@ pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, Expe
         (Vec::new(), Vec::new())
     };
     progress.inc(1);
-    progress.set_message("centroid regulation");
-    let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
-    let centroid = centroid_regulation(sim, &ident, &plan)?;
-    progress.inc(1);
-    progress.set_message("wet sponge");
-    let wet = wet_sponge(sim, &ident, &cfg.identify, &cfg.observables, &cfg.wet)?;
-    progress.inc(1);
+    let (centroid, wet) = if cfg.zigzag_and_wet {
+        progress.set_message("centroid regulation");
+        let plan = ZigzagPlan::new(cfg.plan.clone()).map_err(|e| ExperimentError::Plan(e.to_string()))?;
+        let centroid = centroid_regulation(sim, &ident, &plan)?;
+        progress.inc(1);
+        progress.set_message("wet sponge");
+        let wet = wet_sponge(sim, &ident, &cfg.identify, &cfg.observables, &cfg.wet)?;
+        progress.inc(1);
+        (Some(centroid), Some(wet))
+    } else {
+        (None, None)
+    };
     progress.finish("done");
     let mut metrics =
-        Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, &centroid, wet);
+        Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, centroid.as_ref(), wet);
     metrics.set_robustness(robust, splashes);
     Ok(SuiteResult { metrics, traces, centroid })
 }
@@ -261,7 +270,9 @@ pub fn write_suite(
     }
     plots.extend(plots::tracking_plots(&result.traces, dir)?);
     plots.extend(plots::observables_plot(&result.metrics.observables, dir)?);
-    plots.extend(plots::centroid_plot(&result.centroid, dir)?);
+    if let Some(c) = &result.centroid {
+        plots.extend(plots::centroid_plot(c, dir)?);
+    }
     let metrics = dir.join("metrics.json");
     let json = serde_json::to_string_pretty(&result.metrics)?;
     std::fs::write(&metrics, json)

@@ -110,8 +110,10 @@ pub struct Metrics {
     pub tuning: Vec<TuningRow>,
     pub baselines: Baselines,
     pub saklqr_regions: Vec<RegionSummary>,
-    pub centroid_regulation: CentroidStudy,
-    pub wet_sponge: WetSponge,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub centroid_regulation: Option<CentroidStudy>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wet_sponge: Option<WetSponge>,
     pub characterization: Option<Characterization>,
     pub targets: Vec<TargetCheck>,
     pub all_targets_pass: bool,
@@ -132,8 +134,8 @@ impl Metrics {
         observables_horizon: usize,
         tuning: Vec<TuningRow>,
         force_tracking: Vec<TrackingRow>,
-        centroid: &CentroidStudy,
-        wet_sponge: WetSponge,
+        centroid: Option<&CentroidStudy>,
+        wet_sponge: Option<WetSponge>,
     ) -> Self {
         let (p, s, ff) = (ident.pid, ident.smc, &ident.pid_ff);
         let baselines = Baselines {
@@ -158,7 +160,10 @@ impl Metrics {
         };
         let (force_tracking_preview, force_tracking): (Vec<_>, Vec<_>) =
             force_tracking.into_iter().partition(|r| r.controller == super::tracking::PREVIEW_CONTROLLER);
-        let targets = targets(&observables, &force_tracking, &centroid.standard, &centroid.regulated);
+        let mut targets = targets(&observables, &force_tracking);
+        if let Some(c) = centroid {
+            targets.extend(centroid_targets(&c.standard, &c.regulated));
+        }
         let all_targets_pass = targets.iter().all(|t| t.pass);
         Self {
             observables,
@@ -170,7 +175,7 @@ impl Metrics {
             tuning,
             baselines,
             saklqr_regions: region_summaries(ident),
-            centroid_regulation: centroid.clone(),
+            centroid_regulation: centroid.cloned(),
             wet_sponge,
             characterization: None,
             targets,
@@ -228,14 +233,9 @@ pub fn robustness_targets(robustness: &[RobustnessRow], splash: &[SplashRow]) ->
     out
 }
 
-/// The targets checked against the measured numbers: the observables study, per tracking case SA-KLQR's
-/// true-force RMSE against the best fair baseline's (<= 1.0x), and centroid regulation off -> on.
-pub fn targets(
-    observables: &[ObservableRow],
-    tracking: &[TrackingRow],
-    standard: &CentroidRow,
-    regulated: &CentroidRow,
-) -> Vec<TargetCheck> {
+/// The targets checked against the measured numbers: the observables study and, per tracking case, SA-KLQR's
+/// true-force RMSE against the best fair baseline's (<= 1.0x).
+pub fn targets(observables: &[ObservableRow], tracking: &[TrackingRow]) -> Vec<TargetCheck> {
     let mut out = Vec::new();
     let best = observables.iter().filter(|r| r.r2.is_finite()).max_by(|a, b| a.r2.total_cmp(&b.r2));
     let combined = observables.iter().find(|r| r.method == "combined");
@@ -280,6 +280,13 @@ pub fn targets(
             pass: k.complete && ratio.is_finite() && ratio <= 1.0,
         });
     }
+    out
+}
+
+/// Centroid regulation off -> on: centroid error lower, coverage >= 99 % on, force error raised by <= 0.5
+/// points, time cost <= 5 %.
+pub fn centroid_targets(standard: &CentroidRow, regulated: &CentroidRow) -> Vec<TargetCheck> {
+    let mut out = Vec::new();
     let (c, o) = (regulated, standard);
     let done = if c.complete && o.complete { "" } else { " (a run incomplete)" };
     let both = c.complete && o.complete;
@@ -457,28 +464,28 @@ pub fn tables_md(m: &Metrics) -> String {
             );
         }
     }
-    let _ = writeln!(s, "\n## 3. Centroid regulation (full zigzag, SA-KLQR)\n");
-    let _ = writeln!(
+    if let Some(cr) = &m.centroid_regulation {
+        let _ = writeln!(s, "\n## 3. Centroid regulation (full zigzag, SA-KLQR)\n");
+        let _ = writeln!(
         s,
         "| run | centroid error (cm) | coverage (%) | force error (%) | completion (s) | distortion events | complete |\n|---|---|---|---|---|---|---|"
     );
-    for (name, r) in
-        [("standard", &m.centroid_regulation.standard), ("regulated", &m.centroid_regulation.regulated)]
-    {
-        let _ = writeln!(
-            s,
-            "| {name} | {:.3} | {:.1} | {:.2} | {:.2} | {} | {}{} |",
-            r.centroid_error_cm,
-            r.coverage_pct,
-            r.force_error_pct,
-            r.completion_s,
-            r.distortion_events,
-            yes(r.complete),
-            r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
-        );
+        for (name, r) in [("standard", &cr.standard), ("regulated", &cr.regulated)] {
+            let _ = writeln!(
+                s,
+                "| {name} | {:.3} | {:.1} | {:.2} | {:.2} | {} | {}{} |",
+                r.centroid_error_cm,
+                r.coverage_pct,
+                r.force_error_pct,
+                r.completion_s,
+                r.distortion_events,
+                yes(r.complete),
+                r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
+            );
+        }
     }
-    let w = &m.wet_sponge;
-    let _ = writeln!(
+    if let Some(w) = &m.wet_sponge {
+        let _ = writeln!(
         s,
         "\n## 4. Wet-sponge prediction\n\nCombined-lifting model identified on wet-sponge (wetness 0.9) excitation runs, \
          scored on held-out wet runs at other force levels with a splash (wetness jump) mid-run. Force {} cycles ahead; \
@@ -486,6 +493,7 @@ pub fn tables_md(m: &Metrics) -> String {
          | {} steps | {:.5} | {:.4} | {:.4} | {} |\n| 1 step | {:.6} | {:.5} | {:.4} | |",
         w.horizon, w.horizon, w.mse, w.r2, w.mae, w.samples, w.one_step_mse, w.one_step_r2, w.one_step_mae
     );
+    }
     if let Some(c) = &m.characterization {
         let _ = writeln!(
             s,

@@ -266,8 +266,8 @@ fn knob_bounds(controller: &str) -> ([f64; 3], [f64; 3]) {
 
 /// Compass (pattern) search in log2 of the knobs (Kolda, Lewis & Torczon 2003): from the starting point,
 /// try +-step on each knob in turn, move to the first improvement, halve the step when none improves; stop
-/// after `budget` evaluations. Moves outside the bounds are skipped without spending budget. Returns the
-/// best point.
+/// after `budget` evaluations. Moves outside the bounds, and points already evaluated, are skipped without
+/// spending budget. Returns the best point.
 fn pattern_search<E>(
     budget: usize,
     (lo, hi): ([f64; 3], [f64; 3]),
@@ -275,20 +275,22 @@ fn pattern_search<E>(
 ) -> Result<[f64; 3], E> {
     let mut x = [0.0; 3];
     let mut fx = eval(&x)?;
+    let mut seen = vec![x];
     let (mut used, mut step) = (1, 1.0);
-    while used < budget && step >= 0.25 {
+    while used < budget && step >= 0.125 {
         let mut improved = false;
         'knobs: for i in 0..3 {
             for sign in [1.0, -1.0] {
                 let mut y = x;
                 y[i] += sign * step;
-                if y[i] < lo[i] || y[i] > hi[i] {
+                if y[i] < lo[i] || y[i] > hi[i] || seen.iter().any(|p| p == &y) {
                     continue;
                 }
                 if used >= budget {
                     break 'knobs;
                 }
                 let fy = eval(&y)?;
+                seen.push(y);
                 used += 1;
                 if fy < fx {
                     (x, fx, improved) = (y, fy, true);

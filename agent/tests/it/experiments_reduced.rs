@@ -4,8 +4,8 @@
 
 use swab_agent::experiments::tracking::{Shape, PREVIEW_CONTROLLER, TRACKED};
 use swab_agent::experiments::{
-    force_tracking, observables::METHODS, observables_study, targets, tune_all, ObservablesConfig,
-    TrackingCase,
+    centroid_targets, force_tracking, observables::METHODS, observables_study, targets, tune_all,
+    ObservablesConfig, TrackingCase,
 };
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimConfig;
@@ -114,17 +114,20 @@ fn reduced_suite_has_sane_numbers() {
         completion_s: 88.0,
         ..regulated.clone()
     };
-    let checks = targets(&rows, &tracking, &standard, &regulated);
-    // One observables check, one per tracking case (against the best baseline), four centroid checks.
-    assert_eq!(checks.len(), 1 + 1 + 4);
-    assert!(checks[2..].iter().all(|c| c.pass), "the rows above meet every centroid target: {checks:?}");
+    // One observables check, one per tracking case (against the best baseline).
+    assert_eq!(targets(&rows, &tracking).len(), 1 + 1);
+    let checks = centroid_targets(&standard, &regulated);
+    assert_eq!(checks.len(), 4);
+    assert!(checks.iter().all(|c| c.pass), "the rows above meet every centroid target: {checks:?}");
     let bad = swab_agent::experiments::CentroidRow { coverage_pct: 98.9, ..regulated.clone() };
-    assert!(!targets(&rows, &tracking, &standard, &bad)[3].pass, "98.9 % coverage misses the 99 % target");
-    // Regulation that costs 0.6 points of force error, or 6 % of time, misses.
+    assert!(!centroid_targets(&standard, &bad)[1].pass, "98.9 % coverage misses the 99 % target");
+    // Regulation that costs 0.6 points of force error, or 6 % of time, or does not lower the error, misses.
     let costly = swab_agent::experiments::CentroidRow { force_error_pct: 2.4, ..regulated.clone() };
-    assert!(!targets(&rows, &tracking, &standard, &costly)[4].pass);
-    let slow = swab_agent::experiments::CentroidRow { completion_s: 93.3, ..regulated };
-    assert!(!targets(&rows, &tracking, &standard, &slow)[5].pass);
+    assert!(!centroid_targets(&standard, &costly)[2].pass);
+    let slow = swab_agent::experiments::CentroidRow { completion_s: 93.3, ..regulated.clone() };
+    assert!(!centroid_targets(&standard, &slow)[3].pass);
+    let useless = swab_agent::experiments::CentroidRow { centroid_error_cm: 1.2, ..regulated };
+    assert!(!centroid_targets(&standard, &useless)[0].pass);
 }
 
 /// Every row's true-force RMSE is finite, positive and differs from its FSR RMSE (different signals).
