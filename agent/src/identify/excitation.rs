@@ -83,10 +83,19 @@ impl ContactFixture {
     }
 }
 
+/// Duration of the calibration's 0..25 N ramp, s (see [`embedded_calibration`]).
+pub const CALIBRATION_RAMP_S: f64 = 25.0;
+
 /// The embedded sensor's calibration table from the characterisation test (force in, counts out),
 /// thinned to a monotone table for [`ForceCalibration`].
 pub fn embedded_calibration(cfg: &SimConfig) -> Result<(ForceCalibration, Vec<(f64, f64)>), IdentifyError> {
-    let rows = characterize(cfg, &CharacterizeOptions::default())?;
+    // The paper's test ramps 0..25 N over 250 s; the FSR's conductance creeps with the time it has been loaded
+    // (about +2 % per decade of seconds), so a table from that slow ramp carries the creep of ~100 s of load
+    // at working forces, while a swab loads the sensor for ~5-20 s: the loop would then push ~2 % (0.3 N at
+    // 12 N) past the reference. The calibration ramp runs at the swab's time scale instead (25 s).
+    let opts =
+        CharacterizeOptions { duration_s: CALIBRATION_RAMP_S, sample_rate_hz: 100.0, ..Default::default() };
+    let rows = characterize(cfg, &opts)?;
     // Bin by force (0.5 N bins), average counts: noise-free enough to be strictly increasing above contact.
     // An unloaded sensor reads 0 counts (no conductance): the table starts there so "no contact" is in range.
     let mut table: Vec<(f64, f64)> = vec![(0.0, 0.0)];

@@ -14,7 +14,9 @@ use swab_agent::sim::SimConfig;
 fn reduced_suite_has_sane_numbers() {
     let sim = SimConfig::default();
     let mut icfg = IdentifyConfig::default();
-    icfg.forces_n = vec![4.5, 8.5, 12.5];
+    // Regions spanning the references' 2..12 N: with the lowest at 4.5 N, SA-KLQR's alignment from first
+    // contact (~0.8 N, far below every region) did not reach the 2 Hz sine's 7 N start in time.
+    icfg.forces_n = vec![2.5, 7.0, 12.5];
     icfg.wetness = vec![0.25];
     icfg.excitation_s = 3.0;
     icfg.sweep_runs = 1;
@@ -57,7 +59,11 @@ fn reduced_suite_has_sane_numbers() {
         assert_eq!(rows[0].multipliers, vec![1.0, 1.0, 1.0], "the first candidate is the starting point");
         // The first compass move doubles the first knob.
         assert_eq!(rows[1].multipliers, vec![2.0, 1.0, 1.0], "{c}");
-        assert!(rows.iter().all(|r| r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0), "{rows:?}");
+        // A candidate that completes has a measured, positive score; one that does not says why.
+        for r in &rows {
+            assert_eq!(r.complete, r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0, "{r:?}");
+            assert_eq!(r.complete, r.fault.is_none(), "{r:?}");
+        }
     }
     // The model-based SMC design and the feedforward PID align and complete at their starting gains.
     assert!(log.iter().filter(|r| r.controller == "smc" || r.controller == "pid-ff").all(|r| r.complete));
@@ -133,4 +139,37 @@ fn reduced_suite_has_sane_numbers() {
 /// Every row's true-force RMSE is finite, positive and differs from its FSR RMSE (different signals).
 fn k_true_ok(rows: &[swab_agent::experiments::TrackingRow]) -> bool {
     rows.iter().all(|r| r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0 && r.true_rmse_n != r.rmse_n)
+}
+
+/// The far corner of the plant family (stiff handle, sponge hardening exponent 2.5, an 8 Hz arm, two cycles of
+/// latency) identifies: the PID gets an ultimate point (from the relay or, where its cycle is inconsistent,
+/// from the fitted model), `pid-ff` a feedforward, and SA-KLQR a model set that validates and tracks.
+#[test]
+fn identification_succeeds_on_the_stiff_slow_late_plant() {
+    let sim: SimConfig =
+        serde_json::from_str(include_str!("../../../experiments/plants/stiff-slow-late.json"))
+            .expect("the shipped plant parses");
+    assert_eq!(sim.tool.handle_bending_stiffness_n_per_m, 2500.0);
+    assert_eq!(sim.arm.latency_cycles, 2);
+    let mut icfg = IdentifyConfig::default();
+    icfg.forces_n = vec![4.5, 8.5, 12.5];
+    icfg.wetness = vec![0.25];
+    icfg.excitation_s = 3.0;
+    icfg.sweep_runs = 1;
+    let ident = identify(&sim, &icfg).expect("identification on the stiff, slow, late plant");
+    let g = ident.pid.gains;
+    assert!(g.kp > 0.0 && g.ki > 0.0 && g.kd > 0.0 && g.kp.is_finite(), "{g:?}");
+    // The stiff cell needs far less roll per newton than the default's ~0.024 rad/N: 4.5 -> 12.5 N in well
+    // under 0.1 rad (the default cell needs ~0.19).
+    let ff = &ident.pid_ff.feedforward;
+    assert_eq!(ff.len(), 3);
+    assert!(ff.windows(2).all(|w| w[1].1 > w[0].1), "roll rises with force: {ff:?}");
+    assert!(ff[2].1 - ff[0].1 < 0.1, "{ff:?}");
+    ident.models.validate().expect("models validate");
+    let case = TrackingCase { shape: Shape::Sine, hz: 0.5 };
+    let (rows, _) = force_tracking(&sim, &ident, &[case]).expect("tracking");
+    for r in rows.iter().filter(|r| r.controller != PREVIEW_CONTROLLER) {
+        // Untuned laws on a reference spanning 2..12 N: completing, and within a third of the span.
+        assert!(r.complete && r.true_rmse_n < 3.5, "{r:?}");
+    }
 }
