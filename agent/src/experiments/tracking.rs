@@ -221,7 +221,8 @@ pub struct TuningRow {
     pub multipliers: Vec<f64>,
     /// The first multiplier: the overall gain scale for the baselines, R's for SA-KLQR.
     pub gain_scale: f64,
-    /// Mean true-force RMSE over the tuning references, N (what the search minimises).
+    /// Mean true-force RMSE over the tuning references, N (what the search minimises; infinite when a run
+    /// did not complete).
     pub true_rmse_n: f64,
     /// Mean FSR RMSE over them, N.
     pub rmse_n: f64,
@@ -388,7 +389,14 @@ pub fn tune_all(
             let m = x.map(f64::exp2);
             let (mut sum_true, mut sum_fsr, mut fault) = (0.0, 0.0, None);
             for (reference, duration_s) in tuning_references() {
-                let (law, _) = candidate(sim, ident, icfg, controller, m)?;
+                // A candidate the design refuses (SA-KLQR's DARE at extreme weights) scores infinity.
+                let law = match candidate(sim, ident, icfg, controller, m) {
+                    Ok((law, _)) => law,
+                    Err(e) => {
+                        fault = Some(format!("design refused: {e}"));
+                        break;
+                    }
+                };
                 let run = run_case(&tsim, ident, law, reference, duration_s)?;
                 sum_true += run.true_rmse_n;
                 sum_fsr += run.outcome.metrics.force_rmse_n;
@@ -404,7 +412,7 @@ pub fn tune_all(
                 candidate: index,
                 multipliers: m.to_vec(),
                 gain_scale: m[0],
-                true_rmse_n: sum_true / n,
+                true_rmse_n: score,
                 rmse_n: sum_fsr / n,
                 complete,
                 fault,
