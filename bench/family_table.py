@@ -10,6 +10,11 @@ import os
 import sys
 
 LAWS = ["sa-klqr", "pid", "pid-ff", "smc"]
+
+
+def num(x):
+    """metrics.json writes a non-finite float (an incomplete run's RMSE) as null."""
+    return float("inf") if x is None else x
 BASELINES = ["pid", "pid-ff", "smc"]
 
 
@@ -55,11 +60,11 @@ def main(out):
                         incomplete += l == "sa-klqr"
                         worst[l] = float("inf")
                         continue
-                    worst[l] = max(worst[l], r["true_rmse_n"])
+                    worst[l] = max(worst[l], num(r["true_rmse_n"]))
                 k = rows.get("sa-klqr")
-                base = [rows[b]["true_rmse_n"] for b in BASELINES if b in rows and rows[b]["complete"]]
+                base = [num(rows[b]["true_rmse_n"]) for b in BASELINES if b in rows and rows[b]["complete"]]
                 if k and base:
-                    q = k["true_rmse_n"] / min(base) if k["complete"] else float("inf")
+                    q = num(k["true_rmse_n"]) / min(base) if k["complete"] else float("inf")
                     if q > ratio:
                         ratio, ratio_seed = q, s
             cells = " | ".join(f"{worst[l]:.3f}" for l in LAWS)
@@ -75,15 +80,15 @@ def main(out):
         if not ok:
             continue
         k_rows = [r for m in ok for r in m.get("robustness", []) if r["controller"] == "sa-klqr"]
-        mis = max((r["ratio"] for r in k_rows), default=float("nan"))
+        mis = max((num(r["ratio"]) for r in k_rows), default=float("nan"))
         inc = sum(not r["complete"] for r in k_rows)
         def splash_worst(law):
-            v = [abs(r["offset_after_n"]) for m in ok for r in m.get("splash", []) if r["controller"] == law]
+            v = [abs(num(r["offset_after_n"])) for m in ok for r in m.get("splash", []) if r["controller"] == law]
             return max(v) if v else float("nan")
         best_splash = min(splash_worst(l) for l in BASELINES)
         spreads, best_count = [], 0
         for m in ok:
-            r2 = {r["method"]: r["r2"] for r in m["observables"]}
+            r2 = {r["method"]: r["r2"] for r in m["observables"] if r["r2"] is not None}
             spreads.append(max(r2.values()) - min(r2.values()))
             best_count += max(r2, key=r2.get) == "combined"
         print(f"| {plant} | {mis:.2f}x | {inc} of {len(k_rows)} | {splash_worst('sa-klqr'):.3f} | {best_splash:.3f} "
