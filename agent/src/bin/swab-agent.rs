@@ -51,6 +51,14 @@ enum Command {
         /// Simulation config as JSON (defaults when omitted).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Overrides the config's `seed` (every random stream of the cell; identification and tuning draw
+        /// their own seeds from it).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Identification, tuning, force tracking, mismatch and splash only: no zigzags, wet-sponge study or
+        /// sensor characterisation (the multi-seed family table's runs).
+        #[arg(long)]
+        tracking_only: bool,
     },
     /// Identifies the cell's Koopman models (simulated cell), designs the regional LQR gains, validates the
     /// set and writes it as JSON: the payload of a model bundle.
@@ -261,9 +269,17 @@ fn main() -> anyhow::Result<()> {
             let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
             print!("{}", probe(&cfg));
         }
-        Command::Experiments { out, config } => {
-            let cfg = sim_config(config)?;
-            let (result, files) = write_suite(&cfg, &SuiteConfig::default(), &out)?;
+        Command::Experiments { out, config, seed, tracking_only } => {
+            let mut cfg = sim_config(config)?;
+            if let Some(seed) = seed {
+                cfg.seed = seed;
+            }
+            let mut suite = SuiteConfig::default();
+            if tracking_only {
+                suite.zigzag_and_wet = false;
+                suite.characterize = false;
+            }
+            let (result, files) = write_suite(&cfg, &suite, &out)?;
             println!(
                 "wrote {}, {} and {} plots",
                 files.metrics.display(),

@@ -4,7 +4,7 @@
 
 use swab_agent::experiments::tracking::{Shape, PREVIEW_CONTROLLER, TRACKED};
 use swab_agent::experiments::{
-    force_tracking, observables::METHODS, observables_study, targets, tune_baselines, tune_saklqr,
+    centroid_targets, force_tracking, observables::METHODS, observables_study, targets, tune_all,
     ObservablesConfig, TrackingCase,
 };
 use swab_agent::identify::{identify, IdentifyConfig};
@@ -14,7 +14,9 @@ use swab_agent::sim::SimConfig;
 fn reduced_suite_has_sane_numbers() {
     let sim = SimConfig::default();
     let mut icfg = IdentifyConfig::default();
-    icfg.forces_n = vec![4.5, 8.5, 12.5];
+    // Regions spanning the references' 2..12 N: with the lowest at 4.5 N, SA-KLQR's alignment from first
+    // contact (~0.8 N, far below every region) did not reach the 2 Hz sine's 7 N start in time.
+    icfg.forces_n = vec![2.5, 7.0, 12.5];
     icfg.wetness = vec![0.25];
     icfg.excitation_s = 3.0;
     icfg.sweep_runs = 1;
@@ -48,18 +50,28 @@ fn reduced_suite_has_sane_numbers() {
         assert!(r.samples > 100, "{r:?}");
     }
 
-    let log = tune_baselines(&sim, &mut ident, &[1.0, 0.5]).expect("tuning");
-    assert_eq!(log.len(), 4, "one PID and one SMC run per scale");
-    // The model-based SMC design aligns and completes at its starting gains (the old fit did not).
-    assert!(log.iter().filter(|r| r.controller == "smc").all(|r| r.complete), "{log:?}");
-    // SA-KLQR gets the same effort: one redesign per scale (Q_I s^2), the kept models still validate.
+    // Every law gets the same budget: two candidates each (the start and one compass move).
     let qi0 = ident.models.regions[0].q_integral.data[0];
-    let klog = tune_saklqr(&sim, &mut ident, &icfg, &[2.0]).expect("SA-KLQR tuning");
-    assert_eq!(klog.len(), 1);
-    assert!(klog[0].controller == "sa-klqr" && klog[0].complete, "{klog:?}");
-    assert!((ident.models.regions[0].q_integral.data[0] - qi0 * 4.0).abs() < 1e-12, "Q_I s^2 kept for s = 2");
+    let log = tune_all(&sim, &mut ident, &icfg, 2).expect("tuning");
+    for c in ["sa-klqr", "pid", "pid-ff", "smc"] {
+        let rows: Vec<_> = log.iter().filter(|r| r.controller == c).collect();
+        assert_eq!(rows.len(), 2, "{c}: {log:?}");
+        assert_eq!(rows[0].multipliers, vec![1.0, 1.0, 1.0], "the first candidate is the starting point");
+        // The first compass move doubles the first knob.
+        assert_eq!(rows[1].multipliers, vec![2.0, 1.0, 1.0], "{c}");
+        // A candidate that completes has a measured, positive score; one that does not says why.
+        for r in &rows {
+            assert_eq!(r.complete, r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0, "{r:?}");
+            assert_eq!(r.complete, r.fault.is_none(), "{r:?}");
+        }
+    }
+    // The model-based SMC design and the feedforward PID align and complete at their starting gains.
+    assert!(log.iter().filter(|r| r.controller == "smc" || r.controller == "pid-ff").all(|r| r.complete));
+    // SA-KLQR's kept models still validate, with R and Q_I the start's or the candidate's (Q_I untouched by
+    // the first move, which scales R).
+    assert!((ident.models.regions[0].q_integral.data[0] - qi0).abs() < 1e-12);
     ident.models.validate().expect("tuned models validate");
-    assert!(tune_saklqr(&sim, &mut ident, &icfg, &[f64::NAN]).is_err(), "a NaN scale is refused");
+    assert!(tune_all(&sim, &mut ident, &icfg, 0).is_err(), "a zero budget is refused");
     let case = TrackingCase { shape: Shape::Sine, hz: 2.0 };
     let (tracking, traces) = force_tracking(&sim, &ident, &[case]).expect("tracking");
     assert_eq!(tracking.len(), TRACKED.len());
@@ -92,7 +104,7 @@ fn reduced_suite_has_sane_numbers() {
 
     let regulated = swab_agent::experiments::CentroidRow {
         centroid_error_cm: 0.5,
-        coverage_pct: 98.0,
+        coverage_pct: 99.5,
         force_error_pct: 2.0,
         completion_s: 90.0,
         distortion_events: 0,
@@ -101,15 +113,63 @@ fn reduced_suite_has_sane_numbers() {
         complete: true,
         fault: None,
     };
-    let checks = targets(&rows, &tracking, &regulated);
-    // One observables check, two per tracking case, three centroid checks.
-    assert_eq!(checks.len(), 1 + 2 + 3);
-    assert!(checks[3..].iter().all(|c| c.pass), "the centroid row above meets every centroid target");
-    let bad = swab_agent::experiments::CentroidRow { coverage_pct: 96.9, ..regulated };
-    assert!(!targets(&rows, &tracking, &bad)[4].pass, "96.9 % coverage misses the 97 % target");
+    let standard = swab_agent::experiments::CentroidRow {
+        centroid_error_cm: 1.2,
+        coverage_pct: 88.0,
+        force_error_pct: 1.8,
+        completion_s: 88.0,
+        ..regulated.clone()
+    };
+    // One observables check, one per tracking case (against the best baseline).
+    assert_eq!(targets(&rows, &tracking).len(), 1 + 1);
+    let checks = centroid_targets(&standard, &regulated);
+    assert_eq!(checks.len(), 4);
+    assert!(checks.iter().all(|c| c.pass), "the rows above meet every centroid target: {checks:?}");
+    let bad = swab_agent::experiments::CentroidRow { coverage_pct: 98.9, ..regulated.clone() };
+    assert!(!centroid_targets(&standard, &bad)[1].pass, "98.9 % coverage misses the 99 % target");
+    // Regulation that costs 0.6 points of force error, or 6 % of time, or does not lower the error, misses.
+    let costly = swab_agent::experiments::CentroidRow { force_error_pct: 2.4, ..regulated.clone() };
+    assert!(!centroid_targets(&standard, &costly)[2].pass);
+    let slow = swab_agent::experiments::CentroidRow { completion_s: 93.3, ..regulated.clone() };
+    assert!(!centroid_targets(&standard, &slow)[3].pass);
+    let useless = swab_agent::experiments::CentroidRow { centroid_error_cm: 1.2, ..regulated };
+    assert!(!centroid_targets(&standard, &useless)[0].pass);
 }
 
 /// Every row's true-force RMSE is finite, positive and differs from its FSR RMSE (different signals).
 fn k_true_ok(rows: &[swab_agent::experiments::TrackingRow]) -> bool {
     rows.iter().all(|r| r.true_rmse_n.is_finite() && r.true_rmse_n > 0.0 && r.true_rmse_n != r.rmse_n)
+}
+
+/// The far corner of the plant family (stiff handle, sponge hardening exponent 2.5, an 8 Hz arm, two cycles of
+/// latency) identifies: the PID gets an ultimate point (from the relay or, where its cycle is inconsistent,
+/// from the fitted model), `pid-ff` a feedforward, and SA-KLQR a model set that validates and tracks.
+#[test]
+fn identification_succeeds_on_the_stiff_slow_late_plant() {
+    let sim: SimConfig =
+        serde_json::from_str(include_str!("../../../experiments/plants/stiff-slow-late.json"))
+            .expect("the shipped plant parses");
+    assert_eq!(sim.tool.handle_bending_stiffness_n_per_m, 2500.0);
+    assert_eq!(sim.arm.latency_cycles, 2);
+    let mut icfg = IdentifyConfig::default();
+    icfg.forces_n = vec![4.5, 8.5, 12.5];
+    icfg.wetness = vec![0.25];
+    icfg.excitation_s = 3.0;
+    icfg.sweep_runs = 1;
+    let ident = identify(&sim, &icfg).expect("identification on the stiff, slow, late plant");
+    let g = ident.pid.gains;
+    assert!(g.kp > 0.0 && g.ki > 0.0 && g.kd > 0.0 && g.kp.is_finite(), "{g:?}");
+    // The stiff cell needs far less roll per newton than the default's ~0.024 rad/N: 4.5 -> 12.5 N in well
+    // under 0.1 rad (the default cell needs ~0.19).
+    let ff = &ident.pid_ff.feedforward;
+    assert_eq!(ff.len(), 3);
+    assert!(ff.windows(2).all(|w| w[1].1 > w[0].1), "roll rises with force: {ff:?}");
+    assert!(ff[2].1 - ff[0].1 < 0.1, "{ff:?}");
+    ident.models.validate().expect("models validate");
+    let case = TrackingCase { shape: Shape::Sine, hz: 0.5 };
+    let (rows, _) = force_tracking(&sim, &ident, &[case]).expect("tracking");
+    for r in rows.iter().filter(|r| r.controller != PREVIEW_CONTROLLER) {
+        // Untuned laws on a reference spanning 2..12 N: completing, and within a third of the span.
+        assert!(r.complete && r.true_rmse_n < 3.5, "{r:?}");
+    }
 }
