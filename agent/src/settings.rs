@@ -118,6 +118,10 @@ pub struct TimingsSection {
     pub bundle_poll_ms: u64,
     pub reconcile_timeout_ms: u64,
     pub query_timeout_ms: u64,
+    /// On SIGTERM/SIGINT, how long the swab in flight may go on before it is retracted.
+    pub stop_timeout_ms: u64,
+    /// On SIGTERM/SIGINT, how long to wait for the outbox's acknowledgements once the worker is done.
+    pub stop_flush_ms: u64,
 }
 
 impl Default for TimingsSection {
@@ -128,6 +132,8 @@ impl Default for TimingsSection {
             bundle_poll_ms: 5000,
             reconcile_timeout_ms: 2000,
             query_timeout_ms: 2000,
+            stop_timeout_ms: 20_000,
+            stop_flush_ms: 3000,
         }
     }
 }
@@ -228,6 +234,8 @@ impl Settings {
             ("timings.bundle_poll_ms", t.bundle_poll_ms),
             ("timings.reconcile_timeout_ms", t.reconcile_timeout_ms),
             ("timings.query_timeout_ms", t.query_timeout_ms),
+            ("timings.stop_timeout_ms", t.stop_timeout_ms),
+            ("timings.stop_flush_ms", t.stop_flush_ms),
         ] {
             if ms == 0 {
                 return Err(l.bad(key, "must be at least 1 ms"));
@@ -277,6 +285,8 @@ impl Settings {
         c.bundle_poll = ms(v.timings.bundle_poll_ms);
         c.reconcile_timeout = ms(v.timings.reconcile_timeout_ms);
         c.query_timeout = ms(v.timings.query_timeout_ms);
+        c.stop_timeout = ms(v.timings.stop_timeout_ms);
+        c.stop_flush = ms(v.timings.stop_flush_ms);
         Ok(c)
     }
 
@@ -430,7 +440,9 @@ mod tests {
                 c.bundle_poll,
                 c.reconcile_timeout,
                 c.query_timeout,
-                c.queue_capacity
+                c.queue_capacity,
+                c.stop_timeout,
+                c.stop_flush
             ),
             (
                 reference.status_period,
@@ -438,7 +450,9 @@ mod tests {
                 reference.bundle_poll,
                 reference.reconcile_timeout,
                 reference.query_timeout,
-                reference.queue_capacity
+                reference.queue_capacity,
+                reference.stop_timeout,
+                reference.stop_flush
             )
         );
         assert_eq!(c.pinned_key, SigningKey::from_bytes(&[7; 32]).verifying_key());

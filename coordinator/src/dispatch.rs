@@ -7,6 +7,7 @@ use std::time::Duration;
 use swab_common::proto::{
     self, AssignDecision, AssignReply, AssignRequest, Channel, TaskAssignment, PROTO_VERSION,
 };
+use tokio::sync::watch;
 use zenoh::bytes::Encoding;
 
 use crate::core::{lock, now_ms, Core};
@@ -33,10 +34,21 @@ async fn offer(session: &zenoh::Session, task: &TaskAssignment, timeout: Duratio
 
 /// One dispatch pass: re-send uncertain offers, then offer every pending task to the least-loaded capable
 /// live cell, trying the next one on refusal.
-pub(crate) async fn dispatch_pass(core: &Core, session: &zenoh::Session) -> Result<(), CoordError> {
+/// A stop asked on `shutdown` ends the pass before its next offer.
+pub(crate) async fn dispatch_pass(
+    core: &Core,
+    session: &zenoh::Session,
+    shutdown: &watch::Receiver<bool>,
+) -> Result<(), CoordError> {
+    let stopping = || *shutdown.borrow();
     let uncertain = std::mem::take(&mut *lock(&core.uncertain));
-    for task in uncertain {
-        apply_offer(core, &task, offer(session, &task, core.cfg.offer_timeout).await)?;
+    for (n, task) in uncertain.iter().enumerate() {
+        if stopping() {
+            // Not re-sent: kept for the record, as they were.
+            lock(&core.uncertain).extend(uncertain[n..].iter().cloned());
+            return Ok(());
+        }
+        apply_offer(core, task, offer(session, task, core.cfg.offer_timeout).await)?;
     }
     let pending = lock(&core.store).pending_tasks()?;
     if pending.is_empty() {
@@ -49,6 +61,9 @@ pub(crate) async fn dispatch_pass(core: &Core, session: &zenoh::Session) -> Resu
         candidates.sort_by_key(|k| (load.get(k).copied().unwrap_or(0), k.clone()));
         // Every offer consumes an attempt number, so a refusal's key is never reused for another cell.
         for (attempt, cell) in (task.next_attempt..).zip(candidates) {
+            if stopping() {
+                return Ok(());
+            }
             let mut t = task.clone();
             t.next_attempt = attempt;
             let assignment = t.assignment(&cell.1);

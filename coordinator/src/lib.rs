@@ -141,7 +141,8 @@ pub async fn run(
         .await
         .map_err(CoordError::zenoh("declaring the API queryable"))?;
 
-    // Dispatch runs in its own task so that slow offers never delay result acknowledgements.
+    // Dispatch runs in its own task so that slow offers never delay result acknowledgements. A stop ends
+    // it between two offers, never between an offer and the recording of its answer.
     let dispatcher = {
         let (core, session, mut shutdown) = (core.clone(), session.clone(), shutdown.clone());
         tokio::spawn(async move {
@@ -152,12 +153,17 @@ pub async fn run(
                     _ = core.kick.notified() => {}
                     _ = shutdown.changed() => return,
                 }
-                if let Err(e) = dispatch::dispatch_pass(&core, &session).await {
+                if let Err(e) = dispatch::dispatch_pass(&core, &session, &shutdown).await {
                     tracing::warn!("dispatch pass failed: {e}");
+                }
+                if *shutdown.borrow() {
+                    return;
                 }
             }
         })
     };
+    swab_host::service::ready("coordinator running");
+    tracing::info!("coordinator running");
     let grace = tokio::time::sleep(config.liveness_grace);
     tokio::pin!(grace);
     let mut grace_done = false;
@@ -195,6 +201,42 @@ pub async fn run(
             }
         }
     }
-    dispatcher.abort();
+    stop(&core, &session, dispatcher, &statuses, &results).await;
     Ok(())
+}
+
+/// The graceful end of [`run`]: the offer in flight is answered and recorded (the dispatcher stops between
+/// offers, bounded by the offer timeout), then the statuses and results already received are committed
+/// and the results acknowledged, so that nothing a cell sent before the stop waits for the next start.
+async fn stop(
+    core: &core::Core,
+    session: &zenoh::Session,
+    dispatcher: tokio::task::JoinHandle<()>,
+    statuses: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    results: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+) {
+    swab_host::service::stopping("coordinator stopping: finishing the offer and the commits in flight");
+    tracing::info!("coordinator stopping: finishing the offer in flight, committing what was received");
+    let bound = core.cfg.offer_timeout + Duration::from_secs(1);
+    let abort = dispatcher.abort_handle();
+    if tokio::time::timeout(bound, dispatcher).await.is_err() {
+        abort.abort();
+        tracing::warn!("coordinator stopping: the dispatch pass did not end within {bound:?}; cut short");
+    }
+    let mut statuses_done = 0;
+    while let Ok(Some(sample)) = statuses.try_recv() {
+        events::on_status(core, &sample);
+        statuses_done += 1;
+    }
+    let mut results_done = 0;
+    while let Ok(Some(sample)) = results.try_recv() {
+        events::on_result(core, session, &sample).await;
+        results_done += 1;
+    }
+    tracing::info!(
+        statuses = statuses_done,
+        results = results_done,
+        "coordinator stopped: {results_done} results and {statuses_done} statuses received before the stop \
+         committed"
+    );
 }

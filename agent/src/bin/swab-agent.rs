@@ -120,7 +120,8 @@ fn sim_config(path: Option<PathBuf>) -> anyhow::Result<SimConfig> {
     })
 }
 
-/// `swab-agent run`: the fleet link with an SA-KLQR executor on the configured hardware, until Ctrl-C.
+/// `swab-agent run`: the fleet link with an SA-KLQR executor on the configured hardware, until SIGTERM or
+/// SIGINT (a graceful stop: see [`swab_agent::fleet::Shutdown::Graceful`]); exits 0 once stopped.
 fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
     use swab_agent::cell::swab::SwabConfig;
     use swab_agent::fleet::executor::{CellExecutor, DriverRig};
@@ -141,10 +142,17 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
         let session =
             zenoh::open(zenoh_cfg).await.map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
         let (tx, rx) = tokio::sync::watch::channel(Shutdown::Run);
+        // SIGTERM (systemctl stop) or SIGINT (Ctrl-C): a graceful stop; a second one retracts the swab in
+        // flight at once.
+        let mut signals = swab_host::service::StopSignals::install().context("installing the stop signals")?;
+        let (plant, cell) = (agent.plant.clone(), agent.cell.clone());
         tokio::spawn(async move {
-            let _ = tokio::signal::ctrl_c().await;
-            tracing::info!("Ctrl-C: finishing the swab in flight, keeping the queue");
+            let first = signals.next().await;
+            tracing::info!(plant = %plant, cell = %cell, "{}: stopping gracefully", first.name());
             let _ = tx.send(Shutdown::Graceful);
+            let second = signals.next().await;
+            tracing::warn!(plant = %plant, cell = %cell, "{} again: retracting the swab in flight now", second.name());
+            let _ = tx.send(Shutdown::Retract);
         });
         let swab = SwabConfig::default();
         let result = match settings.hardware()? {

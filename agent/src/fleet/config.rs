@@ -28,13 +28,20 @@ pub struct AgentConfig {
     /// How long to wait at start for the coordinator's reconciliation before running autonomously.
     pub reconcile_timeout: Duration,
     pub query_timeout: Duration,
+    /// On a graceful stop, how long the swab in flight may go on before it is retracted (default 20 s,
+    /// well inside systemd's stop timeout; a real swab takes about 95 s, a simulated one well under 1 s).
+    pub stop_timeout: Duration,
+    /// On a graceful stop, how long the link waits for the coordinator to acknowledge the outbox once the
+    /// worker is done; what is still unacknowledged stays on disk and is sent at the next start.
+    pub stop_flush: Duration,
     /// Where the executor writes `<task>.mcap` recordings, served on `swab/<p>/<c>/recordings/<task>`
     /// (default `<state_dir>/recordings`, as `swab-agent run` records).
     pub recordings_dir: PathBuf,
 }
 
 impl AgentConfig {
-    /// A config with the default timings (status 1 Hz, outbox retry 500 ms, bundle poll 5 s).
+    /// A config with the default timings (status 1 Hz, outbox retry 500 ms, bundle poll 5 s, stop timeout
+    /// 20 s, stop flush 3 s).
     pub fn new(
         plant: &str,
         cell: &str,
@@ -57,6 +64,8 @@ impl AgentConfig {
             bundle_poll: Duration::from_secs(5),
             reconcile_timeout: Duration::from_secs(2),
             query_timeout: Duration::from_secs(2),
+            stop_timeout: Duration::from_secs(20),
+            stop_flush: Duration::from_secs(3),
         }
     }
 

@@ -18,6 +18,10 @@ pub struct QueueEntry {
     pub seq: u64,
     pub task: TaskAssignment,
     pub started_at_ms: Option<u64>,
+    /// The bundle version the swab started with (recorded with `started_at_ms`), so that a swab cut short
+    /// by a crash is still reported with the bundle it ran.
+    #[serde(default)]
+    pub bundle_version: Option<u64>,
 }
 
 /// The queue, outbox and ledger, mirrored in memory.
@@ -115,7 +119,7 @@ impl DurableState {
                 &e.task,
                 e.started_at_ms,
                 now_ms,
-                None,
+                e.bundle_version,
                 None,
                 Outcome::Incomplete { reason: "agent stopped while the swab was in flight".into() },
             );
@@ -161,7 +165,7 @@ impl DurableState {
 
     /// Durably appends a task.
     pub fn enqueue(&mut self, task: TaskAssignment) -> Result<(), FleetError> {
-        let entry = QueueEntry { seq: self.next_seq, task, started_at_ms: None };
+        let entry = QueueEntry { seq: self.next_seq, task, started_at_ms: None, bundle_version: None };
         atomic_write(&self.queue_path(entry.seq), &serde_json::to_vec(&entry).unwrap_or_default())?;
         self.next_seq += 1;
         self.queue.insert(entry.seq, entry);
@@ -173,13 +177,19 @@ impl DurableState {
         self.queue.values().find(|e| e.started_at_ms.is_none())
     }
 
-    /// Durably marks a task started, before the arm moves.
-    pub fn mark_started(&mut self, seq: u64, now_ms: u64) -> Result<(), FleetError> {
+    /// Durably marks a task started with bundle `bundle_version`, before the arm moves.
+    pub fn mark_started(
+        &mut self,
+        seq: u64,
+        now_ms: u64,
+        bundle_version: Option<u64>,
+    ) -> Result<(), FleetError> {
         let path = self.queue_path(seq);
         let Some(entry) = self.queue.get_mut(&seq) else {
             return Err(FleetError::MissingQueueEntry { path, seq });
         };
         entry.started_at_ms = Some(now_ms);
+        entry.bundle_version = bundle_version;
         let bytes = serde_json::to_vec(entry).unwrap_or_default();
         atomic_write(&path, &bytes)
     }
@@ -302,7 +312,7 @@ pub(in crate::fleet) mod tests {
                 s.enqueue(task(n)).unwrap();
             }
             let first = s.next_unstarted().unwrap().seq;
-            s.mark_started(first, 10).unwrap();
+            s.mark_started(first, 10, Some(3)).unwrap();
             let done =
                 result_for(&task(9), Some(1), 2, None, None, Outcome::Incomplete { reason: "x".into() });
             s.outbox.insert(done.idempotency_key.clone(), done.clone());
@@ -315,6 +325,7 @@ pub(in crate::fleet) mod tests {
         assert_eq!(s.next_unstarted().unwrap().task.task_id, "t1");
         let interrupted = s.outbox().find(|r| r.task_id == "t0").expect("in-flight swab reported");
         assert_eq!(interrupted.started_at_ms, Some(10));
+        assert_eq!(interrupted.bundle_version, Some(3), "the bundle the interrupted swab ran");
         assert!(
             matches!(&interrupted.outcome, Outcome::Incomplete { reason } if reason.contains("in flight"))
         );
@@ -332,7 +343,7 @@ pub(in crate::fleet) mod tests {
             s.enqueue(task(0)).unwrap();
             s.enqueue(task(1)).unwrap();
             let seq = s.next_unstarted().unwrap().seq;
-            s.mark_started(seq, 1).unwrap();
+            s.mark_started(seq, 1, Some(1)).unwrap();
             s.finish(
                 seq,
                 result_for(&task(0), Some(1), 2, Some(1), None, Outcome::Incomplete { reason: "r".into() }),

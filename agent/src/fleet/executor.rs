@@ -21,7 +21,7 @@ use super::{Live, SwabExecutor, TaskOutcome};
 use crate::cell::force::saklqr_law;
 use crate::cell::force::{ForceState, NX};
 use crate::cell::rt;
-use crate::cell::safety::{SafetyConfig, SafetyConfigError};
+use crate::cell::safety::{Fault, SafetyConfig, SafetyConfigError};
 use crate::cell::swab::{Motion, Phase, SwabConfig, SwabTask, TraceRow};
 use crate::drivers::calibration::ForceCalibration;
 use crate::drivers::hardware::{HardwareConfig, UrCell};
@@ -29,6 +29,9 @@ use crate::drivers::DriverError;
 use crate::hal::ToolGeometry;
 use crate::hal::{secs_to_nanos, CellHardware, Nanos};
 use crate::record::RecordError;
+
+/// How often the worker looks for a retract request while the real-time thread runs a swab.
+const RETRACT_POLL: std::time::Duration = std::time::Duration::from_millis(5);
 
 /// Why a swab could not be built or run; the task is reported incomplete with this as the reason.
 #[derive(Debug, thiserror::Error)]
@@ -140,6 +143,7 @@ impl<R: CellRig> CellExecutor<R> {
         task: &TaskAssignment,
         set: &CellModelSet,
         bundle_version: u64,
+        live: &Live,
     ) -> Result<(crate::cell::swab::SwabOutcome, f64), ExecutorError> {
         let plan = ZigzagPlan::new(task.plan.clone()).map_err(ExecutorError::Plan)?;
         let plan_s = plan.duration();
@@ -197,6 +201,20 @@ impl<R: CellRig> CellExecutor<R> {
         };
         let started = Instant::now();
         let handle = rt::spawn(self.rig.name(), hw, swab, period).map_err(ExecutorError::RtSpawn)?;
+        // A stop whose time ran out asks the swab to retract: the real-time task's abort (it retracts from
+        // the last trusted pose and ends with `Fault::Aborted`).
+        let mut retracting = false;
+        while !handle.is_finished() {
+            if !retracting && live.retract_requested() {
+                tracing::warn!(
+                    plant = %task.plant, cell = %task.cell, task = %task.task_id, attempt = task.attempt,
+                    "retracting the swab in flight: the agent is stopping"
+                );
+                handle.abort();
+                retracting = true;
+            }
+            std::thread::sleep(RETRACT_POLL);
+        }
         let (hw, out) = handle.join().map_err(|_| ExecutorError::RtPanicked)?;
         self.rig.give_back(hw);
         let out = out.map_err(ExecutorError::Swab)?;
@@ -288,7 +306,7 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
             return incomplete("no verified model bundle: the robot does not move".into());
         };
         let set = &bundle.payload;
-        let (out, wall_s) = match self.run(task, set, bundle.manifest.version) {
+        let (out, wall_s) = match self.run(task, set, bundle.manifest.version, live) {
             Ok(v) => v,
             Err(e) => return incomplete(e.to_string()),
         };
@@ -312,6 +330,15 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
         let metrics = proto_metrics(&out.metrics);
         match out.fault {
             None => TaskOutcome { outcome: Outcome::Complete, metrics, learning, fault: None },
+            // Retracted because the agent is stopping: the swab is cut short, the cell is sound.
+            Some(Fault::Aborted) => TaskOutcome {
+                outcome: Outcome::Incomplete {
+                    reason: format!("retracted in {:?}: the agent was stopping", out.last_phase),
+                },
+                metrics,
+                learning: None,
+                fault: None,
+            },
             Some(f) => {
                 let reason = format!("{f} (in {:?})", out.last_phase);
                 TaskOutcome {

@@ -12,7 +12,7 @@ use tokio::sync::{mpsc, watch};
 use zenoh::bytes::Encoding;
 
 use super::durable::DurableState;
-use super::handlers::{bundle, reconcile, Ack, Announce, Assign, Request};
+use super::handlers::{bundle, publish, reconcile, Ack, Announce, Assign, Request};
 use super::shared::{lock, Shared};
 use super::{now_ms, recordings, worker, AgentConfig, FleetError, Live, Shutdown, SwabExecutor};
 
@@ -84,11 +84,11 @@ impl<P: BundlePayload> Link<P> {
             .await
     }
 
-    async fn publish_status_now(&self) {
+    pub(super) async fn publish_status_now(&self) {
         self.put(&self.keys.status, proto::encode(&self.shared.status())).await;
     }
 
-    async fn publish_outbox(&self) {
+    pub(super) async fn publish_outbox(&self) {
         let pending: Vec<Vec<u8>> = lock(&self.shared.state).outbox().map(proto::encode).collect();
         for bytes in pending {
             self.put(&self.keys.result, bytes).await;
@@ -147,7 +147,7 @@ where
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel();
     let (tm_tx, mut tm_rx) = mpsc::channel::<TelemetrySample>(TELEMETRY_QUEUE);
     let worker_handle = {
-        let (shared, tx, live) = (shared.clone(), ev_tx.clone(), Live::to(tm_tx));
+        let (shared, tx, live) = (shared.clone(), ev_tx.clone(), Live::to(tm_tx, shared.retract.clone()));
         std::thread::Builder::new()
             .name(format!("swab-worker-{}", config.cell))
             .spawn(move || worker::run(shared, executor, tx, live))
@@ -193,16 +193,24 @@ where
     let mut link = Link::new(session, shared.clone());
     reconcile::at_start(&link).await?;
     bundle::poll(&mut link).await;
+    swab_host::service::ready(&format!("cell {plant}/{cell}: running"));
+    tracing::info!(plant = %plant, cell = %cell, "fleet link running");
 
     let mut status_tick = tokio::time::interval(config.status_period);
     let mut outbox_tick = tokio::time::interval(config.outbox_retry);
     let mut bundle_tick = tokio::time::interval(config.bundle_poll);
     bundle_tick.tick().await;
+    // A graceful stop under way: when the swab in flight is retracted if it has not finished.
+    let mut stop: Option<Stop> = None;
+    let mut shutdown_closed = false;
+    let mut stop_poll = tokio::time::interval(STOP_POLL);
     loop {
         link.publish_pending().await;
         let request = tokio::select! {
-            changed = shutdown.changed() => {
-                let mode = if changed.is_err() { Shutdown::Graceful } else { *shutdown.borrow() };
+            changed = shutdown.changed(), if !shutdown_closed => {
+                // The sender gone: nobody can ask any more, so stop gracefully.
+                shutdown_closed = changed.is_err();
+                let mode = if shutdown_closed { Shutdown::Graceful } else { *shutdown.borrow() };
                 match mode {
                     Shutdown::Run => continue,
                     Shutdown::Abort => {
@@ -210,8 +218,24 @@ where
                         shared.wake.notify_all();
                         return Ok(());
                     }
-                    Shutdown::Graceful => break,
+                    Shutdown::Graceful | Shutdown::Retract => {
+                        let s = stop.get_or_insert_with(|| Stop::begin(&shared));
+                        if mode == Shutdown::Retract && !s.retracting {
+                            s.retract(&shared);
+                        }
+                        continue;
+                    }
                 }
+            }
+            _ = stop_poll.tick(), if stop.is_some() => {
+                let s = stop.as_mut().expect("guarded by stop.is_some()");
+                if worker_handle.is_finished() {
+                    break;
+                }
+                if !s.retracting && s.deadline_passed() {
+                    s.retract(&shared);
+                }
+                continue;
             }
             q = assign.recv_async() => match q {
                 Ok(query) => Request::Assign(Box::new(Assign::parse(query))),
@@ -225,7 +249,7 @@ where
                 Ok(sample) => Request::Announce(Announce::parse(&sample)),
                 Err(_) => break,
             },
-            _ = bundle_tick.tick() => Request::PollBundle,
+            _ = bundle_tick.tick(), if stop.is_none() => Request::PollBundle,
             e = ev_rx.recv() => match e {
                 Some(event) => Request::Worker(event),
                 None => break,
@@ -235,17 +259,127 @@ where
             _ = outbox_tick.tick() => Request::OutboxTick,
         };
         link.handle(request).await;
-        if worker_handle.is_finished() && !shared.graceful.load(Ordering::SeqCst) {
+        if worker_handle.is_finished() && stop.is_none() {
             break;
         }
     }
-    // Graceful: let the swab in flight finish, then flush once.
-    shared.graceful.store(true, Ordering::SeqCst);
-    shared.wake.notify_all();
+    // Graceful (or the worker died): no new work; the swab in flight finishes, then the outbox is flushed.
+    let stop = stop.unwrap_or_else(|| Stop::begin(&shared));
     let joined =
         tokio::task::spawn_blocking(move || worker_handle.join()).await.map_err(FleetError::WorkerJoin)?;
     let worker_result = joined.map_err(|_| FleetError::WorkerPanicked)?;
-    link.publish_outbox().await;
+    // Telemetry of the last swab still goes out (live views see its end).
+    while let Ok(sample) = tm_rx.try_recv() {
+        publish::telemetry(&link, &sample).await;
+    }
+    while let Ok(event) = ev_rx.try_recv() {
+        publish::worker_event(&mut link, event).await;
+    }
+    let (acked, left) = flush_outbox(&link, &acks).await;
     link.publish_status_now().await;
+    let queued = lock(&shared.state).queue_len();
+    tracing::info!(
+        plant = %plant, cell = %cell, acked, unacknowledged = left, queued,
+        "stopped after {:.1} s: {acked} results acknowledged during the stop, {left} kept in the outbox and \
+         {queued} unstarted tasks kept queued on disk (both resumed at the next start)",
+        stop.began.elapsed().as_secs_f64()
+    );
     worker_result
+}
+
+/// How often a graceful stop checks whether the worker is done or its time ran out.
+const STOP_POLL: Duration = Duration::from_millis(20);
+
+/// A graceful stop under way.
+struct Stop {
+    began: tokio::time::Instant,
+    /// When the swab in flight is retracted if it is still running.
+    deadline: tokio::time::Instant,
+    retracting: bool,
+}
+
+impl Stop {
+    /// Stops taking work: the worker starts nothing more, the assignment handler refuses new tasks.
+    fn begin<P: BundlePayload>(shared: &Shared<P>) -> Stop {
+        let cfg = &shared.cfg;
+        shared.graceful.store(true, Ordering::SeqCst);
+        shared.wake.notify_all();
+        let in_flight = lock(&shared.in_flight).clone();
+        let queued = lock(&shared.state).queue_len();
+        let why = format!("stopping: takes no new task, {queued} queued kept on disk");
+        swab_host::service::stopping(&why);
+        match &in_flight {
+            Some(t) => tracing::info!(
+                plant = %cfg.plant, cell = %cfg.cell, task = %t.task_id, attempt = t.attempt, queued,
+                "stop asked: taking no new task; the swab in flight finishes or is retracted within {:.1} s \
+                 ([timings] stop_timeout_ms)",
+                cfg.stop_timeout.as_secs_f64()
+            ),
+            None => tracing::info!(
+                plant = %cfg.plant, cell = %cfg.cell, queued,
+                "stop asked: taking no new task; no swab in flight"
+            ),
+        }
+        let began = tokio::time::Instant::now();
+        Stop { began, deadline: began + cfg.stop_timeout, retracting: false }
+    }
+
+    fn deadline_passed(&self) -> bool {
+        tokio::time::Instant::now() >= self.deadline
+    }
+
+    /// Asks the swab in flight (if any) to retract now.
+    fn retract<P: BundlePayload>(&mut self, shared: &Shared<P>) {
+        self.retracting = true;
+        shared.retract.store(true, Ordering::SeqCst);
+        let cfg = &shared.cfg;
+        if let Some(t) = lock(&shared.in_flight).clone() {
+            swab_host::service::status(&format!("stopping: retracting task {}", t.task_id));
+            tracing::warn!(
+                plant = %cfg.plant, cell = %cfg.cell, task = %t.task_id, attempt = t.attempt,
+                "stop: the swab in flight did not finish within {:.1} s; retracting it (reported incomplete)",
+                self.began.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
+
+/// Sends the outbox and waits up to [`AgentConfig::stop_flush`] for its acknowledgements, resending every
+/// [`AgentConfig::outbox_retry`]; returns (acknowledged, left in the outbox). Nothing is lost either way:
+/// the outbox is on disk.
+async fn flush_outbox<P: BundlePayload>(
+    link: &Link<P>,
+    acks: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+) -> (usize, usize) {
+    let shared = &link.shared;
+    let cfg = &shared.cfg;
+    let outbox_len = || lock(&shared.state).outbox_len();
+    let mut acked = 0;
+    let deadline = tokio::time::Instant::now() + cfg.stop_flush;
+    let mut resend = tokio::time::interval(cfg.outbox_retry);
+    while outbox_len() > 0 {
+        tokio::select! {
+            _ = tokio::time::sleep_until(deadline) => break,
+            _ = resend.tick() => link.publish_outbox().await,
+            s = acks.recv_async() => {
+                let Ok(sample) = s else { break };
+                let ack = Ack::parse(&sample);
+                let task = ack.task().map(String::from);
+                match ack.acknowledge(link) {
+                    Ok(true) => {
+                        acked += 1;
+                        tracing::info!(
+                            plant = %cfg.plant, cell = %cfg.cell, key = task.as_deref().unwrap_or(""),
+                            "stop: result acknowledged by the coordinator"
+                        );
+                    }
+                    Ok(false) => {}
+                    Err(e) => tracing::warn!(
+                        plant = %cfg.plant, cell = %cfg.cell, "stop: result ack refused: {e}"
+                    ),
+                }
+            }
+        }
+    }
+    (acked, outbox_len())
 }

@@ -36,8 +36,13 @@ pub use live::Live;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Shutdown {
     Run,
-    /// Finish the swab in flight, keep the queue on disk, flush the outbox once, leave.
+    /// Take no new task; let the swab in flight finish, or retract it once [`AgentConfig::stop_timeout`]
+    /// has passed; keep the unstarted queue on disk; wait up to [`AgentConfig::stop_flush`] for the
+    /// outbox's acknowledgements; leave.
     Graceful,
+    /// A graceful stop that retracts the swab in flight now rather than at the stop timeout (a second
+    /// SIGTERM or Ctrl-C).
+    Retract,
     /// Leave at once, as if the process died: nothing more is written; the swab in flight is reported
     /// incomplete at the next start.
     Abort,

@@ -36,7 +36,12 @@ pub(super) struct Shared<P> {
     pub in_flight: Mutex<Option<TaskRef>>,
     pub fault: Mutex<Option<String>>,
     pub abort: AtomicBool,
+    /// A graceful stop is under way: no new task is accepted or started.
     pub graceful: AtomicBool,
+    /// The graceful stop's time ran out: the swab in flight retracts (read by the executor through [`Live`]).
+    ///
+    /// [`Live`]: super::Live
+    pub retract: Arc<AtomicBool>,
     /// Set once the start is reconciled with the coordinator (or it did not answer): the worker may run.
     pub started: AtomicBool,
     seq: AtomicU64,
@@ -58,6 +63,7 @@ impl<P: BundlePayload> Shared<P> {
             fault: Mutex::new(None),
             abort: AtomicBool::new(false),
             graceful: AtomicBool::new(false),
+            retract: Arc::new(AtomicBool::new(false)),
             started: AtomicBool::new(false),
             seq: AtomicU64::new(0),
         }

@@ -71,7 +71,7 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             if shared.aborting() {
                 return Ok(());
             }
-            s.mark_started(next.seq, now_ms())?;
+            s.mark_started(next.seq, now_ms(), bundle.as_ref().map(|b| b.manifest.version))?;
         }
         let started_at = now_ms();
         let task_ref = TaskRef { task_id: next.task.task_id.clone(), attempt: next.task.attempt };

@@ -12,6 +12,7 @@ mod driver_doctor;
 mod driver_rtde;
 mod driver_serial;
 mod experiments_reduced;
+mod graceful_stop;
 mod loop_over_drivers;
 mod pad_calibration;
 mod record;

@@ -10,12 +10,15 @@
 //! - [`cli`]: process setup a command-line tool makes first thing in `main`.
 //! - [`charts`]: the SVG charts of the experiments, the round reports and the FSR characterisation.
 //! - [`recording`]: the swab recording format (MCAP channels, JSON messages) and its reader.
+//! - [`service`]: what a long-running binary says to its supervisor: systemd readiness and stopping
+//!   (`sd_notify`), and the stop signals (SIGTERM, SIGINT).
 
 pub mod charts;
 pub mod cli;
 pub mod hash;
 pub mod logging;
 pub mod recording;
+pub mod service;
 pub mod settings;
 
 pub use logging::{init_logging, Progress};

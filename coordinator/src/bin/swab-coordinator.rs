@@ -1,5 +1,5 @@
 //! The coordinator service: parses arguments and settings, opens the store and the Zenoh session, runs
-//! [`swab_coordinator::run`] and the report endpoint until Ctrl-C.
+//! [`swab_coordinator::run`] and the report endpoint until SIGTERM or SIGINT (then a graceful stop).
 //!
 //! Settings: `--config PATH`, else `/etc/swabfleet/swab-coordinator.toml` when present, then `SWAB__*`
 //! environment variables; the flags below override both. `swab-coordinator config check` prints the
@@ -115,9 +115,11 @@ async fn serve(settings: Settings) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("opening the Zenoh session: {e}"))?;
     tracing::info!(db = %db.display(), zenoh = %session.zid(), "coordinator starting");
     let (tx, rx) = tokio::sync::watch::channel(false);
+    // SIGTERM (systemctl stop) or SIGINT (Ctrl-C): finish the offer and the commits in flight, then exit 0.
+    let mut signals = swab_host::service::StopSignals::install().context("installing the stop signals")?;
     tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
-        tracing::info!("Ctrl-C: stopping");
+        let signal = signals.next().await;
+        tracing::info!("{}: stopping", signal.name());
         let _ = tx.send(true);
     });
     let reports = tokio::spawn(report::serve(session.clone(), report_store, rx.clone()));

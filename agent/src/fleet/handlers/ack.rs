@@ -23,10 +23,18 @@ impl Ack {
 
     /// Drops the result from the outbox; nothing is written once an abort is asked (as if dead).
     pub fn apply<P: BundlePayload>(self, link: &mut Link<P>) -> Result<(), HandlerError> {
-        let ack = self.0.map_err(HandlerError::malformed("result ack"))?;
-        if !link.shared.aborting() && lock(&link.shared.state).acknowledge(&ack.idempotency_key)? {
+        if self.acknowledge(link)? {
             link.publish_status = true;
         }
         Ok(())
+    }
+
+    /// Drops the result from the outbox; returns whether it was there.
+    pub fn acknowledge<P: BundlePayload>(self, link: &Link<P>) -> Result<bool, HandlerError> {
+        let ack = self.0.map_err(HandlerError::malformed("result ack"))?;
+        if link.shared.aborting() {
+            return Ok(false);
+        }
+        Ok(lock(&link.shared.state).acknowledge(&ack.idempotency_key)?)
     }
 }

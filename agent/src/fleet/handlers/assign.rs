@@ -112,8 +112,8 @@ fn decide<P: BundlePayload>(
     if s.queue_len() >= cfg.queue_capacity {
         return refused(Refusal::Busy { queue_len: s.queue_len(), capacity: cfg.queue_capacity });
     }
-    if shared.aborting() {
-        return refused(Refusal::Faulted { fault: "agent stopping".into() });
+    if shared.aborting() || shared.graceful.load(std::sync::atomic::Ordering::SeqCst) {
+        return refused(Refusal::Faulted { fault: "agent stopping: it takes no new task".into() });
     }
     s.enqueue(task)?;
     shared.wake.notify_all();

@@ -7,7 +7,7 @@
 mod ack;
 pub(super) mod assign;
 pub(super) mod bundle;
-mod publish;
+pub(super) mod publish;
 pub(super) mod reconcile;
 
 use swab_common::bundle::BundlePayload;
