@@ -122,6 +122,8 @@ pub struct TimingsSection {
     pub stop_timeout_ms: u64,
     /// On SIGTERM/SIGINT, how long to wait for the outbox's acknowledgements once the worker is done.
     pub stop_flush_ms: u64,
+    /// A queued offer older than this is confirmed with the coordinator before it starts.
+    pub offer_recheck_ms: u64,
 }
 
 impl Default for TimingsSection {
@@ -134,6 +136,7 @@ impl Default for TimingsSection {
             query_timeout_ms: 2000,
             stop_timeout_ms: 20_000,
             stop_flush_ms: 3000,
+            offer_recheck_ms: 5000,
         }
     }
 }
@@ -236,6 +239,7 @@ impl Settings {
             ("timings.query_timeout_ms", t.query_timeout_ms),
             ("timings.stop_timeout_ms", t.stop_timeout_ms),
             ("timings.stop_flush_ms", t.stop_flush_ms),
+            ("timings.offer_recheck_ms", t.offer_recheck_ms),
         ] {
             if ms == 0 {
                 return Err(l.bad(key, "must be at least 1 ms"));
@@ -287,6 +291,7 @@ impl Settings {
         c.query_timeout = ms(v.timings.query_timeout_ms);
         c.stop_timeout = ms(v.timings.stop_timeout_ms);
         c.stop_flush = ms(v.timings.stop_flush_ms);
+        c.offer_recheck = ms(v.timings.offer_recheck_ms);
         Ok(c)
     }
 
@@ -442,7 +447,8 @@ mod tests {
                 c.query_timeout,
                 c.queue_capacity,
                 c.stop_timeout,
-                c.stop_flush
+                c.stop_flush,
+                c.offer_recheck
             ),
             (
                 reference.status_period,
@@ -452,7 +458,8 @@ mod tests {
                 reference.query_timeout,
                 reference.queue_capacity,
                 reference.stop_timeout,
-                reference.stop_flush
+                reference.stop_flush,
+                reference.offer_recheck
             )
         );
         assert_eq!(c.pinned_key, SigningKey::from_bytes(&[7; 32]).verifying_key());

@@ -2,6 +2,7 @@
 //! offers awaiting an answer, and the questions every handler asks of them.
 
 use std::collections::{HashMap, HashSet};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -33,6 +34,11 @@ pub(crate) struct Core {
     pub(crate) uncertain: Mutex<Vec<TaskAssignment>>,
     pub(crate) cfg: CoordinatorConfig,
     pub(crate) kick: Notify,
+    /// A cell appeared or its capabilities changed (tool type, sites, bundle, faulted or not): the
+    /// unassignable tasks are offered again at the next dispatch pass.
+    pub(crate) fleet_changed: AtomicBool,
+    /// When the unassignable tasks were last offered again (unix ms).
+    pub(crate) last_reopen_ms: AtomicU64,
 }
 
 impl Core {
@@ -44,6 +50,8 @@ impl Core {
             uncertain: Mutex::new(Vec::new()),
             cfg,
             kick: Notify::new(),
+            fleet_changed: AtomicBool::new(false),
+            last_reopen_ms: AtomicU64::new(0),
         }
     }
 
@@ -155,12 +163,18 @@ impl Core {
             store.record_started(&status.plant, &status.cell, &task.task_id, task.attempt)?;
         }
         drop(store);
-        let first =
-            lock(&self.statuses).insert((status.plant.clone(), status.cell.clone()), status).is_none();
-        if first {
-            self.kick.notify_one();
+        let key = (status.plant.clone(), status.cell.clone());
+        let before = lock(&self.statuses).insert(key, status.clone());
+        if before.is_none_or(|b| capabilities_differ(&b, &status)) {
+            self.fleet_changed();
         }
         Ok(())
+    }
+
+    /// Something a task's assignability depends on changed: wake the dispatcher to offer again.
+    pub(crate) fn fleet_changed(&self) {
+        self.fleet_changed.store(true, Ordering::SeqCst);
+        self.kick.notify_one();
     }
 
     /// The announcement of a tool type's current bundle (None: it has none).
@@ -182,6 +196,13 @@ impl Core {
             Err(e) => tracing::warn!("bundle announcement of {tool_type} not sent: {e}"),
         }
     }
+}
+
+/// Whether two statuses of a cell differ in what decides which tasks it can take.
+fn capabilities_differ(a: &AgentStatus, b: &AgentStatus) -> bool {
+    let faulted = |s: &AgentStatus| matches!(s.state, CellState::Faulted { .. });
+    let bundle = |s: &AgentStatus| s.bundle.as_ref().map(|b| (b.version, b.payload_sha256.clone()));
+    a.tool_type != b.tool_type || a.sites != b.sites || faulted(a) != faulted(b) || bundle(a) != bundle(b)
 }
 
 /// Puts a bundle announcement; a failure is logged (agents also ask at start).

@@ -21,7 +21,8 @@ pub(crate) fn on_alive(core: &Core, sample: &Sample) {
             if let Err(e) = lock(&core.store).set_live(&plant, &cell, true) {
                 tracing::warn!("{plant}/{cell} is live, but the store did not record it: {e}");
             }
-            core.kick.notify_one();
+            tracing::info!(plant = %plant, cell = %cell, "cell connected");
+            core.fleet_changed();
         }
         SampleKind::Delete => {
             lock(&core.live).remove(&(plant.clone(), cell.clone()));

@@ -36,7 +36,13 @@ pub use store::{Store, StoreError};
 pub struct CoordinatorConfig {
     /// How often pending tasks are offered again.
     pub dispatch_period: Duration,
+    /// How long an offer waits for the cell's answer; also the offer's deadline (`offer_deadline_ms`): a
+    /// cell refuses an offer that reaches it later.
     pub offer_timeout: Duration,
+    /// An offer still unanswered after this long is closed (`expired`) and its task offered again.
+    pub offer_expiry: Duration,
+    /// `status` lists an assigned task as stuck when its open attempt is older than this.
+    pub stuck_after: Duration,
     /// After start, how long to wait for liveliness tokens before treating absent cells as gone.
     pub liveness_grace: Duration,
     /// Signs re-issued bundles (rollback); without it, rollback is refused.
@@ -94,6 +100,8 @@ impl Default for CoordinatorConfig {
         CoordinatorConfig {
             dispatch_period: Duration::from_millis(250),
             offer_timeout: Duration::from_secs(2),
+            offer_expiry: Duration::from_secs(30),
+            stuck_after: Duration::from_secs(30 * 60),
             liveness_grace: Duration::from_secs(2),
             signing_key: None,
             publish_key: None,

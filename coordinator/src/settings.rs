@@ -45,11 +45,19 @@ pub struct CoordTimings {
     pub dispatch_period_ms: u64,
     pub offer_timeout_ms: u64,
     pub liveness_grace_ms: u64,
+    pub offer_expiry_ms: u64,
+    pub stuck_after_ms: u64,
 }
 
 impl Default for CoordTimings {
     fn default() -> Self {
-        CoordTimings { dispatch_period_ms: 250, offer_timeout_ms: 2000, liveness_grace_ms: 2000 }
+        CoordTimings {
+            dispatch_period_ms: 250,
+            offer_timeout_ms: 2000,
+            liveness_grace_ms: 2000,
+            offer_expiry_ms: 30_000,
+            stuck_after_ms: 30 * 60 * 1000,
+        }
     }
 }
 
@@ -260,6 +268,8 @@ impl BinarySettings for Settings {
             ("timings.dispatch_period_ms", v.timings.dispatch_period_ms),
             ("timings.offer_timeout_ms", v.timings.offer_timeout_ms),
             ("timings.liveness_grace_ms", v.timings.liveness_grace_ms),
+            ("timings.offer_expiry_ms", v.timings.offer_expiry_ms),
+            ("timings.stuck_after_ms", v.timings.stuck_after_ms),
         ] {
             if ms == 0 {
                 return Err(layered.bad(key, "must be at least 1 ms"));
@@ -304,6 +314,8 @@ impl Settings {
             dispatch_period: Duration::from_millis(v.timings.dispatch_period_ms),
             offer_timeout: Duration::from_millis(v.timings.offer_timeout_ms),
             liveness_grace: Duration::from_millis(v.timings.liveness_grace_ms),
+            offer_expiry: Duration::from_millis(v.timings.offer_expiry_ms),
+            stuck_after: Duration::from_millis(v.timings.stuck_after_ms),
             learning: v.learning.config(),
             dispatch: crate::DispatchLimits {
                 min_target_force_n: v.dispatch.min_target_force_n,
@@ -399,8 +411,8 @@ mod tests {
         let c = s.coordinator_config().unwrap();
         let r = CoordinatorConfig::default();
         assert_eq!(
-            (c.dispatch_period, c.offer_timeout, c.liveness_grace),
-            (r.dispatch_period, r.offer_timeout, r.liveness_grace)
+            (c.dispatch_period, c.offer_timeout, c.liveness_grace, c.offer_expiry, c.stuck_after),
+            (r.dispatch_period, r.offer_timeout, r.liveness_grace, r.offer_expiry, r.stuck_after)
         );
         assert_eq!(c.signing_key.unwrap().to_bytes(), [9; 32]);
         assert!(c.publish_key.is_none());

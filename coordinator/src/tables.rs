@@ -29,7 +29,32 @@ pub fn status_table(s: &FleetStatus) -> String {
             st.and_then(|s| s.bundle_refusal.as_ref()).map(|r| r.reason.clone()).unwrap_or_default()
         );
     }
-    out += &format!("pending tasks: {}; current bundles: {:?}\n", s.pending_tasks, s.current_bundles);
+    out += &format!(
+        "tasks: {} pending, {} assigned, {} unassignable, {} stuck; current bundles: {:?}\n",
+        s.pending_tasks,
+        s.assigned_tasks,
+        s.unassignable.len(),
+        s.stuck.len(),
+        s.current_bundles
+    );
+    for t in &s.unassignable {
+        out += &format!(
+            "unassignable {} (round {}, {} site {}): {}\n",
+            t.task_id, t.round_id, t.plant, t.site_id, t.reason
+        );
+    }
+    for t in &s.stuck {
+        out += &format!(
+            "stuck {} (round {}, {} site {}) on cell {}: {}, since {}\n",
+            t.task_id,
+            t.round_id,
+            t.plant,
+            t.site_id,
+            t.cell.as_deref().unwrap_or("-"),
+            t.reason,
+            t.since_ms
+        );
+    }
     for r in &s.rollouts {
         let f = |v: Option<f64>| v.map(|v| format!("{v:.3} N")).unwrap_or_else(|| "-".into());
         out += &format!(

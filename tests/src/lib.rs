@@ -252,6 +252,11 @@ impl Client {
         within(STEP, "dispatch", self.api.dispatch(&req)).await.map_err(|e| e.to_string())
     }
 
+    /// Dispatches a request the caller built (its bundle floor, force, plan).
+    pub async fn dispatch_request(&self, req: &DispatchRoundRequest) -> Result<DispatchRoundReply, String> {
+        within(STEP, "dispatch", self.api.dispatch(req)).await.map_err(|e| e.to_string())
+    }
+
     pub async fn status(&self) -> Result<FleetStatus, String> {
         within(STEP, "status", self.api.status()).await.map_err(|e| e.to_string())
     }

@@ -34,6 +34,11 @@ pub struct AgentConfig {
     /// On a graceful stop, how long the link waits for the coordinator to acknowledge the outbox once the
     /// worker is done; what is still unacknowledged stays on disk and is sent at the next start.
     pub stop_flush: Duration,
+    /// A queued offer accepted longer ago than this is confirmed with the coordinator (a reconcile) right
+    /// before it starts, and waits while the coordinator does not answer: a cell that was paused or cut
+    /// off never swabs a task the coordinator meanwhile gave to another cell. Default 5 s, below the
+    /// Zenoh lease (10 s) after which the coordinator takes a silent cell's unstarted tasks back.
+    pub offer_recheck: Duration,
     /// Where the executor writes `<task>.mcap` recordings, served on `swab/<p>/<c>/recordings/<task>`
     /// (default `<state_dir>/recordings`, as `swab-agent run` records).
     pub recordings_dir: PathBuf,
@@ -66,6 +71,7 @@ impl AgentConfig {
             query_timeout: Duration::from_secs(2),
             stop_timeout: Duration::from_secs(20),
             stop_flush: Duration::from_secs(3),
+            offer_recheck: Duration::from_secs(5),
         }
     }
 

@@ -22,6 +22,10 @@ pub struct QueueEntry {
     /// by a crash is still reported with the bundle it ran.
     #[serde(default)]
     pub bundle_version: Option<u64>,
+    /// When the cell accepted the offer (unix ms); an entry older than the agent's `offer_recheck` is
+    /// confirmed with the coordinator before it starts. `None` (a queue from before): treated as old.
+    #[serde(default)]
+    pub accepted_at_ms: Option<u64>,
 }
 
 /// The queue, outbox and ledger, mirrored in memory.
@@ -163,9 +167,15 @@ impl DurableState {
         self.queue.values().map(|e| e.task.idempotency_key.clone()).collect()
     }
 
-    /// Durably appends a task.
-    pub fn enqueue(&mut self, task: TaskAssignment) -> Result<(), FleetError> {
-        let entry = QueueEntry { seq: self.next_seq, task, started_at_ms: None, bundle_version: None };
+    /// Durably appends a task accepted at `now_ms`.
+    pub fn enqueue(&mut self, task: TaskAssignment, now_ms: u64) -> Result<(), FleetError> {
+        let entry = QueueEntry {
+            seq: self.next_seq,
+            task,
+            started_at_ms: None,
+            bundle_version: None,
+            accepted_at_ms: Some(now_ms),
+        };
         atomic_write(&self.queue_path(entry.seq), &serde_json::to_vec(&entry).unwrap_or_default())?;
         self.next_seq += 1;
         self.queue.insert(entry.seq, entry);
@@ -300,6 +310,7 @@ pub(in crate::fleet) mod tests {
             target_force_n: 5.0,
             tool_type: "sponge".into(),
             min_bundle_version: None,
+            offer_deadline_ms: None,
         }
     }
 
@@ -309,7 +320,7 @@ pub(in crate::fleet) mod tests {
         {
             let mut s = DurableState::open(dir.path(), 0).unwrap();
             for n in 0..3 {
-                s.enqueue(task(n)).unwrap();
+                s.enqueue(task(n), 0).unwrap();
             }
             let first = s.next_unstarted().unwrap().seq;
             s.mark_started(first, 10, Some(3)).unwrap();
@@ -340,8 +351,8 @@ pub(in crate::fleet) mod tests {
         let key0 = idempotency_key("t0", 0);
         {
             let mut s = DurableState::open(dir.path(), 0).unwrap();
-            s.enqueue(task(0)).unwrap();
-            s.enqueue(task(1)).unwrap();
+            s.enqueue(task(0), 0).unwrap();
+            s.enqueue(task(1), 0).unwrap();
             let seq = s.next_unstarted().unwrap().seq;
             s.mark_started(seq, 1, Some(1)).unwrap();
             s.finish(

@@ -44,6 +44,10 @@ pub(super) struct Shared<P> {
     pub retract: Arc<AtomicBool>,
     /// Set once the start is reconciled with the coordinator (or it did not answer): the worker may run.
     pub started: AtomicBool,
+    /// The worker waits for a reconcile before starting a stale offer: asked, not yet sent by the link.
+    pub recheck_asked: AtomicBool,
+    /// When the coordinator last answered a reconcile (unix ms; 0: never).
+    pub reconciled_at_ms: AtomicU64,
     seq: AtomicU64,
 }
 
@@ -65,6 +69,8 @@ impl<P: BundlePayload> Shared<P> {
             graceful: AtomicBool::new(false),
             retract: Arc::new(AtomicBool::new(false)),
             started: AtomicBool::new(false),
+            recheck_asked: AtomicBool::new(false),
+            reconciled_at_ms: AtomicU64::new(0),
             seq: AtomicU64::new(0),
         }
     }

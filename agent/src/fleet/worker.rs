@@ -11,7 +11,7 @@ use swab_common::bundle::VerifiedBundle;
 use swab_common::proto::{LearningStats, Outcome, TaskRef, PROTO_VERSION};
 use tokio::sync::mpsc;
 
-use super::durable::result_for;
+use super::durable::{result_for, QueueEntry};
 use super::shared::{lock, Shared};
 use super::{now_ms, FleetError, Live, SwabExecutor};
 
@@ -19,6 +19,8 @@ use super::{now_ms, FleetError, Live, SwabExecutor};
 #[derive(Debug)]
 pub(super) enum WorkerEvent {
     StatusChanged,
+    /// A stale offer is next: reconcile the queue with the coordinator before it starts.
+    Recheck,
     ResultReady,
     Learning(LearningStats),
 }
@@ -59,6 +61,13 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             let s = lock(&shared.state);
             let next = if shared.started.load(Ordering::SeqCst) { s.next_unstarted().cloned() } else { None };
             match next {
+                Some(e) if needs_recheck(&shared, &e, now_ms()) => {
+                    if !shared.recheck_asked.swap(true, Ordering::SeqCst) {
+                        let _ = events.send(WorkerEvent::Recheck);
+                    }
+                    let _ = shared.wake.wait_timeout(s, Duration::from_millis(100));
+                    continue;
+                }
                 Some(e) => e,
                 None => {
                     let _ = shared.wake.wait_timeout(s, Duration::from_millis(100));
@@ -109,6 +118,20 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         let _ = events.send(WorkerEvent::ResultReady);
         let _ = events.send(WorkerEvent::StatusChanged);
     }
+}
+
+/// How recent a reconcile must be for a stale offer to start on it: the answer wakes the worker at once,
+/// so this only covers the worker's own latency.
+const RECHECK_FRESH_MS: u64 = 2000;
+
+/// Whether `entry` was accepted longer ago than [`AgentConfig::offer_recheck`] and the coordinator has
+/// not confirmed the queue since: then it must not start yet.
+///
+/// [`AgentConfig::offer_recheck`]: super::AgentConfig::offer_recheck
+fn needs_recheck<P>(shared: &Shared<P>, entry: &QueueEntry, now: u64) -> bool {
+    let bound = shared.cfg.offer_recheck.as_millis() as u64;
+    let stale = entry.accepted_at_ms.is_none_or(|at| now.saturating_sub(at) > bound);
+    stale && shared.reconciled_at_ms.load(Ordering::SeqCst) + RECHECK_FRESH_MS < now
 }
 
 /// Gives every unstarted task of the queue back to the coordinator (an outbox entry `HandedBack` each, so
@@ -166,7 +189,7 @@ mod tests {
         {
             let mut s = lock(&shared.state);
             for n in 0..3 {
-                s.enqueue(task(n)).unwrap();
+                s.enqueue(task(n), now_ms()).unwrap();
             }
         }
         shared.started.store(true, Ordering::SeqCst);

@@ -93,6 +93,7 @@ fn task(n: u32) -> TaskAssignment {
         target_force_n: 8.0,
         tool_type: TOOL.into(),
         min_bundle_version: None,
+        offer_deadline_ms: None,
     }
 }
 

@@ -30,6 +30,7 @@ fn task(id: &str) -> TaskAssignment {
         target_force_n: 10.0,
         tool_type: "sponge-std".into(),
         min_bundle_version: None,
+        offer_deadline_ms: None,
     }
 }
 

@@ -142,11 +142,35 @@ pub struct FleetStatus {
     pub cells: Vec<CellView>,
     /// Tasks still waiting for a cell.
     pub pending_tasks: usize,
+    /// Tasks offered to, queued on or running on a cell.
+    #[serde(default)]
+    pub assigned_tasks: usize,
+    /// Tasks no live cell can take, with the reason; offered again when the fleet changes.
+    #[serde(default)]
+    pub unassignable: Vec<TaskIssue>,
+    /// Assigned tasks whose open attempt is older than the coordinator's `stuck_after_ms`.
+    #[serde(default)]
+    pub stuck: Vec<TaskIssue>,
     /// Current bundle per tool type: (tool type, version).
     pub current_bundles: Vec<(String, u64)>,
     /// Model rollouts, newest first.
     #[serde(default)]
     pub rollouts: Vec<RolloutView>,
+}
+
+/// One task that needs a person's look: unassignable (why), or stuck on a cell (where, since when).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskIssue {
+    pub task_id: String,
+    pub round_id: String,
+    pub plant: String,
+    pub site_id: String,
+    /// The cell holding a stuck task's open attempt.
+    #[serde(default)]
+    pub cell: Option<String>,
+    pub reason: String,
+    /// Unix ms: when the task became unassignable, or when its open attempt was offered.
+    pub since_ms: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -73,6 +73,10 @@ pub struct TaskAssignment {
     pub tool_type: String,
     /// The lowest bundle version this task may run with (`None`: any verified bundle).
     pub min_bundle_version: Option<u64>,
+    /// Unix ms after which the cell must refuse this offer ([`Refusal::Expired`]): an offer delivered late
+    /// (a paused cell, a slow link) is never queued. `None`: no deadline (a coordinator before deadlines).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub offer_deadline_ms: Option<u64>,
 }
 
 impl Validate for TaskAssignment {
@@ -130,12 +134,33 @@ impl Validate for AssignRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum Refusal {
-    UnknownSite { site_id: String },
-    BundleMissing { tool_type: String, required: Option<u64>, have: Option<u64> },
-    Busy { queue_len: usize, capacity: usize },
-    Faulted { fault: String },
-    Malformed { detail: String },
-    WrongCell { plant: String, cell: String },
+    UnknownSite {
+        site_id: String,
+    },
+    BundleMissing {
+        tool_type: String,
+        required: Option<u64>,
+        have: Option<u64>,
+    },
+    Busy {
+        queue_len: usize,
+        capacity: usize,
+    },
+    Faulted {
+        fault: String,
+    },
+    Malformed {
+        detail: String,
+    },
+    WrongCell {
+        plant: String,
+        cell: String,
+    },
+    /// The offer arrived after its `offer_deadline_ms`.
+    Expired {
+        deadline_ms: u64,
+        now_ms: u64,
+    },
 }
 
 /// The cell's answer to an [`AssignRequest`].
@@ -459,6 +484,7 @@ mod tests {
             target_force_n: 8.0,
             tool_type: "sponge-a".into(),
             min_bundle_version: Some(3),
+            offer_deadline_ms: None,
         }
     }
 

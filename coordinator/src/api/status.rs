@@ -1,8 +1,12 @@
-//! `status`: every cell (live, last status, open attempts), pending tasks, current bundles, rollouts.
+//! `status`: every cell (live, last status, open attempts), pending and assigned tasks, the unassignable
+//! and stuck ones with their reasons, current bundles, rollouts.
 
 use swab_common::proto::{CellView, FleetStatus};
 
-use crate::core::{lock, Core};
+use crate::core::{lock, now_ms, Core};
+
+/// At most this many unassignable and stuck tasks are listed (the oldest).
+const LISTED: usize = 50;
 use crate::store::TaskState;
 use crate::{learning, CoordError};
 
@@ -19,9 +23,13 @@ pub(super) fn handle(core: &Core) -> Result<FleetStatus, CoordError> {
             open_attempts: c.open_attempts,
         })
         .collect();
+    let stuck_before = now_ms().saturating_sub(core.cfg.stuck_after.as_millis() as u64);
     Ok(FleetStatus {
         cells,
         pending_tasks: store.count_tasks(TaskState::Pending)?,
+        assigned_tasks: store.count_tasks(TaskState::Assigned)?,
+        unassignable: store.unassignable_tasks(LISTED)?,
+        stuck: store.stuck_tasks(stuck_before, LISTED)?,
         current_bundles: store.current_bundles()?,
         rollouts: learning::views(&store)?,
     })

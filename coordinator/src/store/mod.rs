@@ -117,6 +117,22 @@ fn insert_bundle(conn: &Connection, listing: &BundleListing, envelope: &[u8]) ->
     Ok(n > 0)
 }
 
+/// Columns added since the first schema, added to an older store on open.
+const ADDED_COLUMNS: [(&str, &str, &str); 2] =
+    [("tasks", "reason", "TEXT"), ("tasks", "changed_ms", "INTEGER")];
+
+fn migrate(conn: &Connection) -> Result<(), StoreError> {
+    for (table, column, ty) in ADDED_COLUMNS {
+        let mut st =
+            conn.prepare(&format!("SELECT COUNT(*) FROM pragma_table_info('{table}') WHERE name = ?1"))?;
+        let present: i64 = st.query_row([column], |r| r.get(0))?;
+        if present == 0 {
+            conn.execute_batch(&format!("ALTER TABLE {table} ADD COLUMN {column} {ty}"))?;
+        }
+    }
+    Ok(())
+}
+
 impl Store {
     /// Opens (or creates) the store file in WAL mode.
     pub fn open(path: &Path) -> Result<Self, StoreError> {
@@ -126,6 +142,7 @@ impl Store {
         conn.pragma_update(None, "synchronous", "FULL")?;
         conn.pragma_update(None, "foreign_keys", "ON")?;
         conn.execute_batch(SCHEMA)?;
+        migrate(&conn)?;
         Ok(Store { conn })
     }
 

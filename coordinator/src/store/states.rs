@@ -56,6 +56,8 @@ text_state! {
         Done => "done",
         /// An incomplete result: never redone without the manager.
         Incomplete => "incomplete",
+        /// No live cell can take it (the reason is stored); pending again when the fleet changes.
+        Unassignable => "unassignable",
     }
 }
 
@@ -71,6 +73,8 @@ text_state! {
         Finished => "finished",
         /// Taken back from a cell that left before starting it.
         Superseded => "superseded",
+        /// Offered, never answered within the coordinator's `offer_expiry`: closed, the task offered again.
+        Expired => "expired",
     }
 }
 

@@ -2,7 +2,7 @@
 //! supersede on a lost cell, the manager's retry.
 
 use rusqlite::{params, OptionalExtension, Transaction};
-use swab_common::proto::{idempotency_key, Refusal, Site, TaskAssignment, PROTO_VERSION};
+use swab_common::proto::{idempotency_key, Refusal, Site, TaskAssignment, TaskIssue, PROTO_VERSION};
 
 use super::{corrupt, encode, AttemptState, Store, StoreError, TaskState};
 
@@ -35,6 +35,7 @@ impl PendingTask {
             target_force_n: self.target_force_n,
             tool_type: self.tool_type.clone(),
             min_bundle_version: self.min_bundle_version,
+            offer_deadline_ms: None,
         }
     }
 }
@@ -313,16 +314,115 @@ impl Store {
         Ok(ids)
     }
 
-    /// Which of these keys (queued on a cell) were superseded.
+    /// Which of these keys (queued on a cell) were taken back: superseded (the cell left) or expired (the
+    /// offer was never answered); their tasks went, or go, to another attempt.
     pub fn superseded_among(&self, keys: &[String]) -> Result<Vec<String>, StoreError> {
         let mut out = Vec::new();
         let mut st = self.conn.prepare("SELECT state FROM attempts WHERE idempotency_key = ?1")?;
         for k in keys {
             let state: Option<AttemptState> = st.query_row([k], |r| r.get(0)).optional()?;
-            if state == Some(AttemptState::Superseded) {
+            if matches!(state, Some(AttemptState::Superseded | AttemptState::Expired)) {
                 out.push(k.clone());
             }
         }
         Ok(out)
+    }
+
+    /// A pending task no live cell can take: `unassignable` with the reason, offered again only by
+    /// [`Store::reopen_unassignable`]. Returns whether it was pending.
+    pub fn mark_unassignable(&self, task_id: &str, reason: &str, now_ms: u64) -> Result<bool, StoreError> {
+        let n = self.conn.execute(
+            "UPDATE tasks SET state = ?2, reason = ?3, changed_ms = ?4 WHERE id = ?1 AND state = ?5",
+            params![task_id, TaskState::Unassignable, reason, now_ms, TaskState::Pending],
+        )?;
+        Ok(n > 0)
+    }
+
+    /// The fleet changed: every unassignable task is pending again. Returns how many.
+    pub fn reopen_unassignable(&self, now_ms: u64) -> Result<usize, StoreError> {
+        Ok(self.conn.execute(
+            "UPDATE tasks SET state = ?1, reason = NULL, changed_ms = ?3 WHERE state = ?2",
+            params![TaskState::Pending, TaskState::Unassignable, now_ms],
+        )?)
+    }
+
+    /// Up to `limit` unassignable tasks, oldest first, with their reasons.
+    pub fn unassignable_tasks(&self, limit: usize) -> Result<Vec<TaskIssue>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT id, round_id, plant, site_id, COALESCE(reason, ''), COALESCE(changed_ms, 0) FROM tasks
+             WHERE state = ?1 ORDER BY changed_ms, id LIMIT ?2",
+        )?;
+        let rows = st.query_map(params![TaskState::Unassignable, limit as i64], |r| {
+            Ok(TaskIssue {
+                task_id: r.get(0)?,
+                round_id: r.get(1)?,
+                plant: r.get(2)?,
+                site_id: r.get(3)?,
+                cell: None,
+                reason: r.get(4)?,
+                since_ms: r.get(5)?,
+            })
+        })?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// Up to `limit` assigned tasks whose open attempt (offered, accepted or started) was offered before
+    /// `before_ms`, oldest first.
+    pub fn stuck_tasks(&self, before_ms: u64, limit: usize) -> Result<Vec<TaskIssue>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT t.id, t.round_id, t.plant, t.site_id, a.cell, a.state, a.created_ms FROM tasks t
+             JOIN attempts a ON a.task_id = t.id
+             WHERE t.state = ?1 AND a.state IN (?2, ?3, ?4) AND a.created_ms < ?5
+             ORDER BY a.created_ms, t.id LIMIT ?6",
+        )?;
+        let rows = st.query_map(
+            params![
+                TaskState::Assigned,
+                AttemptState::Offered,
+                AttemptState::Accepted,
+                AttemptState::Started,
+                before_ms,
+                limit as i64
+            ],
+            |r| {
+                let state: AttemptState = r.get(5)?;
+                Ok(TaskIssue {
+                    task_id: r.get(0)?,
+                    round_id: r.get(1)?,
+                    plant: r.get(2)?,
+                    site_id: r.get(3)?,
+                    cell: Some(r.get(4)?),
+                    reason: format!("attempt {state} on the cell and no result yet"),
+                    since_ms: r.get(6)?,
+                })
+            },
+        )?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// Offers never answered since before `before_ms` are closed as `expired` and their tasks go back to
+    /// pending. Returns the expired attempts' keys.
+    pub fn expire_offers(&mut self, before_ms: u64) -> Result<Vec<String>, StoreError> {
+        let tx = self.conn.transaction()?;
+        let keys: Vec<String> = {
+            let mut st =
+                tx.prepare("SELECT idempotency_key FROM attempts WHERE state = ?1 AND created_ms < ?2")?;
+            let rows = st.query_map(params![AttemptState::Offered, before_ms], |r| r.get(0))?;
+            rows.collect::<Result<_, _>>()?
+        };
+        for key in &keys {
+            tx.execute(
+                "UPDATE attempts SET state = ?2 WHERE idempotency_key = ?1 AND state = ?3",
+                params![key, AttemptState::Expired, AttemptState::Offered],
+            )?;
+            reopen_task_of(&tx, key)?;
+        }
+        tx.commit()?;
+        Ok(keys)
+    }
+
+    /// How many attempts the store holds (all states): what a task nobody can take must not grow.
+    pub fn count_attempts(&self) -> Result<usize, StoreError> {
+        Ok(self.conn.query_row("SELECT COUNT(*) FROM attempts", [], |r| r.get::<_, i64>(0))? as usize)
     }
 }

@@ -249,6 +249,7 @@ async fn main() -> anyhow::Result<()> {
                 target_force_n: 10.0,
                 tool_type: TOOL.into(),
                 min_bundle_version: None,
+                offer_deadline_ms: None,
             };
             let out = exec.execute(&task, Some(&verified), &Live::none());
             if out.metrics.is_none() {

@@ -49,6 +49,9 @@ pub struct DemoOptions {
     pub json: bool,
     pub target_force_n: f64,
     pub tool_type: String,
+    /// Further endpoints the embedded coordinator listens on (e.g. `tcp/0.0.0.0:7447`), so that an outside
+    /// Zenoh client can connect and watch; the demo's own cells use a loopback port either way.
+    pub listen: Vec<String>,
 }
 
 impl Default for DemoOptions {
@@ -63,6 +66,7 @@ impl Default for DemoOptions {
             json: false,
             target_force_n: 10.0,
             tool_type: "sponge-std".into(),
+            listen: Vec::new(),
         }
     }
 }
@@ -183,7 +187,10 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     // 3. The coordinator.
     let port = free_port()?;
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let coord_session = net::open_peer(std::slice::from_ref(&endpoint), &[]).await?;
+    let listen: Vec<String> = std::iter::once(endpoint.clone()).chain(opts.listen.iter().cloned()).collect();
+    let coord_session = net::open_peer(&listen, &[])
+        .await
+        .with_context(|| format!("the embedded coordinator cannot listen on {}", listen.join(", ")))?;
     let store = Store::open(&dir.join("coordinator.db"))?;
     // Demo-sized learning: refit once most of the first round's contact is pooled (measured: a 150k threshold
     // was only reached in the third round).
@@ -194,10 +201,17 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     cfg.dispatch_period = Duration::from_millis(200);
     let (coord_stop, coord_rx) = watch::channel(false);
     let coordinator = tokio::spawn(swab_coordinator::run(coord_session.clone(), store, cfg, coord_rx));
-    say(
-        opts.json,
-        &format!("coordinator listening on {endpoint} (store {})", dir.join("coordinator.db").display()),
+    let listening = format!(
+        "coordinator listening on {} (store {})",
+        listen.join(", "),
+        dir.join("coordinator.db").display()
     );
+    if opts.json {
+        // Stdout carries the JSON summary at the end; an outside client needs the endpoints now.
+        eprintln!("{listening}");
+    } else {
+        say(false, &listening);
+    }
 
     // 4. The cells.
     let plants: Vec<String> =
@@ -391,6 +405,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             })).collect::<Vec<_>>(),
             "status": status,
             "dir": dir,
+            "listen": listen,
         });
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

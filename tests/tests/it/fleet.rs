@@ -236,7 +236,17 @@ async fn agent_offline_at_round_start_runs_its_queue_and_delivers_later() {
 
     client.dispatch("round2", vec![("east".into(), sites.iter().map(|s| site(s)).collect())]).await.unwrap();
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    assert_eq!(client.status().await.unwrap().pending_tasks, 3, "round 2 waits: no capable cell is live");
+    let waiting = client.status().await.unwrap();
+    assert_eq!(
+        waiting.pending_tasks + waiting.unassignable.len(),
+        3,
+        "round 2 waits: no capable cell is live"
+    );
+    assert!(
+        waiting.unassignable.iter().all(|t| t.reason.contains("no live, unfaulted cell")),
+        "{:?}",
+        waiting.unassignable
+    );
 
     let agent = Agent::start(port, &east).await;
     let r1 = client.wait_results("round1", 3, Duration::from_secs(15)).await;

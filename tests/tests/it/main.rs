@@ -4,6 +4,7 @@
 mod common;
 mod fleet;
 mod fleet_learning;
+mod lifecycle;
 mod recordings;
 mod zenohd_acl;
 mod zenohd_configs;

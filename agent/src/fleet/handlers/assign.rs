@@ -10,6 +10,7 @@ use zenoh::query::Query;
 
 use crate::fleet::error::HandlerError;
 use crate::fleet::link::Link;
+use crate::fleet::now_ms;
 use crate::fleet::shared::{lock, Shared};
 
 /// An assignment query, its task parsed (or the idempotency key a malformed one still names).
@@ -86,6 +87,14 @@ fn decide<P: BundlePayload>(
     if task.plant != cfg.plant || task.cell != cfg.cell {
         return refused(Refusal::WrongCell { plant: task.plant, cell: task.cell });
     }
+    // An offer that reaches the cell after its deadline (a paused cell, a slow link): the coordinator has
+    // stopped waiting for the answer and may give the task to another cell.
+    if let Some(deadline_ms) = task.offer_deadline_ms {
+        let now_ms = now_ms();
+        if now_ms > deadline_ms {
+            return refused(Refusal::Expired { deadline_ms, now_ms });
+        }
+    }
     if let Some(fault) = lock(&shared.fault).clone() {
         return refused(Refusal::Faulted { fault });
     }
@@ -115,7 +124,7 @@ fn decide<P: BundlePayload>(
     if shared.aborting() || shared.graceful.load(std::sync::atomic::Ordering::SeqCst) {
         return refused(Refusal::Faulted { fault: "agent stopping: it takes no new task".into() });
     }
-    s.enqueue(task)?;
+    s.enqueue(task, now_ms())?;
     shared.wake.notify_all();
     Ok(AssignDecision::Accepted { queue_len: s.queue_len(), duplicate: false })
 }
@@ -131,7 +140,7 @@ pub(in crate::fleet) mod tests {
     use super::*;
     use crate::fleet::durable::DurableState;
     use crate::fleet::shared::Bundles;
-    use crate::fleet::{now_ms, now_s, AgentConfig};
+    use crate::fleet::{now_s, AgentConfig};
 
     #[derive(Serialize, Deserialize)]
     pub(in crate::fleet) struct Gain(f64);
@@ -185,8 +194,13 @@ pub(in crate::fleet) mod tests {
         let mut newer = task(0);
         newer.min_bundle_version = Some(2);
         assert!(matches!(decide(&s, newer), Ok(AssignDecision::Refused(Refusal::BundleMissing { .. }))));
+        let mut late = task(0);
+        late.offer_deadline_ms = Some(now_ms() - 1);
+        assert!(matches!(decide(&s, late), Ok(AssignDecision::Refused(Refusal::Expired { .. }))));
+        let mut in_time = task(0);
+        in_time.offer_deadline_ms = Some(now_ms() + 60_000);
         assert!(matches!(
-            decide(&s, task(0)),
+            decide(&s, in_time),
             Ok(AssignDecision::Accepted { queue_len: 1, duplicate: false })
         ));
         assert!(matches!(decide(&s, task(0)), Ok(AssignDecision::Accepted { duplicate: true, .. })));

@@ -13,6 +13,11 @@ pub(crate) async fn worker_event<P: BundlePayload>(link: &mut Link<P>, event: Wo
         WorkerEvent::StatusChanged => link.publish_status = true,
         WorkerEvent::ResultReady => link.flush_outbox = true,
         WorkerEvent::Learning(stats) => link.put(&link.keys.learning, proto::encode(&stats)).await,
+        WorkerEvent::Recheck => {
+            super::reconcile::recheck(link).await;
+            link.shared.recheck_asked.store(false, std::sync::atomic::Ordering::SeqCst);
+            link.shared.wake.notify_all();
+        }
     }
 }
 

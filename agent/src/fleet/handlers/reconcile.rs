@@ -1,6 +1,8 @@
-//! The start's reconciliation: the coordinator is told which attempts are queued here and names those it
-//! re-dispatched while we were away; those are cancelled before the worker may run anything. When the
-//! coordinator does not answer in time the agent runs its queue autonomously.
+//! Reconciliation: the coordinator is told which attempts are queued here and names those it took back
+//! (re-dispatched while we were away, or expired unanswered); those are cancelled. It runs at the start,
+//! before the worker may run anything (when the coordinator does not answer in time, the agent runs its
+//! fresh queue autonomously), and again before the worker starts a stale offer ([`recheck`]), which waits
+//! until the coordinator answers.
 
 use std::sync::atomic::Ordering;
 
@@ -9,14 +11,34 @@ use swab_common::proto::{self, CoordEndpoint, ReconcileReply, ReconcileRequest, 
 
 use crate::fleet::error::FleetError;
 use crate::fleet::link::Link;
+use crate::fleet::now_ms;
 use crate::fleet::shared::lock;
 
 /// Reconciles, then lets the worker start. A cancel that cannot be persisted stops the start: running
 /// that attempt anyway would swab a task the coordinator already gave to another cell.
 pub(crate) async fn at_start<P: BundlePayload>(link: &Link<P>) -> Result<(), FleetError> {
+    reconcile(link, "start").await?;
+    link.shared.started.store(true, Ordering::SeqCst);
+    link.shared.wake.notify_all();
+    Ok(())
+}
+
+/// The worker's next offer is stale: confirm the queue with the coordinator. A failure is logged; the
+/// worker asks again while the offer stays stale and unconfirmed.
+pub(crate) async fn recheck<P: BundlePayload>(link: &Link<P>) {
+    if let Err(e) = reconcile(link, "recheck of a stale offer").await {
+        let cfg = &link.shared.cfg;
+        tracing::warn!(plant = %cfg.plant, cell = %cfg.cell, "reconcile before a stale offer failed: {e}");
+    }
+}
+
+/// One reconcile; returns whether the coordinator answered. Cancels are persisted before the answer is
+/// recorded as the latest confirmation.
+async fn reconcile<P: BundlePayload>(link: &Link<P>, why: &str) -> Result<bool, FleetError> {
     let shared = &link.shared;
     let (plant, cell) = (&shared.cfg.plant, &shared.cfg.cell);
     let queued = lock(&shared.state).queued_keys();
+    let asked_at = now_ms();
     let req = ReconcileRequest { proto: PROTO_VERSION, plant: plant.clone(), cell: cell.clone(), queued };
     let reply = link
         .get_first(
@@ -27,17 +49,27 @@ pub(crate) async fn at_start<P: BundlePayload>(link: &Link<P>) -> Result<(), Fle
         .await;
     match reply.map(|b| proto::decode::<ReconcileReply>(&b)) {
         Some(Ok(r)) => {
-            let mut s = lock(&shared.state);
-            for key in r.cancel {
-                s.cancel(&key)?;
+            {
+                let mut s = lock(&shared.state);
+                for key in r.cancel {
+                    if s.cancel(&key)? {
+                        tracing::info!(
+                            plant = %plant, cell = %cell, key = %key,
+                            "queued attempt dropped ({why}): the coordinator took it back"
+                        );
+                    }
+                }
             }
+            shared.reconciled_at_ms.store(asked_at, Ordering::SeqCst);
+            Ok(true)
         }
         Some(Err(e)) => {
-            tracing::warn!("cell {plant}/{cell}: malformed reconcile reply, running the queue as it is: {e}")
+            tracing::warn!(plant = %plant, cell = %cell, "malformed reconcile reply ({why}): {e}");
+            Ok(false)
         }
-        None => tracing::debug!("cell {plant}/{cell}: no reconcile reply, running the queue as it is"),
+        None => {
+            tracing::debug!(plant = %plant, cell = %cell, "no reconcile reply ({why})");
+            Ok(false)
+        }
     }
-    shared.started.store(true, Ordering::SeqCst);
-    shared.wake.notify_all();
-    Ok(())
 }

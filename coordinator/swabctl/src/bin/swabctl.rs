@@ -115,6 +115,10 @@ enum Cmd {
         /// Print a JSON summary instead of tables.
         #[arg(long)]
         json: bool,
+        /// Also listen on this Zenoh endpoint (e.g. tcp/0.0.0.0:7447; repeat for several) so that an outside
+        /// Zenoh client can connect and watch; by default the demo is reachable on loopback only.
+        #[arg(long)]
+        listen: Vec<String>,
     },
 }
 
@@ -199,8 +203,9 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     init_logging(&settings.values().log)?;
-    if let Cmd::Demo { plants, agents, dir, force, json } = args.cmd {
-        let opts = demo::DemoOptions { plants, agents, dir, force, json, ..demo::DemoOptions::default() };
+    if let Cmd::Demo { plants, agents, dir, force, json, listen } = args.cmd {
+        let opts =
+            demo::DemoOptions { plants, agents, dir, force, json, listen, ..demo::DemoOptions::default() };
         return demo::run(opts).await;
     }
     let session = zenoh::open(settings.zenoh_config()?)

@@ -1,0 +1,183 @@
+//! The task lifecycle: a stale offer is confirmed with the coordinator before it starts (a paused cell
+//! never swabs a task redone elsewhere), a task no live cell can take becomes unassignable with its reason
+//! instead of being offered forever, and a big round for a plant without cells sits idle.
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use swab_agent::fleet::durable::{result_for, DurableState};
+use swab_agent::fleet::now_ms;
+use swab_common::proto::{
+    DispatchRoundRequest, Outcome, PlantSelection, ResultMetrics, SiteSelection, PROTO_VERSION,
+};
+use swab_coordinator::Store;
+use swab_tests::{free_port, site, Agent, AgentSpec, Client, Coordinator, STEP, TOOL};
+
+fn spec(dir: &std::path::Path, plant: &str, cell: &str, sites: &[&str]) -> AgentSpec {
+    AgentSpec {
+        plant: plant.into(),
+        cell: cell.into(),
+        sites: sites.iter().map(|s| s.to_string()).collect(),
+        state_dir: dir.join(format!("{plant}-{cell}")),
+        swab_time: Duration::from_millis(200),
+    }
+}
+
+/// What a pause (SIGSTOP) leaves behind: cell c1 holds attempt 0 of a task, accepted a minute ago; the
+/// coordinator meanwhile took it back (c1 went silent), gave it to c2 and stored c2's complete result.
+/// c1 comes back while the coordinator is unreachable, then the coordinator returns: c1 must never start
+/// attempt 0 (before, it ran its queue at once, swabbing the site a second time).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stale_offer_whose_task_was_redone_elsewhere_is_never_started() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let c1 = spec(dir.path(), "p", "c1", &["s1"]);
+    {
+        let mut store = Store::open(&db).unwrap();
+        store.upsert_site("p", &site("s1")).unwrap();
+        let plan = swab_common::plan::ZigzagSpec::default();
+        store.create_round("r1", "{}", &[("p".into(), site("s1"))], TOOL, 8.0, &plan, None, 0).unwrap();
+        let mut pending = store.pending_tasks().unwrap().remove(0);
+        let first = pending.assignment("c1");
+        store.record_offer(&first, now_ms() - 60_000).unwrap();
+        store.record_accepted(&first.idempotency_key).unwrap();
+        assert!(store.supersede(&first.idempotency_key).unwrap(), "c1's silence took the attempt back");
+        pending.next_attempt = 1;
+        let redo = pending.assignment("c2");
+        store.record_offer(&redo, now_ms() - 30_000).unwrap();
+        store.record_accepted(&redo.idempotency_key).unwrap();
+        let metrics = ResultMetrics {
+            coverage_pct: 95.0,
+            force_rmse_n: 0.5,
+            centroid_error_mm: 2.0,
+            fuzzy_en: 0.3,
+            duration_s: 1.0,
+        };
+        let report = result_for(&redo, Some(1), 2, Some(1), Some(metrics), Outcome::Complete);
+        assert!(store.ingest_result(&report, now_ms()).unwrap(), "c2's result stored");
+
+        let mut queue = DurableState::open(&c1.state_dir, now_ms()).unwrap();
+        queue.enqueue(first, now_ms() - 60_000).unwrap();
+    }
+
+    let port = free_port();
+    // The coordinator unreachable: the start's reconcile gets no answer.
+    let agent = Agent::start(port, &c1).await;
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    assert_eq!(agent.executed.load(Ordering::SeqCst), 0, "a stale offer waits for the coordinator's word");
+
+    let coord = Coordinator::start(port, &db).await;
+    let client = Client::connect(port).await;
+    client
+        .wait_status("c1's queue reconciled", STEP, |s| {
+            s.cells
+                .iter()
+                .any(|c| c.cell == "c1" && c.last_status.as_ref().is_some_and(|st| st.queue_len == 0))
+        })
+        .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(agent.executed.load(Ordering::SeqCst), 0, "the superseded attempt never started");
+    let results = client.results(Some("r1")).await.unwrap().results;
+    assert_eq!(results.len(), 1, "only c2's swab: {results:?}");
+    assert_eq!(results[0].report.cell, "c2");
+    agent.stop().await;
+    coord.stop().await;
+}
+
+/// `min_bundle_version: 99` while every cell runs v1: after the first pass the task is unassignable with
+/// the cells' refusals as its reason, and no further attempt is made until the fleet changes (before:
+/// one attempt per cell per dispatch pass, 2,247 rows in 8 minutes).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_task_no_cell_can_take_is_unassignable_not_offered_forever() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    let client = Client::connect(port).await;
+    let mut agents = Vec::new();
+    for cell in ["c1", "c2"] {
+        agents.push(Agent::start(port, &spec(dir.path(), "p", cell, &["s1", "s2"])).await);
+    }
+    let v1 = swab_tests::bundle(1, [[0.5, 0.0], [0.0, 0.5]], &swab_tests::signing_key());
+    client.roll_out(&v1).await.unwrap();
+    client
+        .wait_status("both cells on v1", STEP, |s| {
+            s.cells.iter().filter(|c| c.last_status.as_ref().is_some_and(|st| st.bundle.is_some())).count()
+                == 2
+        })
+        .await;
+    let req = DispatchRoundRequest {
+        proto: PROTO_VERSION,
+        round_id: Some("r99".into()),
+        plants: vec![PlantSelection {
+            plant: "p".into(),
+            selection: SiteSelection::Sites { sites: vec![site("s1"), site("s2")] },
+        }],
+        tool_type: TOOL.into(),
+        target_force_n: 8.0,
+        plan: swab_common::plan::ZigzagSpec::default(),
+        min_bundle_version: Some(99),
+    };
+    client.dispatch_request(&req).await.unwrap();
+    let status = client.wait_status("both tasks unassignable", STEP, |s| s.unassignable.len() == 2).await;
+    assert!(
+        status.unassignable.iter().all(|t| t.reason.contains("BundleMissing") && t.reason.contains("c1")),
+        "the reason names the cells' refusals: {:?}",
+        status.unassignable
+    );
+    // A fleet change seen just before the dispatch (the bundles reaching the cells) may offer them once
+    // more (at most one reopen a second); after that, twenty dispatch passes (200 ms each) with nothing
+    // changing in the fleet add no attempt.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let settled = Store::open(&db).unwrap().count_attempts().unwrap();
+    assert!(settled <= 2 * 2 * 2, "at most two offers per task and cell: {settled} attempt rows");
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let attempts = Store::open(&db).unwrap().count_attempts().unwrap();
+    assert_eq!(attempts, settled, "no offer while the fleet does not change");
+    let status = client.status().await.unwrap();
+    assert_eq!((status.pending_tasks, status.unassignable.len()), (0, 2));
+
+    // The fleet changes (a cell joins): offered again once, then unassignable again.
+    agents.push(Agent::start(port, &spec(dir.path(), "p", "c3", &["s1", "s2"])).await);
+    client
+        .wait_status("c3 reports v1", STEP, |s| {
+            s.cells
+                .iter()
+                .any(|c| c.cell == "c3" && c.last_status.as_ref().is_some_and(|st| st.bundle.is_some()))
+        })
+        .await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let after = Store::open(&db).unwrap().count_attempts().unwrap();
+    assert!(after > attempts, "the fleet change offered the tasks again");
+    assert!(after <= attempts + 3 * 2 * 3, "a bounded number of offers after a change: {after}");
+    let status = client.status().await.unwrap();
+    assert_eq!(status.unassignable.len(), 2, "still nobody can take them");
+    assert!(agents.iter().all(|a| a.executed.load(Ordering::SeqCst) == 0));
+    for a in agents {
+        a.stop().await;
+    }
+    coord.stop().await;
+}
+
+/// A big round (the largest the default limit allows) for a plant with no cells: accepted, and after one
+/// dispatch pass every task is unassignable, so the dispatcher has nothing left to offer (before, every
+/// 250 ms pass re-read and re-tried all of them: 18 % of a core for 3,000 sites). A 3,000-site round is
+/// refused whole by `max_round_tasks`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_big_round_for_a_plant_without_cells_goes_idle_and_an_oversized_one_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    let client = Client::connect(port).await;
+    let sites = |n: usize| (0..n).map(|i| site(&format!("empty-s{i:04}"))).collect::<Vec<_>>();
+    let refused = client.dispatch("huge", vec![("empty".into(), sites(3000))]).await.unwrap_err();
+    assert!(refused.contains("max_round_tasks"), "{refused}");
+    client.dispatch("big", vec![("empty".into(), sites(500))]).await.expect("500 sites accepted");
+    let status = client.wait_status("every task unassignable", STEP, |s| s.pending_tasks == 0).await;
+    assert_eq!(status.assigned_tasks, 0);
+    assert_eq!(status.unassignable.len(), 50, "the status lists the oldest 50");
+    assert!(status.unassignable[0].reason.contains("no live, unfaulted cell of plant empty"));
+    assert_eq!(Store::open(&db).unwrap().count_attempts().unwrap(), 0, "nothing was offered");
+    coord.stop().await;
+}
