@@ -9,8 +9,8 @@ use swab_common::proto::{
     self, ApiReply, BundleCommand, BundleCommandReply, BundleCommandRequest, CoordEndpoint,
     DispatchRoundReply, DispatchRoundRequest, FleetStatus, RecordingChunk, RecordingInfo, RecordingPart,
     RecordingQuery, RecordingRefusal, RecordingRefusalReason, ReportQuery, ReportRequest, ResultsQuery,
-    ResultsReply, RetryReply, RetryRequest, RoundData, Sha256Stream, TaskLocation, PROTO_VERSION,
-    RECORDING_CHUNK_MAX,
+    ResultsReply, RetryReply, RetryRequest, RoundCommand, RoundCommandReply, RoundCommandRequest, RoundData,
+    Sha256Stream, TaskLocation, PROTO_VERSION, RECORDING_CHUNK_MAX,
 };
 use zenoh::bytes::Encoding;
 
@@ -94,6 +94,12 @@ impl ApiClient {
             task_ids: task_ids.to_vec(),
         };
         self.call(CoordEndpoint::Retry, proto::encode(&req)).await
+    }
+
+    /// Lists, shows or cancels rounds.
+    pub async fn rounds(&self, command: RoundCommand) -> Result<RoundCommandReply, ClientError> {
+        let req = RoundCommandRequest { proto: PROTO_VERSION, command };
+        self.call(CoordEndpoint::Rounds, proto::encode(&req)).await
     }
 
     /// Publishes a signed bundle and makes it current.

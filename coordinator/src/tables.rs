@@ -1,6 +1,19 @@
 //! The plant manager's tables: fleet status and results, as `swabctl` and the demo print them.
 
-use swab_common::proto::{self, FleetStatus, Outcome, StoredResult};
+use swab_common::proto::{self, FleetStatus, Outcome, RoundView, StoredResult};
+
+/// Rounds, one line each: tasks per state, then the cancellation if any.
+pub fn rounds_table(rounds: &[RoundView]) -> String {
+    let mut out = format!("{:<24} {:>14} {:>5}  progress\n", "round", "created_ms", "tasks");
+    for r in rounds {
+        let states = r.states.iter().map(|(s, n)| format!("{n} {s}")).collect::<Vec<_>>().join(", ");
+        out += &format!("{:<24} {:>14} {:>5}  {states}\n", r.round_id, r.created_ms, r.tasks);
+        if let Some(c) = &r.cancelled {
+            out += &format!("{:<24} cancelled at {}: {}\n", "", c.at_ms, c.reason);
+        }
+    }
+    out
+}
 
 /// The fleet status table: one line per cell, then pending tasks, current bundles and rollouts.
 pub fn status_table(s: &FleetStatus) -> String {

@@ -257,6 +257,14 @@ impl Client {
         within(STEP, "dispatch", self.api.dispatch(req)).await.map_err(|e| e.to_string())
     }
 
+    /// Lists, shows or cancels rounds.
+    pub async fn rounds(
+        &self,
+        command: swab_common::proto::RoundCommand,
+    ) -> Result<swab_common::proto::RoundCommandReply, String> {
+        within(STEP, "rounds", self.api.rounds(command)).await.map_err(|e| e.to_string())
+    }
+
     pub async fn status(&self) -> Result<FleetStatus, String> {
         within(STEP, "status", self.api.status()).await.map_err(|e| e.to_string())
     }

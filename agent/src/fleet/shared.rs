@@ -46,8 +46,10 @@ pub(super) struct Shared<P> {
     pub started: AtomicBool,
     /// The worker waits for a reconcile before starting a stale offer: asked, not yet sent by the link.
     pub recheck_asked: AtomicBool,
-    /// When the coordinator last answered a reconcile (unix ms; 0: never).
+    /// When the last reconcile the coordinator answered was sent (unix ms; 0: never).
     pub reconciled_at_ms: AtomicU64,
+    /// When the last reconcile was sent, answered or not (unix ms; 0: never).
+    pub reconcile_tried_ms: AtomicU64,
     seq: AtomicU64,
 }
 
@@ -71,6 +73,7 @@ impl<P: BundlePayload> Shared<P> {
             started: AtomicBool::new(false),
             recheck_asked: AtomicBool::new(false),
             reconciled_at_ms: AtomicU64::new(0),
+            reconcile_tried_ms: AtomicU64::new(0),
             seq: AtomicU64::new(0),
         }
     }

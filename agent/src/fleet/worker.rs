@@ -19,7 +19,7 @@ use super::{now_ms, FleetError, Live, SwabExecutor};
 #[derive(Debug)]
 pub(super) enum WorkerEvent {
     StatusChanged,
-    /// A stale offer is next: reconcile the queue with the coordinator before it starts.
+    /// An offer is next: reconcile the queue with the coordinator before it starts.
     Recheck,
     ResultReady,
     Learning(LearningStats),
@@ -32,6 +32,8 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
     events: mpsc::UnboundedSender<WorkerEvent>,
     live: Live,
 ) -> Result<(), FleetError> {
+    // The queue entry waiting for its confirmation, and when the worker asked for it.
+    let mut asked: Option<(u64, u64)> = None;
     loop {
         if shared.aborting() || shared.graceful.load(Ordering::SeqCst) {
             return Ok(());
@@ -61,10 +63,7 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             let s = lock(&shared.state);
             let next = if shared.started.load(Ordering::SeqCst) { s.next_unstarted().cloned() } else { None };
             match next {
-                Some(e) if needs_recheck(&shared, &e, now_ms()) => {
-                    if !shared.recheck_asked.swap(true, Ordering::SeqCst) {
-                        let _ = events.send(WorkerEvent::Recheck);
-                    }
+                Some(e) if !confirmed(&shared, &e, &mut asked, &events) => {
                     let _ = shared.wake.wait_timeout(s, Duration::from_millis(100));
                     continue;
                 }
@@ -120,18 +119,38 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
     }
 }
 
-/// How recent a reconcile must be for a stale offer to start on it: the answer wakes the worker at once,
-/// so this only covers the worker's own latency.
-const RECHECK_FRESH_MS: u64 = 2000;
-
-/// Whether `entry` was accepted longer ago than [`AgentConfig::offer_recheck`] and the coordinator has
-/// not confirmed the queue since: then it must not start yet.
+/// Whether `entry` may start: a reconcile sent after the worker asked for it was answered (and dropped
+/// the entry if the coordinator took it back), or none could be answered and the entry is fresh
+/// (accepted within [`AgentConfig::offer_recheck`]: the cell runs it autonomously). Otherwise asks the
+/// link for a reconcile (one at a time) and says no.
 ///
 /// [`AgentConfig::offer_recheck`]: super::AgentConfig::offer_recheck
-fn needs_recheck<P>(shared: &Shared<P>, entry: &QueueEntry, now: u64) -> bool {
+fn confirmed<P>(
+    shared: &Shared<P>,
+    entry: &QueueEntry,
+    asked: &mut Option<(u64, u64)>,
+    events: &mpsc::UnboundedSender<WorkerEvent>,
+) -> bool {
+    let now = now_ms();
+    let asked_at = match *asked {
+        Some((seq, at)) if seq == entry.seq => at,
+        _ => {
+            *asked = Some((entry.seq, now));
+            now
+        }
+    };
     let bound = shared.cfg.offer_recheck.as_millis() as u64;
     let stale = entry.accepted_at_ms.is_none_or(|at| now.saturating_sub(at) > bound);
-    stale && shared.reconciled_at_ms.load(Ordering::SeqCst) + RECHECK_FRESH_MS < now
+    let answered = shared.reconciled_at_ms.load(Ordering::SeqCst) >= asked_at;
+    let tried = shared.reconcile_tried_ms.load(Ordering::SeqCst) >= asked_at;
+    if answered || (tried && !stale) {
+        *asked = None;
+        return true;
+    }
+    if !shared.recheck_asked.swap(true, Ordering::SeqCst) {
+        let _ = events.send(WorkerEvent::Recheck);
+    }
+    false
 }
 
 /// Gives every unstarted task of the queue back to the coordinator (an outbox entry `HandedBack` each, so
@@ -193,6 +212,8 @@ mod tests {
             }
         }
         shared.started.store(true, Ordering::SeqCst);
+        // No link in this test: every start counts as confirmed by the coordinator.
+        shared.reconciled_at_ms.store(u64::MAX, Ordering::SeqCst);
         let runs = Arc::new(AtomicUsize::new(0));
         let (tx, _rx) = mpsc::unbounded_channel();
         let worker = {

@@ -7,7 +7,7 @@ use super::{
 };
 use crate::plan::ZigzagSpec;
 
-wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery);
+wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery, RoundCommandRequest);
 
 /// Which sites a round covers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -118,6 +118,72 @@ impl Validate for RetryRequest {
         }
         Ok(())
     }
+}
+
+/// Query on `swab/_coord/rounds`: list the rounds, show one, or cancel one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoundCommandRequest {
+    pub proto: u32,
+    pub command: RoundCommand,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "snake_case")]
+pub enum RoundCommand {
+    List,
+    Show {
+        round_id: String,
+    },
+    /// Withdraws the round's work not yet started: its tasks end `cancelled`; a swab already running
+    /// finishes and its result is stored. The reason is recorded.
+    Cancel {
+        round_id: String,
+        reason: String,
+    },
+}
+
+impl Validate for RoundCommandRequest {
+    fn validate(&self) -> Result<(), ProtoError> {
+        match &self.command {
+            RoundCommand::List => Ok(()),
+            RoundCommand::Show { round_id } => validate_id("round_id", round_id),
+            RoundCommand::Cancel { round_id, reason } => {
+                validate_id("round_id", round_id)?;
+                if reason.trim().is_empty() {
+                    return Err(ProtoError::BadField {
+                        field: "reason",
+                        why: "say why the round is cancelled (it is recorded)".into(),
+                    });
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// One round and its progress.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundView {
+    pub round_id: String,
+    pub created_ms: u64,
+    pub tasks: usize,
+    /// Tasks per state (`pending`, `assigned`, `done`, `incomplete`, `unassignable`, `cancelled`).
+    pub states: std::collections::BTreeMap<String, usize>,
+    pub cancelled: Option<RoundCancellation>,
+}
+
+/// A round's cancellation, as recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundCancellation {
+    pub reason: String,
+    pub at_ms: u64,
+}
+
+/// Reply of `rounds`: newest first (one for `show` and `cancel`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundCommandReply {
+    pub rounds: Vec<RoundView>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

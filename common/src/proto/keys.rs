@@ -104,6 +104,8 @@ pub enum CoordEndpoint {
     Reconcile,
     /// Query [`RetryRequest`] from the plant manager, reply [`RetryReply`].
     Retry,
+    /// Query [`RoundCommandRequest`] from the plant manager, reply [`RoundCommandReply`].
+    Rounds,
     /// Query [`ReportRequest`], reply [`RoundData`] or [`TaskLocation`] (what a round report needs).
     Report,
 }
@@ -117,6 +119,7 @@ impl CoordEndpoint {
             CoordEndpoint::Bundles => "bundles",
             CoordEndpoint::Reconcile => "reconcile",
             CoordEndpoint::Retry => "round/retry",
+            CoordEndpoint::Rounds => "rounds",
             CoordEndpoint::Report => "report",
         }
     }

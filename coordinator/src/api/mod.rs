@@ -7,11 +7,12 @@ mod dispatch;
 mod reconcile;
 mod results;
 mod retry;
+mod rounds;
 mod status;
 
 use swab_common::proto::{
     self, ApiReply, BundleCommandRequest, CoordEndpoint, DispatchRoundRequest, ReconcileRequest,
-    ResultsQuery, RetryRequest, PROTO_VERSION,
+    ResultsQuery, RetryRequest, RoundCommandRequest, PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 
@@ -19,13 +20,14 @@ use crate::core::Core;
 use crate::CoordError;
 
 /// The endpoints [`Request::parse`] knows, with the report's (served elsewhere).
-const ENDPOINTS: [CoordEndpoint; 7] = [
+const ENDPOINTS: [CoordEndpoint; 8] = [
     CoordEndpoint::Dispatch,
     CoordEndpoint::Status,
     CoordEndpoint::Results,
     CoordEndpoint::Bundles,
     CoordEndpoint::Reconcile,
     CoordEndpoint::Retry,
+    CoordEndpoint::Rounds,
     CoordEndpoint::Report,
 ];
 
@@ -37,6 +39,7 @@ pub(crate) enum Request {
     Results(ResultsQuery),
     Reconcile(ReconcileRequest),
     Retry(RetryRequest),
+    Rounds(RoundCommandRequest),
     Bundles(BundleCommandRequest),
 }
 
@@ -55,6 +58,7 @@ impl Request {
             CoordEndpoint::Results => Request::Results(proto::decode(payload)?),
             CoordEndpoint::Reconcile => Request::Reconcile(proto::decode(payload)?),
             CoordEndpoint::Retry => Request::Retry(proto::decode(payload)?),
+            CoordEndpoint::Rounds => Request::Rounds(proto::decode(payload)?),
             CoordEndpoint::Bundles => Request::Bundles(proto::decode(payload)?),
         }))
     }
@@ -67,6 +71,7 @@ impl Request {
             Request::Status => api(status::handle(core)),
             Request::Results(r) => api(results::handle(core, r)),
             Request::Retry(r) => api(retry::handle(core, r)),
+            Request::Rounds(r) => api(rounds::handle(core, r)),
             Request::Bundles(r) => api(bundles::handle(core, session, r).await),
             Request::Reconcile(r) => match reconcile::handle(core, r) {
                 Ok(reply) => proto::encode(&reply),

@@ -118,8 +118,12 @@ fn insert_bundle(conn: &Connection, listing: &BundleListing, envelope: &[u8]) ->
 }
 
 /// Columns added since the first schema, added to an older store on open.
-const ADDED_COLUMNS: [(&str, &str, &str); 2] =
-    [("tasks", "reason", "TEXT"), ("tasks", "changed_ms", "INTEGER")];
+const ADDED_COLUMNS: [(&str, &str, &str); 4] = [
+    ("tasks", "reason", "TEXT"),
+    ("tasks", "changed_ms", "INTEGER"),
+    ("rounds", "cancel_reason", "TEXT"),
+    ("rounds", "cancelled_ms", "INTEGER"),
+];
 
 fn migrate(conn: &Connection) -> Result<(), StoreError> {
     for (table, column, ty) in ADDED_COLUMNS {

@@ -58,6 +58,8 @@ text_state! {
         Incomplete => "incomplete",
         /// No live cell can take it (the reason is stored); pending again when the fleet changes.
         Unassignable => "unassignable",
+        /// Its round was cancelled before it started.
+        Cancelled => "cancelled",
     }
 }
 
@@ -75,6 +77,8 @@ text_state! {
         Superseded => "superseded",
         /// Offered, never answered within the coordinator's `offer_expiry`: closed, the task offered again.
         Expired => "expired",
+        /// Withdrawn by the round's cancellation before it started.
+        Cancelled => "cancelled",
     }
 }
 

@@ -2,7 +2,9 @@
 //! supersede on a lost cell, the manager's retry.
 
 use rusqlite::{params, OptionalExtension, Transaction};
-use swab_common::proto::{idempotency_key, Refusal, Site, TaskAssignment, TaskIssue, PROTO_VERSION};
+use swab_common::proto::{
+    idempotency_key, Refusal, RoundCancellation, RoundView, Site, TaskAssignment, TaskIssue, PROTO_VERSION,
+};
 
 use super::{corrupt, encode, AttemptState, Store, StoreError, TaskState};
 
@@ -321,7 +323,10 @@ impl Store {
         let mut st = self.conn.prepare("SELECT state FROM attempts WHERE idempotency_key = ?1")?;
         for k in keys {
             let state: Option<AttemptState> = st.query_row([k], |r| r.get(0)).optional()?;
-            if matches!(state, Some(AttemptState::Superseded | AttemptState::Expired)) {
+            if matches!(
+                state,
+                Some(AttemptState::Superseded | AttemptState::Expired | AttemptState::Cancelled)
+            ) {
                 out.push(k.clone());
             }
         }
@@ -419,6 +424,87 @@ impl Store {
         }
         tx.commit()?;
         Ok(keys)
+    }
+
+    /// Rounds, newest first, with their tasks per state (`Some(id)`: that round only, which must exist).
+    pub fn round_views(&self, round_id: Option<&str>) -> Result<Vec<RoundView>, StoreError> {
+        let mut st = self.conn.prepare(
+            "SELECT id, created_ms, cancel_reason, cancelled_ms FROM rounds WHERE ?1 IS NULL OR id = ?1
+             ORDER BY created_ms DESC, id DESC",
+        )?;
+        let rows = st
+            .query_map([round_id], |r| {
+                Ok((
+                    r.get::<_, String>(0)?,
+                    r.get::<_, u64>(1)?,
+                    r.get::<_, Option<String>>(2)?,
+                    r.get::<_, Option<u64>>(3)?,
+                ))
+            })?
+            .collect::<Result<Vec<_>, _>>()?;
+        if let (Some(id), true) = (round_id, rows.is_empty()) {
+            return Err(StoreError::NotFound(format!("no round {id}")));
+        }
+        let mut counts =
+            self.conn.prepare("SELECT state, COUNT(*) FROM tasks WHERE round_id = ?1 GROUP BY state")?;
+        let mut out = Vec::with_capacity(rows.len());
+        for (id, created_ms, reason, at) in rows {
+            let states: std::collections::BTreeMap<String, usize> = counts
+                .query_map([&id], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)? as usize)))?
+                .collect::<Result<_, _>>()?;
+            out.push(RoundView {
+                round_id: id,
+                created_ms,
+                tasks: states.values().sum(),
+                states,
+                cancelled: reason.map(|reason| RoundCancellation { reason, at_ms: at.unwrap_or(0) }),
+            });
+        }
+        Ok(out)
+    }
+
+    /// Cancels a round: its attempts offered or accepted (not started) end `cancelled`, so the cells drop
+    /// them when they reconcile, and its tasks not started end `cancelled`; a task whose swab is running
+    /// stays assigned and its result is stored when it comes. The reason is recorded. Returns the tasks
+    /// cancelled.
+    pub fn cancel_round(&mut self, round_id: &str, reason: &str, now_ms: u64) -> Result<usize, StoreError> {
+        let tx = self.conn.transaction()?;
+        let before: Option<Option<String>> = tx
+            .query_row("SELECT cancel_reason FROM rounds WHERE id = ?1", [round_id], |r| r.get(0))
+            .optional()?;
+        match before {
+            None => return Err(StoreError::NotFound(format!("no round {round_id}"))),
+            Some(Some(why)) => {
+                return Err(StoreError::Invalid(format!("round {round_id} is already cancelled ({why})")))
+            }
+            Some(None) => {}
+        }
+        tx.execute(
+            "UPDATE attempts SET state = ?2 WHERE state IN (?3, ?4)
+             AND task_id IN (SELECT id FROM tasks WHERE round_id = ?1)",
+            params![round_id, AttemptState::Cancelled, AttemptState::Offered, AttemptState::Accepted],
+        )?;
+        let n = tx.execute(
+            "UPDATE tasks SET state = ?2, reason = ?3, changed_ms = ?4
+             WHERE round_id = ?1 AND state IN (?5, ?6, ?7)
+             AND NOT EXISTS (SELECT 1 FROM attempts a WHERE a.task_id = tasks.id AND a.state = ?8)",
+            params![
+                round_id,
+                TaskState::Cancelled,
+                format!("round cancelled: {reason}"),
+                now_ms,
+                TaskState::Pending,
+                TaskState::Unassignable,
+                TaskState::Assigned,
+                AttemptState::Started
+            ],
+        )?;
+        tx.execute(
+            "UPDATE rounds SET cancel_reason = ?2, cancelled_ms = ?3 WHERE id = ?1",
+            params![round_id, reason, now_ms],
+        )?;
+        tx.commit()?;
+        Ok(n)
     }
 
     /// How many attempts the store holds (all states): what a task nobody can take must not grow.

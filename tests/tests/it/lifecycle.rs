@@ -8,7 +8,7 @@ use std::time::Duration;
 use swab_agent::fleet::durable::{result_for, DurableState};
 use swab_agent::fleet::now_ms;
 use swab_common::proto::{
-    DispatchRoundRequest, Outcome, PlantSelection, ResultMetrics, SiteSelection, PROTO_VERSION,
+    DispatchRoundRequest, Outcome, PlantSelection, ResultMetrics, RoundCommand, SiteSelection, PROTO_VERSION,
 };
 use swab_coordinator::Store;
 use swab_tests::{free_port, site, Agent, AgentSpec, Client, Coordinator, STEP, TOOL};
@@ -179,5 +179,85 @@ async fn a_big_round_for_a_plant_without_cells_goes_idle_and_an_oversized_one_is
     assert_eq!(status.unassignable.len(), 50, "the status lists the oldest 50");
     assert!(status.unassignable[0].reason.contains("no live, unfaulted cell of plant empty"));
     assert_eq!(Store::open(&db).unwrap().count_attempts().unwrap(), 0, "nothing was offered");
+
+    // The manager cancels it: every task ends cancelled, the reason recorded; a second cancel is refused.
+    let reason = "plant empty has no cells commissioned yet";
+    let cancelled = client
+        .rounds(RoundCommand::Cancel { round_id: "big".into(), reason: reason.into() })
+        .await
+        .expect("cancel");
+    let round = &cancelled.rounds[0];
+    assert_eq!((round.round_id.as_str(), round.tasks), ("big", 500));
+    assert_eq!(round.states.get("cancelled"), Some(&500), "{:?}", round.states);
+    assert_eq!(round.cancelled.as_ref().map(|c| c.reason.as_str()), Some(reason));
+    let again = client.rounds(RoundCommand::Cancel { round_id: "big".into(), reason: "again".into() }).await;
+    assert!(again.unwrap_err().contains("already cancelled"));
+    let unknown = client.rounds(RoundCommand::Show { round_id: "nope".into() }).await.unwrap_err();
+    assert!(unknown.contains("no round nope"), "{unknown}");
+    let listed = client.rounds(RoundCommand::List).await.unwrap().rounds;
+    assert_eq!(
+        listed.iter().map(|r| r.round_id.as_str()).collect::<Vec<_>>(),
+        ["big"],
+        "the refused round left nothing"
+    );
+    let status = client.status().await.unwrap();
+    assert!(status.unassignable.is_empty() && status.pending_tasks == 0, "nothing left to offer");
+    coord.stop().await;
+}
+
+/// Cancelling a round while its tasks sit queued on a cell: the queued attempts are dropped by the cell
+/// (it confirms stale offers before starting them) and end cancelled; the swab running when the cancel came
+/// finishes and its result is stored.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cancelled_round_is_withdrawn_from_the_cells_and_its_running_swab_is_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let coord = Coordinator::start(port, &dir.path().join("c.db")).await;
+    let client = Client::connect(port).await;
+    let sites = ["s1", "s2", "s3", "s4"];
+    let mut solo = spec(dir.path(), "p", "solo", &sites);
+    solo.swab_time = Duration::from_millis(1500);
+    let agent = Agent::start(port, &solo).await;
+    let v1 = swab_tests::bundle(1, [[0.5, 0.0], [0.0, 0.5]], &swab_tests::signing_key());
+    client.roll_out(&v1).await.unwrap();
+    client
+        .wait_status("the cell on v1", STEP, |s| {
+            s.cells.iter().any(|c| c.last_status.as_ref().is_some_and(|st| st.bundle.is_some()))
+        })
+        .await;
+    client.dispatch("r1", vec![("p".into(), sites.iter().map(|s| site(s)).collect())]).await.unwrap();
+    client
+        .wait_status("a swab running, the rest queued", STEP, |s| {
+            s.cells.iter().any(|c| {
+                c.last_status.as_ref().is_some_and(|st| {
+                    matches!(st.state, swab_common::proto::CellState::Busy { .. }) && st.queue_len == 4
+                })
+            })
+        })
+        .await;
+    let r = client
+        .rounds(RoundCommand::Cancel { round_id: "r1".into(), reason: "line 1 stopped for repair".into() })
+        .await
+        .unwrap();
+    assert_eq!(
+        r.rounds[0].states.get("cancelled"),
+        Some(&3),
+        "the three unstarted tasks: {:?}",
+        r.rounds[0].states
+    );
+    client
+        .wait_status("the cell's queue withdrawn", STEP, |s| {
+            s.cells.iter().any(|c| c.last_status.as_ref().is_some_and(|st| st.queue_len == 0))
+        })
+        .await;
+    let results = client.wait_results("r1", 1, STEP).await.results;
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    assert_eq!(results.len(), 1, "only the swab running at the cancel: {results:?}");
+    assert_eq!(results[0].report.outcome, Outcome::Complete);
+    assert_eq!(agent.executed.load(Ordering::SeqCst), 1, "no cancelled task was swabbed");
+    let shown = client.rounds(RoundCommand::Show { round_id: "r1".into() }).await.unwrap();
+    assert_eq!(shown.rounds[0].states.get("done"), Some(&1));
+    assert_eq!(shown.rounds[0].states.get("cancelled"), Some(&3));
+    agent.stop().await;
     coord.stop().await;
 }

@@ -1,8 +1,9 @@
 //! Reconciliation: the coordinator is told which attempts are queued here and names those it took back
 //! (re-dispatched while we were away, or expired unanswered); those are cancelled. It runs at the start,
-//! before the worker may run anything (when the coordinator does not answer in time, the agent runs its
-//! fresh queue autonomously), and again before the worker starts a stale offer ([`recheck`]), which waits
-//! until the coordinator answers.
+//! before the worker may run anything, and again before the worker starts each offer ([`recheck`]), so
+//! that a round's cancellation or a re-dispatch reaches the queue before the arm moves. When the
+//! coordinator does not answer in time a fresh offer runs autonomously; one older than
+//! `offer_recheck` waits until the coordinator answers.
 
 use std::sync::atomic::Ordering;
 
@@ -23,7 +24,7 @@ pub(crate) async fn at_start<P: BundlePayload>(link: &Link<P>) -> Result<(), Fle
     Ok(())
 }
 
-/// The worker's next offer is stale: confirm the queue with the coordinator. A failure is logged; the
+/// The worker's next offer is about to start: confirm the queue with the coordinator. A failure is logged; the
 /// worker asks again while the offer stays stale and unconfirmed.
 pub(crate) async fn recheck<P: BundlePayload>(link: &Link<P>) {
     if let Err(e) = reconcile(link, "recheck of a stale offer").await {
@@ -47,6 +48,7 @@ async fn reconcile<P: BundlePayload>(link: &Link<P>, why: &str) -> Result<bool, 
             shared.cfg.reconcile_timeout,
         )
         .await;
+    shared.reconcile_tried_ms.store(asked_at, Ordering::SeqCst);
     match reply.map(|b| proto::decode::<ReconcileReply>(&b)) {
         Some(Ok(r)) => {
             {

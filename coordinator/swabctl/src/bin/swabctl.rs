@@ -11,7 +11,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION,
+    BundleCommand, DispatchRoundRequest, PlantSelection, RoundCommand, Site, SiteSelection, PROTO_VERSION,
 };
 use swab_coordinator::client::{ApiClient, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
@@ -150,6 +150,25 @@ enum RoundCmd {
         #[arg(long)]
         round: Option<String>,
         tasks: Vec<String>,
+    },
+    /// Every round, newest first, with its tasks per state.
+    List {
+        #[arg(long)]
+        json: bool,
+    },
+    /// One round's progress: its tasks per state, and its cancellation if any.
+    Show {
+        round: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Withdraws the round's work not yet started (its tasks end `cancelled`; the cells drop their queued
+    /// attempts when they next reconcile); a swab already running finishes and its result is stored. The
+    /// reason is recorded.
+    Cancel {
+        round: String,
+        #[arg(long)]
+        reason: String,
     },
 }
 
@@ -321,6 +340,26 @@ async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> an
             }
             let r = client.retry(round.as_deref(), &tasks).await?;
             println!("{} tasks pending again: {}", r.retried.len(), r.retried.join(" "));
+        }
+        Cmd::Round { cmd: RoundCmd::List { json } } => {
+            let r = client.rounds(RoundCommand::List).await?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.rounds)?);
+            } else {
+                print!("{}", tables::rounds_table(&r.rounds));
+            }
+        }
+        Cmd::Round { cmd: RoundCmd::Show { round, json } } => {
+            let r = client.rounds(RoundCommand::Show { round_id: round }).await?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.rounds)?);
+            } else {
+                print!("{}", tables::rounds_table(&r.rounds));
+            }
+        }
+        Cmd::Round { cmd: RoundCmd::Cancel { round, reason } } => {
+            let r = client.rounds(RoundCommand::Cancel { round_id: round, reason }).await?;
+            print!("{}", tables::rounds_table(&r.rounds));
         }
         Cmd::Status { json } => {
             let s = client.status().await?;
