@@ -124,6 +124,12 @@ pub struct TimingsSection {
     pub bundle_poll_ms: u64,
     pub reconcile_timeout_ms: u64,
     pub query_timeout_ms: u64,
+    /// On SIGTERM/SIGINT, how long the swab in flight may go on before it is retracted.
+    pub stop_timeout_ms: u64,
+    /// On SIGTERM/SIGINT, how long to wait for the outbox's acknowledgements once the worker is done.
+    pub stop_flush_ms: u64,
+    /// A queued offer older than this is confirmed with the coordinator before it starts.
+    pub offer_recheck_ms: u64,
 }
 
 impl Default for TimingsSection {
@@ -134,6 +140,9 @@ impl Default for TimingsSection {
             bundle_poll_ms: 5000,
             reconcile_timeout_ms: 2000,
             query_timeout_ms: 2000,
+            stop_timeout_ms: 20_000,
+            stop_flush_ms: 3000,
+            offer_recheck_ms: 5000,
         }
     }
 }
@@ -237,6 +246,9 @@ impl Settings {
             ("timings.bundle_poll_ms", t.bundle_poll_ms),
             ("timings.reconcile_timeout_ms", t.reconcile_timeout_ms),
             ("timings.query_timeout_ms", t.query_timeout_ms),
+            ("timings.stop_timeout_ms", t.stop_timeout_ms),
+            ("timings.stop_flush_ms", t.stop_flush_ms),
+            ("timings.offer_recheck_ms", t.offer_recheck_ms),
         ] {
             if ms == 0 {
                 return Err(l.bad(key, "must be at least 1 ms"));
@@ -297,6 +309,9 @@ impl Settings {
         c.bundle_poll = ms(v.timings.bundle_poll_ms);
         c.reconcile_timeout = ms(v.timings.reconcile_timeout_ms);
         c.query_timeout = ms(v.timings.query_timeout_ms);
+        c.stop_timeout = ms(v.timings.stop_timeout_ms);
+        c.stop_flush = ms(v.timings.stop_flush_ms);
+        c.offer_recheck = ms(v.timings.offer_recheck_ms);
         Ok(c)
     }
 
@@ -461,7 +476,10 @@ mod tests {
                 c.bundle_poll,
                 c.reconcile_timeout,
                 c.query_timeout,
-                c.queue_capacity
+                c.queue_capacity,
+                c.stop_timeout,
+                c.stop_flush,
+                c.offer_recheck
             ),
             (
                 reference.status_period,
@@ -469,7 +487,10 @@ mod tests {
                 reference.bundle_poll,
                 reference.reconcile_timeout,
                 reference.query_timeout,
-                reference.queue_capacity
+                reference.queue_capacity,
+                reference.stop_timeout,
+                reference.stop_flush,
+                reference.offer_recheck
             )
         );
         assert_eq!(c.pinned_key, SigningKey::from_bytes(&[7; 32]).verifying_key());

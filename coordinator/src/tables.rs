@@ -1,6 +1,19 @@
 //! The plant manager's tables: fleet status and results, as `swabctl` and the demo print them.
 
-use swab_common::proto::{self, FleetStatus, Outcome, StoredResult};
+use swab_common::proto::{self, FleetStatus, Outcome, RoundView, StoredResult};
+
+/// Rounds, one line each: tasks per state, then the cancellation if any.
+pub fn rounds_table(rounds: &[RoundView]) -> String {
+    let mut out = format!("{:<24} {:>14} {:>5}  progress\n", "round", "created_ms", "tasks");
+    for r in rounds {
+        let states = r.states.iter().map(|(s, n)| format!("{n} {s}")).collect::<Vec<_>>().join(", ");
+        out += &format!("{:<24} {:>14} {:>5}  {states}\n", r.round_id, r.created_ms, r.tasks);
+        if let Some(c) = &r.cancelled {
+            out += &format!("{:<24} cancelled at {}: {}\n", "", c.at_ms, c.reason);
+        }
+    }
+    out
+}
 
 /// The fleet status table: one line per cell, then pending tasks, current bundles and rollouts.
 pub fn status_table(s: &FleetStatus) -> String {
@@ -29,7 +42,32 @@ pub fn status_table(s: &FleetStatus) -> String {
             st.and_then(|s| s.bundle_refusal.as_ref()).map(|r| r.reason.clone()).unwrap_or_default()
         );
     }
-    out += &format!("pending tasks: {}; current bundles: {:?}\n", s.pending_tasks, s.current_bundles);
+    out += &format!(
+        "tasks: {} pending, {} assigned, {} unassignable, {} stuck; current bundles: {:?}\n",
+        s.pending_tasks,
+        s.assigned_tasks,
+        s.unassignable.len(),
+        s.stuck.len(),
+        s.current_bundles
+    );
+    for t in &s.unassignable {
+        out += &format!(
+            "unassignable {} (round {}, {} site {}): {}\n",
+            t.task_id, t.round_id, t.plant, t.site_id, t.reason
+        );
+    }
+    for t in &s.stuck {
+        out += &format!(
+            "stuck {} (round {}, {} site {}) on cell {}: {}, since {}\n",
+            t.task_id,
+            t.round_id,
+            t.plant,
+            t.site_id,
+            t.cell.as_deref().unwrap_or("-"),
+            t.reason,
+            t.since_ms
+        );
+    }
     for r in &s.rollouts {
         let f = |v: Option<f64>| v.map(|v| format!("{v:.3} N")).unwrap_or_else(|| "-".into());
         out += &format!(

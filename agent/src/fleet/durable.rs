@@ -18,6 +18,14 @@ pub struct QueueEntry {
     pub seq: u64,
     pub task: TaskAssignment,
     pub started_at_ms: Option<u64>,
+    /// The bundle version the swab started with (recorded with `started_at_ms`), so that a swab cut short
+    /// by a crash is still reported with the bundle it ran.
+    #[serde(default)]
+    pub bundle_version: Option<u64>,
+    /// When the cell accepted the offer (unix ms); an entry older than the agent's `offer_recheck` is
+    /// confirmed with the coordinator before it starts. `None` (a queue from before): treated as old.
+    #[serde(default)]
+    pub accepted_at_ms: Option<u64>,
 }
 
 /// The queue, outbox and ledger, mirrored in memory.
@@ -115,7 +123,7 @@ impl DurableState {
                 &e.task,
                 e.started_at_ms,
                 now_ms,
-                None,
+                e.bundle_version,
                 None,
                 Outcome::Incomplete { reason: "agent stopped while the swab was in flight".into() },
             );
@@ -159,9 +167,15 @@ impl DurableState {
         self.queue.values().map(|e| e.task.idempotency_key.clone()).collect()
     }
 
-    /// Durably appends a task.
-    pub fn enqueue(&mut self, task: TaskAssignment) -> Result<(), FleetError> {
-        let entry = QueueEntry { seq: self.next_seq, task, started_at_ms: None };
+    /// Durably appends a task accepted at `now_ms`.
+    pub fn enqueue(&mut self, task: TaskAssignment, now_ms: u64) -> Result<(), FleetError> {
+        let entry = QueueEntry {
+            seq: self.next_seq,
+            task,
+            started_at_ms: None,
+            bundle_version: None,
+            accepted_at_ms: Some(now_ms),
+        };
         atomic_write(&self.queue_path(entry.seq), &serde_json::to_vec(&entry).unwrap_or_default())?;
         self.next_seq += 1;
         self.queue.insert(entry.seq, entry);
@@ -173,13 +187,19 @@ impl DurableState {
         self.queue.values().find(|e| e.started_at_ms.is_none())
     }
 
-    /// Durably marks a task started, before the arm moves.
-    pub fn mark_started(&mut self, seq: u64, now_ms: u64) -> Result<(), FleetError> {
+    /// Durably marks a task started with bundle `bundle_version`, before the arm moves.
+    pub fn mark_started(
+        &mut self,
+        seq: u64,
+        now_ms: u64,
+        bundle_version: Option<u64>,
+    ) -> Result<(), FleetError> {
         let path = self.queue_path(seq);
         let Some(entry) = self.queue.get_mut(&seq) else {
             return Err(FleetError::MissingQueueEntry { path, seq });
         };
         entry.started_at_ms = Some(now_ms);
+        entry.bundle_version = bundle_version;
         let bytes = serde_json::to_vec(entry).unwrap_or_default();
         atomic_write(&path, &bytes)
     }
@@ -290,6 +310,7 @@ pub(in crate::fleet) mod tests {
             target_force_n: 5.0,
             tool_type: "sponge".into(),
             min_bundle_version: None,
+            offer_deadline_ms: None,
         }
     }
 
@@ -299,10 +320,10 @@ pub(in crate::fleet) mod tests {
         {
             let mut s = DurableState::open(dir.path(), 0).unwrap();
             for n in 0..3 {
-                s.enqueue(task(n)).unwrap();
+                s.enqueue(task(n), 0).unwrap();
             }
             let first = s.next_unstarted().unwrap().seq;
-            s.mark_started(first, 10).unwrap();
+            s.mark_started(first, 10, Some(3)).unwrap();
             let done =
                 result_for(&task(9), Some(1), 2, None, None, Outcome::Incomplete { reason: "x".into() });
             s.outbox.insert(done.idempotency_key.clone(), done.clone());
@@ -315,6 +336,7 @@ pub(in crate::fleet) mod tests {
         assert_eq!(s.next_unstarted().unwrap().task.task_id, "t1");
         let interrupted = s.outbox().find(|r| r.task_id == "t0").expect("in-flight swab reported");
         assert_eq!(interrupted.started_at_ms, Some(10));
+        assert_eq!(interrupted.bundle_version, Some(3), "the bundle the interrupted swab ran");
         assert!(
             matches!(&interrupted.outcome, Outcome::Incomplete { reason } if reason.contains("in flight"))
         );
@@ -329,10 +351,10 @@ pub(in crate::fleet) mod tests {
         let key0 = idempotency_key("t0", 0);
         {
             let mut s = DurableState::open(dir.path(), 0).unwrap();
-            s.enqueue(task(0)).unwrap();
-            s.enqueue(task(1)).unwrap();
+            s.enqueue(task(0), 0).unwrap();
+            s.enqueue(task(1), 0).unwrap();
             let seq = s.next_unstarted().unwrap().seq;
-            s.mark_started(seq, 1).unwrap();
+            s.mark_started(seq, 1, Some(1)).unwrap();
             s.finish(
                 seq,
                 result_for(&task(0), Some(1), 2, Some(1), None, Outcome::Incomplete { reason: "r".into() }),

@@ -46,11 +46,22 @@ pub(super) struct Shared<P> {
     pub in_flight: Mutex<Option<TaskRef>>,
     pub fault: Mutex<Option<LatchedFault>>,
     pub abort: AtomicBool,
+    /// A graceful stop is under way: no new task is accepted or started.
     pub graceful: AtomicBool,
+    /// The graceful stop's time ran out: the swab in flight retracts (read by the executor through [`Live`]).
+    ///
+    /// [`Live`]: super::Live
+    pub retract: Arc<AtomicBool>,
     /// Set once the start is reconciled with the coordinator (or it did not answer): the worker may run.
     pub started: AtomicBool,
     /// Seals what this cell sends with its own key.
     pub sealer: Sealer,
+    /// The worker waits for a reconcile before starting a stale offer: asked, not yet sent by the link.
+    pub recheck_asked: AtomicBool,
+    /// When the last reconcile the coordinator answered was sent (unix ms; 0: never).
+    pub reconciled_at_ms: AtomicU64,
+    /// When the last reconcile was sent, answered or not (unix ms; 0: never).
+    pub reconcile_tried_ms: AtomicU64,
     seq: AtomicU64,
 }
 
@@ -71,7 +82,11 @@ impl<P: BundlePayload> Shared<P> {
             fault: Mutex::new(None),
             abort: AtomicBool::new(false),
             graceful: AtomicBool::new(false),
+            retract: Arc::new(AtomicBool::new(false)),
             started: AtomicBool::new(false),
+            recheck_asked: AtomicBool::new(false),
+            reconciled_at_ms: AtomicU64::new(0),
+            reconcile_tried_ms: AtomicU64::new(0),
             seq: AtomicU64::new(0),
         }
     }

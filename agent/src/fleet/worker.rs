@@ -11,7 +11,7 @@ use swab_common::bundle::VerifiedBundle;
 use swab_common::proto::{LearningStats, Outcome, TaskRef, PROTO_VERSION};
 use tokio::sync::mpsc;
 
-use super::durable::result_for;
+use super::durable::{result_for, QueueEntry};
 use super::shared::{lock, LatchedFault, Shared};
 use super::{now_ms, FleetError, Live, SwabExecutor};
 
@@ -19,6 +19,8 @@ use super::{now_ms, FleetError, Live, SwabExecutor};
 #[derive(Debug)]
 pub(super) enum WorkerEvent {
     StatusChanged,
+    /// An offer is next: reconcile the queue with the coordinator before it starts.
+    Recheck,
     ResultReady,
     Learning(LearningStats),
 }
@@ -30,6 +32,8 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
     events: mpsc::UnboundedSender<WorkerEvent>,
     live: Live,
 ) -> Result<(), FleetError> {
+    // The queue entry waiting for its confirmation, and when the worker asked for it.
+    let mut asked: Option<(u64, u64)> = None;
     loop {
         if shared.aborting() || shared.graceful.load(Ordering::SeqCst) {
             return Ok(());
@@ -59,6 +63,10 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             let s = lock(&shared.state);
             let next = if shared.started.load(Ordering::SeqCst) { s.next_unstarted().cloned() } else { None };
             match next {
+                Some(e) if !confirmed(&shared, &e, &mut asked, &events) => {
+                    let _ = shared.wake.wait_timeout(s, Duration::from_millis(100));
+                    continue;
+                }
                 Some(e) => e,
                 None => {
                     let _ = shared.wake.wait_timeout(s, Duration::from_millis(100));
@@ -71,7 +79,7 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             if shared.aborting() {
                 return Ok(());
             }
-            s.mark_started(next.seq, now_ms())?;
+            s.mark_started(next.seq, now_ms(), bundle.as_ref().map(|b| b.manifest.version))?;
         }
         let started_at = now_ms();
         let task_ref = TaskRef { task_id: next.task.task_id.clone(), attempt: next.task.attempt };
@@ -110,6 +118,40 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         let _ = events.send(WorkerEvent::ResultReady);
         let _ = events.send(WorkerEvent::StatusChanged);
     }
+}
+
+/// Whether `entry` may start: a reconcile sent after the worker asked for it was answered (and dropped
+/// the entry if the coordinator took it back), or none could be answered and the entry is fresh
+/// (accepted within [`AgentConfig::offer_recheck`]: the cell runs it autonomously). Otherwise asks the
+/// link for a reconcile (one at a time) and says no.
+///
+/// [`AgentConfig::offer_recheck`]: super::AgentConfig::offer_recheck
+fn confirmed<P>(
+    shared: &Shared<P>,
+    entry: &QueueEntry,
+    asked: &mut Option<(u64, u64)>,
+    events: &mpsc::UnboundedSender<WorkerEvent>,
+) -> bool {
+    let now = now_ms();
+    let asked_at = match *asked {
+        Some((seq, at)) if seq == entry.seq => at,
+        _ => {
+            *asked = Some((entry.seq, now));
+            now
+        }
+    };
+    let bound = shared.cfg.offer_recheck.as_millis() as u64;
+    let stale = entry.accepted_at_ms.is_none_or(|at| now.saturating_sub(at) > bound);
+    let answered = shared.reconciled_at_ms.load(Ordering::SeqCst) >= asked_at;
+    let tried = shared.reconcile_tried_ms.load(Ordering::SeqCst) >= asked_at;
+    if answered || (tried && !stale) {
+        *asked = None;
+        return true;
+    }
+    if !shared.recheck_asked.swap(true, Ordering::SeqCst) {
+        let _ = events.send(WorkerEvent::Recheck);
+    }
+    false
 }
 
 /// Gives every unstarted task of the queue back to the coordinator (an outbox entry `HandedBack` each, so
@@ -167,10 +209,12 @@ mod tests {
         {
             let mut s = lock(&shared.state);
             for n in 0..3 {
-                s.enqueue(task(n)).unwrap();
+                s.enqueue(task(n), now_ms()).unwrap();
             }
         }
         shared.started.store(true, Ordering::SeqCst);
+        // No link in this test: every start counts as confirmed by the coordinator.
+        shared.reconciled_at_ms.store(u64::MAX, Ordering::SeqCst);
         let runs = Arc::new(AtomicUsize::new(0));
         let (tx, _rx) = mpsc::unbounded_channel();
         let worker = {

@@ -94,8 +94,11 @@ fn settings_file(dir: &Path, rtde: &str, fsr: &str, pad: &str, fsr_cal: &Path) -
     let key = dir.join("bundle.pub");
     let signer = ed25519_dalek::SigningKey::from_bytes(&[7; 32]);
     std::fs::write(&key, swab_common::bundle::verifying_key_file_text(&signer.verifying_key())).unwrap();
+    let identity = dir.join("cell.key");
+    let cell_key = ed25519_dalek::SigningKey::from_bytes(&[8; 32]);
+    std::fs::write(&identity, swab_common::bundle::signing_key_file_text(&cell_key)).unwrap();
     let text = format!(
-        "[agent]\nplant = \"p1\"\ncell = \"c1\"\ntool_type = \"sponge-std\"\npinned_key = {key:?}\n\n\
+        "[agent]\nplant = \"p1\"\ncell = \"c1\"\ntool_type = \"sponge-std\"\npinned_key = {key:?}\nidentity_key = {identity:?}\n\n\
          [hardware]\nmode = \"rtde\"\nrtde_address = \"{rtde}\"\nfsr_device = {fsr:?}\npad_device = {pad:?}\n\
          serial_baud = 460800\nfsr_calibration = {fsr_cal:?}\n"
     );

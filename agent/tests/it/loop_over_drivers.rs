@@ -695,9 +695,12 @@ fn agent_settings_for(dir: &Path, rig: &EmulatedCell, fsr_csv: &Path, pad_json: 
     let key = dir.join("bundle.pub");
     let signer = ed25519_dalek::SigningKey::from_bytes(&[7; 32]);
     std::fs::write(&key, swab_common::bundle::verifying_key_file_text(&signer.verifying_key())).unwrap();
+    let identity = dir.join("cell.key");
+    let cell_key = ed25519_dalek::SigningKey::from_bytes(&[8; 32]);
+    std::fs::write(&identity, swab_common::bundle::signing_key_file_text(&cell_key)).unwrap();
     let hw = rig.hardware_config();
     let text = format!(
-        "[agent]\nplant = \"p1\"\ncell = \"c1\"\ntool_type = \"sponge-std\"\npinned_key = {key:?}\n\n\
+        "[agent]\nplant = \"p1\"\ncell = \"c1\"\ntool_type = \"sponge-std\"\npinned_key = {key:?}\nidentity_key = {identity:?}\n\n\
          [hardware]\nmode = \"rtde\"\nrtde_address = \"{}\"\nfsr_device = {:?}\npad_device = {:?}\n\
          fsr_calibration = {fsr_csv:?}\npad_calibration = {pad_json:?}\n",
         hw.rtde.addr, hw.fsr.path, hw.pad.path

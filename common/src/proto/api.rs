@@ -7,7 +7,7 @@ use super::{
 };
 use crate::plan::ZigzagSpec;
 
-wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery, ClearFaultRequest);
+wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery, RoundCommandRequest, ClearFaultRequest);
 
 /// Which sites a round covers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -139,6 +139,72 @@ impl Validate for RetryRequest {
     }
 }
 
+/// Query on `swab/_coord/rounds`: list the rounds, show one, or cancel one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoundCommandRequest {
+    pub proto: u32,
+    pub command: RoundCommand,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "snake_case")]
+pub enum RoundCommand {
+    List,
+    Show {
+        round_id: String,
+    },
+    /// Withdraws the round's work not yet started: its tasks end `cancelled`; a swab already running
+    /// finishes and its result is stored. The reason is recorded.
+    Cancel {
+        round_id: String,
+        reason: String,
+    },
+}
+
+impl Validate for RoundCommandRequest {
+    fn validate(&self) -> Result<(), ProtoError> {
+        match &self.command {
+            RoundCommand::List => Ok(()),
+            RoundCommand::Show { round_id } => validate_id("round_id", round_id),
+            RoundCommand::Cancel { round_id, reason } => {
+                validate_id("round_id", round_id)?;
+                if reason.trim().is_empty() {
+                    return Err(ProtoError::BadField {
+                        field: "reason",
+                        why: "say why the round is cancelled (it is recorded)".into(),
+                    });
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// One round and its progress.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundView {
+    pub round_id: String,
+    pub created_ms: u64,
+    pub tasks: usize,
+    /// Tasks per state (`pending`, `assigned`, `done`, `incomplete`, `unassignable`, `cancelled`).
+    pub states: std::collections::BTreeMap<String, usize>,
+    pub cancelled: Option<RoundCancellation>,
+}
+
+/// A round's cancellation, as recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundCancellation {
+    pub reason: String,
+    pub at_ms: u64,
+}
+
+/// Reply of `rounds`: newest first (one for `show` and `cancel`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundCommandReply {
+    pub rounds: Vec<RoundView>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RetryReply {
     /// The tasks now pending again, in order.
@@ -161,11 +227,35 @@ pub struct FleetStatus {
     pub cells: Vec<CellView>,
     /// Tasks still waiting for a cell.
     pub pending_tasks: usize,
+    /// Tasks offered to, queued on or running on a cell.
+    #[serde(default)]
+    pub assigned_tasks: usize,
+    /// Tasks no live cell can take, with the reason; offered again when the fleet changes.
+    #[serde(default)]
+    pub unassignable: Vec<TaskIssue>,
+    /// Assigned tasks whose open attempt is older than the coordinator's `stuck_after_ms`.
+    #[serde(default)]
+    pub stuck: Vec<TaskIssue>,
     /// Current bundle per tool type: (tool type, version).
     pub current_bundles: Vec<(String, u64)>,
     /// Model rollouts, newest first.
     #[serde(default)]
     pub rollouts: Vec<RolloutView>,
+}
+
+/// One task that needs a person's look: unassignable (why), or stuck on a cell (where, since when).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskIssue {
+    pub task_id: String,
+    pub round_id: String,
+    pub plant: String,
+    pub site_id: String,
+    /// The cell holding a stuck task's open attempt.
+    #[serde(default)]
+    pub cell: Option<String>,
+    pub reason: String,
+    /// Unix ms: when the task became unassignable, or when its open attempt was offered.
+    pub since_ms: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -108,6 +108,8 @@ pub enum CoordEndpoint {
     Reconcile,
     /// Query [`RetryRequest`] from the plant manager, reply [`RetryReply`].
     Retry,
+    /// Query [`RoundCommandRequest`] from the plant manager, reply [`RoundCommandReply`].
+    Rounds,
     /// Query [`ReportRequest`], reply [`RoundData`] or [`TaskLocation`] (what a round report needs).
     Report,
     /// Query [`super::ClearFaultRequest`] from an operator, reply [`super::ClearFaultReply`].
@@ -123,6 +125,7 @@ impl CoordEndpoint {
             CoordEndpoint::Bundles => "bundles",
             CoordEndpoint::Reconcile => "reconcile",
             CoordEndpoint::Retry => "round/retry",
+            CoordEndpoint::Rounds => "rounds",
             CoordEndpoint::Report => "report",
             CoordEndpoint::ClearFault => "cell/clear",
         }

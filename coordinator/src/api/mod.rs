@@ -8,11 +8,13 @@ mod dispatch;
 mod reconcile;
 mod results;
 mod retry;
+mod rounds;
 mod status;
 
 use swab_common::proto::{
     self, ApiReply, BundleCommand, BundleCommandRequest, ClearFaultRequest, CoordEndpoint,
-    DispatchRoundRequest, ReconcileRequest, ResultsQuery, RetryRequest, PROTO_VERSION,
+    DispatchRoundRequest, ReconcileRequest, ResultsQuery, RetryRequest, RoundCommand, RoundCommandRequest,
+    PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 
@@ -20,13 +22,14 @@ use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
 /// The endpoints [`Request::parse`] knows, with the report's (served elsewhere).
-const ENDPOINTS: [CoordEndpoint; 8] = [
+const ENDPOINTS: [CoordEndpoint; 9] = [
     CoordEndpoint::Dispatch,
     CoordEndpoint::Status,
     CoordEndpoint::Results,
     CoordEndpoint::Bundles,
     CoordEndpoint::Reconcile,
     CoordEndpoint::Retry,
+    CoordEndpoint::Rounds,
     CoordEndpoint::Report,
     CoordEndpoint::ClearFault,
 ];
@@ -39,6 +42,7 @@ pub(crate) enum Request {
     Results(ResultsQuery),
     Reconcile(ReconcileRequest),
     Retry(RetryRequest),
+    Rounds(RoundCommandRequest),
     Bundles(BundleCommandRequest),
     ClearFault(ClearFaultRequest),
 }
@@ -76,6 +80,12 @@ impl Request {
                 BundleCommand::Rollback { tool_type } => Some(("bundle rollback", tool_type.clone())),
             },
             Request::ClearFault(r) => Some(("cell clear", format!("{}/{}: {:?}", r.plant, r.cell, r.reason))),
+            Request::Rounds(RoundCommandRequest { command, .. }) => match command {
+                RoundCommand::List | RoundCommand::Show { .. } => None,
+                RoundCommand::Cancel { round_id, reason } => {
+                    Some(("round cancel", format!("round {round_id}: {reason:?}")))
+                }
+            },
             Request::Status | Request::Results(_) | Request::Reconcile(_) => None,
         }
     }
@@ -94,6 +104,7 @@ impl Request {
             CoordEndpoint::Results => Request::Results(proto::decode(payload)?),
             CoordEndpoint::Reconcile => Request::Reconcile(proto::decode(payload)?),
             CoordEndpoint::Retry => Request::Retry(proto::decode(payload)?),
+            CoordEndpoint::Rounds => Request::Rounds(proto::decode(payload)?),
             CoordEndpoint::Bundles => Request::Bundles(proto::decode(payload)?),
             CoordEndpoint::ClearFault => Request::ClearFault(proto::decode(payload)?),
         }))
@@ -117,6 +128,7 @@ impl Request {
             Request::Status => api(status::handle(core)),
             Request::Results(r) => api(results::handle(core, r)),
             Request::Retry(r) => api(retry::handle(core, r)),
+            Request::Rounds(r) => api(rounds::handle(core, r)),
             Request::Bundles(r) => api(bundles::handle(core, session, r).await),
             Request::Reconcile(r) => match reconcile::handle(core, r) {
                 Ok(reply) => proto::encode(&reply),

@@ -56,6 +56,10 @@ text_state! {
         Done => "done",
         /// An incomplete result: never redone without the manager.
         Incomplete => "incomplete",
+        /// No live cell can take it (the reason is stored); pending again when the fleet changes.
+        Unassignable => "unassignable",
+        /// Its round was cancelled before it started.
+        Cancelled => "cancelled",
     }
 }
 
@@ -71,6 +75,10 @@ text_state! {
         Finished => "finished",
         /// Taken back from a cell that left before starting it.
         Superseded => "superseded",
+        /// Offered, never answered within the coordinator's `offer_expiry`: closed, the task offered again.
+        Expired => "expired",
+        /// Withdrawn by the round's cancellation before it started.
+        Cancelled => "cancelled",
     }
 }
 

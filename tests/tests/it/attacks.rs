@@ -80,6 +80,7 @@ fn forged_task(cell: &str, task_id: &str) -> TaskAssignment {
         target_force_n: 8.0,
         tool_type: TOOL.into(),
         min_bundle_version: None,
+        offer_deadline_ms: None,
     }
 }
 

@@ -5,6 +5,7 @@ mod attacks;
 mod common;
 mod fleet;
 mod fleet_learning;
+mod lifecycle;
 mod recordings;
 mod zenohd_acl;
 mod zenohd_configs;

@@ -28,11 +28,20 @@ impl Ack {
     /// Drops the result from the outbox; nothing is written once an abort is asked (as if dead). Only an
     /// acknowledgement sealed by the pinned coordinator key counts: a forged one would lose the result.
     pub fn apply<P: BundlePayload>(self, link: &mut Link<P>) -> Result<(), HandlerError> {
-        link.check_coordinator_seal(SealContext::Put(&self.inbound.key), &self.inbound)?;
-        let ack = self.ack.map_err(HandlerError::malformed("result ack"))?;
-        if !link.shared.aborting() && lock(&link.shared.state).acknowledge(&ack.idempotency_key)? {
+        if self.acknowledge(link)? {
             link.publish_status = true;
         }
         Ok(())
+    }
+
+    /// Drops the result from the outbox when the ack is sealed by the coordinator; returns whether it was
+    /// there.
+    pub fn acknowledge<P: BundlePayload>(self, link: &mut Link<P>) -> Result<bool, HandlerError> {
+        link.check_coordinator_seal(SealContext::Put(&self.inbound.key), &self.inbound)?;
+        let ack = self.ack.map_err(HandlerError::malformed("result ack"))?;
+        if link.shared.aborting() {
+            return Ok(false);
+        }
+        Ok(lock(&link.shared.state).acknowledge(&ack.idempotency_key)?)
     }
 }

@@ -11,7 +11,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    BundleCommand, DispatchRoundRequest, PlantSelection, Site, SiteSelection, PROTO_VERSION,
+    BundleCommand, DispatchRoundRequest, PlantSelection, RoundCommand, Site, SiteSelection, PROTO_VERSION,
 };
 use swab_coordinator::client::{ApiClient, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
@@ -134,6 +134,10 @@ enum Cmd {
         /// Print a JSON summary instead of tables.
         #[arg(long)]
         json: bool,
+        /// Also listen on this Zenoh endpoint (e.g. tcp/0.0.0.0:7447; repeat for several) so that an outside
+        /// Zenoh client can connect and watch; by default the demo is reachable on loopback only.
+        #[arg(long)]
+        listen: Vec<String>,
     },
 }
 
@@ -180,6 +184,25 @@ enum RoundCmd {
         #[arg(long)]
         round: Option<String>,
         tasks: Vec<String>,
+    },
+    /// Every round, newest first, with its tasks per state.
+    List {
+        #[arg(long)]
+        json: bool,
+    },
+    /// One round's progress: its tasks per state, and its cancellation if any.
+    Show {
+        round: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Withdraws the round's work not yet started (its tasks end `cancelled`; the cells drop their queued
+    /// attempts when they next reconcile); a swab already running finishes and its result is stored. The
+    /// reason is recorded.
+    Cancel {
+        round: String,
+        #[arg(long)]
+        reason: String,
     },
 }
 
@@ -244,8 +267,9 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     init_logging(&settings.values().log)?;
-    if let Cmd::Demo { plants, agents, dir, force, json } = args.cmd {
-        let opts = demo::DemoOptions { plants, agents, dir, force, json, ..demo::DemoOptions::default() };
+    if let Cmd::Demo { plants, agents, dir, force, json, listen } = args.cmd {
+        let opts =
+            demo::DemoOptions { plants, agents, dir, force, json, listen, ..demo::DemoOptions::default() };
         return demo::run(opts).await;
     }
     let session = zenoh::open(settings.zenoh_config()?)
@@ -371,6 +395,26 @@ async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> an
                 Some(fault) => println!("{plant}/{cell}: fault cleared ({fault}); the cell takes work again"),
                 None => println!("{plant}/{cell} was not faulted: nothing cleared"),
             }
+        }
+        Cmd::Round { cmd: RoundCmd::List { json } } => {
+            let r = client.rounds(RoundCommand::List).await?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.rounds)?);
+            } else {
+                print!("{}", tables::rounds_table(&r.rounds));
+            }
+        }
+        Cmd::Round { cmd: RoundCmd::Show { round, json } } => {
+            let r = client.rounds(RoundCommand::Show { round_id: round }).await?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.rounds)?);
+            } else {
+                print!("{}", tables::rounds_table(&r.rounds));
+            }
+        }
+        Cmd::Round { cmd: RoundCmd::Cancel { round, reason } } => {
+            let r = client.rounds(RoundCommand::Cancel { round_id: round, reason }).await?;
+            print!("{}", tables::rounds_table(&r.rounds));
         }
         Cmd::Status { json } => {
             let s = client.status().await?;
