@@ -30,5 +30,6 @@ pub mod plan;
 pub mod proto;
 pub mod region_stats;
 pub mod trace;
+pub mod twin;
 
 pub use error::Error;

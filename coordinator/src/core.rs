@@ -118,6 +118,13 @@ impl Core {
         };
         match outcome {
             learning::RefitOutcome::Canary(a, _) => Ok(Some(a)),
+            learning::RefitOutcome::TwinRefused(why, regions) => {
+                tracing::warn!(
+                    "fleet refit of {} refused by the closed-loop twin, nothing signed: {why}; regions {regions:?}",
+                    stats.tool_type
+                );
+                Ok(None)
+            }
             learning::RefitOutcome::NoImprovement(regions) => {
                 tracing::info!("fleet refit of {} improved no region: {regions:?}", stats.tool_type);
                 Ok(None)

@@ -19,6 +19,7 @@ use swab_common::bundle::{sha256_hex, BundlePayload, BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
 use swab_common::proto::{self, BundleAnnouncement, CellId, LearningStats, ResultReport, PROTO_VERSION};
 use swab_common::region_stats::{refit, RefitOptions, SwabLearning};
+use swab_common::twin::{self, TwinConfig};
 
 use crate::store::{Pool, RolloutRow, RolloutState, Store};
 use crate::CoordError;
@@ -41,6 +42,11 @@ pub struct LearningConfig {
     pub baseline_results: usize,
     /// Lifetime of a refitted bundle, s.
     pub bundle_lifetime_s: i64,
+    /// The closed-loop twin every refit must pass before it is signed ([`swab_common::twin`]).
+    pub twin: TwinConfig,
+    /// After a rollback, the training pool must have grown by this fraction of the pool the rolled-back
+    /// refit came from before the next refit (the same pool refits into nearly the same set).
+    pub regrow_after_rollback: f64,
 }
 
 impl Default for LearningConfig {
@@ -54,6 +60,8 @@ impl Default for LearningConfig {
             regression_tolerance: 0.10,
             baseline_results: 20,
             bundle_lifetime_s: 30 * 24 * 3600,
+            twin: TwinConfig::default(),
+            regrow_after_rollback: 0.5,
         }
     }
 }
@@ -113,8 +121,11 @@ pub fn ingest(
 pub enum RefitOutcome {
     /// Not yet: too few new samples, a rollout under way, no held-out data, learning off.
     Waiting(String),
-    /// Refitted, but no region improved on held-out data: nothing rolled out.
+    /// Refitted, but no region improved on held-out data or passed the closed-loop twin alone: nothing
+    /// rolled out.
     NoImprovement(Vec<swab_common::region_stats::RegionRefit>),
+    /// The refitted set failed the closed-loop twin as a whole: never signed.
+    TwinRefused(String, Vec<swab_common::region_stats::RegionRefit>),
     /// A canary started: announce it.
     Canary(BundleAnnouncement, Vec<swab_common::region_stats::RegionRefit>),
 }
@@ -151,6 +162,14 @@ pub fn maybe_refit(
             cfg.refit_after_samples
         ));
     }
+    if let Some(rolled_back) = store.rolled_back_pool(tool_type)? {
+        let needed = (rolled_back as f64 * (1.0 + cfg.regrow_after_rollback)).ceil() as u64;
+        if train_n < needed {
+            return wait(&format!(
+                "a pool of {rolled_back} transitions refitted into a rolled-back set: {train_n} of {needed} needed"
+            ));
+        }
+    }
     let Some((held_text, _)) = store.learning_pool(tool_type, &lifting, Pool::HeldOut)? else {
         return wait("no held-out statistics yet");
     };
@@ -160,7 +179,14 @@ pub fn maybe_refit(
     let new_version = store.max_bundle_version(tool_type)? + 1;
     let out = refit(&base, &train, &held, new_version, &cfg.refit).map_err(req)?;
     store.set_samples_at_refit(tool_type, &lifting, train_n)?;
-    let Some(set) = out.set else { return Ok(RefitOutcome::NoImprovement(out.regions)) };
+    // Nothing reaches a robot before it passed the closed-loop twin (region by region, then as a set).
+    let screened = twin::screen(&base, out, &cfg.twin).map_err(req)?;
+    if let Some(why) = screened.refusal {
+        tracing::warn!("fleet refit {tool_type} v{new_version} refused by the closed-loop twin: {why}");
+        return Ok(RefitOutcome::TwinRefused(why, screened.regions));
+    }
+    let Some(set) = screened.set else { return Ok(RefitOutcome::NoImprovement(screened.regions)) };
+    let regions = screened.regions;
     let now_s = (now_ms / 1000) as i64;
     let spec = BundleSpec {
         tool_type: tool_type.into(),
@@ -177,6 +203,7 @@ pub fn maybe_refit(
         version,
         (&canary.plant, &canary.cell),
         baseline,
+        train_n,
         now_ms,
     )?;
     tracing::info!(
@@ -191,7 +218,7 @@ pub fn maybe_refit(
         payload_sha256: bundle.manifest.payload_sha256.clone(),
         canary: Some(canary.clone()),
     };
-    Ok(RefitOutcome::Canary(announcement, out.regions))
+    Ok(RefitOutcome::Canary(announcement, regions))
 }
 
 /// Re-issues the payload of `source_version` under a new, higher version and makes it current (cells never
@@ -243,7 +270,9 @@ pub fn on_result(
         return Ok(None);
     }
     let (ok, bad) = store.canary_results(&tool_type, c.version, &c.plant, &c.cell)?;
-    let verdict = if let Some(reason) = bad.first() {
+    let verdict = if let Some(guard) = &report.canary_guard {
+        Some((false, format!("canary guard on {}/{}: {guard}", c.plant, c.cell)))
+    } else if let Some(reason) = bad.first() {
         Some((false, format!("canary swab incomplete: {reason}")))
     } else if ok.len() >= cfg.canary_results.max(1) {
         let mean = ok.iter().sum::<f64>() / ok.len() as f64;

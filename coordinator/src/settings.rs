@@ -168,6 +168,7 @@ impl LearningSection {
             regression_tolerance: self.regression_tolerance,
             baseline_results: self.baseline_results,
             bundle_lifetime_s: i64::from(self.bundle_lifetime_days) * 86_400,
+            ..d
         }
     }
 }

@@ -83,6 +83,7 @@ impl SwabExecutor<TestModel> for SleepExecutor {
             }),
             learning: Some(serde_json::json!({"gain": gain})),
             fault: None,
+            canary_guard: None,
         }
     }
 }

@@ -82,6 +82,20 @@ pub enum SafetyConfigError {
 }
 
 impl SafetyConfig {
+    /// The canary guard: this envelope tightened, run on the first swabs of a new bundle on a cell that has
+    /// a previous bundle to fall back to (`fleet::executor`). It stops the swab (and retracts) while the
+    /// cell's own envelope still has a margin: at 80 % of the force limit, 5/6 of the roll limit (0.5 of
+    /// 0.6 rad by default), half the saturation time and 3/4 of the mean prediction error.
+    pub fn canary_guard(&self) -> SafetyConfig {
+        SafetyConfig {
+            max_force_n: self.max_force_n * 0.8,
+            max_roll_rad: self.max_roll_rad * 5.0 / 6.0,
+            max_saturated_cycles: (self.max_saturated_cycles / 2).max(1),
+            max_mean_prediction_error_n: self.max_mean_prediction_error_n * 0.75,
+            ..self.clone()
+        }
+    }
+
     /// Checks every limit; a cell refuses to start on an invalid envelope.
     pub fn validate(&self) -> Result<(), SafetyConfigError> {
         let positive = [
@@ -157,6 +171,24 @@ pub enum Fault {
     Controller,
     #[error("aborted by request")]
     Aborted,
+}
+
+impl Fault {
+    /// Whether a model bundle can have caused this fault: limits the force law reaches (force, roll,
+    /// saturation, prediction error, an alignment that never settles, a controller that refuses its
+    /// state). Stale or failed sensors, the robot's own safety system, the workspace and an abort are the
+    /// cell's, whatever bundle it runs.
+    pub fn may_come_from_the_model(&self) -> bool {
+        matches!(
+            self,
+            Fault::ForceLimit { .. }
+                | Fault::RollLimit { .. }
+                | Fault::Saturated { .. }
+                | Fault::ModelMismatch { .. }
+                | Fault::AlignmentTimeout
+                | Fault::Controller
+        )
+    }
 }
 
 /// What the loop measured this cycle, before it is used.

@@ -267,6 +267,7 @@ pub fn result_for(
         finished_at_ms,
         metrics,
         outcome,
+        canary_guard: None,
     }
 }
 

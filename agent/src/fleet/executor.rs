@@ -94,6 +94,36 @@ pub struct CellExecutor<R: CellRig> {
     virtual_time: bool,
     /// The pad's per-cell calibration (`[hardware] pad_calibration`); the loop's uniform gain without it.
     pad_calibration: Option<crate::drivers::calibration::PadCalibration>,
+    /// Canary guard state (see [`Trial`]).
+    trial: Trial,
+}
+
+/// The canary guard's state: a new bundle runs its first [`Trial::SWABS`] swabs on this cell under
+/// [`SafetyConfig::canary_guard`], with the last bundle that passed its trial here (`trusted`) to fall back
+/// to. A guard stop retracts (the envelope's own retract), redoes the swab on `trusted` under the cell's
+/// envelope, and keeps the new bundle off this cell (`refused`) until a newer one arrives; nothing
+/// latches. Without a trusted bundle (the cell's first, or after a restart: the state is not kept on disk)
+/// there is nothing to fall back to and the bundle runs under the cell's envelope alone.
+#[derive(Default)]
+struct Trial {
+    trusted: Option<Held>,
+    /// The bundle on trial and its clean swabs so far.
+    on_trial: Option<(u64, String, usize)>,
+    /// A bundle the guard stopped here, and why.
+    refused: Option<(u64, String, String)>,
+}
+
+/// A bundle's version, payload digest and model set.
+struct Held {
+    version: u64,
+    sha: String,
+    set: CellModelSet,
+}
+
+impl Trial {
+    /// Clean swabs a bundle needs on a cell before it is trusted there (the coordinator decides a canary
+    /// after two by default).
+    const SWABS: usize = 3;
 }
 
 impl<R: CellRig> CellExecutor<R> {
@@ -108,6 +138,7 @@ impl<R: CellRig> CellExecutor<R> {
             recordings: None,
             virtual_time: false,
             pad_calibration: None,
+            trial: Trial::default(),
         })
     }
 
@@ -140,6 +171,7 @@ impl<R: CellRig> CellExecutor<R> {
         task: &TaskAssignment,
         set: &CellModelSet,
         bundle_version: u64,
+        safety: &SafetyConfig,
     ) -> Result<(crate::cell::swab::SwabOutcome, f64), ExecutorError> {
         let plan = ZigzagPlan::new(task.plan.clone()).map_err(ExecutorError::Plan)?;
         let plan_s = plan.duration();
@@ -149,17 +181,10 @@ impl<R: CellRig> CellExecutor<R> {
         cfg.target_force_n = task.target_force_n;
         let period: Nanos = secs_to_nanos(set.control_period_s);
         let hw = self.rig.hardware(task).map_err(|e| ExecutorError::Rig(Box::new(e)))?;
-        let swab = SwabTask::new(
-            cfg,
-            Motion::Zigzag(plan),
-            law,
-            calib,
-            self.rig.geometry(),
-            self.safety.clone(),
-            period,
-        )
-        .map_err(ExecutorError::Swab)?
-        .with_pad_origin(task.plan.site_origin);
+        let swab =
+            SwabTask::new(cfg, Motion::Zigzag(plan), law, calib, self.rig.geometry(), safety.clone(), period)
+                .map_err(ExecutorError::Swab)?
+                .with_pad_origin(task.plan.site_origin);
         let mut swab = match &self.pad_calibration {
             Some(cal) => swab.with_pad_calibration(cal.clone()),
             None => swab,
@@ -274,23 +299,28 @@ fn telemetry(task: &TaskAssignment, row: &TraceRow) -> TelemetrySample {
 }
 
 fn incomplete(reason: String) -> TaskOutcome {
-    TaskOutcome { outcome: Outcome::Incomplete { reason }, metrics: None, learning: None, fault: None }
+    TaskOutcome {
+        outcome: Outcome::Incomplete { reason },
+        metrics: None,
+        learning: None,
+        fault: None,
+        canary_guard: None,
+    }
 }
 
-impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
-    fn execute(
+impl<R: CellRig> CellExecutor<R> {
+    /// One swab on `set` under `safety`: the fleet's outcome, and the fault (if any) that ended it.
+    fn swab(
         &mut self,
         task: &TaskAssignment,
-        bundle: Option<&VerifiedBundle<CellModelSet>>,
+        set: &CellModelSet,
+        version: u64,
+        safety: &SafetyConfig,
         live: &Live,
-    ) -> TaskOutcome {
-        let Some(bundle) = bundle else {
-            return incomplete("no verified model bundle: the robot does not move".into());
-        };
-        let set = &bundle.payload;
-        let (out, wall_s) = match self.run(task, set, bundle.manifest.version) {
+    ) -> (TaskOutcome, Option<crate::cell::safety::Fault>) {
+        let (out, wall_s) = match self.run(task, set, version, safety) {
             Ok(v) => v,
-            Err(e) => return incomplete(e.to_string()),
+            Err(e) => return (incomplete(e.to_string()), None),
         };
         if self.telemetry_every > 0 {
             for row in out.trace.iter().step_by(self.telemetry_every) {
@@ -310,8 +340,10 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
         };
         tracing::debug!("task {} swabbed in {wall_s:.3} s wall", task.task_id);
         let metrics = proto_metrics(&out.metrics);
-        match out.fault {
-            None => TaskOutcome { outcome: Outcome::Complete, metrics, learning, fault: None },
+        let outcome = match out.fault {
+            None => {
+                TaskOutcome { outcome: Outcome::Complete, metrics, learning, fault: None, canary_guard: None }
+            }
             Some(f) => {
                 let reason = format!("{f} (in {:?})", out.last_phase);
                 TaskOutcome {
@@ -320,8 +352,88 @@ impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
                     learning,
                     // A safety fault latches the cell: it takes no task until an operator restarts it.
                     fault: Some(reason),
+                    canary_guard: None,
                 }
             }
+        };
+        (outcome, out.fault)
+    }
+}
+
+impl<R: CellRig> SwabExecutor<CellModelSet> for CellExecutor<R> {
+    fn execute(
+        &mut self,
+        task: &TaskAssignment,
+        bundle: Option<&VerifiedBundle<CellModelSet>>,
+        live: &Live,
+    ) -> TaskOutcome {
+        let Some(bundle) = bundle else {
+            return incomplete("no verified model bundle: the robot does not move".into());
+        };
+        let (version, sha) = (bundle.manifest.version, bundle.manifest.payload_sha256.as_str());
+        let t = &mut self.trial;
+        // A payload this cell trusts needs no trial (a rollback re-issues one under a new version).
+        if let Some(h) = t.trusted.as_mut().filter(|h| h.sha == sha) {
+            h.version = version;
+            t.on_trial = None;
+            t.refused = None;
+        }
+        let refused = t.refused.as_ref().filter(|(v, s, _)| (*v, s.as_str()) == (version, sha));
+        if let (Some((_, _, why)), Some(h)) = (refused, &t.trusted) {
+            let note = format!(
+                "bundle v{version} was stopped by the canary guard on this cell earlier ({why}): swabbed on v{}",
+                h.version
+            );
+            let (set, trusted_version, safety) = (h.set.clone(), h.version, self.safety.clone());
+            let (mut out, _) = self.swab(task, &set, trusted_version, &safety, live);
+            out.canary_guard = Some(note);
+            return out;
+        }
+        let guarded = t.trusted.as_ref().is_some_and(|h| h.sha != sha);
+        if guarded && t.on_trial.as_ref().is_none_or(|(v, s, _)| (*v, s.as_str()) != (version, sha)) {
+            t.on_trial = Some((version, sha.to_string(), 0));
+        }
+        let safety = if guarded { self.safety.canary_guard() } else { self.safety.clone() };
+        let (out, fault) = self.swab(task, &bundle.payload, version, &safety, live);
+        let t = &mut self.trial;
+        match (guarded, fault) {
+            (true, Some(f)) if f.may_come_from_the_model() => {
+                let Some(h) = t.trusted.as_ref() else { return out };
+                let why = out.fault.clone().unwrap_or_else(|| f.to_string());
+                tracing::warn!(
+                    plant = %task.plant, cell = %task.cell, task = %task.task_id, attempt = task.attempt,
+                    "canary guard stopped bundle v{version}: {why}; retracted, swabbing again on v{} and \
+                     keeping v{version} off this cell",
+                    h.version
+                );
+                t.refused = Some((version, sha.to_string(), why.clone()));
+                t.on_trial = None;
+                let (set, trusted_version, safety) = (h.set.clone(), h.version, self.safety.clone());
+                let (mut redo, _) = self.swab(task, &set, trusted_version, &safety, live);
+                redo.canary_guard = Some(format!(
+                    "{why} under the canary guard on v{version}: retracted and swabbed again on v{trusted_version}"
+                ));
+                redo
+            }
+            (true, None) => {
+                if let Some((_, _, clean)) = t.on_trial.as_mut() {
+                    *clean += 1;
+                    if *clean >= Trial::SWABS {
+                        tracing::info!(
+                            plant = %task.plant, cell = %task.cell, task = %task.task_id,
+                            "bundle v{version} passed its trial on this cell ({} clean swabs)", Trial::SWABS
+                        );
+                        t.trusted = Some(Held { version, sha: sha.to_string(), set: bundle.payload.clone() });
+                        t.on_trial = None;
+                    }
+                }
+                out
+            }
+            (false, None) if t.trusted.is_none() => {
+                t.trusted = Some(Held { version, sha: sha.to_string(), set: bundle.payload.clone() });
+                out
+            }
+            _ => out,
         }
     }
 }

@@ -53,6 +53,9 @@ pub struct TaskOutcome {
     pub learning: Option<serde_json::Value>,
     /// A latched fault: the cell refuses new tasks until restarted.
     pub fault: Option<String>,
+    /// The canary guard stopped the swab on a bundle on trial; it was redone on the previous bundle
+    /// ([`swab_common::proto::ResultReport::canary_guard`]).
+    pub canary_guard: Option<String>,
 }
 
 /// Runs one swab; called on the agent's blocking worker thread, never on the async runtime.

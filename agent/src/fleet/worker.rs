@@ -82,7 +82,9 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             return Ok(()); // died mid-swab: the queue file still says "started"
         }
         let version = bundle.as_ref().map(|b| b.manifest.version);
-        let report = result_for(&next.task, Some(started_at), now_ms(), version, out.metrics, out.outcome);
+        let mut report =
+            result_for(&next.task, Some(started_at), now_ms(), version, out.metrics, out.outcome);
+        report.canary_guard = out.canary_guard;
         lock(&shared.state).finish(next.seq, report)?;
         *lock(&shared.in_flight) = None;
         if let Some(fault) = out.fault {
@@ -155,6 +157,7 @@ mod tests {
                 metrics: None,
                 learning: None,
                 fault,
+                canary_guard: None,
             }
         }
     }

@@ -1,5 +1,8 @@
 //! The simulated cell as the fleet executor's rig ([`SimCellRig`]): a fresh [`SimCell`] per swab.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
 use swab_common::proto::{self, TaskAssignment};
 
 use super::tool::ToolGeometry;
@@ -20,13 +23,28 @@ pub enum SimCellRigError {
 pub struct SimCellRig {
     base: SimConfig,
     name: String,
+    /// A new sponge batch: once the flag is set, every swab's cell uses this tool.
+    batch: Option<(Arc<AtomicBool>, super::ToolConfig)>,
 }
 
 impl SimCellRig {
     /// A simulated rig; `base.seed` is mixed with each task's idempotency key.
     pub fn new(base: SimConfig, name: &str) -> Result<Self, SimCellRigError> {
         base.validate().map_err(SimCellRigError::Config)?;
-        Ok(Self { base, name: name.into() })
+        Ok(Self { base, name: name.into(), batch: None })
+    }
+
+    /// Swabs with `tool` (a new sponge batch) once `arrived` is set; checked when set up.
+    pub fn with_batch_change(
+        mut self,
+        arrived: Arc<AtomicBool>,
+        tool: super::ToolConfig,
+    ) -> Result<Self, SimCellRigError> {
+        let mut cfg = self.base.clone();
+        cfg.tool = tool.clone();
+        cfg.validate().map_err(SimCellRigError::Config)?;
+        self.batch = Some((arrived, tool));
+        Ok(self)
     }
 }
 
@@ -37,6 +55,11 @@ impl CellRig for SimCellRig {
         let mut cfg = self.base.clone();
         cfg.seed = self.base.seed ^ proto::stable_hash(&task.idempotency_key);
         cfg.site.pad_origin_m = task.plan.site_origin;
+        if let Some((arrived, tool)) = &self.batch {
+            if arrived.load(Ordering::SeqCst) {
+                cfg.tool = tool.clone();
+            }
+        }
         SimCell::new(cfg).map_err(SimCellRigError::Cell)
     }
     fn give_back(&mut self, _hw: SimCell) {}

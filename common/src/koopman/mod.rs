@@ -22,7 +22,9 @@ pub use edmd::{
     EdmdAccumulator, EdmdConfig, FitOptions, FitReport, InputLiftedModel, KoopmanModel, OutputKind,
 };
 pub use metrics::{Evaluation, OutputMetrics};
-pub use observables::{DelayStack, Lifting, LiftingSpec, ObservableSpec, Scaler};
+pub use observables::{
+    lift_in_box, lifting_box, DelayStack, Lifting, LiftingSpec, ObservableSpec, Scaler, LIFTING_BOX_STD,
+};
 pub use sindy::{SindyOptions, SindyReport};
 
 use crate::linalg::DMatError;

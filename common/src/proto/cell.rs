@@ -301,6 +301,12 @@ pub struct ResultReport {
     /// Present for complete swabs; may be absent for incomplete ones.
     pub metrics: Option<ResultMetrics>,
     pub outcome: Outcome,
+    /// Set when the swab started on a bundle on trial (`bundle_version`: a new bundle's first swabs on the
+    /// cell) and the canary guard, tighter than the safety envelope, stopped it: why. The cell retracted,
+    /// redid the swab on its previous bundle (whose swab the outcome and metrics are) and runs the
+    /// previous bundle until a newer one comes. The coordinator rolls a canary with such a result back.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub canary_guard: Option<String>,
 }
 
 impl Validate for ResultReport {
@@ -338,6 +344,15 @@ impl Validate for ResultReport {
         }
         if let Some(m) = &self.metrics {
             m.validate()?;
+        }
+        if let Some(g) = &self.canary_guard {
+            non_empty("canary_guard", g)?;
+            if self.bundle_version.is_none() {
+                return Err(ProtoError::BadField {
+                    field: "canary_guard",
+                    why: "a guarded swab names the bundle on trial in bundle_version".into(),
+                });
+            }
         }
         Ok(())
     }
@@ -529,6 +544,7 @@ mod tests {
             finished_at_ms: 2,
             metrics,
             outcome,
+            canary_guard: None,
         }
     }
 

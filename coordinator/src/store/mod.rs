@@ -90,6 +90,9 @@ CREATE TABLE IF NOT EXISTS rollouts (
   cell TEXT NOT NULL, state TEXT NOT NULL CHECK (state IN ('canary', 'promoted', 'rolled_back')),
   baseline_rmse_n REAL, started_ms INTEGER NOT NULL, decided_ms INTEGER, note TEXT NOT NULL DEFAULT '',
   PRIMARY KEY (tool_type, version));
+CREATE TABLE IF NOT EXISTS rollout_pools (
+  tool_type TEXT NOT NULL, version INTEGER NOT NULL, train_samples INTEGER NOT NULL,
+  PRIMARY KEY (tool_type, version));
 ";
 
 fn corrupt(table: &'static str) -> impl Fn(serde_json::Error) -> StoreError {

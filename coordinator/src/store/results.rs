@@ -156,6 +156,12 @@ impl Store {
             if report.bundle_version != Some(version) {
                 continue;
             }
+            // Redone on the previous bundle after the canary guard stopped it: its metrics are not the
+            // canary's.
+            if let Some(guard) = &report.canary_guard {
+                bad.push(format!("canary guard: {guard}"));
+                continue;
+            }
             match (&report.outcome, &report.metrics) {
                 (Outcome::Complete, Some(m)) => ok.push(m.force_rmse_n),
                 (Outcome::Incomplete { reason }, _) => bad.push(reason.clone()),

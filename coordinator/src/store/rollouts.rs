@@ -100,7 +100,9 @@ impl Store {
         Ok(())
     }
 
-    /// Stores a refitted bundle and starts its canary on one cell, in one transaction.
+    /// Stores a refitted bundle and starts its canary on one cell, in one transaction; `train_samples` is
+    /// the training pool the refit used (see [`Store::rolled_back_pool`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn start_canary(
         &mut self,
         listing: &BundleListing,
@@ -108,6 +110,7 @@ impl Store {
         from_version: u64,
         canary: (&str, &str),
         baseline_rmse_n: Option<f64>,
+        train_samples: u64,
         now_ms: u64,
     ) -> Result<(), StoreError> {
         let tx = self.conn.transaction()?;
@@ -131,6 +134,10 @@ impl Store {
                 now_ms
             ],
         )?;
+        tx.execute(
+            "INSERT INTO rollout_pools(tool_type, version, train_samples) VALUES (?1, ?2, ?3)",
+            params![listing.tool_type, listing.version, train_samples],
+        )?;
         tx.commit()?;
         Ok(())
     }
@@ -149,6 +156,21 @@ impl Store {
             params![tool_type, version, state, note, now_ms],
         )?;
         Ok(())
+    }
+
+    /// The training pool size of the newest rolled-back refit of a tool type, if any (a pool that produced
+    /// a rolled-back set is not refitted again until it has grown materially).
+    pub fn rolled_back_pool(&self, tool_type: &str) -> Result<Option<u64>, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT p.train_samples FROM rollouts r JOIN rollout_pools p
+                   ON p.tool_type = r.tool_type AND p.version = r.version
+                 WHERE r.tool_type = ?1 AND r.state = ?2 ORDER BY r.decided_ms DESC, r.version DESC LIMIT 1",
+                params![tool_type, RolloutState::RolledBack],
+                |r| r.get(0),
+            )
+            .optional()?)
     }
 
     /// The running canary of a tool type, if any.

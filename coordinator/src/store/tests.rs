@@ -30,6 +30,7 @@ fn report(t: &TaskAssignment, complete: bool) -> ResultReport {
             duration_s: 95.0,
         }),
         outcome: if complete { Outcome::Complete } else { Outcome::Incomplete { reason: "fault".into() } },
+        canary_guard: None,
     }
 }
 

@@ -5,9 +5,14 @@
 //! ([`swab_agent::fleet::executor::CellExecutor`]) — for `plants` plants. It identifies the cell's Koopman
 //! models on the simulated cell, signs the model bundle with a fresh demo key (pinned by every agent), rolls
 //! it out, dispatches a sampling round over every site, collects the results, lets the fleet learn from
-//! them (merged EDMD statistics, refit, canary on one cell), runs a second round that decides the canary,
-//! and prints the results and the rollout. Swabs run on the simulated cell's virtual clock: a 50 s swab
-//! takes a fraction of a second.
+//! them (merged EDMD statistics, refit, closed-loop twin, canary on one cell), runs further rounds that
+//! decide the canaries, and prints the results, the rollouts and the force error round by round. Swabs run
+//! on the simulated cell's virtual clock: a 50 s swab takes a fraction of a second.
+//!
+//! The fleet is not the identified cell: `seed` draws each cell's physics (sponge and handle stiffness,
+//! initial wetness) and noise (FSR ADC noise, the simulator's random streams) about the commissioning cell
+//! the models were identified on, and the new sponge batch that reaches every cell before round
+//! `batch_round` (softer and wetter, by a drawn amount) — the change the fleet should learn from.
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -15,13 +20,17 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use ed25519_dalek::SigningKey;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
 use swab_agent::fleet::executor::CellExecutor;
 use swab_agent::fleet::{self, AgentConfig, Shutdown};
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimCellRig;
-use swab_agent::sim::SimConfig;
+use swab_agent::sim::{SimConfig, ToolConfig};
 use swab_common::bundle::{signing_key_file_text, verifying_key_file_text, BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
@@ -49,6 +58,10 @@ pub struct DemoOptions {
     pub json: bool,
     pub target_force_n: f64,
     pub tool_type: String,
+    /// Draws the cells' physics and noise and the sponge batch change (module doc).
+    pub seed: u64,
+    /// The new sponge batch reaches every cell before this round (1-based; 0 or past the last: never).
+    pub batch_round: usize,
 }
 
 impl Default for DemoOptions {
@@ -57,12 +70,14 @@ impl Default for DemoOptions {
             plants: 2,
             agents: 6,
             sites_per_plant: 6,
-            rounds: 3,
+            rounds: 5,
             dir: PathBuf::from("out/demo"),
             force: false,
             json: false,
             target_force_n: 10.0,
             tool_type: "sponge-std".into(),
+            seed: 1,
+            batch_round: 2,
         }
     }
 }
@@ -122,6 +137,55 @@ pub fn prepare_dir(dir: &Path, force: bool) -> anyhow::Result<()> {
     )
     .with_context(|| format!("marking {}", dir.display()))?;
     Ok(())
+}
+
+/// One cell's physics and noise, drawn from the demo's seed about the commissioning cell `base`.
+fn cell_physics(base: &SimConfig, rng: &mut StdRng) -> SimConfig {
+    let mut c = base.clone();
+    c.seed = rng.random();
+    c.tool.sponge_stiffness_dry_n_per_m *= rng.random_range(0.92..1.08);
+    c.tool.handle_bending_stiffness_n_per_m *= rng.random_range(0.95..1.05);
+    c.tool.initial_wetness = rng.random_range(0.2..0.3);
+    c.fsr.adc_noise_counts = rng.random_range(1.5..3.0);
+    c
+}
+
+/// The new sponge batch, drawn once for the fleet: softer (a fraction of the old stiffness) and wetter.
+#[derive(Debug, Clone, Copy)]
+struct SpongeBatch {
+    stiffness_factor: f64,
+    added_wetness: f64,
+}
+
+impl SpongeBatch {
+    fn draw(rng: &mut StdRng) -> Self {
+        Self { stiffness_factor: rng.random_range(0.6..0.75), added_wetness: rng.random_range(0.15..0.3) }
+    }
+    fn apply(&self, tool: &ToolConfig) -> ToolConfig {
+        let mut t = tool.clone();
+        t.sponge_stiffness_dry_n_per_m *= self.stiffness_factor;
+        t.initial_wetness = (t.initial_wetness + self.added_wetness).min(0.9);
+        t
+    }
+}
+
+/// The force error of one round: mean RMSE of the complete swabs, overall and per bundle version.
+fn round_error(results: &ResultsReply) -> (Option<f64>, Vec<(u64, f64, usize)>) {
+    let mut by: std::collections::BTreeMap<u64, (f64, usize)> = Default::default();
+    let (mut sum, mut n) = (0.0, 0);
+    for r in results.results.iter().filter(|r| !r.superseded) {
+        if let (Some(m), Some(v)) = (&r.report.metrics, r.report.bundle_version) {
+            if r.report.outcome == swab_common::proto::Outcome::Complete && r.report.canary_guard.is_none() {
+                let e = by.entry(v).or_default();
+                e.0 += m.force_rmse_n;
+                e.1 += 1;
+                sum += m.force_rmse_n;
+                n += 1;
+            }
+        }
+    }
+    let mean = (n > 0).then(|| sum / n as f64);
+    (mean, by.into_iter().map(|(v, (s, k))| (v, s / k as f64, k)).collect())
 }
 
 fn say(json: bool, text: &str) {
@@ -214,6 +278,9 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             .collect();
         sites.push((plant.clone(), s));
     }
+    let mut rng = StdRng::seed_from_u64(opts.seed);
+    let batch = SpongeBatch::draw(&mut rng);
+    let batch_arrived = Arc::new(AtomicBool::new(false));
     let mut agents = Vec::new();
     for i in 0..opts.agents {
         let p = i % opts.plants;
@@ -231,7 +298,11 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         );
         acfg.bundle_poll = Duration::from_secs(1);
         acfg.status_period = Duration::from_millis(500);
-        let rig = SimCellRig::new(sim.clone(), &format!("{plant}-{cell}")).map_err(anyhow::Error::msg)?;
+        let physics = cell_physics(&sim, &mut rng);
+        let new_tool = batch.apply(&physics.tool);
+        let rig = SimCellRig::new(physics, &format!("{plant}-{cell}"))
+            .and_then(|r| r.with_batch_change(batch_arrived.clone(), new_tool))
+            .map_err(anyhow::Error::msg)?;
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
             .map_err(anyhow::Error::msg)?
             .with_telemetry_hz(50.0, sim.control_period_s)
@@ -280,9 +351,21 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             .any(|c| c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v))
     };
     let mut last_rollout = None;
-    let mut rounds: Vec<(String, ResultsReply, f64)> = Vec::new();
+    let mut rounds: Vec<(String, ResultsReply, f64, bool)> = Vec::new();
     for r in 0..opts.rounds {
         let round_id = format!("demo-round-{}", r + 1);
+        if r + 1 == opts.batch_round {
+            batch_arrived.store(true, Ordering::SeqCst);
+            say(
+                opts.json,
+                &format!(
+                    "\na new sponge batch reaches every cell: {:.0} % of the old stiffness, {:+.2} wetness",
+                    100.0 * batch.stiffness_factor,
+                    batch.added_wetness
+                ),
+            );
+        }
+        let new_batch = batch_arrived.load(Ordering::SeqCst);
         let req = DispatchRoundRequest {
             proto: PROTO_VERSION,
             round_id: Some(round_id.clone()),
@@ -316,6 +399,13 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             print!("{}", tables::results_table(&results.results, false));
             let done = results.results.iter().filter(|x| x.report.metrics.is_some()).count();
             println!("{n} results in {secs:.1} s ({done} with metrics)");
+            let (mean, by) = round_error(&results);
+            let by: Vec<String> = by.iter().map(|(v, e, k)| format!("v{v} {e:.3} N x{k}")).collect();
+            println!(
+                "force error: mean RMSE {} ({})",
+                mean.map_or("-".into(), |m| format!("{m:.3} N")),
+                by.join(", ")
+            );
         }
         let report_store = Store::open(&dir.join("coordinator.db"))?;
         match swab_coordinator::report::write_round_report(
@@ -335,7 +425,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             ),
             Err(e) => eprintln!("report for {round_id} failed: {e}"),
         }
-        rounds.push((round_id, results, secs));
+        rounds.push((round_id, results, secs, new_batch));
         // Fleet learning: the cells' statistics are merged as they arrive, and when a refit is due the
         // coordinator starts a canary at once, often mid-round. Before the next round, let what changed since
         // the last round settle: a new canary switched in on its cell, or a decision rolled out to every cell.
@@ -386,14 +476,39 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     if opts.json {
         let summary = serde_json::json!({
             "identify_s": identify_s,
-            "rounds": rounds.iter().map(|(id, r, s)| serde_json::json!({
-                "round_id": id, "wall_s": s, "results": r.results,
-            })).collect::<Vec<_>>(),
+            "seed": opts.seed,
+            "batch": {
+                "round": opts.batch_round,
+                "stiffness_factor": batch.stiffness_factor,
+                "added_wetness": batch.added_wetness,
+            },
+            "rounds": rounds.iter().map(|(id, r, s, new_batch)| {
+                let (mean, by) = round_error(r);
+                serde_json::json!({
+                    "round_id": id, "wall_s": s, "new_batch": new_batch,
+                    "mean_force_rmse_n": mean,
+                    "force_rmse_by_bundle": by.iter().map(|(v, e, k)| serde_json::json!({
+                        "version": v, "mean_force_rmse_n": e, "swabs": k,
+                    })).collect::<Vec<_>>(),
+                    "results": r.results,
+                })
+            }).collect::<Vec<_>>(),
             "status": status,
             "dir": dir,
         });
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
+        println!("\nforce error round by round (mean RMSE of the complete swabs):");
+        for (id, r, _, new_batch) in &rounds {
+            let (mean, by) = round_error(r);
+            let by: Vec<String> = by.iter().map(|(v, e, k)| format!("v{v} {e:.3} N x{k}")).collect();
+            println!(
+                "  {id:<14} {:<10} {:>8}   {}",
+                if *new_batch { "new batch" } else { "old batch" },
+                mean.map_or("-".into(), |m| format!("{m:.3} N")),
+                by.join(", ")
+            );
+        }
         println!("\nfleet status:");
         print!("{}", tables::status_table(&status));
         println!(

@@ -9,13 +9,19 @@ use swab_common::proto::{
     idempotency_key, BundleListing, CellId, LearningStats, Outcome, ResultMetrics, ResultReport, Site,
     TaskRef, PROTO_VERSION,
 };
-use swab_common::region_stats::testing::{learn, set_with, transitions, A_TRUE, B_TRUE};
 use swab_common::region_stats::RefitOptions;
+use swab_common::twin::testing::{delay_set, delay_transitions, learn_delay, PLANT};
 use swab_coordinator::learning::{self, LearningConfig, RefitOutcome, RolloutDecision};
+use swab_coordinator::store::Pool;
 use swab_coordinator::Store;
 
+fn lifting_digest(set: &CellModelSet) -> String {
+    swab_common::bundle::sha256_hex(serde_json::to_string(&set.lifting).unwrap().as_bytes())
+}
+
 const TOOL: &str = "sponge-test";
-const WRONG_A: [[f64; 2]; 2] = [[0.8, 0.0], [0.0, 0.7]];
+/// The current bundle's belief: the force 20 % less sensitive to the roll than the cells' true plant.
+const WRONG: (f64, f64, f64) = (PLANT.0, PLANT.1 * 0.8, PLANT.2 * 0.8);
 
 fn key() -> SigningKey {
     SigningKey::from_bytes(&[7; 32])
@@ -34,8 +40,13 @@ fn cfg() -> LearningConfig {
 
 /// A store whose current bundle (v1) is a deliberately wrong model of the cells' true dynamics.
 fn store_with_base(dir: &std::path::Path) -> (Store, CellModelSet) {
+    store_with(dir, WRONG)
+}
+
+/// A store whose current bundle (v1) models the plant `model`.
+fn store_with(dir: &std::path::Path, model: (f64, f64, f64)) -> (Store, CellModelSet) {
     let mut store = Store::open(&dir.join("c.db")).unwrap();
-    let base = set_with(WRONG_A, [0.4, 0.1]);
+    let base = delay_set(model);
     let spec =
         BundleSpec { tool_type: TOOL.into(), version: 1, created_unix_s: 0, expires_unix_s: i64::MAX / 2 };
     let b = SignedBundle::create(&base, &spec, &key()).unwrap();
@@ -52,8 +63,17 @@ fn store_with_base(dir: &std::path::Path) -> (Store, CellModelSet) {
     (store, base)
 }
 
+/// One swab's statistics of the true plant, about one region's operating point or the other's.
 fn stats(base: &CellModelSet, cell: &str, task: &str, seed: u64) -> LearningStats {
-    let l = learn(base, &transitions(A_TRUE, B_TRUE, 1500, 0.01, seed));
+    stats_of(PLANT, base, cell, task, seed)
+}
+
+fn stats_of(plant: (f64, f64, f64), base: &CellModelSet, cell: &str, task: &str, seed: u64) -> LearningStats {
+    // Half the swab about the roll that holds 6 N on this plant, half about 12 N: both regions.
+    let theta = |f: f64| f * (1.0 - plant.0) / plant.1;
+    let mut data = delay_transitions(plant, theta(6.0), 750, 0.01, seed);
+    data.extend(delay_transitions(plant, theta(12.0), 750, 0.01, seed + 1_000_000));
+    let l = learn_delay(base, &data);
     LearningStats {
         proto: PROTO_VERSION,
         plant: "p".into(),
@@ -105,6 +125,7 @@ fn results(
                 Some(_) => Outcome::Complete,
                 None => Outcome::Incomplete { reason: "roll limit".into() },
             },
+            canary_guard: None,
         };
         assert!(store.ingest_result(&report, 6).unwrap());
         out.push(report);
@@ -128,6 +149,9 @@ fn run_to_canary(store: &mut Store, base: &CellModelSet) -> u64 {
                 return a.version;
             }
             RefitOutcome::NoImprovement(r) => panic!("the wrong base must improve: {r:?}"),
+            RefitOutcome::TwinRefused(why, r) => {
+                panic!("the true plant's refit must pass the twin: {why} {r:?}")
+            }
             RefitOutcome::Waiting(_) => {}
         }
     }
@@ -155,7 +179,12 @@ fn a_refit_canary_that_matches_the_fleet_is_promoted() {
         .unwrap()
         .verify::<CellModelSet>(&key().verifying_key(), Some(1), TOOL, 100)
         .unwrap();
-    assert!((verified.payload.regions[0].a.data[0] - A_TRUE[0][0]).abs() < 5e-3);
+    // Row 0 of A predicts the force from the delay state: its steady-state gain (force per roll) is the
+    // true plant's, c / (1 - a) = 50 N/rad, not the current model's (the delays are nearly collinear, so
+    // the row's single entries are not identified as sharply as their sums).
+    let a = &verified.payload.regions[0].a.data;
+    let gain = (a[3] + a[4] + a[5]) / (1.0 - a[0] - a[1] - a[2]);
+    assert!((gain - PLANT.1 / (1.0 - PLANT.0)).abs() < 2.5, "gain {gain}: {:?}", &a[..6]);
 
     // No further refit while the canary runs.
     let s = stats(&base, "c1", "late", 999);
@@ -223,7 +252,7 @@ fn an_incomplete_canary_swab_rolls_back_at_once() {
 fn statistics_for_another_model_are_refused_and_nothing_is_merged() {
     let dir = tempfile::tempdir().unwrap();
     let (mut store, _) = store_with_base(dir.path());
-    let mut other = set_with(WRONG_A, [0.4, 0.1]);
+    let mut other = delay_set(WRONG);
     other
         .lifting
         .observables
@@ -231,11 +260,86 @@ fn statistics_for_another_model_are_refused_and_nothing_is_merged() {
     let s = stats(&other, "c1", "t0", 1);
     let err = learning::ingest(&mut store, &cfg(), &s, 1).unwrap_err();
     assert!(err.to_string().contains("another lifting"), "{err}");
-    let mut garbage = stats(&set_with(WRONG_A, [0.4, 0.1]), "c1", "t1", 2);
+    let mut garbage = stats(&delay_set(WRONG), "c1", "t1", 2);
     garbage.stats = serde_json::json!({"format": 1, "regions": "nope"});
     assert!(learning::ingest(&mut store, &cfg(), &garbage, 2).is_err());
     assert!(matches!(
         learning::maybe_refit(&mut store, &cfg(), Some(&key()), TOOL, &[], 3).unwrap(),
         RefitOutcome::Waiting(w) if w.contains("no training")
     ));
+}
+
+#[test]
+fn a_refit_that_fails_in_closed_loop_is_never_signed() {
+    let dir = tempfile::tempdir().unwrap();
+    // The current bundle models the plant right; the pooled statistics say the force is 3x less sensitive
+    // to the roll (a deliberately wrong input gain). The held-out gate cannot see it — the held-out swabs
+    // come from the same pool — but the twin does: its gains drive the roll past the guard's limit.
+    let (mut store, base) = store_with(dir.path(), PLANT);
+    let wrong_gain = (PLANT.0, PLANT.1 / 3.0, PLANT.2 / 3.0);
+    let cells = [CellId { plant: "p".into(), cell: "c1".into() }];
+    let mut refused = None;
+    for i in 0..8u64 {
+        let s = stats_of(wrong_gain, &base, "c1", &format!("t{i}"), 100 + i);
+        learning::ingest(&mut store, &cfg(), &s, 10 + i).unwrap();
+        match learning::maybe_refit(&mut store, &cfg(), Some(&key()), TOOL, &cells, 20 + i).unwrap() {
+            RefitOutcome::Canary(a, r) => panic!("a wrong-gain refit reached canary v{}: {r:?}", a.version),
+            RefitOutcome::TwinRefused(why, _) => refused = Some(why),
+            RefitOutcome::NoImprovement(r) => {
+                let twin: Vec<_> = r.iter().filter(|l| l.why.contains("closed-loop twin")).collect();
+                assert!(!twin.is_empty(), "a region held back by the twin: {r:?}");
+                refused = Some(twin[0].why.clone());
+            }
+            RefitOutcome::Waiting(_) => {}
+        }
+        if refused.is_some() {
+            break;
+        }
+    }
+    let why = refused.expect("the refit was screened by the twin");
+    assert!(why.contains("plant"), "{why}");
+    assert_eq!(store.max_bundle_version(TOOL).unwrap(), 1, "nothing was signed");
+    assert!(store.active_canary(TOOL).unwrap().is_none());
+}
+
+#[test]
+fn a_canary_stopped_by_the_guard_is_rolled_back_and_its_pool_must_grow_before_the_next_refit() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, base) = store_with_base(dir.path());
+    results(&mut store, "r0", "c1", 1, &[Some(0.5)]);
+    run_to_canary(&mut store, &base);
+    let pool = store.rolled_back_pool(TOOL).unwrap();
+    assert_eq!(pool, None, "nothing rolled back yet");
+    // The canary cell's guard stopped the swab on v2 and redid it on v1: complete, but not the canary's.
+    let mut rs = results(&mut store, "r2", "c2", 2, &[Some(0.45)]);
+    rs[0].canary_guard = Some("roll 0.512 rad exceeds the limit 0.500 rad (in Align)".into());
+    let d = learning::on_result(&mut store, &cfg(), Some(&key()), &rs[0], 70).unwrap();
+    let Some(RolloutDecision::RolledBack { version: 2, note, .. }) = d else { panic!("{d:?}") };
+    assert!(note.contains("canary guard") && note.contains("0.512"), "{note}");
+    // The same pool, barely grown, is not refitted again.
+    let grown_from = store.rolled_back_pool(TOOL).unwrap().expect("the rolled-back refit's pool");
+    let cells = [CellId { plant: "p".into(), cell: "c1".into() }];
+    let mut c = cfg();
+    c.refit_after_samples = 1;
+    // Twice the pool, so that one more swab's statistics (half the pool) is not enough.
+    c.regrow_after_rollback = 1.0;
+    let mut held_back = 0;
+    for i in 0..6 {
+        let s = stats(&base, "c1", &format!("after-{i}"), 4242 + i);
+        learning::ingest(&mut store, &c, &s, 80 + i).unwrap();
+        let (_, train_n) = store.learning_pool(TOOL, &lifting_digest(&base), Pool::Train).unwrap().unwrap();
+        match learning::maybe_refit(&mut store, &c, Some(&key()), TOOL, &cells, 90 + i).unwrap() {
+            RefitOutcome::Waiting(w) if w.contains("rolled-back") => {
+                assert!(w.contains(&grown_from.to_string()), "{w}");
+                assert!((train_n as f64) < grown_from as f64 * 2.0, "held back at {train_n}");
+                held_back += 1;
+            }
+            RefitOutcome::Canary(..) => {
+                assert!(train_n as f64 >= grown_from as f64 * 2.0, "refitted at {train_n} of {grown_from}");
+                break;
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    assert!(held_back > 0, "the barely grown pool was held back at least once");
 }

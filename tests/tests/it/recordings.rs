@@ -110,6 +110,7 @@ impl SwabExecutor<TestModel> for RecordingExecutor {
             }),
             learning: None,
             fault: None,
+            canary_guard: None,
         }
     }
 }

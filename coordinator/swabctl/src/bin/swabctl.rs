@@ -115,6 +115,9 @@ enum Cmd {
         /// Print a JSON summary instead of tables.
         #[arg(long)]
         json: bool,
+        /// Draws the cells' physics and noise and the mid-demo sponge batch change.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
 }
 
@@ -199,8 +202,9 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     init_logging(&settings.values().log)?;
-    if let Cmd::Demo { plants, agents, dir, force, json } = args.cmd {
-        let opts = demo::DemoOptions { plants, agents, dir, force, json, ..demo::DemoOptions::default() };
+    if let Cmd::Demo { plants, agents, dir, force, json, seed } = args.cmd {
+        let opts =
+            demo::DemoOptions { plants, agents, dir, force, json, seed, ..demo::DemoOptions::default() };
         return demo::run(opts).await;
     }
     let session = zenoh::open(settings.zenoh_config()?)

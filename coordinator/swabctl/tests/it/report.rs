@@ -98,6 +98,7 @@ fn result(t: &swab_common::proto::TaskAssignment, outcome: Outcome) -> ResultRep
             duration_s: 95.0,
         }),
         outcome,
+        canary_guard: None,
     }
 }
 
