@@ -272,11 +272,12 @@ fn statistics_for_another_model_are_refused_and_nothing_is_merged() {
 #[test]
 fn a_refit_that_fails_in_closed_loop_is_never_signed() {
     let dir = tempfile::tempdir().unwrap();
-    // The current bundle models the plant right; the pooled statistics say the force is 3x less sensitive
+    // The current bundle models the plant right; the pooled statistics say the force is 3x more sensitive
     // to the roll (a deliberately wrong input gain). The held-out gate cannot see it — the held-out swabs
-    // come from the same pool — but the twin does: its gains drive the roll past the guard's limit.
+    // come from the same pool — but the twin does: on the plant in service its gains are too low and it
+    // tracks worse than the current set.
     let (mut store, base) = store_with(dir.path(), PLANT);
-    let wrong_gain = (PLANT.0, PLANT.1 / 3.0, PLANT.2 / 3.0);
+    let wrong_gain = (PLANT.0, PLANT.1 * 3.0, PLANT.2 * 3.0);
     let cells = [CellId { plant: "p".into(), cell: "c1".into() }];
     let mut refused = None;
     for i in 0..8u64 {
