@@ -80,6 +80,7 @@ impl SwabExecutor<TestModel> for SleepExecutor {
                 metrics: None,
                 learning: None,
                 fault: Some(fault),
+                canary_guard: None,
             };
         }
         TaskOutcome {
@@ -93,6 +94,7 @@ impl SwabExecutor<TestModel> for SleepExecutor {
             }),
             learning: Some(serde_json::json!({"gain": gain})),
             fault: None,
+            canary_guard: None,
         }
     }
 }

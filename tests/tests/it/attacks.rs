@@ -205,6 +205,7 @@ async fn forged_messages_without_the_acl_are_refused_by_their_receivers() {
                 duration_s: 1.0,
             }),
             outcome: Outcome::Complete,
+            canary_guard: None,
         };
         let bytes = proto::encode(&forged);
         put(&rogue, &proto::cell_key(PLANT, &c.cell, Channel::Result), bytes.clone(), Some(&mallory)).await;

@@ -138,6 +138,9 @@ enum Cmd {
         /// Zenoh client can connect and watch; by default the demo is reachable on loopback only.
         #[arg(long)]
         listen: Vec<String>,
+        /// Draws the cells' physics and noise and the mid-demo sponge batch change.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
 }
 
@@ -267,9 +270,17 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     init_logging(&settings.values().log)?;
-    if let Cmd::Demo { plants, agents, dir, force, json, listen } = args.cmd {
-        let opts =
-            demo::DemoOptions { plants, agents, dir, force, json, listen, ..demo::DemoOptions::default() };
+    if let Cmd::Demo { plants, agents, dir, force, json, listen, seed } = args.cmd {
+        let opts = demo::DemoOptions {
+            plants,
+            agents,
+            dir,
+            force,
+            json,
+            listen,
+            seed,
+            ..demo::DemoOptions::default()
+        };
         return demo::run(opts).await;
     }
     let session = zenoh::open(settings.zenoh_config()?)
