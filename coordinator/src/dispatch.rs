@@ -55,6 +55,7 @@ pub(crate) async fn dispatch_pass(
     shutdown: &watch::Receiver<bool>,
 ) -> Result<(), CoordError> {
     let stopping = || *shutdown.borrow();
+    forget_revoked(core)?;
     let uncertain = std::mem::take(&mut *lock(&core.uncertain));
     for (n, task) in uncertain.iter().enumerate() {
         if stopping() {
@@ -159,6 +160,22 @@ fn reopen_if_fleet_changed(core: &Core) -> Result<(), CoordError> {
     if n > 0 {
         tracing::info!("the fleet changed: {n} unassignable tasks offered again");
     }
+    Ok(())
+}
+
+/// A cell revoked while it runs (`swab-coordinator cells revoke`, another process on the store) is offered
+/// nothing more: it leaves the live set and its unanswered offers are dropped.
+fn forget_revoked(core: &Core) -> Result<(), CoordError> {
+    let enrolled: std::collections::HashSet<(String, String)> =
+        lock(&core.store).enrolments()?.into_iter().map(|e| (e.plant, e.cell)).collect();
+    let mut live = lock(&core.live);
+    for (plant, cell) in live.iter().filter(|k| !enrolled.contains(*k)) {
+        tracing::warn!(plant, cell, "{plant}/{cell} is no longer enrolled: it is offered no more work");
+    }
+    live.retain(|k| enrolled.contains(k));
+    drop(live);
+    lock(&core.statuses).retain(|k, _| enrolled.contains(k));
+    lock(&core.uncertain).retain(|t| enrolled.contains(&(t.plant.clone(), t.cell.clone())));
     Ok(())
 }
 

@@ -354,6 +354,30 @@ async fn only_an_enrolled_operator_changes_the_fleet_and_every_command_is_audite
     coord.stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cell_revoked_while_it_runs_is_offered_no_more_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    enroll(&db, PLANT, "c1");
+    let cfg = agent_config(PLANT, "c1", vec!["s1".into(), "s2".into()], dir.path().join("c1"));
+    let agent = Agent::start_on(peer_of(port).await, cfg, Duration::from_millis(100)).await;
+    let client = Client::connect(port).await;
+    client.wait_status("c1 live", STEP, |s| s.cells.iter().any(|c| c.live && c.last_status.is_some())).await;
+    client.roll_out(&bundle(1, [[0.5, 0.1], [0.0, 0.8]], &signing_key())).await.expect("roll out");
+    client.dispatch("r1", vec![(PLANT.into(), vec![site("s1")])]).await.expect("dispatch");
+    client.wait_results("r1", 1, Duration::from_secs(10)).await;
+    assert!(swab_coordinator::Store::open(&db).unwrap().revoke_cell(PLANT, "c1").unwrap());
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    client.dispatch("r2", vec![(PLANT.into(), vec![site("s2")])]).await.expect("dispatch r2");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert!(client.results(Some("r2")).await.unwrap().results.is_empty(), "a revoked cell swabbed");
+    assert_eq!(agent.executed.load(Ordering::SeqCst), 1, "only the task before the revocation ran");
+    agent.stop().await;
+    coord.stop().await;
+}
+
 async fn peer_of(port: u16) -> zenoh::Session {
     within(STEP, "peer", net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")])).await.expect("peer")
 }
