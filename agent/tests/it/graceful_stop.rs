@@ -229,7 +229,10 @@ fn assert_nothing_cut_or_lost(state: &Path, log: &str) -> Vec<ResultReport> {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+// The guard only serialises this process's wall-clock tests: the agent it runs loads both cores.
+#[allow(clippy::await_holding_lock)]
 async fn sigterm_during_a_swab_finishes_it_keeps_the_queue_and_exits_0() {
+    let _g = swab_test_support::wall_clock_guard();
     let dir = tempfile::tempdir().unwrap();
     let (status, state, log) = sigterm_mid_swab(dir.path(), 20_000).await;
     assert_eq!(status.code(), Some(0), "clean exit after SIGTERM; log:\n{log}");
@@ -242,7 +245,10 @@ async fn sigterm_during_a_swab_finishes_it_keeps_the_queue_and_exits_0() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+// The guard only serialises this process's wall-clock tests: the agent it runs loads both cores.
+#[allow(clippy::await_holding_lock)]
 async fn sigterm_past_the_stop_timeout_retracts_the_swab_and_exits_0() {
+    let _g = swab_test_support::wall_clock_guard();
     let dir = tempfile::tempdir().unwrap();
     let (status, state, log) = sigterm_mid_swab(dir.path(), 1).await;
     assert_eq!(status.code(), Some(0), "clean exit after SIGTERM; log:\n{log}");
