@@ -13,6 +13,7 @@
 pub mod centres;
 pub mod edmd;
 pub(crate) mod fastexp;
+mod lifting_box;
 pub mod metrics;
 pub mod observables;
 pub mod sindy;
@@ -21,10 +22,9 @@ pub use centres::{Gmm, Placement, WidthRule};
 pub use edmd::{
     EdmdAccumulator, EdmdConfig, FitOptions, FitReport, InputLiftedModel, KoopmanModel, OutputKind,
 };
+pub use lifting_box::{lift_in_box, lifting_box, LIFTING_BOX_STD};
 pub use metrics::{Evaluation, OutputMetrics};
-pub use observables::{
-    lift_in_box, lifting_box, DelayStack, Lifting, LiftingSpec, ObservableSpec, Scaler, LIFTING_BOX_STD,
-};
+pub use observables::{DelayStack, Lifting, LiftingSpec, ObservableSpec, Scaler};
 pub use sindy::{SindyOptions, SindyReport};
 
 use crate::linalg::DMatError;
