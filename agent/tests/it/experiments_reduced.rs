@@ -12,6 +12,8 @@ use swab_agent::sim::SimConfig;
 
 #[test]
 fn reduced_suite_has_sane_numbers() {
+    // Not wall-clock bound itself, but it loads both cores for seconds: the wall-clock tests wait for it.
+    let _g = swab_test_support::wall_clock_guard();
     let sim = SimConfig::default();
     let mut icfg = IdentifyConfig::default();
     // Regions spanning the references' 2..12 N: with the lowest at 4.5 N, SA-KLQR's alignment from first
@@ -146,6 +148,7 @@ fn k_true_ok(rows: &[swab_agent::experiments::TrackingRow]) -> bool {
 /// from the fitted model), `pid-ff` a feedforward, and SA-KLQR a model set that validates and tracks.
 #[test]
 fn identification_succeeds_on_the_stiff_slow_late_plant() {
+    let _g = swab_test_support::wall_clock_guard();
     let sim: SimConfig =
         serde_json::from_str(include_str!("../../../experiments/plants/stiff-slow-late.json"))
             .expect("the shipped plant parses");
