@@ -5,8 +5,9 @@
 #
 # Makes, in OUTDIR (reusing an existing ca.pem/ca.key, so cells can be added later):
 #   ca.pem, ca.key                        the development CA (ECDSA P-256, 10 years)
-#   plant-router.{pem,key}                plant zenohd: server cert (SAN localhost, 127.0.0.1, plant-router)
-#                                         and client cert towards the enterprise router, CN router:plant
+#   plant-router-<plant>.{pem,key}        each plant's zenohd: server cert (SAN localhost, 127.0.0.1,
+#                                         plant-router, <plant>-router) and client cert towards the
+#                                         enterprise router, CN router:plant:<plant>
 #   enterprise-router.{pem,key}           enterprise zenohd, CN router:enterprise
 #   coordinator.{pem,key}                 CN coordinator: the only subject the ACLs let put bundles
 #   operator.{pem,key}                    CN operator: swabctl
@@ -15,7 +16,9 @@
 #                                         as the code reads it: 32-byte secret seed / public key in hex
 #   cell-<plant>-<cell>.identity.{key,pub}  each cell's ed25519 identity pair (seals its messages; the
 #                                         coordinator enrols the .pub)
-# The routers' ACLs (deploy/zenohd/*.json5) name clients by these common names.
+#   inventory.toml                        every plant and cell issued so far in OUTDIR, for
+#                                         `swab-coordinator deploy routers --inventory OUTDIR/inventory.toml`
+#                                         (the routers' ACLs name clients by these common names)
 set -euo pipefail
 
 if [[ $# -lt 1 ]]; then
@@ -73,7 +76,17 @@ leaf() {
         -days 825 -sha256 -extfile "$tmp/$name.ext" 2>/dev/null
 }
 
-leaf plant-router "router:plant" "DNS:localhost, DNS:plant-router, IP:127.0.0.1, IP:::1"
+# Every cell issued in OUTDIR so far, this run's included (cells can be added later).
+touch cells.list
+printf '%s\n' "${cells[@]}" >>cells.list
+sort -u cells.list -o cells.list
+mapfile -t all_cells <cells.list
+mapfile -t plants < <(printf '%s\n' "${all_cells[@]}" | cut -d: -f1 | sort -u)
+
+for plant in "${plants[@]}"; do
+    leaf "plant-router-$plant" "router:plant:$plant" \
+        "DNS:localhost, DNS:plant-router, DNS:$plant-router, IP:127.0.0.1, IP:::1"
+done
 leaf enterprise-router "router:enterprise" "DNS:localhost, DNS:enterprise-router, IP:127.0.0.1, IP:::1"
 leaf coordinator "coordinator"
 leaf operator "operator"
@@ -102,6 +115,22 @@ pair bundle-signing "the coordinator (bundles and message seals)"
 for pc in "${cells[@]}"; do
     pair "cell-${pc%%:*}-${pc#*:}.identity" "cell ${pc%%:*}/${pc#*:}"
 done
-chmod 644 ./*.pem ./*.pub
+# The inventory the router configs are rendered from: every plant and cell with a certificate here.
+{
+    echo "# Made by deploy/dev-ca.sh: the plants and cells issued certificates in this folder."
+    echo "# Render the routers' configs: swab-coordinator deploy routers --inventory inventory.toml --out zenohd"
+    echo "tls_dir = \"/etc/swabfleet/tls\""
+    echo
+    echo "[enterprise]"
+    echo "host = \"enterprise-router\""
+    for plant in "${plants[@]}"; do
+        echo
+        echo "[[plants]]"
+        echo "id = \"$plant\""
+        list=$(printf '%s\n' "${all_cells[@]}" | awk -F: -v p="$plant" '$1 == p { printf "%s\"%s\"", sep, $2; sep = ", " }')
+        echo "cells = [$list]"
+    done
+} >inventory.toml
+chmod 644 ./*.pem ./*.pub inventory.toml cells.list
 rm -f ca.srl
 echo "development PKI in $(pwd): CA, routers, coordinator, operator, ${#cells[@]} cell(s) with identity pairs, bundle-signing pair"

@@ -11,6 +11,7 @@ mod api;
 mod auth;
 pub mod client;
 mod core;
+pub mod deploy;
 mod dispatch;
 mod error;
 mod events;

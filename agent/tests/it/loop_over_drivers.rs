@@ -96,6 +96,16 @@ impl DeviceWatch {
     }
 }
 
+/// The most loop cycles a staleness limit of `limit` periods can take to fault, counted from the cycle that
+/// saw the last fresh sample. The envelope's limit is an age in wall-clock periods (the sample's stamp against
+/// the loop's clock): the cycle after `limit` tolerated ones faults when every cycle wakes on its deadline.
+/// A cycle woken late (a loaded machine) can read a sample stamped after its own deadline; the cycles after it
+/// still wake on the period grid (`cell::rt` skips missed deadlines, it never bursts, and no wake is early), so
+/// the sample's age at the k-th cycle after it is at least k - 1 periods: one cycle more, never two.
+fn stale_bound(limit: u32) -> u64 {
+    limit as u64 + 2
+}
+
 impl<H: Clock> Watch<H> {
     fn new(hw: H, period: Nanos, safety: &SafetyConfig, lock_step: LockStep) -> Self {
         Self {
@@ -580,7 +590,7 @@ fn a_dropped_rtde_connection_faults_stops_and_latches() {
 }
 
 #[test]
-fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
+fn a_stalled_rtde_stream_faults_once_three_periods_stale_and_retracts_or_stops() {
     let _g = wall_clock_guard();
     // Only the arm keeps the default limit; stall early anyway to keep the exposure short.
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Arm);
@@ -595,11 +605,10 @@ fn a_stalled_rtde_stream_faults_within_three_cycles_and_retracts_or_stops() {
         "{:?}",
         out.fault
     );
-    // In the loop's own cycles: the fault came at most limit + 1 cycles after the last cycle that saw a
-    // fresh package (limit cycles tolerated, the next one faults; a late cycle only shortens the count).
+    // In the loop's own cycles (see `stale_bound`).
     let n = hw.arm.cycles_to_stale().expect("the watch saw the stale state");
     eprintln!("stall: fault {n} cycles after the last package ({overruns} overruns): {:?}", out.fault);
-    assert!(n <= limit as u64 + 1, "{n} cycles");
+    assert!(n <= stale_bound(limit), "{n} cycles");
     if let Some(Fault::Stale { age_cycles, .. }) = out.fault {
         assert_eq!(age_cycles as u64, hw.arm.age_at_first_stale, "the fault is the first stale cycle");
     }
@@ -637,7 +646,7 @@ fn a_protective_stop_faults_the_loop_which_stops_and_latches() {
 }
 
 #[test]
-fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
+fn a_silent_fsr_raises_a_staleness_fault_once_three_periods_stale() {
     let _g = wall_clock_guard();
     let run = start(hold(8.0, 6.0), SwabConfig::default(), Strict::Fsr);
     let run = run.wait_for_commands();
@@ -653,7 +662,7 @@ fn a_silent_fsr_raises_a_staleness_fault_within_three_cycles() {
     );
     let n = hw.fsr.cycles_to_stale().expect("the watch saw the stale sample");
     eprintln!("fsr silent: fault {n} cycles after the last sample ({overruns} overruns): {:?}", out.fault);
-    assert!(n <= limit as u64 + 1, "{n} cycles");
+    assert!(n <= stale_bound(limit), "{n} cycles");
     if let Some(Fault::Stale { age_cycles, .. }) = out.fault {
         assert_eq!(age_cycles as u64, hw.fsr.age_at_first_stale, "the fault is the first stale cycle");
     }
@@ -684,7 +693,7 @@ fn a_silent_pad_raises_a_staleness_fault() {
     );
     let n = hw.pad.cycles_to_stale().expect("the watch saw the stale frame");
     eprintln!("pad silent: fault {n} cycles after the last frame ({overruns} overruns): {:?}", out.fault);
-    assert!(n <= limit as u64 + 1, "{n} cycles");
+    assert!(n <= stale_bound(limit), "{n} cycles");
     wait_until(5.0, "the sponge to lift", || contact_force(&rig) < 0.5);
 }
 

@@ -64,7 +64,8 @@ pub enum Channel {
 }
 
 impl Channel {
-    const ALL: [Channel; 8] = [
+    /// Every per-cell channel.
+    pub const ALL: [Channel; 8] = [
         Channel::Alive,
         Channel::Status,
         Channel::Assign,

@@ -97,6 +97,30 @@ enum Command {
         #[arg(long, default_value_t = 50)]
         limit: usize,
     },
+    /// Deployment files generated from an inventory of plants and cells.
+    Deploy {
+        #[command(subcommand)]
+        command: DeployCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum DeployCommand {
+    /// Writes the zenohd configs with their access-control lists (`plant-router-<plant>.json5` per plant,
+    /// `enterprise-router.json5`) for every plant and cell of the inventory. Add a cell to the inventory and
+    /// render again; never edit the ACLs by hand.
+    Routers {
+        /// The inventory (TOML: `[enterprise]`, `[[plants]]` with `id` and `cells`; see deploy/inventory.toml;
+        /// `deploy/dev-ca.sh` writes one for the cells it issued certificates to).
+        #[arg(long)]
+        inventory: PathBuf,
+        /// Folder the configs are written to (created if absent).
+        #[arg(long)]
+        out: PathBuf,
+        /// Writes nothing; exits 1 if a file in `--out` differs from what the inventory renders.
+        #[arg(long)]
+        check: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -170,6 +194,9 @@ fn main() -> anyhow::Result<()> {
                 println!("{at_ms}\t{operator}\t{action}\t{detail}");
             }
             Ok(())
+        }
+        Command::Deploy { command: DeployCommand::Routers { inventory, out, check } } => {
+            routers(&inventory, &out, check)
         }
         Command::Run => {
             init_logging(&settings.values().log)?;
@@ -261,6 +288,33 @@ fn cells(settings: &Settings, command: CellsCommand) -> anyhow::Result<()> {
             }
             println!("{plant}/{cell} revoked: nothing it sends is believed from now on");
         }
+    }
+    Ok(())
+}
+
+fn routers(inventory: &std::path::Path, out: &std::path::Path, check: bool) -> anyhow::Result<()> {
+    let inv = swab_coordinator::deploy::Inventory::load(inventory)?;
+    let files = swab_coordinator::deploy::render(&inv);
+    if check {
+        let stale: Vec<String> = files
+            .iter()
+            .filter(|(name, text)| {
+                std::fs::read_to_string(out.join(name)).ok().as_deref() != Some(text.as_str())
+            })
+            .map(|(name, _)| name.clone())
+            .collect();
+        if !stale.is_empty() {
+            eprintln!("out of date with {}: {}", inventory.display(), stale.join(", "));
+            std::process::exit(1);
+        }
+        println!("{} router config(s) in {} match {}", files.len(), out.display(), inventory.display());
+        return Ok(());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    for (name, text) in &files {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
     }
     Ok(())
 }

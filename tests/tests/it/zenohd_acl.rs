@@ -1,8 +1,10 @@
-//! A real `zenohd` with the shipped plant-router config (deploy/zenohd/plant-router.json5: mutual TLS +
-//! ACL) on loopback, certificates made by deploy/dev-ca.sh at test time; the coordinator and two agents are
-//! TLS clients of it, configured from the shipped example settings (deploy/config/*.toml) with environment
-//! overrides. A small round goes through the router, and the ACL refuses a cell that puts a bundle
-//! announcement or another cell's result, while the coordinator's own put goes through.
+//! A fresh deployment with real `zenohd`s on loopback: deploy/dev-ca.sh issues the certificates for two
+//! plants of three cells and writes their inventory; the router configs (mutual TLS + ACL) are rendered from
+//! it as `swab-coordinator deploy routers` renders them: an enterprise router and one router per plant. The
+//! coordinator and swabctl are TLS clients of the enterprise router, each agent of its plant's router, all
+//! configured from the shipped example settings (deploy/config/*.toml) with environment overrides. A round
+//! over both plants goes through the routers, and the ACLs refuse a cell that puts a bundle announcement or
+//! another cell's result (in its plant or another), while the coordinator's own put goes through.
 //!
 //! Skips, loudly, only when zenohd is not installed and SWAB_REQUIRE_ZENOHD is unset (.ci/run sets it).
 
@@ -16,7 +18,7 @@ use swab_agent::settings::Settings as AgentSettings;
 use swab_common::bundle::parse_signing_key;
 use swab_common::proto::{self, Channel};
 use swab_coordinator::settings::{Settings as CoordSettings, SwabctlSettings};
-use swab_coordinator::Store;
+use swab_coordinator::{deploy, deploy::Inventory, Store};
 use swab_tests::{bundle, free_port, site, within, Agent, Client, Coordinator, STEP};
 
 use crate::common::{dev_ca, repo};
@@ -53,35 +55,15 @@ impl Drop for Router {
     }
 }
 
-fn start_router(zenohd: &Path, pki: &Path, port: u16, log: PathBuf) -> Router {
-    let pem = |name: &str| pki.join(name).display().to_string();
-    let cfg = |k: &str, v: String| format!("{k}:{v}");
-    let quoted = |s: String| format!("{s:?}");
+/// Starts zenohd with a config rendered from the inventory; only the listen endpoint is changed (to
+/// loopback): the ACL, the TLS settings and the links between routers are the rendered ones.
+fn start_router(zenohd: &Path, config: &Path, port: u16, log: PathBuf) -> Router {
     let out = std::fs::File::create(&log).expect("router log");
     let err = out.try_clone().expect("router log");
     let child = Command::new(zenohd)
         .arg("--config")
-        .arg(repo().join("deploy/zenohd/plant-router.json5"))
-        // Only the endpoints and file paths are changed; the ACL and TLS settings are the shipped ones.
-        .arg(format!("--cfg={}", cfg("listen/endpoints", format!("[\"tls/127.0.0.1:{port}\"]"))))
-        .arg(format!("--cfg={}", cfg("connect/endpoints", "[]".into())))
-        .arg(format!("--cfg={}", cfg("transport/link/tls/root_ca_certificate", quoted(pem("ca.pem")))))
-        .arg(format!(
-            "--cfg={}",
-            cfg("transport/link/tls/listen_certificate", quoted(pem("plant-router.pem")))
-        ))
-        .arg(format!(
-            "--cfg={}",
-            cfg("transport/link/tls/listen_private_key", quoted(pem("plant-router.key")))
-        ))
-        .arg(format!(
-            "--cfg={}",
-            cfg("transport/link/tls/connect_certificate", quoted(pem("plant-router.pem")))
-        ))
-        .arg(format!(
-            "--cfg={}",
-            cfg("transport/link/tls/connect_private_key", quoted(pem("plant-router.key")))
-        ))
+        .arg(config)
+        .arg(format!("--cfg=listen/endpoints:[\"tls/127.0.0.1:{port}\"]"))
         // The ACL's decisions are traced: the test reads them to show the router itself refused the puts.
         .env("RUST_LOG", "zenoh=info,zenoh::net::routing::interceptor::access_control=trace")
         .stdin(Stdio::null())
@@ -121,8 +103,18 @@ async fn open(cfg: zenoh::Config, what: &str) -> zenoh::Session {
     within(STEP, what, zenoh::open(cfg)).await.unwrap_or_else(|e| panic!("{what}: {e}"))
 }
 
+/// The cells of the deployment: two plants, three cells each.
+const CELLS: [(&str, &str); 6] = [
+    ("plant-a", "cell-1"),
+    ("plant-a", "cell-2"),
+    ("plant-a", "cell-3"),
+    ("plant-b", "cell-1"),
+    ("plant-b", "cell-2"),
+    ("plant-b", "cell-3"),
+];
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a_bundle() {
+async fn a_two_plant_deployment_from_the_inventory_runs_a_round_and_its_acls_refuse_forged_puts() {
     let Some(zenohd) = find_zenohd() else {
         if std::env::var_os("SWAB_REQUIRE_ZENOHD").is_some() {
             panic!("SWAB_REQUIRE_ZENOHD is set but zenohd is not installed (PATH, $CARGO_HOME/bin, ~/.cargo/bin)");
@@ -137,13 +129,43 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         return;
     };
     let dir = tempfile::tempdir().expect("tempdir");
-    let pki = dev_ca(dir.path(), &["plant-a:cell-1", "plant-a:cell-2"]);
+    // The deployment as an engineer makes it: dev-ca.sh issues the certificates and writes the inventory of
+    // what it issued; the router configs are rendered from that inventory (what `swab-coordinator deploy
+    // routers` writes). Only the folder of the PKI and the ports are this machine's.
+    let cells: Vec<String> = CELLS.iter().map(|(p, c)| format!("{p}:{c}")).collect();
+    let pki = dev_ca(dir.path(), &cells.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut inv = Inventory::load(&pki.join("inventory.toml")).expect("dev-ca.sh writes an inventory");
+    assert_eq!(inv.plants.len(), 2);
+    assert!(inv.plants.iter().all(|p| p.cells.len() == 3), "{inv:?}");
+    let enterprise_port = free_port();
+    inv.tls_dir = pki.display().to_string();
+    let e = inv.enterprise.as_mut().expect("dev-ca.sh's inventory links the plants");
+    (e.host, e.port) = ("127.0.0.1".into(), enterprise_port);
+    let mut plant_ports = Vec::new();
+    for p in &mut inv.plants {
+        p.port = free_port();
+        plant_ports.push((p.id.clone(), p.port));
+    }
+    let zdir = dir.path().join("zenohd");
+    std::fs::create_dir_all(&zdir).unwrap();
+    for (name, text) in deploy::render(&inv) {
+        std::fs::write(zdir.join(name), text).unwrap();
+    }
+    let enterprise = start_router(
+        &zenohd,
+        &zdir.join("enterprise-router.json5"),
+        enterprise_port,
+        dir.path().join("enterprise.log"),
+    );
+    let mut routers = Vec::new();
+    for (plant, port) in &plant_ports {
+        let config = zdir.join(format!("{}.json5", deploy::names::plant_router_file(plant)));
+        routers.push(start_router(&zenohd, &config, *port, dir.path().join(format!("{plant}.log"))));
+    }
+    let port_of = |plant: &str| plant_ports.iter().find(|(p, _)| p == plant).unwrap().1;
 
-    let port = free_port();
-    let router = start_router(&zenohd, &pki, port, dir.path().join("zenohd.log"));
-
-    // The coordinator, from the shipped example settings; the keys are the script's ed25519 pair.
-    let mut env = tls_env(&pki, port, "coordinator");
+    // The coordinator serves both plants from the enterprise router, from the shipped example settings.
+    let mut env = tls_env(&pki, enterprise_port, "coordinator");
     env.push(("SWAB__COORDINATOR__SIGNING_KEY".into(), pki.join("bundle-signing.key").display().to_string()));
     env.push(("SWAB__COORDINATOR__PUBLISH_KEY".into(), pki.join("bundle-signing.pub").display().to_string()));
     env.push(("SWAB__TIMINGS__DISPATCH_PERIOD_MS".into(), "200".into()));
@@ -156,30 +178,29 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         open(coord_settings.zenoh_config().expect("zenoh config"), "coordinator session").await;
     // The cells' identity keys (dev-ca.sh's pairs), enrolled as `swab-coordinator cells enroll` does.
     let db = dir.path().join("coord.db");
-    for cell in ["cell-1", "cell-2"] {
+    for (plant, cell) in CELLS {
         let text =
-            std::fs::read_to_string(pki.join(format!("cell-plant-a-{cell}.identity.pub"))).expect("identity");
+            std::fs::read_to_string(pki.join(format!("cell-{plant}-{cell}.identity.pub"))).expect("identity");
         let public =
             swab_common::bundle::parse_verifying_key(&text).expect("dev-ca.sh writes the key format");
-        Store::open(&db)
-            .expect("store")
-            .enroll_cell("plant-a", cell, &public, "dev-ca.sh", 0)
-            .expect("enrol");
+        Store::open(&db).expect("store").enroll_cell(plant, cell, &public, "dev-ca.sh", 0).expect("enrol");
     }
     let coordinator = Coordinator::start_on(coord_session, &db, coord_cfg).await;
 
-    // Two agents from the shipped example, each with its own certificate, state and identity.
+    // Six agents from the shipped example, each a client of its own plant's router with its own
+    // certificate, state and identity.
     let mut agents = Vec::new();
-    for cell in ["cell-1", "cell-2"] {
-        let mut env = tls_env(&pki, port, &format!("cell-plant-a-{cell}"));
-        let state = dir.path().join(cell);
+    for (plant, cell) in CELLS {
+        let mut env = tls_env(&pki, port_of(plant), &format!("cell-{plant}-{cell}"));
+        let state = dir.path().join(format!("{plant}-{cell}"));
         env.extend([
+            ("SWAB__AGENT__PLANT".to_string(), plant.to_string()),
             ("SWAB__AGENT__CELL".to_string(), cell.to_string()),
             ("SWAB__AGENT__STATE_DIR".into(), state.display().to_string()),
             ("SWAB__AGENT__PINNED_KEY".into(), pki.join("bundle-signing.pub").display().to_string()),
             (
                 "SWAB__AGENT__IDENTITY_KEY".into(),
-                pki.join(format!("cell-plant-a-{cell}.identity.key")).display().to_string(),
+                pki.join(format!("cell-{plant}-{cell}.identity.key")).display().to_string(),
             ),
             ("SWAB__HARDWARE__MODE".into(), "sim".into()),
             ("SWAB__TIMINGS__STATUS_PERIOD_MS".into(), "300".into()),
@@ -191,74 +212,96 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         let s = AgentSettings::load_from(Some(&repo().join("deploy/config/swab-agent.toml")), env)
             .expect("agent settings");
         let cfg = s.agent_config().expect("agent config");
-        assert_eq!((cfg.plant.as_str(), cfg.cell.as_str()), ("plant-a", cell));
+        assert_eq!((cfg.plant.as_str(), cfg.cell.as_str()), (plant, cell));
         let session = open(s.zenoh_config().expect("zenoh config"), "agent session").await;
         agents.push(Agent::start_on(session, cfg, Duration::from_millis(100)).await);
     }
 
-    // swabctl's identity: the operator certificate.
+    // swabctl's identity: the operator certificate, on the enterprise router.
     let ctl = SwabctlSettings::load_from(
         Some(&repo().join("deploy/config/swabctl.toml")),
-        tls_env(&pki, port, "operator"),
+        tls_env(&pki, enterprise_port, "operator"),
     )
     .expect("swabctl settings");
     let client = Client::on(open(ctl.zenoh_config().expect("zenoh config"), "operator session").await);
 
-    let both_live = |s: &swab_common::proto::FleetStatus| {
-        s.cells.iter().filter(|c| c.plant == "plant-a" && c.live && c.last_status.is_some()).count() == 2
+    let all_live = |s: &swab_common::proto::FleetStatus| {
+        s.cells.iter().filter(|c| c.live && c.last_status.is_some()).count() == CELLS.len()
     };
-    client.wait_status("both cells live through zenohd", Duration::from_secs(20), both_live).await;
+    let logs =
+        |routers: &[&Router]| routers.iter().map(|r| r.log_text()).collect::<Vec<_>>().join("\n----\n");
+    let all_routers = [&enterprise, &routers[0], &routers[1]];
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(Ok(s)) = tokio::time::timeout(STEP, client.status()).await {
+            if all_live(&s) {
+                break;
+            }
+        }
+        assert!(Instant::now() < deadline, "not all six cells became live:\n{}", logs(&all_routers));
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
 
-    // A bundle signed with the script's key goes out through the router (announce + current queryable).
+    // A bundle signed with the script's key goes out through the routers (announce + current queryable).
     let key_text = std::fs::read_to_string(pki.join("bundle-signing.key")).expect("signing key");
     let key = parse_signing_key(&key_text).expect("dev-ca.sh writes the key format the code reads");
     client.roll_out(&bundle(1, [[0.5, 0.1], [0.0, 0.4]], &key)).await.expect("roll out v1");
     client
-        .wait_status("both cells on bundle v1", Duration::from_secs(20), |s| {
+        .wait_status("all cells on bundle v1", Duration::from_secs(30), |s| {
             s.cells
                 .iter()
                 .filter(|c| {
                     c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).map(|b| b.version) == Some(1)
                 })
                 .count()
-                == 2
+                == CELLS.len()
         })
         .await;
 
-    // A small round: two sites, both cells can reach both.
-    let sites = vec![site("line1-conveyor"), site("line1-slicer")];
-    let reply = client.dispatch("r-zenohd", vec![("plant-a".into(), sites)]).await.expect("dispatch");
-    assert_eq!(reply.tasks, 2);
-    let results = client.wait_results("r-zenohd", 2, Duration::from_secs(30)).await;
-    assert_eq!(results.results.len(), 2, "both swabs reported through the router");
+    // A round over both plants: two sites each (every cell can reach both).
+    let sites = || vec![site("line1-conveyor"), site("line1-slicer")];
+    let reply = client
+        .dispatch("r-zenohd", vec![("plant-a".into(), sites()), ("plant-b".into(), sites())])
+        .await
+        .expect("dispatch");
+    assert_eq!(reply.tasks, 4);
+    let results = client.wait_results("r-zenohd", 4, Duration::from_secs(40)).await;
+    assert_eq!(results.results.len(), 4, "every swab reported through the routers");
+    for plant in ["plant-a", "plant-b"] {
+        assert_eq!(
+            results.results.iter().filter(|r| r.report.plant == plant).count(),
+            2,
+            "{plant}'s two swabs"
+        );
+    }
     let executed: usize = agents.iter().map(|a| a.executed.load(std::sync::atomic::Ordering::SeqCst)).sum();
-    assert_eq!(executed, 2, "each task ran once");
+    assert_eq!(executed, 4, "each task ran once");
 
-    // The ACL. An observer with the coordinator's certificate watches everything under swab/**.
+    // The ACLs. An observer with the coordinator's certificate watches everything on the enterprise router.
     let observer = open(coord_settings.zenoh_config().expect("zenoh config"), "observer session").await;
     let seen =
         within(STEP, "observer subscriber", observer.declare_subscriber("swab/**")).await.expect("subscribe");
-    tokio::time::sleep(Duration::from_millis(500)).await; // let the subscription reach the router
+    tokio::time::sleep(Duration::from_millis(500)).await; // let the subscription reach the routers
 
-    let rogue = &agents[0].session; // cell-1's own session, with cell-1's certificate
-    let forged_bundle = proto::bundle_announce_key(swab_tests::TOOL);
-    let forged_other_cell = proto::cell_key("plant-a", "cell-2", Channel::Result);
-    let sentinel = proto::cell_key("plant-a", "cell-1", Channel::Telemetry);
-    within(STEP, "forged bundle put", rogue.put(&forged_bundle, "{\"forged\":true}"))
-        .await
-        .expect("put is sent");
-    within(STEP, "forged result put", rogue.put(&forged_other_cell, "{\"forged\":true}"))
-        .await
-        .expect("put is sent");
+    let rogue = &agents[0].session; // plant-a/cell-1's own session, with its certificate
+    let forged = [
+        proto::bundle_announce_key(swab_tests::TOOL),
+        proto::cell_key("plant-a", "cell-2", Channel::Result),
+        proto::cell_key("plant-b", "cell-1", Channel::Result),
+    ];
+    for key in &forged {
+        within(STEP, "forged put", rogue.put(key, "{\"forged\":true}")).await.expect("put is sent");
+    }
     // Same session, same link, same priority: the router handles these in order, so once the sentinel is
     // delivered, a forged put that the router had let through would already have been delivered before it.
+    let sentinel = proto::cell_key("plant-a", "cell-1", Channel::Telemetry);
     within(STEP, "sentinel put", rogue.put(&sentinel, "{\"sentinel\":true}")).await.expect("put is sent");
     let probe = "swab/_bundles/acl-probe/announce";
     within(STEP, "coordinator put", coordinator.session.put(probe, "{\"probe\":true}"))
         .await
         .expect("put is sent");
 
-    let (mut got_sentinel, mut got_probe, mut forged) = (false, false, Vec::new());
+    let (mut got_sentinel, mut got_probe, mut leaked) = (false, false, Vec::new());
     let deadline = Instant::now() + Duration::from_secs(10);
     while !(got_sentinel && got_probe) && Instant::now() < deadline {
         let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(200), seen.recv_async()).await else {
@@ -267,7 +310,7 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         let key = s.key_expr().as_str().to_string();
         let body = String::from_utf8_lossy(&s.payload().to_bytes()).to_string();
         if body.contains("forged") {
-            forged.push(key.clone());
+            leaked.push(key.clone());
         }
         got_sentinel |= key == sentinel && body.contains("sentinel");
         got_probe |= key == probe;
@@ -277,32 +320,38 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
     while Instant::now() < extra {
         if let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(100), seen.recv_async()).await {
             if String::from_utf8_lossy(&s.payload().to_bytes()).contains("forged") {
-                forged.push(s.key_expr().as_str().to_string());
+                leaked.push(s.key_expr().as_str().to_string());
             }
         }
     }
-    assert!(got_sentinel, "cell-1's put on its own key went through the router\n{}", router.log_text());
-    assert!(got_probe, "the coordinator's put on a bundle key went through the router");
-    assert!(forged.is_empty(), "the ACL let a cell's forged puts through: {forged:?}");
-    // And it was the router's ACL that dropped them (not the client declining to send): zenohd traced the
-    // refusal of each key on ingress from cell-1.
-    for key in [&forged_bundle, &forged_other_cell] {
+    assert!(got_sentinel, "cell-1's put on its own key went through both routers\n{}", logs(&all_routers));
+    assert!(got_probe, "the coordinator's put on a bundle key went through the enterprise router");
+    assert!(leaked.is_empty(), "the ACLs let a cell's forged puts through: {leaked:?}");
+    // And it was plant-a's router that dropped them (not the client declining to send): zenohd traced the
+    // refusal of each key on ingress from the cell.
+    for key in &forged {
         let needle = format!("is unauthorized to Put (ingress) on {key}");
         let deadline = Instant::now() + Duration::from_secs(5);
-        while !router.log_text().contains(&needle) && Instant::now() < deadline {
+        while !routers[0].log_text().contains(&needle) && Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        assert!(router.log_text().contains(&needle), "zenohd did not log {needle:?}:\n{}", router.log_text());
+        assert!(
+            routers[0].log_text().contains(&needle),
+            "zenohd did not log {needle:?}:\n{}",
+            routers[0].log_text()
+        );
     }
-    assert!(
-        !router.log_text().contains("did not match any configured ACL subject"),
-        "every client's certificate names an ACL subject:\n{}",
-        router.log_text()
-    );
+    for r in all_routers {
+        assert!(
+            !r.log_text().contains("did not match any configured ACL subject"),
+            "every client's certificate names an ACL subject:\n{}",
+            r.log_text()
+        );
+    }
 
-    // The fleet still works after the refused puts: the agents kept their bundle and their results.
+    // The fleet still works after the refused puts.
     let s = client.status().await.expect("status");
-    assert!(both_live(&s));
+    assert!(all_live(&s));
 
     drop(seen);
     within(STEP, "observer close", observer.close()).await.expect("close");
@@ -311,5 +360,6 @@ async fn a_round_through_zenohd_with_tls_and_the_acl_refusing_a_cell_that_puts_a
         a.stop().await;
     }
     coordinator.stop().await;
-    drop(router);
+    drop(routers);
+    drop(enterprise);
 }

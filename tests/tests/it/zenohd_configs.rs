@@ -134,7 +134,14 @@ fn an_unknown_key_in_the_example_or_the_environment_is_refused_with_its_source()
 
 #[test]
 fn the_router_configs_parse_as_zenoh_configs_with_mtls_and_a_deny_by_default_acl() {
-    for name in ["plant-router.json5", "enterprise-router.json5"] {
+    let mut names: Vec<String> = std::fs::read_dir(repo().join("deploy/zenohd"))
+        .expect("deploy/zenohd")
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".json5"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 2, "a plant router and the enterprise router are shipped: {names:?}");
+    for name in &names {
         let path = repo().join("deploy/zenohd").join(name);
         let c = zenoh::Config::from_file(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(json(&c, "mode"), "\"router\"", "{name}");
