@@ -42,11 +42,14 @@ pub(crate) struct Core {
     pub(crate) fleet_changed: AtomicBool,
     /// When the unassignable tasks were last offered again (unix ms).
     pub(crate) last_reopen_ms: AtomicU64,
+    /// Per-peer budgets on the API.
+    pub(crate) limiter: crate::ratelimit::Limiter,
 }
 
 impl Core {
     pub(crate) fn new(store: Store, cfg: CoordinatorConfig, auth: Auth) -> Self {
         Core {
+            limiter: crate::ratelimit::Limiter::new(cfg.api_rate),
             auth,
             store: Mutex::new(store),
             statuses: Mutex::new(HashMap::new()),

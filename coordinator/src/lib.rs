@@ -17,6 +17,7 @@ mod error;
 mod events;
 pub mod learning;
 pub mod net;
+pub mod ratelimit;
 pub mod report;
 pub mod settings;
 pub mod store;
@@ -56,6 +57,8 @@ pub struct CoordinatorConfig {
     pub learning: learning::LearningConfig,
     /// What a sampling round may ask of the cells.
     pub dispatch: DispatchLimits,
+    /// How fast each peer may query the API ([`ratelimit`]).
+    pub api_rate: ratelimit::RateLimit,
 }
 
 /// Bounds on a plant manager's sampling round, checked before anything is stored: a robot is never sent
@@ -110,6 +113,7 @@ impl Default for CoordinatorConfig {
             publish_key: None,
             learning: learning::LearningConfig::default(),
             dispatch: DispatchLimits::default(),
+            api_rate: ratelimit::RateLimit::default(),
         }
     }
 }

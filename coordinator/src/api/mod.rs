@@ -19,6 +19,7 @@ use swab_common::proto::{
 use zenoh::bytes::Encoding;
 
 use crate::core::{lock, now_ms, Core};
+use crate::ratelimit::Peer;
 use crate::CoordError;
 
 /// The endpoints [`Request::parse`] knows, with the report's (served elsewhere).
@@ -145,6 +146,28 @@ impl Request {
 pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::query::Query) {
     let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let key = q.key_expr().as_str();
+    let peer = match q.attachment() {
+        Some(a) => proto::unseal(Some(&a.to_bytes()), proto::SealContext::Query(key), &payload)
+            .map_or(Peer::Unsealed, |s| Peer::Signer(s.signer.to_bytes())),
+        None => Peer::Unsealed,
+    };
+    if let Err(wait) = core.limiter.check(peer, std::time::Instant::now()) {
+        let who = match peer {
+            Peer::Signer(k) => format!("key {}", hex::encode(&k[..8])),
+            Peer::Unsealed => "unsealed queries".to_string(),
+        };
+        tracing::warn!(peer = %who, endpoint = key, "API query refused: {who} is over its rate limit");
+        // A cell's reconcile gets no reply (it asks again); anyone else learns why and when to retry.
+        if key != proto::coord_key(CoordEndpoint::Reconcile) {
+            let e = CoordError::Request(format!(
+                "rate limit: {who} asks faster than {} queries/s; retry in {} ms",
+                core.cfg.api_rate.per_s,
+                wait.as_millis().max(1)
+            ));
+            reply(core, q, api::<()>(Err(e))).await;
+        }
+        return;
+    }
     let body = match Request::parse(key, &payload) {
         Ok(None) => return,
         // A cell's reconciliation is believed only when sealed by that cell's enrolled key.

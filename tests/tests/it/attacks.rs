@@ -11,6 +11,7 @@ use swab_common::proto::{
     self, AgentStatus, AssignRequest, CellState, Channel, LearningStats, Outcome, ResultAck, ResultReport,
     SealContext, Sealer, TaskAssignment, TaskRef, PROTO_VERSION,
 };
+use swab_coordinator::ratelimit::RateLimit;
 use swab_coordinator::{net, CoordinatorConfig};
 use swab_tests::*;
 
@@ -351,6 +352,45 @@ async fn only_an_enrolled_operator_changes_the_fleet_and_every_command_is_audite
     assert_eq!(audit.len(), 1, "only the obeyed command is in the trail: {audit:?}");
     assert_eq!((audit[0].1.as_str(), audit[0].2.as_str()), ("tester", "round dispatch"));
     assert!(audit[0].3.contains("r-ok"), "{audit:?}");
+    coord.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_peer_flooding_the_api_is_refused_while_every_other_peer_is_answered() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    let session = peer_of(port).await;
+    let client = |key: Option<SigningKey>| {
+        let c = swab_coordinator::client::ApiClient::new(session.clone(), Duration::from_secs(3));
+        match key {
+            Some(k) => c.with_operator(k),
+            None => c,
+        }
+    };
+    // A script in a loop, sealing with its own key: far more queries than the budget (burst 100, 50/s).
+    let flooder = client(Some(SigningKey::from_bytes(&[77; 32])));
+    let n = 400;
+    let (mut answered, mut limited) = (0, 0);
+    within(Duration::from_secs(60), "the flood", async {
+        for _ in 0..n {
+            match flooder.status().await {
+                Ok(_) => answered += 1,
+                Err(e) if e.to_string().contains("rate limit") => limited += 1,
+                Err(e) => panic!("unexpected refusal: {e}"),
+            }
+        }
+    })
+    .await;
+    let budget = RateLimit::default();
+    assert!(limited > 0, "{n} queries, none refused");
+    assert!(answered >= budget.burst as usize, "the burst is answered: {answered} of {n}");
+    // The others are not slowed by it: the operator's own key, and unsealed reads.
+    within(STEP, "operator status", client(Some(operator_key())).status())
+        .await
+        .expect("the operator is answered");
+    within(STEP, "unsealed status", client(None).status()).await.expect("an unsealed read is answered");
     coord.stop().await;
 }
 
