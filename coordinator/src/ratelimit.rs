@@ -58,7 +58,7 @@ impl Limiter {
     /// until it has one again.
     pub fn check(&self, peer: Peer, now: Instant) -> Result<(), Duration> {
         let RateLimit { per_s, burst } = self.limit;
-        if !(per_s > 0.0) {
+        if per_s.is_nan() || per_s <= 0.0 {
             return Ok(()); // limits off
         }
         let mut buckets = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
