@@ -5,6 +5,7 @@
 #[global_allocator]
 static ALLOC: swab_test_support::CountingAllocator = swab_test_support::CountingAllocator;
 
+mod canary_guard;
 mod cell_loop;
 mod common;
 mod driver_alloc;
