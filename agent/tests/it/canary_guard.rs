@@ -50,6 +50,8 @@ fn verified(models: &CellModelSet, version: u64, key: &SigningKey) -> VerifiedBu
 
 #[test]
 fn a_misbehaving_canary_is_stopped_by_the_guard_redone_on_the_trusted_bundle_and_does_not_latch() {
+    // Seconds of both cores (identification, four swabs): not beside the drivers' wall-clock timing tests.
+    let _g = swab_test_support::wall_clock_guard();
     let sim = SimConfig::default();
     let good: CellModelSet = identify(&sim, &IdentifyConfig::default()).expect("identified").models;
     // A refit with the wrong input gain: each region's B of the wrong sign (what a pool of poorly excited
