@@ -10,7 +10,8 @@ use swab_common::proto::{
     DispatchRoundReply, DispatchRoundRequest, FleetStatus, RecordingChunk, RecordingInfo, RecordingPart,
     RecordingQuery, RecordingRefusal, RecordingRefusalReason, ReportQuery, ReportRequest, ResultsQuery,
     ResultsReply, RetryReply, RetryRequest, RoundCommand, RoundCommandReply, RoundCommandRequest, RoundData,
-    Sha256Stream, TaskLocation, PROTO_VERSION, RECORDING_CHUNK_MAX,
+    SampleCommand, SampleCommandReply, SampleCommandRequest, Sha256Stream, SitesQuery, SitesReply,
+    TaskLocation, PROTO_VERSION, RECORDING_CHUNK_MAX,
 };
 use zenoh::bytes::Encoding;
 
@@ -28,7 +29,7 @@ pub enum ClientError {
 }
 
 /// A client of the coordinator's API on a Zenoh session. Commands that change the fleet (dispatch, retry,
-/// bundle publish, promote and rollback) are obeyed only when sealed by an enrolled operator's key
+/// bundle publish, promote and rollback, lab results) are obeyed only when sealed by an enrolled operator's key
 /// ([`ApiClient::with_operator`]); reads need no key.
 #[derive(Clone)]
 pub struct ApiClient {
@@ -130,6 +131,24 @@ impl ApiClient {
     pub async fn rounds(&self, command: RoundCommand) -> Result<RoundCommandReply, ClientError> {
         let req = RoundCommandRequest { proto: PROTO_VERSION, command };
         self.call(CoordEndpoint::Rounds, proto::encode(&req)).await
+    }
+
+    /// Sample records: show one, list a round's, enter a lab result (needs the operator's key; audited),
+    /// or propose the follow-up round of a positive.
+    pub async fn samples(&self, command: SampleCommand) -> Result<SampleCommandReply, ClientError> {
+        let req = SampleCommandRequest { proto: PROTO_VERSION, command };
+        self.call(CoordEndpoint::Samples, proto::encode(&req)).await
+    }
+
+    /// Sites of `plant` (or all) in `zone` (or all), each with its `last` newest samples and their trend.
+    pub async fn sites(
+        &self,
+        plant: Option<&str>,
+        zone: Option<u8>,
+        last: usize,
+    ) -> Result<SitesReply, ClientError> {
+        let q = SitesQuery { proto: PROTO_VERSION, plant: plant.map(String::from), zone, last };
+        self.call(CoordEndpoint::Sites, proto::encode(&q)).await
     }
 
     /// Publishes a signed bundle and makes it current.

@@ -3,7 +3,8 @@
 //! Layout: [`store`] (SQLite, WAL: the single source of truth), [`run`] (the Zenoh service: it routes the
 //! cells' events to their handlers, `events`, and the `swabctl` API under `swab/_coord/` to one handler per
 //! endpoint, `api`; dispatch with load balancing and re-dispatch runs beside them), [`learning`] (fleet
-//! learning and canary rollout), [`report`] (round reports), [`client`] (the API as `swabctl` sees it),
+//! learning and canary rollout), [`report`] (round reports), [`samples`] (sample records: quality verdicts, follow-up rounds, times),
+//! [`export`] (CSV), [`client`] (the API as `swabctl` sees it),
 //! [`net`] (loopback/peer session configs). The `swab-coordinator` binary only parses arguments and calls
 //! into this library.
 
@@ -14,9 +15,11 @@ mod core;
 mod dispatch;
 mod error;
 mod events;
+pub mod export;
 pub mod learning;
 pub mod net;
 pub mod report;
+pub mod samples;
 pub mod settings;
 pub mod store;
 pub mod tables;
@@ -55,6 +58,8 @@ pub struct CoordinatorConfig {
     pub learning: learning::LearningConfig,
     /// What a sampling round may ask of the cells.
     pub dispatch: DispatchLimits,
+    /// The limits of a swab's quality verdict on its sample record.
+    pub quality: samples::QualityCriteria,
 }
 
 /// Bounds on a plant manager's sampling round, checked before anything is stored: a robot is never sent
@@ -109,6 +114,7 @@ impl Default for CoordinatorConfig {
             publish_key: None,
             learning: learning::LearningConfig::default(),
             dispatch: DispatchLimits::default(),
+            quality: samples::QualityCriteria::default(),
         }
     }
 }

@@ -114,6 +114,10 @@ pub enum CoordEndpoint {
     Report,
     /// Query [`super::ClearFaultRequest`] from an operator, reply [`super::ClearFaultReply`].
     ClearFault,
+    /// Query [`super::SampleCommandRequest`], reply [`super::SampleCommandReply`] (sample records, lab results).
+    Samples,
+    /// Query [`super::SitesQuery`], reply [`super::SitesReply`] (sites with history and trend).
+    Sites,
 }
 
 impl CoordEndpoint {
@@ -128,6 +132,8 @@ impl CoordEndpoint {
             CoordEndpoint::Rounds => "rounds",
             CoordEndpoint::Report => "report",
             CoordEndpoint::ClearFault => "cell/clear",
+            CoordEndpoint::Samples => "samples",
+            CoordEndpoint::Sites => "sites",
         }
     }
 }

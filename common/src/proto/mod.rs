@@ -26,7 +26,7 @@
 //! messages that fail their own validation, naming the reason, so a bad message is refused alone.
 //!
 //! Layout: [`keys`] (key expressions), [`cell`] (agent and coordinator about one cell), [`bundle`]
-//! (model bundles), [`api`] (the coordinator's API), [`recording`] (recordings), [`report`] (round reports),
+//! (model bundles), [`api`] (the coordinator's API), [`recording`] (recordings), [`report`] (round reports), [`samples`] (sample records, lab results, site histories),
 //! [`seal`] (who sent a message: the ed25519 seal in a state-changing message's attachment).
 //! Every item is re-exported here: callers write `proto::X`.
 
@@ -99,6 +99,7 @@ mod cell;
 mod keys;
 mod recording;
 mod report;
+mod samples;
 mod seal;
 
 pub use api::*;
@@ -107,6 +108,7 @@ pub use cell::*;
 pub use keys::*;
 pub use recording::*;
 pub use report::*;
+pub use samples::*;
 pub use seal::*;
 
 /// Encodes a message as JSON bytes.

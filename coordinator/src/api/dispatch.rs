@@ -5,7 +5,12 @@ use swab_common::proto::{DispatchRoundReply, DispatchRoundRequest, SiteSelection
 use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
-pub(super) fn handle(core: &Core, req: DispatchRoundRequest) -> Result<DispatchRoundReply, CoordError> {
+/// `operator`: who sealed the dispatch, recorded on the round for its samples' chain of custody.
+pub(super) fn handle(
+    core: &Core,
+    operator: Option<&str>,
+    req: DispatchRoundRequest,
+) -> Result<DispatchRoundReply, CoordError> {
     let mut store = lock(&core.store);
     let round_id = req.round_id.clone().unwrap_or_else(|| format!("r{}", now_ms()));
     // Every plant's sites first, so that a round out of bounds changes nothing.
@@ -46,6 +51,9 @@ pub(super) fn handle(core: &Core, req: DispatchRoundRequest) -> Result<DispatchR
         req.min_bundle_version,
         now_ms(),
     )?;
+    if let Some(op) = operator {
+        store.set_round_dispatcher(&round_id, op)?;
+    }
     drop(store);
     core.kick.notify_one();
     Ok(DispatchRoundReply { round_id, tasks })

@@ -9,12 +9,14 @@ mod reconcile;
 mod results;
 mod retry;
 mod rounds;
+mod samples;
+mod sites;
 mod status;
 
 use swab_common::proto::{
     self, ApiReply, BundleCommand, BundleCommandRequest, ClearFaultRequest, CoordEndpoint,
     DispatchRoundRequest, ReconcileRequest, ResultsQuery, RetryRequest, RoundCommand, RoundCommandRequest,
-    PROTO_VERSION,
+    SampleCommand, SampleCommandRequest, SitesQuery, PROTO_VERSION,
 };
 use zenoh::bytes::Encoding;
 
@@ -22,7 +24,7 @@ use crate::core::{lock, now_ms, Core};
 use crate::CoordError;
 
 /// The endpoints [`Request::parse`] knows, with the report's (served elsewhere).
-const ENDPOINTS: [CoordEndpoint; 9] = [
+const ENDPOINTS: [CoordEndpoint; 11] = [
     CoordEndpoint::Dispatch,
     CoordEndpoint::Status,
     CoordEndpoint::Results,
@@ -32,6 +34,8 @@ const ENDPOINTS: [CoordEndpoint; 9] = [
     CoordEndpoint::Rounds,
     CoordEndpoint::Report,
     CoordEndpoint::ClearFault,
+    CoordEndpoint::Samples,
+    CoordEndpoint::Sites,
 ];
 
 /// One API request, parsed.
@@ -45,6 +49,8 @@ pub(crate) enum Request {
     Rounds(RoundCommandRequest),
     Bundles(BundleCommandRequest),
     ClearFault(ClearFaultRequest),
+    Samples(SampleCommandRequest),
+    Sites(SitesQuery),
 }
 
 impl Request {
@@ -86,7 +92,15 @@ impl Request {
                     Some(("round cancel", format!("round {round_id}: {reason:?}")))
                 }
             },
-            Request::Status | Request::Results(_) | Request::Reconcile(_) => None,
+            Request::Samples(SampleCommandRequest { command, .. }) => match command {
+                SampleCommand::LabResult { sample_id, verdict, organism, .. } => {
+                    Some(("lab result", format!("sample {sample_id}: {} {organism}", verdict.as_str())))
+                }
+                SampleCommand::Show { .. } | SampleCommand::List { .. } | SampleCommand::FollowUp { .. } => {
+                    None
+                }
+            },
+            Request::Status | Request::Results(_) | Request::Reconcile(_) | Request::Sites(_) => None,
         }
     }
 
@@ -107,6 +121,8 @@ impl Request {
             CoordEndpoint::Rounds => Request::Rounds(proto::decode(payload)?),
             CoordEndpoint::Bundles => Request::Bundles(proto::decode(payload)?),
             CoordEndpoint::ClearFault => Request::ClearFault(proto::decode(payload)?),
+            CoordEndpoint::Samples => Request::Samples(proto::decode(payload)?),
+            CoordEndpoint::Sites => Request::Sites(proto::decode(payload)?),
         }))
     }
 
@@ -124,7 +140,9 @@ impl Request {
                 Some(op) => api(clear::handle(core, session, op, r).await),
                 None => api::<()>(Err(CoordError::NotOperator("clearing a fault needs an operator".into()))),
             },
-            Request::Dispatch(r) => api(dispatch::handle(core, r)),
+            Request::Dispatch(r) => api(dispatch::handle(core, operator, r)),
+            Request::Samples(r) => api(samples::handle(core, operator, r)),
+            Request::Sites(r) => api(sites::handle(core, r)),
             Request::Status => api(status::handle(core)),
             Request::Results(r) => api(results::handle(core, r)),
             Request::Retry(r) => api(retry::handle(core, r)),

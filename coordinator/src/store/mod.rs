@@ -1,6 +1,6 @@
 //! The coordinator's SQLite store (WAL): plants, cells, sites, rounds, tasks, attempts, results, bundles,
 //! learning pools and rollouts. One file per table family: [`cells`] (plants, cells, sites), [`enrolment`]
-//! (the cells' and operators' public keys, the audit trail), [`tasks`] (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`]
+//! (the cells' and operators' public keys, the audit trail), [`tasks`] (rounds, tasks, attempts), [`results`], [`samples`] (sample records, lab results, site histories), [`bundles`], [`rollouts`]
 //! (learning pools and canaries); [`states`] holds the typed state columns.
 
 mod bundles;
@@ -8,6 +8,9 @@ mod cells;
 mod enrolment;
 mod results;
 mod rollouts;
+mod samples;
+#[cfg(test)]
+mod samples_tests;
 mod states;
 mod tasks;
 #[cfg(test)]
@@ -22,6 +25,7 @@ pub use bundles::BundleRow;
 pub use cells::CellRow;
 pub use enrolment::{Enrolment, Operator};
 pub use rollouts::RolloutRow;
+pub use samples::SampleFilter;
 pub use states::{AttemptState, Pool, RolloutState, TaskState};
 pub use tasks::PendingTask;
 
@@ -103,6 +107,13 @@ CREATE TABLE IF NOT EXISTS rollouts (
 CREATE TABLE IF NOT EXISTS rollout_pools (
   tool_type TEXT NOT NULL, version INTEGER NOT NULL, train_samples INTEGER NOT NULL,
   PRIMARY KEY (tool_type, version));
+CREATE INDEX IF NOT EXISTS results_sample ON results(sample_id);
+CREATE INDEX IF NOT EXISTS results_site ON results(plant, site_id);
+CREATE TABLE IF NOT EXISTS lab_results (
+  id INTEGER PRIMARY KEY AUTOINCREMENT, sample_id TEXT NOT NULL,
+  verdict TEXT NOT NULL CHECK (verdict IN ('positive', 'negative')), organism TEXT NOT NULL,
+  note TEXT NOT NULL DEFAULT '', entered_by TEXT NOT NULL, entered_ms INTEGER NOT NULL);
+CREATE INDEX IF NOT EXISTS lab_results_sample ON lab_results(sample_id);
 ";
 
 fn corrupt(table: &'static str) -> impl Fn(serde_json::Error) -> StoreError {
@@ -131,11 +142,12 @@ fn insert_bundle(conn: &Connection, listing: &BundleListing, envelope: &[u8]) ->
 }
 
 /// Columns added since the first schema, added to an older store on open.
-const ADDED_COLUMNS: [(&str, &str, &str); 4] = [
+const ADDED_COLUMNS: [(&str, &str, &str); 5] = [
     ("tasks", "reason", "TEXT"),
     ("tasks", "changed_ms", "INTEGER"),
     ("rounds", "cancel_reason", "TEXT"),
     ("rounds", "cancelled_ms", "INTEGER"),
+    ("rounds", "dispatched_by", "TEXT"),
 ];
 
 fn migrate(conn: &Connection) -> Result<(), StoreError> {

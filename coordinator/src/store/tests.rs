@@ -4,11 +4,11 @@ use super::*;
 use swab_common::proto::{idempotency_key, Outcome, Refusal, ResultReport, Site, TaskAssignment};
 use swab_common::proto::{ResultMetrics, PROTO_VERSION};
 
-fn site(id: &str, zone: u8) -> Site {
+pub(super) fn site(id: &str, zone: u8) -> Site {
     Site { id: id.into(), zone, location: "line 1".into(), area_cm2: 100.0 }
 }
 
-fn report(t: &TaskAssignment, complete: bool) -> ResultReport {
+pub(super) fn report(t: &TaskAssignment, complete: bool) -> ResultReport {
     ResultReport {
         proto: PROTO_VERSION,
         task_id: t.task_id.clone(),

@@ -7,5 +7,6 @@ mod fleet;
 mod fleet_learning;
 mod lifecycle;
 mod recordings;
+mod samples;
 mod zenohd_acl;
 mod zenohd_configs;

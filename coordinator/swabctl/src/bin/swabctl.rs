@@ -11,12 +11,13 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    BundleCommand, DispatchRoundRequest, PlantSelection, RoundCommand, Site, SiteSelection, PROTO_VERSION,
+    BundleCommand, DispatchRoundRequest, LabVerdict, PlantSelection, RoundCommand, SampleCommand, Site,
+    SiteSelection, PROTO_VERSION,
 };
 use swab_coordinator::client::{ApiClient, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::settings::SwabctlSettings;
-use swab_coordinator::tables;
+use swab_coordinator::{export, samples, tables};
 use swab_host::{init_logging, settings::Override, Progress};
 use swabctl::demo;
 
@@ -85,8 +86,28 @@ enum Cmd {
     Results {
         #[arg(long)]
         round: Option<String>,
+        /// The sample records as CSV (one row per task's result in force, RFC 3339 times, units in the
+        /// header, quality verdicts and lab results).
         #[arg(long)]
         csv: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Sample records: chain of custody, swab-quality verdict, lab results, follow-up after a positive.
+    Sample {
+        #[command(subcommand)]
+        cmd: SampleCmd,
+    },
+    /// Sites by plant and zone with their sample history and trend.
+    Sites {
+        #[arg(long)]
+        plant: Option<String>,
+        /// Hygienic zone 1-4.
+        #[arg(long)]
+        zone: Option<u8>,
+        /// How many of each site's newest samples to list and take the trend over.
+        #[arg(long, default_value_t = 10)]
+        last: usize,
         #[arg(long)]
         json: bool,
     },
@@ -210,6 +231,42 @@ enum RoundCmd {
 }
 
 #[derive(Subcommand)]
+enum SampleCmd {
+    /// One sample's record.
+    Show {
+        sample: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Enters what the lab found on a sample (needs an enrolled operator key; recorded in the audit trail).
+    /// A later entry amends it; both stay on record.
+    Result {
+        sample: String,
+        verdict: LabVerdictArg,
+        /// What was tested for or found, e.g. "Listeria monocytogenes".
+        #[arg(long)]
+        organism: String,
+        #[arg(long, default_value = "")]
+        note: String,
+    },
+    /// The follow-up round after a positive: the site and its neighbours in the same zone; `--dispatch`
+    /// dispatches it (needs an operator key).
+    FollowUp {
+        sample: String,
+        #[arg(long)]
+        dispatch: bool,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LabVerdictArg {
+    Positive,
+    Negative,
+}
+
+#[derive(Subcommand)]
 enum RecordingsCmd {
     /// Fetches one task's recording from the agent of the cell that ran it, checks its sha256 and that
     /// it opens as a recording.
@@ -242,6 +299,50 @@ enum BundlesCmd {
     Rollback {
         tool: String,
     },
+}
+
+async fn sample_command(cmd: SampleCmd, client: &ApiClient) -> anyhow::Result<()> {
+    match cmd {
+        SampleCmd::Show { sample, json } => {
+            let r = client.samples(SampleCommand::Show { sample_id: sample }).await?;
+            for s in &r.samples {
+                if json {
+                    println!("{}", serde_json::to_string_pretty(s)?);
+                } else {
+                    print!("{}", samples::sample_text(s));
+                }
+            }
+        }
+        SampleCmd::Result { sample, verdict, organism, note } => {
+            let verdict = match verdict {
+                LabVerdictArg::Positive => LabVerdict::Positive,
+                LabVerdictArg::Negative => LabVerdict::Negative,
+            };
+            let r = client
+                .samples(SampleCommand::LabResult { sample_id: sample.clone(), verdict, organism, note })
+                .await?;
+            for s in &r.samples {
+                print!("{}", samples::sample_text(s));
+            }
+            if verdict == LabVerdict::Positive {
+                println!("positive: see the follow-up round with `swabctl sample follow-up {sample}`");
+            }
+        }
+        SampleCmd::FollowUp { sample, dispatch, json } => {
+            let r = client.samples(SampleCommand::FollowUp { sample_id: sample }).await?;
+            let p = r.follow_up.context("the coordinator proposed no follow-up")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&p)?);
+            } else {
+                print!("{}", samples::follow_up_text(&p));
+            }
+            if dispatch {
+                let d = client.dispatch(&p.request).await?;
+                println!("round {} dispatched: {} tasks", d.round_id, d.tasks);
+            }
+        }
+    }
+    Ok(())
 }
 
 fn read_json(path: &PathBuf) -> anyhow::Result<serde_json::Value> {
@@ -433,6 +534,19 @@ async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> an
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
                 print!("{}", tables::status_table(&s));
+            }
+        }
+        Cmd::Results { round, csv: true, .. } => {
+            let r = client.samples(SampleCommand::List { round_id: round }).await?;
+            print!("{}", export::samples_csv(&r.samples)?);
+        }
+        Cmd::Sample { cmd } => sample_command(cmd, client).await?,
+        Cmd::Sites { plant, zone, last, json } => {
+            let r = client.sites(plant.as_deref(), zone, last).await?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.sites)?);
+            } else {
+                print!("{}", samples::sites_text(&r.sites));
             }
         }
         Cmd::Results { round, csv, json } => {
