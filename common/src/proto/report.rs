@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{validate_id, ProtoError, Site, StoredResult, Validate};
+use super::{validate_id, ProtoError, SampleRecord, Site, StoredResult, Validate};
 
 wire_messages!(ReportRequest);
 
@@ -49,6 +49,9 @@ pub struct RoundData {
     pub round_id: String,
     pub tasks: Vec<RoundTask>,
     pub results: Vec<StoredResult>,
+    /// Each result's sample record (quality verdict, custody, lab results), in task and attempt order.
+    #[serde(default)]
+    pub samples: Vec<SampleRecord>,
 }
 
 /// Where a task ran: its round, plant and site, and its results (each names the cell).

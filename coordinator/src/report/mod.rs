@@ -15,11 +15,12 @@ mod serve;
 pub use fetch::{fetch_round_report, FetchProgress, FetchedReport};
 pub use serve::{answer, serve};
 
-use crate::store::{Store, StoreError};
+use crate::samples::{failed_reasons, local_time, QualityCriteria};
+use crate::store::{SampleFilter, Store, StoreError};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use swab_common::proto::{Outcome, RoundData, RoundTask, Site, StoredResult, TaskLocation};
+use swab_common::proto::{Outcome, RoundData, RoundTask, SampleRecord, Site, StoredResult, TaskLocation};
 use swab_common::trace::Phase;
 use swab_host::recording::{Recording, SwabSeries};
 
@@ -73,6 +74,8 @@ struct TaskView {
     site: Option<Site>,
     site_id: String,
     result: Option<StoredResult>,
+    /// The current result's sample record (verdict, lab results), when the round data carries it.
+    sample: Option<SampleRecord>,
     recording: RecordingState,
 }
 
@@ -139,7 +142,9 @@ pub fn round_data(store: &Store, round_id: &str) -> Result<RoundData, ReportErro
         let site = sites[&plant].iter().find(|s| s.id == site_id).cloned();
         tasks.push(RoundTask { task_id, plant, site_id, site });
     }
-    Ok(RoundData { round_id: round_id.to_string(), tasks, results: store.results(Some(round_id))? })
+    // The report's store connection has no coordinator config: its verdicts use the default criteria.
+    let samples = store.sample_records(SampleFilter::Round(round_id), &QualityCriteria::default())?;
+    Ok(RoundData { round_id: round_id.to_string(), tasks, results: store.results(Some(round_id))?, samples })
 }
 
 /// Where a task ran: its round, plant, site and results, from the store.
@@ -199,16 +204,21 @@ pub fn write_report(
         // Task ids name files: refuse one that is not a plain identifier (a hostile or broken reply).
         swab_common::proto::validate_id("task_id", &t.task_id)
             .map_err(|e| ReportError::InvalidTask { task_id: t.task_id.clone(), why: e.to_string() })?;
+        let result = current_result(&data.results, &t.task_id).cloned();
+        let sample = result
+            .as_ref()
+            .and_then(|r| data.samples.iter().find(|s| s.custody.sample_id == r.report.sample_id).cloned());
         views.push(TaskView {
             task_id: t.task_id.clone(),
             plant: t.plant.clone(),
             site: t.site.clone(),
             site_id: t.site_id.clone(),
-            result: current_result(&data.results, &t.task_id).cloned(),
+            result,
+            sample,
             recording: read_recording(recordings_dir, &t.task_id),
         });
     }
-    let html = render(round_id, &views)?;
+    let html = render(round_id, &views, now_ms())?;
     std::fs::create_dir_all(out_dir)
         .map_err(|source| ReportError::Io { path: out_dir.display().to_string(), source })?;
     let path = out_dir.join(format!("round-{round_id}.html"));
@@ -296,25 +306,69 @@ td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}td.l,th.l{text-alig
 tr.incomplete{background:#fde2e2}tr.pending{background:#fff6d5}.note{color:#8a4b00}\
 section.site{border-top:2px solid #ddd;margin-top:2em}.plots{display:flex;flex-wrap:wrap;gap:1em}";
 
-fn render(round_id: &str, views: &[TaskView]) -> Result<String, ReportError> {
+fn now_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// The quality verdict and the lab result in force of a task, as the results table shows them.
+fn verdict_cells(v: &TaskView) -> (String, String) {
+    match &v.sample {
+        None => ("–".into(), "–".into()),
+        Some(s) => {
+            let q = if s.quality.pass {
+                "PASS".to_string()
+            } else {
+                format!("FAIL: {}", failed_reasons(&s.quality))
+            };
+            let lab = s
+                .lab_result()
+                .map(|l| {
+                    format!(
+                        "{} {} ({}, {})",
+                        l.verdict.as_str(),
+                        l.organism,
+                        l.entered_by,
+                        local_time(l.entered_at_ms)
+                    )
+                })
+                .unwrap_or_else(|| "awaiting lab".into());
+            (q, lab)
+        }
+    }
+}
+
+fn render(round_id: &str, views: &[TaskView], generated_ms: u64) -> Result<String, ReportError> {
     let mut h = String::new();
     let done = views.iter().filter(|v| status(v).0 == "done").count();
     let incomplete = views.iter().filter(|v| status(v).0 == "incomplete").count();
     let pending = views.len() - done - incomplete;
+    let mut plants: Vec<&str> = views.iter().map(|v| v.plant.as_str()).collect();
+    plants.dedup();
+    let times: Vec<u64> =
+        views.iter().filter_map(|v| v.result.as_ref().map(|r| r.report.finished_at_ms)).collect();
+    let sampled = match (times.iter().min(), times.iter().max()) {
+        (Some(a), Some(b)) => format!("from {} to {}", local_time(*a), local_time(*b)),
+        _ => "not yet".into(),
+    };
     let _ = write!(
         h,
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Round {r}</title>\
          <style>{STYLE}</style></head><body>\n<h1>Swab round {r}</h1>\n\
-         <p id=\"summary\">{n} tasks: {done} complete, {incomplete} incomplete, {pending} without a result.</p>\n",
+         <p id=\"summary\">{n} tasks: {done} complete, {incomplete} incomplete, {pending} without a result.</p>\n\
+         <p id=\"when\">Plant(s): {plants}. Sampled {sampled}. Report generated {generated}.</p>\n",
         r = esc(round_id),
-        n = views.len()
+        n = views.len(),
+        plants = esc(&plants.join(", ")),
+        sampled = esc(&sampled),
+        generated = esc(&local_time(generated_ms)),
     );
     // Results table.
     h.push_str(
         "<h2>Results</h2>\n<table id=\"results\"><tr><th class=\"l\">task</th><th class=\"l\">site</th><th>zone</th>\
          <th class=\"l\">location</th><th class=\"l\">cell</th><th>attempt</th><th class=\"l\">outcome</th>\
          <th>coverage %</th><th>force RMSE N</th><th>centroid error mm</th><th>FuzzyEn</th><th>duration s</th>\
-         <th class=\"l\">sample</th><th>bundle</th></tr>\n",
+         <th class=\"l\">sample</th><th>bundle</th><th class=\"l\">collected</th><th class=\"l\">swab quality</th>\
+         <th class=\"l\">lab result</th></tr>\n",
     );
     for v in views {
         let (class, text) = status(v);
@@ -330,7 +384,8 @@ fn render(round_id: &str, views: &[TaskView]) -> Result<String, ReportError> {
             h,
             "<tr class=\"{class}\"><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{zone}</td><td class=\"l\">{}</td>\
              <td class=\"l\">{}</td><td>{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>\
-             <td>{}</td><td class=\"l\">{}</td><td>{}</td></tr>",
+             <td>{}</td><td class=\"l\">{}</td><td>{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td>\
+             <td class=\"l\">{}</td></tr>",
             esc(&v.task_id),
             esc(&v.site_id),
             esc(&location),
@@ -344,6 +399,9 @@ fn render(round_id: &str, views: &[TaskView]) -> Result<String, ReportError> {
             num(m.map(|m| m.duration_s), 1),
             esc(r.map(|r| r.sample_id.as_str()).unwrap_or("–")),
             r.and_then(|r| r.bundle_version).map(|b| b.to_string()).unwrap_or_else(|| "–".into()),
+            esc(&r.map(|r| local_time(r.finished_at_ms)).unwrap_or_else(|| "–".into())),
+            esc(&verdict_cells(v).0),
+            esc(&verdict_cells(v).1),
         );
     }
     h.push_str("</table>\n");
@@ -396,6 +454,8 @@ fn render(round_id: &str, views: &[TaskView]) -> Result<String, ReportError> {
             h.push_str("<div class=\"plots\">\n");
             let dose = coverage_dose(series);
             h.push_str(&plots::heat_map(&format!("Coverage dose, {}", v.site_id), &dose)?);
+            let max = dose.iter().flatten().copied().fold(0.0, f64::max);
+            h.push_str(&plots::colour_scale(max, "N, summed over tracking frames"));
             let force: Vec<(f64, f64, f64)> =
                 series.force.iter().map(|m| (m.t_s, m.measured_n, m.reference_n)).collect();
             h.push_str(&plots::force_tracking(
@@ -409,7 +469,10 @@ fn render(round_id: &str, views: &[TaskView]) -> Result<String, ReportError> {
         }
         h.push_str("</section>\n");
     }
-    h.push_str("</body></html>\n");
+    h.push_str(
+        "<section id=\"signature\"><h2>Review</h2><p>Reviewed by (name, signature): ______________________ \
+         Date and time: ____________________</p></section>\n</body></html>\n",
+    );
     Ok(h)
 }
 

@@ -75,3 +75,33 @@ pub(super) fn centroid_error(title: &str, samples: &[(f64, f64)]) -> Result<Stri
         .layer(Layer::line(samples.iter().copied(), BLUE));
     Ok(render_svg(&chart)?)
 }
+
+/// The heat map's colour scale: the ramp from 0 to `max` (in `unit`), as an inline SVG beside the map.
+pub(super) fn colour_scale(max: f64, unit: &str) -> String {
+    const STEPS: usize = 32;
+    let (top, height) = (40.0, 360.0);
+    let mut svg = format!(
+        "<svg class=\"scale\" xmlns=\"http://www.w3.org/2000/svg\" width=\"120\" height=\"440\" role=\"img\">\
+         <title>colour scale 0 to {max:.1} {unit}</title>"
+    );
+    for i in 0..STEPS {
+        let c = ramp(1.0 - i as f64 / (STEPS - 1) as f64);
+        let y = top + height * i as f64 / STEPS as f64;
+        svg.push_str(&format!(
+            "<rect x=\"10\" y=\"{y:.1}\" width=\"24\" height=\"{:.1}\" fill=\"rgb({},{},{})\"/>",
+            height / STEPS as f64 + 0.5,
+            c.0,
+            c.1,
+            c.2
+        ));
+    }
+    let label = |y: f64, text: String| {
+        format!("<text x=\"40\" y=\"{y:.1}\" font-size=\"12\" font-family=\"sans-serif\">{text}</text>")
+    };
+    svg.push_str(&label(top + 10.0, format!("{max:.1}")));
+    svg.push_str(&label(top + height / 2.0, format!("{:.1}", max / 2.0)));
+    svg.push_str(&label(top + height, "0".into()));
+    svg.push_str(&label(top + height + 25.0, super::esc(unit)));
+    svg.push_str("</svg>");
+    svg
+}

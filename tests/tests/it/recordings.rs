@@ -241,7 +241,11 @@ async fn recordings_are_fetched_in_chunks_and_reports_are_written_from_the_fleet
     assert_eq!(events.iter().filter(|e| e.starts_with("TaskDone")).count(), 3);
     let html = std::fs::read_to_string(&r.files.html).unwrap();
     assert!(html.contains("3 tasks: 3 complete, 0 incomplete, 0 without a result."), "summary");
-    assert_eq!(html.matches("<svg").count(), 9, "heat map, force and centroid plots for each of 3 sites");
+    assert_eq!(
+        html.matches("<svg").count(),
+        12,
+        "heat map and its colour scale, force and centroid plots for each of 3 sites"
+    );
     for s in ["s1", "s2", "s3"] {
         assert!(html.contains(&format!("id=\"site-p1-{s}\"")), "section of {s}");
     }

@@ -1,6 +1,7 @@
 //! Round reports: a store with a round (complete, faulted, complete without recording, pending with a
 //! damaged recording) and recordings on disk gives one HTML with the results table, a section per site,
-//! the faults, the missing-recording note and well-formed inline SVGs.
+//! the faults, the missing-recording note, each swab's quality verdict and lab result, a colour scale beside
+//! each heat map and well-formed inline SVGs.
 
 use swab_agent::cell::safety::{Fault, Source};
 use swab_agent::hal::{secs_to_nanos, Pose, PAD_CELLS};
@@ -137,6 +138,15 @@ fn a_round_report_has_its_tables_sections_notes_and_well_formed_plots() {
     // r1-0002: no recording. r1-0003: a damaged file.
     std::fs::write(recordings.join("r1-0003.mcap"), b"not an mcap").unwrap();
 
+    let lab = swab_common::proto::LabResult {
+        verdict: swab_common::proto::LabVerdict::Positive,
+        organism: "Listeria monocytogenes".into(),
+        note: String::new(),
+        entered_by: "carol".into(),
+        entered_at_ms: 10,
+    };
+    store.record_lab_result("S-r1-0000", &lab, &Default::default()).unwrap();
+
     let out = dir.path().join("out");
     let files = write_round_report(&store, "r1", &recordings, &out).unwrap();
     assert_eq!(files.html, out.join("round-r1.html"));
@@ -156,6 +166,13 @@ fn a_round_report_has_its_tables_sections_notes_and_well_formed_plots() {
     assert_eq!(table.matches("<tr class=\"pending\">").count(), 1);
     assert!(table.contains("<td>97.2</td>") || table.contains("<td>97.3</td>"));
     assert!(table.contains("<td>0.125</td>") && table.contains("S-r1-0000"));
+    // Each swab's quality verdict with its reasons, and the lab result in force with who entered it.
+    assert_eq!(table.matches("<td class=\"l\">PASS</td>").count(), 2, "{table}");
+    assert!(table.contains("FAIL: cut short: Device error from ForceCell"), "{table}");
+    assert!(table.contains("positive Listeria monocytogenes (carol, 19"), "{table}");
+    assert_eq!(table.matches("awaiting lab").count(), 2);
+    assert!(html.contains("Plant(s): p1. Sampled from 19") && html.contains("Report generated 20"));
+    assert!(html.contains("<section id=\"signature\">") && html.contains("Reviewed by"));
     // Site locations are escaped, not injected.
     assert!(html.contains("line 1 &lt;a&gt;") && !html.contains("line 1 <a>"));
     // Faults and incomplete swabs.
@@ -178,7 +195,9 @@ fn a_round_report_has_its_tables_sections_notes_and_well_formed_plots() {
         svgs.push(&rest[i..j]);
         rest = &rest[j..];
     }
-    assert_eq!(svgs.len(), 6);
+    // Per recorded task: heat map, its colour scale, force tracking, centroid error.
+    assert_eq!(svgs.len(), 8);
+    assert_eq!(svgs.iter().filter(|s| s.starts_with("<svg class=\"scale\"")).count(), 2);
     for svg in &svgs {
         let doc = roxmltree::Document::parse(svg).unwrap_or_else(|e| panic!("malformed SVG: {e}"));
         assert_eq!(doc.root_element().tag_name().name(), "svg");
