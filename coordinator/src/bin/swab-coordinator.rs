@@ -167,7 +167,7 @@ fn main() -> anyhow::Result<()> {
         Command::Audit { limit } => {
             let store = open_store(&settings)?;
             for (at_ms, operator, action, detail) in store.audit(limit)? {
-                println!("{at_ms}\t{operator}\t{action}\t{detail}");
+                println!("{}\t{operator}\t{action}\t{detail}", swab_coordinator::samples::local_time(at_ms));
             }
             Ok(())
         }
