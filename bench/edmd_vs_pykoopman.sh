@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Our EDMDc fit against pykoopman's on the same data and the same 40 observables.
 # Usage: bench/edmd_vs_pykoopman.sh   (from the repository root; release build, ~1-2 minutes)
+# 5,000 samples by default (SWAB_KOOPMAN_SAMPLES=N for another size); prints min and median of each side
+# and the ratio of minima.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=target/pyk-venv

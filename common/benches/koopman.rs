@@ -5,9 +5,9 @@
 //! - `lift_into/40_observables`: one lifting as the 500 Hz loop does it.
 //! - `merge/p41`: adding another cell's statistics.
 //!
-//! With `SWAB_KOOPMAN_EXPORT=<dir>` the binary instead writes the benchmark data and lifting to
-//! `<dir>/edmd_data.json`, times our fit (median of repeated runs) and writes `<dir>/edmd_rust.json`, for
-//! `bench/edmd_vs_pykoopman.sh`.
+//! With `SWAB_KOOPMAN_EXPORT=<dir>` the binary instead writes the data of a shorter run (5,000 samples, the
+//! issue's comparison size; `SWAB_KOOPMAN_SAMPLES` overrides) and its lifting to `<dir>/edmd_data.json`, times
+//! our fit (every run's time) and writes `<dir>/edmd_rust.json`, for `bench/edmd_vs_pykoopman.sh`.
 use criterion::{criterion_group, Criterion};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -89,7 +89,8 @@ fn bench_edmd(c: &mut Criterion) {
 }
 
 fn export(dir: &str) {
-    let (x, u) = trajectory(SAMPLES + 1, 1);
+    let samples = std::env::var("SWAB_KOOPMAN_SAMPLES").ok().and_then(|v| v.parse().ok()).unwrap_or(5000);
+    let (x, u) = trajectory(samples + 1, 1);
     let spec = lifting(&x);
     let Some(ObservableSpec::Rbf { centres, widths }) = spec.observables.get(2).cloned() else {
         unreachable!()
@@ -102,23 +103,32 @@ fn export(dir: &str) {
     std::fs::write(format!("{dir}/edmd_data.json"), data.to_string()).expect("write data");
     let mut times = Vec::new();
     let mut model = fit_once(&spec, &x, &u);
-    for _ in 0..15 {
+    for _ in 0..40 {
         let t0 = Instant::now();
         model = black_box(fit_once(&spec, &x, &u));
         times.push(t0.elapsed().as_secs_f64() * 1e3);
     }
+    let all_ms = times.clone();
     times.sort_by(f64::total_cmp);
-    // One-step predictions at 100 probe states, to check both fits agree.
+    // One-step predictions at 100 probe states spread over the run, to check both fits agree.
+    let stride = samples / 100;
     let probes: Vec<f64> = (0..100)
-        .flat_map(|k| model.predict(&x[k * 997 * N..k * 997 * N + N], &u[k * 997..k * 997 + 1]).unwrap())
+        .flat_map(|k| {
+            model.predict(&x[k * stride * N..k * stride * N + N], &u[k * stride..k * stride + 1]).unwrap()
+        })
         .collect();
     let out = serde_json::json!({
-        "median_ms": times[times.len() / 2], "min_ms": times[0], "runs": times.len(),
+        "median_ms": times[times.len() / 2], "min_ms": times[0], "runs": times.len(), "times_ms": all_ms,
         "rank": model.report().rank, "dim": model.report().dim, "condition": model.report().condition,
-        "probe_stride": 997, "probe_predictions": probes,
+        "probe_stride": stride, "probe_predictions": probes,
     });
     std::fs::write(format!("{dir}/edmd_rust.json"), out.to_string()).expect("write result");
-    println!("rust EDMDc fit: median {:.2} ms over {} runs", times[times.len() / 2], times.len());
+    println!(
+        "rust EDMDc fit, {samples} samples: min {:.3} ms, median {:.3} ms over {} runs",
+        times[0],
+        times[times.len() / 2],
+        times.len()
+    );
 }
 
 criterion_group!(benches, bench_edmd);

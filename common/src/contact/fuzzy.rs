@@ -690,6 +690,31 @@ mod tests {
     }
 
     #[test]
+    fn fixed_dimension_kernels_give_the_general_kernels_bits() {
+        // Same operations in the same order, the dimension only known earlier: identical sums.
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2_fma() {
+            let series: Vec<f64> =
+                (0..500).map(|k| (k as f64 * 0.21).cos() + ((k * 31) % 17) as f64 * 0.02).collect();
+            for m in 1..=3 {
+                let t = Templates::from_series(&series, m);
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                let (fixed, general) = unsafe {
+                    (
+                        avx2::triangle_rows(&t, 0..t.count, Power::Two, 4.0),
+                        avx2::triangle_rows_general(&t, 0..t.count, 4.0),
+                    )
+                };
+                assert_eq!(
+                    (fixed.0.to_bits(), fixed.1.to_bits()),
+                    (general.0.to_bits(), general.1.to_bits()),
+                    "m {m}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn fast_kernel_matches_the_plain_definition() {
         // Random walks with noise (a structured series, not only white noise), m = 1..3, n = 1..3 and a
         // non-integer n, r from 0.1 to 0.5 SD; N up to 3000 takes the threaded path. The kernel adds the
