@@ -19,10 +19,6 @@ const BLOCK: usize = 512;
 /// small to split, and the machine is shared), so sequential.
 const PAR: Par = Par::Seq;
 
-/// From this many samples a push is split in two halves on two threads (each half lifts and accumulates
-/// ~1 ms of work at p = 41, against ~50 us to start a thread).
-const PARALLEL_MIN_ROWS: usize = 2048;
-
 /// The batch path's buffers, one sample per *row* so that every observable is a contiguous column that
 /// [`Lifting::lift_rows_into`] fills in a vectorised loop.
 #[derive(Debug, Clone)]
@@ -46,85 +42,6 @@ impl Workspace {
             wt.col_mut(p - 1).fill(1.0);
         }
         Self { wt, t: Mat::zeros(BLOCK, big_m), y: Mat::zeros(BLOCK, ny), scaled: vec![0.0; (BLOCK + 1) * n] }
-    }
-}
-
-/// The sums one pass adds to (`G` in its lower triangle only).
-struct SumsMut<'a> {
-    g: &'a mut Mat<f64>,
-    h: &'a mut Mat<f64>,
-    zy: &'a mut Mat<f64>,
-}
-
-/// What a pass over samples reads, shared by the threads of a split push.
-struct Pass<'a> {
-    lifting: &'a Lifting,
-    inv_scale: &'a [f64],
-    identity: Option<usize>,
-    /// `S` is a block of `G` (state outputs on the identity block): not accumulated, copied after the push.
-    s_from_gram: bool,
-}
-
-impl Pass<'_> {
-    /// Samples `rows` of a batch (`x`, `x_next`: rows of the lifting input; `u`; `y`), block by block.
-    #[allow(clippy::too_many_arguments)]
-    fn batch(
-        &self,
-        ws: &mut Workspace,
-        sums: SumsMut<'_>,
-        x: &[f64],
-        u: &[f64],
-        x_next: &[f64],
-        y: Option<&[f64]>,
-        rows: std::ops::Range<usize>,
-    ) {
-        let (nin, m, big_m, ny) =
-            (self.lifting.input_dim(), self.inv_scale.len(), self.lifting.dim(), ws.y.ncols());
-        let SumsMut { g, h, zy } = sums;
-        let mut start = rows.start;
-        while start < rows.end {
-            let b = (rows.end - start).min(BLOCK);
-            let (xs, xn) = (&x[start * nin..(start + b) * nin], &x_next[start * nin..(start + b) * nin]);
-            self.lifting.lift_rows_into(xs, ws.wt.as_mut().submatrix_mut(0, 0, b, big_m), &mut ws.scaled);
-            self.lifting.lift_rows_into(xn, ws.t.as_mut().subrows_mut(0, b), &mut ws.scaled);
-            write_inputs(&mut ws.wt, self.inv_scale, big_m, &u[start * m..(start + b) * m], b);
-            let ys = y.map(|y| &y[start * ny..(start + b) * ny]);
-            let yt = (!self.s_from_gram).then(|| outputs(&ws.wt, &mut ws.y, self.identity, ys, xs, nin, b));
-            let wt = ws.wt.as_ref().subrows(0, b);
-            accumulate(g, h, zy, wt, ws.t.as_ref().subrows(0, b), yt, big_m);
-            start += b;
-        }
-    }
-
-    /// Transitions `pairs` of a trajectory (`x`: states, `u`: inputs, `y`: outputs), block by block; each
-    /// state is lifted once per block (the block's last state twice: as a target here, a regressor next).
-    fn trajectory(
-        &self,
-        ws: &mut Workspace,
-        sums: SumsMut<'_>,
-        x: &[f64],
-        u: &[f64],
-        y: Option<&[f64]>,
-        pairs: std::ops::Range<usize>,
-    ) {
-        let (nin, m, big_m, ny) =
-            (self.lifting.input_dim(), self.inv_scale.len(), self.lifting.dim(), ws.y.ncols());
-        let SumsMut { g, h, zy } = sums;
-        let mut start = pairs.start;
-        while start < pairs.end {
-            let b = (pairs.end - start).min(BLOCK);
-            // States start..=start + b: rows 0..b are regressors, rows 1..=b their successors' lifts.
-            let xs = &x[start * nin..(start + b + 1) * nin];
-            self.lifting.lift_rows_into(xs, ws.wt.as_mut().submatrix_mut(0, 0, b + 1, big_m), &mut ws.scaled);
-            write_inputs(&mut ws.wt, self.inv_scale, big_m, &u[start * m..(start + b) * m], b);
-            let ys = y.map(|y| &y[start * ny..(start + b) * ny]);
-            let yt = (!self.s_from_gram)
-                .then(|| outputs(&ws.wt, &mut ws.y, self.identity, ys, &xs[..b * nin], nin, b));
-            let wt = ws.wt.as_ref().subrows(0, b);
-            let tt = ws.wt.as_ref().submatrix(1, 0, b, big_m);
-            accumulate(g, h, zy, wt, tt, yt, big_m);
-            start += b;
-        }
     }
 }
 
@@ -305,10 +222,43 @@ impl EdmdAccumulator {
         }
     }
 
-    /// `S` is the block `G[0..M, off..off + n]` of the Gram when the outputs are the states and the
-    /// lifting carries them as an identity block at `off` (`y_k = x_k = z_k[off..]`): the same sums.
-    fn s_from_gram(&self) -> bool {
-        matches!(self.config.output, OutputKind::State) && self.lifting.identity_offset().is_some()
+    /// Writes the scaled inputs of `b` samples (`u`: `b` rows of `m`) into columns `M..M + m` of `wt`.
+    fn write_inputs(wt: &mut Mat<f64>, inv_scale: &[f64], big_m: usize, u: &[f64], b: usize) {
+        let m = inv_scale.len();
+        for (j, s) in inv_scale.iter().enumerate() {
+            let c = &mut wt.col_as_slice_mut(big_m + j)[..b];
+            for (v, ur) in c.iter_mut().zip(u.chunks_exact(m)) {
+                *v = ur[j] * s;
+            }
+        }
+    }
+
+    /// The outputs of rows `0..b` of `wt`: the identity columns for state outputs when the lifting has an
+    /// identity block (the same bits as copying the states), else copied into `y` (rows of `ny`, or the
+    /// first `n` coordinates of the lifting input rows `x`).
+    fn outputs<'a>(
+        wt: &'a Mat<f64>,
+        ybuf: &'a mut Mat<f64>,
+        identity: Option<usize>,
+        y: Option<&[f64]>,
+        x: &[f64],
+        nin: usize,
+        b: usize,
+    ) -> MatRef<'a, f64> {
+        let ny = ybuf.ncols();
+        match (y, identity) {
+            (None, Some(off)) => wt.as_ref().submatrix(0, off, b, ny),
+            _ => {
+                for i in 0..ny {
+                    let c = &mut ybuf.col_as_slice_mut(i)[..b];
+                    match y {
+                        Some(y) => c.iter_mut().zip(y.chunks_exact(ny)).for_each(|(v, r)| *v = r[i]),
+                        None => c.iter_mut().zip(x.chunks_exact(nin)).for_each(|(v, r)| *v = r[i]),
+                    }
+                }
+                ybuf.as_ref().subrows(0, b)
+            }
+        }
     }
 
     /// Copies the accumulated lower triangle of `G` to its upper triangle.
@@ -350,7 +300,23 @@ impl EdmdAccumulator {
         check_finite("next states", x_next, nin)?;
         check_finite("inputs", u, self.config.input_dim)?;
         self.check_output(y, rows)?;
-        self.add_parts(rows, |pass, ws, sums, range| pass.batch(ws, sums, x, u, x_next, y, range));
+        let (m, ny, big_m) = (self.config.input_dim, self.output_dim(), self.lifting.dim());
+        let identity = self.lifting.identity_offset();
+        let mut start = 0;
+        while start < rows {
+            let b = (rows - start).min(BLOCK);
+            let (xs, xn) = (&x[start * nin..(start + b) * nin], &x_next[start * nin..(start + b) * nin]);
+            let ws = &mut self.ws;
+            self.lifting.lift_rows_into(xs, ws.wt.as_mut().submatrix_mut(0, 0, b, big_m), &mut ws.scaled);
+            self.lifting.lift_rows_into(xn, ws.t.as_mut().subrows_mut(0, b), &mut ws.scaled);
+            Self::write_inputs(&mut ws.wt, &self.inv_scale, big_m, &u[start * m..(start + b) * m], b);
+            let ys = y.map(|y| &y[start * ny..(start + b) * ny]);
+            let yt = Self::outputs(&ws.wt, &mut ws.y, identity, ys, xs, nin, b);
+            let wt = ws.wt.as_ref().subrows(0, b);
+            accumulate(&mut self.g, &mut self.h, &mut self.zy, wt, ws.t.as_ref().subrows(0, b), yt, big_m);
+            start += b;
+        }
+        self.mirror_gram();
         self.count += rows as u64;
         Ok(())
     }
@@ -369,59 +335,26 @@ impl EdmdAccumulator {
         check_finite("trajectory states", x, nin)?;
         check_finite("trajectory inputs", u, self.config.input_dim)?;
         self.check_output(y, t_len)?;
-        self.add_parts(pairs, |pass, ws, sums, range| pass.trajectory(ws, sums, x, u, y, range));
-        self.count += pairs as u64;
-        Ok(())
-    }
-
-    /// Adds the sums of `rows` samples computed by `part` on row ranges: in one pass straight into the
-    /// accumulator below [`PARALLEL_MIN_ROWS`], else in two halves with sums of their own, on two threads
-    /// where the machine has them, added in order (so the result does not depend on the core count).
-    fn add_parts<F>(&mut self, rows: usize, part: F)
-    where
-        F: Fn(&Pass<'_>, &mut Workspace, SumsMut<'_>, std::ops::Range<usize>) + Sync,
-    {
-        let (big_m, ny) = (self.lifting.dim(), self.output_dim());
-        let pass = Pass {
-            lifting: &self.lifting,
-            inv_scale: &self.inv_scale,
-            identity: self.lifting.identity_offset(),
-            s_from_gram: self.s_from_gram(),
-        };
-        if rows < PARALLEL_MIN_ROWS {
-            part(&pass, &mut self.ws, SumsMut { g: &mut self.g, h: &mut self.h, zy: &mut self.zy }, 0..rows);
-        } else {
-            let p = self.g.nrows();
-            let zeros =
-                || (Mat::<f64>::zeros(p, p), Mat::<f64>::zeros(p, big_m), Mat::<f64>::zeros(big_m, ny));
-            let ((mut g0, mut h0, mut s0), (mut g1, mut h1, mut s1)) = (zeros(), zeros());
-            let mut ws1 = Workspace::new(p, big_m, ny, self.lifting.state_dim(), self.config.affine);
-            // The halves meet at a block boundary.
-            let mid = (rows / 2).div_ceil(BLOCK) * BLOCK;
-            let ws0 = &mut self.ws;
-            let mut first =
-                |ws: &mut Workspace| part(&pass, ws, SumsMut { g: &mut g0, h: &mut h0, zy: &mut s0 }, 0..mid);
-            let mut second =
-                || part(&pass, &mut ws1, SumsMut { g: &mut g1, h: &mut h1, zy: &mut s1 }, mid..rows);
-            if std::thread::available_parallelism().map_or(1, |n| n.get()) > 1 {
-                std::thread::scope(|scope| {
-                    scope.spawn(second);
-                    first(ws0);
-                });
-            } else {
-                first(ws0);
-                second();
-            }
-            for (sum, a, b) in [(&mut self.g, &g0, &g1), (&mut self.h, &h0, &h1), (&mut self.zy, &s0, &s1)] {
-                *sum += a;
-                *sum += b;
-            }
+        let (m, ny, big_m) = (self.config.input_dim, self.output_dim(), self.lifting.dim());
+        let identity = self.lifting.identity_offset();
+        let mut start = 0;
+        while start < pairs {
+            let b = (pairs - start).min(BLOCK);
+            // States start..=start + b: rows 0..b are regressors, rows 1..=b their successors' lifts.
+            let xs = &x[start * nin..(start + b + 1) * nin];
+            let ws = &mut self.ws;
+            self.lifting.lift_rows_into(xs, ws.wt.as_mut().submatrix_mut(0, 0, b + 1, big_m), &mut ws.scaled);
+            Self::write_inputs(&mut ws.wt, &self.inv_scale, big_m, &u[start * m..(start + b) * m], b);
+            let ys = y.map(|y| &y[start * ny..(start + b) * ny]);
+            let yt = Self::outputs(&ws.wt, &mut ws.y, identity, ys, &xs[..b * nin], nin, b);
+            let wt = ws.wt.as_ref().subrows(0, b);
+            let tt = ws.wt.as_ref().submatrix(1, 0, b, big_m);
+            accumulate(&mut self.g, &mut self.h, &mut self.zy, wt, tt, yt, big_m);
+            start += b;
         }
         self.mirror_gram();
-        if self.s_from_gram() {
-            let off = self.lifting.identity_offset().unwrap_or(0);
-            self.zy.copy_from(self.g.as_ref().submatrix(0, off, big_m, ny));
-        }
+        self.count += pairs as u64;
+        Ok(())
     }
 
     /// Adds another source's statistics (fleet learning); the configs must be equal.
@@ -598,54 +531,15 @@ impl EdmdAccumulator {
     }
 }
 
-/// Writes the scaled inputs of `b` samples (`u`: `b` rows of `m`) into columns `M..M + m` of `wt`.
-fn write_inputs(wt: &mut Mat<f64>, inv_scale: &[f64], big_m: usize, u: &[f64], b: usize) {
-    let m = inv_scale.len();
-    for (j, s) in inv_scale.iter().enumerate() {
-        let c = &mut wt.col_as_slice_mut(big_m + j)[..b];
-        for (v, ur) in c.iter_mut().zip(u.chunks_exact(m)) {
-            *v = ur[j] * s;
-        }
-    }
-}
-
-/// The outputs of rows `0..b` of `wt`: the identity columns for state outputs when the lifting has an
-/// identity block (the same bits as copying the states), else copied into `y` (rows of `ny`, or the
-/// first `n` coordinates of the lifting input rows `x`).
-fn outputs<'a>(
-    wt: &'a Mat<f64>,
-    ybuf: &'a mut Mat<f64>,
-    identity: Option<usize>,
-    y: Option<&[f64]>,
-    x: &[f64],
-    nin: usize,
-    b: usize,
-) -> MatRef<'a, f64> {
-    let ny = ybuf.ncols();
-    match (y, identity) {
-        (None, Some(off)) => wt.as_ref().submatrix(0, off, b, ny),
-        _ => {
-            for i in 0..ny {
-                let c = &mut ybuf.col_as_slice_mut(i)[..b];
-                match y {
-                    Some(y) => c.iter_mut().zip(y.chunks_exact(ny)).for_each(|(v, r)| *v = r[i]),
-                    None => c.iter_mut().zip(x.chunks_exact(nin)).for_each(|(v, r)| *v = r[i]),
-                }
-            }
-            ybuf.as_ref().subrows(0, b)
-        }
-    }
-}
-
-/// `G += W W^T` (lower triangle only: `G` is symmetric, the caller mirrors it; a symmetric rank-b update),
-/// `H += W T^T`, `S += Z Y^T` (unless `S` is read from `G`) over one block, from the transposed blocks `W^T` (b x p), `T^T` (b x M), `Y^T` (b x ny).
+/// `G += W W^T` (lower triangle only: `G` is symmetric, the caller mirrors it), `H += W T^T`,
+/// `S += Z Y^T` over one block, from the transposed blocks `W^T` (b x p), `T^T` (b x M), `Y^T` (b x ny).
 fn accumulate(
     g: &mut Mat<f64>,
     h: &mut Mat<f64>,
     zy: &mut Mat<f64>,
     wt: MatRef<'_, f64>,
     tt: MatRef<'_, f64>,
-    yt: Option<MatRef<'_, f64>>,
+    yt: MatRef<'_, f64>,
     big_m: usize,
 ) {
     let lower: MatMut<'_, f64> = g.as_mut();
@@ -661,7 +555,5 @@ fn accumulate(
         PAR,
     );
     matmul(h.as_mut(), Accum::Add, wt.transpose(), tt, 1.0, PAR);
-    if let Some(yt) = yt {
-        matmul(zy.as_mut(), Accum::Add, wt.subcols(0, big_m).transpose(), yt, 1.0, PAR);
-    }
+    matmul(zy.as_mut(), Accum::Add, wt.subcols(0, big_m).transpose(), yt, 1.0, PAR);
 }
