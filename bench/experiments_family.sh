@@ -22,7 +22,7 @@ run_one() {
   local plant=$1 seed=$2 name
   name=$(basename "$plant" .json)
   mkdir -p "$OUT/$name"
-  if "$BIN" experiments --tracking-only --config "$plant" --seed "$seed" --out "$OUT/$name/$seed" \
+  if "$BIN" experiments --tracking-only --sim-config "$plant" --seed "$seed" --out "$OUT/$name/$seed" \
     >"$OUT/$name/$seed.log" 2>&1; then
     echo "$name seed $seed: done"
   else

@@ -84,7 +84,7 @@ pub enum HardwareMode {
 #[serde(deny_unknown_fields, default)]
 pub struct HardwareSection {
     pub mode: HardwareMode,
-    /// Simulation config (JSON, as `swab-agent experiments --config`); defaults when unset.
+    /// Simulation config (JSON, as `swab-agent experiments --sim-config`); defaults when unset.
     pub sim_config: Option<PathBuf>,
     /// The controller's RTDE address, e.g. `192.0.2.10:30004` (mode `rtde`).
     pub rtde_address: Option<String>,
@@ -157,6 +157,8 @@ pub struct AgentSettings {
     pub safety: SafetyConfig,
     pub timings: TimingsSection,
     pub log: LogSettings,
+    /// `swab-agent identify`'s plan: operating points, excitation, LQR weights (docs/configuration.md).
+    pub identify: crate::identify::IdentifyConfig,
 }
 
 impl Default for AgentSettings {
@@ -169,6 +171,7 @@ impl Default for AgentSettings {
             safety: SafetyConfig::default(),
             timings: TimingsSection::default(),
             log: LogSettings::default(),
+            identify: crate::identify::IdentifyConfig::default(),
         }
     }
 }

@@ -138,7 +138,60 @@ fn mat(region: usize, what: &'static str, m: &DMat) -> Result<Mat<f64>, ModelSet
     m.to_faer().map_err(|e| ModelSetError::Matrix { region, what, detail: e.to_string() })
 }
 
+/// Closed-loop spectral radius of region `region`'s shipped gains on the augmented model [z; xi]:
+/// [A - B K, B K_I; -C, I], with xi' = xi + r - C z (eq. u_k with integral action).
+fn closed_loop_radius(
+    region: usize,
+    a: &Mat<f64>,
+    b: &Mat<f64>,
+    c: &Mat<f64>,
+    k: &Mat<f64>,
+    k_i: &Mat<f64>,
+) -> Result<f64, ModelSetError> {
+    let (n, m, p) = (a.nrows(), b.ncols(), c.nrows());
+    let na = n + p;
+    let acl = Mat::from_fn(na, na, |row, col| {
+        if row < n {
+            if col < n {
+                a[(row, col)] - (0..m).map(|j| b[(row, j)] * k[(j, col)]).sum::<f64>()
+            } else {
+                (0..m).map(|j| b[(row, j)] * k_i[(j, col - n)]).sum::<f64>()
+            }
+        } else if col < n {
+            -c[(row - n, col)]
+        } else if row == col {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    crate::control::dare::spectral_radius(acl.as_ref()).map_err(|e| ModelSetError::Matrix {
+        region,
+        what: "closed loop",
+        detail: e.to_string(),
+    })
+}
+
 impl CellModelSet {
+    /// Each region's closed-loop spectral radius with its shipped gains (what [`validate`](Self::validate)
+    /// bounds by [`MAX_SPECTRAL_RADIUS`]); 1 - radius is the region's stability margin per control period.
+    pub fn closed_loop_radii(&self) -> Result<Vec<f64>, ModelSetError> {
+        self.regions
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                closed_loop_radius(
+                    i,
+                    &mat(i, "A", &r.a)?,
+                    &mat(i, "B", &r.b)?,
+                    &mat(i, "C", &r.c)?,
+                    &mat(i, "K", &r.k)?,
+                    &mat(i, "K_I", &r.k_i)?,
+                )
+            })
+            .collect()
+    }
+
     /// Checks the set and returns per-region gains designed from the shipped models (so the cell runs gains
     /// it verified, not gains it was told about). With a preview horizon, every region's preview QP must
     /// design too.
@@ -195,27 +248,7 @@ impl CellModelSet {
             dim("K cols", k.ncols(), n)?;
             dim("K_r cols", k_r.ncols(), p)?;
             dim("K_I cols", k_i.ncols(), p)?;
-            // Closed-loop spectral radius of the shipped gains on the augmented model [z; xi]:
-            // [A - B K, B K_I; -C + ... ] with xi' = xi + r - C z (eq. u_k with integral action).
-            let na = n + p;
-            let acl = Mat::from_fn(na, na, |row, col| {
-                if row < n {
-                    if col < n {
-                        a[(row, col)] - (0..m).map(|j| b[(row, j)] * k[(j, col)]).sum::<f64>()
-                    } else {
-                        (0..m).map(|j| b[(row, j)] * k_i[(j, col - n)]).sum::<f64>()
-                    }
-                } else if col < n {
-                    -c[(row - n, col)]
-                } else if row == col {
-                    1.0
-                } else {
-                    0.0
-                }
-            });
-            let rho = crate::control::dare::spectral_radius(acl.as_ref()).map_err(|e| {
-                ModelSetError::Matrix { region: i, what: "closed loop", detail: e.to_string() }
-            })?;
+            let rho = closed_loop_radius(i, &a, &b, &c, &k, &k_i)?;
             if rho.is_nan() || rho >= MAX_SPECTRAL_RADIUS {
                 return Err(ModelSetError::Unstable {
                     region: i,

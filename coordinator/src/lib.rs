@@ -3,12 +3,13 @@
 //! Layout: [`store`] (SQLite, WAL: the single source of truth), [`run`] (the Zenoh service: it routes the
 //! cells' events to their handlers, `events`, and the `swabctl` API under `swab/_coord/` to one handler per
 //! endpoint, `api`; dispatch with load balancing and re-dispatch runs beside them), [`learning`] (fleet
-//! learning and canary rollout), [`report`] (round reports), [`client`] (the API as `swabctl` sees it),
+//! learning and canary rollout), [`bundle_file`] (signing a model set, the checks before publishing), [`report`] (round reports), [`client`] (the API as `swabctl` sees it),
 //! [`net`] (loopback/peer session configs). The `swab-coordinator` binary only parses arguments and calls
 //! into this library.
 
 mod api;
 mod auth;
+pub mod bundle_file;
 pub mod client;
 mod core;
 mod dispatch;

@@ -48,9 +48,12 @@ enum Command {
         /// Output directory (created).
         #[arg(long)]
         out: PathBuf,
-        /// Simulation config as JSON (defaults when omitted).
+        /// The agent's settings (TOML, as `run`): `[hardware] sim_config` and `[identify]` apply.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Simulation config as JSON (over `[hardware] sim_config`; defaults when neither is set).
+        #[arg(long)]
+        sim_config: Option<PathBuf>,
         /// Overrides the config's `seed` (every random stream of the cell; identification and tuning draw
         /// their own seeds from it).
         #[arg(long)]
@@ -60,19 +63,33 @@ enum Command {
         #[arg(long)]
         tracking_only: bool,
     },
-    /// Identifies the cell's Koopman models (simulated cell), designs the regional LQR gains, validates the
-    /// set and writes it as JSON: the payload of a model bundle.
+    /// Identifies the cell's Koopman models on the cell `[hardware]` names (the simulated cell, or the real
+    /// one through the same drivers and safety envelope as `run`), designs the regional LQR gains, validates
+    /// the set, tunes the baselines and writes the set as JSON: the payload of a model bundle (sign it with
+    /// `swab-coordinator bundles sign`). On a real cell it prints the plan and waits for the operator's
+    /// "yes" before the arm moves; Ctrl-C or a safety trip retracts the tool and stops.
     Identify {
         /// Output file for the model set.
         #[arg(long)]
         out: PathBuf,
-        /// Simulation config as JSON (defaults when omitted).
+        /// The agent's settings (TOML, as `run`; else /etc/swabfleet/swab-agent.toml when present):
+        /// `[hardware]`, `[safety]`, `[identify]` (the plan), `[agent] tool_type`.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Constrained reference preview horizon written into the set, control periods (0, the default:
-        /// the paper's static law; 15 is what the experiments' `sa-klqr-preview` row runs; at most 400).
-        #[arg(long, default_value_t = 0)]
-        preview_horizon: usize,
+        /// Simulation config as JSON (over `[hardware] sim_config`; mode `sim` only).
+        #[arg(long)]
+        sim_config: Option<PathBuf>,
+        /// Constrained reference preview horizon written into the set, control periods, over
+        /// `[identify] preview_horizon` (0: the paper's static law; 15 is what the experiments'
+        /// `sa-klqr-preview` row runs; at most 400).
+        #[arg(long)]
+        preview_horizon: Option<usize>,
+        /// Moves the arm without asking (scripts); the plan is still printed.
+        #[arg(long)]
+        yes: bool,
+        /// Prints the plan and exits: nothing moves, nothing is written.
+        #[arg(long)]
+        dry_run: bool,
     },
     /// Probes the configured hardware and prints what it sees: robot and safety mode, sensor rates,
     /// stale and dropped frames, calibration in use. Reads the agent's settings (--config, else
@@ -119,19 +136,37 @@ enum SimCommand {
         /// Output directory (created).
         #[arg(long)]
         out: PathBuf,
-        /// Simulation config as JSON (defaults when omitted).
+        /// The agent's settings (TOML, as `run`): `[hardware] sim_config` applies.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Simulation config as JSON (over `[hardware] sim_config`; defaults when neither is set).
+        #[arg(long)]
+        sim_config: Option<PathBuf>,
     },
+}
+
+/// The agent's settings for a tool subcommand: the file given, else the system one when present, else none
+/// (the defaults).
+fn tool_settings(config: Option<&std::path::Path>) -> anyhow::Result<Option<swab_agent::settings::Settings>> {
+    use swab_agent::settings::{Settings, BINARY};
+    Ok(match swab_host::settings::config_file(BINARY, config)? {
+        Some(file) => Some(Settings::load(Some(&file))?),
+        None => None,
+    })
+}
+
+/// The simulated cell: `--sim-config`, else `[hardware] sim_config` of the settings, else the defaults.
+fn sim_for(
+    settings: Option<&swab_agent::settings::Settings>,
+    flag: Option<PathBuf>,
+) -> anyhow::Result<SimConfig> {
+    let from_settings = settings.and_then(|s| s.values().hardware.sim_config.clone());
+    sim_config(flag.or(from_settings))
 }
 
 fn sim_config(path: Option<PathBuf>) -> anyhow::Result<SimConfig> {
     Ok(match path {
-        Some(path) => {
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading sim config {}", path.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("parsing sim config {}", path.display()))?
-        }
+        Some(path) => SimConfig::load(&path)?,
         None => SimConfig::default(),
     })
 }
@@ -184,9 +219,10 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
                 fleet::run::<CellModelSet, _>(session.clone(), agent, exec, rx).await
             }
             Hardware::Rtde { arm, fsr, pad } => {
-                let hw = swab_agent::drivers::hardware::HardwareConfig::new(arm, fsr, pad);
                 // The nominal tool of the paper's cell; a commissioned cell's geometry replaces it.
                 let d = SimConfig::default();
+                let hw = swab_agent::drivers::hardware::HardwareConfig::new(arm, fsr, pad)
+                    .with_backstops_above(&safety, d.control_period_s);
                 let geometry = swab_agent::sim::tool::ToolGeometry::from_config(&d.tool, &d.site);
                 let mut exec = CellExecutor::new(DriverRig::new(hw, geometry, &name), swab, safety)
                     .map_err(anyhow::Error::msg)?;
@@ -222,6 +258,73 @@ fn init_tool_logging() {
     }
 }
 
+struct IdentifyArgs {
+    out: PathBuf,
+    config: Option<PathBuf>,
+    sim_config: Option<PathBuf>,
+    preview_horizon: Option<usize>,
+    yes: bool,
+    dry_run: bool,
+}
+
+/// `swab-agent identify`: the plan, the operator's confirmation on a real cell, the runs (Ctrl-C retracts),
+/// the model set written, and the summary.
+fn identify(args: IdentifyArgs) -> anyhow::Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use swab_agent::identify::{self as id, Commission};
+
+    let settings = tool_settings(args.config.as_deref())?;
+    let sim = args.sim_config.as_deref().map(SimConfig::load).transpose()?;
+    let abort = Arc::new(AtomicBool::new(false));
+    let commission = Commission::prepare(settings.as_ref(), sim, args.preview_horizon, abort.clone())?;
+    println!("identification plan:\n{}", commission.plan());
+    if args.dry_run {
+        println!("dry run: nothing moved, nothing written");
+        return Ok(());
+    }
+    if commission.moves_an_arm() {
+        if !args.yes && !confirm("the arm will move as above; type yes to start: ")? {
+            anyhow::bail!("not confirmed: nothing moved");
+        }
+        // Ctrl-C or SIGTERM: the run in progress retracts through the envelope and identification stops.
+        std::thread::Builder::new().name("identify-stop".into()).spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build();
+            if let (Ok(rt), Ok(mut signals)) = (rt, swab_host::service::StopSignals::install()) {
+                let s = rt.block_on(signals.next());
+                tracing::warn!(task = "identify", "{}: retracting and stopping", s.name());
+                abort.store(true, Ordering::Relaxed);
+            }
+        })?;
+    }
+    let identified = commission.run()?;
+    let json = serde_json::to_string_pretty(&identified.models)?;
+    std::fs::write(&args.out, json).with_context(|| format!("writing {}", args.out.display()))?;
+    println!("wrote {} ({} regions, validated)", args.out.display(), identified.models.regions.len());
+    let (table, redo) = id::summary(&identified)?;
+    print!("{table}");
+    if redo.is_empty() {
+        println!(
+            "nothing to redo: sign it with `swab-coordinator bundles sign --models {} ...`",
+            args.out.display()
+        );
+    }
+    for r in redo {
+        println!("REDO {r}");
+    }
+    Ok(())
+}
+
+/// Asks on stdin; true for "yes".
+fn confirm(prompt: &str) -> anyhow::Result<bool> {
+    use std::io::Write;
+    print!("{prompt}");
+    std::io::stdout().flush()?;
+    let mut line = String::new();
+    std::io::stdin().read_line(&mut line)?;
+    Ok(line.trim() == "yes")
+}
+
 fn keygen(out: &std::path::Path) -> anyhow::Result<()> {
     let (public, id) = swab_host::keys::write_key_pair(out)?;
     println!(
@@ -246,20 +349,8 @@ fn main() -> anyhow::Result<()> {
             let settings = swab_agent::settings::Settings::load(config.as_deref())?;
             print!("{}", settings.check()?);
         }
-        Command::Identify { out, config, preview_horizon } => {
-            let cfg = sim_config(config)?;
-            let mut icfg = swab_agent::identify::IdentifyConfig::default();
-            icfg.preview_horizon = preview_horizon;
-            let id = swab_agent::identify::identify(&cfg, &icfg)?;
-            let json = serde_json::to_string_pretty(&id.models)?;
-            std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
-            println!("wrote {} ({} regions, validated)", out.display(), id.models.regions.len());
-            for r in &id.models.regions {
-                println!(
-                    "  region F {:.1} N, roll {:.3} rad: held-out one-step RMSE {:.3} N, R^2 {:.3}",
-                    r.centre[0], r.centre[1], r.validation_rmse_n, r.validation_r2
-                );
-            }
+        Command::Identify { out, config, sim_config, preview_horizon, yes, dry_run } => {
+            identify(IdentifyArgs { out, config, sim_config, preview_horizon, yes, dry_run })?
         }
         Command::Doctor { config, rtde, fsr, pad, fsr_calibration, pad_calibration, seconds } => {
             use swab_agent::drivers::doctor::{probe, DoctorOverrides};
@@ -277,8 +368,9 @@ fn main() -> anyhow::Result<()> {
             let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
             print!("{}", probe(&cfg));
         }
-        Command::Experiments { out, config, seed, tracking_only } => {
-            let mut cfg = sim_config(config)?;
+        Command::Experiments { out, config, sim_config, seed, tracking_only } => {
+            let settings = tool_settings(config.as_deref())?;
+            let mut cfg = sim_for(settings.as_ref(), sim_config)?;
             if let Some(seed) = seed {
                 cfg.seed = seed;
             }
@@ -298,8 +390,9 @@ fn main() -> anyhow::Result<()> {
                 println!("{} {}: {}", if t.pass { "PASS" } else { "MISS" }, t.target, t.measured);
             }
         }
-        Command::Sim { command: SimCommand::Characterize { out, config } } => {
-            let cfg = sim_config(config)?;
+        Command::Sim { command: SimCommand::Characterize { out, config, sim_config } } => {
+            let settings = tool_settings(config.as_deref())?;
+            let cfg = sim_for(settings.as_ref(), sim_config)?;
             let (files, summary) = write_characterization(&cfg, &CharacterizeOptions::default(), &out)?;
             println!("wrote {}, {}, {}", files.csv.display(), files.svg.display(), files.summary.display());
             println!(

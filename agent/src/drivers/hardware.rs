@@ -46,6 +46,21 @@ impl HardwareConfig {
     pub fn new(rtde: RtdeConfig, fsr: SerialConfig, pad: SerialConfig) -> Self {
         Self { rtde, fsr, pad, catch_up_after: Duration::from_millis(1), catch_up: Duration::from_millis(1) }
     }
+
+    /// Raises each driver's staleness backstop (`stale_after`) to twice the loop's limit for that device
+    /// (`safety`'s staleness cycles at `control_period_s`) where it sits below it, so the loop's own stamp
+    /// check decides (module doc) even when the envelope's limits are widened.
+    pub fn with_backstops_above(
+        mut self,
+        safety: &crate::cell::safety::SafetyConfig,
+        control_period_s: f64,
+    ) -> Self {
+        let above = |cycles: u32| Duration::from_secs_f64(2.0 * f64::from(cycles) * control_period_s);
+        self.rtde.stale_after = self.rtde.stale_after.max(above(safety.max_arm_staleness_cycles));
+        self.fsr.stale_after = self.fsr.stale_after.max(above(safety.max_fsr_staleness_cycles));
+        self.pad.stale_after = self.pad.stale_after.max(above(safety.max_pad_staleness_cycles));
+        self
+    }
 }
 
 /// Link counters of the three devices and the loop's stalls.

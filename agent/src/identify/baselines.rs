@@ -24,8 +24,18 @@ pub fn tune_pid(
     calib: &ForceCalibration,
     runs: &[ExcitationRun],
 ) -> Result<(PidConfig, UltimateSource), IdentifyError> {
-    let dt = sim.control_period_s;
-    let (ug, source) = match relay_at(sim, calib, 10.0) {
+    tune_pid_on(&mut SimBench { sim: sim.clone() }, calib, runs, &IdentifyConfig::default())
+}
+
+/// [`tune_pid`] on any bench; the relay presses for `cfg.press_s` and runs at most `cfg.relay_max_cycles`.
+pub fn tune_pid_on<B: Bench>(
+    bench: &mut B,
+    calib: &ForceCalibration,
+    runs: &[ExcitationRun],
+    cfg: &IdentifyConfig,
+) -> Result<(PidConfig, UltimateSource), IdentifyError> {
+    let dt = bench.control_period_s();
+    let (ug, source) = match relay_at(bench, calib, 10.0, cfg) {
         Ok(ug) => (ug, UltimateSource::Relay),
         Err(relay) => {
             let ug = fit_second_order(dt, runs)
@@ -57,24 +67,34 @@ pub fn tune_pid(
     ))
 }
 
-fn relay_at(
-    sim: &SimConfig,
+/// The relay experiment at `force_n` on the bench's cell as configured (the sim's own sponge and seed).
+fn relay_at<B: Bench>(
+    bench: &mut B,
     calib: &ForceCalibration,
     force_n: f64,
+    cfg: &IdentifyConfig,
 ) -> Result<swab_common::control::UltimateGain, IdentifyError> {
-    let mut fx = ContactFixture::press(sim, calib, force_n).map_err(|fault| IdentifyError::Run {
-        force_n,
-        wetness: sim.tool.initial_wetness,
-        fault,
-    })?;
+    let hw = bench.hardware(None)?;
+    let press_cycles = (cfg.press_s / bench.control_period_s()).round() as usize;
+    let mut fx = ContactFixture::press_on(bench, hw, calib, force_n, press_cycles)
+        .map_err(|fault| IdentifyError::Run { force_n, wetness: f64::NAN, fault })?;
     let theta0 = fx.theta;
-    let dt = sim.control_period_s;
+    let dt = bench.control_period_s();
     // The relay oscillates about the force the fixture actually holds (averaged over 50 cycles).
     let mut held = 0.0;
     for _ in 0..50 {
         held += fx.step(theta0).unwrap_or(f64::NAN) / 50.0;
     }
-    Ok(relay_ultimate_gain(|u| fx.step(theta0 + u).unwrap_or(f64::NAN), held, 0.0, 0.03, dt, 20_000)?)
+    let ug = relay_ultimate_gain(
+        |u| fx.step(theta0 + u).unwrap_or(f64::NAN),
+        held,
+        0.0,
+        0.03,
+        dt,
+        cfg.relay_max_cycles,
+    );
+    bench.give_back(fx.lift());
+    Ok(ug?)
 }
 
 /// The ultimate point of G(s) = b0 e^(-s tau) / (s^2 + a1 s + a0): the frequency w_u where its phase,

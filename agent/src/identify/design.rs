@@ -35,6 +35,18 @@ pub fn design_models(
     runs: &[ExcitationRun],
     table: Vec<(f64, f64)>,
 ) -> Result<CellModelSet, IdentifyError> {
+    let provenance = format!("swab-agent identify on the simulated cell, seed {}", cfg.seed);
+    design_models_for(sim.control_period_s, &provenance, cfg, runs, table)
+}
+
+/// [`design_models`] for a cell with control period `control_period_s`, the set's provenance stated.
+pub fn design_models_for(
+    control_period_s: f64,
+    provenance: &str,
+    cfg: &IdentifyConfig,
+    runs: &[ExcitationRun],
+    table: Vec<(f64, f64)>,
+) -> Result<CellModelSet, IdentifyError> {
     let data: Vec<(Vec<f64>, Vec<f64>)> = runs.iter().map(|r| r.states_inputs()).collect();
     let all_x: Vec<f64> = data.iter().flat_map(|(x, _)| x.iter().copied()).collect();
     let spec = cell_lifting(&all_x, cfg)?;
@@ -111,9 +123,9 @@ pub fn design_models(
             switch_ramp_steps: 50,
             preview_horizon: cfg.preview_horizon,
         },
-        control_period_s: sim.control_period_s,
+        control_period_s,
         fsr_calibration: table,
-        provenance: format!("swab-agent identify on the simulated cell, seed {}", cfg.seed),
+        provenance: provenance.to_string(),
     };
     models.validate()?;
     Ok(models)

@@ -2,27 +2,70 @@
 //! sweep excitation runs.
 
 use super::*;
+use crate::cell::safety::Source;
+use crate::hal::NANOS_PER_SEC;
 
 /// A cell pressed into contact, driven one cycle at a time by an absolute roll (for identification and
 /// the relay experiment). The TCP height is where contact was found; the face stays over `xy`.
-pub struct ContactFixture {
-    pub cell: SimCell,
+///
+/// With a [`Guard`] (a real cell), every command passes the safety envelope first, every measurement is
+/// checked after the cycle, the roll increment is held to the envelope's roll-rate limit (what is logged is
+/// what was sent), and a fault or the abort flag retracts the tool before the error is returned.
+pub struct ContactFixture<H: Arm + ForceCell + Clock = SimCell> {
+    pub cell: H,
     geometry: ToolGeometry,
     calib: ForceCalibration,
     xy: [f64; 2],
     tcp_z: f64,
     period: u64,
+    /// The next cycle's deadline (guarded runs keep a fixed schedule on the wall clock).
+    next: Nanos,
+    guard: Option<Guard>,
+    /// The guarded retract has run (it runs once: a second would find nothing to retract from).
+    retracted: bool,
     pub theta: f64,
 }
 
-impl ContactFixture {
-    /// Approaches at the pad centre, finds contact, and presses to `force_n` with a slow integral roll loop.
+impl ContactFixture<SimCell> {
+    /// Approaches at the pad centre of the simulated cell `cfg`, finds contact, and presses to `force_n`.
     pub fn press(cfg: &SimConfig, calib: &ForceCalibration, force_n: f64) -> Result<Self, Fault> {
-        let cell = SimCell::new(cfg.clone()).map_err(|_| Fault::Controller)?;
-        let geometry = *cell.geometry();
-        let xy = [cfg.site.pad_origin_m[0] + 0.05, cfg.site.pad_origin_m[1] + 0.05];
-        let period = secs_to_nanos(cfg.control_period_s);
-        let mut fx = Self { cell, geometry, calib: calib.clone(), xy, tcp_z: 0.0, period, theta: 0.0 };
+        let mut bench = SimBench { sim: cfg.clone() };
+        let cell = bench.hardware(None).map_err(|_| Fault::Controller)?;
+        let press_cycles = (IdentifyConfig::default().press_s / cfg.control_period_s).round() as usize;
+        Self::press_on(&bench, cell, calib, force_n, press_cycles)
+    }
+}
+
+impl<H: Arm + ForceCell + Clock> ContactFixture<H> {
+    /// Approaches the bench's press point at 5 cm/s from 1 cm above the surface, finds contact (the FSR
+    /// reads 0.8 N), and presses to `force_n` for `press_cycles` with a slow integral roll loop.
+    pub fn press_on<B: Bench<Hw = H>>(
+        bench: &B,
+        cell: H,
+        calib: &ForceCalibration,
+        force_n: f64,
+        press_cycles: usize,
+    ) -> Result<Self, Fault> {
+        let geometry = bench.geometry();
+        let xy = bench.press_xy();
+        let period = secs_to_nanos(bench.control_period_s());
+        let next = cell.now();
+        let guard = bench.guard();
+        let mut fx = Self {
+            cell,
+            geometry,
+            calib: calib.clone(),
+            xy,
+            tcp_z: 0.0,
+            period,
+            next,
+            guard,
+            retracted: false,
+            theta: 0.0,
+        };
+        if fx.guard.is_some() {
+            fx.await_devices()?;
+        }
         // Descend at 1 cm/s from 1 cm above the surface until the FSR reads contact.
         let mut interference = -0.01;
         let mut pose = geometry.tcp_pose_for_sponge(xy, interference, 0.0);
@@ -30,7 +73,7 @@ impl ContactFixture {
         loop {
             interference += 0.01 * nanos_to_secs(period);
             if interference > 0.03 {
-                return Err(Fault::NoContact);
+                return Err(fx.retract(Fault::NoContact));
             }
             pose = geometry.tcp_pose_for_sponge(xy, interference, 0.0);
             if fx.servo_cycle(&pose)? > 0.8 {
@@ -40,27 +83,135 @@ impl ContactFixture {
         fx.tcp_z = pose.position.z;
         // Press with an integral law on the roll (slow, well damped at every force level).
         let mut f = fx.read_force()?;
-        for _ in 0..4000 {
-            fx.theta = (fx.theta + 6e-5 * (force_n - f)).clamp(-0.3, 0.5);
-            f = fx.step(fx.theta)?;
+        for _ in 0..press_cycles {
+            let theta = (fx.theta + 6e-5 * (force_n - f)).clamp(-0.3, 0.5);
+            f = fx.step(theta)?;
         }
         Ok(fx)
     }
 
+    /// Waits (at most 1 s) for the arm's and the FSR's first samples after the drivers connect; nothing
+    /// moves meanwhile.
+    fn await_devices(&mut self) -> Result<(), Fault> {
+        let deadline = self.cell.now() + NANOS_PER_SEC;
+        loop {
+            match (self.cell.read_state(), self.cell.read_force()) {
+                (Ok(_), Ok(_)) => return Ok(()),
+                (arm, _) if self.cell.now() >= deadline => {
+                    let sensor = if arm.is_err() { Source::Arm } else { Source::ForceCell };
+                    return Err(Fault::Device { sensor });
+                }
+                _ => {
+                    self.next = self.cell.now() + self.period;
+                    self.cell.sleep_until(self.next);
+                }
+            }
+        }
+    }
+
+    /// The hardware back, the tool left where it is (pressed).
+    pub fn into_cell(self) -> H {
+        self.cell
+    }
+
+    /// Lifts the tool off the surface through the envelope's retract (guarded runs) and returns the
+    /// hardware; an unguarded run's hardware comes back as it is.
+    pub fn lift(mut self) -> H {
+        if self.guard.is_some() {
+            // The envelope's retract runs from a latched fault; this one only ends the run.
+            self.retract_logged(Fault::Aborted, false);
+        }
+        self.cell
+    }
+
     fn read_force(&mut self) -> Result<f64, Fault> {
-        let s = self.cell.read_force().map_err(|_| Fault::Controller)?;
-        Ok(self.calib.newtons(s.adc))
+        match self.cell.read_force() {
+            Ok(s) => Ok(self.calib.newtons(s.adc)),
+            Err(_) => Err(self.retract(Fault::Device { sensor: Source::ForceCell })),
+        }
     }
 
     fn servo_cycle(&mut self, pose: &Pose) -> Result<f64, Fault> {
-        self.cell.servo(pose).map_err(|_| Fault::Controller)?;
-        let t = self.cell.now() + self.period;
-        self.cell.sleep_until(t);
-        self.read_force()
+        let Some(guard) = &mut self.guard else {
+            // The simulated bench: the paper's open excitation, on virtual time.
+            self.cell.servo(pose).map_err(|_| Fault::Controller)?;
+            let t = self.cell.now() + self.period;
+            self.cell.sleep_until(t);
+            return self.read_force();
+        };
+        if guard.aborted() {
+            return Err(self.retract(Fault::Aborted));
+        }
+        let target = match guard.envelope.check_command(pose) {
+            Ok(p) => p,
+            Err(f) => return Err(self.retract(f)),
+        };
+        if self.cell.servo(&target).is_err() {
+            return Err(self.retract(Fault::Device { sensor: Source::Arm }));
+        }
+        self.next = (self.next + self.period).max(self.cell.now());
+        self.cell.sleep_until(self.next);
+        let (sample, state) = match (self.cell.read_force(), self.cell.read_state()) {
+            (Ok(s), Ok(a)) => (s, a),
+            (Err(_), _) => return Err(self.retract(Fault::Device { sensor: Source::ForceCell })),
+            (_, Err(_)) => return Err(self.retract(Fault::Device { sensor: Source::Arm })),
+        };
+        let force_n = self.calib.newtons(sample.adc);
+        let obs = crate::cell::safety::Observation {
+            now: self.cell.now(),
+            tcp: state.tcp,
+            arm_stamp: state.stamp,
+            safety_mode: state.safety_mode,
+            force_n,
+            force_stamp: sample.stamp,
+            pad_stamp: None,
+        };
+        let checked = self.guard.as_mut().map(|g| g.envelope.check_observation(&obs));
+        match checked {
+            Some(Err(f)) => Err(self.retract(f)),
+            _ => Ok(force_n),
+        }
+    }
+
+    /// Latches `fault` and drives the envelope's retract (straight up at bounded speed, roll eased back)
+    /// to its end; a protective stop when it has no trusted pose to retract from or the arm refuses a
+    /// target. Returns `fault`. Unguarded (the simulated bench): nothing moves, the fault is returned.
+    fn retract(&mut self, fault: Fault) -> Fault {
+        self.retract_logged(fault, true)
+    }
+
+    fn retract_logged(&mut self, fault: Fault, log: bool) -> Fault {
+        let Some(guard) = &mut self.guard else { return fault };
+        if std::mem::replace(&mut self.retracted, true) {
+            return guard.envelope.fault().unwrap_or(fault);
+        }
+        guard.envelope.latch(fault);
+        let (plant, cell) = (guard.plant.clone(), guard.cell.clone());
+        if log {
+            tracing::warn!(%plant, %cell, task = "identify", %fault, "identification run stopped: retracting");
+        }
+        let mut moved = false;
+        while let Some(p) = guard.envelope.retract_target() {
+            if self.cell.servo(&p).is_err() {
+                moved = false;
+                break;
+            }
+            moved = true;
+            self.next = (self.next + self.period).max(self.cell.now());
+            self.cell.sleep_until(self.next);
+        }
+        if !moved {
+            let _ = self.cell.protective_stop();
+            tracing::error!(%plant, %cell, task = "identify", %fault, "no retract possible: protective stop");
+        }
+        fault
     }
 
     fn move_to(&mut self, goal: &Pose, speed: f64) -> Result<(), Fault> {
-        let mut p = self.cell.read_state().map_err(|_| Fault::Controller)?.tcp;
+        let mut p = match self.cell.read_state() {
+            Ok(s) => s.tcp,
+            Err(_) => return Err(self.retract(Fault::Device { sensor: Source::Arm })),
+        };
         let step = speed * nanos_to_secs(self.period);
         loop {
             let d = goal.position - p.position;
@@ -74,8 +225,16 @@ impl ContactFixture {
     }
 
     /// Commands roll `theta` (face kept over the site point, TCP height fixed) for one cycle; returns the
-    /// calibrated force measured after it.
+    /// calibrated force measured after it. Guarded, the increment is held to the envelope's roll-rate limit
+    /// and [`theta`](Self::theta) is the roll actually sent.
     pub fn step(&mut self, theta: f64) -> Result<f64, Fault> {
+        let theta = match &self.guard {
+            Some(g) => {
+                let max = g.envelope.config().max_roll_rate_rad_s * nanos_to_secs(self.period);
+                self.theta + (theta - self.theta).clamp(-max, max)
+            }
+            None => theta,
+        };
         let p = self.geometry.tcp_pose_for_sponge(self.xy, 0.0, theta);
         let pose = Pose::new(Vector3::new(p.position.x, p.position.y, self.tcp_z), p.orientation);
         self.theta = theta;
@@ -142,7 +301,7 @@ impl ExcitationRun {
     }
 }
 
-/// Runs the PRBS excitation at one operating point.
+/// Runs the PRBS excitation at one operating point of the simulated cell.
 pub fn excite(
     sim: &SimConfig,
     calib: &ForceCalibration,
@@ -151,12 +310,40 @@ pub fn excite(
     cfg: &IdentifyConfig,
     seed: u64,
 ) -> Result<ExcitationRun, IdentifyError> {
-    let mut sc = sim.clone();
-    sc.tool.initial_wetness = wetness;
-    sc.seed = seed;
+    excite_on(&mut SimBench { sim: sim.clone() }, calib, force_n, wetness, cfg, seed)
+}
+
+/// Presses the bench's cell for one run at `force_n` and `wetness` (the sponge the bench sets, or the
+/// operator's on a real cell); a fault ends it as [`IdentifyError::Run`].
+fn press_for<B: Bench>(
+    bench: &mut B,
+    calib: &ForceCalibration,
+    force_n: f64,
+    wetness: f64,
+    cfg: &IdentifyConfig,
+    seed: u64,
+) -> Result<ContactFixture<B::Hw>, IdentifyError> {
+    let hw = bench.hardware(Some((wetness, seed)))?;
+    let press_cycles = (cfg.press_s / bench.control_period_s()).round() as usize;
+    ContactFixture::press_on(bench, hw, calib, force_n, press_cycles).map_err(|fault| IdentifyError::Run {
+        force_n,
+        wetness,
+        fault,
+    })
+}
+
+/// Runs the PRBS excitation at one operating point on `bench`.
+pub fn excite_on<B: Bench>(
+    bench: &mut B,
+    calib: &ForceCalibration,
+    force_n: f64,
+    wetness: f64,
+    cfg: &IdentifyConfig,
+    seed: u64,
+) -> Result<ExcitationRun, IdentifyError> {
     let run_err = |fault| IdentifyError::Run { force_n, wetness, fault };
-    let mut fx = ContactFixture::press(&sc, calib, force_n).map_err(run_err)?;
-    let cycles = (cfg.excitation_s / sc.control_period_s) as usize;
+    let mut fx = press_for(bench, calib, force_n, wetness, cfg, seed)?;
+    let cycles = (cfg.excitation_s / bench.control_period_s()) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
     let (mut f, mut theta) = (Vec::with_capacity(cycles), Vec::with_capacity(cycles));
     let mut base = fx.theta;
@@ -167,20 +354,31 @@ pub fn excite(
             level = if rng.random_bool(0.5) { cfg.prbs_amplitude_rad } else { -cfg.prbs_amplitude_rad };
         }
         base += 1e-5 * (force_n - fk);
-        let th = base + level;
         f.push(fk);
-        theta.push(th);
-        fk = fx.step(th).map_err(run_err)?;
+        fk = fx.step(base + level).map_err(run_err)?;
+        theta.push(fx.theta);
     }
+    bench.give_back(fx.lift());
     Ok(ExcitationRun { force_n, wetness, f, theta })
+}
+
+/// Runs one closed-loop sweep on the simulated cell ([`excite_sweep_on`]).
+pub fn excite_sweep(
+    sim: &SimConfig,
+    calib: &ForceCalibration,
+    wetness: f64,
+    cfg: &IdentifyConfig,
+    seed: u64,
+) -> Result<ExcitationRun, IdentifyError> {
+    excite_sweep_on(&mut SimBench { sim: sim.clone() }, calib, wetness, cfg, seed)
 }
 
 /// Runs one closed-loop sweep (module doc, step 2) at sponge wetness `wetness`: pressed at the middle of the
 /// span, the roll follows an integral force loop whose set-point is a multi-sine over
 /// `cfg.sweep_range_n` (seeded phases), with the PRBS added to the roll — the excitation spans the operating
 /// range in force, roll and rate, as the paper's demonstrations do, instead of perturbing single points.
-pub fn excite_sweep(
-    sim: &SimConfig,
+pub fn excite_sweep_on<B: Bench>(
+    bench: &mut B,
     calib: &ForceCalibration,
     wetness: f64,
     cfg: &IdentifyConfig,
@@ -195,12 +393,9 @@ pub fn excite_sweep(
     }
     let mid = 0.5 * (lo + hi);
     let half = 0.5 * (hi - lo);
-    let mut sc = sim.clone();
-    sc.tool.initial_wetness = wetness;
-    sc.seed = seed;
     let run_err = |fault| IdentifyError::Run { force_n: mid, wetness, fault };
-    let mut fx = ContactFixture::press(&sc, calib, mid).map_err(run_err)?;
-    let dt = sc.control_period_s;
+    let mut fx = press_for(bench, calib, mid, wetness, cfg, seed)?;
+    let dt = bench.control_period_s();
     let cycles = (cfg.excitation_s / dt) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
     // Multi-sine amplitudes falling with frequency, normalised to 20 % of the half-span; the triangle takes
@@ -238,10 +433,10 @@ pub fn excite_sweep(
             level = if rng.random_bool(0.5) { a } else { -a };
         }
         base += cfg.sweep_loop_gain * (sp - fk);
-        let th = base + level;
         f.push(fk);
-        theta.push(th);
-        fk = fx.step(th).map_err(run_err)?;
+        fk = fx.step(base + level).map_err(run_err)?;
+        theta.push(fx.theta);
     }
+    bench.give_back(fx.lift());
     Ok(ExcitationRun { force_n: mid, wetness, f, theta })
 }

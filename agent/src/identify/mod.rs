@@ -1,6 +1,6 @@
 //! Identification of a cell's Koopman models and the controllers built from them (`swab-agent identify`).
 //!
-//! Procedure (on the simulated cell by default; the same code drives a real cell through the HAL):
+//! Procedure (on the simulated cell by default; the same code drives a real cell through the HAL, [`Bench`]):
 //! 1. FSR calibration from a characterisation of the *embedded* sensor (known forces, measured counts), so
 //!    the sponge's under- and over-registration is calibrated out.
 //! 2. For each operating point (force level x sponge wetness): approach, press to the force with a slow
@@ -26,27 +26,39 @@
 //! - this file: settings, errors, [`identify`] (the whole procedure) and what it produced;
 //! - [`excitation`]: the FSR calibration and the excitation runs on a pressed cell (steps 1-2);
 //! - [`design`]: the shared lifting, per-region EDMD and the tracking LQR (steps 3-4);
-//! - [`baselines`]: the PID, `pid-ff` and SMC baselines' starting points (step 5).
+//! - [`baselines`]: the PID, `pid-ff` and SMC baselines' starting points (step 5);
+//! - `bench`: where the runs happen ([`Bench`]: [`SimBench`], or [`DriverBench`], a real cell through the
+//!   drivers and the safety envelope of `run`, with an abort that retracts);
+//! - `command`: [`Commission`], `swab-agent identify` from the agent's settings;
+//! - `summary`: the plan shown before the arm moves and the judgement after ([`plan`], [`summary`]).
 //!
 //! The SA-KLQR law built from a model set is the cell loop's ([`crate::cell::force::saklqr_law`]).
 
 mod baselines;
+mod bench;
+mod command;
 mod design;
 mod excitation;
+mod summary;
 
 pub use crate::cell::force::saklqr_law;
 pub use baselines::{
-    baseline_laws, model_ultimate_gain, pid_ff_law, tune_pid, tune_pid_ff, tune_smc, PidFfConfig,
-    UltimateSource, PID_FF_LEAD0_S,
+    baseline_laws, model_ultimate_gain, pid_ff_law, tune_pid, tune_pid_ff, tune_pid_on, tune_smc,
+    PidFfConfig, UltimateSource, PID_FF_LEAD0_S,
 };
-pub use design::{cell_lifting, cell_rbf, design_models};
-pub use excitation::{embedded_calibration, excite, excite_sweep, ContactFixture, ExcitationRun};
+pub use bench::{Bench, DriverBench, Guard, RunPoint, SimBench};
+pub use command::Commission;
+pub use design::{cell_lifting, cell_rbf, design_models, design_models_for};
+pub use excitation::{
+    embedded_calibration, excite, excite_on, excite_sweep, excite_sweep_on, ContactFixture, ExcitationRun,
+};
+pub use summary::{plan, summary, Plan};
 
 use crate::cell::force::{ForceLaw, ForceState, NX};
 use crate::cell::safety::Fault;
 use crate::drivers::calibration::ForceCalibration;
 use crate::hal::ToolGeometry;
-use crate::hal::{nanos_to_secs, secs_to_nanos, Arm, Clock, ForceCell, Pose};
+use crate::hal::{nanos_to_secs, secs_to_nanos, Arm, Clock, ForceCell, Nanos, Pose};
 use crate::sim::characterize::{characterize, CharacterizeOptions};
 use crate::sim::{SimCell, SimConfig};
 use faer::Mat;
@@ -82,6 +94,8 @@ pub enum IdentifyError {
     Config(String),
     #[error("operating point {force_n} N, wetness {wetness}: {fault}")]
     Run { force_n: f64, wetness: f64, fault: Fault },
+    #[error("the cell's hardware: {0}")]
+    Hardware(String),
 }
 
 /// Identification settings.
@@ -96,6 +110,10 @@ pub struct IdentifyConfig {
     pub wetness: Vec<f64>,
     /// Excitation time per run, s.
     pub excitation_s: f64,
+    /// Time the integral roll loop presses before each run, s (the force settles at the operating point).
+    pub press_s: f64,
+    /// Longest relay experiment, control cycles (the PID's ultimate point; the fitted model past it).
+    pub relay_max_cycles: usize,
     /// Closed-loop sweep runs per wetness (module doc, step 2): the force set-point sweeps `sweep_range_n`
     /// as a triangle of period `sweep_period_s` (80 % of the span: uniform coverage of the force levels)
     /// plus a multi-sine of `sweep_hz` (the other 20 %), with the PRBS on the roll on top.
@@ -123,6 +141,9 @@ pub struct IdentifyConfig {
     /// `swab_common::control::preview`.
     pub preview_horizon: usize,
     pub seed: u64,
+    /// Where the sponge presses on a real cell: x, y of the pad's centre in the base frame, metres (the
+    /// simulated cell's pad centre when unset).
+    pub press_xy_m: Option<[f64; 2]>,
 }
 
 impl Default for IdentifyConfig {
@@ -132,6 +153,9 @@ impl Default for IdentifyConfig {
             forces_n: vec![2.5, 4.5, 6.5, 8.5, 10.5, 12.5],
             wetness: vec![0.25, 0.7],
             excitation_s: 8.0,
+            // 4000 cycles at the paper's 500 Hz: every force level settles within it.
+            press_s: 8.0,
+            relay_max_cycles: 20_000,
             sweep_runs: 3,
             // 1..13.5 N: first contact (~0.8 N), the tracking references' span (2..12 N) and the zigzag's 10 N,
             // with margin; 13.5 N bends the handle ~3.4 cm, below the 4 cm where it can distort.
@@ -158,6 +182,7 @@ impl Default for IdentifyConfig {
             max_roll_increment_rad: 0.003,
             preview_horizon: 0,
             seed: 7,
+            press_xy_m: None,
         }
     }
 }
@@ -177,13 +202,45 @@ pub struct Identified {
     pub smc: SmcConfig,
 }
 
-/// Full identification on the simulated cell.
+/// Full identification on the simulated cell: the embedded FSR characterised on the sim, then [`identify_on`].
 pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, IdentifyError> {
     // Refused before the runs, not after them (the model set's own check would say the same at the end).
+    check_config(cfg)?;
+    let calibration = embedded_calibration(sim)?;
+    identify_on(&mut SimBench { sim: sim.clone() }, cfg, calibration)
+}
+
+/// The settings' problems that would waste the runs, found before any of them.
+pub fn check_config(cfg: &IdentifyConfig) -> Result<(), IdentifyError> {
     if let Some(problem) = swab_common::models::preview_horizon_problem(cfg.preview_horizon) {
         return Err(IdentifyError::Config(problem));
     }
-    let (calibration, table) = embedded_calibration(sim)?;
+    if cfg.forces_n.is_empty() || cfg.wetness.is_empty() {
+        return Err(IdentifyError::Config("forces_n and wetness need at least one value each".into()));
+    }
+    for (name, v, lo, hi) in [
+        ("excitation_s", cfg.excitation_s, 0.5, 600.0),
+        ("press_s", cfg.press_s, 0.5, 60.0),
+        ("prbs_amplitude_rad", cfg.prbs_amplitude_rad, 0.0, 0.05),
+    ] {
+        if !(v.is_finite() && (lo..=hi).contains(&v)) {
+            return Err(IdentifyError::Config(format!("{name} = {v} is outside {lo}..={hi}")));
+        }
+    }
+    if let Some(f) = cfg.forces_n.iter().find(|f| !(f.is_finite() && (0.5..=20.0).contains(*f))) {
+        return Err(IdentifyError::Config(format!("forces_n: {f} N is outside 0.5..=20 N")));
+    }
+    Ok(())
+}
+
+/// Identification on `bench` (steps 2-5 of the module doc) with the FSR `calibration` (table and curve):
+/// the single-point PRBS runs, the sweeps, EDMD and LQR per region, validation, the baselines.
+pub fn identify_on<B: Bench>(
+    bench: &mut B,
+    cfg: &IdentifyConfig,
+    (calibration, table): (ForceCalibration, Vec<(f64, f64)>),
+) -> Result<Identified, IdentifyError> {
+    check_config(cfg)?;
     let total = (cfg.wetness.len() * (cfg.forces_n.len() + cfg.sweep_runs)) as u64 + 2;
     let progress = swab_host::Progress::new(total, "identify");
     let mut runs = Vec::new();
@@ -192,7 +249,7 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
         for &f in &cfg.forces_n {
             seed = seed.wrapping_add(1);
             progress.set_message(format!("PRBS at {f} N, wetness {w}"));
-            runs.push(excite(sim, &calibration, f, w, cfg, seed)?);
+            runs.push(excite_on(bench, &calibration, f, w, cfg, seed)?);
             progress.inc(1);
         }
     }
@@ -201,17 +258,18 @@ pub fn identify(sim: &SimConfig, cfg: &IdentifyConfig) -> Result<Identified, Ide
         for _ in 0..cfg.sweep_runs {
             seed = seed.wrapping_add(1);
             progress.set_message(format!("sweep, wetness {w}"));
-            sweeps.push(excite_sweep(sim, &calibration, w, cfg, seed)?);
+            sweeps.push(excite_sweep_on(bench, &calibration, w, cfg, seed)?);
             progress.inc(1);
         }
     }
     progress.set_message("EDMD and LQR per region");
-    let models = design_models(sim, cfg, &runs, table)?;
+    let provenance = format!("swab-agent identify on {}, seed {}", bench.describe(), cfg.seed);
+    let models = design_models_for(bench.control_period_s(), &provenance, cfg, &runs, table)?;
     progress.inc(1);
     progress.set_message("baselines (relay, SMC model)");
-    let (pid, pid_source) = tune_pid(sim, &calibration, &runs)?;
+    let (pid, pid_source) = tune_pid_on(bench, &calibration, &runs, cfg)?;
     let pid_ff = tune_pid_ff(&pid, &runs, cfg.max_roll_increment_rad)?;
-    let smc = tune_smc(sim.control_period_s, &runs);
+    let smc = tune_smc(bench.control_period_s(), &runs);
     progress.inc(1);
     progress.finish(format!("{} regions", models.regions.len()));
     Ok(Identified { models, runs, sweeps, calibration, pid, pid_source, pid_ff, smc })

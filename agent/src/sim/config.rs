@@ -317,6 +317,15 @@ fn within(field: &'static str, value: f64, min: f64, max: f64) -> Result<(), Sim
 
 impl SimConfig {
     /// Checks every parameter; the error names the first bad field.
+    /// Reads a simulation config file (JSON; missing fields take their defaults) and validates it.
+    pub fn load(path: &std::path::Path) -> Result<Self, SimError> {
+        let file_err = |reason: String| SimError::File { path: path.display().to_string(), reason };
+        let text = std::fs::read_to_string(path).map_err(|e| file_err(e.to_string()))?;
+        let cfg: SimConfig = serde_json::from_str(&text).map_err(|e| file_err(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
     pub fn validate(&self) -> Result<(), SimError> {
         within("control_period_s", self.control_period_s, 1e-4, 0.1)?;
         if !(1..=64).contains(&self.substeps) {

@@ -28,4 +28,6 @@ pub enum SimError {
     Csv { path: String, source: csv::Error },
     #[error("drawing characterization plot {path}: {message}")]
     Plot { path: String, message: String },
+    #[error("sim config file {path}: {reason}")]
+    File { path: String, reason: String },
 }

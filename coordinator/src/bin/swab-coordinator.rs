@@ -11,6 +11,7 @@ use swab_host::settings::BinarySettings;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use swab_common::bundle::{key_id, parse_verifying_key};
+use swab_coordinator::bundle_file::{sign_models, SignOptions};
 use swab_coordinator::settings::Settings;
 use swab_coordinator::{report, run, Store};
 use swab_host::{init_logging, settings::Override};
@@ -91,6 +92,11 @@ enum Command {
         #[command(subcommand)]
         command: OperatorsCommand,
     },
+    /// Model bundle files.
+    Bundles {
+        #[command(subcommand)]
+        command: BundlesCommand,
+    },
     /// The audit trail: every operator command with who, when and what came of it, newest first.
     Audit {
         /// At most this many entries.
@@ -148,6 +154,30 @@ enum CellsCommand {
 }
 
 #[derive(Subcommand)]
+enum BundlesCommand {
+    /// Signs a model set (`swab-agent identify --out models.json`) with the coordinator's signing key
+    /// (`coordinator.signing_key`, the key every agent pins) into a bundle envelope that `swabctl bundles
+    /// publish` stores. The models are checked first (they parse, dimensions, closed-loop stability).
+    Sign {
+        /// The model set, JSON as `swab-agent identify` writes it.
+        #[arg(long)]
+        models: PathBuf,
+        /// The envelope to write (refused when it exists).
+        #[arg(long)]
+        out: PathBuf,
+        /// Bundle version, at least 1; must be newer than every version the cells have run.
+        #[arg(long)]
+        version: u64,
+        /// Tool type the bundle targets (default: the models' own; must match them).
+        #[arg(long)]
+        tool_type: Option<String>,
+        /// Validity from now, days (1 to 366).
+        #[arg(long, default_value_t = 30)]
+        valid_days: u32,
+    },
+}
+
+#[derive(Subcommand)]
 enum ConfigCommand {
     /// Loads the settings (defaults, file, SWAB__* variables, flags), reads the key files, builds the
     /// Zenoh config and prints each key's effective value and where it came from.
@@ -164,6 +194,38 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Cells { command } => cells(&settings, command),
         Command::Operators { command } => operators(&settings, command),
+        Command::Bundles {
+            command: BundlesCommand::Sign { models, out, version, tool_type, valid_days },
+        } => {
+            let key = settings.coordinator_config()?.signing_key.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no signing key: set coordinator.signing_key (or --signing-key) to sign bundles"
+                )
+            })?;
+            let text =
+                std::fs::read_to_string(&models).with_context(|| format!("reading {}", models.display()))?;
+            let now_unix_s = (now_ms()? / 1000) as i64;
+            let opts = SignOptions { tool_type, version, valid_days, now_unix_s };
+            let bundle =
+                sign_models(&text, &key, &opts).with_context(|| format!("signing {}", models.display()))?;
+            let mut file =
+                std::fs::OpenOptions::new().write(true).create_new(true).open(&out).with_context(|| {
+                    format!("creating {} (an existing file is not overwritten)", out.display())
+                })?;
+            std::io::Write::write_all(&mut file, &bundle.to_json())
+                .with_context(|| format!("writing {}", out.display()))?;
+            let m = &bundle.manifest;
+            println!(
+                "{}: {} v{} signed by key {}, valid until unix {} ({valid_days} days), payload sha256 {}",
+                out.display(),
+                m.tool_type,
+                m.version,
+                m.key_id,
+                m.expires_unix_s,
+                &m.payload_sha256[..12]
+            );
+            Ok(())
+        }
         Command::Audit { limit } => {
             let store = open_store(&settings)?;
             for (at_ms, operator, action, detail) in store.audit(limit)? {

@@ -2,6 +2,7 @@
 //! One module per concern; `cargo test -p swab-tests fleet` runs one of them.
 
 mod attacks;
+mod commission;
 mod common;
 mod fleet;
 mod fleet_learning;

@@ -13,6 +13,7 @@ use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
     BundleCommand, DispatchRoundRequest, PlantSelection, RoundCommand, Site, SiteSelection, PROTO_VERSION,
 };
+use swab_coordinator::bundle_file::check_before_publish;
 use swab_coordinator::client::{ApiClient, RecordingFetcher};
 use swab_coordinator::report::{fetch_round_report, FetchProgress};
 use swab_coordinator::settings::SwabctlSettings;
@@ -231,9 +232,19 @@ enum ConfigCmd {
 #[derive(Subcommand)]
 enum BundlesCmd {
     List,
-    /// Store a signed envelope file.
+    /// Stores a signed envelope file (`swab-coordinator bundles sign`), sealed with the operator's key,
+    /// after the checks an agent makes before it runs a bundle: format, signature by `--key`, payload
+    /// digest, validity window, payload type, the models' dimensions and closed-loop stability, and the
+    /// manifest's tool type against the models'. Nothing is sent when a check fails.
     Publish {
+        /// The signed envelope (JSON).
         file: PathBuf,
+        /// The public key the agents pin for bundles (the coordinator's, hex ed25519).
+        #[arg(long)]
+        key: PathBuf,
+        /// Also make it the current bundle of its tool type (the cells are offered it at once).
+        #[arg(long)]
+        promote: bool,
     },
     Promote {
         tool: String,
@@ -443,24 +454,57 @@ async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> an
             }
             print!("{}", tables::results_table(&r.results, csv));
         }
+        Cmd::Bundles { cmd: BundlesCmd::Publish { file, key, promote } } => {
+            let bundle = checked_bundle(&file, &key)?;
+            let m = &bundle.manifest;
+            let r = client.bundles(BundleCommand::Publish { envelope: read_json(&file)? }).await?;
+            println!("{}: {} v{} published", file.display(), m.tool_type, m.version);
+            let r = if promote {
+                let command = BundleCommand::Promote { tool_type: m.tool_type.clone(), version: m.version };
+                let r = client.bundles(command).await?;
+                println!("{} v{} is now current", m.tool_type, m.version);
+                r
+            } else {
+                r
+            };
+            print_bundles(&r.bundles);
+        }
         Cmd::Bundles { cmd } => {
             let command = match cmd {
                 BundlesCmd::List => BundleCommand::List,
-                BundlesCmd::Publish { file } => BundleCommand::Publish { envelope: read_json(&file)? },
+                BundlesCmd::Publish { .. } => unreachable!("handled above"),
                 BundlesCmd::Promote { tool, version } => BundleCommand::Promote { tool_type: tool, version },
                 BundlesCmd::Rollback { tool } => BundleCommand::Rollback { tool_type: tool },
             };
             let r = client.bundles(command).await?;
-            for b in r.bundles {
-                println!(
-                    "{} v{} {} {}",
-                    b.tool_type,
-                    b.version,
-                    &b.payload_sha256[..12.min(b.payload_sha256.len())],
-                    if b.current { "CURRENT" } else { "" }
-                );
-            }
+            print_bundles(&r.bundles);
         }
     }
     Ok(())
+}
+
+fn print_bundles(bundles: &[swab_common::proto::BundleListing]) {
+    for b in bundles {
+        println!(
+            "{} v{} {} {}",
+            b.tool_type,
+            b.version,
+            &b.payload_sha256[..12.min(b.payload_sha256.len())],
+            if b.current { "CURRENT" } else { "" }
+        );
+    }
+}
+
+/// The envelope in `file`, after the checks an agent makes ([`check_before_publish`]) against `key`.
+fn checked_bundle(file: &PathBuf, key: &PathBuf) -> anyhow::Result<swab_common::bundle::SignedBundle> {
+    let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+    let bundle = swab_common::bundle::SignedBundle::from_json(&bytes)
+        .with_context(|| format!("{} is not a bundle envelope", file.display()))?;
+    let key_text = std::fs::read_to_string(key).with_context(|| format!("reading {}", key.display()))?;
+    let pinned = swab_common::bundle::parse_verifying_key(&key_text)
+        .with_context(|| format!("the key file {}", key.display()))?;
+    let now_unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs() as i64;
+    check_before_publish(&bundle, &pinned, now_unix_s)
+        .with_context(|| format!("{} refused, nothing published", file.display()))?;
+    Ok(bundle)
 }
