@@ -13,6 +13,7 @@ mod driver_rtde;
 mod driver_serial;
 mod experiments_reduced;
 mod graceful_stop;
+mod identify_over_drivers;
 mod loop_over_drivers;
 mod pad_calibration;
 mod record;
