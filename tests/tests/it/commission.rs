@@ -8,9 +8,10 @@
 //!
 //! Shortened where only time is saved, never where the identification would be faked: three force levels,
 //! 4 s of PRBS each, 2 s presses, no sweeps and a relay capped at 3 s (the PID's ultimate point then comes
-//! from the fitted model when the relay gives no consistent cycle). Staleness limits are widened to 100
-//! cycles, as in `agent/tests/it/loop_over_drivers.rs` (why: its module doc, the shared 2-core VM's pty
-//! scheduling gaps). Wall-clock: it holds the wall-clock guard, so no other timing test overlaps it.
+//! from the fitted model when the relay gives no consistent cycle). Staleness limits are widened, as in
+//! `agent/tests/it/loop_over_drivers.rs` (why: its module doc, the shared 2-core VM's pty scheduling gaps):
+//! the arm to 100 cycles (its drivers' backstop, twice that, stays under the RTDE client's 500 ms silence
+//! drop), the FSR and the pad to 250 (a 202 ms FSR gap was measured here with four other builds running). Wall-clock: it holds the wall-clock guard, so no other timing test overlaps it.
 
 use std::path::Path;
 use std::time::Duration;
@@ -68,8 +69,8 @@ fsr_calibration = "{csv}"
 
 [safety]
 max_arm_staleness_cycles = 100
-max_fsr_staleness_cycles = 100
-max_pad_staleness_cycles = 100
+max_fsr_staleness_cycles = 250
+max_pad_staleness_cycles = 250
 
 [identify]
 forces_n = [4.0, 8.0, 12.0]
