@@ -15,13 +15,18 @@
 //!    back at once. The plant manager can still promote or roll back by hand (`swabctl bundles`).
 
 use ed25519_dalek::SigningKey;
-use swab_common::bundle::{sha256_hex, BundlePayload, BundleSpec, SignedBundle};
+use std::sync::Arc;
+
+use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
 use swab_common::proto::{self, BundleAnnouncement, CellId, LearningStats, ResultReport, PROTO_VERSION};
-use swab_common::region_stats::{refit, RefitOptions, SwabLearning};
+use swab_common::region_stats::compact::digest_hex;
+use swab_common::region_stats::{
+    lifting_digest, refit, CompactLearning, LearningError, RefitOptions, SwabLearning,
+};
 use swab_common::twin::{self, TwinConfig};
 
-use crate::store::{Pool, RolloutRow, RolloutState, Store};
+use crate::store::{CurrentSet, Pool, RolloutRow, RolloutState, Store};
 use crate::CoordError;
 
 /// Settings of fleet learning and rollout.
@@ -70,20 +75,34 @@ fn req(e: impl std::fmt::Display) -> CoordError {
     CoordError::Request(e.to_string())
 }
 
-/// The tool type's current model set and its lifting's digest; `None` when the current bundle is not a
-/// Koopman model set (or there is none).
-fn current_set(store: &Store, tool_type: &str) -> Result<Option<(u64, CellModelSet, String)>, CoordError> {
+/// The tool type's current model set and its lifting's digest, parsed once per version; `None` when the
+/// current bundle is not a Koopman model set (or there is none).
+fn current_set(store: &mut Store, tool_type: &str) -> Result<Option<CurrentSet>, CoordError> {
+    let Some(version) = store.current_version(tool_type)? else { return Ok(None) };
+    if let Some(c) = store.cached_set(tool_type, version) {
+        return Ok(Some(c));
+    }
     let Some(row) = store.current_bundle(tool_type)? else { return Ok(None) };
     let b = SignedBundle::from_json(&row.envelope).map_err(req)?;
     if b.manifest.payload_type != CellModelSet::PAYLOAD_TYPE {
         return Ok(None);
     }
     let set: CellModelSet = serde_json::from_str(&b.payload).map_err(req)?;
-    let lifting = sha256_hex(serde_json::to_string(&set.lifting).map_err(req)?.as_bytes());
-    Ok(Some((row.listing.version, set, lifting)))
+    let lifting_sha256 = lifting_digest(&set);
+    let current = CurrentSet {
+        tool_type: tool_type.to_string(),
+        version: row.listing.version,
+        lifting_hex: digest_hex(&lifting_sha256),
+        lifting_sha256,
+        set: Arc::new(set),
+    };
+    store.cache_set(current.clone());
+    Ok(Some(current))
 }
 
-/// Merges one swab's statistics; false when they were seen before or do not apply (no model set).
+/// Merges one swab's statistics; false when they were seen before or do not apply (no model set). The
+/// compact sums are decoded once, checked against the current set's lifting, added to the pool in memory
+/// and stored as received ([`crate::store`]'s pools).
 pub fn ingest(
     store: &mut Store,
     cfg: &LearningConfig,
@@ -93,27 +112,19 @@ pub fn ingest(
     if !cfg.enabled {
         return Ok(false);
     }
-    let Some((_, set, lifting)) = current_set(store, &stats.tool_type)? else { return Ok(false) };
-    let learned: SwabLearning = serde_json::from_value(stats.stats.clone())
-        .map_err(|e| req(format!("learning statistics from {}/{}: {e}", stats.plant, stats.cell)))?;
-    learned
-        .check(&set)
-        .map_err(|e| req(format!("learning statistics from {}/{}: {e}", stats.plant, stats.cell)))?;
+    let Some(current) = current_set(store, &stats.tool_type)? else { return Ok(false) };
+    let refused = |e: LearningError| {
+        req(format!(
+            "learning statistics from {}/{} (task {}#{}): {e}",
+            stats.plant, stats.cell, stats.task.task_id, stats.task.attempt
+        ))
+    };
+    let compact = CompactLearning::decode(&stats.stats).map_err(&refused)?;
+    compact.check(&current.set, &current.lifting_sha256).map_err(refused)?;
     let key = proto::idempotency_key(&stats.task.task_id, stats.task.attempt);
     let pool =
         if proto::stable_hash(&key) % cfg.held_out_every.max(1) == 0 { Pool::HeldOut } else { Pool::Train };
-    let merged = store.merge_learning(&key, &stats.tool_type, &lifting, pool, now_ms, |old| {
-        let mut acc = match old {
-            Some(text) => {
-                serde_json::from_str::<SwabLearning>(text).map_err(|e| format!("stored pool: {e}"))?
-            }
-            None => SwabLearning::new(&set),
-        };
-        acc.merge(&learned).map_err(|e| e.to_string())?;
-        let samples = acc.samples();
-        Ok((serde_json::to_string(&acc).map_err(|e| e.to_string())?, samples))
-    })?;
-    Ok(merged)
+    Ok(store.merge_compact_learning(&key, &current, pool, &compact, &stats.stats, now_ms)?)
 }
 
 /// What [`maybe_refit`] did.
@@ -148,13 +159,14 @@ pub fn maybe_refit(
     if store.active_canary(tool_type)?.is_some() {
         return wait("a canary is under way");
     }
-    let Some((version, base, lifting)) = current_set(store, tool_type)? else {
+    let Some(current) = current_set(store, tool_type)? else {
         return wait("no current Koopman model set");
     };
-    let Some((train_text, train_n)) = store.learning_pool(tool_type, &lifting, Pool::Train)? else {
+    let (version, base, lifting) = (current.version, current.set.as_ref(), current.lifting_hex.as_str());
+    let Some(train_n) = store.pool_learning(&current, Pool::Train)?.map(|l| l.samples()) else {
         return wait("no training statistics yet");
     };
-    let last = store.samples_at_refit(tool_type, &lifting)?;
+    let last = store.samples_at_refit(tool_type, lifting)?;
     if train_n < last + cfg.refit_after_samples {
         return wait(&format!(
             "{} new transitions of {} needed",
@@ -170,17 +182,19 @@ pub fn maybe_refit(
             ));
         }
     }
-    let Some((held_text, _)) = store.learning_pool(tool_type, &lifting, Pool::HeldOut)? else {
+    if store.pool_learning(&current, Pool::HeldOut)?.is_none() {
         return wait("no held-out statistics yet");
-    };
+    }
     let Some(canary) = candidates.first() else { return wait("no live cell to run a canary") };
-    let train: SwabLearning = serde_json::from_str(&train_text).map_err(req)?;
-    let held: SwabLearning = serde_json::from_str(&held_text).map_err(req)?;
     let new_version = store.max_bundle_version(tool_type)? + 1;
-    let out = refit(&base, &train, &held, new_version, &cfg.refit).map_err(req)?;
-    store.set_samples_at_refit(tool_type, &lifting, train_n)?;
+    let pooled = |store: &mut Store, pool| -> Result<SwabLearning, CoordError> {
+        store.pool_learning(&current, pool)?.cloned().ok_or_else(|| req("learning pool vanished"))
+    };
+    let (train, held) = (pooled(store, Pool::Train)?, pooled(store, Pool::HeldOut)?);
+    let out = refit(base, &train, &held, new_version, &cfg.refit).map_err(req)?;
+    store.set_samples_at_refit(tool_type, lifting, train_n)?;
     // Nothing reaches a robot before it passed the closed-loop twin (region by region, then as a set).
-    let screened = twin::screen(&base, out, &cfg.twin).map_err(req)?;
+    let screened = twin::screen(base, out, &cfg.twin).map_err(req)?;
     if let Some(why) = screened.refusal {
         tracing::warn!("fleet refit {tool_type} v{new_version} refused by the closed-loop twin: {why}");
         return Ok(RefitOutcome::TwinRefused(why, screened.regions));

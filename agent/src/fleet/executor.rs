@@ -15,7 +15,7 @@ use swab_common::bundle::VerifiedBundle;
 use swab_common::models::CellModelSet;
 use swab_common::plan::{PlanError, ZigzagPlan};
 use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
-use swab_common::region_stats::{LearningError, SwabLearning};
+use swab_common::region_stats::{lifting_digest, LearningError, SwabLearning};
 
 use super::{Live, SwabExecutor, TaskOutcome};
 use crate::cell::force::saklqr_law;
@@ -349,7 +349,16 @@ impl<R: CellRig> CellExecutor<R> {
             }
         }
         let learning = match learning_from_trace(set, &out.trace) {
-            Ok(l) if l.samples() > 0 => serde_json::to_value(&l).ok(),
+            Ok(l) if l.samples() > 0 => match l.to_compact(&lifting_digest(set)) {
+                Ok(bytes) => Some(bytes),
+                Err(e) => {
+                    tracing::warn!(
+                        plant = %task.plant, cell = %task.cell, task = %task.task_id,
+                        "task {}: learning statistics not encoded, dropped: {e}", task.task_id
+                    );
+                    None
+                }
+            },
             Ok(_) => None,
             Err(e) => {
                 tracing::warn!("task {}: learning statistics dropped: {e}", task.task_id);

@@ -54,8 +54,9 @@ pub enum Shutdown {
 pub struct TaskOutcome {
     pub outcome: Outcome,
     pub metrics: Option<ResultMetrics>,
-    /// The swab's learning statistics (EDMD accumulators per region), published on the learning key.
-    pub learning: Option<serde_json::Value>,
+    /// The swab's learning statistics (EDMD sums per region) in their compact form
+    /// ([`swab_common::region_stats::compact`]), published on the learning key.
+    pub learning: Option<Vec<u8>>,
     /// A latched fault: the cell refuses new tasks until restarted.
     pub fault: Option<String>,
     /// The canary guard stopped the swab on a bundle on trial; it was redone on the previous bundle

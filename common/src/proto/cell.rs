@@ -1,5 +1,5 @@
-//! What an agent and the coordinator say about one cell: its sites, assignments, status, results, learning
-//! statistics, telemetry and the start-up reconciliation.
+//! What an agent and the coordinator say about one cell: its sites, assignments, status, results,
+//! telemetry and the start-up reconciliation (learning statistics: [`super::learning`]).
 
 use serde::{Deserialize, Serialize};
 
@@ -13,8 +13,6 @@ wire_messages!(
     AgentStatus,
     ResultReport,
     ResultAck,
-    // One swab's EDMD sums per region as JSON: ~0.3 MiB today.
-    LearningStats = 8 << 20,
     TelemetrySample,
     ReconcileRequest,
     ReconcileReply,
@@ -420,27 +418,6 @@ impl Validate for ResultAck {
     }
 }
 
-/// Learning statistics of one swab (the EDMD accumulators per region); opaque until `koopman` fixes the type.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LearningStats {
-    pub proto: u32,
-    pub plant: String,
-    pub cell: String,
-    pub tool_type: String,
-    pub task: TaskRef,
-    pub bundle_version: Option<u64>,
-    pub stats: serde_json::Value,
-}
-
-impl Validate for LearningStats {
-    fn validate(&self) -> Result<(), ProtoError> {
-        validate_id("plant", &self.plant)?;
-        validate_id("cell", &self.cell)?;
-        validate_id("tool_type", &self.tool_type)
-    }
-}
-
 /// A decimated telemetry sample for live views (about 50 Hz of the 500 Hz loop).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -666,10 +643,6 @@ mod tests {
     fn oversized_payloads_are_refused_unread_and_inner_versions_checked() {
         let huge = vec![b' '; DEFAULT_MAX_BYTES + 1];
         assert!(matches!(decode::<AssignRequest>(&huge), Err(ProtoError::TooLarge { .. })));
-        assert!(
-            matches!(decode::<LearningStats>(&huge), Err(ProtoError::Malformed { .. })),
-            "a larger limit"
-        );
         let mut inner = task();
         inner.proto = 7;
         let req = AssignRequest { proto: PROTO_VERSION, task: inner };

@@ -22,6 +22,9 @@
 //! [`RECORDING_CHUNK_MAX`] bytes (raw payload, [`RecordingChunk`] in the reply's attachment), and a
 //! [`RecordingRefusal`] as an error reply.
 //!
+//! [`LearningStats`] alone is binary: a small JSON header and the compact statistics
+//! ([`crate::region_stats::compact`]); docs/protocols.md gives its layout.
+//!
 //! Every message carries `proto` = [`PROTO_VERSION`]; [`decode`] refuses other versions, malformed JSON and
 //! messages that fail their own validation, naming the reason, so a bad message is refused alone.
 //!
@@ -73,10 +76,21 @@ pub trait WireMessage: Serialize + DeserializeOwned + Validate {
     fn proto(&self) -> u32;
     /// The largest encoding [`decode`] parses; anything longer is refused before parsing.
     const MAX_BYTES: usize = DEFAULT_MAX_BYTES;
+    /// The bytes on the wire: JSON unless the message specifies its own form ([`LearningStats`]).
+    fn to_wire(&self) -> Vec<u8> {
+        // Serialising plain structs of strings and numbers cannot fail; non-finite floats become null,
+        // which `validate` refuses on the receiving side.
+        serde_json::to_vec(self).unwrap_or_default()
+    }
+    /// Parses [`Self::to_wire`]'s form; [`decode`] checks the size before and the version and fields after.
+    fn from_wire(bytes: &[u8]) -> Result<Self, ProtoError> {
+        serde_json::from_slice(bytes)
+            .map_err(|e| ProtoError::Malformed { message: Self::NAME, detail: e.to_string() })
+    }
 }
 
-/// A message's size limit unless it states its own: every message but the learning statistics is a few KiB
-/// (a 500-site round request ~60 KiB).
+/// A message's size limit unless it states its own: every message is a few KiB (a 500-site round request
+/// ~60 KiB; one swab's learning statistics ~18 KiB per region).
 pub const DEFAULT_MAX_BYTES: usize = 1 << 20;
 
 /// Implements [`WireMessage`] for message structs: the name is the type's, the version its `proto` field.
@@ -97,6 +111,7 @@ mod api;
 mod bundle;
 mod cell;
 mod keys;
+mod learning;
 mod recording;
 mod report;
 mod seal;
@@ -105,15 +120,14 @@ pub use api::*;
 pub use bundle::*;
 pub use cell::*;
 pub use keys::*;
+pub use learning::*;
 pub use recording::*;
 pub use report::*;
 pub use seal::*;
 
-/// Encodes a message as JSON bytes.
+/// Encodes a message in its wire form (JSON for all but [`LearningStats`]).
 pub fn encode<M: WireMessage>(message: &M) -> Vec<u8> {
-    // Serialising plain structs of strings and numbers cannot fail; non-finite floats become null,
-    // which `validate` refuses on the receiving side.
-    serde_json::to_vec(message).unwrap_or_default()
+    message.to_wire()
 }
 
 /// Decodes and validates a message; the error says what was wrong.
@@ -121,8 +135,7 @@ pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, ProtoError> {
     if bytes.len() > M::MAX_BYTES {
         return Err(ProtoError::TooLarge { message: M::NAME, size: bytes.len(), limit: M::MAX_BYTES });
     }
-    let message: M = serde_json::from_slice(bytes)
-        .map_err(|e| ProtoError::Malformed { message: M::NAME, detail: e.to_string() })?;
+    let message = M::from_wire(bytes)?;
     if message.proto() != PROTO_VERSION {
         return Err(ProtoError::Version {
             message: M::NAME,

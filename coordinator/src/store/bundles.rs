@@ -72,13 +72,39 @@ impl Store {
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
+    /// The tool type's current bundle: one row read, however many versions are stored (every bundle query
+    /// and every learning ingest asks).
     pub fn current_bundle(&self, tool_type: &str) -> Result<Option<BundleRow>, StoreError> {
-        let v: Option<u64> = self
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT b.tool_type, b.version, b.payload_sha256, b.created_unix_s, b.expires_unix_s, b.envelope
+                 FROM bundle_current c JOIN bundles b ON b.tool_type = c.tool_type AND b.version = c.version
+                 WHERE c.tool_type = ?1",
+                [tool_type],
+                |r| {
+                    Ok(BundleRow {
+                        listing: BundleListing {
+                            tool_type: r.get(0)?,
+                            version: r.get(1)?,
+                            payload_sha256: r.get(2)?,
+                            created_unix_s: r.get(3)?,
+                            expires_unix_s: r.get(4)?,
+                            current: true,
+                        },
+                        envelope: r.get(5)?,
+                    })
+                },
+            )
+            .optional()?)
+    }
+
+    /// The tool type's current bundle version, without its envelope.
+    pub fn current_version(&self, tool_type: &str) -> Result<Option<u64>, StoreError> {
+        Ok(self
             .conn
             .query_row("SELECT version FROM bundle_current WHERE tool_type = ?1", [tool_type], |r| r.get(0))
-            .optional()?;
-        let Some(v) = v else { return Ok(None) };
-        Ok(self.bundles()?.into_iter().find(|b| b.listing.tool_type == tool_type && b.listing.version == v))
+            .optional()?)
     }
 
     pub fn current_bundles(&self) -> Result<Vec<(String, u64)>, StoreError> {

@@ -1,11 +1,13 @@
 //! The coordinator's SQLite store (WAL): plants, cells, sites, rounds, tasks, attempts, results, bundles,
 //! learning pools and rollouts. One file per table family: [`cells`] (plants, cells, sites), [`enrolment`]
 //! (the cells' and operators' public keys, the audit trail), [`tasks`] (rounds, tasks, attempts), [`results`], [`bundles`], [`rollouts`]
-//! (learning pools and canaries); [`states`] holds the typed state columns.
+//! (refits and canaries), [`pools`] (the learning pools, compact, merged in memory); [`states`] holds the
+//! typed state columns.
 
 mod bundles;
 mod cells;
 mod enrolment;
+mod pools;
 mod results;
 mod rollouts;
 mod states;
@@ -21,6 +23,7 @@ use swab_common::proto::BundleListing;
 pub use bundles::BundleRow;
 pub use cells::CellRow;
 pub use enrolment::{Enrolment, Operator};
+pub use pools::{CurrentSet, CHECKPOINT_EVERY};
 pub use rollouts::RolloutRow;
 pub use states::{AttemptState, Pool, RolloutState, TaskState};
 pub use tasks::PendingTask;
@@ -50,6 +53,7 @@ pub enum StoreError {
 
 pub struct Store {
     conn: Connection,
+    learning: pools::LearningCache,
 }
 
 const SCHEMA: &str = "
@@ -92,6 +96,13 @@ CREATE TABLE IF NOT EXISTS learning_seen (idempotency_key TEXT PRIMARY KEY, rece
 CREATE TABLE IF NOT EXISTS learning_pools (
   tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, pool TEXT NOT NULL CHECK (pool IN ('train', 'held_out')),
   samples INTEGER NOT NULL, stats TEXT NOT NULL, PRIMARY KEY (tool_type, lifting_sha256, pool));
+CREATE TABLE IF NOT EXISTS learning_swabs (
+  id INTEGER PRIMARY KEY AUTOINCREMENT, tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL,
+  pool TEXT NOT NULL CHECK (pool IN ('train', 'held_out')), stats BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS learning_checkpoints (
+  tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, pool TEXT NOT NULL CHECK (pool IN ('train', 'held_out')),
+  samples INTEGER NOT NULL, through_id INTEGER NOT NULL, stats BLOB NOT NULL,
+  PRIMARY KEY (tool_type, lifting_sha256, pool));
 CREATE TABLE IF NOT EXISTS learning_refits (
   tool_type TEXT NOT NULL, lifting_sha256 TEXT NOT NULL, samples_at_refit INTEGER NOT NULL,
   PRIMARY KEY (tool_type, lifting_sha256));
@@ -160,7 +171,7 @@ impl Store {
         conn.pragma_update(None, "foreign_keys", "ON")?;
         conn.execute_batch(SCHEMA)?;
         migrate(&conn)?;
-        Ok(Store { conn })
+        Ok(Store { conn, learning: pools::LearningCache::default() })
     }
 
     pub fn journal_mode(&self) -> Result<String, StoreError> {

@@ -1,10 +1,10 @@
-//! Fleet learning's tables: the merged statistics pools, the last refit per pool, and the canary
-//! rollouts of refitted bundles.
+//! Fleet learning's tables: the last refit per pool and the canary rollouts of refitted bundles (the
+//! statistics pools: [`super::pools`]).
 
 use rusqlite::{params, OptionalExtension};
 use swab_common::proto::BundleListing;
 
-use super::{insert_bundle, Pool, RolloutState, Store, StoreError};
+use super::{insert_bundle, RolloutState, Store, StoreError};
 
 /// A rollout row.
 #[derive(Debug, Clone, PartialEq)]
@@ -20,59 +20,6 @@ pub struct RolloutRow {
 }
 
 impl Store {
-    /// Merges one swab's statistics into a pool, once per attempt: false when this attempt was seen before.
-    /// `merge(old, new)` returns the merged JSON and its sample count.
-    pub fn merge_learning(
-        &mut self,
-        idempotency_key: &str,
-        tool_type: &str,
-        lifting_sha256: &str,
-        pool: Pool,
-        now_ms: u64,
-        merge: impl FnOnce(Option<&str>) -> Result<(String, u64), String>,
-    ) -> Result<bool, StoreError> {
-        let tx = self.conn.transaction()?;
-        let fresh = tx.execute(
-            "INSERT OR IGNORE INTO learning_seen(idempotency_key, received_ms) VALUES (?1, ?2)",
-            params![idempotency_key, now_ms],
-        )? == 1;
-        if !fresh {
-            return Ok(false);
-        }
-        let old: Option<String> = tx
-            .query_row(
-                "SELECT stats FROM learning_pools WHERE tool_type = ?1 AND lifting_sha256 = ?2 AND pool = ?3",
-                params![tool_type, lifting_sha256, pool],
-                |r| r.get(0),
-            )
-            .optional()?;
-        let (stats, samples) = merge(old.as_deref()).map_err(StoreError::Invalid)?;
-        tx.execute(
-            "INSERT INTO learning_pools(tool_type, lifting_sha256, pool, samples, stats) VALUES (?1, ?2, ?3, ?4, ?5)
-             ON CONFLICT(tool_type, lifting_sha256, pool) DO UPDATE SET samples = ?4, stats = ?5",
-            params![tool_type, lifting_sha256, pool, samples, stats],
-        )?;
-        tx.commit()?;
-        Ok(true)
-    }
-
-    /// A pool's statistics (JSON) and sample count.
-    pub fn learning_pool(
-        &self,
-        tool_type: &str,
-        lifting_sha256: &str,
-        pool: Pool,
-    ) -> Result<Option<(String, u64)>, StoreError> {
-        Ok(self
-            .conn
-            .query_row(
-                "SELECT stats, samples FROM learning_pools WHERE tool_type = ?1 AND lifting_sha256 = ?2 AND pool = ?3",
-                params![tool_type, lifting_sha256, pool],
-                |r| Ok((r.get(0)?, r.get(1)?)),
-            )
-            .optional()?)
-    }
-
     /// Training samples the last refit of this pool used (0 before the first).
     pub fn samples_at_refit(&self, tool_type: &str, lifting_sha256: &str) -> Result<u64, StoreError> {
         Ok(self

@@ -37,8 +37,8 @@ use swab_common::bundle::{
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    self, DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection, TaskAssignment,
-    PROTO_VERSION,
+    self, BundleCommand, DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection,
+    TaskAssignment, PROTO_VERSION,
 };
 use swab_coordinator::client::ApiClient;
 use swab_coordinator::net;
@@ -190,14 +190,16 @@ fn sign(models: &CellModelSet, version: u64, key: &SigningKey) -> anyhow::Result
     Ok(SignedBundle::create(models, &spec, key)?)
 }
 
-/// Rolls `bundle` out and returns the seconds until the last live agent reports it.
+/// Rolls `bundle` out and returns the seconds until the last live agent reports it. A cell running a
+/// fleet-learning canary keeps it until the canary is decided, so it is not waited for.
 async fn roll_out(client: &ApiClient, bundle: &SignedBundle, agents: usize) -> anyhow::Result<f64> {
     let t = Instant::now();
     client.roll_out(bundle).await?;
     let v = bundle.manifest.version;
     wait_for(&format!("every agent on v{v}"), Duration::from_secs(120), || async {
         let s = client.status().await.ok()?;
-        (on_version(&s, v) >= agents).then_some(())
+        let canaries = s.rollouts.iter().filter(|r| r.state == "canary").count();
+        (on_version(&s, v) + canaries >= agents).then_some(())
     })
     .await?;
     Ok(t.elapsed().as_secs_f64())
@@ -225,7 +227,7 @@ async fn main() -> anyhow::Result<()> {
         (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
     }
     // What a swab costs alone: the physics, the SA-KLQR loop and the learning statistics, on one core.
-    let solo_cpu_s = {
+    let (solo_cpu_s, learning_bytes) = {
         let verified = sign(&models, 1, &key)?.verify::<CellModelSet>(
             &key.verifying_key(),
             None,
@@ -237,6 +239,7 @@ async fn main() -> anyhow::Result<()> {
             .map_err(anyhow::Error::msg)?;
         const SOLO: u32 = 4;
         let cpu_0 = own_cpu_s();
+        let mut learning_bytes = 0;
         for i in 0..SOLO {
             let task_id = format!("solo-{i}");
             let task = TaskAssignment {
@@ -258,8 +261,9 @@ async fn main() -> anyhow::Result<()> {
             if out.metrics.is_none() {
                 bail!("the solo swab {i} did not complete: {:?}", out.outcome);
             }
+            learning_bytes = learning_bytes.max(learning_wire_bytes(&out));
         }
-        (own_cpu_s() - cpu_0) / SOLO as f64
+        ((own_cpu_s() - cpu_0) / SOLO as f64, learning_bytes)
     };
     eprintln!("one swab alone: {solo_cpu_s:.3} s of CPU");
 
@@ -395,7 +399,10 @@ async fn main() -> anyhow::Result<()> {
     let coord_cpu_s = process_cpu_s(pid)? - coord_cpu_0;
 
     // A second bundle while the fleet is warm: the rollout a refit or a manager's promote causes.
-    let rollout_2 = roll_out(&client, &sign(&models, 2, &key)?, o.agents).await?;
+    // Fleet learning may have signed refits meanwhile: the next version is above every stored one.
+    let stored = client.bundles(BundleCommand::List).await?.bundles;
+    let next = 1 + stored.iter().filter(|b| b.tool_type == TOOL).map(|b| b.version).max().unwrap_or(1);
+    let rollout_2 = roll_out(&client, &sign(&models, next, &key)?, o.agents).await?;
     let (_, peak) = memory_mib(pid).map(|(r, p)| (r, p.max(peak)))?;
 
     let swab_cpu_s = solo_cpu_s * o.swabs as f64;
@@ -429,10 +436,34 @@ async fn main() -> anyhow::Result<()> {
         "| CPU in the round / (wall x cores) | {:.0} % |",
         100.0 * (agents_cpu_s + coord_cpu_s) / (round_s * cores as f64)
     );
-    println!("| bundle v2 to the last of {} agents, after the round | {rollout_2:.2} s |", o.agents);
+    println!("| bundle v{next} to the last of {} agents, after the round | {rollout_2:.2} s |", o.agents);
+    println!(
+        "| learning statistics of one swab on the wire (largest of the solo swabs) | {:.1} KiB |",
+        learning_bytes as f64 / 1024.0
+    );
+    let coordinator_cpu_ms_per_swab = 1e3 * coord_cpu_s / o.swabs as f64;
+    println!("| coordinator CPU per swab in the round | {coordinator_cpu_ms_per_swab:.1} ms |");
     println!("| coordinator resident memory, idle / after the round | {rss_idle:.0} / {rss_after:.0} MiB |");
     println!("| coordinator peak resident memory (VmHWM) | {peak:.0} MiB |");
     println!("| machine | {cores} cores |");
+    let figures = serde_json::json!({
+        "agents": o.agents,
+        "plants": o.plants,
+        "swabs": o.swabs,
+        "small_site": o.small,
+        "rollout_last_agent_s": rollout_1,
+        "rollout_after_round_s": rollout_2,
+        "coordinator_cpu_ms_per_swab": coordinator_cpu_ms_per_swab,
+        "results_committed_s": round_s,
+        "swabs_complete": complete,
+        "coordinator_peak_mib": peak,
+        "learning_stats_bytes_per_swab": learning_bytes,
+        "cores": cores,
+    });
+    let out = bench_dir()?.join("fleet_scale.json");
+    std::fs::write(&out, serde_json::to_string_pretty(&figures)?)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("figures written to {}", out.display());
 
     for (stop, _, _) in &agents {
         let _ = stop.send(Shutdown::Graceful);
@@ -444,6 +475,30 @@ async fn main() -> anyhow::Result<()> {
     let _ = client.session().close().await;
     drop(coordinator);
     Ok(())
+}
+
+/// `target/bench/` (`CARGO_TARGET_DIR/bench` when set, else three levels above this benchmark's binary,
+/// `target/<profile>/deps/fleet_scale-*`), created when missing.
+fn bench_dir() -> anyhow::Result<PathBuf> {
+    let target = match std::env::var_os("CARGO_TARGET_DIR") {
+        Some(t) => PathBuf::from(t),
+        None => {
+            let exe = std::env::current_exe().context("locating the benchmark binary")?;
+            exe.ancestors()
+                .nth(3)
+                .context("the benchmark binary is not under target/<profile>/deps")?
+                .to_path_buf()
+        }
+    };
+    let dir = target.join("bench");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
+}
+
+/// Bytes of a swab's learning statistics as the agent publishes them (the compact sums; the message adds
+/// a JSON header of ~150 bytes).
+fn learning_wire_bytes(out: &TaskOutcome) -> usize {
+    out.learning.as_ref().map_or(0, Vec::len)
 }
 
 /// The `swab-coordinator` binary: `SWAB_COORDINATOR_BIN`, else the one in this profile's target folder

@@ -81,7 +81,7 @@ fn stats_of(plant: (f64, f64, f64), base: &CellModelSet, cell: &str, task: &str,
         tool_type: TOOL.into(),
         task: TaskRef { task_id: task.into(), attempt: 0 },
         bundle_version: Some(1),
-        stats: serde_json::to_value(&l).unwrap(),
+        stats: l.to_compact(&swab_common::region_stats::lifting_digest(base)).unwrap(),
     }
 }
 
@@ -261,8 +261,9 @@ fn statistics_for_another_model_are_refused_and_nothing_is_merged() {
     let err = learning::ingest(&mut store, &cfg(), &s, 1).unwrap_err();
     assert!(err.to_string().contains("another lifting"), "{err}");
     let mut garbage = stats(&delay_set(WRONG), "c1", "t1", 2);
-    garbage.stats = serde_json::json!({"format": 1, "regions": "nope"});
-    assert!(learning::ingest(&mut store, &cfg(), &garbage, 2).is_err());
+    garbage.stats = b"SWRS nope".to_vec();
+    let err = learning::ingest(&mut store, &cfg(), &garbage, 2).unwrap_err();
+    assert!(err.to_string().contains("c1 (task t1#0)"), "the refusal names the cell and task: {err}");
     assert!(matches!(
         learning::maybe_refit(&mut store, &cfg(), Some(&key()), TOOL, &[], 3).unwrap(),
         RefitOutcome::Waiting(w) if w.contains("no training")
@@ -328,7 +329,8 @@ fn a_canary_stopped_by_the_guard_is_rolled_back_and_its_pool_must_grow_before_th
     for i in 0..6 {
         let s = stats(&base, "c1", &format!("after-{i}"), 4242 + i);
         learning::ingest(&mut store, &c, &s, 80 + i).unwrap();
-        let (_, train_n) = store.learning_pool(TOOL, &lifting_digest(&base), Pool::Train).unwrap().unwrap();
+        let train_n =
+            store.pool_samples(TOOL, &lifting_digest(&base), Pool::Train).expect("the pool in memory");
         match learning::maybe_refit(&mut store, &c, Some(&key()), TOOL, &cells, 90 + i).unwrap() {
             RefitOutcome::Waiting(w) if w.contains("rolled-back") => {
                 assert!(w.contains(&grown_from.to_string()), "{w}");

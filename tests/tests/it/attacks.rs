@@ -227,7 +227,7 @@ async fn forged_messages_without_the_acl_are_refused_by_their_receivers() {
             tool_type: TOOL.into(),
             task: TaskRef { task_id: task.task_id.clone(), attempt: task.attempt },
             bundle_version: Some(1),
-            stats: serde_json::json!({"gain": 99.0}),
+            stats: b"SWRS forged".to_vec(),
         };
         if c.cell == "c2" {
             let key = proto::cell_key(PLANT, "c1", Channel::Learning);

@@ -377,6 +377,49 @@ impl EdmdAccumulator {
         Ok(())
     }
 
+    /// Adds sums taken elsewhere under the same config (the compact wire form of
+    /// [`crate::region_stats::compact`]): `count` transitions, `G`'s lower triangle row by row
+    /// (`p (p + 1) / 2` values, mirrored here), `H` row-major (`p x M`) and `S` row-major (`M x ny`). The
+    /// caller has checked the values are finite; the lengths are checked here.
+    pub fn add_sums(
+        &mut self,
+        count: u64,
+        gram_lower: &[f64],
+        cross: &[f64],
+        output_cross: &[f64],
+    ) -> Result<(), KoopmanError> {
+        let (p, big_m, ny) = (self.g.nrows(), self.h.ncols(), self.zy.ncols());
+        for (what, expected, got) in [
+            ("gram lower triangle", p * (p + 1) / 2, gram_lower.len()),
+            ("cross sums", p * big_m, cross.len()),
+            ("output cross sums", big_m * ny, output_cross.len()),
+        ] {
+            if expected != got {
+                return Err(KoopmanError::DimensionMismatch { what, expected, got });
+            }
+        }
+        let mut k = 0;
+        for i in 0..p {
+            for j in 0..=i {
+                self.g[(i, j)] += gram_lower[k];
+                k += 1;
+            }
+        }
+        self.mirror_gram();
+        for (i, row) in cross.chunks_exact(big_m).enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                self.h[(i, j)] += v;
+            }
+        }
+        for (i, row) in output_cross.chunks_exact(ny).enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                self.zy[(i, j)] += v;
+            }
+        }
+        self.count += count;
+        Ok(())
+    }
+
     /// The normalised statistics `(G / N, H / N, S / N)` after the sample-count check.
     fn normalised(&self, opts: &FitOptions) -> Result<Normalised, KoopmanError> {
         opts.validate()?;

@@ -19,6 +19,11 @@ use crate::models::{CellModelSet, ModelSetError};
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
+pub mod compact;
+#[cfg(test)]
+mod compact_tests;
+pub use compact::{lifting_digest, CompactLearning};
+
 /// Version of [`SwabLearning`]'s JSON form.
 pub const LEARNING_FORMAT: u32 = 1;
 
@@ -41,6 +46,8 @@ pub enum LearningError {
     Invalid(#[from] ModelSetError),
     #[error("invalid refit option {name}: {reason}")]
     Options { name: &'static str, reason: String },
+    #[error("learning statistics refused: {field}: {why}")]
+    Wire { field: String, why: String },
 }
 
 /// One region's statistics from one or more swabs.
