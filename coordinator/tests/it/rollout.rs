@@ -346,3 +346,49 @@ fn a_canary_stopped_by_the_guard_is_rolled_back_and_its_pool_must_grow_before_th
     }
     assert!(held_back > 0, "the barely grown pool was held back at least once");
 }
+
+#[test]
+fn pools_reopen_from_their_checkpoint_and_the_swabs_after_it_unchanged() {
+    use swab_coordinator::store::{CurrentSet, CHECKPOINT_EVERY};
+    let dir = tempfile::tempdir().unwrap();
+    let (mut store, base) = store_with_base(dir.path());
+    let digest = swab_common::region_stats::lifting_digest(&base);
+    let current = CurrentSet {
+        tool_type: TOOL.into(),
+        version: 1,
+        set: std::sync::Arc::new(base.clone()),
+        lifting_sha256: digest,
+        lifting_hex: lifting_digest(&base),
+    };
+    // Past one checkpoint of the training pool (3 in 4 swabs train), with swabs after it to replay.
+    let swabs = CHECKPOINT_EVERY as u64 * 2;
+    for i in 0..swabs {
+        let s = stats(&base, "c1", &format!("t{i}"), 500 + i);
+        assert!(learning::ingest(&mut store, &cfg(), &s, i).unwrap());
+    }
+    let bits = |l: &swab_common::region_stats::SwabLearning| {
+        let mut v: Vec<(usize, u64, Vec<u64>)> = l
+            .regions
+            .iter()
+            .map(|r| {
+                let g = r.accumulator.gram();
+                let h = r.accumulator.cross();
+                let mut b: Vec<u64> =
+                    (0..g.nrows()).flat_map(|i| (0..g.ncols()).map(move |j| g[(i, j)].to_bits())).collect();
+                b.extend((0..h.nrows()).flat_map(|i| (0..h.ncols()).map(move |j| h[(i, j)].to_bits())));
+                (r.region, r.accumulator.count(), b)
+            })
+            .collect();
+        v.sort_by_key(|r| r.0);
+        v
+    };
+    let before = bits(store.pool_learning(&current, Pool::Train).unwrap().unwrap());
+    drop(store);
+    let mut reopened = Store::open(&dir.path().join("c.db")).unwrap();
+    assert_eq!(reopened.pool_samples(TOOL, &current.lifting_hex, Pool::Train), None, "nothing in memory yet");
+    let after = bits(reopened.pool_learning(&current, Pool::Train).unwrap().unwrap());
+    // The same additions in the same order (checkpoint, then the later swabs): the same bits.
+    assert_eq!(after, before);
+    let s = stats(&base, "c1", "t0", 500);
+    assert!(!learning::ingest(&mut reopened, &cfg(), &s, 999).unwrap(), "a swab seen before the restart");
+}
