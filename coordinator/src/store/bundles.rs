@@ -12,6 +12,21 @@ pub struct BundleRow {
     pub envelope: Vec<u8>,
 }
 
+/// A bundle row from columns tool_type, version, payload_sha256, created_unix_s, expires_unix_s, envelope.
+fn bundle_row(r: &rusqlite::Row<'_>, current: bool) -> rusqlite::Result<BundleRow> {
+    Ok(BundleRow {
+        listing: BundleListing {
+            tool_type: r.get(0)?,
+            version: r.get(1)?,
+            payload_sha256: r.get(2)?,
+            created_unix_s: r.get(3)?,
+            expires_unix_s: r.get(4)?,
+            current,
+        },
+        envelope: r.get(5)?,
+    })
+}
+
 impl Store {
     pub fn add_bundle(&self, listing: &BundleListing, envelope: &[u8]) -> Result<(), StoreError> {
         if !insert_bundle(&self.conn, listing, envelope)? {
@@ -46,19 +61,7 @@ impl Store {
                (SELECT COUNT(*) FROM bundle_current c WHERE c.tool_type = b.tool_type AND c.version = b.version), b.promoted_ms
              FROM bundles b ORDER BY b.tool_type, b.version",
         )?;
-        let rows = st.query_map([], |r| {
-            Ok(BundleRow {
-                listing: BundleListing {
-                    tool_type: r.get(0)?,
-                    version: r.get(1)?,
-                    payload_sha256: r.get(2)?,
-                    created_unix_s: r.get(3)?,
-                    expires_unix_s: r.get(4)?,
-                    current: r.get::<_, i64>(6)? > 0,
-                },
-                envelope: r.get(5)?,
-            })
-        })?;
+        let rows = st.query_map([], |r| bundle_row(r, r.get::<_, i64>(6)? > 0))?;
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
@@ -82,19 +85,7 @@ impl Store {
                  FROM bundle_current c JOIN bundles b ON b.tool_type = c.tool_type AND b.version = c.version
                  WHERE c.tool_type = ?1",
                 [tool_type],
-                |r| {
-                    Ok(BundleRow {
-                        listing: BundleListing {
-                            tool_type: r.get(0)?,
-                            version: r.get(1)?,
-                            payload_sha256: r.get(2)?,
-                            created_unix_s: r.get(3)?,
-                            expires_unix_s: r.get(4)?,
-                            current: true,
-                        },
-                        envelope: r.get(5)?,
-                    })
-                },
+                |r| bundle_row(r, true),
             )
             .optional()?)
     }
