@@ -92,7 +92,8 @@ impl SwabExecutor<TestModel> for SleepExecutor {
                 fuzzy_en: 0.3,
                 duration_s: self.swab_time.as_secs_f64(),
             }),
-            learning: Some(serde_json::json!({"gain": gain})),
+            // Not compact statistics: the coordinator refuses them, as it refused the JSON stand-in.
+            learning: Some(gain.to_le_bytes().to_vec()),
             fault: None,
             canary_guard: None,
         }
