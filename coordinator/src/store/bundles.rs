@@ -12,6 +12,21 @@ pub struct BundleRow {
     pub envelope: Vec<u8>,
 }
 
+/// A bundle row from columns tool_type, version, payload_sha256, created_unix_s, expires_unix_s, envelope.
+fn bundle_row(r: &rusqlite::Row<'_>, current: bool) -> rusqlite::Result<BundleRow> {
+    Ok(BundleRow {
+        listing: BundleListing {
+            tool_type: r.get(0)?,
+            version: r.get(1)?,
+            payload_sha256: r.get(2)?,
+            created_unix_s: r.get(3)?,
+            expires_unix_s: r.get(4)?,
+            current,
+        },
+        envelope: r.get(5)?,
+    })
+}
+
 impl Store {
     pub fn add_bundle(&self, listing: &BundleListing, envelope: &[u8]) -> Result<(), StoreError> {
         if !insert_bundle(&self.conn, listing, envelope)? {
@@ -46,19 +61,7 @@ impl Store {
                (SELECT COUNT(*) FROM bundle_current c WHERE c.tool_type = b.tool_type AND c.version = b.version), b.promoted_ms
              FROM bundles b ORDER BY b.tool_type, b.version",
         )?;
-        let rows = st.query_map([], |r| {
-            Ok(BundleRow {
-                listing: BundleListing {
-                    tool_type: r.get(0)?,
-                    version: r.get(1)?,
-                    payload_sha256: r.get(2)?,
-                    created_unix_s: r.get(3)?,
-                    expires_unix_s: r.get(4)?,
-                    current: r.get::<_, i64>(6)? > 0,
-                },
-                envelope: r.get(5)?,
-            })
-        })?;
+        let rows = st.query_map([], |r| bundle_row(r, r.get::<_, i64>(6)? > 0))?;
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
@@ -72,13 +75,27 @@ impl Store {
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
+    /// The tool type's current bundle: one row read, however many versions are stored (every bundle query
+    /// and every learning ingest asks).
     pub fn current_bundle(&self, tool_type: &str) -> Result<Option<BundleRow>, StoreError> {
-        let v: Option<u64> = self
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT b.tool_type, b.version, b.payload_sha256, b.created_unix_s, b.expires_unix_s, b.envelope
+                 FROM bundle_current c JOIN bundles b ON b.tool_type = c.tool_type AND b.version = c.version
+                 WHERE c.tool_type = ?1",
+                [tool_type],
+                |r| bundle_row(r, true),
+            )
+            .optional()?)
+    }
+
+    /// The tool type's current bundle version, without its envelope.
+    pub fn current_version(&self, tool_type: &str) -> Result<Option<u64>, StoreError> {
+        Ok(self
             .conn
             .query_row("SELECT version FROM bundle_current WHERE tool_type = ?1", [tool_type], |r| r.get(0))
-            .optional()?;
-        let Some(v) = v else { return Ok(None) };
-        Ok(self.bundles()?.into_iter().find(|b| b.listing.tool_type == tool_type && b.listing.version == v))
+            .optional()?)
     }
 
     pub fn current_bundles(&self) -> Result<Vec<(String, u64)>, StoreError> {
