@@ -22,7 +22,17 @@ enum Command {
     /// Runs the cell: joins the fleet over Zenoh and executes its queue (settings: --config, else
     /// /etc/swabfleet/swab-agent.toml, then SWAB__SECTION__KEY variables).
     Run {
-        #[arg(long)]
+        /// The agent's settings file (TOML; docs/configuration.md); default /etc/swabfleet/swab-agent.toml.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
+    /// Prints one line on the cell: its state (running, swabbing, faulted, stopped, not running), the
+    /// fault and since when, and what to do next; read from the running agent's status file in
+    /// `[agent] state_dir`. Exit code: 0 running, 3 faulted (a person must act), 4 not running or no
+    /// status, 1 the settings or the status file cannot be read.
+    Status {
+        /// The agent's settings file (TOML), for `[agent] state_dir`; default /etc/swabfleet/swab-agent.toml.
+        #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
     },
     /// Makes this cell's identity key pair: OUT (the secret key, mode 0600; `[agent] identity_key`) and
@@ -79,7 +89,9 @@ enum Command {
     /// /etc/swabfleet/swab-agent.toml when present, then SWAB__SECTION__KEY variables): `[hardware]`
     /// addresses, devices and calibration files; each flag below overrides its setting.
     Doctor {
-        #[arg(long)]
+        /// The agent's settings file (TOML) whose `[hardware]` section is probed; default
+        /// /etc/swabfleet/swab-agent.toml when present.
+        #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
         /// UR controller RTDE address, e.g. 192.0.2.10:30004.
         #[arg(long)]
@@ -96,7 +108,7 @@ enum Command {
         /// The pad's per-cell calibration (JSON gain/offset, 16x16 each).
         #[arg(long)]
         pad_calibration: Option<PathBuf>,
-        /// How long to watch the streams, seconds.
+        /// How long to watch the streams, seconds (positive; 2 to 10 gives stable rates).
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
     },
@@ -107,7 +119,8 @@ enum ConfigCommand {
     /// Loads the settings (defaults, then the file, then SWAB__* variables), checks every conversion and
     /// prints each key's effective value and where it came from.
     Check {
-        #[arg(long)]
+        /// The settings file to check (TOML); default /etc/swabfleet/swab-agent.toml when present.
+        #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
     },
 }
@@ -234,13 +247,40 @@ fn keygen(out: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn main() -> anyhow::Result<()> {
+/// `swab-agent status`: the one line, and the verdict's exit code.
+fn status(config: Option<PathBuf>) -> anyhow::Result<std::process::ExitCode> {
+    use swab_agent::fleet::status_file;
+    let settings = swab_agent::settings::Settings::load(config.as_deref())?;
+    let dir = &settings.values().agent.state_dir;
+    let file = status_file::read(dir).map_err(anyhow::Error::msg)?;
+    let (verdict, line) = status_file::summarise(file.as_ref(), &status_file::path(dir), status_file::now());
+    println!("{line}");
+    Ok(std::process::ExitCode::from(verdict.exit_code()))
+}
+
+/// Exit codes (README, "Exit codes"): 0 done, 1 failed (bad settings, input or I/O: the message says
+/// which), 2 bad command line (clap), 3 and 4 from `status`.
+fn main() -> std::process::ExitCode {
+    match run_cli() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("swab-agent: error: {e:#}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
+fn run_cli() -> anyhow::Result<std::process::ExitCode> {
     let cli = Cli::parse();
-    if !matches!(cli.command, Command::Run { .. } | Command::Config { .. } | Command::Keygen { .. }) {
+    if !matches!(
+        cli.command,
+        Command::Run { .. } | Command::Config { .. } | Command::Keygen { .. } | Command::Status { .. }
+    ) {
         init_tool_logging();
     }
     match cli.command {
         Command::Run { config } => run(config)?,
+        Command::Status { config } => return status(config),
         Command::Keygen { out } => keygen(&out)?,
         Command::Config { command: ConfigCommand::Check { config } } => {
             let settings = swab_agent::settings::Settings::load(config.as_deref())?;
@@ -310,5 +350,18 @@ fn main() -> anyhow::Result<()> {
             );
         }
     }
-    Ok(())
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every subcommand and flag says what it is, with its unit and range where it has them.
+    #[test]
+    fn every_subcommand_and_argument_has_help() {
+        let missing = swab_host::cli::undocumented(&super::Cli::command());
+        assert!(missing.is_empty(), "without help text: {missing:#?}");
+        super::Cli::command().debug_assert();
+    }
 }

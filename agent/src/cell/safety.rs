@@ -265,6 +265,12 @@ impl SafetyEnvelope {
         self.latched
     }
 
+    /// The pose a latched fault retracts from: the last trusted observation (or, failing that, the last
+    /// command); `None` before a fault or when there was neither.
+    pub fn retract_from(&self) -> Option<Pose> {
+        self.retract_from
+    }
+
     /// Latches a fault raised elsewhere (device error, alignment timeout, abort). The first one wins.
     pub fn latch(&mut self, fault: Fault) {
         if self.latched.is_none() {

@@ -340,6 +340,7 @@ impl<R: CellRig> CellExecutor<R> {
             Ok(v) => v,
             Err(e) => return (incomplete(e.to_string()), None),
         };
+        super::oplog::swab_story(task, &out);
         if self.telemetry_every > 0 {
             for row in out.trace.iter().step_by(self.telemetry_every) {
                 let s = telemetry(task, row);

@@ -15,8 +15,9 @@ use zenoh::bytes::{Encoding, ZBytes};
 
 use super::durable::DurableState;
 use super::handlers::{bundle, publish, reconcile, Ack, Announce, Assign, Clear, Request};
+use super::oplog::Presence;
 use super::shared::{lock, Shared};
-use super::{now_ms, recordings, worker, AgentConfig, FleetError, Live, Shutdown, SwabExecutor};
+use super::{now_ms, recordings, status_file, worker, AgentConfig, FleetError, Live, Shutdown, SwabExecutor};
 use swab_common::proto::SealError;
 
 /// Telemetry samples buffered between the worker and the publisher (a simulated swab, whose virtual-time
@@ -43,6 +44,8 @@ pub(super) struct Link<P> {
     pub flush_outbox: bool,
     /// Refuses replayed coordinator messages.
     guard: ReplayGuard,
+    /// Connection changes already logged.
+    presence: std::sync::Mutex<Presence>,
 }
 
 /// A message as it arrived: its key, payload and seal attachment, checked by [`Link::check_coordinator_seal`].
@@ -95,6 +98,7 @@ impl<P: BundlePayload> Link<P> {
             publish_status: true,
             flush_outbox: true,
             guard: ReplayGuard::default(),
+            presence: std::sync::Mutex::new(Presence::default()),
         }
     }
 
@@ -127,8 +131,20 @@ impl<P: BundlePayload> Link<P> {
     }
 
     /// Queries `key` (sealed) and returns the first reply sealed by the coordinator for this query; other
-    /// replies are logged and ignored.
+    /// replies are logged and ignored. Whether the coordinator answered is logged when it changes.
     pub async fn get_first(&self, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Option<Vec<u8>> {
+        let answer = self.first_sealed_reply(key, payload, timeout).await;
+        let what = if key == self.keys.bundle { "bundle query" } else { "reconcile query" };
+        lock(&self.presence).coordinator(&self.shared.cfg, answer.is_some(), what);
+        answer
+    }
+
+    async fn first_sealed_reply(
+        &self,
+        key: &str,
+        payload: Option<Vec<u8>>,
+        timeout: Duration,
+    ) -> Option<Vec<u8>> {
         let payload = payload.unwrap_or_default();
         let (seal, request_seq) = self.seal(SealContext::Query(key), &payload);
         let mut builder = self.session.get(key).timeout(timeout).attachment(seal);
@@ -161,7 +177,21 @@ impl<P: BundlePayload> Link<P> {
     }
 
     pub(super) async fn publish_status_now(&self) {
-        self.put(&self.keys.status, proto::encode(&self.shared.status())).await;
+        let status = self.shared.status();
+        // What `swab-agent status` reads; a status that cannot be written is not worth stopping the cell.
+        if let Err(e) = status_file::write(&self.shared.cfg, &status) {
+            let cfg = &self.shared.cfg;
+            tracing::warn!(plant = %cfg.plant, cell = %cfg.cell, "status file not written: {e}");
+        }
+        self.put(&self.keys.status, proto::encode(&status)).await;
+    }
+
+    /// Logs a change in the session's links (the first router or peer reached, the last one lost).
+    pub(super) async fn check_session(&self) {
+        let info = self.session.info();
+        let peers = info.peers_zid().await.count();
+        let routers = info.routers_zid().await.count();
+        lock(&self.presence).zenoh(&self.shared.cfg, peers, routers);
     }
 
     pub(super) async fn publish_outbox(&self) {
@@ -271,6 +301,7 @@ where
     };
 
     let mut link = Link::new(session, shared.clone());
+    link.check_session().await;
     reconcile::at_start(&link).await?;
     bundle::poll(&mut link).await;
     swab_host::service::ready(&format!("cell {plant}/{cell}: running"));
@@ -361,6 +392,9 @@ where
     }
     let (acked, left) = flush_outbox(&mut link, &acks).await;
     link.publish_status_now().await;
+    if let Err(e) = status_file::write_stopped(&shared.cfg, &shared.status()) {
+        tracing::warn!(plant = %plant, cell = %cell, "status file not written: {e}");
+    }
     let queued = lock(&shared.state).queue_len();
     tracing::info!(
         plant = %plant, cell = %cell, acked, unacknowledged = left, queued,

@@ -18,8 +18,10 @@ pub mod executor;
 mod handlers;
 mod link;
 mod live;
+mod oplog;
 pub mod recordings;
 mod shared;
+pub mod status_file;
 mod worker;
 
 use std::time::{SystemTime, UNIX_EPOCH};

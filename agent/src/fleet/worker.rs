@@ -13,7 +13,7 @@ use tokio::sync::mpsc;
 
 use super::durable::{result_for, QueueEntry};
 use super::shared::{lock, LatchedFault, Shared};
-use super::{now_ms, FleetError, Live, SwabExecutor};
+use super::{now_ms, oplog, FleetError, Live, SwabExecutor};
 
 /// What the worker tells the link.
 #[derive(Debug)]
@@ -43,6 +43,7 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             let mut b = lock(&shared.bundles);
             if let Some((v, envelope)) = b.pending.take() {
                 lock(&shared.state).save_bundle(&shared.cfg.tool_type, &envelope)?;
+                oplog::bundle_switched(&shared.cfg, v.manifest.version);
                 b.current = Some((v, envelope));
                 let _ = events.send(WorkerEvent::StatusChanged);
             }
@@ -79,7 +80,9 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             if shared.aborting() {
                 return Ok(());
             }
-            s.mark_started(next.seq, now_ms(), bundle.as_ref().map(|b| b.manifest.version))?;
+            let version = bundle.as_ref().map(|b| b.manifest.version);
+            s.mark_started(next.seq, now_ms(), version)?;
+            oplog::task_started(&shared.cfg, &next.task, version, s.queue_len().saturating_sub(1));
         }
         let started_at = now_ms();
         let task_ref = TaskRef { task_id: next.task.task_id.clone(), attempt: next.task.attempt };
@@ -93,6 +96,7 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
         let mut report =
             result_for(&next.task, Some(started_at), now_ms(), version, out.metrics, out.outcome);
         report.canary_guard = out.canary_guard;
+        oplog::task_ended(&shared.cfg, &report);
         lock(&shared.state).finish(next.seq, report)?;
         *lock(&shared.in_flight) = None;
         if let Some(fault) = out.fault {
@@ -164,11 +168,8 @@ fn hand_back_queue<P: BundlePayload>(shared: &Shared<P>, fault: &str) -> Result<
     while let Some(entry) = s.next_unstarted().cloned() {
         let reason = format!("not started: the cell's fault latched ({fault})");
         let report = result_for(&entry.task, None, now_ms(), None, None, Outcome::HandedBack { reason });
+        oplog::task_ended(&shared.cfg, &report);
         s.finish(entry.seq, report)?;
-        tracing::warn!(
-            plant = %shared.cfg.plant, cell = %shared.cfg.cell, task = %entry.task.task_id,
-            attempt = entry.task.attempt, "task handed back to the coordinator: the cell is faulted"
-        );
         n += 1;
     }
     Ok(n)

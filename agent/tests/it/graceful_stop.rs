@@ -16,16 +16,21 @@ use swab_common::proto::{
 
 use crate::common::ident;
 
-const PLANT: &str = "plant-t";
-const CELL: &str = "cell-1";
+pub(crate) const PLANT: &str = "plant-t";
+pub(crate) const CELL: &str = "cell-1";
 const TOOL: &str = "sponge-std";
 const SITE: &str = "t-s01";
 /// Bound on every wait of these tests.
-const STEP: Duration = Duration::from_secs(60);
+pub(crate) const STEP: Duration = Duration::from_secs(60);
 
 /// The state directory of an agent that holds the identified models as its bundle (as if switched in
 /// before), and its settings file: the simulated cell, a peer connecting to `port` only.
 fn agent_files(dir: &Path, port: u16, stop_timeout_ms: u64) -> PathBuf {
+    agent_files_with(dir, port, stop_timeout_ms, None)
+}
+
+/// [`agent_files`] with the simulated cell's config file (`[hardware] sim_config`), e.g. scripted faults.
+pub(crate) fn agent_files_with(dir: &Path, port: u16, stop_timeout_ms: u64, sim: Option<&Path>) -> PathBuf {
     let key = ed25519_dalek::SigningKey::from_bytes(&[9; 32]);
     let now = (swab_agent::fleet::now_ms() / 1000) as i64;
     let spec = BundleSpec {
@@ -64,6 +69,7 @@ gossip_scouting = false
 
 [hardware]
 mode = "sim"
+{sim_config}
 
 [timings]
 status_period_ms = 200
@@ -78,12 +84,13 @@ level = "info,zenoh=warn"
 "#,
         state = state.display(),
         pinned = pinned.display(),
+        sim_config = sim.map_or(String::new(), |p| format!("sim_config = {:?}", p.display().to_string())),
     );
     std::fs::write(&config, toml).unwrap();
     config
 }
 
-fn task(n: u32) -> TaskAssignment {
+pub(crate) fn task(n: u32) -> TaskAssignment {
     let task_id = format!("r1-{n:04}");
     TaskAssignment {
         proto: PROTO_VERSION,
@@ -104,7 +111,7 @@ fn task(n: u32) -> TaskAssignment {
 
 /// The coordinator's side of one offer, sealed with the key the agent pins; `None` while the agent is not
 /// there yet.
-async fn offer(session: &zenoh::Session, t: &TaskAssignment) -> Option<AssignDecision> {
+pub(crate) async fn offer(session: &zenoh::Session, t: &TaskAssignment) -> Option<AssignDecision> {
     let req = proto::encode(&AssignRequest { proto: PROTO_VERSION, task: t.clone() });
     let key = proto::cell_key(PLANT, CELL, Channel::Assign);
     let sealer = proto::Sealer::new(ed25519_dalek::SigningKey::from_bytes(&[9; 32]));
@@ -128,7 +135,7 @@ fn queue(state: &Path) -> Vec<QueueEntry> {
     out
 }
 
-fn outbox(state: &Path) -> Vec<ResultReport> {
+pub(crate) fn outbox(state: &Path) -> Vec<ResultReport> {
     std::fs::read_dir(state.join("outbox"))
         .unwrap()
         .filter_map(|e| e.ok())
@@ -138,7 +145,7 @@ fn outbox(state: &Path) -> Vec<ResultReport> {
         .collect()
 }
 
-fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+pub(crate) fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
     let deadline = Instant::now() + STEP;
     loop {
         if let Some(status) = child.try_wait().unwrap() {
@@ -152,10 +159,8 @@ fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
     }
 }
 
-/// Starts the agent, queues three swabs, sends SIGTERM once the first swab is in flight; returns the
-/// exit status, the state directory and the agent's log.
-async fn sigterm_mid_swab(dir: &Path, stop_timeout_ms: u64) -> (std::process::ExitStatus, PathBuf, String) {
-    let port = swab_test_support::free_port();
+/// The test's side of the fleet: a peer listening on loopback `port`, scouting off.
+pub(crate) async fn listening_session(port: u16) -> zenoh::Session {
     let mut zc = zenoh::Config::default();
     for (k, v) in [
         ("mode", "\"peer\"".to_string()),
@@ -165,7 +170,14 @@ async fn sigterm_mid_swab(dir: &Path, stop_timeout_ms: u64) -> (std::process::Ex
     ] {
         zc.insert_json5(k, &v).unwrap();
     }
-    let session = tokio::time::timeout(STEP, zenoh::open(zc)).await.expect("session in time").unwrap();
+    tokio::time::timeout(STEP, zenoh::open(zc)).await.expect("session in time").unwrap()
+}
+
+/// Starts the agent, queues three swabs, sends SIGTERM once the first swab is in flight; returns the
+/// exit status, the state directory and the agent's log.
+async fn sigterm_mid_swab(dir: &Path, stop_timeout_ms: u64) -> (std::process::ExitStatus, PathBuf, String) {
+    let port = swab_test_support::free_port();
+    let session = listening_session(port).await;
     let config = agent_files(dir, port, stop_timeout_ms);
     let log_path = dir.join("agent.log");
     let mut child = Command::new(env!("CARGO_BIN_EXE_swab-agent"))

@@ -14,6 +14,7 @@ mod driver_serial;
 mod experiments_reduced;
 mod graceful_stop;
 mod loop_over_drivers;
+mod operator_log;
 mod pad_calibration;
 mod record;
 mod sim_characterize;

@@ -11,3 +11,52 @@ pub fn restore_sigpipe() {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
+
+/// Every subcommand and argument of `cmd` (recursively) that has no help text, as `swabctl round
+/// dispatch --max-cells`: what each binary's help test asserts is empty. Clap's own `--help`, `--version`
+/// and `help` subcommand are documented by clap.
+pub fn undocumented(cmd: &clap::Command) -> Vec<String> {
+    fn walk(cmd: &clap::Command, path: &str, top: bool, out: &mut Vec<String>) {
+        if !top && cmd.get_about().is_none() && cmd.get_long_about().is_none() {
+            out.push(format!("{path} (subcommand)"));
+        }
+        for arg in cmd.get_arguments() {
+            if arg.get_help().is_none() && arg.get_long_help().is_none() {
+                let name =
+                    arg.get_long().map(|l| format!("--{l}")).unwrap_or_else(|| arg.get_id().to_string());
+                out.push(format!("{path} {name}"));
+            }
+        }
+        // Clap's `help` subcommand mirrors the tree without texts of its own.
+        for sub in cmd.get_subcommands().filter(|s| s.get_name() != "help") {
+            walk(sub, &format!("{path} {}", sub.get_name()), false, out);
+        }
+    }
+    let mut cmd = cmd.clone();
+    cmd.build();
+    let mut out = Vec::new();
+    walk(&cmd, cmd.get_name(), true, &mut out);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn undocumented_names_each_bare_arg_and_subcommand() {
+        let cmd = clap::Command::new("tool")
+            .about("a tool")
+            .arg(clap::Arg::new("verbose").long("verbose").help("louder"))
+            .subcommand(
+                clap::Command::new("go")
+                    .arg(clap::Arg::new("speed").long("speed"))
+                    .arg(clap::Arg::new("target").help("where")),
+            );
+        assert_eq!(undocumented(&cmd), ["tool go (subcommand)", "tool go --speed"]);
+        let documented = clap::Command::new("tool").subcommand(
+            clap::Command::new("go").about("goes").arg(clap::Arg::new("x").long("x").help("x, m")),
+        );
+        assert!(undocumented(&documented).is_empty(), "{:?}", undocumented(&documented));
+    }
+}

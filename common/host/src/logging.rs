@@ -3,6 +3,10 @@
 //! [`init_logging`] installs a stderr subscriber whose filter is `RUST_LOG` when it is set (the ecosystem's
 //! developer override, e.g. `RUST_LOG=swab_agent=debug,zenoh=warn`), else the `[log] level` setting
 //! (default, file, or `SWAB__LOG__LEVEL`) with zenoh's own targets at `error` unless it names them.
+//! Under systemd with stderr connected to the journal (`JOURNAL_STREAM` names stderr's device and inode,
+//! systemd.exec(5)), lines carry no timestamp or colour (the journal stamps them) and start with the
+//! sd-daemon(3) priority prefix (`<3>` error, `<4>` warning, `<6>` info, `<7>` debug and trace), which
+//! journald turns into the entry's priority: `journalctl -u swab-agent -p warning` shows warnings and worse.
 //! [`Progress`] draws a bar on stderr only when stderr is a terminal, so services under systemd and CI logs
 //! stay quiet.
 
@@ -11,6 +15,10 @@ use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
+use tracing::{Event, Level, Subscriber};
+use tracing_subscriber::fmt::format::{FormatEvent, FormatFields, Writer};
+use tracing_subscriber::fmt::FmtContext;
+use tracing_subscriber::registry::LookupSpan;
 use tracing_subscriber::EnvFilter;
 
 /// How log lines look.
@@ -76,18 +84,79 @@ pub fn log_filter(
     Ok((filter, from))
 }
 
-/// Installs the global stderr subscriber; call once, early in `main`.
+/// Installs the global stderr subscriber; call once, early in `main`. Journal-friendly lines when stderr
+/// is the journal ([`stderr_is_journal`]), whatever `[log] format` says.
 pub fn init_logging(settings: &LogSettings) -> Result<(), LogError> {
     let rust_log = std::env::var("RUST_LOG").ok();
     let (filter, _) = log_filter(settings, rust_log.as_deref())?;
     let ansi = std::io::stderr().is_terminal();
     let builder =
         tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
-    let r = match settings.format {
-        LogFormat::Full => builder.try_init(),
-        LogFormat::Compact => builder.compact().try_init(),
+    let r = if stderr_is_journal() {
+        let format = tracing_subscriber::fmt::format().without_time().with_ansi(false);
+        builder.with_ansi(false).event_format(JournalPriority(format)).try_init()
+    } else {
+        match settings.format {
+            LogFormat::Full => builder.try_init(),
+            LogFormat::Compact => builder.compact().try_init(),
+        }
     };
     r.map_err(|_| LogError::AlreadyInstalled)
+}
+
+/// The sd-daemon(3) priority of a level: `<3>` error, `<4>` warning, `<6>` info, `<7>` debug and trace.
+pub fn journal_priority(level: &Level) -> u8 {
+    match *level {
+        Level::ERROR => 3,
+        Level::WARN => 4,
+        Level::INFO => 6,
+        _ => 7,
+    }
+}
+
+/// Whether `journal_stream` (the value of `JOURNAL_STREAM`, `DEVICE:INODE`) names the file `stderr`
+/// (its device and inode): systemd sets the variable for a service whose stderr goes to the journal; a
+/// child whose stderr was redirected elsewhere inherits the variable but not the stream.
+pub fn journal_stream_is(journal_stream: Option<&str>, stderr: Option<(u64, u64)>) -> bool {
+    let parsed = journal_stream.and_then(|v| {
+        let (dev, ino) = v.trim().split_once(':')?;
+        Some((dev.parse::<u64>().ok()?, ino.parse::<u64>().ok()?))
+    });
+    matches!((parsed, stderr), (Some(j), Some(s)) if j == s)
+}
+
+/// Whether this process's stderr is the journal's stream ([`journal_stream_is`]).
+pub fn stderr_is_journal() -> bool {
+    use std::os::fd::AsFd;
+    use std::os::unix::fs::MetadataExt;
+    let Ok(var) = std::env::var("JOURNAL_STREAM") else { return false };
+    let stderr = std::io::stderr()
+        .as_fd()
+        .try_clone_to_owned()
+        .ok()
+        .and_then(|fd| std::fs::File::from(fd).metadata().ok())
+        .map(|m| (m.dev(), m.ino()));
+    journal_stream_is(Some(&var), stderr)
+}
+
+/// An event format with the journal's priority prefix in front of each line.
+struct JournalPriority<F>(F);
+
+impl<S, N, F> FormatEvent<S, N> for JournalPriority<F>
+where
+    S: Subscriber + for<'a> LookupSpan<'a>,
+    N: for<'a> FormatFields<'a> + 'static,
+    F: FormatEvent<S, N>,
+{
+    fn format_event(
+        &self,
+        ctx: &FmtContext<'_, S, N>,
+        mut writer: Writer<'_>,
+        event: &Event<'_>,
+    ) -> std::fmt::Result {
+        write!(writer, "<{}>", journal_priority(event.metadata().level()))?;
+        self.0.format_event(ctx, writer, event)
+    }
 }
 
 /// A progress bar for long work (identify, experiments, demo, report), drawn only on a terminal.
@@ -203,6 +272,17 @@ mod tests {
             }
             other => panic!("expected a bad filter, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn the_journal_is_detected_by_stderrs_device_and_inode_only() {
+        assert!(journal_stream_is(Some("8:1234"), Some((8, 1234))));
+        assert!(!journal_stream_is(Some("8:1234"), Some((8, 999))), "stderr redirected elsewhere");
+        assert!(!journal_stream_is(None, Some((8, 1234))), "not under systemd");
+        assert!(!journal_stream_is(Some("junk"), Some((8, 1234))));
+        assert!(!journal_stream_is(Some("8:1234"), None));
+        let levels = [Level::ERROR, Level::WARN, Level::INFO, Level::DEBUG, Level::TRACE];
+        assert_eq!(levels.map(|l| journal_priority(&l)), [3, 4, 6, 7, 7]);
     }
 
     #[test]

@@ -36,6 +36,7 @@ mod approach;
 mod centroid;
 mod metrics;
 mod retract;
+mod story;
 mod trace;
 mod track;
 mod transit;
@@ -57,6 +58,7 @@ use swab_common::plan::ZigzagPlan;
 use trace::TraceSink;
 
 pub use metrics::SwabMetrics;
+pub use story::{FaultAction, FaultReport, PhaseChange, PhaseLog, MAX_PHASE_CHANGES};
 pub use swab_common::trace::{ControlMode, Phase, TraceRow};
 
 /// Parameters of a swab. Defaults follow the paper's setup (10 N target, 500 Hz).
@@ -217,6 +219,10 @@ pub struct SwabOutcome {
     pub last_phase: Phase,
     pub metrics: SwabMetrics,
     pub trace: Vec<TraceRow>,
+    /// The phases it went through, with when each began.
+    pub phases: PhaseLog,
+    /// What the fault was, where, and what the cell did (with [`fault`](Self::fault)).
+    pub fault_report: Option<FaultReport>,
 }
 
 impl SwabOutcome {
@@ -521,6 +527,8 @@ pub struct SwabTask {
     metrics: TrackingMetrics,
     trace: TraceSink,
     state: PhaseState,
+    phases: PhaseLog,
+    fault_report: Option<FaultReport>,
     /// The swab's first cycle and the current phase's.
     t0: Nanos,
     phase_t0: Nanos,
@@ -571,6 +579,8 @@ impl SwabTask {
             metrics,
             trace: TraceSink::default(),
             state: PhaseState::Transit(transit::Transit),
+            phases: PhaseLog::default(),
+            fault_report: None,
             t0: 0,
             phase_t0: 0,
         })
@@ -597,7 +607,8 @@ impl SwabTask {
 
     fn finish(&mut self, now: Nanos, fault: Option<Fault>, last_phase: Phase) -> SwabOutcome {
         let metrics = self.metrics.finish(nanos_to_secs(now.saturating_sub(self.t0)));
-        SwabOutcome { fault, last_phase, metrics, trace: self.trace.take() }
+        let (phases, fault_report) = (self.phases, self.fault_report.filter(|_| fault.is_some()));
+        SwabOutcome { fault, last_phase, metrics, trace: self.trace.take(), phases, fault_report }
     }
 
     /// One cycle of a running phase: `Err` is a fault to latch.
@@ -650,6 +661,9 @@ impl SwabTask {
                 if hw.servo(&t).is_err() {
                     let _ = hw.protective_stop();
                     self.state = PhaseState::Faulted { during, stopped: true };
+                    if let Some(r) = self.fault_report.as_mut() {
+                        r.action = FaultAction::ProtectiveStop;
+                    }
                 }
                 Cycle::Continue
             }
@@ -689,6 +703,9 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
         s.site_origin = origin;
         s.start_xy = start;
         self.state = PhaseState::Transit(transit::Transit);
+        self.phases.clear();
+        self.phases.enter(Phase::Transit, 0.0);
+        self.fault_report = None;
         Ok(())
     }
 
@@ -699,6 +716,7 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
         match self.run_cycle(hw, now, abort) {
             Ok(Next::Stay) => Cycle::Continue,
             Ok(Next::Enter(state)) => {
+                self.phases.enter(state.phase(), nanos_to_secs(now.saturating_sub(self.t0)));
                 self.state = state;
                 self.phase_t0 = now;
                 Cycle::Continue
@@ -715,6 +733,15 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
                     let _ = hw.protective_stop();
                     stopped = true;
                 }
+                let at_s = nanos_to_secs(now.saturating_sub(self.t0));
+                self.phases.enter(Phase::Faulted, at_s);
+                self.fault_report = Some(FaultReport {
+                    fault: safety.fault().unwrap_or(f),
+                    during,
+                    at_s,
+                    last_trusted: safety.retract_from(),
+                    action: if stopped { FaultAction::ProtectiveStop } else { FaultAction::Retracted },
+                });
                 self.state = PhaseState::Faulted { during, stopped };
                 Cycle::Continue
             }

@@ -82,6 +82,7 @@ pub(crate) fn offer<P: BundlePayload>(shared: &Shared<P>, envelope: &[u8]) -> bo
         parsed.and_then(|sb| sb.verify::<P>(&cfg.pinned_key, current_version, &cfg.tool_type, now_s()));
     match verified {
         Ok(v) => {
+            crate::fleet::oplog::bundle_accepted(cfg, v.manifest.version, &v.manifest.payload_sha256);
             b.pending = Some((Arc::new(v), envelope.to_vec()));
             b.refusal = None;
             drop(b);
@@ -91,12 +92,7 @@ pub(crate) fn offer<P: BundlePayload>(shared: &Shared<P>, envelope: &[u8]) -> bo
             let reason = e.to_string();
             // Polls serve the same refused bundle again and again: log it once.
             if b.refusal.as_ref().is_none_or(|r| (r.version, &r.reason) != (version, &reason)) {
-                tracing::warn!(
-                    "cell {}/{}: bundle {} refused, keeping the current one: {reason}",
-                    cfg.plant,
-                    cfg.cell,
-                    version.map_or("(unreadable)".to_string(), |v| format!("v{v}")),
-                );
+                crate::fleet::oplog::bundle_refused(cfg, version, &reason, current_version);
             }
             b.refusal = Some(BundleRefusalReport {
                 tool_type: cfg.tool_type.clone(),

@@ -101,6 +101,7 @@ impl Request {
                 Ok(())
             }
             Request::StatusTick => {
+                link.check_session().await;
                 link.publish_status = true;
                 Ok(())
             }
