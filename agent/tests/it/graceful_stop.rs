@@ -173,6 +173,20 @@ pub(crate) async fn listening_session(port: u16) -> zenoh::Session {
     tokio::time::timeout(STEP, zenoh::open(zc)).await.expect("session in time").unwrap()
 }
 
+/// Offers `t` until the agent accepts it (it may not be up yet); fails on a refusal or past `deadline`.
+pub(crate) async fn offer_until_accepted(session: &zenoh::Session, t: &TaskAssignment, deadline: Instant) {
+    loop {
+        match offer(session, t).await {
+            Some(AssignDecision::Accepted { .. }) => return,
+            Some(other) => panic!("{} refused: {other:?}", t.task_id),
+            None => {
+                assert!(Instant::now() < deadline, "the agent never answered an offer");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+}
+
 /// Starts the agent, queues three swabs, sends SIGTERM once the first swab is in flight; returns the
 /// exit status, the state directory and the agent's log.
 async fn sigterm_mid_swab(dir: &Path, stop_timeout_ms: u64) -> (std::process::ExitStatus, PathBuf, String) {
@@ -194,16 +208,7 @@ async fn sigterm_mid_swab(dir: &Path, stop_timeout_ms: u64) -> (std::process::Ex
     let tasks: Vec<_> = (0..3).map(task).collect();
     let deadline = Instant::now() + STEP;
     for t in &tasks {
-        loop {
-            match offer(&session, t).await {
-                Some(AssignDecision::Accepted { .. }) => break,
-                Some(other) => panic!("{} refused: {other:?}", t.task_id),
-                None => {
-                    assert!(Instant::now() < deadline, "the agent never answered an offer");
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                }
-            }
-        }
+        offer_until_accepted(&session, t, deadline).await;
     }
     // The first swab in flight: its queue entry says started (written before the arm moves).
     let deadline = Instant::now() + STEP;

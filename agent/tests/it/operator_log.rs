@@ -9,10 +9,10 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use swab_common::proto::{AssignDecision, Outcome, ResultReport};
+use swab_common::proto::{Outcome, ResultReport};
 
 use crate::graceful_stop::{
-    agent_files_with, listening_session, offer, outbox, task, wait_exit, CELL, PLANT, STEP,
+    agent_files_with, listening_session, offer_until_accepted, outbox, task, wait_exit, CELL, PLANT, STEP,
 };
 
 /// A running agent with its stderr in `dir/agent.log`, marked as the journal's stream.
@@ -44,18 +44,7 @@ fn status(config: &Path) -> (Option<i32>, String) {
 
 /// Offers one task and waits until its result is in the outbox; returns it.
 async fn swab_one(session: &zenoh::Session, state: &Path) -> ResultReport {
-    let t = task(0);
-    let deadline = Instant::now() + STEP;
-    loop {
-        match offer(session, &t).await {
-            Some(AssignDecision::Accepted { .. }) => break,
-            Some(other) => panic!("{} refused: {other:?}", t.task_id),
-            None => {
-                assert!(Instant::now() < deadline, "the agent never answered an offer");
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        }
-    }
+    offer_until_accepted(session, &task(0), Instant::now() + STEP).await;
     let deadline = Instant::now() + STEP;
     loop {
         if let Some(r) = std::fs::read_dir(state.join("outbox")).ok().and_then(|_| outbox(state).pop()) {
