@@ -16,6 +16,7 @@ mod experiments_reduced;
 mod graceful_stop;
 mod identify_over_drivers;
 mod loop_over_drivers;
+mod operator_log;
 mod pad_calibration;
 mod record;
 mod sim_characterize;
