@@ -26,6 +26,16 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// One event of the dashboard's live stream: its kind (`status`, `result`, `telemetry`) and JSON body.
+#[derive(Debug, Clone)]
+pub(crate) struct LiveEvent {
+    pub kind: &'static str,
+    pub data: std::sync::Arc<str>,
+}
+
+/// Events the live stream holds for a slow client before that client is dropped.
+pub(crate) const LIVE_BACKLOG: usize = 4096;
+
 pub(crate) struct Core {
     pub(crate) store: Mutex<Store>,
     /// Last status per live cell: capabilities (tool type, sites) and queue.
@@ -42,6 +52,8 @@ pub(crate) struct Core {
     pub(crate) fleet_changed: AtomicBool,
     /// When the unassignable tasks were last offered again (unix ms).
     pub(crate) last_reopen_ms: AtomicU64,
+    /// The dashboard's live stream (statuses, results, telemetry); nothing is kept without a listener.
+    pub(crate) live_feed: tokio::sync::broadcast::Sender<LiveEvent>,
 }
 
 impl Core {
@@ -56,6 +68,18 @@ impl Core {
             kick: Notify::new(),
             fleet_changed: AtomicBool::new(false),
             last_reopen_ms: AtomicU64::new(0),
+            live_feed: tokio::sync::broadcast::channel(LIVE_BACKLOG).0,
+        }
+    }
+
+    /// Hands `body` to the dashboard's live stream as a `kind` event; never waits (a client that falls
+    /// behind loses its place and is dropped by its stream).
+    pub(crate) fn publish_live<T: serde::Serialize>(&self, kind: &'static str, body: &T) {
+        if self.live_feed.receiver_count() == 0 {
+            return;
+        }
+        if let Ok(json) = serde_json::to_string(body) {
+            let _ = self.live_feed.send(LiveEvent { kind, data: json.into() });
         }
     }
 

@@ -52,6 +52,9 @@ pub enum CoordError {
     /// A well-formed request the coordinator refuses; the text says why and what to do.
     #[error("{0}")]
     Request(String),
+    /// The dashboard could not be set up or served.
+    #[error("dashboard: {0}")]
+    Dashboard(String),
 }
 
 impl CoordError {

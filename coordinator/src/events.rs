@@ -19,7 +19,10 @@ use crate::{learning, CoordError};
 
 /// A message a cell put on its own key `swab/<plant>/<cell>/<channel>`: decoded (within its size limit),
 /// sealed by that cell's enrolled key, fresh. Returns the key's plant and cell with the message.
-fn from_cell<M: WireMessage>(core: &Core, sample: &Sample) -> Result<(String, String, M), CoordError> {
+pub(crate) fn from_cell<M: WireMessage>(
+    core: &Core,
+    sample: &Sample,
+) -> Result<(String, String, M), CoordError> {
     let key = sample.key_expr().as_str();
     let (plant, cell, _) = proto::parse_cell_key(key)?;
     let payload = sample.payload().to_bytes();
@@ -116,8 +119,11 @@ pub(crate) fn on_status(core: &Core, sample: &Sample) {
         CellState::Busy { task } => format!("task {}#{}", task.task_id, task.attempt),
         _ => "no task".to_string(),
     };
+    let live = (core.live_feed.receiver_count() > 0).then(|| status.clone());
     if let Err(e) = core.on_status(status) {
         tracing::warn!("status of {plant}/{cell} ({task}) not stored: {e}");
+    } else if let Some(s) = live {
+        core.publish_live("status", &s);
     }
 }
 
@@ -157,6 +163,7 @@ pub(crate) async fn on_result(core: &Core, session: &zenoh::Session, sample: &Sa
     if !newly_stored {
         return;
     }
+    core.publish_live("result", &report);
     let cfg = &core.cfg;
     let decided = learning::on_result(
         &mut lock(&core.store),

@@ -20,6 +20,7 @@ pub mod report;
 pub mod settings;
 pub mod store;
 pub mod tables;
+pub mod web;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -129,11 +130,29 @@ pub async fn run(
     session: zenoh::Session,
     store: Store,
     config: CoordinatorConfig,
+    shutdown: watch::Receiver<bool>,
+) -> Result<(), CoordError> {
+    run_with_dashboard(session, store, config, None, shutdown).await
+}
+
+/// [`run`], serving the plant manager's dashboard ([`web`]) beside it when one is given.
+pub async fn run_with_dashboard(
+    session: zenoh::Session,
+    store: Store,
+    config: CoordinatorConfig,
+    dashboard: Option<web::Dashboard>,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<(), CoordError> {
     let sealer = proto::Sealer::new(config.signing_key.clone().ok_or(CoordError::NoSigningKey)?);
     store.reset_liveness()?;
     let core = Arc::new(core::Core::new(store, config.clone(), auth::Auth::new(sealer)));
+    let dashboard = match dashboard {
+        Some(d) => {
+            let (core, session, shutdown) = (core.clone(), session.clone(), shutdown.clone());
+            Some(tokio::spawn(web::serve(core, session, d, shutdown)))
+        }
+        None => None,
+    };
     let alive = session
         .liveliness()
         .declare_subscriber(proto::all_cells_key(Channel::Alive))
@@ -213,6 +232,17 @@ pub async fn run(
         }
     }
     stop(&core, &session, dispatcher, &statuses, &results).await;
+    if let Some(mut d) = dashboard {
+        match tokio::time::timeout(Duration::from_secs(5), &mut d).await {
+            Ok(Ok(Err(e))) => tracing::warn!("{e}"),
+            Ok(Err(e)) => tracing::warn!("dashboard task failed: {e}"),
+            Err(_) => {
+                d.abort();
+                tracing::warn!("dashboard did not stop within 5 s: cut short");
+            }
+            Ok(Ok(Ok(()))) => {}
+        }
+    }
     Ok(())
 }
 

@@ -181,6 +181,19 @@ impl LearningSection {
     }
 }
 
+/// `[http]`: the plant manager's dashboard (off unless `listen` is set).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HttpSection {
+    /// Address the dashboard listens on, e.g. `127.0.0.1:8080` (`--http`); unset: no dashboard.
+    pub listen: Option<String>,
+    /// Allow a non-loopback `listen` (the dashboard speaks plain HTTP: put it behind a TLS reverse proxy).
+    pub allow_remote: bool,
+    /// Operators who may log in: enrolled operator name = hex SHA-256 of their token
+    /// (`swab-coordinator operators token NAME` makes one).
+    pub operator_tokens: std::collections::BTreeMap<String, String>,
+}
+
 /// The settings tree of `swab-coordinator`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -190,6 +203,7 @@ pub struct CoordinatorSettings {
     pub timings: CoordTimings,
     pub learning: LearningSection,
     pub dispatch: DispatchSection,
+    pub http: HttpSection,
     pub log: LogSettings,
 }
 
@@ -202,6 +216,7 @@ impl Default for CoordinatorSettings {
             timings: CoordTimings::default(),
             learning: LearningSection::default(),
             dispatch: DispatchSection::default(),
+            http: HttpSection::default(),
             log: LogSettings::default(),
         }
     }
@@ -335,6 +350,28 @@ impl Settings {
             c.publish_key = Some(read_key(&self.layered, "coordinator.publish_key", p, parse_verifying_key)?);
         }
         Ok(c)
+    }
+
+    /// The dashboard of `[http]`, bound, or `None` when `http.listen` is unset.
+    pub fn dashboard(&self) -> Result<Option<crate::web::Dashboard>, SettingsError> {
+        let l = &self.layered;
+        let h = &l.values.http;
+        let Some(listen) = &h.listen else { return Ok(None) };
+        let addr: std::net::SocketAddr = listen
+            .parse()
+            .map_err(|e| l.bad("http.listen", format!("{listen:?} is not an IP:port address: {e}")))?;
+        let mut operators = Vec::new();
+        for (name, digest) in &h.operator_tokens {
+            let key = format!("http.operator_tokens.{name}");
+            swab_common::proto::validate_id("operator", name).map_err(|e| l.bad(&key, e.to_string()))?;
+            let mut sha256 = [0u8; 32];
+            hex::decode_to_slice(digest.trim(), &mut sha256)
+                .map_err(|e| l.bad(&key, format!("must be the token's SHA-256 as 64 hex digits: {e}")))?;
+            operators.push(crate::web::OperatorToken { operator: name.clone(), sha256 });
+        }
+        crate::web::Dashboard::bind(addr, h.allow_remote, operators)
+            .map(Some)
+            .map_err(|e| l.bad("http.listen", e.to_string()))
     }
 
     /// Fleet learning and canary rollout (checked at load).

@@ -4,8 +4,9 @@
 
 use crate::cell::safety::Fault;
 use crate::hal::{Nanos, Pose, PAD_CELLS};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 use swab_common::trace::{Phase, TraceRow};
 
 /// One control cycle: the swab's trace row (it already holds force, reference, roll, TCP position, phase,
@@ -141,5 +142,32 @@ impl TapReceiver {
     /// Events waiting in the queue.
     pub fn pending(&self) -> usize {
         self.consumer.slots()
+    }
+
+    /// Hands every event to `f` as it arrives, sleeping `poll` while the queue is empty, until `stop` is set
+    /// or the tap is dropped; then drains what is left (everything pushed before either is already queued).
+    /// Ends at `f`'s first error. Runs on the consumer's thread, never the loop's.
+    pub fn drain_until<E>(
+        &mut self,
+        stop: &AtomicBool,
+        poll: Duration,
+        mut f: impl FnMut(&TapEvent) -> Result<(), E>,
+    ) -> Result<(), E> {
+        loop {
+            let mut n = 0usize;
+            while let Some(ev) = self.pop() {
+                f(&ev)?;
+                n += 1;
+            }
+            if n == 0 {
+                if stop.load(Ordering::Acquire) || self.is_abandoned() {
+                    while let Some(ev) = self.pop() {
+                        f(&ev)?;
+                    }
+                    return Ok(());
+                }
+                std::thread::sleep(poll);
+            }
+        }
     }
 }

@@ -9,20 +9,22 @@
 //! (`sim::rig::SimCellRig`); only the binary's hardware selection and the harnesses build one.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use swab_common::bundle::VerifiedBundle;
 use swab_common::models::CellModelSet;
 use swab_common::plan::{PlanError, ZigzagPlan};
-use swab_common::proto::{self, Outcome, TaskAssignment, TaskRef, TelemetrySample, PROTO_VERSION};
+use swab_common::proto::{self, Outcome, TaskAssignment};
 use swab_common::region_stats::{LearningError, SwabLearning};
 
+use super::telemetry::TelemetryFeed;
 use super::{Live, SwabExecutor, TaskOutcome};
 use crate::cell::force::saklqr_law;
 use crate::cell::force::{ForceState, NX};
 use crate::cell::rt;
 use crate::cell::safety::{Fault, SafetyConfig, SafetyConfigError};
-use crate::cell::swab::{Motion, Phase, SwabConfig, SwabTask, TraceRow};
+use crate::cell::swab::{Motion, Phase, SwabConfig, SwabError, SwabOutcome, SwabTask, TraceRow};
 use crate::drivers::calibration::ForceCalibration;
 use crate::drivers::hardware::{HardwareConfig, UrCell};
 use crate::drivers::DriverError;
@@ -169,6 +171,30 @@ impl<R: CellRig> CellExecutor<R> {
         self
     }
 
+    /// Waits for the swab on the real-time thread, asking it to retract when the agent is stopping.
+    fn wait(
+        &self,
+        task: &TaskAssignment,
+        handle: rt::TaskHandle<R::Hw, SwabTask>,
+        live: &Live,
+    ) -> Result<(R::Hw, Result<SwabOutcome, SwabError>), ExecutorError> {
+        // A stop whose time ran out asks the swab to retract: the real-time task's abort (it retracts from
+        // the last trusted pose and ends with `Fault::Aborted`).
+        let mut retracting = false;
+        while !handle.is_finished() {
+            if !retracting && live.retract_requested() {
+                tracing::warn!(
+                    plant = %task.plant, cell = %task.cell, task = %task.task_id, attempt = task.attempt,
+                    "retracting the swab in flight: the agent is stopping"
+                );
+                handle.abort();
+                retracting = true;
+            }
+            std::thread::sleep(RETRACT_POLL);
+        }
+        handle.join().map_err(|_| ExecutorError::RtPanicked)
+    }
+
     fn run(
         &mut self,
         task: &TaskAssignment,
@@ -193,18 +219,10 @@ impl<R: CellRig> CellExecutor<R> {
             Some(cal) => swab.with_pad_calibration(cal.clone()),
             None => swab,
         };
-        let recorder = match &self.recordings {
+        // The tap feeds the recording and the live telemetry, drained on a thread of ours (below), never
+        // the real-time one's.
+        let recording = match &self.recordings {
             Some(dir) => {
-                // Virtual time: the whole swab (cycles plus 100 Hz pad frames, 1.3x margin); wall clock: the
-                // default few seconds, drained live.
-                let capacity = if self.virtual_time {
-                    let cycles = (plan_s + 60.0) / set.control_period_s;
-                    (cycles * 1.25 * 1.3) as usize
-                } else {
-                    crate::record::DEFAULT_TAP_CAPACITY
-                };
-                let (tap, rx) = crate::record::tap(capacity);
-                swab = swab.with_tap(tap);
                 let meta = crate::record::RecordingMeta {
                     task_id: task.task_id.clone(),
                     attempt: task.attempt,
@@ -218,35 +236,70 @@ impl<R: CellRig> CellExecutor<R> {
                     .map_err(ExecutorError::RecordingPath)?;
                 let cfg = crate::record::RecorderConfig::default();
                 Some(
-                    crate::record::spawn_recorder(&path, &meta, rx, &cfg)
+                    crate::record::RecordingWriter::create(&path, &meta, &cfg)
                         .map_err(ExecutorError::Recording)?,
                 )
             }
             None => None,
         };
+        let mut feed = (self.telemetry_every > 0).then(|| TelemetryFeed::new(task, self.telemetry_every));
+        let mut rx = if recording.is_some() || feed.is_some() {
+            // Virtual time with a recording: the whole swab (cycles plus 100 Hz pad frames, 1.3x margin),
+            // the rig outruns the drain; otherwise the default few seconds, drained live (telemetry alone
+            // may lose samples to a full queue, which its sequence numbers show).
+            let capacity = if self.virtual_time && recording.is_some() {
+                let cycles = (plan_s + 60.0) / set.control_period_s;
+                (cycles * 1.25 * 1.3) as usize
+            } else {
+                crate::record::DEFAULT_TAP_CAPACITY
+            };
+            let (tap, rx) = crate::record::tap(capacity);
+            swab = swab.with_tap(tap);
+            Some(rx)
+        } else {
+            None
+        };
         let started = Instant::now();
         let handle = rt::spawn(self.rig.name(), hw, swab, period).map_err(ExecutorError::RtSpawn)?;
-        // A stop whose time ran out asks the swab to retract: the real-time task's abort (it retracts from
-        // the last trusted pose and ends with `Fault::Aborted`).
-        let mut retracting = false;
-        while !handle.is_finished() {
-            if !retracting && live.retract_requested() {
-                tracing::warn!(
-                    plant = %task.plant, cell = %task.cell, task = %task.task_id, attempt = task.attempt,
-                    "retracting the swab in flight: the agent is stopping"
-                );
-                handle.abort();
-                retracting = true;
-            }
-            std::thread::sleep(RETRACT_POLL);
-        }
-        let (hw, out) = handle.join().map_err(|_| ExecutorError::RtPanicked)?;
+        let drained = AtomicBool::new(false);
+        let (joined, recording) = std::thread::scope(|s| {
+            let drain = rx.as_mut().map(|rx| {
+                let (drained, mut recording, feed) = (&drained, recording, feed.as_mut());
+                s.spawn(move || {
+                    let r = drain_tap(rx, drained, recording.as_mut(), feed, live);
+                    (r, recording)
+                })
+            });
+            let joined = self.wait(task, handle, live);
+            drained.store(true, Ordering::Release);
+            let recording = drain.and_then(|d| match d.join() {
+                Ok((Ok(()), w)) => w,
+                Ok((Err(e), _)) => {
+                    tracing::warn!(
+                        plant = %task.plant, cell = %task.cell, task = %task.task_id, "recording failed: {e}"
+                    );
+                    None
+                }
+                Err(_) => None,
+            });
+            (joined, recording)
+        });
+        let (hw, out) = joined?;
         self.rig.give_back(hw);
         let out = out.map_err(ExecutorError::Swab)?;
-        if let Some(rec) = recorder {
+        if let (Some(f), Some(rx)) = (&feed, &rx) {
+            tracing::debug!(
+                plant = %task.plant, cell = %task.cell, task = %task.task_id,
+                "{} telemetry samples handed to the publisher ({} dropped by the publisher queue, {} tap                  events dropped)",
+                f.published(), live.dropped(), rx.dropped()
+            );
+        }
+        if let (Some(rec), Some(rx)) = (recording, &rx) {
             // A recording that fails is reported in the log; the swab's result stands on its own.
-            if let Err(e) = rec.finish(Some(&out)) {
-                tracing::warn!("task {}: recording failed: {e}", task.task_id);
+            if let Err(e) = rec.finish(rx.dropped(), Some(&out)) {
+                tracing::warn!(
+                    plant = %task.plant, cell = %task.cell, task = %task.task_id, "recording failed: {e}"
+                );
             }
         }
         Ok((out, started.elapsed().as_secs_f64()))
@@ -303,17 +356,25 @@ pub fn learning_from_trace(set: &CellModelSet, trace: &[TraceRow]) -> Result<Swa
     Ok(out)
 }
 
-fn telemetry(task: &TaskAssignment, row: &TraceRow) -> TelemetrySample {
-    TelemetrySample {
-        proto: PROTO_VERSION,
-        task: TaskRef { task_id: task.task_id.clone(), attempt: task.attempt },
-        t_s: row.t_s,
-        phase: format!("{:?}", row.phase).to_lowercase(),
-        force_n: row.force_n,
-        force_ref_n: row.force_ref_n,
-        centroid_mm: row.centroid.map(|c| [c[0] * 1000.0, c[1] * 1000.0]),
-        roll_rad: row.roll_rad,
-    }
+/// Drains the swab's tap until `drained` is set: every event into the recording, the decimated ones to
+/// the live feed as they come (the swab is still running), stamped with the wall clock.
+fn drain_tap(
+    rx: &mut crate::record::TapReceiver,
+    drained: &AtomicBool,
+    mut recording: Option<&mut crate::record::RecordingWriter>,
+    mut feed: Option<&mut TelemetryFeed>,
+    live: &Live,
+) -> Result<(), RecordError> {
+    let poll = crate::record::RecorderConfig::default().poll;
+    rx.drain_until(drained, poll, |ev| {
+        if let Some(sample) = feed.as_mut().and_then(|f| f.on_event(ev, super::now_ms())) {
+            live.telemetry(sample);
+        }
+        match recording.as_mut() {
+            Some(w) => w.write(ev),
+            None => Ok(()),
+        }
+    })
 }
 
 fn incomplete(reason: String) -> TaskOutcome {
@@ -340,14 +401,6 @@ impl<R: CellRig> CellExecutor<R> {
             Ok(v) => v,
             Err(e) => return (incomplete(e.to_string()), None),
         };
-        if self.telemetry_every > 0 {
-            for row in out.trace.iter().step_by(self.telemetry_every) {
-                let s = telemetry(task, row);
-                if s.t_s.is_finite() && s.force_n.is_finite() && s.roll_rad.is_finite() {
-                    live.telemetry(s);
-                }
-            }
-        }
         let learning = match learning_from_trace(set, &out.trace) {
             Ok(l) if l.samples() > 0 => serde_json::to_value(&l).ok(),
             Ok(_) => None,

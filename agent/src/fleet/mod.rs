@@ -20,6 +20,7 @@ mod link;
 mod live;
 pub mod recordings;
 mod shared;
+mod telemetry;
 mod worker;
 
 use std::time::{SystemTime, UNIX_EPOCH};

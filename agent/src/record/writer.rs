@@ -352,24 +352,8 @@ pub fn spawn_recorder(
     let join = std::thread::Builder::new()
         .name(format!("rec-{}", meta.task_id))
         .spawn(move || {
-            loop {
-                let mut n = 0usize;
-                while let Some(ev) = rx.pop() {
-                    writer.write(&ev)?;
-                    n += 1;
-                }
-                if n == 0 {
-                    // Everything pushed before the stop request (or before the tap was dropped) is
-                    // already in the queue: one more drain and the file is complete.
-                    if stop_t.load(Ordering::Acquire) || rx.is_abandoned() {
-                        while let Some(ev) = rx.pop() {
-                            writer.write(&ev)?;
-                        }
-                        return Ok((writer, rx));
-                    }
-                    std::thread::sleep(poll);
-                }
-            }
+            rx.drain_until(&stop_t, poll, |ev| writer.write(ev))?;
+            Ok((writer, rx))
         })
         .map_err(|e| RecordError::Thread(e.to_string()))?;
     Ok(RecorderHandle { stop, join: Some(join) })

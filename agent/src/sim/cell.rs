@@ -106,6 +106,9 @@ pub struct SimCell {
     pad_spike: (usize, usize, u16, u32),
     counters: SimCounters,
     over_force_limit: bool,
+    /// Paced: virtual seconds per wall second, and the wall instant of virtual time 0 (set at the first
+    /// sleep). `None`: as fast as the machine runs.
+    pace: Option<(f64, Option<std::time::Instant>)>,
 }
 
 fn stream(seed: u64, s: u64) -> ChaCha8Rng {
@@ -167,6 +170,7 @@ impl SimCell {
             pad_spike: (0, 0, 0, 0),
             counters: SimCounters::default(),
             over_force_limit: false,
+            pace: None,
             cfg,
         };
         // Settle the swab's state (gravity sag, footprint) at the home pose without advancing time.
@@ -350,6 +354,16 @@ impl SimCell {
     }
 }
 
+impl SimCell {
+    /// Runs virtual time at `factor` times the wall clock (1: a real-time swab a live view can follow), by
+    /// sleeping the calling thread in [`Clock::sleep_until`]; the physics is unchanged. A factor that is not
+    /// finite and positive leaves the cell unpaced.
+    pub fn paced(mut self, factor: f64) -> Self {
+        self.pace = (factor.is_finite() && factor > 0.0).then_some((factor, None));
+        self
+    }
+}
+
 impl Clock for SimCell {
     fn now(&self) -> Nanos {
         self.now
@@ -361,6 +375,13 @@ impl Clock for SimCell {
             self.substep_once();
         }
         self.now = self.now.max(t);
+        if let Some((factor, origin)) = &mut self.pace {
+            let origin = *origin.get_or_insert_with(std::time::Instant::now);
+            let due = origin + std::time::Duration::from_secs_f64(self.now as f64 / 1e9 / *factor);
+            if let Some(wait) = due.checked_duration_since(std::time::Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
     }
 }
 

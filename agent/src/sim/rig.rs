@@ -25,13 +25,22 @@ pub struct SimCellRig {
     name: String,
     /// A new sponge batch: once the flag is set, every swab's cell uses this tool.
     batch: Option<(Arc<AtomicBool>, super::ToolConfig)>,
+    /// Virtual seconds per wall second ([`SimCell::paced`]); 0: unpaced.
+    pace: f64,
 }
 
 impl SimCellRig {
     /// A simulated rig; `base.seed` is mixed with each task's idempotency key.
     pub fn new(base: SimConfig, name: &str) -> Result<Self, SimCellRigError> {
         base.validate().map_err(SimCellRigError::Config)?;
-        Ok(Self { base, name: name.into(), batch: None })
+        Ok(Self { base, name: name.into(), batch: None, pace: 0.0 })
+    }
+
+    /// Every swab's cell runs `factor` times faster than the wall clock (1: real time), so that live views
+    /// can follow it; 0 (the default) runs flat out.
+    pub fn with_pace(mut self, factor: f64) -> Self {
+        self.pace = factor;
+        self
     }
 
     /// Swabs with `tool` (a new sponge batch) once `arrived` is set; checked when set up.
@@ -60,7 +69,7 @@ impl CellRig for SimCellRig {
                 cfg.tool = tool.clone();
             }
         }
-        SimCell::new(cfg).map_err(SimCellRigError::Cell)
+        Ok(SimCell::new(cfg).map_err(SimCellRigError::Cell)?.paced(self.pace))
     }
     fn give_back(&mut self, _hw: SimCell) {}
     fn geometry(&self) -> ToolGeometry {

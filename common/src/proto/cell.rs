@@ -15,7 +15,8 @@ wire_messages!(
     ResultAck,
     // One swab's EDMD sums per region as JSON: ~0.3 MiB today.
     LearningStats = 8 << 20,
-    TelemetrySample,
+    // A pad frame of 256 cells as JSON: ~3 KiB.
+    TelemetrySample = 64 << 10,
     ReconcileRequest,
     ReconcileReply,
     ClearFaultCommand,
@@ -441,13 +442,20 @@ impl Validate for LearningStats {
     }
 }
 
-/// A decimated telemetry sample for live views (about 50 Hz of the 500 Hz loop).
+/// A decimated telemetry sample for live views (about 50 Hz of the 500 Hz loop), published while the swab
+/// runs. `seq` counts the task attempt's samples from 0 without gaps: a gap at the receiver is a loss.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TelemetrySample {
     pub proto: u32,
+    pub plant: String,
+    pub cell: String,
     pub task: TaskRef,
-    /// Seconds since the swab started.
+    /// Per task attempt, from 0, one up per sample published.
+    pub seq: u64,
+    /// Wall clock (UTC, ms since the Unix epoch) when the sample left the loop's queue.
+    pub wall_ms: u64,
+    /// Seconds since the swab started (the loop's own clock).
     pub t_s: f64,
     /// transit | approach | align | track | retract | faulted
     pub phase: String,
@@ -456,17 +464,43 @@ pub struct TelemetrySample {
     pub force_ref_n: f64,
     /// Pad centroid in the site frame, mm, when the pad sees contact.
     pub centroid_mm: Option<[f64; 2]>,
+    /// Centroid error (the paper's eq. D), mm, when the pad sees contact.
+    pub centroid_error_mm: Option<f64>,
     pub roll_rad: f64,
+    /// The last pad frame, calibrated N per cell, row-major ([`TELEMETRY_PAD_CELLS`]^2 values, row along
+    /// the pad's y axis), on every few samples only (about 10 Hz); `None` on the others.
+    pub pad_n: Option<Vec<f32>>,
 }
+
+/// Cells along one side of the pad in [`TelemetrySample::pad_n`].
+pub const TELEMETRY_PAD_CELLS: usize = crate::contact::PAD_CELLS;
 
 impl Validate for TelemetrySample {
     fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("plant", &self.plant)?;
+        validate_id("cell", &self.cell)?;
+        validate_id("task.task_id", &self.task.task_id)?;
         finite("t_s", self.t_s)?;
         finite("force_n", self.force_n)?;
         finite("force_ref_n", self.force_ref_n)?;
         if let Some(c) = self.centroid_mm {
             finite("centroid_mm[0]", c[0])?;
             finite("centroid_mm[1]", c[1])?;
+        }
+        if let Some(e) = self.centroid_error_mm {
+            finite("centroid_error_mm", e)?;
+        }
+        if let Some(pad) = &self.pad_n {
+            let want = TELEMETRY_PAD_CELLS * TELEMETRY_PAD_CELLS;
+            if pad.len() != want {
+                return Err(ProtoError::BadField {
+                    field: "pad_n",
+                    why: format!("{} values where the pad has {want} cells", pad.len()),
+                });
+            }
+            if let Some(i) = pad.iter().position(|v| !v.is_finite()) {
+                return Err(ProtoError::BadField { field: "pad_n", why: format!("cell {i} is not finite") });
+            }
         }
         finite("roll_rad", self.roll_rad)
     }

@@ -50,7 +50,7 @@ pub(crate) enum Request {
 impl Request {
     /// What the request does to the fleet, for the audit trail; `None` for a read, which anyone who reaches
     /// the API may make. Every other request must be sealed by an enrolled operator.
-    fn action(&self) -> Option<(&'static str, String)> {
+    pub(crate) fn action(&self) -> Option<(&'static str, String)> {
         match self {
             Request::Dispatch(r) => Some((
                 "round dispatch",
@@ -162,19 +162,7 @@ pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::quer
         Ok(Some(r)) => match r.action() {
             None => r.apply(core, session, None).await,
             Some((action, detail)) => match core.auth.operator(&core.store, key, q.attachment(), &payload) {
-                Ok(operator) => {
-                    tracing::info!(operator, action, "operator {operator}: {action} {detail}");
-                    let reply = r.apply(core, session, Some(&operator)).await;
-                    let outcome =
-                        match reply.as_deref().map(serde_json::from_slice::<ApiReply<serde_json::Value>>) {
-                            Some(Ok(ApiReply::Err { error, .. })) => format!("{detail}: refused: {error}"),
-                            _ => detail,
-                        };
-                    if let Err(e) = lock(&core.store).record_audit(&operator, action, &outcome, now_ms()) {
-                        tracing::warn!(operator, action, "audit entry not recorded: {e}");
-                    }
-                    reply
-                }
+                Ok(operator) => act(core, session, r, &operator, action, detail).await,
                 Err(e) => {
                     tracing::warn!(action, "{action} refused: {e}");
                     Some(api::<()>(Err(e)))
@@ -191,6 +179,28 @@ pub(crate) async fn serve(core: &Core, session: &zenoh::Session, q: &zenoh::quer
     if let Some(bytes) = body {
         reply(core, q, bytes).await;
     }
+}
+
+/// Applies a request that changes the fleet as `operator` (already authenticated), and records it in the
+/// audit trail with its outcome (a refusal with its reason).
+pub(crate) async fn act(
+    core: &Core,
+    session: &zenoh::Session,
+    r: Request,
+    operator: &str,
+    action: &'static str,
+    detail: String,
+) -> Option<Vec<u8>> {
+    tracing::info!(operator, action, "operator {operator}: {action} {detail}");
+    let reply = r.apply(core, session, Some(operator)).await;
+    let outcome = match reply.as_deref().map(serde_json::from_slice::<ApiReply<serde_json::Value>>) {
+        Some(Ok(ApiReply::Err { error, .. })) => format!("{detail}: refused: {error}"),
+        _ => detail,
+    };
+    if let Err(e) = lock(&core.store).record_audit(operator, action, &outcome, now_ms()) {
+        tracing::warn!(operator, action, "audit entry not recorded: {e}");
+    }
+    reply
 }
 
 /// The API's reply envelope around a handler's answer.

@@ -12,7 +12,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use swab_common::bundle::{key_id, parse_verifying_key};
 use swab_coordinator::settings::Settings;
-use swab_coordinator::{report, run, Store};
+use swab_coordinator::{report, run_with_dashboard, Store};
 use swab_host::{init_logging, settings::Override};
 
 #[derive(Parser)]
@@ -46,6 +46,10 @@ struct Flags {
     /// Hex ed25519 public-key file: published bundles must be signed by it (`coordinator.publish_key`).
     #[arg(long, global = true)]
     publish_key: Option<PathBuf>,
+    /// Serves the plant manager's dashboard on this address, e.g. 127.0.0.1:8080 (`http.listen`; loopback
+    /// unless `http.allow_remote`); operators log in with a token from `operators token NAME`.
+    #[arg(long, global = true, value_name = "ADDR")]
+    http: Option<String>,
 }
 
 impl Flags {
@@ -66,6 +70,9 @@ impl Flags {
         }
         if let Some(p) = &self.publish_key {
             o.push(Override::text("coordinator.publish_key", "--publish-key", path(p)));
+        }
+        if let Some(a) = &self.http {
+            o.push(Override::text("http.listen", "--http", a.clone()));
         }
         o
     }
@@ -111,6 +118,12 @@ enum OperatorsCommand {
         /// Who enrols them and why.
         #[arg(long, default_value = "")]
         note: String,
+    },
+    /// Makes a dashboard login token for operator NAME: prints the token (give it to them) and the
+    /// `[http.operator_tokens]` line (its SHA-256) for the settings file.
+    Token {
+        /// The enrolled operator's name.
+        name: String,
     },
     /// Lists the enrolled operators with their key ids.
     List,
@@ -205,6 +218,15 @@ fn operators(settings: &Settings, command: OperatorsCommand) -> anyhow::Result<(
                 _ => println!("operator {name} enrolled with key {}", key_id(&public)),
             }
         }
+        OperatorsCommand::Token { name } => {
+            if !store.operators()?.iter().any(|o| o.name == name) {
+                anyhow::bail!("operator {name} is not enrolled: enrol them first (operators enroll {name} --key FILE.pub)");
+            }
+            let token = hex::encode(rand::random::<[u8; 32]>());
+            println!("dashboard token for {name} (give it to them; it is not stored): {token}");
+            println!("settings line, under [http.operator_tokens]:");
+            println!("{name} = \"{}\"", hex::encode(swab_coordinator::web::token_digest(&token)));
+        }
         OperatorsCommand::List => {
             let all = store.operators()?;
             if all.is_empty() {
@@ -283,8 +305,9 @@ async fn serve(settings: Settings) -> anyhow::Result<()> {
         tracing::info!("{}: stopping", signal.name());
         let _ = tx.send(true);
     });
+    let dashboard = settings.dashboard()?;
     let reports = tokio::spawn(report::serve(session.clone(), report_store, rx.clone()));
-    let result = run(session.clone(), store, config, rx).await;
+    let result = run_with_dashboard(session.clone(), store, config, dashboard, rx).await;
     reports.abort();
     session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
     result.map_err(anyhow::Error::from)

@@ -12,6 +12,7 @@ mod states;
 mod tasks;
 #[cfg(test)]
 mod tests;
+mod views;
 
 use std::path::Path;
 
@@ -24,6 +25,7 @@ pub use enrolment::{Enrolment, Operator};
 pub use rollouts::RolloutRow;
 pub use states::{AttemptState, Pool, RolloutState, TaskState};
 pub use tasks::PendingTask;
+pub use views::RoundTask;
 
 /// Store errors.
 #[derive(Debug, thiserror::Error)]

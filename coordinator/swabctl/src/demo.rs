@@ -41,6 +41,7 @@ use swab_host::Progress;
 use tokio::sync::watch;
 
 use swab_coordinator::client::ApiClient;
+use swab_coordinator::web::{token_digest, Dashboard, OperatorToken};
 use swab_coordinator::{net, tables, CoordinatorConfig, Store};
 
 /// What the demo runs.
@@ -65,6 +66,15 @@ pub struct DemoOptions {
     pub seed: u64,
     /// The new sponge batch reaches every cell before this round (1-based; 0 or past the last: never).
     pub batch_round: usize,
+    /// Serves the dashboard here (loopback only), with a login token for the demo's operator.
+    pub http: Option<std::net::SocketAddr>,
+    /// The dashboard token of the demo's operator; a fresh one (printed) when `None`.
+    pub http_token: Option<String>,
+    /// With `http`: after the rounds the dashboard stays up until this turns true.
+    pub hold: Option<watch::Receiver<bool>>,
+    /// Virtual seconds of the simulated cells per wall second (1: real time, so that the dashboard's live
+    /// view follows a swab); 0 runs flat out.
+    pub pace: f64,
 }
 
 impl Default for DemoOptions {
@@ -82,6 +92,10 @@ impl Default for DemoOptions {
             listen: Vec::new(),
             seed: 1,
             batch_round: 2,
+            http: None,
+            http_token: None,
+            hold: None,
+            pace: 0.0,
         }
     }
 }
@@ -278,7 +292,29 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
     cfg.publish_key = Some(key.verifying_key());
     cfg.dispatch_period = Duration::from_millis(200);
     let (coord_stop, coord_rx) = watch::channel(false);
-    let coordinator = tokio::spawn(swab_coordinator::run(coord_session.clone(), store, cfg, coord_rx));
+    let dashboard = match opts.http {
+        Some(addr) => {
+            let token = opts.http_token.clone().unwrap_or_else(|| hex::encode(rand::random::<[u8; 32]>()));
+            let login = OperatorToken { operator: "demo-manager".into(), sha256: token_digest(&token) };
+            let d = Dashboard::bind(addr, false, vec![login])?;
+            let url = format!("http://{}", d.local_addr()?);
+            let line = format!("dashboard: {url} (log in as demo-manager with the token {token})");
+            if opts.json {
+                eprintln!("{line}");
+            } else {
+                say(false, &line);
+            }
+            Some(d)
+        }
+        None => None,
+    };
+    let coordinator = tokio::spawn(swab_coordinator::run_with_dashboard(
+        coord_session.clone(),
+        store,
+        cfg,
+        dashboard,
+        coord_rx,
+    ));
     let listening = format!(
         "coordinator listening on {} (store {})",
         listen.join(", "),
@@ -327,6 +363,7 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
         let physics = cell_physics(&sim, &mut rng);
         let new_tool = batch.apply(&physics.tool);
         let rig = SimCellRig::new(physics, &format!("{plant}-{cell}"))
+            .map(|r| r.with_pace(opts.pace))
             .and_then(|r| r.with_batch_change(batch_arrived.clone(), new_tool))
             .map_err(anyhow::Error::msg)?;
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
@@ -548,6 +585,11 @@ pub async fn run(opts: DemoOptions) -> anyhow::Result<()> {
             dir.join("agents").display(),
             t_start.elapsed().as_secs_f64()
         );
+    }
+
+    if let (Some(mut hold), Some(_)) = (opts.hold.clone(), opts.http) {
+        say(opts.json, "the dashboard stays up until the demo is stopped (Ctrl-C)");
+        let _ = hold.wait_for(|stop| *stop).await;
     }
 
     // 7. Shut down: cells finish, coordinator stops.

@@ -141,6 +141,14 @@ enum Cmd {
         /// Draws the cells' physics and noise and the mid-demo sponge batch change.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Serves the plant manager's dashboard on this loopback address (e.g. 127.0.0.1:8080); the demo
+        /// prints the operator token to log in with, and keeps serving after the rounds until Ctrl-C.
+        #[arg(long, value_name = "ADDR")]
+        http: Option<std::net::SocketAddr>,
+        /// Simulated seconds per wall second (1: real time, so that the dashboard's live view follows each
+        /// swab; 0: flat out). Default: 1 with --http, else 0.
+        #[arg(long)]
+        pace: Option<f64>,
     },
 }
 
@@ -270,7 +278,19 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     init_logging(&settings.values().log)?;
-    if let Cmd::Demo { plants, agents, dir, force, json, listen, seed } = args.cmd {
+    if let Cmd::Demo { plants, agents, dir, force, json, listen, seed, http, pace } = args.cmd {
+        let hold = http.map(|_| {
+            let (tx, rx) = tokio::sync::watch::channel(false);
+            tokio::spawn(async move {
+                let _ = tokio::signal::ctrl_c().await;
+                let _ = tx.send(true);
+            });
+            rx
+        });
+        let pace = pace.unwrap_or(if http.is_some() { 1.0 } else { 0.0 });
+        if !(pace.is_finite() && pace >= 0.0) {
+            anyhow::bail!("--pace {pace}: give simulated seconds per wall second, 0 or more");
+        }
         let opts = demo::DemoOptions {
             plants,
             agents,
@@ -279,6 +299,9 @@ async fn main() -> anyhow::Result<()> {
             json,
             listen,
             seed,
+            http,
+            hold,
+            pace,
             ..demo::DemoOptions::default()
         };
         return demo::run(opts).await;
