@@ -22,6 +22,7 @@ mod oplog;
 pub mod recordings;
 mod shared;
 pub mod status_file;
+mod telemetry;
 mod worker;
 
 use std::time::{SystemTime, UNIX_EPOCH};

@@ -18,6 +18,7 @@ mod states;
 mod tasks;
 #[cfg(test)]
 mod tests;
+mod views;
 
 use std::path::Path;
 
@@ -32,6 +33,7 @@ pub use rollouts::RolloutRow;
 pub use samples::SampleFilter;
 pub use states::{AttemptState, Pool, RolloutState, TaskState};
 pub use tasks::PendingTask;
+pub use views::RoundTask;
 
 /// Store errors.
 #[derive(Debug, thiserror::Error)]
