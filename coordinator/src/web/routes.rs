@@ -199,7 +199,7 @@ fn site_histories(web: &Web) -> Result<Vec<SiteHistory>, CoordError> {
     for plant in store.plants()? {
         for site in store.sites(&plant, None)? {
             let mut results = by_site.remove(&(plant.clone(), site.id.clone())).unwrap_or_default();
-            results.sort_by(|a, b| b.received_at_ms.cmp(&a.received_at_ms));
+            results.sort_by_key(|r| std::cmp::Reverse(r.received_at_ms));
             results.truncate(SITE_HISTORY);
             out.push(SiteHistory { plant: plant.clone(), site, results });
         }
