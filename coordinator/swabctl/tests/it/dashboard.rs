@@ -24,7 +24,7 @@ async fn within<F: std::future::Future>(limit: Duration, what: &str, f: F) -> F:
     tokio::time::timeout(limit, f).await.unwrap_or_else(|_| panic!("timed out after {limit:?}: {what}"))
 }
 
-/// One HTTP/1.0 exchange (the server then closes the connection after the body): status and body.
+/// One HTTP/1.1 exchange on its own connection: status and body.
 async fn http(
     addr: SocketAddr,
     method: &str,
@@ -34,7 +34,9 @@ async fn http(
 ) -> (u16, String) {
     within(STEP, path, async {
         let mut s = TcpStream::connect(addr).await.expect("connect");
-        let mut req = format!("{method} {path} HTTP/1.0\r\nHost: {addr}\r\n");
+        // HTTP/1.1 with the connection closed after the answer: chromedriver answers HTTP/1.0 requests
+        // with an empty body.
+        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n");
         if let Some(t) = token {
             req += &format!("Authorization: Bearer {t}\r\n");
         }
@@ -45,14 +47,51 @@ async fn http(
         req += "\r\n";
         req += &body;
         s.write_all(req.as_bytes()).await.expect("send");
+        // Read to the end of the body: to its Content-Length when it has one (chromedriver keeps the
+        // connection open after its answer, whatever `Connection: close` says), else to the close.
         let mut out = Vec::new();
-        s.read_to_end(&mut out).await.expect("read");
+        let mut buf = [0u8; 16 * 1024];
+        loop {
+            let n = s.read(&mut buf).await.expect("read");
+            if n == 0 {
+                break;
+            }
+            out.extend_from_slice(&buf[..n]);
+            if let Some(end) = out.windows(4).position(|w| w == b"\r\n\r\n") {
+                let head = String::from_utf8_lossy(&out[..end]).to_ascii_lowercase();
+                let length = head
+                    .lines()
+                    .find_map(|l| l.strip_prefix("content-length:"))
+                    .and_then(|v| v.trim().parse::<usize>().ok());
+                if length.is_some_and(|len| out.len() >= end + 4 + len) {
+                    break;
+                }
+            }
+        }
         let text = String::from_utf8_lossy(&out).to_string();
         let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
         let code = head.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
-        (code, body.to_string())
+        let chunked = head.lines().any(|l| {
+            let l = l.to_ascii_lowercase();
+            l.starts_with("transfer-encoding:") && l.contains("chunked")
+        });
+        (code, if chunked { dechunk(body) } else { body.to_string() })
     })
     .await
+}
+
+/// The body of a chunked HTTP/1.1 answer (RFC 9112, 7.1), its chunks joined.
+fn dechunk(mut rest: &str) -> String {
+    let mut out = String::new();
+    while let Some((size, after)) = rest.split_once("\r\n") {
+        let n = usize::from_str_radix(size.split(';').next().unwrap_or("").trim(), 16).unwrap_or(0);
+        if n == 0 || after.len() < n {
+            break;
+        }
+        out.push_str(&after[..n]);
+        rest = after[n..].strip_prefix("\r\n").unwrap_or(&after[n..]);
+    }
+    out
 }
 
 async fn api(addr: SocketAddr, path: &str) -> Value {
@@ -203,16 +242,7 @@ async fn the_dashboard_streams_telemetry_during_swabs_and_a_browser_dispatches_a
     let (code, body) = http(addr, "GET", "/api/rounds/no%20such", Some(TOKEN), None).await;
     assert_eq!(code, 400, "a bad round id is refused: {body}");
 
-    // The browser part does not pass yet: chromedriver answers the session request of this test's
-    // HTTP/1.0 client with an empty body. Run it with SWAB_DASHBOARD_BROWSER=1 while that is fixed.
-    if std::env::var_os("SWAB_DASHBOARD_BROWSER").is_some() {
-        browser(addr, &dir.path().join("demo/coordinator.db")).await;
-    } else {
-        let _ = std::io::Write::write_all(
-            &mut std::io::stderr(),
-            b"\n!!! SKIPPED: the dashboard's browser part (set SWAB_DASHBOARD_BROWSER=1 to run it; it does not pass yet).\n\n",
-        );
-    }
+    browser(addr, &dir.path().join("demo/coordinator.db")).await;
 
     let _ = hold_tx.send(true);
     within(Duration::from_secs(120), "the demo's end", demo).await.unwrap().expect("the demo ran");
@@ -225,29 +255,52 @@ struct Browser {
 }
 
 impl Browser {
-    async fn call(&self, method: &str, path: &str, body: Value) -> Value {
+    async fn try_call(&self, method: &str, path: &str, body: Value) -> (u16, Value) {
         let path = format!("/session/{}{path}", self.session);
         let (code, text) = http(self.driver, method, &path, None, (method == "POST").then_some(&body)).await;
         let v: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{path}: {e}: {text}"));
-        assert_eq!(code, 200, "{path}: {v}");
+        (code, v)
+    }
+    async fn call(&self, method: &str, path: &str, body: Value) -> Value {
+        let (code, v) = self.try_call(method, path, body).await;
+        assert_eq!(code, 200, "{method} {path}: {v}");
         v["value"].clone()
+    }
+    /// Runs `act` on the element `css` selects, selecting it again when the page re-rendered it in between
+    /// (the live views redraw their tables).
+    async fn on_element(&self, css: &str, act: &str, body: Value) -> Value {
+        for _ in 0..20 {
+            let id = self.find(css).await;
+            let (code, v) = self.try_call("POST", &format!("/element/{id}/{act}"), body.clone()).await;
+            if code == 200 {
+                return v["value"].clone();
+            }
+            assert_eq!(v["value"]["error"], "stale element reference", "{act} on {css}: {v}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("{css} went stale 20 times in a row");
     }
     async fn find(&self, css: &str) -> String {
         let v = self.call("POST", "/element", json!({"using": "css selector", "value": css})).await;
         v.as_object().and_then(|o| o.values().next()).and_then(Value::as_str).expect("element id").to_string()
     }
     async fn text(&self, css: &str) -> String {
-        let id = self.find(css).await;
-        self.call("GET", &format!("/element/{id}/text"), Value::Null).await.as_str().unwrap_or("").to_string()
+        for _ in 0..20 {
+            let id = self.find(css).await;
+            let (code, v) = self.try_call("GET", &format!("/element/{id}/text"), Value::Null).await;
+            if code == 200 {
+                return v["value"].as_str().unwrap_or("").to_string();
+            }
+            assert_eq!(v["value"]["error"], "stale element reference", "text of {css}: {v}");
+        }
+        panic!("{css} went stale 20 times in a row");
     }
     async fn click(&self, css: &str) {
-        let id = self.find(css).await;
-        self.call("POST", &format!("/element/{id}/click"), json!({})).await;
+        self.on_element(css, "click", json!({})).await;
     }
     async fn fill(&self, css: &str, text: &str) {
-        let id = self.find(css).await;
-        self.call("POST", &format!("/element/{id}/clear"), json!({})).await;
-        self.call("POST", &format!("/element/{id}/value"), json!({"text": text})).await;
+        self.on_element(css, "clear", json!({})).await;
+        self.on_element(css, "value", json!({"text": text})).await;
     }
     async fn wait_text(&self, css: &str, what: &str, limit: Duration, ok: impl Fn(&str) -> bool) -> String {
         let t0 = Instant::now();
