@@ -213,6 +213,11 @@ fn common_rules() -> Vec<Value> {
     ]
 }
 
+/// An access-control list that denies whatever its rules do not allow.
+fn acl(rules: Vec<Value>, subjects: Vec<Value>, policies: Vec<Value>) -> Value {
+    json!({ "enabled": true, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies })
+}
+
 fn tls(inv: &Inventory, stem: &str) -> Value {
     let p = |f: String| format!("{}/{f}", inv.tls_dir.trim_end_matches('/'));
     json!({
@@ -287,13 +292,7 @@ pub fn plant_router(inv: &Inventory, plant: &Plant) -> Value {
     }
     let connect =
         inv.enterprise.as_ref().map(|e| vec![format!("tls/{}:{}", e.host, e.port)]).unwrap_or_default();
-    let acl = json!({
-        "enabled": true,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    });
+    let acl = acl(rules, subjects, policies);
     router(plant.port, connect, tls(inv, &names::plant_router_file(&plant.id)), acl)
 }
 
@@ -329,13 +328,7 @@ pub fn enterprise_router(inv: &Inventory) -> Option<Value> {
             &[subject_id],
         ));
     }
-    let acl = json!({
-        "enabled": true,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    });
+    let acl = acl(rules, subjects, policies);
     Some(router(e.port, Vec::new(), tls(inv, "enterprise-router"), acl))
 }
 

@@ -7,53 +7,20 @@ use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
 use swab_agent::fleet::executor::CellExecutor;
 use swab_agent::fleet::{Live, SwabExecutor};
-use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::{SimCellRig, SimConfig};
-use swab_common::bundle::{BundleSpec, SignedBundle, VerifiedBundle};
 use swab_common::control::{design_tracking_lqr, DareOptions, TrackingWeights};
 use swab_common::linalg::DMat;
 use swab_common::models::CellModelSet;
-use swab_common::plan::ZigzagSpec;
-use swab_common::proto::{self, Outcome, Site, TaskAssignment, PROTO_VERSION};
+use swab_common::proto::Outcome;
 
-fn task(id: &str) -> TaskAssignment {
-    TaskAssignment {
-        proto: PROTO_VERSION,
-        task_id: id.into(),
-        attempt: 0,
-        idempotency_key: proto::idempotency_key(id, 0),
-        round_id: "canary".into(),
-        plant: "plant-a".into(),
-        cell: "cell-1".into(),
-        site: Site { id: "s1".into(), zone: 1, location: "bench".into(), area_cm2: 100.0 },
-        plan: ZigzagSpec::pulling(),
-        target_force_n: 10.0,
-        tool_type: "sponge-std".into(),
-        min_bundle_version: None,
-        offer_deadline_ms: None,
-    }
-}
-
-fn verified(models: &CellModelSet, version: u64, key: &SigningKey) -> VerifiedBundle<CellModelSet> {
-    let now = (swab_agent::fleet::now_ms() / 1000) as i64;
-    let spec = BundleSpec {
-        tool_type: "sponge-std".into(),
-        version,
-        created_unix_s: now - 10,
-        expires_unix_s: now + 3600,
-    };
-    SignedBundle::create(models, &spec, key)
-        .unwrap()
-        .verify::<CellModelSet>(&key.verifying_key(), None, "sponge-std", now)
-        .unwrap()
-}
+use crate::common::{bench_task, verified_bundle};
 
 #[test]
 fn a_misbehaving_canary_is_stopped_by_the_guard_redone_on_the_trusted_bundle_and_does_not_latch() {
     // Seconds of both cores (identification, four swabs): not beside the drivers' wall-clock timing tests.
     let _g = swab_test_support::wall_clock_guard();
     let sim = SimConfig::default();
-    let good: CellModelSet = identify(&sim, &IdentifyConfig::default()).expect("identified").models;
+    let good: CellModelSet = crate::common::ident().models.clone();
     // A refit with the wrong input gain: each region's B of the wrong sign (what a pool of poorly excited
     // closed-loop data can give), with the LQR gains designed for it (same weights). It is self-consistent
     // and its own closed loop is stable, so it passes every check made before signing; on the robot it
@@ -78,25 +45,25 @@ fn a_misbehaving_canary_is_stopped_by_the_guard_redone_on_the_trusted_bundle_and
         r.k_i = DMat::from_faer(g.k_i.as_ref());
     }
     let key = SigningKey::from_bytes(&[3; 32]);
-    let (v1, v2) = (verified(&good, 1, &key), verified(&bad, 2, &key));
+    let (v1, v2) = (verified_bundle(&good, 1, &key), verified_bundle(&bad, 2, &key));
     let rig = SimCellRig::new(sim.clone(), "cell-1").unwrap();
     let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
     let live = Live::none();
 
     // The cell's first bundle runs under its envelope and becomes the one it trusts.
-    let first = exec.execute(&task("t-0001"), Some(&v1), &live);
+    let first = exec.execute(&bench_task("t-0001", "canary"), Some(&v1), &live);
     assert_eq!(first.outcome, Outcome::Complete, "{:?}", first.fault);
     assert_eq!(first.canary_guard, None);
 
     // Without a guard, the bad bundle would have the envelope stop the swab and latch the cell.
     let rig = SimCellRig::new(sim.clone(), "cell-1").unwrap();
     let mut unguarded = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
-    let alone = unguarded.execute(&task("t-0002"), Some(&v2), &live);
+    let alone = unguarded.execute(&bench_task("t-0002", "canary"), Some(&v2), &live);
     eprintln!("bad bundle without a guard: {:?} {:?}", alone.outcome, alone.fault);
     assert!(alone.fault.is_some(), "the bad bundle trips the envelope when nothing guards it: {alone:?}");
 
     // On trial: the guard stops it, the swab is redone on v1 and completes; nothing latches.
-    let canary = exec.execute(&task("t-0002"), Some(&v2), &live);
+    let canary = exec.execute(&bench_task("t-0002", "canary"), Some(&v2), &live);
     let note = canary.canary_guard.clone().expect("the guard stopped the canary");
     eprintln!("canary: {:?} {:?} {note}", canary.outcome, canary.fault);
     assert!(note.contains("under the canary guard on v2") && note.contains("swabbed again on v1"), "{note}");
@@ -105,7 +72,7 @@ fn a_misbehaving_canary_is_stopped_by_the_guard_redone_on_the_trusted_bundle_and
     assert!(canary.metrics.is_some(), "the redo's metrics are reported");
 
     // The stopped bundle stays off this cell: the next task runs on v1 with the reason.
-    let next = exec.execute(&task("t-0003"), Some(&v2), &live);
+    let next = exec.execute(&bench_task("t-0003", "canary"), Some(&v2), &live);
     assert_eq!(next.outcome, Outcome::Complete, "{:?}", next.fault);
     let why = next.canary_guard.expect("says why it did not run v2");
     assert!(why.contains("stopped by the canary guard on this cell earlier"), "{why}");

@@ -1,5 +1,5 @@
-//! Setup the agent's test modules share: the default cell's identification, an arm that holds still, and
-//! bounded polling.
+//! Setup the agent's test modules share: the default cell's identification, a fleet task and a verified
+//! bundle for the executor, an arm that holds still, and bounded polling.
 
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
@@ -17,6 +17,46 @@ pub fn ident() -> &'static Identified {
         identify(&SimConfig::default(), &IdentifyConfig::default())
             .expect("identification on the default cell")
     })
+}
+
+/// A 10 N pulling zigzag on site `s1` of plant-a/cell-1, as the coordinator would offer it.
+pub fn bench_task(id: &str, round: &str) -> swab_common::proto::TaskAssignment {
+    use swab_common::proto::{self, Site, PROTO_VERSION};
+    proto::TaskAssignment {
+        proto: PROTO_VERSION,
+        task_id: id.into(),
+        attempt: 0,
+        idempotency_key: proto::idempotency_key(id, 0),
+        round_id: round.into(),
+        plant: "plant-a".into(),
+        cell: "cell-1".into(),
+        site: Site { id: "s1".into(), zone: 1, location: "bench".into(), area_cm2: 100.0 },
+        plan: swab_common::plan::ZigzagSpec::pulling(),
+        target_force_n: 10.0,
+        tool_type: "sponge-std".into(),
+        min_bundle_version: None,
+        offer_deadline_ms: None,
+    }
+}
+
+/// `models` signed by `key` as bundle `version` (valid for an hour) and verified as a cell verifies it.
+pub fn verified_bundle(
+    models: &swab_common::models::CellModelSet,
+    version: u64,
+    key: &ed25519_dalek::SigningKey,
+) -> swab_common::bundle::VerifiedBundle<swab_common::models::CellModelSet> {
+    use swab_common::bundle::{BundleSpec, SignedBundle};
+    let now = (swab_agent::fleet::now_ms() / 1000) as i64;
+    let spec = BundleSpec {
+        tool_type: "sponge-std".into(),
+        version,
+        created_unix_s: now - 10,
+        expires_unix_s: now + 3600,
+    };
+    SignedBundle::create(models, &spec, key)
+        .expect("the model set signs")
+        .verify(&key.verifying_key(), None, "sponge-std", now)
+        .expect("the bundle verifies")
 }
 
 /// An arm that holds still at a fixed pose; it only latches stops.

@@ -11,45 +11,16 @@ use swab_agent::hal::PAD_CELLS;
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
-use swab_common::bundle::{BundleSpec, SignedBundle};
 use swab_common::models::CellModelSet;
-use swab_common::plan::ZigzagSpec;
-use swab_common::proto::{self, Outcome, Site, TaskAssignment, PROTO_VERSION};
+use swab_common::proto::Outcome;
 
-fn task(id: &str) -> TaskAssignment {
-    TaskAssignment {
-        proto: PROTO_VERSION,
-        task_id: id.into(),
-        attempt: 0,
-        idempotency_key: proto::idempotency_key(id, 0),
-        round_id: "cal".into(),
-        plant: "plant-a".into(),
-        cell: "cell-1".into(),
-        site: Site { id: "s1".into(), zone: 1, location: "bench".into(), area_cm2: 100.0 },
-        plan: ZigzagSpec::pulling(),
-        target_force_n: 10.0,
-        tool_type: "sponge-std".into(),
-        min_bundle_version: None,
-        offer_deadline_ms: None,
-    }
-}
+use crate::common::{bench_task, verified_bundle};
 
 #[test]
 fn a_pad_calibration_that_sees_nothing_leaves_no_coverage_and_the_default_covers_the_site() {
     let sim = SimConfig::default();
     let models: CellModelSet = identify(&sim, &IdentifyConfig::default()).expect("identified").models;
-    let key = SigningKey::from_bytes(&[3; 32]);
-    let now = (swab_agent::fleet::now_ms() / 1000) as i64;
-    let spec = BundleSpec {
-        tool_type: "sponge-std".into(),
-        version: 1,
-        created_unix_s: now - 10,
-        expires_unix_s: now + 3600,
-    };
-    let bundle = SignedBundle::create(&models, &spec, &key)
-        .unwrap()
-        .verify::<CellModelSet>(&key.verifying_key(), None, "sponge-std", now)
-        .unwrap();
+    let bundle = verified_bundle(&models, 1, &SigningKey::from_bytes(&[3; 32]));
     let run = |cal: Option<PadCalibration>| {
         let rig = SimCellRig::new(sim.clone(), "cell-1").unwrap();
         let exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
@@ -58,7 +29,7 @@ fn a_pad_calibration_that_sees_nothing_leaves_no_coverage_and_the_default_covers
             None => exec,
         };
         // The same task id: the simulated cell is seeded by it, so both swabs see the same physics.
-        exec.execute(&task("t-0001"), Some(&bundle), &Live::none())
+        exec.execute(&bench_task("t-0001", "cal"), Some(&bundle), &Live::none())
     };
 
     let plain = run(None);
