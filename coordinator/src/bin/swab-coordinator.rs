@@ -428,3 +428,16 @@ async fn serve(settings: Settings) -> anyhow::Result<()> {
     session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
     result.map_err(anyhow::Error::from)
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every subcommand and flag says what it is, with its unit and range where it has them.
+    #[test]
+    fn every_subcommand_and_argument_has_help() {
+        let missing = swab_host::cli::undocumented(&super::Cli::command());
+        assert!(missing.is_empty(), "without help text: {missing:#?}");
+        super::Cli::command().debug_assert();
+    }
+}

@@ -80,17 +80,20 @@ enum Cmd {
     },
     /// Cells: live or not, busy, faults, bundle versions and refusals.
     Status {
+        /// Print the coordinator's FleetStatus as JSON instead of tables.
         #[arg(long)]
         json: bool,
     },
     /// Stored results.
     Results {
+        /// Only this round's results (default: every round).
         #[arg(long)]
         round: Option<String>,
         /// The sample records as CSV (one row per task's result in force, RFC 3339 times, units in the
         /// header, quality verdicts and lab results).
         #[arg(long)]
         csv: bool,
+        /// Print the stored results as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -101,6 +104,7 @@ enum Cmd {
     },
     /// Sites by plant and zone with their sample history and trend.
     Sites {
+        /// Only this plant's sites (default: every plant).
         #[arg(long)]
         plant: Option<String>,
         /// Hygienic zone 1-4.
@@ -109,6 +113,7 @@ enum Cmd {
         /// How many of each site's newest samples to list and take the trend over.
         #[arg(long, default_value_t = 10)]
         last: usize,
+        /// Print the sites' histories as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -125,6 +130,7 @@ enum Cmd {
     /// A round's HTML report (results, faults, per site a coverage heat map, force tracking and centroid
     /// error), with the recordings it needs fetched into DIR/recordings.
     Report {
+        /// The round to report on.
         #[arg(long)]
         round: String,
         /// Output directory (created); the report is DIR/round-<R>.html.
@@ -191,7 +197,12 @@ enum CellCmd {
 
 #[derive(Subcommand)]
 enum RoundCmd {
+    /// Dispatches a sampling round: one swab per site of the plant (the sites of `--zone`, or those of
+    /// `--sites-file`), at `--force-n`, sealed with the operator's key. The coordinator refuses a force
+    /// outside its `[dispatch]` range (default 1-15 N) or a round over `max_round_tasks` sites, and
+    /// nothing is dispatched then.
     Dispatch {
+        /// The plant whose sites are swabbed.
         #[arg(long)]
         plant: String,
         /// Every known site of this hygienic zone (1-4).
@@ -200,32 +211,41 @@ enum RoundCmd {
         /// A JSON array of sites ({id, zone, location, area_cm2}), registered by the dispatch.
         #[arg(long)]
         sites_file: Option<PathBuf>,
+        /// The tool type the swabs need (a cell with another tool is never offered them).
         #[arg(long, default_value = "sponge-std")]
         tool: String,
+        /// Target contact force, newtons (the coordinator's `[dispatch]` range, default 1-15 N).
         #[arg(long, default_value_t = 8.0)]
         force_n: f64,
         /// The zigzag plan spec (JSON, fields of `ZigzagSpec`, missing fields take defaults); default: pulling
         /// strokes across the handle over the 100x100 mm site, one pass.
         #[arg(long)]
         plan_file: Option<PathBuf>,
+        /// The round's id (1-64 of A-Z a-z 0-9 _ - .; default: chosen by the coordinator). Dispatching
+        /// an id again is refused, so a script can retry safely.
         #[arg(long)]
         round_id: Option<String>,
     },
     /// Swabs cut short (incomplete) are never redone on their own: retry them as new attempts, every
     /// incomplete task of `--round`, or the tasks named. The incomplete results stay on record.
     Retry {
+        /// Every incomplete task of this round.
         #[arg(long)]
         round: Option<String>,
+        /// Task ids to retry (each must be incomplete).
         tasks: Vec<String>,
     },
     /// Every round, newest first, with its tasks per state.
     List {
+        /// Print the rounds as JSON.
         #[arg(long)]
         json: bool,
     },
     /// One round's progress: its tasks per state, and its cancellation if any.
     Show {
+        /// The round's id.
         round: String,
+        /// Print the round as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -233,7 +253,9 @@ enum RoundCmd {
     /// attempts when they next reconcile); a swab already running finishes and its result is stored. The
     /// reason is recorded.
     Cancel {
+        /// The round's id.
         round: String,
+        /// Why it is cancelled (1-500 characters), recorded with the operator's name.
         #[arg(long)]
         reason: String,
     },
@@ -243,27 +265,35 @@ enum RoundCmd {
 enum SampleCmd {
     /// One sample's record.
     Show {
+        /// The sample id (its task id, as `swabctl results` lists it).
         sample: String,
+        /// Print the record as JSON.
         #[arg(long)]
         json: bool,
     },
     /// Enters what the lab found on a sample (needs an enrolled operator key; recorded in the audit trail).
     /// A later entry amends it; both stay on record.
     Result {
+        /// The sample id (its task id).
         sample: String,
+        /// What the lab found.
         verdict: LabVerdictArg,
         /// What was tested for or found, e.g. "Listeria monocytogenes".
         #[arg(long)]
         organism: String,
+        /// Anything else the lab reported (method, count, lab reference).
         #[arg(long, default_value = "")]
         note: String,
     },
     /// The follow-up round after a positive: the site and its neighbours in the same zone; `--dispatch`
     /// dispatches it (needs an operator key).
     FollowUp {
+        /// The positive sample's id (its task id).
         sample: String,
+        /// Dispatch the proposed round (its id is fixed per sample, so it is dispatched at most once).
         #[arg(long)]
         dispatch: bool,
+        /// Print the proposal as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -280,6 +310,7 @@ enum RecordingsCmd {
     /// Fetches one task's recording from the agent of the cell that ran it, checks its sha256 and that
     /// it opens as a recording.
     Get {
+        /// The task whose recording to fetch.
         task: String,
         /// Where to write it (default: ./<task>.mcap).
         #[arg(long)]
@@ -296,6 +327,7 @@ enum ConfigCmd {
 
 #[derive(Subcommand)]
 enum BundlesCmd {
+    /// Lists the stored bundles of every tool type.
     List,
     /// Stores a signed envelope file (`swab-coordinator bundles sign`), sealed with the operator's key,
     /// after the checks an agent makes before it runs a bundle: format, signature by `--key`, payload
@@ -311,11 +343,16 @@ enum BundlesCmd {
         #[arg(long)]
         promote: bool,
     },
+    /// Makes a stored bundle the current one of its tool type, announced to the cells.
     Promote {
+        /// The tool type, e.g. sponge-std.
         tool: String,
+        /// The stored bundle's version.
         version: u64,
     },
+    /// Goes back to the tool type's previous bundle, re-issued under a new version so that every cell takes it.
     Rollback {
+        /// The tool type, e.g. sponge-std.
         tool: String,
     },
 }
@@ -644,4 +681,17 @@ fn checked_bundle(file: &PathBuf, key: &PathBuf) -> anyhow::Result<swab_common::
     check_before_publish(&bundle, &pinned, now_unix_s)
         .with_context(|| format!("{} refused, nothing published", file.display()))?;
     Ok(bundle)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every subcommand and flag says what it is, with its unit and range where it has them.
+    #[test]
+    fn every_subcommand_and_argument_has_help() {
+        let missing = swab_host::cli::undocumented(&super::Args::command());
+        assert!(missing.is_empty(), "without help text: {missing:#?}");
+        super::Args::command().debug_assert();
+    }
 }
