@@ -588,7 +588,11 @@ async fn command(cmd: Cmd, client: &ApiClient, settings: &SwabctlSettings) -> an
             }
         }
         Cmd::Round { cmd: RoundCmd::Show { round, json } } => {
-            let r = client.rounds(RoundCommand::Show { round_id: round }).await?;
+            let r = client.rounds(RoundCommand::Show { round_id: round.clone() }).await?;
+            if r.rounds.is_empty() {
+                // Not success: a script checking a round must see that it does not exist.
+                anyhow::bail!("no round {round}");
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&r.rounds)?);
             } else {
