@@ -197,7 +197,7 @@ impl SimCell {
             tcp,
             roll_rad: ToolGeometry::roll_of(&tcp.orientation),
             contact_force_n: s.force,
-            fsr_load_n: s.fsr_load,
+            fsr_load_n: s.fsr_load(),
             compression_m: s.compression,
             compression_ratio: s.compression_ratio(),
             handle_deflection_m: s.deflection,
@@ -303,7 +303,7 @@ impl SimCell {
             self.fsr_index += 1;
             let dt = (t - self.fsr_last_t) as f64 / 1e9;
             self.fsr_last_t = t;
-            let mut adc = self.fsr.sample(self.swab.fsr_load, dt, &mut self.rng_fsr);
+            let mut adc = self.fsr.sample(self.swab.fsr_load(), dt, &mut self.rng_fsr);
             if self.fsr_spike.1 > 0 {
                 adc = self.fsr_spike.0;
                 self.fsr_spike.1 -= 1;

@@ -131,13 +131,39 @@ impl FsrReadout {
         let g = self.electrical.conductance(force_n) * creep;
         let z: f64 = rng.sample(StandardNormal);
         let counts = self.electrical.counts(self.electrical.voltage(g)) + self.offset_counts + self.noise * z;
-        counts.round().clamp(0.0, ADC_MAX as f64) as u16
+        round_counts(counts, ADC_MAX as f64)
+    }
+}
+
+/// ADC counts, rounded half away from zero and clamped to `0..=max` (`max` a whole number of counts): the
+/// same value as `x.round().clamp(0.0, max) as u16`, without libm's `round` (a call on baseline x86-64,
+/// 10 % of a simulated swab).
+pub fn round_counts(x: f64, max: f64) -> u16 {
+    let x = x.clamp(0.0, max);
+    let t = x as u16;
+    // Exact: 0 <= x - t < 1 is representable (Sterbenz for t >= 1, x itself for t = 0).
+    if x - t as f64 >= 0.5 {
+        t + 1
+    } else {
+        t
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn round_counts_is_round_then_clamp() {
+        let reference = |x: f64, max: f64| x.round().clamp(0.0, max) as u16;
+        let mut edges = vec![f64::NAN, -1e300, -0.5, -0.0, 0.0, 0.49999999999999994, 0.5, 1.5, 2.5, 4094.5];
+        edges.extend([4095.0, 4095.4999999, 4095.5, 1e300, f64::INFINITY, f64::NEG_INFINITY]);
+        for x in edges.into_iter().chain((-2000..900_000).map(|k| k as f64 * 0.004_999_999_9)) {
+            for max in [4095.0, 3000.0] {
+                assert_eq!(round_counts(x, max), reference(x, max), "x = {x:e}, max = {max}");
+            }
+        }
+    }
 
     #[test]
     fn calibration_inverts_the_bare_model() {

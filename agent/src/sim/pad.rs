@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::PadConfig;
-use super::fsr::{FsrElectrical, ADC_MAX};
+use super::fsr::{round_counts, FsrElectrical, ADC_MAX};
 use super::tool::Swab;
 use crate::hal::PAD_CELLS;
 
@@ -103,8 +103,10 @@ impl PadModel {
                     g = self.cell.conductance(f) * self.gain[r][c] * (1.0 + self.repeatability * z).max(0.0);
                 }
                 let z: f64 = rng.sample(StandardNormal);
-                let counts = self.cell.counts(self.cell.voltage(g)) + self.noise_floor * z;
-                out[r][c] = counts.round().clamp(0.0, self.saturation.min(ADC_MAX as f64)) as u16;
+                // An unloaded cell's divider reads exactly 0 V: only its noise floor is left.
+                let noise = self.noise_floor * z;
+                let counts = if g > 0.0 { self.cell.counts(self.cell.voltage(g)) + noise } else { noise };
+                out[r][c] = round_counts(counts, self.saturation.min(ADC_MAX as f64));
             }
         }
     }

@@ -29,8 +29,10 @@ pub fn sponge_force(k: f64, c_max: f64, n: f64, c: f64) -> (f64, f64) {
     }
     let law = |c: f64| {
         let r = 1.0 - c / c_max;
-        let f = k * c / r.powf(n);
-        let df = k / r.powf(n) + k * c * n / (c_max * r.powf(n + 1.0));
+        // libm's pow returns r exactly for n = 1 (the linear sponge, the default): skip the call there.
+        let rn = if n == 1.0 { r } else { r.powf(n) };
+        let f = k * c / rn;
+        let df = k / rn + k * c * n / (c_max * r.powf(n + 1.0));
         (f, df)
     };
     let c_lin = RHO_LINEAR * c_max;
@@ -142,7 +144,9 @@ pub struct Swab {
     pub profile_x: Profile1d,
     pub profile_y: Profile1d,
     /// Load on the embedded FSR element, newtons.
-    pub fsr_load: f64,
+    /// Pressure at the FSR disc relative to the footprint's mean (the load on the element is computed on
+    /// demand by [`Swab::fsr_load`]: the FSR samples at half the physics rate).
+    fsr_local: f64,
     pub sticking: bool,
     /// Absorbed liquid, millilitres.
     pub absorbed_ml: f64,
@@ -170,7 +174,7 @@ impl Swab {
             pressure_offset: Vector2::zeros(),
             profile_x: Profile1d::new(half_x, 0.0),
             profile_y: Profile1d::new(half_y, 0.0),
-            fsr_load: 0.0,
+            fsr_local: 0.0,
             sticking: true,
             absorbed_ml: cfg.initial_wetness * cfg.absorb_capacity_ml,
             permanent_set: 0.0,
@@ -325,9 +329,8 @@ impl Swab {
         self.profile_x = Profile1d::new(half_x, self.pressure_offset.x);
         self.profile_y = Profile1d::new(half_y, self.pressure_offset.y);
         // The FSR disc sits at the footprint centre: it sees the local pressure times the transmission.
-        let local =
+        self.fsr_local =
             self.profile_x.relative_density(0.0, half_x) * self.profile_y.relative_density(0.0, half_y);
-        self.fsr_load = self.force * local * fsr::transmission(&self.fsr_cfg, self.compression_ratio());
 
         // Distortion: driving the handle far (by roll or depth) while the sponge pivots near its friction limit,
         // or past yield, bends the handle for good. Counted on the rising edge; re-armed once it unloads.
@@ -343,6 +346,11 @@ impl Swab {
         } else if !self.distortion_armed && self.deflection < 0.7 * cfg.distortion_deflection_m {
             self.distortion_armed = true;
         }
+    }
+
+    /// Load on the embedded FSR element, newtons: the local pressure times the transmission.
+    pub fn fsr_load(&self) -> f64 {
+        self.force * self.fsr_local * fsr::transmission(&self.fsr_cfg, self.compression_ratio())
     }
 
     /// Pivot ratio: tangential force over the static friction limit (1 = about to slip).
