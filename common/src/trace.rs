@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Where in the swab the cell is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Phase {
     Transit,
     Approach,
@@ -16,7 +16,7 @@ pub enum Phase {
 }
 
 /// Which loop is in charge (the paper's force/position switch).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum ControlMode {
     Position,
     Force,

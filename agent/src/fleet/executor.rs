@@ -231,6 +231,11 @@ impl<R: CellRig> CellExecutor<R> {
                     site: task.site.id.clone(),
                     bundle_version: Some(bundle_version),
                     start_unix_ns: super::now_ms() * 1_000_000,
+                    site_origin_m: {
+                        let [x, y] = task.plan.site_origin;
+                        [x, y, self.rig.geometry().surface_z()]
+                    },
+                    pad_cell_m: crate::hal::PAD_PITCH_M,
                 };
                 let path = crate::record::recording_path(dir, &task.task_id)
                     .map_err(ExecutorError::RecordingPath)?;

@@ -162,6 +162,8 @@ pub struct ForceSample {
 
 /// Pad geometry: cells per side.
 pub const PAD_CELLS: usize = 16;
+/// Pad geometry: cell pitch, metres (16 cells over the 10 cm site).
+pub const PAD_PITCH_M: f64 = 0.1 / PAD_CELLS as f64;
 
 /// One frame of the 16x16 FSR pad.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

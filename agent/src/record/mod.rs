@@ -2,7 +2,8 @@
 //!
 //! Layout: [`tap`] (the real-time end: fixed-size `Copy` samples into a bounded lock-free queue, drops
 //! counted), [`writer`] (tap events to MCAP messages; [`spawn_recorder`] runs it on its own thread),
-//! [`messages`] and [`reader`] (the format itself, in `swab_host::recording`, shared with the coordinator).
+//! [`messages`] and [`reader`] (the format itself, in `swab_host::recording`, shared with the coordinator;
+//! docs/protocols.md, "Recordings", describes its channels and frames).
 //!
 //! Wiring: `let (tap, rx) = record::tap(DEFAULT_TAP_CAPACITY);` give `tap` to
 //! [`crate::cell::swab::SwabTask::with_tap`], `spawn_recorder(&path, &meta, rx, &cfg)?` before the swab
@@ -12,8 +13,8 @@ pub mod tap;
 pub mod writer;
 
 pub use swab_host::recording::{
-    messages, reader, recording_path, ChannelInfo, RawMessage, RecordError, Recording, RecordingMeta,
-    SwabSeries, TOPICS,
+    messages, reader, recording_path, ChannelInfo, PadFrame, RawMessage, RecordError, Recording,
+    RecordingMeta, SwabSeries, TOPICS,
 };
 pub use tap::{tap, CycleSample, PadSample, SafetySample, Tap, TapEvent, TapReceiver, DEFAULT_TAP_CAPACITY};
 pub use writer::{spawn_recorder, RecorderConfig, RecorderHandle, RecordingSummary, RecordingWriter};

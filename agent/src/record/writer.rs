@@ -4,8 +4,6 @@
 use super::tap::{TapEvent, TapReceiver};
 use super::{fault_code, RecordError, RecordingMeta};
 use crate::cell::swab::SwabOutcome;
-use crate::hal::PAD_CELLS;
-use base64::Engine as _;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -15,10 +13,12 @@ use std::sync::Arc;
 use std::time::Duration;
 use swab_host::recording::messages::*;
 
-/// The `swab_task` record as written: the metadata and the version of the agent that wrote it.
+/// The `swab_task` record as written: the metadata, the pad grid's colour range and the version of the
+/// agent that wrote it.
 fn meta_map(meta: &RecordingMeta) -> BTreeMap<String, String> {
     let mut m = meta.to_map();
     m.insert("agent_version".into(), env!("CARGO_PKG_VERSION").into());
+    m.insert("pad_range_mn".into(), format!("{},{}", PAD_RANGE_MN.0, PAD_RANGE_MN.1));
     m
 }
 
@@ -81,9 +81,11 @@ pub struct RecordingWriter {
     channels: [u16; TOPICS.len()],
     counts: [u64; TOPICS.len()],
     start_unix_ns: u64,
+    site_origin_m: [f64; 3],
+    pad_cell_m: f64,
     flush_every_ns: u64,
     last_flush_ns: u64,
-    frame_bytes: Vec<u8>,
+    grid_bytes: Vec<u8>,
     json: Vec<u8>,
 }
 
@@ -115,7 +117,7 @@ impl RecordingWriter {
         let mut channels = [0u16; TOPICS.len()];
         for (i, topic) in TOPICS.iter().enumerate() {
             let (name, schema) = schema_for(topic).expect("every topic has a schema");
-            let sid = writer.add_schema(name, "jsonschema", schema.as_bytes()).map_err(merr)?;
+            let sid = writer.add_schema(name, "jsonschema", schema.to_string().as_bytes()).map_err(merr)?;
             channels[i] = writer.add_channel(sid, topic, "json", &BTreeMap::new()).map_err(merr)?;
         }
         Ok(Self {
@@ -124,9 +126,11 @@ impl RecordingWriter {
             channels,
             counts: [0; TOPICS.len()],
             start_unix_ns: meta.start_unix_ns,
+            site_origin_m: meta.site_origin_m,
+            pad_cell_m: meta.pad_cell_m,
             flush_every_ns: (cfg.flush_every_s * 1e9) as u64,
             last_flush_ns: 0,
-            frame_bytes: Vec::with_capacity(PAD_CELLS * PAD_CELLS * 4),
+            grid_bytes: Vec::with_capacity(crate::hal::PAD_CELLS * crate::hal::PAD_CELLS * 2),
             json: Vec::with_capacity(16 * 1024),
         })
     }
@@ -158,22 +162,30 @@ impl RecordingWriter {
     pub fn write(&mut self, event: &TapEvent) -> Result<(), RecordError> {
         let t_ns = event.t_ns();
         let timestamp = Time::from_nanos(self.start_unix_ns.saturating_add(t_ns));
-        let t_s = crate::hal::nanos_to_secs(t_ns);
+        let t_s = rounded(crate::hal::nanos_to_secs(t_ns), decimals::TIME);
+        // Values at the resolution the recording keeps (`decimals`): forces, lengths, angles, ratios.
+        let n = |x: f64| rounded(x, decimals::FORCE);
+        let m = |x: f64| rounded(x, decimals::LENGTH);
+        let rad = |x: f64| rounded(x, decimals::ANGLE);
+        let ratio = |x: f64| rounded(x, decimals::RATIO);
         match event {
             TapEvent::Cycle(c) => {
                 let r = &c.row;
                 self.put(
                     TOPIC_FORCE,
                     t_ns,
-                    &ForceMsg { timestamp, t_s, measured_n: r.force_n, reference_n: r.force_ref_n },
+                    &ForceMsg { timestamp, t_s, measured_n: n(r.force_n), reference_n: n(r.force_ref_n) },
                 )?;
-                self.put(TOPIC_ROLL, t_ns, &RollMsg { timestamp, t_s, roll_rad: r.roll_rad })?;
-                let [x, y, z, w] = c.tcp_orientation;
-                let pose = PoseMsg {
-                    position: Vector3 { x: r.tcp[0], y: r.tcp[1], z: r.tcp[2] },
-                    orientation: Quaternion { x, y, z, w },
+                self.put(TOPIC_ROLL, t_ns, &RollMsg { timestamp, t_s, roll_rad: rad(r.roll_rad) })?;
+                let [x, y, z, w] = c.tcp_orientation.map(|q| rounded(q, decimals::QUATERNION));
+                let tool = FrameTransform {
+                    timestamp,
+                    parent_frame_id: FRAME_WORLD.into(),
+                    child_frame_id: FRAME_TOOL.into(),
+                    translation: Vector3 { x: m(r.tcp[0]), y: m(r.tcp[1]), z: m(r.tcp[2]) },
+                    rotation: Quaternion { x, y, z, w },
                 };
-                self.put(TOPIC_TCP_POSE, t_ns, &PoseInFrame { timestamp, frame_id: "base".into(), pose })?;
+                self.put(TOPIC_TF, t_ns, &FrameTransforms { transforms: vec![tool] })?;
                 self.put(
                     TOPIC_PHASE,
                     t_ns,
@@ -189,7 +201,7 @@ impl RecordingWriter {
                 self.put(
                     TOPIC_REGION,
                     t_ns,
-                    &RegionMsg { timestamp, t_s, region: r.region as u32, beta: r.beta },
+                    &RegionMsg { timestamp, t_s, region: r.region as u32, beta: ratio(r.beta) },
                 )?;
                 if let (Some([cx, cy]), Some(d)) = (r.centroid, r.centroid_error_m) {
                     self.put(
@@ -198,54 +210,41 @@ impl RecordingWriter {
                         &CentroidMsg {
                             timestamp,
                             t_s,
-                            x_m: cx,
-                            y_m: cy,
-                            plan_x_m: r.plan_xy[0],
-                            plan_y_m: r.plan_xy[1],
-                            error_m: d,
+                            x_m: m(cx),
+                            y_m: m(cy),
+                            plan_x_m: m(r.plan_xy[0]),
+                            plan_y_m: m(r.plan_xy[1]),
+                            error_m: m(d),
                             misaligned: r.misaligned,
                             unstable: r.unstable,
                         },
                     )?;
                     // A new D entered the FuzzyEn window this cycle: the value is current, not held.
                     if let Some(v) = r.fuzzy_en {
-                        self.put(TOPIC_FUZZY, t_ns, &FuzzyMsg { timestamp, t_s, fuzzy_en: v })?;
+                        self.put(TOPIC_FUZZY, t_ns, &FuzzyMsg { timestamp, t_s, fuzzy_en: ratio(v) })?;
                     }
                 }
             }
             TapEvent::PadFrame(p) => {
-                let forces: Vec<Vec<f32>> = p.forces.iter().map(|r| r.to_vec()).collect();
+                let [x, y, z] = self.site_origin_m;
+                let site = FrameTransform {
+                    timestamp,
+                    parent_frame_id: FRAME_WORLD.into(),
+                    child_frame_id: FRAME_SITE.into(),
+                    translation: Vector3 { x, y, z },
+                    rotation: Quaternion::IDENTITY,
+                };
+                self.put(TOPIC_TF, t_ns, &FrameTransforms { transforms: vec![site] })?;
+                let cells = p.forces.iter().flatten();
+                let total_n = n(cells.clone().map(|v| *v as f64).sum());
+                let peak_n = n(cells.map(|v| *v as f64).fold(0.0, f64::max));
                 self.put(
                     TOPIC_PAD_FRAME,
                     t_ns,
-                    &PadFrameMsg {
-                        timestamp,
-                        t_s,
-                        seq: p.seq,
-                        phase: p.phase,
-                        rows: PAD_CELLS as u32,
-                        cols: PAD_CELLS as u32,
-                        forces,
-                    },
+                    &PadFrameMsg { timestamp, t_s, seq: p.seq, phase: p.phase, total_n, peak_n },
                 )?;
-                self.frame_bytes.clear();
-                for v in p.forces.iter().flatten() {
-                    self.frame_bytes.extend_from_slice(&v.to_le_bytes());
-                }
-                let data = base64::engine::general_purpose::STANDARD.encode(&self.frame_bytes);
-                self.put(
-                    TOPIC_PAD_IMAGE,
-                    t_ns,
-                    &RawImage {
-                        timestamp,
-                        frame_id: "pad".into(),
-                        width: PAD_CELLS as u32,
-                        height: PAD_CELLS as u32,
-                        encoding: "32FC1".into(),
-                        step: (PAD_CELLS * 4) as u32,
-                        data,
-                    },
-                )?;
+                let grid = GridMsg::pad(timestamp, &p.forces, self.pad_cell_m, &mut self.grid_bytes);
+                self.put(TOPIC_PAD_GRID, t_ns, &grid)?;
             }
             TapEvent::Safety(s) => {
                 let (kind, code) = fault_code(&s.fault);

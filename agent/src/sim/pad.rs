@@ -10,9 +10,7 @@ use super::config::PadConfig;
 use super::fsr::{FsrElectrical, ADC_MAX};
 use super::tool::Swab;
 use crate::hal::PAD_CELLS;
-
-/// Cell pitch, metres (16 cells over 10 cm).
-pub const PAD_PITCH_M: f64 = 0.1 / PAD_CELLS as f64;
+pub use crate::hal::PAD_PITCH_M;
 
 /// Base-frame (x, y) of the centre of cell (row, col) for a pad whose outer corner is at `origin`.
 pub fn cell_centre(origin: [f64; 2], row: usize, col: usize) -> [f64; 2] {

@@ -19,6 +19,7 @@ mod loop_over_drivers;
 mod operator_log;
 mod pad_calibration;
 mod record;
+mod record_foxglove;
 mod sim_characterize;
 mod sim_determinism;
 mod sim_faults;

@@ -4,7 +4,6 @@
 
 use std::sync::atomic::AtomicBool;
 
-use base64::Engine as _;
 use swab_agent::cell::rt::{run_to_completion, Cycle, CycleTask};
 use swab_agent::cell::safety::{Fault, SafetyConfig, Source};
 use swab_agent::cell::swab::{
@@ -14,7 +13,7 @@ use swab_agent::experiments::tracking::law;
 use swab_agent::hal::{secs_to_nanos, Clock, Pose, PAD_CELLS};
 use swab_agent::record::messages::*;
 use swab_agent::record::{
-    recording_path, spawn_recorder, tap, RecordError, RecorderConfig, Recording, RecordingMeta,
+    recording_path, spawn_recorder, tap, PadFrame, RecordError, RecorderConfig, Recording, RecordingMeta,
     RecordingWriter, TapEvent, TOPICS,
 };
 use swab_agent::sim::{FaultEvent, FaultKind, Sensor, SimCell, SimConfig};
@@ -31,6 +30,8 @@ fn meta(task: &str) -> RecordingMeta {
         site: "s-04".into(),
         bundle_version: Some(3),
         start_unix_ns: 1_700_000_000_000_000_000,
+        site_origin_m: [0.35, -0.05, 0.05],
+        pad_cell_m: swab_agent::hal::PAD_PITCH_M,
     }
 }
 
@@ -110,18 +111,30 @@ fn a_recorded_swab_reads_back_channel_by_channel() {
         );
         assert_eq!(end[&format!("count:{}", c.topic)], c.messages.to_string(), "{}", c.topic);
     }
-    assert_eq!(r.channel(TOPIC_TCP_POSE).unwrap().schema_name, "foxglove.PoseInFrame");
-    assert_eq!(r.channel(TOPIC_PAD_IMAGE).unwrap().schema_name, "foxglove.RawImage");
+    assert_eq!(r.channel(TOPIC_TF).unwrap().schema_name, "foxglove.FrameTransforms");
+    assert_eq!(r.channel(TOPIC_PAD_GRID).unwrap().schema_name, "foxglove.Grid");
     assert_eq!(r.channel(TOPIC_LOG).unwrap().schema_name, "foxglove.Log");
 
     let s = r.series().unwrap();
+    // The transforms: world -> tool every cycle, world -> site (fixed) with every pad frame.
+    let tool: Vec<&FrameTransform> =
+        s.tf.iter().flat_map(|m| &m.transforms).filter(|t| t.child_frame_id == FRAME_TOOL).collect();
+    let site: Vec<&FrameTransform> =
+        s.tf.iter().flat_map(|m| &m.transforms).filter(|t| t.child_frame_id == FRAME_SITE).collect();
+    assert_eq!(tool.len() + site.len(), s.tf.len(), "one transform per /tf message");
+    assert_eq!(site.len(), s.pad_frames.len());
+    assert!(tool.iter().chain(&site).all(|t| t.parent_frame_id == FRAME_WORLD));
+    for t in &site {
+        assert_eq!([t.translation.x, t.translation.y, t.translation.z], meta("r1-0000").site_origin_m);
+        assert_eq!(t.rotation, Quaternion::IDENTITY);
+    }
     let trace = &out.trace;
     let n = trace.len();
     assert!(n > 1000, "{n} cycles");
     for (name, len) in [
         ("force", s.force.len()),
         ("roll", s.roll.len()),
-        ("tcp", s.tcp_pose.len()),
+        ("tool", tool.len()),
         ("phase", s.phase.len()),
         ("region", s.region.len()),
     ] {
@@ -130,22 +143,30 @@ fn a_recorded_swab_reads_back_channel_by_channel() {
     let start = meta("r1-0000").start_unix_ns;
     let raw_force = r.raw(TOPIC_FORCE);
     for (i, row) in trace.iter().enumerate() {
-        // serde_json's float_roundtrip makes every value exact: no tolerance.
+        // Each value at the recording's resolution (`decimals`), exactly: serde_json's float_roundtrip
+        // reads back the very double written.
         let f = &s.force[i];
+        let n = |x| rounded(x, decimals::FORCE);
+        let m = |x| rounded(x, decimals::LENGTH);
         assert_eq!(
             (f.t_s, f.measured_n, f.reference_n),
-            (row.t_s, row.force_n, row.force_ref_n),
+            (rounded(row.t_s, decimals::TIME), n(row.force_n), n(row.force_ref_n)),
             "force {i}"
         );
-        assert_eq!(s.roll[i].roll_rad, row.roll_rad, "roll {i}");
-        let p = &s.tcp_pose[i].pose.position;
-        assert_eq!([p.x, p.y, p.z], row.tcp, "tcp {i}");
-        let q = &s.tcp_pose[i].pose.orientation;
-        // A unit quaternion: 1e-9 is far below any real orientation change and far above rounding.
-        assert!(((q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w) - 1.0).abs() < 1e-9, "tcp {i} orientation");
+        assert_eq!(s.roll[i].roll_rad, rounded(row.roll_rad, decimals::ANGLE), "roll {i}");
+        let p = &tool[i].translation;
+        assert_eq!([p.x, p.y, p.z], row.tcp.map(m), "tcp {i}");
+        assert_eq!(tool[i].timestamp, f.timestamp);
+        let q = &tool[i].rotation;
+        // A unit quaternion to the components' 1e-7 rounding (norm within 4 x 2 x 0.5e-7 of 1).
+        assert!(((q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w) - 1.0).abs() < 4e-7, "tcp {i} orientation");
         assert_eq!((s.phase[i].phase, s.phase[i].mode), (row.phase, row.mode), "phase {i}");
         assert_eq!(s.phase[i].phase_id, phase_id(row.phase));
-        assert_eq!((s.region[i].region as usize, s.region[i].beta), (row.region, row.beta), "region {i}");
+        assert_eq!(
+            (s.region[i].region as usize, s.region[i].beta),
+            (row.region, rounded(row.beta, decimals::RATIO)),
+            "region {i}"
+        );
         // Log time = start + time since the first cycle, and the message's own timestamp says the same.
         assert_eq!(raw_force[i].log_time, nanos(&f.timestamp));
         assert_eq!(raw_force[i].log_time, raw_force[i].publish_time);
@@ -165,39 +186,41 @@ fn a_recorded_swab_reads_back_channel_by_channel() {
     let with_c: Vec<&TraceRow> = trace.iter().filter(|r| r.centroid.is_some()).collect();
     assert!(!with_c.is_empty());
     assert_eq!(s.centroid.len(), with_c.len());
+    let len = |x| rounded(x, decimals::LENGTH);
     for (m, row) in s.centroid.iter().zip(&with_c) {
-        assert_eq!(m.t_s, row.t_s);
-        assert_eq!(Some([m.x_m, m.y_m]), row.centroid);
-        assert_eq!(Some(m.error_m), row.centroid_error_m);
-        assert_eq!([m.plan_x_m, m.plan_y_m], row.plan_xy);
+        assert_eq!(m.t_s, rounded(row.t_s, decimals::TIME));
+        assert_eq!(Some([m.x_m, m.y_m]), row.centroid.map(|c| c.map(len)));
+        assert_eq!(Some(m.error_m), row.centroid_error_m.map(len));
+        assert_eq!([m.plan_x_m, m.plan_y_m], row.plan_xy.map(len));
     }
     let with_f: Vec<&TraceRow> = with_c.iter().copied().filter(|r| r.fuzzy_en.is_some()).collect();
     assert!(!with_f.is_empty(), "the 40-frame FuzzyEn window filled during the hold");
     assert_eq!(s.fuzzy.len(), with_f.len());
     for (m, row) in s.fuzzy.iter().zip(&with_f) {
-        assert_eq!((m.t_s, Some(m.fuzzy_en)), (row.t_s, row.fuzzy_en));
+        let t = rounded(row.t_s, decimals::TIME);
+        assert_eq!((m.t_s, Some(m.fuzzy_en)), (t, row.fuzzy_en.map(|v| rounded(v, decimals::RATIO))));
     }
 
-    // Pad frames: the 100 Hz pad against the 500 Hz loop, every frame once, in order, and the image is the
-    // same frame as 32-bit floats.
+    // Pad frames: the 100 Hz pad against the 500 Hz loop, every frame once, in order, each a 16x16 grid
+    // whose cells add up to the frame's stated total (to the grid's 1 mN resolution: 256 cells x 0.5 mN).
     let total_s = trace.last().unwrap().t_s;
     let frames = &s.pad_frames;
     // Frames arrive every 10 ms: 1 frame of slack at each end of the swab.
     assert!((frames.len() as f64 - total_s * 100.0).abs() <= 2.0, "{} frames in {total_s} s", frames.len());
     assert!(frames.windows(2).all(|w| w[1].seq > w[0].seq && w[1].t_s > w[0].t_s));
-    assert_eq!(s.pad_images.len(), frames.len());
-    for (f, img) in frames.iter().zip(&s.pad_images) {
-        assert_eq!((f.rows, f.cols, f.forces.len()), (16, 16, 16));
-        assert_eq!((img.width, img.height, img.encoding.as_str(), img.step), (16, 16, "32FC1", 64));
-        let bytes = base64::engine::general_purpose::STANDARD.decode(&img.data).unwrap();
-        let pixels: Vec<f32> =
-            bytes.chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-        let cells: Vec<f32> = f.forces.iter().flatten().copied().collect();
-        assert_eq!(pixels, cells);
+    let frame_msgs: Vec<PadFrameMsg> = r.decode(TOPIC_PAD_FRAME).unwrap();
+    for (f, m) in frames.iter().zip(&frame_msgs) {
+        assert_eq!(f.forces.len(), 16);
+        assert!(f.forces.iter().all(|row| row.len() == 16));
+        let sum: f64 = f.forces.iter().flatten().map(|v| *v as f64).sum();
+        // 256 cells x 0.5 mN of grid rounding, plus the stated total's own 0.05 mN.
+        assert!((sum - m.total_n).abs() <= 256.0 * 0.0005 + 1e-4, "cells {sum} N, stated {} N", m.total_n);
+        let peak = f.forces.iter().flatten().fold(0.0f32, |a, b| a.max(*b)) as f64;
+        assert!((peak - m.peak_n).abs() <= 0.0005 + 1e-4, "peak {peak} N, stated {} N", m.peak_n);
     }
     // Pressing at 8 N the pad carries load; in transit (off the surface) only its noise floor: a factor 5
     // leaves room for noise and still fails if frames were shuffled between phases.
-    let load = |f: &PadFrameMsg| f.forces.iter().flatten().map(|v| *v as f64).sum::<f64>();
+    let load = |f: &PadFrame| f.forces.iter().flatten().map(|v| *v as f64).sum::<f64>();
     let mean = |p: Phase| {
         let l: Vec<f64> = frames.iter().filter(|f| f.phase == p).map(load).collect();
         l.iter().sum::<f64>() / l.len().max(1) as f64

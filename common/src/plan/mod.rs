@@ -53,7 +53,7 @@ pub enum PlanError {
 }
 
 /// Which site corner the first stroke starts at.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Corner {
     XMinYMin,
     XMaxYMin,
@@ -62,7 +62,7 @@ pub enum Corner {
 }
 
 /// The axis the strokes run along.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Axis {
     X,
     Y,
@@ -85,7 +85,7 @@ impl Axis {
 }
 
 /// How far apart the strokes are.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Spacing {
     /// spacing = sponge_width x (1 - overlap), overlap in [0, 1).
     Overlap(f64),
@@ -94,7 +94,7 @@ pub enum Spacing {
 }
 
 /// An axis-aligned box in the cell's work frame (m).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReachBox {
     pub x_min: f64,
@@ -104,7 +104,7 @@ pub struct ReachBox {
 }
 
 /// Everything a zigzag plan is made from; the coordinator ships this.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 #[non_exhaustive]
 pub struct ZigzagSpec {

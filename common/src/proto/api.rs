@@ -10,7 +10,7 @@ use crate::plan::ZigzagSpec;
 wire_messages!(DispatchRoundRequest, RetryRequest, ResultsQuery, RoundCommandRequest, ClearFaultRequest);
 
 /// Which sites a round covers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "by", rename_all = "snake_case")]
 pub enum SiteSelection {
     /// These sites, registered (or updated) in the store by the request.
@@ -22,7 +22,7 @@ pub enum SiteSelection {
 }
 
 /// One plant's part of a round.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlantSelection {
     pub plant: String,
@@ -30,7 +30,7 @@ pub struct PlantSelection {
 }
 
 /// `swabctl round dispatch`: a round is a set of sites across plants.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DispatchRoundRequest {
     pub proto: u32,
@@ -82,14 +82,14 @@ impl Validate for DispatchRoundRequest {
 }
 
 /// Replies of the coordinator API: `Ok` with a body, or `Err` with the reason.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum ApiReply<T> {
     Ok { proto: u32, body: T },
     Err { proto: u32, error: String },
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct DispatchRoundReply {
     pub round_id: String,
     pub tasks: usize,
@@ -98,7 +98,7 @@ pub struct DispatchRoundReply {
 /// The plant manager's decision on swabs cut short: each named task (and, with `round_id`, every incomplete
 /// task of that round) is swabbed again as a new attempt. Only incomplete tasks can be retried; the request is
 /// refused whole, naming the task, when one is unknown or not incomplete. The incomplete result stays stored.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RetryRequest {
     pub proto: u32,
@@ -110,7 +110,7 @@ pub struct RetryRequest {
 
 /// `swabctl cell clear`: an operator clears a cell's latched fault, with a reason (recorded). The reply body
 /// is the cell's [`super::ClearFaultReply`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClearFaultRequest {
     pub proto: u32,
@@ -140,14 +140,14 @@ impl Validate for RetryRequest {
 }
 
 /// Query on `swab/_coord/rounds`: list the rounds, show one, or cancel one.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RoundCommandRequest {
     pub proto: u32,
     pub command: RoundCommand,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "command", rename_all = "snake_case")]
 pub enum RoundCommand {
     List,
@@ -182,7 +182,7 @@ impl Validate for RoundCommandRequest {
 }
 
 /// One round and its progress.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RoundView {
     pub round_id: String,
     pub created_ms: u64,
@@ -193,26 +193,26 @@ pub struct RoundView {
 }
 
 /// A round's cancellation, as recorded.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RoundCancellation {
     pub reason: String,
     pub at_ms: u64,
 }
 
 /// Reply of `rounds`: newest first (one for `show` and `cancel`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RoundCommandReply {
     pub rounds: Vec<RoundView>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RetryReply {
     /// The tasks now pending again, in order.
     pub retried: Vec<String>,
 }
 
 /// One cell as the coordinator sees it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct CellView {
     pub plant: String,
     pub cell: String,
@@ -222,7 +222,7 @@ pub struct CellView {
     pub open_attempts: usize,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct FleetStatus {
     pub cells: Vec<CellView>,
     /// Tasks still waiting for a cell.
@@ -244,7 +244,7 @@ pub struct FleetStatus {
 }
 
 /// One task that needs a person's look: unassignable (why), or stuck on a cell (where, since when).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct TaskIssue {
     pub task_id: String,
     pub round_id: String,
@@ -258,7 +258,7 @@ pub struct TaskIssue {
     pub since_ms: u64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ResultsQuery {
     pub proto: u32,
@@ -268,7 +268,7 @@ pub struct ResultsQuery {
 impl Validate for ResultsQuery {}
 
 /// A stored result, with the task's fate.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct StoredResult {
     pub report: ResultReport,
     /// The coordinator had re-dispatched this attempt before its result arrived.
@@ -276,7 +276,7 @@ pub struct StoredResult {
     pub received_at_ms: u64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ResultsReply {
     pub results: Vec<StoredResult>,
 }

@@ -9,7 +9,7 @@ use super::{validate_id, ProtoError, Validate};
 wire_messages!(BundleQuery, BundleAnnouncement, BundleCommandRequest);
 
 /// A new current bundle for a tool type: agents fetch it from [`bundle_current_key`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BundleAnnouncement {
     pub proto: u32,
@@ -22,7 +22,7 @@ pub struct BundleAnnouncement {
 }
 
 /// A cell of a plant.
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CellId {
     pub plant: String,
@@ -30,7 +30,7 @@ pub struct CellId {
 }
 
 /// The payload of a query on [`bundle_current_key`]: who asks, so that a canary cell gets the canary.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BundleQuery {
     pub proto: u32,
@@ -46,7 +46,7 @@ impl Validate for BundleQuery {
 }
 
 /// A model rollout as the coordinator runs it: canary first, then everyone, or rolled back.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RolloutView {
     pub tool_type: String,
     pub version: u64,
@@ -69,7 +69,7 @@ impl Validate for BundleAnnouncement {
 }
 
 /// `swabctl bundles ...`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "command", rename_all = "snake_case")]
 pub enum BundleCommand {
     List,
@@ -87,7 +87,7 @@ pub enum BundleCommand {
     },
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BundleCommandRequest {
     pub proto: u32,
@@ -105,7 +105,7 @@ impl Validate for BundleCommandRequest {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct BundleListing {
     pub tool_type: String,
     pub version: u64,
@@ -115,7 +115,7 @@ pub struct BundleListing {
     pub expires_unix_s: i64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct BundleCommandReply {
     pub bundles: Vec<BundleListing>,
 }

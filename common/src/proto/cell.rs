@@ -22,7 +22,7 @@ wire_messages!(
 );
 
 /// A sampling site: a 10x10 cm surface in a plant.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Site {
     pub id: String,
@@ -55,7 +55,7 @@ impl Site {
 }
 
 /// One swab to take: sent by the coordinator to a cell's assignment queryable.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TaskAssignment {
     pub proto: u32,
@@ -111,7 +111,7 @@ impl Validate for TaskAssignment {
 }
 
 /// What the coordinator asks of a cell's assignment queryable.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AssignRequest {
     pub proto: u32,
@@ -132,7 +132,7 @@ impl Validate for AssignRequest {
 }
 
 /// Why a cell refused a task.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum Refusal {
     UnknownSite {
@@ -165,7 +165,7 @@ pub enum Refusal {
 }
 
 /// The cell's answer to an [`AssignRequest`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "decision", rename_all = "snake_case")]
 pub enum AssignDecision {
     /// Durably queued (or already known: `duplicate`, the effect stays exactly-once).
@@ -176,7 +176,7 @@ pub enum AssignDecision {
     Refused(Refusal),
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AssignReply {
     pub proto: u32,
@@ -188,14 +188,14 @@ pub struct AssignReply {
 impl Validate for AssignReply {}
 
 /// A task identified on the wire.
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct TaskRef {
     pub task_id: String,
     pub attempt: u32,
 }
 
 /// A bundle an agent runs.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct BundleRef {
     pub tool_type: String,
     pub version: u64,
@@ -203,7 +203,7 @@ pub struct BundleRef {
 }
 
 /// A bundle an agent refused, and why (kept in status until a later bundle is accepted).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct BundleRefusalReport {
     pub tool_type: String,
     pub version: Option<u64>,
@@ -212,7 +212,7 @@ pub struct BundleRefusalReport {
 }
 
 /// What a cell is doing.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "state", rename_all = "snake_case")]
 pub enum CellState {
     Idle,
@@ -240,7 +240,7 @@ pub const FAULT_NEXT_STEP: &str =
      when it is safe, clear the fault: swabctl cell clear PLANT CELL --reason TEXT (or restart the agent)";
 
 /// A cell's status: published on change and at 1 Hz.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AgentStatus {
     pub proto: u32,
@@ -274,7 +274,7 @@ impl Validate for AgentStatus {
 }
 
 /// The numbers of one finished swab, as its result carries them.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ResultMetrics {
     /// Share of the site's pad cells touched, in percent.
@@ -311,7 +311,7 @@ impl ResultMetrics {
 }
 
 /// How a swab ended.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "outcome", rename_all = "snake_case")]
 pub enum Outcome {
     Complete,
@@ -327,7 +327,7 @@ pub enum Outcome {
 }
 
 /// The result of one attempt: kept in the agent's outbox until the coordinator acknowledges it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ResultReport {
     pub proto: u32,
@@ -404,7 +404,7 @@ impl Validate for ResultReport {
 }
 
 /// The coordinator's acknowledgement: sent only after the result is committed to its store.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ResultAck {
     pub proto: u32,
@@ -421,7 +421,7 @@ impl Validate for ResultAck {
 
 /// A decimated telemetry sample for live views (about 50 Hz of the 500 Hz loop), published while the swab
 /// runs. `seq` counts the task attempt's samples from 0 without gaps: a gap at the receiver is a loss.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TelemetrySample {
     pub proto: u32,
@@ -485,7 +485,7 @@ impl Validate for TelemetrySample {
 
 /// The coordinator relays an operator's clearing of a cell's latched fault (a query on
 /// `swab/<plant>/<cell>/clear`, sealed by the coordinator; the reply is a [`ClearFaultReply`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClearFaultCommand {
     pub proto: u32,
@@ -514,7 +514,7 @@ pub(super) fn bounded_reason(reason: &str) -> Result<(), ProtoError> {
 }
 
 /// The cell's answer to a [`ClearFaultCommand`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClearFaultReply {
     pub proto: u32,
@@ -532,7 +532,7 @@ impl Validate for ClearFaultReply {
 }
 
 /// An agent asks, at start, which of its queued attempts the coordinator has superseded meanwhile.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReconcileRequest {
     pub proto: u32,
@@ -548,7 +548,7 @@ impl Validate for ReconcileRequest {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReconcileReply {
     pub proto: u32,

@@ -22,7 +22,7 @@ pub const LEARNING_MAGIC: [u8; 4] = *b"SWLM";
 pub const LEARNING_HEADER_MAX: usize = 4096;
 
 /// Learning statistics of one swab: who sent them, for which attempt, and the compact sums.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LearningStats {
     pub proto: u32,
@@ -37,7 +37,7 @@ pub struct LearningStats {
 }
 
 /// The header as it travels (everything but the statistics).
-#[derive(Serialize, Deserialize)]
+#[derive(Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct Header {
     proto: u32,

@@ -30,7 +30,8 @@
 //!
 //! Layout: [`keys`] (key expressions), [`cell`] (agent and coordinator about one cell), [`bundle`]
 //! (model bundles), [`api`] (the coordinator's API), [`recording`] (recordings), [`report`] (round reports), [`samples`] (sample records, lab results, site histories),
-//! [`seal`] (who sent a message: the ed25519 seal in a state-changing message's attachment).
+//! [`seal`] (who sent a message: the ed25519 seal in a state-changing message's attachment),
+//! [`schemas`] (the JSON Schema of every message, shipped in docs/schemas/ for clients in other languages).
 //! Every item is re-exported here: callers write `proto::X`.
 
 use serde::de::DeserializeOwned;
@@ -104,6 +105,11 @@ macro_rules! wire_messages {
                 self.proto
             }
         })+
+
+        /// This module's wire messages with their JSON Schemas ([`crate::proto::schemas`]).
+        pub(super) fn wire_schemas(out: &mut Vec<(String, serde_json::Value)>) {
+            $(out.push((stringify!($ty).to_string(), $crate::proto::schemas::schema_of::<$ty>()));)+
+        }
     };
 }
 
@@ -115,6 +121,7 @@ mod learning;
 mod recording;
 mod report;
 mod samples;
+pub mod schemas;
 mod seal;
 
 pub use api::*;

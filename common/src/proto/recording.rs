@@ -12,7 +12,7 @@ wire_messages!(RecordingQuery, RecordingInfo, RecordingChunk, RecordingRefusal);
 pub const RECORDING_CHUNK_MAX: u32 = 1 << 20;
 
 /// Which part of a recording a query asks for.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "part", rename_all = "snake_case", deny_unknown_fields)]
 pub enum RecordingPart {
     /// Size and digest: the reply is a [`RecordingInfo`] (JSON).
@@ -23,7 +23,7 @@ pub enum RecordingPart {
 }
 
 /// The query payload on a recording key.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingQuery {
     pub proto: u32,
@@ -52,7 +52,7 @@ fn sha256_field(field: &'static str, value: &str) -> Result<(), ProtoError> {
 }
 
 /// A recording as its agent has it on disk.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingInfo {
     pub proto: u32,
@@ -86,7 +86,7 @@ impl Validate for RecordingInfo {
 }
 
 /// The attachment of a chunk reply, describing its payload.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingChunk {
     pub proto: u32,
@@ -118,7 +118,7 @@ impl Validate for RecordingChunk {
 }
 
 /// Why an agent did not serve a recording.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum RecordingRefusalReason {
     /// No recording of this task on this cell.
@@ -146,7 +146,7 @@ impl std::fmt::Display for RecordingRefusalReason {
 }
 
 /// The error reply of a recordings queryable.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingRefusal {
     pub proto: u32,

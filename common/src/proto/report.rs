@@ -9,7 +9,7 @@ wire_messages!(ReportRequest);
 // ---- What a round report needs, served by the coordinator on `swab/_coord/report` ---------------
 
 /// What a report query asks for.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "query", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ReportQuery {
     /// The round's tasks, sites and results: a [`RoundData`].
@@ -18,7 +18,7 @@ pub enum ReportQuery {
     Task { task_id: String },
 }
 
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReportRequest {
     pub proto: u32,
@@ -35,7 +35,7 @@ impl Validate for ReportRequest {
 }
 
 /// One task of a round, with its site as registered (absent when the site was removed since).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RoundTask {
     pub task_id: String,
     pub plant: String,
@@ -44,7 +44,7 @@ pub struct RoundTask {
 }
 
 /// A round as a report sees it: every task (with or without a result) and every stored result.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RoundData {
     pub round_id: String,
     pub tasks: Vec<RoundTask>,
@@ -55,7 +55,7 @@ pub struct RoundData {
 }
 
 /// Where a task ran: its round, plant and site, and its results (each names the cell).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct TaskLocation {
     pub round_id: String,
     pub task: RoundTask,

@@ -9,7 +9,7 @@ use super::{finite, validate_id, DispatchRoundRequest, Outcome, ProtoError, Resu
 wire_messages!(SampleCommandRequest, SitesQuery);
 
 /// What the lab found on a sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum LabVerdict {
     Positive,
@@ -27,7 +27,7 @@ impl LabVerdict {
 
 /// One lab result as entered by an operator; a later entry for the same sample amends it (both stay on
 /// record, the newest is in force).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct LabResult {
     pub verdict: LabVerdict,
     /// What was tested for or found, e.g. "Listeria monocytogenes".
@@ -41,7 +41,7 @@ pub struct LabResult {
 }
 
 /// What a sample request asks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "command", rename_all = "snake_case")]
 pub enum SampleCommand {
     /// One sample's record.
@@ -64,7 +64,7 @@ pub enum SampleCommand {
 }
 
 /// Query on `swab/_coord/samples`; the reply is a [`SampleCommandReply`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SampleCommandRequest {
     pub proto: u32,
@@ -111,7 +111,7 @@ impl Validate for SampleCommandRequest {
 }
 
 /// One criterion of a swab's quality.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum QualityCriterion {
     /// The swab ran to its end.
@@ -125,7 +125,7 @@ pub enum QualityCriterion {
 }
 
 /// One criterion checked: what was measured against which limit, and whether it passed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct QualityCheck {
     pub criterion: QualityCriterion,
     pub pass: bool,
@@ -137,14 +137,14 @@ pub struct QualityCheck {
 }
 
 /// The swab-quality verdict: it passes when every check does.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SwabQuality {
     pub pass: bool,
     pub checks: Vec<QualityCheck>,
 }
 
 /// Who handled a sample and when: the chain of custody.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Custody {
     pub sample_id: String,
     pub round_id: String,
@@ -167,7 +167,7 @@ pub struct Custody {
 }
 
 /// A sample's record: custody, the swab as measured, its quality verdict and its lab results.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SampleRecord {
     pub custody: Custody,
     /// The site as registered (absent when removed since).
@@ -193,7 +193,7 @@ impl SampleRecord {
 
 /// The follow-up round after a positive: the site and its neighbours (the other sites of its plant in the
 /// same hygienic zone), with the positive sample's tool, force and plan, for the manager to dispatch.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct FollowUpProposal {
     pub sample_id: String,
     pub reason: String,
@@ -202,7 +202,7 @@ pub struct FollowUpProposal {
 }
 
 /// Reply of `samples`: the records asked for, and the follow-up proposal for `follow_up`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SampleCommandReply {
     pub samples: Vec<SampleRecord>,
     #[serde(default)]
@@ -211,7 +211,7 @@ pub struct SampleCommandReply {
 
 /// Query on `swab/_coord/sites`: the sites of a plant (or all), of one zone (or all), each with its last
 /// `last` samples; the reply is a [`SitesReply`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SitesQuery {
     pub proto: u32,
@@ -247,7 +247,7 @@ impl Validate for SitesQuery {
 }
 
 /// One sample in a site's history.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SiteSample {
     pub sample_id: String,
     pub round_id: String,
@@ -261,7 +261,7 @@ pub struct SiteSample {
 }
 
 /// A site's trend over the samples listed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SiteTrend {
     pub samples: usize,
     pub quality_passed: usize,
@@ -274,7 +274,7 @@ pub struct SiteTrend {
 }
 
 /// A site with its history, newest sample first.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SiteHistory {
     pub plant: String,
     pub site: Site,
@@ -317,7 +317,7 @@ fn slope(y: &[f64]) -> Option<f64> {
     finite("coverage_slope_pct", s).ok().map(|_| s)
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SitesReply {
     pub sites: Vec<SiteHistory>,
 }

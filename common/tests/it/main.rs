@@ -21,6 +21,7 @@ mod koopman_observables;
 mod learning;
 mod plan_coverage;
 mod plan_zigzag;
+mod wire_schemas;
 
 /// The zero-allocation tests can fail: the registered counter sees a closure that allocates.
 #[test]

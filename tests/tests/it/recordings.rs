@@ -64,6 +64,8 @@ fn record(dir: &Path, task: &TaskAssignment) -> Result<(), String> {
         site: task.site.id.clone(),
         bundle_version: Some(1),
         start_unix_ns: 1_700_000_000_000_000_000,
+        site_origin_m: [0.35, -0.05, 0.05],
+        pad_cell_m: swab_agent::hal::PAD_PITCH_M,
     };
     let path = recording_path(dir, &task.task_id).map_err(|e| e.to_string())?;
     let mut w =

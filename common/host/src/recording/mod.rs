@@ -6,7 +6,7 @@ pub mod messages;
 pub mod reader;
 
 pub use messages::TOPICS;
-pub use reader::{ChannelInfo, RawMessage, Recording, SwabSeries};
+pub use reader::{ChannelInfo, PadFrame, RawMessage, Recording, SwabSeries};
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -47,6 +47,11 @@ pub struct RecordingMeta {
     /// Wall-clock time of the swab's first cycle, ns since the Unix epoch: message times are this plus the
     /// sample's time since the start.
     pub start_unix_ns: u64,
+    /// The site frame's origin in the robot base frame, m: the site's (and pad's) outer corner, on the
+    /// surface ([`messages::FRAME_SITE`]).
+    pub site_origin_m: [f64; 3],
+    /// Side of one pad cell, m (the pad grid's cell size).
+    pub pad_cell_m: f64,
 }
 
 impl RecordingMeta {
@@ -58,10 +63,22 @@ impl RecordingMeta {
         {
             validate_id(field, v).map_err(|e| RecordError::InvalidMeta { field, why: e.to_string() })?;
         }
+        if !self.site_origin_m.iter().all(|v| v.is_finite()) {
+            return Err(RecordError::InvalidMeta {
+                field: "site_origin_m",
+                why: format!("{:?} must be finite", self.site_origin_m),
+            });
+        }
+        if !(self.pad_cell_m.is_finite() && self.pad_cell_m > 0.0) {
+            return Err(RecordError::InvalidMeta {
+                field: "pad_cell_m",
+                why: format!("{} must be finite and > 0", self.pad_cell_m),
+            });
+        }
         Ok(())
     }
 
-    /// The `swab_task` metadata record's keys (the writer adds `agent_version`).
+    /// The `swab_task` metadata record's keys (the writer adds `agent_version` and `pad_range_mn`).
     pub fn to_map(&self) -> BTreeMap<String, String> {
         let mut m = BTreeMap::new();
         m.insert("task_id".into(), self.task_id.clone());
@@ -71,6 +88,9 @@ impl RecordingMeta {
         m.insert("site".into(), self.site.clone());
         m.insert("bundle_version".into(), self.bundle_version.map(|v| v.to_string()).unwrap_or_default());
         m.insert("start_unix_ns".into(), self.start_unix_ns.to_string());
+        let [x, y, z] = self.site_origin_m;
+        m.insert("site_origin_m".into(), format!("{x},{y},{z}"));
+        m.insert("pad_cell_m".into(), self.pad_cell_m.to_string());
         m
     }
 
@@ -78,7 +98,13 @@ impl RecordingMeta {
     pub fn from_map(m: &BTreeMap<String, String>) -> Result<Self, String> {
         let get = |k: &str| m.get(k).cloned().ok_or_else(|| format!("missing key {k}"));
         let num = |k: &str| get(k)?.parse::<u64>().map_err(|e| format!("{k}: {e}"));
+        let float = |k: &str, v: &str| v.parse::<f64>().map_err(|e| format!("{k}: {v:?}: {e}"));
         let bundle = get("bundle_version")?;
+        let origin = get("site_origin_m")?;
+        let xyz: Vec<f64> = origin.split(',').map(|v| float("site_origin_m", v)).collect::<Result<_, _>>()?;
+        let site_origin_m: [f64; 3] = xyz
+            .try_into()
+            .map_err(|_| format!("site_origin_m: {origin:?} is not three comma-separated numbers"))?;
         Ok(RecordingMeta {
             task_id: get("task_id")?,
             attempt: num("attempt")? as u32,
@@ -91,6 +117,8 @@ impl RecordingMeta {
                 Some(bundle.parse().map_err(|e| format!("bundle_version: {e}"))?)
             },
             start_unix_ns: num("start_unix_ns")?,
+            site_origin_m,
+            pad_cell_m: float("pad_cell_m", &get("pad_cell_m")?)?,
         })
     }
 }

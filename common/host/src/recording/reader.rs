@@ -15,6 +15,8 @@ pub struct ChannelInfo {
     pub schema_name: String,
     pub schema_encoding: String,
     pub message_encoding: String,
+    /// The schema the file carries for this channel (JSON Schema text).
+    pub schema: String,
     /// Messages read on this channel.
     pub messages: usize,
 }
@@ -34,6 +36,9 @@ pub struct Recording {
     source: String,
     /// The `swab_task` record (None only if the file was cut before it).
     pub meta: Option<RecordingMeta>,
+    /// The `swab_task` record as written, with the keys [`RecordingMeta`] leaves out (`agent_version`,
+    /// `pad_range_mn`).
+    task: Option<BTreeMap<String, String>>,
     /// The `swab_end` record: counts, drops and outcome (absent when truncated).
     pub end: Option<BTreeMap<String, String>>,
     /// The file ended early: no data-end record or no end magic. Messages up to the cut are kept.
@@ -42,18 +47,27 @@ pub struct Recording {
     messages: Vec<Vec<RawMessage>>,
 }
 
+/// One pad frame read back: its `/pad/frame` message and the cells of its `/pad/grid`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PadFrame {
+    pub t_s: f64,
+    pub seq: u32,
+    pub phase: swab_common::trace::Phase,
+    /// `forces[row][col]`, N (the grid's mN resolution).
+    pub forces: Vec<Vec<f32>>,
+}
+
 /// Every channel decoded.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SwabSeries {
     pub force: Vec<ForceMsg>,
     pub roll: Vec<RollMsg>,
-    pub tcp_pose: Vec<PoseInFrame>,
     pub phase: Vec<PhaseMsg>,
     pub region: Vec<RegionMsg>,
     pub centroid: Vec<CentroidMsg>,
     pub fuzzy: Vec<FuzzyMsg>,
-    pub pad_frames: Vec<PadFrameMsg>,
-    pub pad_images: Vec<RawImage>,
+    pub tf: Vec<FrameTransforms>,
+    pub pad_frames: Vec<PadFrame>,
     pub safety: Vec<SafetyMsg>,
     pub log: Vec<LogMsg>,
 }
@@ -78,11 +92,12 @@ impl Recording {
                 path: source.to_string(),
                 detail: source_err.to_string(),
             })?;
-        let mut schemas: HashMap<u16, (String, String)> = HashMap::new();
+        let mut schemas: HashMap<u16, (String, String, String)> = HashMap::new();
         let mut by_id: HashMap<u16, usize> = HashMap::new();
         let mut channels: Vec<ChannelInfo> = Vec::new();
         let mut messages: Vec<Vec<RawMessage>> = Vec::new();
         let mut meta = None;
+        let mut task = None;
         let mut end = None;
         let mut data_end = false;
         let mut cut = false;
@@ -100,14 +115,15 @@ impl Recording {
             };
             use mcap::records::Record;
             match record {
-                Record::Schema { header, .. } => {
-                    schemas.insert(header.id, (header.name, header.encoding));
+                Record::Schema { header, data } => {
+                    let text = String::from_utf8_lossy(&data).into_owned();
+                    schemas.insert(header.id, (header.name, header.encoding, text));
                 }
                 Record::Channel(c) => {
                     if by_id.contains_key(&c.id) {
                         continue;
                     }
-                    let (schema_name, schema_encoding) =
+                    let (schema_name, schema_encoding, schema) =
                         schemas.get(&c.schema_id).cloned().ok_or_else(|| RecordError::Corrupt {
                             path: source.to_string(),
                             detail: format!(
@@ -121,6 +137,7 @@ impl Recording {
                         schema_name,
                         schema_encoding,
                         message_encoding: c.message_encoding,
+                        schema,
                         messages: 0,
                     });
                     messages.push(Vec::new());
@@ -148,6 +165,7 @@ impl Recording {
                             detail: format!("{META_TASK} metadata: {detail}"),
                         }
                     })?);
+                    task = Some(m.metadata);
                 }
                 Record::Metadata(m) if m.name == META_END => end = Some(m.metadata),
                 Record::DataEnd(_) => data_end = true,
@@ -157,11 +175,17 @@ impl Recording {
         Ok(Recording {
             source: source.to_string(),
             meta,
+            task,
             end,
             truncated: cut || !data_end || !has_end_magic,
             channels,
             messages,
         })
+    }
+
+    /// The `swab_task` record's keys as written.
+    pub fn meta_map(&self) -> Option<&BTreeMap<String, String>> {
+        self.task.as_ref()
     }
 
     pub fn channels(&self) -> &[ChannelInfo] {
@@ -200,16 +224,46 @@ impl Recording {
         Ok(SwabSeries {
             force: self.decode(TOPIC_FORCE)?,
             roll: self.decode(TOPIC_ROLL)?,
-            tcp_pose: self.decode(TOPIC_TCP_POSE)?,
             phase: self.decode(TOPIC_PHASE)?,
             region: self.decode(TOPIC_REGION)?,
             centroid: self.decode(TOPIC_CENTROID)?,
             fuzzy: self.decode(TOPIC_FUZZY)?,
-            pad_frames: self.decode(TOPIC_PAD_FRAME)?,
-            pad_images: self.decode(TOPIC_PAD_IMAGE)?,
+            tf: self.decode(TOPIC_TF)?,
+            pad_frames: self.pad_frames()?,
             safety: self.decode(TOPIC_SAFETY)?,
             log: self.decode(TOPIC_LOG)?,
         })
+    }
+
+    /// The pad frames: each `/pad/frame` message with the `/pad/grid` of the same log time (written one
+    /// after the other, so a cut file may end between the two: the unpaired last one is left out).
+    pub fn pad_frames(&self) -> Result<Vec<PadFrame>, RecordError> {
+        let frames: Vec<PadFrameMsg> = self.decode(TOPIC_PAD_FRAME)?;
+        let grids: Vec<GridMsg> = self.decode(TOPIC_PAD_GRID)?;
+        let bad = |index: usize, detail: String| RecordError::BadMessage {
+            path: self.source.clone(),
+            topic: TOPIC_PAD_GRID.to_string(),
+            index,
+            detail,
+        };
+        if frames.len().abs_diff(grids.len()) > usize::from(self.truncated) {
+            return Err(bad(
+                frames.len().min(grids.len()),
+                format!("{} pad frames but {} grids", frames.len(), grids.len()),
+            ));
+        }
+        frames
+            .into_iter()
+            .zip(grids)
+            .enumerate()
+            .map(|(i, (f, g))| {
+                if f.timestamp != g.timestamp {
+                    return Err(bad(i, format!("grid at {:?}, its frame at {:?}", g.timestamp, f.timestamp)));
+                }
+                let forces = g.cells_n().map_err(|e| bad(i, e.to_string()))?;
+                Ok(PadFrame { t_s: f.t_s, seq: f.seq, phase: f.phase, forces })
+            })
+            .collect()
     }
 
     /// Events the tap dropped, from the end record (None when truncated).

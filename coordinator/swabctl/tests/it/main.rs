@@ -1,5 +1,7 @@
-//! Integration tests of swabctl: the round report drawn from real swab recordings.
+//! Integration tests of swabctl: the dashboard, the round report drawn from real swab recordings and the
+//! wire as an outside client (Rust or Python) sees it.
 //! One module per concern; `cargo test -p swabctl report` runs one of them.
 
 mod dashboard;
 mod report;
+mod wire;

@@ -49,6 +49,8 @@ fn record(dir: &std::path::Path, task: &str, attempt: u32, fault: Option<Fault>)
         site: "x".into(),
         bundle_version: Some(2),
         start_unix_ns: 1_700_000_000_000_000_000,
+        site_origin_m: [0.35, -0.05, 0.05],
+        pad_cell_m: swab_agent::hal::PAD_PITCH_M,
     };
     let mut w =
         RecordingWriter::create(&recording_path(dir, task).unwrap(), &meta, &RecorderConfig::default())
