@@ -5,7 +5,7 @@
     swabctl demo --listen tcp/127.0.0.1:7447 --pace 1 &
     .venv/bin/python examples/python/swab_watch.py --connect tcp/127.0.0.1:7447
 
-The messages are the JSON documents of docs/protocols.md, section 1.1 (AgentStatus, TelemetrySample).
+The messages are the JSON documents described by docs/schemas/ (AgentStatus.json, TelemetrySample.json).
 Each put also carries the sender's ed25519 seal in its Zenoh attachment (docs/protocols.md, "Seals"); this
 watcher prints the bodies WITHOUT verifying the seals, so what it prints is what was sent, not proof of who
 sent it.
