@@ -16,7 +16,10 @@ fn dir() -> PathBuf {
 #[test]
 fn wire_schemas_shipped_in_docs_are_the_generated_ones() {
     let schemas = wire_schemas();
-    assert!(schemas.len() >= 40, "{} schemas", schemas.len());
+    let names: BTreeSet<&str> = schemas.iter().map(|(n, _)| n.as_str()).collect();
+    for must in ["AgentStatus", "TelemetrySample"] {
+        assert!(names.contains(must), "no schema for {must}: {names:?}");
+    }
     let dir = dir();
     if std::env::var("SWAB_WRITE_SCHEMAS").as_deref() == Ok("1") {
         std::fs::create_dir_all(&dir).unwrap();

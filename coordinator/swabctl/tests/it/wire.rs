@@ -5,6 +5,7 @@
 //! there (`SWAB_PYTHON` names the interpreter; `SWAB_REQUIRE_PYTHON_ZENOH=1` makes its absence a failure).
 
 use std::collections::BTreeMap;
+use std::future::IntoFuture;
 use std::process::Stdio;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -12,8 +13,10 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 use swabctl::demo::{run, DemoOptions};
 
-async fn within<T>(limit: Duration, what: &str, f: impl std::future::Future<Output = T>) -> T {
-    tokio::time::timeout(limit, f).await.unwrap_or_else(|_| panic!("timed out after {limit:?}: {what}"))
+async fn within<T>(limit: Duration, what: &str, f: impl IntoFuture<Output = T>) -> T {
+    tokio::time::timeout(limit, f.into_future())
+        .await
+        .unwrap_or_else(|_| panic!("timed out after {limit:?}: {what}"))
 }
 
 fn schema(name: &str) -> jsonschema::Validator {
