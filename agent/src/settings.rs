@@ -20,6 +20,7 @@ use swab_host::settings::{
     self as layered, zenoh_config, BinarySettings, Layered, LogSettings, SettingsError, ZenohSettings,
 };
 
+use crate::cell::estimate::{EstimateError, ForceEstimateConfig, PadForceCalibration};
 use crate::cell::safety::{SafetyConfig, SafetyConfigError};
 use crate::drivers::calibration::{ForceCalibration, PadCalibration};
 use crate::drivers::doctor::{DoctorConfig, DoctorOverrides, DoctorSetupError};
@@ -98,6 +99,10 @@ pub struct HardwareSection {
     pub fsr_calibration: Option<PathBuf>,
     /// The pad's per-cell gain and offset, JSON `{"gain": 16x16, "offset": 16x16}`.
     pub pad_calibration: Option<PathBuf>,
+    /// The pad as a force sensor for the force estimate (`[force_estimate]`), JSON `{"cells": {"gain":
+    /// 16x16, "offset": 16x16}, "curve": [[value, newtons], ...]}`; without it (mode `rtde`) the loop
+    /// tracks the FSR as calibrated. Mode `sim` commissions the simulated pad itself.
+    pub pad_force_calibration: Option<PathBuf>,
 }
 
 impl Default for HardwareSection {
@@ -111,6 +116,7 @@ impl Default for HardwareSection {
             serial_baud: None,
             fsr_calibration: None,
             pad_calibration: None,
+            pad_force_calibration: None,
         }
     }
 }
@@ -159,6 +165,8 @@ pub struct AgentSettings {
     pub log: LogSettings,
     /// `swab-agent identify`'s plan: operating points, excitation, LQR weights (docs/configuration.md).
     pub identify: crate::identify::IdentifyConfig,
+    /// The wetness-aware force estimate the swab's force loop tracks (docs/configuration.md).
+    pub force_estimate: ForceEstimateConfig,
 }
 
 impl Default for AgentSettings {
@@ -172,6 +180,7 @@ impl Default for AgentSettings {
             timings: TimingsSection::default(),
             log: LogSettings::default(),
             identify: crate::identify::IdentifyConfig::default(),
+            force_estimate: ForceEstimateConfig::default(),
         }
     }
 }
@@ -272,6 +281,13 @@ impl Settings {
             };
             l.bad(&key, e.to_string())
         })?;
+        v.force_estimate.validate().map_err(|e| {
+            let key = match &e {
+                EstimateError::Setting { field, .. } => format!("force_estimate.{field}"),
+                EstimateError::Curve { .. } => "hardware.pad_force_calibration".into(),
+            };
+            l.bad(&key, e.to_string())
+        })?;
         self.hardware()?;
         v.zenoh.entries().map_err(|e| l.bad(e.key, e.detail))?;
         Ok(())
@@ -368,6 +384,19 @@ impl Settings {
         })
     }
 
+    /// `hardware.pad_force_calibration`, read and checked: the cells' equilibration as
+    /// [`PadCalibration::new`] checks it, the curve as [`PadForceCalibration::new`] does.
+    pub fn pad_force_calibration(&self) -> Result<Option<(PathBuf, PadForceCalibration)>, SettingsError> {
+        let key = "hardware.pad_force_calibration";
+        let Some(p) = &self.values().hardware.pad_force_calibration else { return Ok(None) };
+        let bad = |e: String| self.layered.bad(key, format!("{}: {e}", p.display()));
+        let text = std::fs::read_to_string(p).map_err(|e| bad(e.to_string()))?;
+        let c: PadForceCalibration = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let cells = PadCalibration::new(c.cells.gain, c.cells.offset).map_err(|e| bad(e.to_string()))?;
+        let c = PadForceCalibration::new(cells, c.curve).map_err(|e| bad(e.to_string()))?;
+        Ok(Some((p.clone(), c)))
+    }
+
     fn calibration_file<T>(
         &self,
         key: &str,
@@ -399,6 +428,7 @@ impl Settings {
         self.agent_config()?;
         self.zenoh_config()?;
         self.calibrations()?;
+        self.pad_force_calibration()?;
         Ok(self.render())
     }
 }

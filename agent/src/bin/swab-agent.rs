@@ -218,7 +218,8 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
             tracing::warn!(plant = %plant, cell = %cell, "{} again: retracting the swab in flight now", second.name());
             let _ = tx.send(Shutdown::Retract);
         });
-        let swab = SwabConfig::default();
+        let mut swab = SwabConfig::default();
+        swab.force_estimate = settings.values().force_estimate.clone();
         let result = match settings.hardware()? {
             Hardware::Sim { config } => {
                 let sim = sim_config(config)?;
@@ -243,6 +244,16 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
                 if let Some((path, cal)) = settings.pad_calibration()? {
                     tracing::info!("pad calibration from {}", path.display());
                     exec = exec.with_pad_calibration(cal);
+                }
+                match settings.pad_force_calibration()? {
+                    Some((path, cal)) => {
+                        tracing::info!(plant = %agent.plant, cell = %agent.cell, "force estimate: the pad as a force sensor from {}", path.display());
+                        exec = exec.with_pad_force_calibration(cal);
+                    }
+                    None => tracing::warn!(
+                        plant = %agent.plant, cell = %agent.cell,
+                        "force estimate off: no [hardware] pad_force_calibration, the loop tracks the FSR as calibrated"
+                    ),
                 }
                 let exec = exec
                     .with_telemetry_hz(50.0, d.control_period_s)

@@ -19,6 +19,7 @@ use crate::cell::safety::SafetyConfig;
 use crate::cell::swab::{Motion, SwabConfig, SwabError, SwabOutcome, SwabTask};
 use crate::hal::secs_to_nanos;
 use crate::identify::{identify, Identified, IdentifyConfig, IdentifyError};
+use crate::sim::pad::pad_force_calibration;
 use crate::sim::{SimCell, SimConfig, SimCounters};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -29,7 +30,7 @@ pub use observables::{observables_study, ObservableRow, ObservablesConfig};
 pub use report::{centroid_targets, targets, Metrics, TargetCheck};
 pub use robustness::{robustness, splash, RobustnessRow, SplashRow};
 pub use tracking::{force_tracking, law, paper_cases, tune_all, TrackingCase, TrackingRow, TuningRow};
-pub use wet::{wet_sponge, WetConfig, WetSponge};
+pub use wet::{soaked_sponge, wet_sponge, SoakedRow, WetConfig, WetSponge};
 
 /// Errors of the experiments.
 #[derive(Debug, thiserror::Error)]
@@ -81,6 +82,7 @@ pub fn run_swab_observed(
     let mut cell = SimCell::new(sim.clone())?;
     let period = secs_to_nanos(sim.control_period_s);
     let geometry = *cell.geometry();
+    let estimate = cfg.force_estimate.enabled;
     let task = SwabTask::new(
         cfg,
         motion,
@@ -91,6 +93,8 @@ pub fn run_swab_observed(
         period,
     )?
     .with_pad_origin(sim.site.pad_origin_m);
+    // The cell's pad commissioned as a force sensor, as `swab-agent run` does on the simulated cell.
+    let task = if estimate { task.with_pad_force_calibration(pad_force_calibration(sim)?)? } else { task };
     let mut observed = WithTruth { task, t0: 0, truth: Vec::new() };
     let out =
         run_to_completion(&mut cell, &mut observed, period, &AtomicBool::new(false), &RtStats::default())?;
@@ -202,16 +206,20 @@ pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, Expe
     let (tracking, traces) = force_tracking(sim, &ident, &cfg.tracking_cases)?;
     progress.inc(1);
     progress.set_message("mismatch and splash");
-    let (robust, splashes) = if cfg.robustness {
+    let (robust, splashes, soaked) = if cfg.robustness {
         let nominal = |c: &str, case: &TrackingCase| {
             tracking
                 .iter()
                 .find(|r| r.controller == c && r.reference == case.shape.name() && r.frequency_hz == case.hz)
                 .map_or(f64::NAN, |r| r.true_rmse_n)
         };
-        (robustness(sim, &ident, &cfg.tracking_cases, nominal)?, splash(sim, &ident)?)
+        (
+            robustness(sim, &ident, &cfg.tracking_cases, nominal)?,
+            splash(sim, &ident)?,
+            soaked_sponge(sim, &ident, &cfg.tracking_cases)?,
+        )
     } else {
-        (Vec::new(), Vec::new())
+        (Vec::new(), Vec::new(), Vec::new())
     };
     progress.inc(1);
     let (centroid, wet) = if cfg.zigzag_and_wet {
@@ -230,6 +238,7 @@ pub fn run_suite(sim: &SimConfig, cfg: &SuiteConfig) -> Result<SuiteResult, Expe
     let mut metrics =
         Metrics::new(&ident, observables, cfg.observables.horizon, tuning, tracking, centroid.as_ref(), wet);
     metrics.set_robustness(robust, splashes);
+    metrics.set_soaked(soaked);
     Ok(SuiteResult { metrics, traces, centroid })
 }
 

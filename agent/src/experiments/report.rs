@@ -107,6 +107,8 @@ pub struct Metrics {
     pub robustness: Vec<RobustnessRow>,
     /// A +0.4 wetness splash while holding 8 N.
     pub splash: Vec<SplashRow>,
+    /// Every law on a soaked sponge, the loop on the force estimate and on the FSR as calibrated.
+    pub soaked_sponge: Vec<super::wet::SoakedRow>,
     pub tuning: Vec<TuningRow>,
     pub baselines: Baselines,
     pub saklqr_regions: Vec<RegionSummary>,
@@ -163,6 +165,7 @@ impl Metrics {
         let mut targets = targets(&observables, &force_tracking);
         if let Some(c) = centroid {
             targets.extend(centroid_targets(&c.standard, &c.regulated));
+            targets.extend(coverage_case_targets(&c.coverage_case));
         }
         let all_targets_pass = targets.iter().all(|t| t.pass);
         Self {
@@ -172,6 +175,7 @@ impl Metrics {
             force_tracking_preview,
             robustness: Vec::new(),
             splash: Vec::new(),
+            soaked_sponge: Vec::new(),
             tuning,
             baselines,
             saklqr_regions: region_summaries(ident),
@@ -191,6 +195,11 @@ impl Metrics {
         self.all_targets_pass = self.targets.iter().all(|t| t.pass);
         self.robustness = robustness;
         self.splash = splash;
+    }
+
+    /// Adds the soaked-sponge rows.
+    pub fn set_soaked(&mut self, rows: Vec<super::wet::SoakedRow>) {
+        self.soaked_sponge = rows;
     }
 }
 
@@ -283,8 +292,26 @@ pub fn targets(observables: &[ObservableRow], tracking: &[TrackingRow]) -> Vec<T
     out
 }
 
-/// Centroid regulation off -> on: centroid error lower, coverage >= 99 % on, force error raised by <= 0.5
-/// points, time cost <= 5 %.
+/// The coverage case (`centroid::coverage_case`): it is one only if regulation off loses coverage (< 90 %);
+/// then the four targets of [`centroid_targets`] on it.
+pub fn coverage_case_targets(pair: &super::centroid::CentroidPair) -> Vec<TargetCheck> {
+    let mut out = vec![TargetCheck {
+        target: format!(
+            "centroid regulation, coverage case ({}): coverage < 90 % with regulation off",
+            pair.case
+        ),
+        measured: format!("{:.1} %", pair.standard.coverage_pct),
+        pass: pair.standard.complete && pair.standard.coverage_pct < 90.0,
+    }];
+    for mut t in centroid_targets(&pair.standard, &pair.regulated) {
+        t.target = t.target.replacen("centroid regulation:", "centroid regulation, coverage case:", 1);
+        out.push(t);
+    }
+    out
+}
+
+/// Centroid regulation off -> on: centroid error lower, coverage >= 99 % on, force error (against the
+/// reference actually applied) raised by <= 0.5 points, time cost <= 5 %.
 pub fn centroid_targets(standard: &CentroidRow, regulated: &CentroidRow) -> Vec<TargetCheck> {
     let mut out = Vec::new();
     let (c, o) = (regulated, standard);
@@ -301,9 +328,13 @@ pub fn centroid_targets(standard: &CentroidRow, regulated: &CentroidRow) -> Vec<
         pass: both && c.coverage_pct >= 99.0,
     });
     out.push(TargetCheck {
-        target: "centroid regulation: force error raised by <= 0.5 points".into(),
-        measured: format!("{:.2} -> {:.2} %{done}", o.force_error_pct, c.force_error_pct),
-        pass: both && c.force_error_pct - o.force_error_pct <= 0.5,
+        target: "centroid regulation: force error (against the reference applied) raised by <= 0.5 points"
+            .into(),
+        measured: format!(
+            "{:.2} -> {:.2} % (against the unscaled reference {:.2} -> {:.2} %){done}",
+            o.force_error_applied_pct, c.force_error_applied_pct, o.force_error_pct, c.force_error_pct
+        ),
+        pass: both && c.force_error_applied_pct - o.force_error_applied_pct <= 0.5,
     });
     out.push(TargetCheck {
         target: "centroid regulation: time cost <= 5 %".into(),
@@ -444,7 +475,7 @@ pub fn tables_md(m: &Metrics) -> String {
             s,
             "\n### Splash\n\nHolding {} N, the sponge's wetness jumps by {} one second into tracking. Mean true-force error \
              (true - reference) over the second before, and from {} s after the splash to the end of the hold.\n\n\
-             | controller | error before (N) | error after (N) | max error after (N) | within {} N | complete |\n|---|---|---|---|---|---|",
+             | controller | error before (N) | error after (N) | max error after (N) | within {} N | complete | FSR only: error after (N) | FSR only: max after (N) |\n|---|---|---|---|---|---|---|---|",
             super::robustness::SPLASH_FORCE_N,
             super::robustness::SPLASH_DELTA,
             super::robustness::SPLASH_RECOVERY_S,
@@ -453,14 +484,40 @@ pub fn tables_md(m: &Metrics) -> String {
         for r in &m.splash {
             let _ = writeln!(
                 s,
-                "| {} | {:+.3} | {:+.3} | {:.3} | {} | {}{} |",
+                "| {} | {:+.3} | {:+.3} | {:.3} | {} | {}{} | {:+.3} | {:.3} |",
                 r.controller,
                 r.offset_before_n,
                 r.offset_after_n,
                 r.max_error_after_n,
                 yes(r.recovered),
                 yes(r.complete),
-                r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})"))
+                r.fault.as_ref().map_or(String::new(), |f| format!(" ({f})")),
+                r.fsr_only_offset_after_n,
+                r.fsr_only_max_error_after_n
+            );
+        }
+    }
+    if !m.soaked_sponge.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n### Soaked sponge\n\nEvery law on a sponge of wetness {}, the FSR calibrated at the identification's: true-force \
+             RMSE and mean error (N), the loop on the force estimate and on the FSR as calibrated.\n\n\
+             | controller | case | true RMSE | mean error | FSR only: true RMSE | FSR only: mean error | complete |\n|---|---|---|---|---|---|---|",
+            super::wet::SOAKED_WETNESS
+        );
+        for r in &m.soaked_sponge {
+            let _ = writeln!(
+                s,
+                "| {} | {} {} Hz | {:.3} | {:+.3} | {:.3} | {:+.3} | {} / {} |",
+                r.controller,
+                r.reference,
+                r.frequency_hz,
+                r.true_rmse_n,
+                r.mean_error_n,
+                r.fsr_only_true_rmse_n,
+                r.fsr_only_mean_error_n,
+                yes(r.complete),
+                yes(r.fsr_only_complete)
             );
         }
     }
@@ -468,14 +525,21 @@ pub fn tables_md(m: &Metrics) -> String {
         let _ = writeln!(s, "\n## 3. Centroid regulation (full zigzag, SA-KLQR)\n");
         let _ = writeln!(
         s,
-        "| run | centroid error (cm) | coverage (%) | force error (%) | completion (s) | distortion events | complete |\n|---|---|---|---|---|---|---|"
+        "| run | centroid error (cm) | coverage (%) | force error, applied ref (%) | force error, unscaled ref (%) | completion (s) | distortion events | complete |\n|---|---|---|---|---|---|---|---|"
     );
-        for (name, r) in [("standard", &cr.standard), ("regulated", &cr.regulated)] {
+        let cc = &cr.coverage_case;
+        for (name, r) in [
+            ("standard".to_string(), &cr.standard),
+            ("regulated".to_string(), &cr.regulated),
+            (format!("coverage case ({}), standard", cc.case), &cc.standard),
+            ("coverage case, regulated".to_string(), &cc.regulated),
+        ] {
             let _ = writeln!(
                 s,
-                "| {name} | {:.3} | {:.1} | {:.2} | {:.2} | {} | {}{} |",
+                "| {name} | {:.3} | {:.1} | {:.2} | {:.2} | {:.2} | {} | {}{} |",
                 r.centroid_error_cm,
                 r.coverage_pct,
+                r.force_error_applied_pct,
                 r.force_error_pct,
                 r.completion_s,
                 r.distortion_events,

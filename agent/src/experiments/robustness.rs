@@ -2,9 +2,10 @@
 //! mismatched cells (handle stiffness +-30 %, an 8 Hz arm, two cycles of latency, a soaked sponge), and a
 //! splash (+0.4 wetness) while holding 8 N. Scored on the true contact force.
 
-use super::tracking::{law, run_case, TrackingCase, CONTROLLERS};
+use super::tracking::{law, run_case, run_case_with, CaseRun, TrackingCase, CONTROLLERS};
 use super::ExperimentError;
-use crate::cell::swab::{ForceReference, Phase};
+use crate::cell::estimate::ForceEstimateConfig;
+use crate::cell::swab::{ForceReference, Phase, SwabConfig};
 use crate::identify::Identified;
 use crate::sim::{FaultEvent, FaultKind, SimConfig};
 use serde::Serialize;
@@ -100,6 +101,10 @@ pub struct SplashRow {
     pub max_error_after_n: f64,
     /// |offset_after_n| <= 0.1 N (the target).
     pub recovered: bool,
+    /// The same splash with the loop on the FSR as calibrated (the force estimate off): mean and largest
+    /// true-force error from 0.5 s after it, N.
+    pub fsr_only_offset_after_n: f64,
+    pub fsr_only_max_error_after_n: f64,
     pub complete: bool,
     pub fault: Option<String>,
 }
@@ -118,6 +123,8 @@ pub fn splash(sim: &SimConfig, ident: &Identified) -> Result<Vec<SplashRow>, Exp
                 offset_after_n: f64::NAN,
                 max_error_after_n: f64::NAN,
                 recovered: false,
+                fsr_only_offset_after_n: f64::NAN,
+                fsr_only_max_error_after_n: f64::NAN,
                 complete: false,
                 fault: dry.outcome.fault.map(|f| format!("{f} (in {:?})", dry.outcome.last_phase)),
             });
@@ -127,31 +134,46 @@ pub fn splash(sim: &SimConfig, ident: &Identified) -> Result<Vec<SplashRow>, Exp
         let mut wet = sim.clone();
         wet.faults.push(FaultEvent::new(t_splash, FaultKind::WetnessJump { delta: SPLASH_DELTA }));
         let run = run_case(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S)?;
-        let track = run.outcome.trace.iter().filter(|r| r.phase == Phase::Track);
-        let (mut before, mut after, mut max_after) = ((0.0, 0usize), (0.0, 0usize), 0.0f64);
-        for (r, f) in track.zip(&run.true_force_n) {
-            let e = f - r.force_ref_n;
-            if !e.is_finite() {
-                continue;
-            }
-            if r.t_s >= t_splash - 1.0 && r.t_s < t_splash {
-                before = (before.0 + e, before.1 + 1);
-            } else if r.t_s >= t_splash + SPLASH_RECOVERY_S {
-                after = (after.0 + e, after.1 + 1);
-                max_after = max_after.max(e.abs());
-            }
-        }
-        let mean = |(s, n): (f64, usize)| if n == 0 { f64::NAN } else { s / n as f64 };
-        let offset_after_n = mean(after);
+        let (offset_before_n, offset_after_n, max_error_after_n) = splash_errors(&run, t_splash);
+        let fsr_only = SwabConfig {
+            centroid_regulation: false,
+            force_estimate: ForceEstimateConfig { enabled: false, ..ForceEstimateConfig::default() },
+            ..SwabConfig::default()
+        };
+        let raw = run_case_with(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S, fsr_only)?;
+        let (_, fsr_only_offset_after_n, fsr_only_max_error_after_n) = splash_errors(&raw, t_splash);
         rows.push(SplashRow {
             controller: controller.into(),
-            offset_before_n: mean(before),
+            offset_before_n,
             offset_after_n,
-            max_error_after_n: max_after,
+            max_error_after_n,
             recovered: run.outcome.complete() && offset_after_n.abs() <= SPLASH_BAND_N,
+            fsr_only_offset_after_n,
+            fsr_only_max_error_after_n,
             complete: run.outcome.complete(),
             fault: run.outcome.fault.map(|f| format!("{f} (in {:?})", run.outcome.last_phase)),
         });
     }
     Ok(rows)
+}
+
+/// A splash run's mean true-force error over the second before the splash at `t_splash`, its mean and its
+/// largest |error| from [`SPLASH_RECOVERY_S`] after it to the end, N.
+fn splash_errors(run: &CaseRun, t_splash: f64) -> (f64, f64, f64) {
+    let track = run.outcome.trace.iter().filter(|r| r.phase == Phase::Track);
+    let (mut before, mut after, mut max_after) = ((0.0, 0usize), (0.0, 0usize), 0.0f64);
+    for (r, f) in track.zip(&run.true_force_n) {
+        let e = f - r.force_ref_n;
+        if !e.is_finite() {
+            continue;
+        }
+        if r.t_s >= t_splash - 1.0 && r.t_s < t_splash {
+            before = (before.0 + e, before.1 + 1);
+        } else if r.t_s >= t_splash + SPLASH_RECOVERY_S {
+            after = (after.0 + e, after.1 + 1);
+            max_after = max_after.max(e.abs());
+        }
+    }
+    let mean = |(s, n): (f64, usize)| if n == 0 { f64::NAN } else { s / n as f64 };
+    (mean(before), mean(after), max_after)
 }

@@ -457,8 +457,20 @@ pub fn run_case(
     reference: ForceReference,
     duration_s: f64,
 ) -> Result<CaseRun, ExperimentError> {
-    let motion = Motion::Hold { duration_s, reference };
     let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
+    run_case_with(sim, ident, law, reference, duration_s, cfg)
+}
+
+/// [`run_case`] with the swab's settings `cfg` (the force estimate off, for one).
+pub fn run_case_with(
+    sim: &SimConfig,
+    ident: &Identified,
+    law: ForceLaw,
+    reference: ForceReference,
+    duration_s: f64,
+    cfg: SwabConfig,
+) -> Result<CaseRun, ExperimentError> {
+    let motion = Motion::Hold { duration_s, reference };
     let (outcome, _, truth) = run_swab_observed(sim, ident, law, cfg, motion)?;
     let true_force_n: Vec<f64> =
         outcome.trace.iter().filter(|r| r.phase == Phase::Track).map(|r| truth_at(&truth, r.t_s)).collect();

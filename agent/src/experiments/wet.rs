@@ -1,9 +1,14 @@
-//! Experiment 4, the wet-sponge prediction: the combined-lifting model identified on a wet sponge predicts
-//! the FSR force on held-out wet runs it never saw — other force levels, another noise seed, and a splash
-//! (a [`FaultKind::WetnessJump`]) during the excitation.
+//! Experiment 4, the wet sponge: the combined-lifting model identified on a wet sponge predicts the FSR force
+//! on held-out wet runs it never saw — other force levels, another noise seed, and a splash (a
+//! [`FaultKind::WetnessJump`]) during the excitation; and every law tracking on a soaked sponge (wetness
+//! 1.0, the FSR calibrated at the identification's wetness) with the loop on the wetness-aware force
+//! estimate ([`crate::cell::estimate`]) and on the FSR as calibrated, scored on the true contact force.
 
 use super::observables::{fit_combined, pooled_force_metrics, split_runs, ObservablesConfig};
+use super::tracking::{law, run_case_with, TrackingCase, CONTROLLERS};
 use super::ExperimentError;
+use crate::cell::estimate::ForceEstimateConfig;
+use crate::cell::swab::SwabConfig;
 use crate::identify::{excite, Identified, IdentifyConfig};
 use crate::sim::{FaultEvent, FaultKind, SimConfig};
 use serde::Serialize;
@@ -104,4 +109,74 @@ pub fn wet_sponge(
         one_step_r2: one.r2,
         one_step_mae: one.mae,
     })
+}
+
+/// Wetness of the soaked sponge.
+pub const SOAKED_WETNESS: f64 = 1.0;
+
+/// One law on the soaked sponge, one case: the loop on the force estimate and on the FSR as calibrated.
+#[derive(Debug, Clone, Serialize)]
+pub struct SoakedRow {
+    pub controller: String,
+    pub reference: String,
+    pub frequency_hz: f64,
+    /// True-force RMSE with the loop on the wetness-aware estimate, N.
+    pub true_rmse_n: f64,
+    /// True-force RMSE with the loop on the FSR as calibrated, N.
+    pub fsr_only_true_rmse_n: f64,
+    /// Mean true-force error (true - reference) over the tracking phase, both ways, N: the calibration bias.
+    pub mean_error_n: f64,
+    pub fsr_only_mean_error_n: f64,
+    pub complete: bool,
+    pub fsr_only_complete: bool,
+}
+
+/// Every law of [`CONTROLLERS`] on every case on a soaked sponge, identified and tuned on `sim`.
+pub fn soaked_sponge(
+    sim: &SimConfig,
+    ident: &Identified,
+    cases: &[TrackingCase],
+) -> Result<Vec<SoakedRow>, ExperimentError> {
+    let mut soaked = sim.clone();
+    soaked.tool.initial_wetness = SOAKED_WETNESS;
+    let mut rows = Vec::new();
+    for case in cases {
+        for controller in CONTROLLERS {
+            let mut runs = Vec::with_capacity(2);
+            for enabled in [true, false] {
+                let cfg = SwabConfig {
+                    centroid_regulation: false,
+                    force_estimate: ForceEstimateConfig { enabled, ..ForceEstimateConfig::default() },
+                    ..SwabConfig::default()
+                };
+                let run = run_case_with(
+                    &soaked,
+                    ident,
+                    law(ident, controller)?,
+                    case.reference(),
+                    2.0 / case.hz,
+                    cfg,
+                )?;
+                let track = run.outcome.trace.iter().filter(|r| r.phase == crate::cell::swab::Phase::Track);
+                let (sum, n) = track
+                    .zip(&run.true_force_n)
+                    .filter(|(_, f)| f.is_finite())
+                    .fold((0.0, 0usize), |(s, n), (r, f)| (s + f - r.force_ref_n, n + 1));
+                let mean = if n == 0 { f64::NAN } else { sum / n as f64 };
+                runs.push((run.true_rmse_n, mean, run.outcome.complete()));
+            }
+            rows.push(SoakedRow {
+                controller: controller.into(),
+                reference: case.shape.name().into(),
+                frequency_hz: case.hz,
+                true_rmse_n: runs[0].0,
+                fsr_only_true_rmse_n: runs[1].0,
+                mean_error_n: runs[0].1,
+                fsr_only_mean_error_n: runs[1].1,
+                complete: runs[0].2,
+                fsr_only_complete: runs[1].2,
+            });
+        }
+    }
+    Ok(rows)
 }

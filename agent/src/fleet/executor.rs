@@ -20,6 +20,7 @@ use swab_common::region_stats::{lifting_digest, LearningError, SwabLearning};
 
 use super::telemetry::TelemetryFeed;
 use super::{Live, SwabExecutor, TaskOutcome};
+use crate::cell::estimate::PadForceCalibration;
 use crate::cell::force::saklqr_law;
 use crate::cell::force::{ForceState, NX};
 use crate::cell::rt;
@@ -84,6 +85,11 @@ pub trait CellRig: Send + 'static {
     fn geometry(&self) -> ToolGeometry;
     /// Name for the real-time thread.
     fn name(&self) -> &str;
+    /// The pad under `task`'s site as a force sensor, when the rig knows it (the simulated cell commissions
+    /// each task's pad); otherwise the executor's own (`[hardware] pad_force_calibration`).
+    fn pad_force_calibration(&self, _task: &TaskAssignment) -> Option<PadForceCalibration> {
+        None
+    }
 }
 
 /// Runs fleet tasks as SA-KLQR swabs on a rig.
@@ -99,6 +105,8 @@ pub struct CellExecutor<R: CellRig> {
     virtual_time: bool,
     /// The pad's per-cell calibration (`[hardware] pad_calibration`); the loop's uniform gain without it.
     pad_calibration: Option<crate::drivers::calibration::PadCalibration>,
+    /// The pad as a force sensor for the force estimate (`[hardware] pad_force_calibration`).
+    pad_force_calibration: Option<PadForceCalibration>,
     /// Canary guard state (see [`Trial`]).
     trial: Trial,
 }
@@ -143,6 +151,7 @@ impl<R: CellRig> CellExecutor<R> {
             recordings: None,
             virtual_time: false,
             pad_calibration: None,
+            pad_force_calibration: None,
             trial: Trial::default(),
         })
     }
@@ -150,6 +159,13 @@ impl<R: CellRig> CellExecutor<R> {
     /// Every swab converts the pad's raw counts with this per-cell calibration.
     pub fn with_pad_calibration(mut self, cal: crate::drivers::calibration::PadCalibration) -> Self {
         self.pad_calibration = Some(cal);
+        self
+    }
+
+    /// Every swab's force estimate learns the FSR's wetness bias from the pad through this calibration
+    /// (unless the rig has its own for the task: [`CellRig::pad_force_calibration`]).
+    pub fn with_pad_force_calibration(mut self, cal: PadForceCalibration) -> Self {
+        self.pad_force_calibration = Some(cal);
         self
     }
 
@@ -219,6 +235,14 @@ impl<R: CellRig> CellExecutor<R> {
             Some(cal) => swab.with_pad_calibration(cal.clone()),
             None => swab,
         };
+        if let Some(cal) = self.rig.pad_force_calibration(task).or_else(|| self.pad_force_calibration.clone())
+        {
+            swab = swab.with_pad_force_calibration(cal).map_err(ExecutorError::Swab)?;
+        }
+        tracing::debug!(
+            plant = %task.plant, cell = %task.cell, task = %task.task_id,
+            "force estimate {}", if swab.estimates_force() { "on: the FSR corrected from the pad" } else { "off: the FSR as calibrated" }
+        );
         // The tap feeds the recording and the live telemetry, drained on a thread of ours (below), never
         // the real-time one's.
         let recording = match &self.recordings {

@@ -19,7 +19,7 @@ use crate::hal::{
 /// Random streams, one per consumer, so adding a read never shifts another stream.
 const STREAM_FSR: u64 = 1;
 const STREAM_PAD: u64 = 2;
-const STREAM_PAD_GAINS: u64 = 3;
+pub(super) const STREAM_PAD_GAINS: u64 = 3;
 const STREAM_ARM: u64 = 4;
 
 /// Ground truth of the swab and contact at the current simulated time (not measurable on a real cell).
@@ -111,7 +111,7 @@ pub struct SimCell {
     pace: Option<(f64, Option<std::time::Instant>)>,
 }
 
-fn stream(seed: u64, s: u64) -> ChaCha8Rng {
+pub(super) fn stream(seed: u64, s: u64) -> ChaCha8Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     r.set_stream(s);
     r

@@ -28,6 +28,8 @@ pub enum SimError {
     Csv { path: String, source: csv::Error },
     #[error("drawing characterization plot {path}: {message}")]
     Plot { path: String, message: String },
+    #[error("pad commissioning: {reason}")]
+    PadCommissioning { reason: String },
     #[error("sim config file {path}: {reason}")]
     File { path: String, reason: String },
 }

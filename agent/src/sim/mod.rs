@@ -7,7 +7,8 @@
 //! - [`config`]: every parameter, with units and defaults; [`fault`]: timed fault events.
 //! - [`arm`]: TCP servo tracking, latency, protective stop, placeholder joint mapping.
 //! - [`tool`]: handle-sponge contact on the nominal geometry of [`crate::hal::tool`], friction and pivot, wetness, distortion.
-//! - [`fsr`]: FSR electrical model, sponge transmission, calibration; [`pad`]: the matrix pad.
+//! - [`fsr`]: FSR electrical model, sponge transmission, calibration; [`pad`]: the matrix pad and its
+//!   commissioning as a force sensor ([`pad::pad_force_calibration`]).
 //! - [`characterize`]: the paper's sensor test; [`script`]: a scripted zigzag driver for tests and benches.
 //!
 //! # Geometry and frames

@@ -7,6 +7,7 @@ use swab_common::proto::{self, TaskAssignment};
 
 use super::tool::ToolGeometry;
 use super::{SimCell, SimConfig, SimError};
+use crate::cell::estimate::PadForceCalibration;
 use crate::fleet::executor::CellRig;
 
 /// Why the simulated rig could not be built or could not hand out a cell.
@@ -57,10 +58,9 @@ impl SimCellRig {
     }
 }
 
-impl CellRig for SimCellRig {
-    type Hw = SimCell;
-    type Error = SimCellRigError;
-    fn hardware(&mut self, task: &TaskAssignment) -> Result<SimCell, SimCellRigError> {
+impl SimCellRig {
+    /// The cell `task` swabs on: the task's seed, its site's pad, the sponge batch in use.
+    fn task_config(&self, task: &TaskAssignment) -> SimConfig {
         let mut cfg = self.base.clone();
         cfg.seed = self.base.seed ^ proto::stable_hash(&task.idempotency_key);
         cfg.site.pad_origin_m = task.plan.site_origin;
@@ -69,7 +69,19 @@ impl CellRig for SimCellRig {
                 cfg.tool = tool.clone();
             }
         }
-        Ok(SimCell::new(cfg).map_err(SimCellRigError::Cell)?.paced(self.pace))
+        cfg
+    }
+}
+
+impl CellRig for SimCellRig {
+    type Hw = SimCell;
+    type Error = SimCellRigError;
+    fn hardware(&mut self, task: &TaskAssignment) -> Result<SimCell, SimCellRigError> {
+        Ok(SimCell::new(self.task_config(task)).map_err(SimCellRigError::Cell)?.paced(self.pace))
+    }
+    /// The task's pad (its seed draws the cells' gains) commissioned as a force sensor.
+    fn pad_force_calibration(&self, task: &TaskAssignment) -> Option<PadForceCalibration> {
+        super::pad::pad_force_calibration(&self.task_config(task)).ok()
     }
     fn give_back(&mut self, _hw: SimCell) {}
     fn geometry(&self) -> ToolGeometry {

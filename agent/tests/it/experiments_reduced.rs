@@ -108,6 +108,7 @@ fn reduced_suite_has_sane_numbers() {
         centroid_error_cm: 0.5,
         coverage_pct: 99.5,
         force_error_pct: 2.0,
+        force_error_applied_pct: 2.0,
         completion_s: 90.0,
         distortion_events: 0,
         force_rmse_n: 0.2,
@@ -119,6 +120,7 @@ fn reduced_suite_has_sane_numbers() {
         centroid_error_cm: 1.2,
         coverage_pct: 88.0,
         force_error_pct: 1.8,
+        force_error_applied_pct: 1.8,
         completion_s: 88.0,
         ..regulated.clone()
     };
@@ -130,8 +132,23 @@ fn reduced_suite_has_sane_numbers() {
     let bad = swab_agent::experiments::CentroidRow { coverage_pct: 98.9, ..regulated.clone() };
     assert!(!centroid_targets(&standard, &bad)[1].pass, "98.9 % coverage misses the 99 % target");
     // Regulation that costs 0.6 points of force error, or 6 % of time, or does not lower the error, misses.
-    let costly = swab_agent::experiments::CentroidRow { force_error_pct: 2.4, ..regulated.clone() };
+    let costly = swab_agent::experiments::CentroidRow { force_error_applied_pct: 2.4, ..regulated.clone() };
     assert!(!centroid_targets(&standard, &costly)[2].pass);
+    // The unscaled reference's error is reported, not judged: the regulator lowers the reference on purpose.
+    let scaled = swab_agent::experiments::CentroidRow { force_error_pct: 4.0, ..regulated.clone() };
+    assert!(centroid_targets(&standard, &scaled)[2].pass);
+    // The coverage case is one only when regulation off loses coverage.
+    let pair =
+        |standard: &swab_agent::experiments::CentroidRow| swab_agent::experiments::centroid::CentroidPair {
+            case: "test".into(),
+            standard: standard.clone(),
+            regulated: regulated.clone(),
+        };
+    let case = swab_agent::experiments::report::coverage_case_targets(&pair(&standard));
+    assert_eq!(case.len(), 5);
+    assert!(case.iter().all(|c| c.pass), "{case:?}");
+    let covered = swab_agent::experiments::CentroidRow { coverage_pct: 95.0, ..standard.clone() };
+    assert!(!swab_agent::experiments::report::coverage_case_targets(&pair(&covered))[0].pass);
     let slow = swab_agent::experiments::CentroidRow { completion_s: 93.3, ..regulated.clone() };
     assert!(!centroid_targets(&standard, &slow)[3].pass);
     let useless = swab_agent::experiments::CentroidRow { centroid_error_cm: 1.2, ..regulated };

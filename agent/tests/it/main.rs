@@ -13,6 +13,7 @@ mod driver_doctor;
 mod driver_rtde;
 mod driver_serial;
 mod experiments_reduced;
+mod force_estimate;
 mod graceful_stop;
 mod identify_over_drivers;
 mod loop_over_drivers;

@@ -21,6 +21,10 @@ pub struct SwabMetrics {
     pub force_mae_n: f64,
     pub force_max_ae_n: f64,
     pub force_error_pct: f64,
+    /// Mean |e| / ref over phase 2 against the reference actually applied (the unmodulated one times the
+    /// centroid regulation's force factor), %: what the force loop was asked to hold.
+    #[serde(default)]
+    pub force_error_applied_pct: f64,
     /// Mean eq. D over phase 2 frames in contact, m.
     pub centroid_error_m: f64,
     /// Mean Fuzzy Entropy of the D series over phase 2.
@@ -38,6 +42,7 @@ pub(super) struct TrackingMetrics {
     sum_e2: f64,
     sum_abs_e: f64,
     sum_rel_e: f64,
+    sum_rel_applied: f64,
     max_abs_e: f64,
     sum_d: f64,
     n_d: u64,
@@ -56,6 +61,7 @@ impl TrackingMetrics {
             sum_e2: 0.0,
             sum_abs_e: 0.0,
             sum_rel_e: 0.0,
+            sum_rel_applied: 0.0,
             max_abs_e: 0.0,
             sum_d: 0.0,
             n_d: 0,
@@ -98,6 +104,12 @@ impl TrackingMetrics {
         self.max_abs_e = self.max_abs_e.max(e.abs());
     }
 
+    /// The same cycle's error against the reference actually applied, `r_applied` (see
+    /// [`SwabMetrics::force_error_applied_pct`]).
+    pub fn applied_force_error(&mut self, e: f64, r_applied: f64) {
+        self.sum_rel_applied += e.abs() / r_applied.abs().max(1e-9);
+    }
+
     /// A roll correction the centroid regulation applied.
     pub fn roll_correction(&mut self) {
         self.roll_corrections += 1;
@@ -120,6 +132,7 @@ impl TrackingMetrics {
             force_mae_n: self.sum_abs_e / n,
             force_max_ae_n: self.max_abs_e,
             force_error_pct: 100.0 * self.sum_rel_e / n,
+            force_error_applied_pct: 100.0 * self.sum_rel_applied / n,
             centroid_error_m: if self.n_d > 0 { self.sum_d / self.n_d as f64 } else { 0.0 },
             fuzzy_en: if self.n_fuzzy > 0 { self.sum_fuzzy / self.n_fuzzy as f64 } else { 0.0 },
             coverage_pct: 100.0 * coverage.covered_fraction,

@@ -41,6 +41,7 @@ mod trace;
 mod track;
 mod transit;
 
+use super::estimate::{EstimateError, ForceEstimateConfig, ForceEstimator, PadForceCalibration};
 use super::force::{ForceInput, ForceLaw, ForceOutput};
 use super::rt::{Cycle, CycleTask};
 use super::safety::{Fault, Observation, SafetyConfig, SafetyConfigError, SafetyEnvelope, Source};
@@ -105,6 +106,9 @@ pub struct SwabConfig {
     pub path_lead: PathLeadConfig,
     /// Largest face tilt the centroid regulation may accumulate, rad (either way).
     pub max_tilt_rad: f64,
+    /// The wetness-aware force estimate the laws track ([`crate::cell::estimate`]); it learns only once
+    /// the task has a pad force calibration ([`SwabTask::with_pad_force_calibration`]).
+    pub force_estimate: ForceEstimateConfig,
 }
 
 impl Default for SwabConfig {
@@ -131,6 +135,7 @@ impl Default for SwabConfig {
             smoothing_slowdown: 0.5,
             path_lead: PathLeadConfig::default(),
             max_tilt_rad: 0.1,
+            force_estimate: ForceEstimateConfig::default(),
         }
     }
 }
@@ -208,6 +213,8 @@ pub enum SwabError {
     PadCalibration(#[source] DriverError),
     #[error("control period must be positive, got {0} ns")]
     Period(Nanos),
+    #[error("swab.force_estimate: {0}")]
+    Estimate(#[from] EstimateError),
 }
 
 /// How a swab ended.
@@ -350,6 +357,8 @@ impl Setup {
 /// What one cycle measured, calibrated and checked.
 struct Measured {
     tcp: Pose,
+    /// The force the laws track: the wetness-aware estimate ([`ForceEstimator`]), the calibrated FSR
+    /// reading when it is off.
     force_n: f64,
     new_pad_frame: bool,
 }
@@ -362,6 +371,8 @@ struct CellIo {
     /// commissioning fit, or a uniform gain (to which the centroid is invariant).
     pad_cal: PadCalibration,
     safety: SafetyEnvelope,
+    /// The FSR corrected online from the pad's total force.
+    estimator: ForceEstimator,
     last_target: Option<Pose>,
     last_pad_seq: Option<u32>,
     pad_forces: PadForces,
@@ -372,23 +383,28 @@ impl CellIo {
         let arm = hw.read_state().map_err(|_| Fault::Device { sensor: Source::Arm })?;
         let fs = hw.read_force().map_err(|_| Fault::Device { sensor: Source::ForceCell })?;
         let pad = hw.read_frame().map_err(|_| Fault::Device { sensor: Source::Pad })?;
-        let force_n = if self.calib.in_range(fs.adc) { self.calib.newtons(fs.adc) } else { f64::INFINITY };
+        let fsr_n = if self.calib.in_range(fs.adc) { self.calib.newtons(fs.adc) } else { f64::INFINITY };
+        // The force limit sees the larger of the FSR and the estimate; a non-finite FSR is refused as such.
+        let checked_n = if fsr_n.is_finite() { fsr_n.max(self.estimator.estimate(fsr_n)) } else { fsr_n };
         let obs = Observation {
             now,
             tcp: arm.tcp,
             arm_stamp: arm.stamp,
             safety_mode: arm.safety_mode,
-            force_n,
+            force_n: checked_n,
             force_stamp: fs.stamp,
             pad_stamp: Some(pad.stamp),
         };
         self.safety.check_observation(&obs)?;
+        // Only checked samples reach the estimator.
+        self.estimator.fsr(fs.stamp, fsr_n);
         let new_pad_frame = self.last_pad_seq != Some(pad.seq);
         if new_pad_frame {
             self.last_pad_seq = Some(pad.seq);
             self.pad_cal.apply(&pad, &mut self.pad_forces);
+            self.estimator.pad_frame(&pad);
         }
-        Ok(Measured { tcp: arm.tcp, force_n, new_pad_frame })
+        Ok(Measured { tcp: arm.tcp, force_n: self.estimator.estimate(fsr_n), new_pad_frame })
     }
 
     fn send<H: CellHardware>(&mut self, hw: &mut H, target: &Pose) -> Result<(), Fault> {
@@ -555,6 +571,7 @@ impl SwabTask {
         // Without the cell's own fit: one gain for every cell (the centroid is invariant to it).
         let pad_cal = PadCalibration::uniform(0.01, 0.0).map_err(SwabError::PadCalibration)?;
         let r_future = vec![0.0; law.preview_horizon()];
+        let estimator = ForceEstimator::new(cfg.force_estimate.clone(), None)?;
         Ok(Self {
             setup: Setup {
                 cfg,
@@ -570,6 +587,7 @@ impl SwabTask {
                 calib,
                 pad_cal,
                 safety,
+                estimator,
                 last_target: None,
                 last_pad_seq: None,
                 pad_forces: [[0.0; PAD_CELLS]; PAD_CELLS],
@@ -603,6 +621,18 @@ impl SwabTask {
     pub fn with_pad_calibration(mut self, cal: PadCalibration) -> Self {
         self.io.pad_cal = cal;
         self
+    }
+
+    /// Gives the force estimate the pad as a force sensor, so it learns the FSR's wetness-dependent gain
+    /// and offset (`swab.force_estimate.enabled` still decides whether it is used).
+    pub fn with_pad_force_calibration(mut self, cal: PadForceCalibration) -> Result<Self, SwabError> {
+        self.io.estimator = ForceEstimator::new(self.setup.cfg.force_estimate.clone(), Some(cal))?;
+        Ok(self)
+    }
+
+    /// True when the loop tracks the pad-corrected estimate rather than the FSR as calibrated.
+    pub fn estimates_force(&self) -> bool {
+        self.io.estimator.active()
     }
 
     fn finish(&mut self, now: Nanos, fault: Option<Fault>, last_phase: Phase) -> SwabOutcome {
@@ -691,6 +721,7 @@ impl<H: CellHardware> CycleTask<H> for SwabTask {
         self.io.safety =
             SafetyEnvelope::new(s.safety_cfg.clone(), s.period, ToolGeometry::nominal_orientation())?;
         self.io.last_target = None;
+        self.io.estimator.reset();
         self.io.last_pad_seq = None;
         self.io.pad_forces = [[0.0; PAD_CELLS]; PAD_CELLS];
         self.force.theta = 0.0;

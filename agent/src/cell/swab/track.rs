@@ -71,6 +71,7 @@ impl Track {
             cx.force.r_future[j] = s.reference(t).0 * scale;
         }
         cx.metrics.force_error(m.force_n - r, r);
+        cx.metrics.applied_force_error(m.force_n - r * scale, r * scale);
         let out = cx.force_step(m, r * scale, r_dot * scale, r_ddot * scale)?;
         if roll_corr != 0.0 {
             cx.metrics.roll_correction();
