@@ -148,7 +148,7 @@ impl PadForceCalibration {
     /// above its last point (outside what was characterised).
     pub fn cell_newtons(&self, v: f64) -> Option<f64> {
         let c = &self.curve;
-        if !(v <= c[c.len() - 1].0) {
+        if v.is_nan() || v > c[c.len() - 1].0 {
             return None;
         }
         let i = c.partition_point(|(x, _)| *x < v).clamp(1, c.len() - 1);

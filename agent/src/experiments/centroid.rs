@@ -67,12 +67,11 @@ pub fn coverage_case(spec: &ZigzagSpec) -> (ZigzagSpec, &'static str) {
     (s, "strokes spaced for the full 40 mm footprint, no overlap")
 }
 
+/// The rows of a zigzag with centroid regulation off and on, and their D series (t, D).
+type PairRun = ([CentroidRow; 2], [Vec<(f64, f64)>; 2]);
+
 /// One zigzag off and on; returns the rows and the D series.
-fn run_pair(
-    sim: &SimConfig,
-    ident: &Identified,
-    plan: &ZigzagPlan,
-) -> Result<([CentroidRow; 2], [Vec<(f64, f64)>; 2]), ExperimentError> {
+fn run_pair(sim: &SimConfig, ident: &Identified, plan: &ZigzagPlan) -> Result<PairRun, ExperimentError> {
     let mut rows = Vec::with_capacity(2);
     let mut series: [Vec<(f64, f64)>; 2] = [Vec::new(), Vec::new()];
     for (i, regulate) in [false, true].into_iter().enumerate() {

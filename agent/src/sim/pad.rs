@@ -11,8 +11,8 @@ use super::fsr::{round_counts, FsrElectrical, ADC_MAX};
 use super::tool::Swab;
 use crate::cell::estimate::PadForceCalibration;
 use crate::drivers::calibration::PadCalibration;
-use crate::hal::{PadFrame, PAD_CELLS};
 pub use crate::hal::PAD_PITCH_M;
+use crate::hal::{PadFrame, PAD_CELLS};
 
 /// Base-frame (x, y) of the centre of cell (row, col) for a pad whose outer corner is at `origin`.
 pub fn cell_centre(origin: [f64; 2], row: usize, col: usize) -> [f64; 2] {
