@@ -560,7 +560,7 @@ pub mod testing {
     use crate::control::{design_tracking_lqr, DareOptions, TrackingWeights};
     use crate::koopman::{LiftingSpec, ObservableSpec};
     use crate::linalg::DMat;
-    use crate::models::{CellModelSet, RegionModel, SaKlqrSettings};
+    use crate::models::{CellModelSet, RegionModel};
     use faer::Mat;
 
     /// The plant's (a, c, b): 10 N at a roll of 0.2 rad at rest (c / (1 - a) = 50 N/rad).
@@ -676,25 +676,12 @@ pub mod testing {
 
     /// Two regions (6 N and 12 N) on the plant `(a, c, b)`.
     pub fn delay_set(plant: (f64, f64, f64)) -> CellModelSet {
-        CellModelSet {
-            tool_type: "sponge-test".into(),
-            version: 1,
-            lifting: LiftingSpec { state_dim: 6, scaler: None, observables: vec![ObservableSpec::Identity] },
-            regions: vec![region([6.0, 0.12], plant), region([12.0, 0.24], plant)],
-            settings: SaKlqrSettings {
-                scheduling_scale: vec![3.0, 0.1],
-                u_min: vec![-0.004],
-                u_max: vec![0.004],
-                du_max: vec![f64::INFINITY],
-                beta_min: 0.02,
-                beta_max: 0.3,
-                switch_ramp_steps: 50,
-                preview_horizon: 0,
-            },
-            control_period_s: 0.002,
-            fsr_calibration: vec![(0.0, 0.0), (4095.0, 25.0)],
-            provenance: "test".into(),
-        }
+        crate::region_stats::testing::test_set(
+            LiftingSpec { state_dim: 6, scaler: None, observables: vec![ObservableSpec::Identity] },
+            vec![region([6.0, 0.12], plant), region([12.0, 0.24], plant)],
+            vec![3.0, 0.1],
+            0.004,
+        )
     }
 }
 

@@ -139,12 +139,31 @@ impl Core {
         if !learning::ingest(&mut lock(&self.store), cfg, &stats, now_ms())? {
             return Ok(None);
         }
+        let key = self.cfg.signing_key.as_ref();
+        // Most ingests find no refit due: they are answered without listing the fleet's cells.
+        match learning::refit_pending(&mut lock(&self.store), cfg, key, &stats.tool_type) {
+            Ok(Some(why)) => {
+                tracing::debug!(
+                    plant = %stats.plant, cell = %stats.cell, task = %stats.task.task_id,
+                    "fleet refit of {}: {why}", stats.tool_type
+                );
+                return Ok(None);
+            }
+            Ok(None) => {}
+            Err(e) => {
+                tracing::warn!(
+                    plant = %stats.plant, cell = %stats.cell, task = %stats.task.task_id,
+                    "fleet refit of {} not checked: {e}", stats.tool_type
+                );
+                return Ok(None);
+            }
+        }
         let candidates = self.canary_candidates(&stats.tool_type)?;
         // The statistics are merged by now: a failed refit is the coordinator's problem, not the cell's.
         let outcome = match learning::maybe_refit(
             &mut lock(&self.store),
             cfg,
-            self.cfg.signing_key.as_ref(),
+            key,
             &stats.tool_type,
             &candidates,
             now_ms(),

@@ -7,12 +7,12 @@
 //! be sealed) counts only for an enrolled cell, and an offer counts as accepted only on a sealed reply.
 
 use swab_common::proto::{
-    self, AgentStatus, BundleQuery, CellState, Channel, LearningStats, ResultAck, ResultReport, SealContext,
-    WireMessage, PROTO_VERSION,
+    self, AgentStatus, BundleQuery, BundleUnchanged, CellState, Channel, LearningStats, ResultAck,
+    ResultReport, SealContext, WireMessage, PROTO_VERSION,
 };
 use zenoh::sample::{Sample, SampleKind};
 
-use crate::api::reply;
+use crate::api::{reply, reply_sealed};
 use crate::auth::same_cell;
 use crate::core::{announce, lock, now_ms, Core};
 use crate::{learning, CoordError};
@@ -219,12 +219,13 @@ fn ran_it(core: &Core, plant: &str, cell: &str, key: &str, what: &str) -> Result
 }
 
 /// `swab/_bundles/<tool>/current`: a canary cell gets the canary; everyone else the current bundle. Only an
-/// asker whose query is sealed by its enrolled key is served a canary.
+/// asker whose query is sealed by its enrolled key is served a canary, or told that the bundle it holds is
+/// the one to run ([`BundleUnchanged`], a few bytes in place of the envelope: the polls of an idle fleet).
 pub(crate) async fn on_bundle_query(core: &Core, q: &zenoh::query::Query) {
     let key = q.key_expr().as_str().to_string();
     let tool = key.split('/').nth(2).unwrap_or_default().to_string();
     let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    let asker = proto::decode::<BundleQuery>(&payload).ok().filter(|a| {
+    let asker = proto::decode::<BundleQuery>(&payload).ok().and_then(|a| {
         core.auth
             .check_cell_seal(
                 &core.store,
@@ -234,22 +235,45 @@ pub(crate) async fn on_bundle_query(core: &Core, q: &zenoh::query::Query) {
                 q.attachment(),
                 &payload,
             )
-            .map_err(|e| tracing::warn!("bundle query on {key} from {}/{}: {e}", a.plant, a.cell))
-            .is_ok()
+            .map_err(|e| tracing::warn!(plant = %a.plant, cell = %a.cell, "bundle query on {key}: {e}"))
+            .ok()
+            .map(|seal| (a, seal.seq))
     });
-    match bundle_for(core, &tool, asker.as_ref()) {
-        Ok(Some(e)) => reply(core, q, e).await,
+    match bundle_for(core, &tool, asker.as_ref().map(|(a, _)| a)) {
+        Ok(Some(bytes)) => match &asker {
+            Some((_, request_seq)) => reply_sealed(core, q, *request_seq, bytes).await,
+            None => reply(core, q, bytes).await,
+        },
         Ok(None) => {}
         Err(e) => tracing::warn!("bundle lookup of {tool} failed: {e}"),
     }
 }
 
+/// The reply to a bundle query: the envelope the asker should run, or [`BundleUnchanged`] when it holds it.
 fn bundle_for(core: &Core, tool: &str, asker: Option<&BundleQuery>) -> Result<Option<Vec<u8>>, CoordError> {
-    let store = lock(&core.store);
-    if let (Some(a), Some(c)) = (asker, store.active_canary(tool)?) {
-        if (a.plant.as_str(), a.cell.as_str()) == (c.plant.as_str(), c.cell.as_str()) {
-            return Ok(store.bundle_envelope(tool, c.version)?);
-        }
+    let mut store = lock(&core.store);
+    let canary = match asker {
+        Some(a) => store
+            .active_canary(tool)?
+            .filter(|c| (a.plant.as_str(), a.cell.as_str()) == (c.plant.as_str(), c.cell.as_str())),
+        None => None,
+    };
+    let version = match canary {
+        Some(c) => Some(c.version),
+        None => store.current_version(tool)?,
+    };
+    let Some(served) = version.map(|v| store.served_envelope(tool, v)).transpose()?.flatten() else {
+        return Ok(None);
+    };
+    drop(store);
+    let b = served.bundle;
+    if asker.is_some_and(|a| a.have.as_ref() == Some(&b)) {
+        return Ok(Some(proto::encode(&BundleUnchanged {
+            proto: PROTO_VERSION,
+            tool_type: b.tool_type,
+            version: b.version,
+            payload_sha256: b.payload_sha256,
+        })));
     }
-    Ok(store.current_bundle(tool)?.map(|b| b.envelope))
+    Ok(Some(served.envelope.to_vec()))
 }

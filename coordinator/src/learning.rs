@@ -141,32 +141,32 @@ pub enum RefitOutcome {
     Canary(BundleAnnouncement, Vec<swab_common::region_stats::RegionRefit>),
 }
 
-/// Refits when enough new data arrived, and starts a canary on `canary` (the least loaded live, capable
-/// cell, chosen by the caller from `candidates`, in order of preference).
-pub fn maybe_refit(
+/// Why a refit of `tool_type` would not run now (learning off, no key, a canary under way, too few new
+/// transitions, a pool that already refitted into a rolled-back set, no held-out data), or the current set
+/// and the training pool's size when it would. Cheap: asked after every ingest.
+fn refit_wait(
     store: &mut Store,
     cfg: &LearningConfig,
     key: Option<&SigningKey>,
     tool_type: &str,
-    candidates: &[CellId],
-    now_ms: u64,
-) -> Result<RefitOutcome, CoordError> {
-    let wait = |s: &str| Ok(RefitOutcome::Waiting(s.to_string()));
+) -> Result<Result<(CurrentSet, u64), String>, CoordError> {
+    let wait = |s: &str| Ok(Err(s.to_string()));
     if !cfg.enabled {
         return wait("learning is off");
     }
-    let Some(key) = key else { return wait("no signing key: refitted bundles cannot be signed") };
+    if key.is_none() {
+        return wait("no signing key: refitted bundles cannot be signed");
+    }
     if store.active_canary(tool_type)?.is_some() {
         return wait("a canary is under way");
     }
     let Some(current) = current_set(store, tool_type)? else {
         return wait("no current Koopman model set");
     };
-    let (version, base, lifting) = (current.version, current.set.as_ref(), current.lifting_hex.as_str());
     let Some(train_n) = store.pool_learning(&current, Pool::Train)?.map(|l| l.samples()) else {
         return wait("no training statistics yet");
     };
-    let last = store.samples_at_refit(tool_type, lifting)?;
+    let last = store.samples_at_refit(tool_type, &current.lifting_hex)?;
     if train_n < last + cfg.refit_after_samples {
         return wait(&format!(
             "{} new transitions of {} needed",
@@ -185,6 +185,37 @@ pub fn maybe_refit(
     if store.pool_learning(&current, Pool::HeldOut)?.is_none() {
         return wait("no held-out statistics yet");
     }
+    Ok(Ok((current, train_n)))
+}
+
+/// Whether [`maybe_refit`] would refit now: `None` when due, else why not (so that the caller gathers the
+/// canary candidates only when they are needed).
+pub fn refit_pending(
+    store: &mut Store,
+    cfg: &LearningConfig,
+    key: Option<&SigningKey>,
+    tool_type: &str,
+) -> Result<Option<String>, CoordError> {
+    Ok(refit_wait(store, cfg, key, tool_type)?.err())
+}
+
+/// Refits when enough new data arrived, and starts a canary on `canary` (the least loaded live, capable
+/// cell, chosen by the caller from `candidates`, in order of preference).
+pub fn maybe_refit(
+    store: &mut Store,
+    cfg: &LearningConfig,
+    key: Option<&SigningKey>,
+    tool_type: &str,
+    candidates: &[CellId],
+    now_ms: u64,
+) -> Result<RefitOutcome, CoordError> {
+    let wait = |s: &str| Ok(RefitOutcome::Waiting(s.to_string()));
+    let (current, train_n) = match refit_wait(store, cfg, key, tool_type)? {
+        Ok(due) => due,
+        Err(why) => return wait(&why),
+    };
+    let Some(key) = key else { return wait("no signing key: refitted bundles cannot be signed") };
+    let (version, base, lifting) = (current.version, current.set.as_ref(), current.lifting_hex.as_str());
     let Some(canary) = candidates.first() else { return wait("no live cell to run a canary") };
     let new_version = store.max_bundle_version(tool_type)? + 1;
     let pooled = |store: &mut Store, pool| -> Result<SwabLearning, CoordError> {

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use swab_common::bundle::BundlePayload;
 use swab_common::proto::{
-    self, BundleQuery, Channel, ReplayGuard, Seal, SealContext, TelemetrySample, PROTO_VERSION,
+    self, BundleQuery, BundleRef, Channel, ReplayGuard, Seal, SealContext, TelemetrySample, PROTO_VERSION,
 };
 use tokio::sync::{mpsc, watch};
 use zenoh::bytes::{Encoding, ZBytes};
@@ -38,8 +38,6 @@ pub(super) struct Link<P> {
     session: zenoh::Session,
     pub shared: Arc<Shared<P>>,
     pub keys: Keys,
-    /// Who asks for the bundle: a canary cell is served the canary.
-    bundle_query: Vec<u8>,
     pub publish_status: bool,
     pub flush_outbox: bool,
     /// Refuses replayed coordinator messages.
@@ -88,13 +86,10 @@ impl<P: BundlePayload> Link<P> {
             telemetry: proto::cell_key(plant, cell, Channel::Telemetry),
             bundle: proto::bundle_current_key(&cfg.tool_type),
         };
-        let bundle_query =
-            proto::encode(&BundleQuery { proto: PROTO_VERSION, plant: plant.into(), cell: cell.into() });
         Link {
             session,
             shared,
             keys,
-            bundle_query,
             publish_status: true,
             flush_outbox: true,
             guard: ReplayGuard::default(),
@@ -170,10 +165,19 @@ impl<P: BundlePayload> Link<P> {
         None
     }
 
-    /// The current bundle's envelope as the coordinator serves it to this cell.
+    /// The current bundle's envelope as the coordinator serves it to this cell, or its
+    /// [`proto::BundleUnchanged`] when the newest bundle this cell holds is that very one. The query says who
+    /// asks (a canary cell is served the canary) and what it holds.
     pub async fn fetch_bundle(&self) -> Option<Vec<u8>> {
-        self.get_first(&self.keys.bundle, Some(self.bundle_query.clone()), self.shared.cfg.query_timeout)
-            .await
+        let cfg = &self.shared.cfg;
+        let have = lock(&self.shared.bundles).newest().map(|b| BundleRef {
+            tool_type: b.manifest.tool_type.clone(),
+            version: b.manifest.version,
+            payload_sha256: b.manifest.payload_sha256.clone(),
+        });
+        let query =
+            BundleQuery { proto: PROTO_VERSION, plant: cfg.plant.clone(), cell: cfg.cell.clone(), have };
+        self.get_first(&self.keys.bundle, Some(proto::encode(&query)), cfg.query_timeout).await
     }
 
     pub(super) async fn publish_status_now(&self) {

@@ -28,7 +28,7 @@ mod worker;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use swab_common::bundle::VerifiedBundle;
-use swab_common::proto::{Outcome, ResultMetrics, TaskAssignment};
+use swab_common::proto::{LearningStats, Outcome, ResultMetrics, TaskAssignment, TaskRef, PROTO_VERSION};
 
 pub use config::AgentConfig;
 pub use error::{ConfigError, FleetError};
@@ -75,6 +75,43 @@ pub trait SwabExecutor<P>: Send + 'static {
         bundle: Option<&VerifiedBundle<P>>,
         live: &Live,
     ) -> TaskOutcome;
+}
+
+/// Any `FnMut(task, bundle, live) -> TaskOutcome` is an executor (a wrapper around another, for one).
+impl<P, F> SwabExecutor<P> for F
+where
+    F: FnMut(&TaskAssignment, Option<&VerifiedBundle<P>>, &Live) -> TaskOutcome + Send + 'static,
+{
+    fn execute(
+        &mut self,
+        task: &TaskAssignment,
+        bundle: Option<&VerifiedBundle<P>>,
+        live: &Live,
+    ) -> TaskOutcome {
+        self(task, bundle, live)
+    }
+}
+
+impl TaskOutcome {
+    /// The message that carries this swab's learning statistics (if it has any) from `plant/cell` to the
+    /// coordinator: attempt `task` of a `tool_type` swab run on bundle `bundle_version`.
+    pub fn learning_message(
+        &self,
+        (plant, cell, tool_type): (&str, &str, &str),
+        task: TaskRef,
+        bundle_version: Option<u64>,
+    ) -> Option<LearningStats> {
+        let stats = self.learning.clone()?;
+        Some(LearningStats {
+            proto: PROTO_VERSION,
+            plant: plant.into(),
+            cell: cell.into(),
+            tool_type: tool_type.into(),
+            task,
+            bundle_version,
+            stats,
+        })
+    }
 }
 
 pub fn now_ms() -> u64 {

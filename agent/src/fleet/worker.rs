@@ -8,7 +8,7 @@ use std::time::Duration;
 use swab_common::bundle::BundlePayload;
 #[cfg(test)]
 use swab_common::bundle::VerifiedBundle;
-use swab_common::proto::{LearningStats, Outcome, TaskRef, PROTO_VERSION};
+use swab_common::proto::{LearningStats, Outcome, TaskRef};
 use tokio::sync::mpsc;
 
 use super::durable::{result_for, QueueEntry};
@@ -93,6 +93,12 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             return Ok(()); // died mid-swab: the queue file still says "started"
         }
         let version = bundle.as_ref().map(|b| b.manifest.version);
+        let cfg = &shared.cfg;
+        let learning = out.learning_message(
+            (cfg.plant.as_str(), cfg.cell.as_str(), cfg.tool_type.as_str()),
+            task_ref.clone(),
+            version,
+        );
         let mut report =
             result_for(&next.task, Some(started_at), now_ms(), version, out.metrics, out.outcome);
         report.canary_guard = out.canary_guard;
@@ -110,16 +116,8 @@ pub(super) fn run<P: BundlePayload + Send + Sync + 'static, E: SwabExecutor<P>>(
             );
             *lock(&shared.fault) = Some(LatchedFault { fault, since_ms: now_ms(), task: task_ref.clone() });
         }
-        if let Some(stats) = out.learning {
-            let _ = events.send(WorkerEvent::Learning(LearningStats {
-                proto: PROTO_VERSION,
-                plant: shared.cfg.plant.clone(),
-                cell: shared.cfg.cell.clone(),
-                tool_type: shared.cfg.tool_type.clone(),
-                task: task_ref,
-                bundle_version: version,
-                stats,
-            }));
+        if let Some(m) = learning {
+            let _ = events.send(WorkerEvent::Learning(m));
         }
         let _ = events.send(WorkerEvent::ResultReady);
         let _ = events.send(WorkerEvent::StatusChanged);

@@ -4,9 +4,9 @@ use serde::{Deserialize, Serialize};
 
 #[cfg(doc)]
 use super::bundle_current_key;
-use super::{validate_id, ProtoError, Validate};
+use super::{validate_id, BundleRef, ProtoError, Validate};
 
-wire_messages!(BundleQuery, BundleAnnouncement, BundleCommandRequest);
+wire_messages!(BundleQuery, BundleUnchanged, BundleAnnouncement, BundleCommandRequest);
 
 /// A new current bundle for a tool type: agents fetch it from [`bundle_current_key`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -29,19 +29,55 @@ pub struct CellId {
     pub cell: String,
 }
 
-/// The payload of a query on [`bundle_current_key`]: who asks, so that a canary cell gets the canary.
+/// The payload of a query on [`bundle_current_key`]: who asks, so that a canary cell gets the canary, and
+/// which bundle it already has, so that it is not sent the same envelope again.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BundleQuery {
     pub proto: u32,
     pub plant: String,
     pub cell: String,
+    /// The newest bundle the asker holds (running or waiting to switch in): when it is the very one the
+    /// coordinator would serve (same version and payload digest), the reply is a [`BundleUnchanged`].
+    #[serde(default)]
+    pub have: Option<BundleRef>,
 }
 
 impl Validate for BundleQuery {
     fn validate(&self) -> Result<(), ProtoError> {
         validate_id("plant", &self.plant)?;
-        validate_id("cell", &self.cell)
+        validate_id("cell", &self.cell)?;
+        if let Some(h) = &self.have {
+            validate_id("have.tool_type", &h.tool_type)?;
+        }
+        Ok(())
+    }
+}
+
+/// The reply to a [`BundleQuery`] whose asker already holds the bundle it would be served: its version and
+/// digest, in place of the envelope.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BundleUnchanged {
+    pub proto: u32,
+    pub tool_type: String,
+    pub version: u64,
+    pub payload_sha256: String,
+}
+
+impl Validate for BundleUnchanged {
+    fn validate(&self) -> Result<(), ProtoError> {
+        validate_id("tool_type", &self.tool_type)
+    }
+}
+
+impl BundleUnchanged {
+    /// Whether it confirms `have` (the asker's bundle) as the one to run.
+    pub fn confirms(&self, have: Option<&BundleRef>) -> bool {
+        have.is_some_and(|h| {
+            (h.tool_type.as_str(), h.version, h.payload_sha256.as_str())
+                == (self.tool_type.as_str(), self.version, self.payload_sha256.as_str())
+        })
     }
 }
 

@@ -7,21 +7,29 @@
 //! length, every value finite, sums of squares non-negative) and names the field it refuses;
 //! [`CompactLearning::check`] then ties the sums to the model set they claim (lifting digest, dimensions,
 //! region indices). [`SwabLearning::merge_compact`] adds them in place, without an intermediate accumulator.
+//!
+//! Format 2 leaves out the output sums `S = sum z y^T` when they are a block of `G` (state outputs and a
+//! lifting that carries the state as its identity block: `y = z[off..off + ny]`, so `S = G[0..M, off..off +
+//! ny]`), which the accumulator computes from the very same regressor columns: at the fleet's lifting that
+//! is 210 of 2,209 values per region. Format 1 (S always carried) is still read: stores keep it.
 
 use super::{region_config, LearningError, RegionStats, SwabLearning};
-use crate::koopman::EdmdAccumulator;
+use crate::koopman::{EdmdAccumulator, OutputKind};
 use crate::models::CellModelSet;
 use sha2::{Digest, Sha256};
 
 /// Version of the compact form (independent of the JSON form's [`super::LEARNING_FORMAT`]).
-pub const COMPACT_FORMAT: u16 = 1;
+pub const COMPACT_FORMAT: u16 = 2;
+/// The oldest compact format [`CompactLearning::decode`] still reads.
+pub const OLDEST_COMPACT_FORMAT: u16 = 1;
 /// The first four bytes of the compact form.
 pub const MAGIC: [u8; 4] = *b"SWRS";
 /// Regions one message may carry at most (a model set has 12).
 pub const MAX_REGIONS: usize = 64;
 /// Largest regression dimension `p = M + m + affine` accepted (the fleet's lifting has p = 37).
 pub const MAX_REGRESSION_DIM: usize = 128;
-/// Bytes of the fixed header (magic, format, region count, lifting digest, base version, dimensions).
+/// Bytes of the fixed header (magic, format, region count, lifting digest, base version, dimensions, where
+/// the output sums are).
 pub const HEADER_BYTES: usize = 4 + 2 + 2 + 32 + 8 + 2 + 2 + 2 + 2 + 2 + 2;
 /// Largest encoding [`CompactLearning::decode`] reads (every region of the largest dimensions would not
 /// fit; what fits is then bounded by the exact length the header implies).
@@ -48,14 +56,16 @@ impl CompactDims {
         }
     }
 
-    /// f64 values of one region after its index and count: `F'^2` sum, `G` lower, `H`, `S`.
-    fn values_per_region(&self) -> usize {
-        1 + self.p * (self.p + 1) / 2 + self.p * self.big_m + self.big_m * self.output_dim
+    /// f64 values of one region after its index and count: `F'^2` sum, `G` lower, `H`, and `S` unless it
+    /// is read from `G`.
+    fn values_per_region(&self, output_from_gram: bool) -> usize {
+        let s = if output_from_gram { 0 } else { self.big_m * self.output_dim };
+        1 + self.p * (self.p + 1) / 2 + self.p * self.big_m + s
     }
 
     /// Bytes of one region: index (u16), padding (u16), reserved (u32), count (u64), then the values.
-    fn bytes_per_region(&self) -> usize {
-        2 + 2 + 4 + 8 + 8 * self.values_per_region()
+    fn bytes_per_region(&self, output_from_gram: bool) -> usize {
+        2 + 2 + 4 + 8 + 8 * self.values_per_region(output_from_gram)
     }
 }
 
@@ -69,7 +79,7 @@ pub struct CompactRegion {
     pub gram_lower: Vec<f64>,
     /// `H`, row-major `p x M`.
     pub cross: Vec<f64>,
-    /// `S`, row-major `M x ny`.
+    /// `S`, row-major `M x ny` (read from `G` when the message leaves it out).
     pub output_cross: Vec<f64>,
 }
 
@@ -79,7 +89,16 @@ pub struct CompactLearning {
     pub lifting_sha256: [u8; 32],
     pub base_version: u64,
     pub dims: CompactDims,
+    /// Where `S` was left out because it is `G[0..M, off..off + ny]`: that `off` (the lifting's identity
+    /// block); `None` when the message carries `S`.
+    pub output_from_gram: Option<usize>,
     pub regions: Vec<CompactRegion>,
+}
+
+/// `G[i][j]` from its lower triangle stored row by row.
+fn gram_at(lower: &[f64], i: usize, j: usize) -> f64 {
+    let (r, c) = if i >= j { (i, j) } else { (j, i) };
+    lower[r * (r + 1) / 2 + c]
 }
 
 /// The digest that ties statistics to their lifting: sha256 of the lifting spec's JSON.
@@ -140,10 +159,12 @@ impl CompactLearning {
             return Err(wire("magic", "not compact learning statistics (expected \"SWRS\")"));
         }
         let format = r.u16("format")?;
-        if format != COMPACT_FORMAT {
+        if !(OLDEST_COMPACT_FORMAT..=COMPACT_FORMAT).contains(&format) {
             return Err(wire(
                 "format",
-                format!("compact format {format} is not supported (expected {COMPACT_FORMAT})"),
+                format!(
+                    "compact format {format} is not supported (expected {OLDEST_COMPACT_FORMAT} to {COMPACT_FORMAT})"
+                ),
             ));
         }
         let regions = usize::from(r.u16("region_count")?);
@@ -161,7 +182,9 @@ impl CompactLearning {
             1 => true,
             a => return Err(wire("affine", format!("{a} is neither 0 nor 1"))),
         };
-        let _reserved = r.u16("reserved")?;
+        // Format 1 reserved these two bytes (0); format 2: 0 when S is carried, else 1 + its offset in G.
+        let output_at = r.u16("output_from_gram")?;
+        let output_from_gram = (format >= 2 && output_at > 0).then(|| usize::from(output_at) - 1);
         let dims = CompactDims { p, big_m, input_dim, output_dim, affine };
         if p == 0 || p > MAX_REGRESSION_DIM || output_dim > MAX_REGRESSION_DIM {
             return Err(wire(
@@ -175,7 +198,13 @@ impl CompactLearning {
                 format!("{p} is not M {big_m} + inputs {input_dim} + affine {}", u8::from(affine)),
             ));
         }
-        let expected = HEADER_BYTES + regions * dims.bytes_per_region();
+        if let Some(off) = output_from_gram.filter(|off| off + output_dim > big_m) {
+            return Err(wire(
+                "output_from_gram",
+                format!("outputs at {off}..{} lie outside the {big_m} lifted states", off + output_dim),
+            ));
+        }
+        let expected = HEADER_BYTES + regions * dims.bytes_per_region(output_from_gram.is_some());
         if bytes.len() != expected {
             return Err(wire(
                 "statistics",
@@ -213,10 +242,16 @@ impl CompactLearning {
                 ));
             }
             let cross = r.finite(p * big_m, &f("cross"))?;
-            let output_cross = r.finite(big_m * output_dim, &f("output_cross"))?;
+            let output_cross = match output_from_gram {
+                Some(off) => (0..big_m)
+                    .flat_map(|i| (0..output_dim).map(move |j| (i, off + j)))
+                    .map(|(i, j)| gram_at(&gram_lower, i, j))
+                    .collect(),
+                None => r.finite(big_m * output_dim, &f("output_cross"))?,
+            };
             out.push(CompactRegion { region, count, next_force_sq_sum, gram_lower, cross, output_cross });
         }
-        Ok(CompactLearning { lifting_sha256, base_version, dims, regions: out })
+        Ok(CompactLearning { lifting_sha256, base_version, dims, output_from_gram, regions: out })
     }
 
     /// Checks the sums against the model set they claim: the same lifting (by digest), dimensions and
@@ -235,9 +270,9 @@ impl CompactLearning {
             ));
         }
         let config = region_config(set);
-        let big_m = crate::koopman::observables::Lifting::new(config.lifting.clone())
-            .map_err(|e| LearningError::Koopman(e, 0))?
-            .dim();
+        let lifting = crate::koopman::observables::Lifting::new(config.lifting.clone())
+            .map_err(|e| LearningError::Koopman(e, 0))?;
+        let big_m = lifting.dim();
         let want = CompactDims {
             p: big_m + config.input_dim + usize::from(config.affine),
             big_m,
@@ -247,6 +282,17 @@ impl CompactLearning {
         };
         if self.dims != want {
             return Err(wire("p", format!("dimensions {:?}, the model set's are {want:?}", self.dims)));
+        }
+        if self.output_from_gram.is_some() && self.output_from_gram != lifting.identity_offset() {
+            return Err(wire(
+                "output_from_gram",
+                format!(
+                    "the output sums were left out as G's columns from {:?}, but the model set's lifting has \
+                     its identity block at {:?}",
+                    self.output_from_gram,
+                    lifting.identity_offset()
+                ),
+            ));
         }
         if let Some(r) = self.regions.iter().find(|r| r.region >= set.regions.len()) {
             return Err(LearningError::UnknownRegion { region: r.region, regions: set.regions.len() });
@@ -274,16 +320,24 @@ impl SwabLearning {
             output_dim: 0,
             affine: false,
         });
+        // S is G's block exactly when the accumulator takes the outputs from the identity columns.
+        let output_from_gram = regions.first().and_then(|r| {
+            let acc = &r.accumulator;
+            let off = acc.lifting().identity_offset()?;
+            (acc.config().output == OutputKind::State && off + dims.output_dim <= dims.big_m).then_some(off)
+        });
         if regions.len() > MAX_REGIONS {
             return Err(wire("region_count", format!("{} regions, at most {MAX_REGIONS}", regions.len())));
         }
-        let mut out = Vec::with_capacity(HEADER_BYTES + regions.len() * dims.bytes_per_region());
+        let bytes = HEADER_BYTES + regions.len() * dims.bytes_per_region(output_from_gram.is_some());
+        let mut out = Vec::with_capacity(bytes);
         out.extend_from_slice(&MAGIC);
         out.extend_from_slice(&COMPACT_FORMAT.to_le_bytes());
         out.extend_from_slice(&(regions.len() as u16).to_le_bytes());
         out.extend_from_slice(lifting_sha256);
         out.extend_from_slice(&self.base_version.to_le_bytes());
-        for d in [dims.p, dims.big_m, dims.input_dim, dims.output_dim, usize::from(dims.affine), 0] {
+        let output_at = output_from_gram.map_or(0, |off| off + 1);
+        for d in [dims.p, dims.big_m, dims.input_dim, dims.output_dim, usize::from(dims.affine), output_at] {
             let d = u16::try_from(d).map_err(|_| wire("p", format!("dimension {d} exceeds u16")))?;
             out.extend_from_slice(&d.to_le_bytes());
         }
@@ -310,9 +364,11 @@ impl SwabLearning {
                     put(h[(i, j)]);
                 }
             }
-            for i in 0..s.nrows() {
-                for j in 0..s.ncols() {
-                    put(s[(i, j)]);
+            if output_from_gram.is_none() {
+                for i in 0..s.nrows() {
+                    for j in 0..s.ncols() {
+                        put(s[(i, j)]);
+                    }
                 }
             }
         }

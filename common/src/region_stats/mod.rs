@@ -450,11 +450,9 @@ pub mod testing {
             &DareOptions::default(),
         )
         .expect("design");
-        CellModelSet {
-            tool_type: "sponge-test".into(),
-            version: 1,
-            lifting: LiftingSpec { state_dim: 2, scaler: None, observables: vec![ObservableSpec::Identity] },
-            regions: vec![RegionModel {
+        test_set(
+            LiftingSpec { state_dim: 2, scaler: None, observables: vec![ObservableSpec::Identity] },
+            vec![RegionModel {
                 centre: vec![5.0, 0.0],
                 a: DMat::from_faer(am.as_ref()),
                 b: DMat::from_faer(bm.as_ref()),
@@ -470,10 +468,28 @@ pub mod testing {
                 validation_rmse_n: 0.1,
                 validation_r2: 0.9,
             }],
+            vec![3.0, 0.05],
+            1.0,
+        )
+    }
+
+    /// A test set of `regions` on `lifting`: SA-KLQR scheduling on `scheduling_scale`, the input bounded to
+    /// `+-u_bound` with no rate limit, 500 Hz, a linear 0-25 N FSR table.
+    pub fn test_set(
+        lifting: LiftingSpec,
+        regions: Vec<RegionModel>,
+        scheduling_scale: Vec<f64>,
+        u_bound: f64,
+    ) -> CellModelSet {
+        CellModelSet {
+            tool_type: "sponge-test".into(),
+            version: 1,
+            lifting,
+            regions,
             settings: SaKlqrSettings {
-                scheduling_scale: vec![3.0, 0.05],
-                u_min: vec![-1.0],
-                u_max: vec![1.0],
+                scheduling_scale,
+                u_min: vec![-u_bound],
+                u_max: vec![u_bound],
                 du_max: vec![f64::INFINITY],
                 beta_min: 0.02,
                 beta_max: 0.3,

@@ -262,6 +262,12 @@ pub(crate) async fn reply(core: &Core, q: &zenoh::query::Query, bytes: Vec<u8>) 
         .attachment()
         .and_then(|a| proto::unseal(Some(&a.to_bytes()), proto::SealContext::Query(key), &payload).ok())
         .map_or(0, |s| s.seq);
+    reply_sealed(core, q, request_seq, bytes).await;
+}
+
+/// [`reply`] to a query whose seal was checked already (`request_seq`: its sequence number, 0 unsealed).
+pub(crate) async fn reply_sealed(core: &Core, q: &zenoh::query::Query, request_seq: u64, bytes: Vec<u8>) {
+    let key = q.key_expr().as_str();
     let (seal, _) = core.auth.seal(proto::SealContext::Reply { key, request_seq }, &bytes);
     if let Err(e) =
         q.reply(q.key_expr().clone(), bytes).encoding(Encoding::APPLICATION_JSON).attachment(seal).await

@@ -1,7 +1,10 @@
 //! Model bundles: the signed envelopes, which version is current per tool type, which ran on a cell.
 
+use std::collections::HashMap;
+use std::sync::Arc;
+
 use rusqlite::{params, OptionalExtension};
-use swab_common::proto::BundleListing;
+use swab_common::proto::{BundleListing, BundleRef};
 
 use super::{insert_bundle, Store, StoreError};
 
@@ -27,7 +30,51 @@ fn bundle_row(r: &rusqlite::Row<'_>, current: bool) -> rusqlite::Result<BundleRo
     })
 }
 
+/// A stored envelope as served: which bundle it is, and its bytes.
+#[derive(Debug, Clone)]
+pub struct ServedEnvelope {
+    pub bundle: BundleRef,
+    pub envelope: Arc<[u8]>,
+}
+
+/// Envelopes by tool type and version, read from the store once each.
+pub(crate) type EnvelopeCache = HashMap<(String, u64), ServedEnvelope>;
+
+/// Envelopes kept in memory at most (a rollout serves one or two; older ones are read again if asked).
+const ENVELOPES_CACHED: usize = 8;
+
 impl Store {
+    /// The envelope of `tool_type` v`version` with its payload digest, read once and then kept in memory
+    /// (bundle rows are never changed once stored).
+    pub fn served_envelope(
+        &mut self,
+        tool_type: &str,
+        version: u64,
+    ) -> Result<Option<ServedEnvelope>, StoreError> {
+        let key = (tool_type.to_string(), version);
+        if let Some(e) = self.envelopes.get(&key) {
+            return Ok(Some(e.clone()));
+        }
+        let row: Option<(String, Vec<u8>)> = self
+            .conn
+            .query_row(
+                "SELECT payload_sha256, envelope FROM bundles WHERE tool_type = ?1 AND version = ?2",
+                params![tool_type, version],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()?;
+        let Some((payload_sha256, envelope)) = row else { return Ok(None) };
+        let served = ServedEnvelope {
+            bundle: BundleRef { tool_type: tool_type.to_string(), version, payload_sha256 },
+            envelope: envelope.into(),
+        };
+        if self.envelopes.len() >= ENVELOPES_CACHED {
+            self.envelopes.clear();
+        }
+        self.envelopes.insert(key, served.clone());
+        Ok(Some(served))
+    }
+
     pub fn add_bundle(&self, listing: &BundleListing, envelope: &[u8]) -> Result<(), StoreError> {
         if !insert_bundle(&self.conn, listing, envelope)? {
             return Err(StoreError::Invalid(format!(
@@ -94,7 +141,8 @@ impl Store {
     pub fn current_version(&self, tool_type: &str) -> Result<Option<u64>, StoreError> {
         Ok(self
             .conn
-            .query_row("SELECT version FROM bundle_current WHERE tool_type = ?1", [tool_type], |r| r.get(0))
+            .prepare_cached("SELECT version FROM bundle_current WHERE tool_type = ?1")?
+            .query_row([tool_type], |r| r.get(0))
             .optional()?)
     }
 

@@ -70,20 +70,26 @@ impl Store {
         Ok(())
     }
 
+    /// Stores a cell's last status in one transaction that is not synced to disk before it returns (WAL at
+    /// `synchronous = NORMAL` for this transaction only). A status is the cell's own state, which it
+    /// publishes again every second: a power cut costs at most the last ones, a kill of the process costs
+    /// nothing (the WAL is written), and the next synchronous commit (a result, a merge) syncs it with its
+    /// own. An fsync per status was the largest single cost of an idle fleet of 100 cells
+    /// (docs/measurements.md).
     pub fn set_status(&self, status: &AgentStatus) -> Result<(), StoreError> {
-        self.ensure_plant(&status.plant)?;
         let json = serde_json::to_string(status).map_err(encode("cell status"))?;
-        self.conn.execute(
-            "INSERT INTO cells(plant, id, live, status) VALUES (?1, ?2, 0, ?3) ON CONFLICT(plant, id) DO UPDATE SET status = ?3",
-            params![status.plant, status.cell, json],
-        )?;
-        if let Some(b) = &status.bundle {
-            self.conn.execute(
-                "INSERT OR IGNORE INTO bundle_runs(tool_type, version) VALUES (?1, ?2)",
-                params![b.tool_type, b.version],
-            )?;
-        }
-        Ok(())
+        self.unsynced(|conn| {
+            conn.prepare_cached("INSERT OR IGNORE INTO plants(id) VALUES (?1)")?.execute([&status.plant])?;
+            conn.prepare_cached(
+                "INSERT INTO cells(plant, id, live, status) VALUES (?1, ?2, 0, ?3) ON CONFLICT(plant, id) DO UPDATE SET status = ?3",
+            )?
+            .execute(params![status.plant, status.cell, json])?;
+            if let Some(b) = &status.bundle {
+                conn.prepare_cached("INSERT OR IGNORE INTO bundle_runs(tool_type, version) VALUES (?1, ?2)")?
+                    .execute(params![b.tool_type, b.version])?;
+            }
+            Ok(())
+        })
     }
 
     pub fn cells(&self) -> Result<Vec<CellRow>, StoreError> {

@@ -69,13 +69,11 @@ impl Store {
 
     /// The key `plant/cell` is enrolled with.
     pub fn enrolled_key(&self, plant: &str, cell: &str) -> Result<Option<VerifyingKey>, StoreError> {
+        // Asked for every message a cell sends: the statement is prepared once.
         let hex_key: Option<String> = self
             .conn
-            .query_row(
-                "SELECT public_key FROM enrolled_cells WHERE plant = ?1 AND cell = ?2",
-                [plant, cell],
-                |r| r.get(0),
-            )
+            .prepare_cached("SELECT public_key FROM enrolled_cells WHERE plant = ?1 AND cell = ?2")?
+            .query_row([plant, cell], |r| r.get(0))
             .optional()?;
         hex_key.map(|h| parse_key(plant, cell, &h)).transpose()
     }
@@ -108,11 +106,8 @@ impl Store {
     pub fn attempt_cell(&self, idempotency_key: &str) -> Result<Option<(String, String)>, StoreError> {
         Ok(self
             .conn
-            .query_row(
-                "SELECT plant, cell FROM attempts WHERE idempotency_key = ?1",
-                [idempotency_key],
-                |r| Ok((r.get(0)?, r.get(1)?)),
-            )
+            .prepare_cached("SELECT plant, cell FROM attempts WHERE idempotency_key = ?1")?
+            .query_row([idempotency_key], |r| Ok((r.get(0)?, r.get(1)?)))
             .optional()?)
     }
 }

@@ -5,6 +5,15 @@
 //! canaries), [`pools`] (the learning pools, compact, merged in memory); [`states`] holds the typed state
 //! columns.
 
+/// A struct from a row's columns taken in its fields' order: `from_row!(r => Row { a, b })` reads column 0
+/// into `a` and column 1 into `b` (struct fields are evaluated in the order written).
+macro_rules! from_row {
+    ($r:expr => $ty:ident { $($field:ident),+ $(,)? }) => {{
+        let mut column = 0usize..;
+        $ty { $($field: $r.get(column.next().unwrap_or_default())?),+ }
+    }};
+}
+
 mod bundles;
 mod cells;
 mod enrolment;
@@ -25,7 +34,7 @@ use std::path::Path;
 use rusqlite::{params, Connection};
 use swab_common::proto::BundleListing;
 
-pub use bundles::BundleRow;
+pub use bundles::{BundleRow, ServedEnvelope};
 pub use cells::CellRow;
 pub use enrolment::{Enrolment, Operator};
 pub use pools::{CurrentSet, CHECKPOINT_EVERY};
@@ -61,6 +70,8 @@ pub enum StoreError {
 pub struct Store {
     conn: Connection,
     learning: pools::LearningCache,
+    /// Envelopes read once (a stored envelope never changes): every cell's bundle query is served from here.
+    envelopes: bundles::EnvelopeCache,
 }
 
 const SCHEMA: &str = "
@@ -186,7 +197,21 @@ impl Store {
         conn.pragma_update(None, "foreign_keys", "ON")?;
         conn.execute_batch(SCHEMA)?;
         migrate(&conn)?;
-        Ok(Store { conn, learning: pools::LearningCache::default() })
+        Ok(Store { conn, learning: pools::LearningCache::default(), envelopes: Default::default() })
+    }
+
+    /// Runs `f` in one transaction committed at `synchronous = NORMAL` (durable against the process's death,
+    /// not a power cut), for what needs no fsync of its own; every other commit stays at FULL, which is
+    /// restored even when `f` fails.
+    fn unsynced<T>(&self, f: impl FnOnce(&Connection) -> rusqlite::Result<T>) -> Result<T, StoreError> {
+        self.conn.pragma_update(None, "synchronous", "NORMAL")?;
+        let done = self.conn.unchecked_transaction().and_then(|tx| {
+            let out = f(&tx)?;
+            tx.commit()?;
+            Ok(out)
+        });
+        self.conn.pragma_update(None, "synchronous", "FULL")?;
+        Ok(done?)
     }
 
     pub fn journal_mode(&self) -> Result<String, StoreError> {

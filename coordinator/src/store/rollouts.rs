@@ -120,29 +120,32 @@ impl Store {
             .optional()?)
     }
 
-    /// The running canary of a tool type, if any.
+    /// The running canary of a tool type, if any (one row read: every bundle query and ingest asks).
     pub fn active_canary(&self, tool_type: &str) -> Result<Option<RolloutRow>, StoreError> {
-        Ok(self.rollouts()?.into_iter().find(|r| r.tool_type == tool_type && r.state == RolloutState::Canary))
+        Ok(self
+            .conn
+            .prepare_cached(&format!(
+                "{ROLLOUT_COLUMNS} WHERE tool_type = ?1 AND state = ?2 ORDER BY started_ms DESC, version DESC LIMIT 1"
+            ))?
+            .query_row(params![tool_type, RolloutState::Canary], rollout_row)
+            .optional()?)
     }
 
     /// Every rollout, newest first.
     pub fn rollouts(&self) -> Result<Vec<RolloutRow>, StoreError> {
-        let mut st = self.conn.prepare(
-            "SELECT tool_type, version, from_version, plant, cell, state, baseline_rmse_n, note FROM rollouts
-             ORDER BY started_ms DESC, version DESC",
-        )?;
-        let rows = st.query_map([], |r| {
-            Ok(RolloutRow {
-                tool_type: r.get(0)?,
-                version: r.get(1)?,
-                from_version: r.get(2)?,
-                plant: r.get(3)?,
-                cell: r.get(4)?,
-                state: r.get(5)?,
-                baseline_rmse_n: r.get(6)?,
-                note: r.get(7)?,
-            })
-        })?;
+        let mut st =
+            self.conn.prepare(&format!("{ROLLOUT_COLUMNS} ORDER BY started_ms DESC, version DESC"))?;
+        let rows = st.query_map([], rollout_row)?;
         Ok(rows.collect::<Result<_, _>>()?)
     }
+}
+
+/// The columns [`rollout_row`] reads, in its order.
+const ROLLOUT_COLUMNS: &str =
+    "SELECT tool_type, version, from_version, plant, cell, state, baseline_rmse_n, note FROM rollouts";
+
+fn rollout_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<RolloutRow> {
+    Ok(from_row!(r => RolloutRow {
+        tool_type, version, from_version, plant, cell, state, baseline_rmse_n, note
+    }))
 }

@@ -36,14 +36,7 @@ impl Store {
         )?;
         let rows = st
             .query_map(rusqlite::params![round_id, MAX_ROUND_TASKS_LISTED], |r| {
-                Ok(RoundTask {
-                    task_id: r.get(0)?,
-                    plant: r.get(1)?,
-                    site_id: r.get(2)?,
-                    state: r.get(3)?,
-                    attempts: r.get(4)?,
-                    cell: r.get(5)?,
-                })
+                Ok(from_row!(r => RoundTask { task_id, plant, site_id, state, attempts, cell }))
             })?
             .collect::<Result<_, _>>()?;
         Ok(rows)

@@ -13,9 +13,13 @@
 //! and publishing its learning statistics after every swab, which the coordinator ingests. `--small` swabs a
 //! 3 x 3 cm site instead of the default 10 x 10 cm one, to see the fleet's own costs with less physics.
 //!
-//! Printed: time for a signed bundle to reach every agent (the last acceptance seen in `swabctl status`), the
-//! round's wall time from dispatch to the last result committed, results per second, the CPU time the
-//! swabs themselves took, and the coordinator's resident memory before and after, and its peak.
+//! Printed: time for a signed bundle to reach every agent (the last agent's status naming it), the round's
+//! wall time from dispatch to the last result committed, results per second, the CPU time the swabs
+//! themselves took, the coordinator's CPU (idle fleet, and per swab in the round) and its fleet refits, the
+//! sizes on the wire (bundle envelope, one swab's learning statistics) and what one cell's check of a bundle
+//! costs, and the coordinator's resident memory before and after, and its peak. Statuses and result acks are
+//! watched on the agents' own sessions, so that waiting costs the coordinator nothing; the fleet's status is
+//! asked of the coordinator only until every task is accepted (four times a second) and once per rollout.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -27,7 +31,7 @@ use ed25519_dalek::SigningKey;
 use swab_agent::cell::safety::SafetyConfig;
 use swab_agent::cell::swab::SwabConfig;
 use swab_agent::fleet::executor::CellExecutor;
-use swab_agent::fleet::{self, AgentConfig, Live, Shutdown, SwabExecutor, TaskOutcome};
+use swab_agent::fleet::{self, AgentConfig, Live, Shutdown, SwabExecutor};
 use swab_agent::identify::{identify, IdentifyConfig};
 use swab_agent::sim::SimCellRig;
 use swab_agent::sim::SimConfig;
@@ -37,9 +41,10 @@ use swab_common::bundle::{
 use swab_common::models::CellModelSet;
 use swab_common::plan::ZigzagSpec;
 use swab_common::proto::{
-    self, BundleCommand, DispatchRoundRequest, FleetStatus, PlantSelection, Site, SiteSelection,
-    TaskAssignment, PROTO_VERSION,
+    self, AgentStatus, BundleCommand, Channel, DispatchRoundRequest, PlantSelection, ResultAck, Site,
+    SiteSelection, TaskAssignment, TaskRef, PROTO_VERSION,
 };
+use swab_common::region_stats::CompactLearning;
 use swab_coordinator::client::ApiClient;
 use swab_coordinator::net;
 use swabctl::demo::wait_for;
@@ -152,31 +157,58 @@ impl Cpus {
     }
 }
 
-/// A simulated cell's executor, queued for the CPU.
-struct Queued {
-    inner: CellExecutor<SimCellRig>,
-    cpus: Arc<Cpus>,
+/// What the agents said, seen on their own sessions (a subscriber beside each agent's own puts and the acks
+/// it is sent), so that waiting for a rollout or a round costs the coordinator nothing: the bundle version
+/// of each cell's latest status, and the results acknowledged as newly stored.
+#[derive(Default)]
+struct Seen {
+    versions: std::sync::Mutex<std::collections::HashMap<String, u64>>,
+    acked: std::sync::Mutex<std::collections::HashSet<String>>,
 }
 
-impl SwabExecutor<CellModelSet> for Queued {
-    fn execute(
-        &mut self,
-        task: &TaskAssignment,
-        bundle: Option<&VerifiedBundle<CellModelSet>>,
-        live: &Live,
-    ) -> TaskOutcome {
-        let inner = &mut self.inner;
-        self.cpus.run(|| inner.execute(task, bundle, live))
+impl Seen {
+    fn on_version(&self, v: u64) -> usize {
+        self.versions.lock().unwrap_or_else(|p| p.into_inner()).values().filter(|x| **x >= v).count()
     }
-}
 
-fn on_version(s: &FleetStatus, v: u64) -> usize {
-    s.cells
-        .iter()
-        .filter(|c| {
-            c.live && c.last_status.as_ref().and_then(|st| st.bundle.as_ref()).is_some_and(|b| b.version >= v)
-        })
-        .count()
+    fn acked(&self) -> usize {
+        self.acked.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
+    /// Subscribes on `session` (agent `plant/cell`'s own) to its statuses and result acks.
+    async fn watch(
+        self: &Arc<Self>,
+        session: &zenoh::Session,
+        plant: &str,
+        cell: &str,
+    ) -> anyhow::Result<Vec<zenoh::pubsub::Subscriber<()>>> {
+        let name = format!("{plant}/{cell}");
+        let seen = self.clone();
+        let status = session
+            .declare_subscriber(proto::cell_key(plant, cell, Channel::Status))
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                if let Some(b) = proto::decode::<AgentStatus>(&bytes).ok().and_then(|s| s.bundle) {
+                    seen.versions.lock().unwrap_or_else(|p| p.into_inner()).insert(name.clone(), b.version);
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("watching the statuses of {plant}/{cell}: {e}"))?;
+        let seen = self.clone();
+        let acks = session
+            .declare_subscriber(proto::cell_key(plant, cell, Channel::ResultAck))
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                if let Ok(a) = proto::decode::<ResultAck>(&bytes) {
+                    if a.newly_stored {
+                        seen.acked.lock().unwrap_or_else(|p| p.into_inner()).insert(a.idempotency_key);
+                    }
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("watching the result acks of {plant}/{cell}: {e}"))?;
+        Ok(vec![status, acks])
+    }
 }
 
 fn sign(models: &CellModelSet, version: u64, key: &SigningKey) -> anyhow::Result<SignedBundle> {
@@ -190,16 +222,21 @@ fn sign(models: &CellModelSet, version: u64, key: &SigningKey) -> anyhow::Result
     Ok(SignedBundle::create(models, &spec, key)?)
 }
 
-/// Rolls `bundle` out and returns the seconds until the last live agent reports it. A cell running a
-/// fleet-learning canary keeps it until the canary is decided, so it is not waited for.
-async fn roll_out(client: &ApiClient, bundle: &SignedBundle, agents: usize) -> anyhow::Result<f64> {
+/// Rolls `bundle` out and returns the seconds until the last agent's status reports it (seen on the agents'
+/// own sessions). A cell running a fleet-learning canary keeps it until the canary is decided, so it is not
+/// waited for.
+async fn roll_out(
+    client: &ApiClient,
+    seen: &Seen,
+    bundle: &SignedBundle,
+    agents: usize,
+) -> anyhow::Result<f64> {
+    let canaries = client.status().await?.rollouts.iter().filter(|r| r.state == "canary").count();
     let t = Instant::now();
     client.roll_out(bundle).await?;
     let v = bundle.manifest.version;
     wait_for(&format!("every agent on v{v}"), Duration::from_secs(120), || async {
-        let s = client.status().await.ok()?;
-        let canaries = s.rollouts.iter().filter(|r| r.state == "canary").count();
-        (on_version(&s, v) + canaries >= agents).then_some(())
+        (seen.on_version(v) + canaries >= agents).then_some(())
     })
     .await?;
     Ok(t.elapsed().as_secs_f64())
@@ -226,20 +263,35 @@ async fn main() -> anyhow::Result<()> {
     if o.small {
         (plan.width, plan.height, plan.turn_radius) = (0.03, 0.03, 0.002);
     }
+    // What a cell does with a bundle it fetched: parse the envelope, check signature and digest, parse and
+    // validate the model set (closed-loop stability included), on one core.
+    let envelope = sign(&models, 1, &key)?.to_json();
+    let (verify_ms, verified) = {
+        const VERIFIES: u32 = 5;
+        let now_s = (fleet::now_ms() / 1000) as i64;
+        let check = || {
+            SignedBundle::from_json(&envelope)?.verify::<CellModelSet>(
+                &key.verifying_key(),
+                None,
+                TOOL,
+                now_s,
+            )
+        };
+        let cpu_0 = own_cpu_s();
+        for _ in 1..VERIFIES {
+            check()?;
+        }
+        let verified = check()?;
+        (1e3 * (own_cpu_s() - cpu_0) / VERIFIES as f64, verified)
+    };
     // What a swab costs alone: the physics, the SA-KLQR loop and the learning statistics, on one core.
-    let (solo_cpu_s, learning_bytes) = {
-        let verified = sign(&models, 1, &key)?.verify::<CellModelSet>(
-            &key.verifying_key(),
-            None,
-            TOOL,
-            (fleet::now_ms() / 1000) as i64,
-        )?;
+    let (solo_cpu_s, learning_bytes, learning_regions) = {
         let rig = SimCellRig::new(sim.clone(), "solo").map_err(anyhow::Error::msg)?;
         let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default())
             .map_err(anyhow::Error::msg)?;
         const SOLO: u32 = 4;
         let cpu_0 = own_cpu_s();
-        let mut learning_bytes = 0;
+        let (mut learning_bytes, mut learning_regions) = (0, 0);
         for i in 0..SOLO {
             let task_id = format!("solo-{i}");
             let task = TaskAssignment {
@@ -261,9 +313,20 @@ async fn main() -> anyhow::Result<()> {
             if out.metrics.is_none() {
                 bail!("the solo swab {i} did not complete: {:?}", out.outcome);
             }
-            learning_bytes = learning_bytes.max(learning_wire_bytes(&out));
+            // The message exactly as the agent publishes it (the seal adds its 113-byte attachment).
+            let task_ref = TaskRef { task_id: task.task_id.clone(), attempt: task.attempt };
+            let message =
+                out.learning_message((task.plant.as_str(), task.cell.as_str(), TOOL), task_ref, Some(1));
+            let bytes = message.as_ref().map_or(0, |m| proto::encode(m).len());
+            if bytes > learning_bytes {
+                learning_bytes = bytes;
+                learning_regions = message
+                    .map(|m| CompactLearning::decode(&m.stats).map(|c| c.regions.len()))
+                    .transpose()?
+                    .unwrap_or(0);
+            }
         }
-        ((own_cpu_s() - cpu_0) / SOLO as f64, learning_bytes)
+        ((own_cpu_s() - cpu_0) / SOLO as f64, learning_bytes, learning_regions)
     };
     eprintln!("one swab alone: {solo_cpu_s:.3} s of CPU");
 
@@ -317,7 +380,7 @@ async fn main() -> anyhow::Result<()> {
     let swab_cpus = if o.cpus == 0 { cores } else { o.cpus };
     let cpus = Arc::new(Cpus { free: std::sync::Mutex::new(swab_cpus), freed: std::sync::Condvar::new() });
     let t = Instant::now();
-    let mut agents = Vec::new();
+    let (mut agents, mut watchers, seen) = (Vec::new(), Vec::new(), Arc::new(Seen::default()));
     for (i, identity) in identities.into_iter().enumerate() {
         let (p, cell) = cell_of(i);
         let session = net::open_peer(&[], std::slice::from_ref(&endpoint)).await?;
@@ -338,7 +401,11 @@ async fn main() -> anyhow::Result<()> {
         if o.telemetry {
             exec = exec.with_telemetry_hz(50.0, sim.control_period_s);
         }
-        let exec = Queued { inner: exec, cpus: cpus.clone() };
+        let cpus = cpus.clone();
+        let exec = move |task: &TaskAssignment,
+                         bundle: Option<&VerifiedBundle<CellModelSet>>,
+                         live: &Live| { cpus.run(|| exec.execute(task, bundle, live)) };
+        watchers.extend(seen.watch(&session, &plants[p], &cell).await?);
         let (stop, rx) = watch::channel(Shutdown::Run);
         let handle = tokio::spawn(fleet::run::<CellModelSet, _>(session.clone(), cfg, exec, rx));
         agents.push((stop, handle, session));
@@ -351,11 +418,13 @@ async fn main() -> anyhow::Result<()> {
     let agents_s = t.elapsed().as_secs_f64();
     let (rss_idle, _) = memory_mib(pid)?;
 
-    let rollout_1 = roll_out(&client, &sign(&models, 1, &key)?, o.agents).await?;
+    let rollout_1 = roll_out(&client, &seen, &sign(&models, 1, &key)?, o.agents).await?;
     // What idle cells cost: status at 1 Hz, bundle polls, outbox ticks, Zenoh keep-alives.
-    let (idle_0, t_idle) = (own_cpu_s(), Instant::now());
+    let (idle_0, coord_idle_0, t_idle) = (own_cpu_s(), process_cpu_s(pid)?, Instant::now());
     tokio::time::sleep(Duration::from_secs(5)).await;
-    let idle_cpu_pct = 100.0 * (own_cpu_s() - idle_0) / t_idle.elapsed().as_secs_f64();
+    let idle_s = t_idle.elapsed().as_secs_f64();
+    let idle_cpu_pct = 100.0 * (own_cpu_s() - idle_0) / idle_s;
+    let coord_idle_ms_per_s = 1e3 * (process_cpu_s(pid)? - coord_idle_0) / idle_s;
 
     let req = DispatchRoundRequest {
         proto: PROTO_VERSION,
@@ -379,15 +448,31 @@ async fn main() -> anyhow::Result<()> {
     if reply.tasks != o.swabs {
         bail!("dispatched {} tasks, expected {}", reply.tasks, o.swabs);
     }
+    // The fleet's status is asked four times a second until every task is accepted (each answer lists 100
+    // cells: part of the coordinator's CPU in the round); the results are counted from the acks the agents
+    // receive, and read from the coordinator once they are all in.
     let accepted_s = wait_for("every task accepted", Duration::from_secs(600), || async {
+        tokio::time::sleep(Duration::from_millis(200)).await;
         let s = client.status().await.ok()?;
         (s.pending_tasks == 0).then(|| t.elapsed().as_secs_f64())
     })
     .await?;
-    let results = wait_for("every result committed", Duration::from_secs(3600), || async {
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let r = client.results(Some("scale-1")).await.ok()?;
-        (r.results.iter().filter(|x| !x.superseded).count() >= o.swabs).then_some(r)
+    let (api, swabs) = (&client, o.swabs);
+    let (mut asked_acks, mut asked_at) = (0, Instant::now());
+    let results = wait_for("every result committed", Duration::from_secs(3600), || {
+        let acked = seen.acked();
+        // Asked when the acks could cover the round and more came since, or every 5 s in any case.
+        let ask = (acked >= swabs && acked > asked_acks) || asked_at.elapsed() > Duration::from_secs(5);
+        if ask {
+            (asked_acks, asked_at) = (acked, Instant::now());
+        }
+        async move {
+            if !ask {
+                return None;
+            }
+            let r = api.results(Some("scale-1")).await.ok()?;
+            (r.results.iter().filter(|x| !x.superseded).count() >= swabs).then_some(r)
+        }
     })
     .await?;
     let round_s = t.elapsed().as_secs_f64();
@@ -397,12 +482,13 @@ async fn main() -> anyhow::Result<()> {
     let (rss_after, peak) = memory_mib(pid)?;
     let agents_cpu_s = own_cpu_s() - own_cpu_0;
     let coord_cpu_s = process_cpu_s(pid)? - coord_cpu_0;
+    let refits = Refits::in_log(&root.join("coordinator.log"))?;
 
     // A second bundle while the fleet is warm: the rollout a refit or a manager's promote causes.
     // Fleet learning may have signed refits meanwhile: the next version is above every stored one.
     let stored = client.bundles(BundleCommand::List).await?.bundles;
     let next = 1 + stored.iter().filter(|b| b.tool_type == TOOL).map(|b| b.version).max().unwrap_or(1);
-    let rollout_2 = roll_out(&client, &sign(&models, next, &key)?, o.agents).await?;
+    let rollout_2 = roll_out(&client, &seen, &sign(&models, next, &key)?, o.agents).await?;
     let (_, peak) = memory_mib(pid).map(|(r, p)| (r, p.max(peak)))?;
 
     let swab_cpu_s = solo_cpu_s * o.swabs as f64;
@@ -418,6 +504,9 @@ async fn main() -> anyhow::Result<()> {
     println!("| agents started and reporting | {agents_s:.1} s |");
     println!("| bundle v1 to the last of {} agents | {rollout_1:.2} s |", o.agents);
     println!("| CPU of the {} idle agents (one core = 100 %) | {idle_cpu_pct:.0} % |", o.agents);
+    println!("| CPU of the coordinator with the fleet idle (statuses, bundle polls) | {coord_idle_ms_per_s:.1} ms per s |");
+    println!("| signed bundle envelope | {:.1} KiB |", envelope.len() as f64 / 1024.0);
+    println!("| one cell's check of a fetched bundle (parse, signature, digest, validate), CPU | {verify_ms:.1} ms |");
     println!("| round of {} swabs ({site} site): every task accepted | {accepted_s:.1} s |", o.swabs);
     println!("| round of {} swabs: every result committed | {round_s:.1} s |", o.swabs);
     println!("| results per second | {:.1} |", o.swabs as f64 / round_s);
@@ -438,11 +527,15 @@ async fn main() -> anyhow::Result<()> {
     );
     println!("| bundle v{next} to the last of {} agents, after the round | {rollout_2:.2} s |", o.agents);
     println!(
-        "| learning statistics of one swab on the wire (largest of the solo swabs) | {:.1} KiB |",
+        "| learning statistics of one swab on the wire (largest of the solo swabs) | {:.1} KiB ({learning_bytes} bytes, {learning_regions} regions) |",
         learning_bytes as f64 / 1024.0
     );
     let coordinator_cpu_ms_per_swab = 1e3 * coord_cpu_s / o.swabs as f64;
     println!("| coordinator CPU per swab in the round | {coordinator_cpu_ms_per_swab:.1} ms |");
+    println!(
+        "| fleet refits in the round (each fits 12 regions and runs the closed-loop twin): canary started / no region improved / refused by the twin | {} / {} / {} |",
+        refits.canaries, refits.no_improvement, refits.refused
+    );
     println!("| coordinator resident memory, idle / after the round | {rss_idle:.0} / {rss_after:.0} MiB |");
     println!("| coordinator peak resident memory (VmHWM) | {peak:.0} MiB |");
     println!("| machine | {cores} cores |");
@@ -458,13 +551,19 @@ async fn main() -> anyhow::Result<()> {
         "swabs_complete": complete,
         "coordinator_peak_mib": peak,
         "learning_stats_bytes_per_swab": learning_bytes,
+        "learning_stats_regions_per_swab": learning_regions,
+        "coordinator_idle_cpu_ms_per_s": coord_idle_ms_per_s,
+        "bundle_envelope_bytes": envelope.len(),
+        "bundle_check_cpu_ms": verify_ms,
         "cores": cores,
+        "refits_in_round": refits.canaries + refits.no_improvement + refits.refused,
     });
     let out = bench_dir()?.join("fleet_scale.json");
     std::fs::write(&out, serde_json::to_string_pretty(&figures)?)
         .with_context(|| format!("writing {}", out.display()))?;
     println!("figures written to {}", out.display());
 
+    drop(watchers);
     for (stop, _, _) in &agents {
         let _ = stop.send(Shutdown::Graceful);
     }
@@ -495,10 +594,24 @@ fn bench_dir() -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
-/// Bytes of a swab's learning statistics as the agent publishes them (the compact sums; the message adds
-/// a JSON header of ~150 bytes).
-fn learning_wire_bytes(out: &TaskOutcome) -> usize {
-    out.learning.as_ref().map_or(0, Vec::len)
+/// The fleet refits the coordinator logged (its log is at the default level, info).
+struct Refits {
+    canaries: usize,
+    no_improvement: usize,
+    refused: usize,
+}
+
+impl Refits {
+    fn in_log(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let count =
+            |what: &str| text.lines().filter(|l| l.contains("fleet refit") && l.contains(what)).count();
+        Ok(Refits {
+            canaries: count("; canary on"),
+            no_improvement: count("improved no region"),
+            refused: count("nothing signed"),
+        })
+    }
 }
 
 /// The `swab-coordinator` binary: `SWAB_COORDINATOR_BIN`, else the one in this profile's target folder

@@ -364,3 +364,66 @@ async fn bad_bundles_are_refused_by_every_agent_and_reported() {
     }
     coord.stop().await;
 }
+
+/// A bundle query from `plant/cell` (sealed with its identity) saying it holds `have`; the reply's bytes.
+async fn ask_bundle(
+    port: u16,
+    (plant, cell): (&str, &str),
+    have: Option<swab_common::proto::BundleRef>,
+) -> Vec<u8> {
+    use swab_common::proto::{self, BundleQuery, SealContext, Sealer, PROTO_VERSION};
+    let session = within(
+        STEP,
+        "asker session",
+        swab_coordinator::net::open_peer(&[], &[format!("tcp/127.0.0.1:{port}")]),
+    )
+    .await
+    .expect("asker session");
+    let key = proto::bundle_current_key(TOOL);
+    let query =
+        proto::encode(&BundleQuery { proto: PROTO_VERSION, plant: plant.into(), cell: cell.into(), have });
+    let seal = Sealer::new(cell_identity(plant, cell))
+        .seal(SealContext::Query(&key), &query, swab_agent::fleet::now_ms())
+        .0;
+    let replies =
+        within(STEP, "bundle query", session.get(&key).payload(query).attachment(seal).timeout(STEP))
+            .await
+            .expect("query");
+    let reply = within(STEP, "bundle reply", replies.recv_async()).await.expect("a reply");
+    let bytes = reply.result().expect("an answer, not an error").payload().to_bytes().into_owned();
+    within(STEP, "close", session.close()).await.expect("close");
+    bytes
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cell_that_holds_the_current_bundle_is_told_so_instead_of_sent_it_again() {
+    use swab_common::bundle::SignedBundle;
+    use swab_common::proto::{self, BundleRef, BundleUnchanged};
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    enroll(&db, "north", "c1");
+    let client = Client::connect(port).await;
+    let v1 = bundle(1, [[0.5, 0.1], [0.0, 0.8]], &signing_key());
+    client.roll_out(&v1).await.expect("roll out v1");
+    let held =
+        BundleRef { tool_type: TOOL.into(), version: 1, payload_sha256: v1.manifest.payload_sha256.clone() };
+
+    // Holding v1: a hundred bytes saying so, not the envelope.
+    let reply = ask_bundle(port, ("north", "c1"), Some(held.clone())).await;
+    let unchanged = proto::decode::<BundleUnchanged>(&reply).expect("BundleUnchanged");
+    assert!(unchanged.confirms(Some(&held)), "{unchanged:?}");
+    assert!(reply.len() < 300, "{} bytes", reply.len());
+
+    // Holding nothing, or v1's version with another payload: the envelope itself.
+    let mut other = held.clone();
+    other.payload_sha256 = "0".repeat(64);
+    for have in [None, Some(other)] {
+        let reply = ask_bundle(port, ("north", "c1"), have.clone()).await;
+        assert!(proto::decode::<BundleUnchanged>(&reply).is_err(), "have {have:?}");
+        let served = SignedBundle::from_json(&reply).expect("the envelope");
+        assert_eq!(served.manifest, v1.manifest, "have {have:?}");
+    }
+    coord.stop().await;
+}

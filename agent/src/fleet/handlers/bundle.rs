@@ -5,7 +5,9 @@
 use std::sync::Arc;
 
 use swab_common::bundle::{BundlePayload, SignedBundle};
-use swab_common::proto::{self, BundleAnnouncement, BundleRefusalReport, ProtoError, SealContext};
+use swab_common::proto::{
+    self, BundleAnnouncement, BundleRefusalReport, BundleUnchanged, ProtoError, SealContext,
+};
 use zenoh::sample::Sample;
 
 use crate::fleet::durable::DurableState;
@@ -54,11 +56,14 @@ impl Announce {
     }
 }
 
-/// Asks for the current bundle and offers what comes back; no answer leaves everything as it is.
+/// Asks for the current bundle and offers what comes back; no answer, or the coordinator's word that the
+/// bundle this cell holds is the one to run ([`BundleUnchanged`]), leaves everything as it is.
 pub(crate) async fn poll<P: BundlePayload + Send + Sync + 'static>(link: &mut Link<P>) {
-    if let Some(envelope) = link.fetch_bundle().await {
-        link.publish_status |= offer(&link.shared, &envelope);
+    let Some(reply) = link.fetch_bundle().await else { return };
+    if proto::decode::<BundleUnchanged>(&reply).is_ok() {
+        return;
     }
+    link.publish_status |= offer(&link.shared, &reply);
 }
 
 /// Verifies a fetched envelope; an accepted bundle waits in `pending` for the next gap between swabs.
