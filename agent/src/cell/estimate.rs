@@ -64,7 +64,10 @@ pub struct ForceEstimateConfig {
 impl Default for ForceEstimateConfig {
     fn default() -> Self {
         Self {
-            enabled: true,
+            // Off until the pad is cross-calibrated to the FSR at the FSR's calibration wetness: the pad's
+            // own commissioning leaves a gain error of up to ~1.5 % on some cells, which the estimate then
+            // tracks on a dry sponge (docs/design-decisions.md, "The force the loop tracks").
+            enabled: false,
             forgetting_s: 0.2,
             prior_frames: 1.0,
             prior_force_n: 5.0,
@@ -340,11 +343,16 @@ mod tests {
 
     const MS: Nanos = 1_000_000;
 
+    /// The default settings with the estimate on.
+    fn on() -> ForceEstimateConfig {
+        ForceEstimateConfig { enabled: true, ..ForceEstimateConfig::default() }
+    }
+
     // A sponge whose FSR reads 10 % high plus 0.2 N: over a swept force the estimate learns both, and then
     // reads the true force; reset returns to the calibrated FSR.
     #[test]
     fn learns_the_fsr_gain_and_offset_from_the_pad_and_resets() {
-        let mut e = ForceEstimator::new(ForceEstimateConfig::default(), Some(linear_pad())).unwrap();
+        let mut e = ForceEstimator::new(on(), Some(linear_pad())).unwrap();
         for k in 0..300u64 {
             let t = k * 10 * MS;
             let truth = 7.0 + 5.0 * (k as f64 * 0.05).sin();
@@ -365,7 +373,7 @@ mod tests {
     // At a constant force only a F + b is seen: the estimate is right there, and the split stays bounded.
     #[test]
     fn a_constant_hold_is_corrected_without_winding_up() {
-        let mut e = ForceEstimator::new(ForceEstimateConfig::default(), Some(linear_pad())).unwrap();
+        let mut e = ForceEstimator::new(on(), Some(linear_pad())).unwrap();
         for k in 0..2000u64 {
             let t = k * 10 * MS;
             e.fsr(t, 8.45);
@@ -381,7 +389,7 @@ mod tests {
     // a frame not newer than the last; the bounds hold against a pad that reads double.
     #[test]
     fn refuses_unusable_frames_and_stays_bounded() {
-        let mut e = ForceEstimator::new(ForceEstimateConfig::default(), Some(linear_pad())).unwrap();
+        let mut e = ForceEstimator::new(on(), Some(linear_pad())).unwrap();
         e.fsr(0, 8.0);
         let mut edge = frame(0, 8.0);
         edge.cells[0][7] = 50;
@@ -399,7 +407,7 @@ mod tests {
             e.fsr(k * 10 * MS, 8.0);
             e.pad_frame(&frame(k * 10 * MS, 24.0));
         }
-        let c = ForceEstimateConfig::default();
+        let c = on();
         assert!(e.estimate(8.0) <= c.gain_max * 8.0 + c.max_offset_n + 1e-12);
         let off =
             ForceEstimator::new(ForceEstimateConfig { enabled: false, ..c.clone() }, Some(linear_pad()));

@@ -133,7 +133,12 @@ pub fn splash(sim: &SimConfig, ident: &Identified) -> Result<Vec<SplashRow>, Exp
         let t_splash = t_track + SPLASH_AFTER_S;
         let mut wet = sim.clone();
         wet.faults.push(FaultEvent::new(t_splash, FaultKind::WetnessJump { delta: SPLASH_DELTA }));
-        let run = run_case(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S)?;
+        let estimated = SwabConfig {
+            centroid_regulation: false,
+            force_estimate: ForceEstimateConfig { enabled: true, ..ForceEstimateConfig::default() },
+            ..SwabConfig::default()
+        };
+        let run = run_case_with(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S, estimated)?;
         let (offset_before_n, offset_after_n, max_error_after_n) = splash_errors(&run, t_splash);
         let fsr_only = SwabConfig {
             centroid_regulation: false,

@@ -162,8 +162,7 @@ fn k_true_ok(rows: &[swab_agent::experiments::TrackingRow]) -> bool {
 
 /// The far corner of the plant family (stiff handle, sponge hardening exponent 2.5, an 8 Hz arm, two cycles of
 /// latency) identifies: the PID gets an ultimate point (from the relay or, where its cycle is inconsistent,
-/// from the fitted model), `pid-ff` a feedforward, and SA-KLQR a model set that validates; the classical laws
-/// track, and SA-KLQR tracks or is stopped by the envelope's saturation fault.
+/// from the fitted model), `pid-ff` a feedforward, and SA-KLQR a model set that validates and tracks.
 #[test]
 fn identification_succeeds_on_the_stiff_slow_late_plant() {
     let _g = swab_test_support::wall_clock_guard();
@@ -190,14 +189,6 @@ fn identification_succeeds_on_the_stiff_slow_late_plant() {
     let case = TrackingCase { shape: Shape::Sine, hz: 0.5 };
     let (rows, _) = force_tracking(&sim, &ident, &[case]).expect("tracking");
     for r in rows.iter().filter(|r| r.controller != PREVIEW_CONTROLLER) {
-        if r.controller == "sa-klqr" && !r.complete {
-            // Untuned SA-KLQR on this corner is on the edge of a rate-limit cycle (it rides its roll increment
-            // in half its cycles when it completes; a constant 0.05 N measurement offset tips it over), the
-            // family table's known miss: what must hold is that the envelope ends it, as the saturation fault.
-            let fault = r.fault.as_deref().unwrap_or("");
-            assert!(fault.contains("actuator saturated"), "SA-KLQR ended otherwise: {r:?}");
-            continue;
-        }
         // Untuned laws on a reference spanning 2..12 N: completing, and within a third of the span.
         assert!(r.complete && r.true_rmse_n < 3.5, "{r:?}");
     }
