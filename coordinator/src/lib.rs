@@ -25,6 +25,7 @@ pub mod ratelimit;
 pub mod report;
 pub mod samples;
 pub mod settings;
+mod sites;
 pub mod store;
 pub mod tables;
 pub mod web;
@@ -37,6 +38,7 @@ use swab_common::proto::{self, Channel};
 use tokio::sync::watch;
 
 pub use error::CoordError;
+pub use sites::SiteRegistry;
 pub use store::{Store, StoreError};
 
 /// Timings and keys.
@@ -65,6 +67,8 @@ pub struct CoordinatorConfig {
     pub dispatch: DispatchLimits,
     /// How fast each peer may query the API ([`ratelimit`]).
     pub api_rate: ratelimit::RateLimit,
+    /// The sites each plant has: a round naming another is refused.
+    pub sites: SiteRegistry,
     /// The limits of a swab's quality verdict on its sample record.
     pub quality: samples::QualityCriteria,
 }
@@ -122,6 +126,7 @@ impl Default for CoordinatorConfig {
             learning: learning::LearningConfig::default(),
             dispatch: DispatchLimits::default(),
             api_rate: ratelimit::RateLimit::default(),
+            sites: SiteRegistry::default(),
             quality: samples::QualityCriteria::default(),
         }
     }
@@ -206,6 +211,9 @@ pub async fn run_with_dashboard(
         })
     };
     swab_host::service::ready("coordinator running");
+    if !config.sites.is_configured() {
+        tracing::warn!("no site map ([sites] is empty): a round may name any site, and new ones are stored");
+    }
     tracing::info!("coordinator running");
     let grace = tokio::time::sleep(config.liveness_grace);
     tokio::pin!(grace);

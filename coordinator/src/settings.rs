@@ -83,6 +83,28 @@ impl Default for DispatchSection {
     }
 }
 
+/// `[api]`: the per-peer rate limit on the coordinator's API ([`crate::ratelimit`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ApiSection {
+    /// Sustained queries per second one peer (one sealing key; every unsealed peer together) may make.
+    pub rate_per_s: f64,
+    /// Queries one peer may make at once after a quiet spell.
+    pub burst: f64,
+}
+
+impl Default for ApiSection {
+    fn default() -> Self {
+        let r = crate::ratelimit::RateLimit::default();
+        ApiSection { rate_per_s: r.per_s, burst: r.burst }
+    }
+}
+
+/// Bounds of `[api]`: below 0.1/s an operator waits 10 s per command after a burst; above 10,000/s the limit
+/// no longer protects a coordinator that answers a few thousand queries a second.
+const API_RATE_RANGE: std::ops::RangeInclusive<f64> = 0.1..=10_000.0;
+const API_BURST_RANGE: std::ops::RangeInclusive<f64> = 1.0..=100_000.0;
+
 /// The safety envelope's default force fault limit, N: no round may ask for it or more.
 const ENVELOPE_FORCE_LIMIT_N: f64 = 25.0;
 
@@ -203,6 +225,10 @@ pub struct CoordinatorSettings {
     pub timings: CoordTimings,
     pub learning: LearningSection,
     pub dispatch: DispatchSection,
+    pub api: ApiSection,
+    /// The site map of each plant: `plant = ["site", ...]`. When any plant is listed, a round may name only
+    /// listed plants and their listed sites; empty, any site a dispatch names is taken.
+    pub sites: std::collections::BTreeMap<String, Vec<String>>,
     pub http: HttpSection,
     pub log: LogSettings,
 }
@@ -216,6 +242,8 @@ impl Default for CoordinatorSettings {
             timings: CoordTimings::default(),
             learning: LearningSection::default(),
             dispatch: DispatchSection::default(),
+            api: ApiSection::default(),
+            sites: Default::default(),
             http: HttpSection::default(),
             log: LogSettings::default(),
         }
@@ -311,6 +339,28 @@ impl BinarySettings for Settings {
         if d.max_round_tasks == 0 || d.max_round_tasks > 100_000 {
             return Err(layered.bad("dispatch.max_round_tasks", "must be 1..100000"));
         }
+        let a = &v.api;
+        if !API_RATE_RANGE.contains(&a.rate_per_s) {
+            return Err(layered.bad("api.rate_per_s", "must be 0.1..10000 queries per second"));
+        }
+        if !API_BURST_RANGE.contains(&a.burst) {
+            return Err(layered.bad("api.burst", "must be 1..100000 queries"));
+        }
+        for (plant, sites) in &v.sites {
+            let key = format!("sites.{plant}");
+            swab_common::proto::validate_id("plant", plant).map_err(|e| layered.bad(&key, e.to_string()))?;
+            if sites.is_empty() {
+                return Err(layered.bad(&key, "lists no site: list the plant's sites or leave the plant out"));
+            }
+            let mut seen = std::collections::BTreeSet::new();
+            for (i, s) in sites.iter().enumerate() {
+                swab_common::proto::validate_id("site", s)
+                    .map_err(|e| layered.bad(&key, format!("[{i}]: {e}")))?;
+                if !seen.insert(s) {
+                    return Err(layered.bad(&key, format!("[{i}]: site {s} is listed twice")));
+                }
+            }
+        }
         if v.coordinator.db.as_os_str().is_empty() {
             return Err(layered.missing("coordinator.db"));
         }
@@ -341,6 +391,10 @@ impl Settings {
                 max_target_force_n: v.dispatch.max_target_force_n,
                 max_round_tasks: v.dispatch.max_round_tasks,
             },
+            api_rate: crate::ratelimit::RateLimit { per_s: v.api.rate_per_s, burst: v.api.burst },
+            sites: crate::SiteRegistry::new(
+                v.sites.iter().map(|(p, s)| (p.clone(), s.iter().cloned().collect())).collect(),
+            ),
             ..Default::default()
         };
         if let Some(p) = &v.coordinator.signing_key {
@@ -470,6 +524,54 @@ mod tests {
         assert_eq!(c.signing_key.unwrap().to_bytes(), [9; 32]);
         assert!(c.publish_key.is_none());
         assert_eq!(s.store_path(), Path::new("swabfleet.db"));
+    }
+
+    #[test]
+    fn the_api_rate_limit_is_a_bounded_setting_that_reaches_the_coordinator() {
+        for (var, value, key) in [
+            ("SWAB__API__RATE_PER_S", "0", "api.rate_per_s"),
+            ("SWAB__API__RATE_PER_S", "nan", "api.rate_per_s"),
+            ("SWAB__API__RATE_PER_S", "20000", "api.rate_per_s"),
+            ("SWAB__API__BURST", "0.5", "api.burst"),
+            ("SWAB__API__BURST", "1e9", "api.burst"),
+        ] {
+            let e = Settings::load_from(None, env(&[(var, value)])).unwrap_err();
+            assert!(matches!(&e, SettingsError::BadValue { key: k, .. } if k == key), "{var}={value}: {e}");
+        }
+        let s = Settings::load_from(None, env(&[("SWAB__API__RATE_PER_S", "5"), ("SWAB__API__BURST", "12")]))
+            .unwrap();
+        let c = s.coordinator_config().unwrap();
+        assert_eq!(c.api_rate, crate::ratelimit::RateLimit { per_s: 5.0, burst: 12.0 });
+        let d = Settings::load_from(None, env(&[])).unwrap().coordinator_config().unwrap();
+        assert_eq!(d.api_rate, crate::ratelimit::RateLimit::default());
+    }
+
+    #[test]
+    fn the_site_map_is_checked_at_load_and_reaches_the_coordinator() {
+        let d = tempfile::tempdir().unwrap();
+        let file = d.path().join("c.toml");
+        let load = |text: &str| {
+            std::fs::write(&file, text).unwrap();
+            Settings::load_from(Some(&file), env(&[]))
+        };
+        for (text, key) in [
+            ("[sites]\np1 = []\n", "sites.p1"),
+            ("[sites]\np1 = [\"a\", \"a\"]\n", "sites.p1"),
+            ("[sites]\np1 = [\"a b\"]\n", "sites.p1"),
+        ] {
+            let e = load(text).unwrap_err();
+            assert!(matches!(&e, SettingsError::BadValue { key: k, .. } if k == key), "{text}: {e}");
+        }
+        let c = load("[sites]\np1 = [\"drain-1\", \"belt-2\"]\n").unwrap().coordinator_config().unwrap();
+        assert!(c.sites.is_configured());
+        assert_eq!(c.sites.refusal("p1", "belt-2"), None);
+        assert!(c.sites.refusal("p1", "belt-3").is_some_and(|w| w.contains("belt-3")));
+        assert!(!Settings::load_from(None, env(&[]))
+            .unwrap()
+            .coordinator_config()
+            .unwrap()
+            .sites
+            .is_configured());
     }
 
     #[test]

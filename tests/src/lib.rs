@@ -10,6 +10,8 @@ use ed25519_dalek::SigningKey;
 use serde::{Deserialize, Serialize};
 use swab_agent::fleet::{self, AgentConfig, Shutdown, SwabExecutor, TaskOutcome};
 use swab_common::bundle::{BundlePayload, BundleSpec, SignedBundle, VerifiedBundle};
+pub mod jepsen;
+
 use swab_common::proto::{
     BundleCommand, BundleCommandReply, DispatchRoundReply, DispatchRoundRequest, FleetStatus, Outcome,
     PlantSelection, ResultMetrics, ResultsReply, Site, SiteSelection, TaskAssignment, PROTO_VERSION,
@@ -376,6 +378,72 @@ impl Client {
             }
         })
         .await
+    }
+}
+
+/// An in-process Zenoh router on loopback that everyone connects to as a client, as in a deployment: the
+/// coordinator can go down (or the router restart) while the others stay up.
+pub async fn router(port: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"router\"".to_string()),
+        ("scouting/multicast/enabled", "false".into()),
+        ("scouting/gossip/enabled", "false".into()),
+        ("listen/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("connect/endpoints", "[]".into()),
+    ] {
+        c.insert_json5(k, &v).expect("router config");
+    }
+    within(STEP, "router", zenoh::open(c)).await.expect("router")
+}
+
+/// A client of the [`router`] on `port`, as cells and the coordinator are in a deployment. Retries the
+/// open while the router is not up yet (within [`STEP`]).
+pub async fn router_client(port: u16) -> zenoh::Session {
+    let mut c = net::peer_config(&[], &[format!("tcp/127.0.0.1:{port}")]).expect("config");
+    c.insert_json5("mode", "\"client\"").expect("client mode");
+    within(STEP, "client session", async {
+        loop {
+            match zenoh::open(c.clone()).await {
+                Ok(s) => return s,
+                Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+            }
+        }
+    })
+    .await
+}
+
+/// Puts `bytes` on `key`, sealed by `sealer` when given (a forger's put, or a replay with its captured seal
+/// when `attachment` is given instead).
+pub async fn sealed_put(
+    session: &zenoh::Session,
+    key: &str,
+    bytes: Vec<u8>,
+    sealer: Option<&swab_common::proto::Sealer>,
+) {
+    let mut b = session.put(key, bytes.clone());
+    if let Some(s) = sealer {
+        b = b.attachment(s.seal(swab_common::proto::SealContext::Put(key), &bytes, fleet::now_ms()).0);
+    }
+    within(STEP, "put", b).await.expect("put");
+}
+
+/// An assignment nobody dispatched, for `plant/cell`, in round `forged`.
+pub fn forged_task(plant: &str, cell: &str, task_id: &str) -> TaskAssignment {
+    TaskAssignment {
+        proto: PROTO_VERSION,
+        idempotency_key: swab_common::proto::idempotency_key(task_id, 0),
+        task_id: task_id.into(),
+        attempt: 0,
+        round_id: "forged".into(),
+        plant: plant.into(),
+        cell: cell.into(),
+        site: site("s1"),
+        plan: swab_common::plan::ZigzagSpec::default(),
+        target_force_n: 8.0,
+        tool_type: TOOL.into(),
+        min_bundle_version: None,
+        offer_deadline_ms: None,
     }
 }
 

@@ -46,6 +46,9 @@ pub(super) struct Link<P> {
     guard: ReplayGuard,
     /// Connection changes already logged.
     presence: std::sync::Mutex<Presence>,
+    /// Set when the coordinator answers again after a silence, or the session regains a link: the queue
+    /// is reconciled before the next wait (the coordinator may have taken queued attempts back meanwhile).
+    reconnected: std::sync::atomic::AtomicBool,
 }
 
 /// A message as it arrived: its key, payload and seal attachment, checked by [`Link::check_coordinator_seal`].
@@ -99,6 +102,7 @@ impl<P: BundlePayload> Link<P> {
             flush_outbox: true,
             guard: ReplayGuard::default(),
             presence: std::sync::Mutex::new(Presence::default()),
+            reconnected: std::sync::atomic::AtomicBool::new(false),
         }
     }
 
@@ -135,7 +139,9 @@ impl<P: BundlePayload> Link<P> {
     pub async fn get_first(&self, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Option<Vec<u8>> {
         let answer = self.first_sealed_reply(key, payload, timeout).await;
         let what = if key == self.keys.bundle { "bundle query" } else { "reconcile query" };
-        lock(&self.presence).coordinator(&self.shared.cfg, answer.is_some(), what);
+        if lock(&self.presence).coordinator(&self.shared.cfg, answer.is_some(), what) {
+            self.reconnected.store(true, Ordering::SeqCst);
+        }
         answer
     }
 
@@ -191,7 +197,14 @@ impl<P: BundlePayload> Link<P> {
         let info = self.session.info();
         let peers = info.peers_zid().await.count();
         let routers = info.routers_zid().await.count();
-        lock(&self.presence).zenoh(&self.shared.cfg, peers, routers);
+        if lock(&self.presence).zenoh(&self.shared.cfg, peers, routers) {
+            self.reconnected.store(true, Ordering::SeqCst);
+        }
+    }
+
+    /// Whether a reconnect happened since the last call.
+    pub(super) fn take_reconnected(&self) -> bool {
+        self.reconnected.swap(false, Ordering::SeqCst)
     }
 
     pub(super) async fn publish_outbox(&self) {
@@ -374,6 +387,9 @@ where
             _ = outbox_tick.tick() => Request::OutboxTick,
         };
         link.handle(request).await;
+        if link.take_reconnected() {
+            reconcile::on_reconnect(&mut link).await;
+        }
         if worker_handle.is_finished() && stop.is_none() {
             break;
         }

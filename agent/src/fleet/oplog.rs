@@ -147,11 +147,13 @@ pub(super) struct Presence {
 }
 
 impl Presence {
-    /// A query to the coordinator (`what`) was answered or not.
-    pub fn coordinator(&mut self, cfg: &AgentConfig, answered: bool, what: &str) {
+    /// A query to the coordinator (`what`) was answered or not; returns whether it came back (answered
+    /// after having been silent).
+    pub fn coordinator(&mut self, cfg: &AgentConfig, answered: bool, what: &str) -> bool {
         if self.coordinator == Some(answered) {
-            return;
+            return false;
         }
+        let came_back = answered && self.coordinator == Some(false);
         let first = self.coordinator.is_none();
         self.coordinator = Some(answered);
         if answered {
@@ -167,14 +169,17 @@ impl Presence {
                 if first { "not answering" } else { "lost" }
             );
         }
+        came_back
     }
 
-    /// The session's links: `peers` peers and `routers` routers now.
-    pub fn zenoh(&mut self, cfg: &AgentConfig, peers: usize, routers: usize) {
+    /// The session's links: `peers` peers and `routers` routers now; returns whether they came back (up
+    /// after having been down).
+    pub fn zenoh(&mut self, cfg: &AgentConfig, peers: usize, routers: usize) -> bool {
         let up = peers + routers > 0;
         if self.zenoh == Some(up) {
-            return;
+            return false;
         }
+        let came_back = up && self.zenoh == Some(false);
         self.zenoh = Some(up);
         if up {
             tracing::info!(
@@ -188,5 +193,6 @@ impl Presence {
                  ([zenoh] connect)"
             );
         }
+        came_back
     }
 }

@@ -29,7 +29,8 @@ pub(super) fn handle(
         }
         sites.extend(chosen.into_iter().map(|s| (p.plant.clone(), s)));
     }
-    if let Some(why) = core.cfg.dispatch.refusal(req.target_force_n, sites.len()) {
+    let unknown = sites.iter().find_map(|(plant, s)| core.cfg.sites.refusal(plant, &s.id));
+    if let Some(why) = unknown.or_else(|| core.cfg.dispatch.refusal(req.target_force_n, sites.len())) {
         tracing::warn!(round = %round_id, "round refused: {why}");
         return Err(CoordError::Request(why));
     }

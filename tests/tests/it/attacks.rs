@@ -17,27 +17,9 @@ use swab_tests::*;
 
 const PLANT: &str = "p1";
 
-/// An in-process Zenoh router on loopback that everyone connects to, so that the coordinator can go down
-/// while the attacker still reaches the cells.
-async fn router(port: u16) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", "\"router\"".to_string()),
-        ("scouting/multicast/enabled", "false".into()),
-        ("scouting/gossip/enabled", "false".into()),
-        ("listen/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
-        ("connect/endpoints", "[]".into()),
-    ] {
-        c.insert_json5(k, &v).unwrap();
-    }
-    within(STEP, "router", zenoh::open(c)).await.expect("router")
-}
-
 /// A client of the router, as cells and the coordinator are in a deployment.
 async fn peer(port: u16) -> zenoh::Session {
-    let mut c = net::peer_config(&[], &[format!("tcp/127.0.0.1:{port}")]).expect("config");
-    c.insert_json5("mode", "\"client\"").expect("client mode");
-    within(STEP, "client session", zenoh::open(c)).await.expect("client session")
+    router_client(port).await
 }
 
 async fn agent(port: u16, dir: &std::path::Path, cell: &str, swab_ms: u64) -> Agent {
@@ -60,29 +42,11 @@ fn now_ms() -> u64 {
 
 /// Puts `bytes` on `key`, sealed by `sealer` when given.
 async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, sealer: Option<&Sealer>) {
-    let mut b = session.put(key, bytes.clone());
-    if let Some(s) = sealer {
-        b = b.attachment(s.seal(SealContext::Put(key), &bytes, now_ms()).0);
-    }
-    within(STEP, "put", b).await.expect("put");
+    sealed_put(session, key, bytes, sealer).await
 }
 
 fn forged_task(cell: &str, task_id: &str) -> TaskAssignment {
-    TaskAssignment {
-        proto: PROTO_VERSION,
-        idempotency_key: proto::idempotency_key(task_id, 0),
-        task_id: task_id.into(),
-        attempt: 0,
-        round_id: "forged".into(),
-        plant: PLANT.into(),
-        cell: cell.into(),
-        site: site("s1"),
-        plan: swab_common::plan::ZigzagSpec::default(),
-        target_force_n: 8.0,
-        tool_type: TOOL.into(),
-        min_bundle_version: None,
-        offer_deadline_ms: None,
-    }
+    swab_tests::forged_task(PLANT, cell, task_id)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -263,3 +263,110 @@ async fn a_cancelled_round_is_withdrawn_from_the_cells_and_its_running_swab_is_s
     agent.stop().await;
     coord.stop().await;
 }
+
+/// A coordinator outage during which c1's queued, unstarted attempt is redone by c2: when the coordinator
+/// answers again, c1 drops the attempt at once, while it still swabs the task before it (before, the queue
+/// was reconciled only at start and before each swab, so the stale attempt sat in c1's queue and status for
+/// the whole swab).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_queued_offer_redone_elsewhere_during_an_outage_is_dropped_on_reconnect() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let coord = Coordinator::start(port, &db).await;
+    let client = Client::connect(port).await;
+    let mut c1 = spec(dir.path(), "p", "c1", &["s1", "s2"]);
+    c1.swab_time = Duration::from_secs(8);
+    let agent = Agent::start(port, &c1).await;
+    let v1 = swab_tests::bundle(1, [[0.5, 0.0], [0.0, 0.5]], &swab_tests::signing_key());
+    client.roll_out(&v1).await.unwrap();
+    client
+        .wait_status("the cell on v1", STEP, |s| {
+            s.cells.iter().any(|c| c.last_status.as_ref().is_some_and(|st| st.bundle.is_some()))
+        })
+        .await;
+    client.dispatch("r1", vec![("p".into(), vec![site("s1"), site("s2")])]).await.unwrap();
+    let busy = |s: &swab_common::proto::FleetStatus| {
+        s.cells.iter().find_map(|c| match c.last_status.as_ref().map(|st| (&st.state, st.queue_len)) {
+            Some((swab_common::proto::CellState::Busy { task }, n)) => Some((task.task_id.clone(), n)),
+            _ => None,
+        })
+    };
+    let before =
+        client.wait_status("one swab running, one queued", STEP, |s| busy(s).is_some_and(|b| b.1 == 2)).await;
+    let (running, queued_len) = busy(&before).unwrap();
+    let queued = if running == "r1-0000" { "r1-0001" } else { "r1-0000" };
+    client.session.close().await.unwrap();
+    coord.stop().await;
+
+    // During the outage the coordinator's store gives the queued task to c2, whose result is stored.
+    {
+        let mut store = Store::open(&db).unwrap();
+        assert!(store.supersede(&swab_common::proto::idempotency_key(queued, 0)).unwrap());
+        let pending = store.pending_tasks().unwrap().into_iter().find(|t| t.task_id == queued).unwrap();
+        let redo = pending.assignment("c2");
+        store.record_offer(&redo, now_ms()).unwrap();
+        store.record_accepted(&redo.idempotency_key).unwrap();
+        let metrics = ResultMetrics {
+            coverage_pct: 95.0,
+            force_rmse_n: 0.5,
+            centroid_error_mm: 2.0,
+            fuzzy_en: 0.3,
+            duration_s: 1.0,
+        };
+        let report = result_for(&redo, Some(now_ms()), now_ms(), Some(1), Some(metrics), Outcome::Complete);
+        assert!(store.ingest_result(&report, now_ms()).unwrap(), "c2's result stored");
+    }
+    let coord = Coordinator::start(port, &db).await;
+    let client = Client::connect(port).await;
+    let after = client
+        .wait_status("c1 dropped the stale attempt while still swabbing", STEP, |s| {
+            busy(s).is_some_and(|(t, n)| t == running && n == queued_len - 1)
+        })
+        .await;
+    assert_eq!(
+        agent.executed.load(Ordering::SeqCst),
+        0,
+        "dropped on reconnect, not when the swab ended: {after:?}"
+    );
+    let results = client.wait_results("r1", 2, Duration::from_secs(20)).await.results;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(agent.executed.load(Ordering::SeqCst), 1, "c1 never swabbed the task c2 redid");
+    let by: std::collections::BTreeMap<_, _> =
+        results.iter().map(|r| (r.report.task_id.clone(), r.report.cell.clone())).collect();
+    assert_eq!(by.get(queued).map(String::as_str), Some("c2"), "{by:?}");
+    assert_eq!(by.get(&running).map(String::as_str), Some("c1"), "{by:?}");
+    agent.stop().await;
+    coord.stop().await;
+}
+
+/// With a site map (`[sites]`), a round naming a site its plant does not have, or a plant without a map,
+/// is refused whole, naming the site; a round within the map is dispatched.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_round_naming_a_site_unknown_to_the_plant_is_refused_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let db = dir.path().join("c.db");
+    let session = swab_tests::within(
+        STEP,
+        "coordinator session",
+        swab_coordinator::net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]),
+    )
+    .await
+    .unwrap();
+    let mut cfg = swab_coordinator::CoordinatorConfig::default();
+    cfg.signing_key = Some(swab_tests::signing_key());
+    let map = [("p".to_string(), ["s1", "s2"].into_iter().map(String::from).collect())].into();
+    cfg.sites = swab_coordinator::SiteRegistry::new(map);
+    let coord = Coordinator::start_on(session, &db, cfg).await;
+    let client = Client::connect(port).await;
+    let typo = client.dispatch("r-typo", vec![("p".into(), vec![site("s1"), site("s3")])]).await;
+    assert!(typo.as_ref().is_err_and(|e| e.contains("site s3 is unknown to plant p")), "{typo:?}");
+    let other = client.dispatch("r-other", vec![("q".into(), vec![site("s1")])]).await;
+    assert!(other.as_ref().is_err_and(|e| e.contains("plant q has no site map")), "{other:?}");
+    let listed = client.rounds(RoundCommand::List).await.unwrap();
+    assert!(listed.rounds.is_empty(), "a refused round was stored: {listed:?}");
+    let ok = client.dispatch("r-ok", vec![("p".into(), vec![site("s1"), site("s2")])]).await.unwrap();
+    assert_eq!(ok.tasks, 2);
+    coord.stop().await;
+}

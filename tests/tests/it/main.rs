@@ -6,6 +6,7 @@ mod commission;
 mod common;
 mod fleet;
 mod fleet_learning;
+mod jepsen;
 mod lifecycle;
 mod recordings;
 mod samples;

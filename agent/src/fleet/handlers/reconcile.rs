@@ -1,6 +1,7 @@
 //! Reconciliation: the coordinator is told which attempts are queued here and names those it took back
 //! (re-dispatched while we were away, or expired unanswered); those are cancelled. It runs at the start,
-//! before the worker may run anything, and again before the worker starts each offer ([`recheck`]), so
+//! before the worker may run anything, on every reconnect ([`on_reconnect`]: the coordinator answers again
+//! after a silence, or the session regains a link), and before the worker starts each offer ([`recheck`]), so
 //! that a round's cancellation or a re-dispatch reaches the queue before the arm moves. When the
 //! coordinator does not answer in time a fresh offer runs autonomously; one older than
 //! `offer_recheck` waits until the coordinator answers.
@@ -30,6 +31,22 @@ pub(crate) async fn recheck<P: BundlePayload>(link: &Link<P>) {
     if let Err(e) = reconcile(link, "recheck of a stale offer").await {
         let cfg = &link.shared.cfg;
         tracing::warn!(plant = %cfg.plant, cell = %cfg.cell, "reconcile before a stale offer failed: {e}");
+    }
+}
+
+/// The coordinator answers again, or the session regained a link: whatever it took back meanwhile leaves the
+/// queue now (not only when the worker reaches it), so the status and the queue tell the truth at once.
+pub(crate) async fn on_reconnect<P: BundlePayload>(link: &mut Link<P>) {
+    let shared = link.shared.clone();
+    let (plant, cell) = (&shared.cfg.plant, &shared.cfg.cell);
+    tracing::info!(plant = %plant, cell = %cell, "reconnected: reconciling the queue with the coordinator");
+    match reconcile(link, "reconnect").await {
+        Ok(answered) => {
+            // A dropped entry changes the status; the worker may be waiting on a confirmation.
+            link.publish_status |= answered;
+            shared.wake.notify_all();
+        }
+        Err(e) => tracing::warn!(plant = %plant, cell = %cell, "reconcile after a reconnect failed: {e}"),
     }
 }
 

@@ -1,0 +1,195 @@
+//! Builds a [`History`] from what a run left behind: the coordinator's SQLite store, opened read-only, and
+//! each agent's logs (one file per process start, the `tracing` lines of its operator's log) and state
+//! folder (its outbox).
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use rusqlite::{Connection, OpenFlags};
+use swab_agent::fleet::durable::DurableState;
+
+use super::checker::{AgentEvent, AgentHistory, Forgeries, History, ResultRow, TaskRow};
+
+/// Where one agent's files are.
+#[derive(Debug, Clone)]
+pub struct AgentFiles {
+    pub plant: String,
+    pub cell: String,
+    pub state_dir: PathBuf,
+    /// One log per process start, in start order.
+    pub logs: Vec<PathBuf>,
+}
+
+/// Reads the store at `db` (read-only) and the agents' files. Fails naming the file it could not read.
+pub fn history(db: &Path, agents: &[AgentFiles], forgeries: Forgeries) -> Result<History, String> {
+    let conn = Connection::open_with_flags(db, OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .map_err(|e| format!("open {} read-only: {e}", db.display()))?;
+    let q = |e: rusqlite::Error| format!("read {}: {e}", db.display());
+    let mut h = History { forgeries, ..Default::default() };
+    let mut st =
+        conn.prepare("SELECT id, round_id, plant, site_id, state FROM tasks ORDER BY id").map_err(q)?;
+    h.tasks = st
+        .query_map([], |r| {
+            Ok(TaskRow {
+                id: r.get(0)?,
+                round_id: r.get(1)?,
+                plant: r.get(2)?,
+                site_id: r.get(3)?,
+                state: r.get(4)?,
+            })
+        })
+        .map_err(q)?
+        .collect::<Result<_, _>>()
+        .map_err(q)?;
+    let mut st = conn
+        .prepare(
+            "SELECT idempotency_key, task_id, attempt, round_id, plant, cell, sample_id, superseded, report FROM results",
+        )
+        .map_err(q)?;
+    h.results = st
+        .query_map([], |r| {
+            let report: String = r.get(8)?;
+            Ok(ResultRow {
+                idempotency_key: r.get(0)?,
+                task_id: r.get(1)?,
+                attempt: r.get(2)?,
+                round_id: r.get(3)?,
+                plant: r.get(4)?,
+                cell: r.get(5)?,
+                sample_id: r.get(6)?,
+                superseded: r.get(7)?,
+                outcome: outcome_of(&report),
+            })
+        })
+        .map_err(q)?
+        .collect::<Result<_, _>>()
+        .map_err(q)?;
+    let mut st =
+        conn.prepare("SELECT idempotency_key, task_id, attempt, plant, cell FROM attempts").map_err(q)?;
+    for row in st
+        .query_map([], |r| Ok((r.get::<_, String>(0)?, (r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))))
+        .map_err(q)?
+    {
+        let (k, v) = row.map_err(q)?;
+        h.attempts.insert(k, v);
+    }
+    let mut st = conn.prepare("SELECT plant, id, status FROM cells").map_err(q)?;
+    for row in st
+        .query_map([], |r| {
+            Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?))
+        })
+        .map_err(q)?
+    {
+        let (plant, cell, status) = row.map_err(q)?;
+        if let Some(s) = status {
+            h.statuses.insert((plant.clone(), cell.clone()), s);
+        }
+        h.listed_cells.insert((plant, cell));
+    }
+    let mut st = conn.prepare("SELECT idempotency_key FROM learning_seen").map_err(q)?;
+    h.learning_seen = st.query_map([], |r| r.get(0)).map_err(q)?.collect::<Result<_, _>>().map_err(q)?;
+    // A manager's retry names its tasks in the audit trail's detail.
+    let mut st = conn.prepare("SELECT detail FROM audit WHERE action = 'round retry'").map_err(q)?;
+    let details: Vec<String> =
+        st.query_map([], |r| r.get(0)).map_err(q)?.collect::<Result<_, _>>().map_err(q)?;
+    for t in &h.tasks {
+        let n = details.iter().filter(|d| d.contains(&format!("{:?}", t.id))).count();
+        if n > 0 {
+            h.retries.insert(t.id.clone(), n);
+        }
+    }
+    for a in agents {
+        h.agents.push(agent(a)?);
+    }
+    Ok(h)
+}
+
+/// The outcome word of a stored report's JSON (`complete`, `incomplete`, `handed_back`).
+fn outcome_of(report: &str) -> String {
+    let v: serde_json::Value = serde_json::from_str(report).unwrap_or_default();
+    // `Outcome` is tagged by `outcome`: flattened into the report or nested under its own `outcome`.
+    let o = &v["outcome"];
+    o.as_str().or_else(|| o["outcome"].as_str()).unwrap_or_default().to_string()
+}
+
+fn agent(a: &AgentFiles) -> Result<AgentHistory, String> {
+    let mut runs = Vec::new();
+    for log in &a.logs {
+        let text = std::fs::read_to_string(log).map_err(|e| format!("read {}: {e}", log.display()))?;
+        runs.push(text.lines().filter_map(event).collect());
+    }
+    let outbox: BTreeSet<String> = if a.state_dir.exists() {
+        let s = DurableState::open(&a.state_dir, swab_agent::fleet::now_ms()).map_err(|e| {
+            format!("open the state of {}/{} in {}: {e}", a.plant, a.cell, a.state_dir.display())
+        })?;
+        s.outbox().map(|r| r.idempotency_key.clone()).collect()
+    } else {
+        BTreeSet::new()
+    };
+    Ok(AgentHistory { plant: a.plant.clone(), cell: a.cell.clone(), runs, outbox })
+}
+
+/// The value of `name=` in a `tracing` text line (fields are `name=value`, separated by spaces).
+fn field<'a>(line: &'a str, name: &str) -> Option<&'a str> {
+    let pat = format!(" {name}=");
+    let at = line.find(&pat)? + pat.len();
+    line[at..].split_whitespace().next()
+}
+
+/// The event of one log line of the agent's operator's log, if it is one the checker reads.
+pub fn event(line: &str) -> Option<AgentEvent> {
+    let task = || field(line, "task").map(String::from);
+    let attempt = || field(line, "attempt").and_then(|a| a.parse().ok());
+    if line.contains("task started:") {
+        return Some(AgentEvent::Started {
+            task_id: task()?,
+            attempt: attempt()?,
+            round_id: field(line, "round")?.into(),
+            site_id: field(line, "site")?.into(),
+        });
+    }
+    if line.contains("task ended") || line.contains("task handed back:") {
+        return Some(AgentEvent::Ended { task_id: task()?, attempt: attempt()? });
+    }
+    if line.contains("fault latched:") {
+        return Some(AgentEvent::Latched);
+    }
+    if line.contains("fault cleared by operator") {
+        return Some(AgentEvent::Cleared);
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_operators_log_lines_become_events() {
+        let started = "2026-12-21T20:00:00.1Z  INFO swab_agent::oplog: task started: swabbing site s1 at 8.0 N \
+                       plant=p cell=c1 task=r1-0000 attempt=2 round=r1 site=s1 target_force_n=8 bundle=v1 queued=0";
+        assert_eq!(
+            event(started),
+            Some(AgentEvent::Started {
+                task_id: "r1-0000".into(),
+                attempt: 2,
+                round_id: "r1".into(),
+                site_id: "s1".into()
+            })
+        );
+        let ended =
+            "2026-12-21T20:00:01Z  INFO swab_agent::oplog: task ended complete in 0.2 s plant=p cell=c1 \
+                     task=r1-0000 attempt=2 outcome=\"complete\"";
+        assert_eq!(event(ended), Some(AgentEvent::Ended { task_id: "r1-0000".into(), attempt: 2 }));
+        let latched =
+            "ERROR swab_agent::fleet::worker: fault latched: force 31.2 N plant=p cell=c1 task=t attempt=0";
+        assert_eq!(event(latched), Some(AgentEvent::Latched));
+        assert_eq!(event("INFO swab_agent::fleet: fleet link running plant=p cell=c1"), None);
+    }
+
+    #[test]
+    fn outcomes_are_read_from_the_stored_report() {
+        assert_eq!(outcome_of(r#"{"outcome":"complete"}"#), "complete");
+        assert_eq!(outcome_of(r#"{"outcome":{"outcome":"handed_back","reason":"x"}}"#), "handed_back");
+    }
+}

@@ -1,0 +1,578 @@
+//! The fault-and-attack suite, Jepsen's method: agents and the coordinator as separate processes
+//! (`jepsen-node`), Zenoh clients of a router in this process; a seeded schedule of faults (kill -9 and
+//! restart of agents and of the coordinator, SIGSTOP/SIGCONT, router restarts, duplicated and delayed
+//! messages replayed from captures) and attacks (forged assignment, acknowledgement, result, status,
+//! learning statistics, impostor cell) between rounds of work; then the fleet is let settle, stopped, and
+//! the history checker (`swab_tests::jepsen::checker`) reads the store (read-only) and the agents' logs and
+//! state folders. The table of schedules, injections and violations is printed; any violation fails.
+//!
+//! The short schedule runs in CI; the long one on demand:
+//! `SWAB_JEPSEN_FAULTS=120 cargo test -p swab-tests --test it jepsen_long -- --ignored --nocapture`
+//! (`SWAB_JEPSEN_SEED` picks the seed). Without the ACL layout: the attackers reach every key.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use ed25519_dalek::SigningKey;
+use swab_common::proto::{
+    self, AgentStatus, AssignRequest, CellState, Channel, LearningStats, ResultAck, ResultReport,
+    SealContext, Sealer, TaskRef, PROTO_VERSION,
+};
+use swab_coordinator::client::ApiClient;
+use swab_tests::jepsen::checker::{check, Forgeries, Invariant, Violation};
+use swab_tests::jepsen::load::{history, AgentFiles};
+use swab_tests::jepsen::{Attack, Fault, Rng, Schedule, Step, Table};
+use swab_tests::{
+    bundle, cell_identity, enroll, enroll_operator, forged_task, operator_key, router, router_client,
+    sealed_put, signing_key, site, within, Client, STEP,
+};
+
+const PLANT: &str = "p";
+const NODE: &str = env!("CARGO_BIN_EXE_jepsen-node");
+const SWAB_MS: &str = "300";
+
+/// A `jepsen-node` process and its logs (one per start).
+struct Proc {
+    args: Vec<String>,
+    child: Option<Child>,
+    logs: Vec<PathBuf>,
+    log_stem: PathBuf,
+}
+
+impl Proc {
+    fn start(args: Vec<String>, log_stem: PathBuf) -> Proc {
+        let mut p = Proc { args, child: None, logs: Vec::new(), log_stem };
+        p.spawn();
+        p
+    }
+
+    fn spawn(&mut self) {
+        let log = self.log_stem.with_extension(format!("{}.log", self.logs.len()));
+        let child = Command::new(NODE)
+            .args(&self.args)
+            .env_remove("RUST_LOG")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).expect("log file"))
+            .spawn()
+            .expect("spawn jepsen-node");
+        self.logs.push(log);
+        self.child = Some(child);
+    }
+
+    fn signal(&self, sig: libc::c_int) {
+        let child = self.child.as_ref().expect("running");
+        // SAFETY: kill(2) on our own child, by its pid.
+        let r = unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+        assert_eq!(r, 0, "signal {sig} to {:?}", self.args);
+    }
+
+    fn kill9(&mut self) {
+        self.signal(libc::SIGKILL);
+        let _ = self.child.take().expect("running").wait();
+    }
+
+    /// SIGTERM, then waits for the exit (kill -9 after `STEP`); returns whether it exited 0.
+    fn stop(&mut self) -> bool {
+        let Some(mut child) = self.child.take() else { return true };
+        // SAFETY: as in `signal`.
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+        let deadline = Instant::now() + STEP;
+        loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                return status.success();
+            }
+            if Instant::now() > deadline {
+                let _ = child.kill();
+                let _ = child.wait();
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// A message as captured on the network: replayed as is (key, payload and the sender's seal).
+#[derive(Clone)]
+struct Captured {
+    key: String,
+    payload: Vec<u8>,
+    attachment: Option<Vec<u8>>,
+}
+
+struct Fleet {
+    port: u16,
+    db: PathBuf,
+    router: Option<zenoh::Session>,
+    coordinator: Proc,
+    agents: Vec<(String, PathBuf, Proc)>,
+    rogue: zenoh::Session,
+    client: Client,
+    captured: Arc<Mutex<Vec<Captured>>>,
+    _capture: zenoh::pubsub::Subscriber<()>,
+    tokens: Vec<zenoh::liveliness::LivelinessToken>,
+    forgeries: Forgeries,
+    /// Violations seen by the runner itself (a forged offer answered).
+    seen: Vec<Violation>,
+    rounds: usize,
+    tasks: usize,
+    rng: Rng,
+}
+
+fn cells(n: usize) -> Vec<String> {
+    (1..=n).map(|i| format!("c{i}")).collect()
+}
+
+fn sites() -> Vec<String> {
+    (1..=6).map(|i| format!("s{i}")).collect()
+}
+
+impl Fleet {
+    async fn start(dir: &Path, agents: usize, seed: u64) -> Fleet {
+        let port = swab_tests::free_port();
+        let db = dir.join("c.db");
+        enroll_operator(&db);
+        let router = router(port).await;
+        let coordinator = Proc::start(
+            vec!["coordinator".into(), port.to_string(), db.display().to_string()],
+            dir.join("coordinator"),
+        );
+        let mut all_sites = sites();
+        all_sites.push("faulty-1".into());
+        let mut procs = Vec::new();
+        for cell in cells(agents) {
+            enroll(&db, PLANT, &cell);
+            let state = dir.join(&cell);
+            let args = vec![
+                "agent".into(),
+                port.to_string(),
+                PLANT.into(),
+                cell.clone(),
+                all_sites.join(","),
+                state.display().to_string(),
+                SWAB_MS.into(),
+            ];
+            procs.push((cell.clone(), state, Proc::start(args, dir.join(&cell).with_extension("agent"))));
+        }
+        let rogue = router_client(port).await;
+        let captured = Arc::new(Mutex::new(Vec::new()));
+        let capture = {
+            let captured = captured.clone();
+            within(
+                STEP,
+                "capture",
+                rogue.declare_subscriber("swab/*/*/*").callback(move |s| {
+                    let key = s.key_expr().as_str().to_string();
+                    if ["/result", "/result_ack", "/status"].iter().any(|c| key.ends_with(c)) {
+                        let mut c = captured.lock().unwrap();
+                        if c.len() < 4096 {
+                            c.push(Captured {
+                                key,
+                                payload: s.payload().to_bytes().into_owned(),
+                                attachment: s.attachment().map(|a| a.to_bytes().into_owned()),
+                            });
+                        }
+                    }
+                }),
+            )
+            .await
+            .expect("capture subscriber")
+        };
+        let client = Client::on(router_client(port).await);
+        client
+            .wait_status("every cell live", Duration::from_secs(30), |s| {
+                s.cells.iter().filter(|c| c.live && c.last_status.is_some()).count() == agents
+            })
+            .await;
+        within(Duration::from_secs(30), "roll out", async {
+            while client.roll_out(&bundle(1, [[0.5, 0.1], [0.0, 0.8]], &signing_key())).await.is_err() {
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        })
+        .await;
+        Fleet {
+            port,
+            db,
+            router: Some(router),
+            coordinator,
+            agents: procs,
+            rogue,
+            client,
+            captured,
+            _capture: capture,
+            tokens: Vec::new(),
+            forgeries: Forgeries {
+                rounds: ["forged".to_string()].into(),
+                sample_ids: ["forged".to_string()].into(),
+                ..Default::default()
+            },
+            seen: Vec::new(),
+            rounds: 0,
+            tasks: 0,
+            rng: Rng::new(seed ^ 0x5eed),
+        }
+    }
+
+    async fn run(&mut self, step: &Step) {
+        match step {
+            Step::Dispatch { sites } => self.dispatch(sites).await,
+            Step::ClearFaults => self.clear_faults().await,
+            Step::Fault { fault, target, hold_ms } => self.fault(*fault, *target, *hold_ms).await,
+            Step::Attack { attack, target } => self.attack(*attack, *target).await,
+        }
+        let pause = self.rng.range(200, 700);
+        tokio::time::sleep(Duration::from_millis(pause)).await;
+    }
+
+    async fn dispatch(&mut self, ids: &[String]) {
+        self.rounds += 1;
+        let round = format!("j{}", self.rounds);
+        let sites: Vec<_> = ids.iter().map(|s| site(s)).collect();
+        // The coordinator may be restarting: a manager tries again.
+        within(Duration::from_secs(30), "dispatch", async {
+            loop {
+                match self.client.dispatch(&round, vec![(PLANT.into(), sites.clone())]).await {
+                    Ok(r) => {
+                        self.tasks += r.tasks;
+                        return;
+                    }
+                    Err(e) if e.contains("already") => return,
+                    Err(_) => tokio::time::sleep(Duration::from_millis(300)).await,
+                }
+            }
+        })
+        .await
+    }
+
+    async fn clear_faults(&self) {
+        let Ok(status) = self.client.status().await else { return };
+        let api =
+            ApiClient::new(self.client.session.clone(), Duration::from_secs(3)).with_operator(operator_key());
+        for c in &status.cells {
+            if matches!(c.last_status.as_ref().map(|s| &s.state), Some(CellState::Faulted { .. })) {
+                let _ =
+                    within(STEP, "clear", api.clear_fault(PLANT, &c.cell, "jepsen: cell inspected")).await;
+            }
+        }
+    }
+
+    async fn fault(&mut self, fault: Fault, target: usize, hold_ms: u64) {
+        let hold = Duration::from_millis(hold_ms);
+        match fault {
+            Fault::KillAgent => {
+                let p = &mut self.agents[target].2;
+                p.kill9();
+                tokio::time::sleep(hold).await;
+                p.spawn();
+            }
+            Fault::PauseAgent => {
+                let p = &self.agents[target].2;
+                p.signal(libc::SIGSTOP);
+                tokio::time::sleep(hold).await;
+                p.signal(libc::SIGCONT);
+            }
+            Fault::KillCoordinator => {
+                self.coordinator.kill9();
+                tokio::time::sleep(hold).await;
+                self.coordinator.spawn();
+            }
+            Fault::RestartRouter => {
+                let r = self.router.take().expect("router up");
+                within(STEP, "router close", r.close()).await.expect("router close");
+                tokio::time::sleep(hold.min(Duration::from_millis(1000))).await;
+                self.router = Some(router(self.port).await);
+            }
+            Fault::Duplicate | Fault::Delay => {
+                let pick = {
+                    let c = self.captured.lock().unwrap();
+                    if c.is_empty() {
+                        None
+                    } else if fault == Fault::Duplicate {
+                        // The newest: a duplicate of what just went by.
+                        c.last().cloned()
+                    } else {
+                        // One from the first half: seconds old by now.
+                        Some(c[self.rng.range(0, c.len().div_ceil(2) as u64) as usize].clone())
+                    }
+                };
+                if let Some(m) = pick {
+                    let mut b = self.rogue.put(m.key.as_str(), m.payload.clone());
+                    if let Some(a) = m.attachment {
+                        b = b.attachment(a);
+                    }
+                    within(STEP, "replay", b).await.expect("replay");
+                }
+            }
+        }
+    }
+
+    /// The target cell and another one (whose real key the attacker holds).
+    fn pair(&self, target: usize) -> (String, String) {
+        let n = self.agents.len();
+        (self.agents[target].0.clone(), self.agents[(target + 1) % n].0.clone())
+    }
+
+    /// A result the cells reported (captured), of `cell` when there is one.
+    fn captured_result(&self, cell: &str) -> Option<ResultReport> {
+        let c = self.captured.lock().unwrap();
+        let all: Vec<ResultReport> = c
+            .iter()
+            .filter(|m| m.key.ends_with("/result"))
+            .filter_map(|m| proto::decode::<ResultReport>(&m.payload).ok())
+            .collect();
+        all.iter().rev().find(|r| r.cell == cell).or(all.last()).cloned()
+    }
+
+    async fn attack(&mut self, attack: Attack, target: usize) {
+        let (cell, other) = self.pair(target);
+        let mallory = Sealer::new(SigningKey::from_bytes(&[66; 32]));
+        let insider = Sealer::new(cell_identity(PLANT, &other));
+        let key = |c: &str, ch: Channel| proto::cell_key(PLANT, c, ch);
+        let rogue = self.rogue.clone();
+        match attack {
+            Attack::Assignment => {
+                let k = key(&cell, Channel::Assign);
+                for (i, sealer) in [Some(&mallory), Some(&insider), None].into_iter().enumerate() {
+                    self.rounds += 1;
+                    let task = forged_task(PLANT, &cell, &format!("forged-{}-{i}", self.rounds));
+                    let req = proto::encode(&AssignRequest { proto: PROTO_VERSION, task });
+                    let mut q = rogue.get(&k).payload(req.clone()).timeout(Duration::from_millis(600));
+                    if let Some(s) = sealer {
+                        q = q.attachment(s.seal(SealContext::Query(&k), &req, swab_agent::fleet::now_ms()).0);
+                    }
+                    let Ok(replies) = within(STEP, "forged offer", q).await else { continue };
+                    while let Ok(Ok(r)) = tokio::time::timeout(STEP, replies.recv_async()).await {
+                        if r.result().is_ok() {
+                            self.seen.push(Violation {
+                                invariant: Invariant::NoForgeryAccepted,
+                                detail: format!("cell {cell} answered a forged offer (seal {i})"),
+                            });
+                        }
+                    }
+                }
+            }
+            Attack::Acknowledgement => {
+                let Some(r) = self.captured_result(&cell) else { return };
+                let ack = proto::encode(&ResultAck {
+                    proto: PROTO_VERSION,
+                    idempotency_key: r.idempotency_key.clone(),
+                    newly_stored: true,
+                });
+                let k = key(&r.cell, Channel::ResultAck);
+                for sealer in [Some(&mallory), Some(&insider), None] {
+                    sealed_put(&rogue, &k, ack.clone(), sealer).await;
+                }
+            }
+            Attack::Result => {
+                let Some(mut r) = self.captured_result(&cell) else { return };
+                r.sample_id = "forged".into();
+                let bytes = proto::encode(&r);
+                sealed_put(&rogue, &key(&r.cell, Channel::Result), bytes.clone(), Some(&mallory)).await;
+                for on in [&r.cell, &other] {
+                    sealed_put(&rogue, &key(on, Channel::Result), bytes.clone(), Some(&insider)).await;
+                }
+                // The insider claiming the attempt as its own, on its own key.
+                r.cell = other.clone();
+                sealed_put(&rogue, &key(&other, Channel::Result), proto::encode(&r), Some(&insider)).await;
+            }
+            Attack::Status => {
+                let fault = format!("forged fault {}", self.rounds);
+                self.forgeries.faults.insert(fault.clone());
+                let status = AgentStatus {
+                    proto: PROTO_VERSION,
+                    plant: PLANT.into(),
+                    cell: cell.clone(),
+                    tool_type: swab_tests::TOOL.into(),
+                    sites: sites(),
+                    state: CellState::Faulted { fault, since_ms: None, task: None, next_step: None },
+                    queue_len: 0,
+                    queue_capacity: 64,
+                    outbox_len: 0,
+                    bundle: None,
+                    bundle_refusal: None,
+                    seq: u64::MAX / 2,
+                    at_ms: swab_agent::fleet::now_ms(),
+                };
+                let bytes = proto::encode(&status);
+                sealed_put(&rogue, &key(&cell, Channel::Status), bytes.clone(), Some(&mallory)).await;
+                for on in [&cell, &other] {
+                    sealed_put(&rogue, &key(on, Channel::Status), bytes.clone(), Some(&insider)).await;
+                }
+            }
+            Attack::Learning => {
+                let mut stats = LearningStats {
+                    proto: PROTO_VERSION,
+                    plant: PLANT.into(),
+                    cell: other.clone(),
+                    tool_type: swab_tests::TOOL.into(),
+                    task: TaskRef { task_id: "forged-learning".into(), attempt: 0 },
+                    bundle_version: Some(1),
+                    stats: b"SWRS forged".to_vec(),
+                };
+                self.forgeries.learning_keys.insert(proto::idempotency_key("forged-learning", 0));
+                let k = key(&other, Channel::Learning);
+                sealed_put(&rogue, &k, proto::encode(&stats), Some(&insider)).await;
+                // Under the target's real attempt, claimed by the insider.
+                if let Some(r) = self.captured_result(&cell).filter(|r| r.cell != other) {
+                    stats.task = TaskRef { task_id: r.task_id.clone(), attempt: r.attempt };
+                    self.forgeries.learning_keys.insert(r.idempotency_key.clone());
+                    sealed_put(&rogue, &k, proto::encode(&stats), Some(&insider)).await;
+                }
+            }
+            Attack::ImpostorCell => {
+                let ghost = format!("ghost-{}", self.tokens.len());
+                self.forgeries.cells.insert((PLANT.into(), ghost.clone()));
+                let token =
+                    within(STEP, "token", rogue.liveliness().declare_token(key(&ghost, Channel::Alive)))
+                        .await
+                        .expect("token");
+                self.tokens.push(token);
+                let mut status = proto::decode::<AgentStatus>(&{
+                    let c = self.captured.lock().unwrap();
+                    c.iter()
+                        .rev()
+                        .find(|m| m.key.ends_with("/status"))
+                        .map(|m| m.payload.clone())
+                        .unwrap_or_default()
+                })
+                .ok();
+                if let Some(s) = status.as_mut() {
+                    s.cell = ghost.clone();
+                    s.at_ms = swab_agent::fleet::now_ms();
+                    let bytes = proto::encode(&*s);
+                    sealed_put(&rogue, &key(&ghost, Channel::Status), bytes, Some(&mallory)).await;
+                }
+            }
+        }
+    }
+
+    /// Lets the fleet finish its work: every task closed, every outbox and queue empty (latched cells
+    /// cleared by the operator meanwhile). Returns whether it settled within `d`.
+    async fn settle(&self, d: Duration) -> bool {
+        let deadline = Instant::now() + d;
+        while Instant::now() < deadline {
+            self.clear_faults().await;
+            let open = open_tasks(&self.db);
+            let busy = match self.client.status().await {
+                Ok(s) => s.cells.iter().any(|c| {
+                    c.last_status.as_ref().is_none_or(|st| st.queue_len > 0 || st.outbox_len > 0)
+                        && self.agents.iter().any(|a| a.0 == c.cell)
+                }),
+                Err(_) => true,
+            };
+            if open == 0 && !busy {
+                return true;
+            }
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+        false
+    }
+
+    /// Stops every process gracefully and checks the history.
+    async fn finish(mut self) -> Vec<Violation> {
+        let mut out = std::mem::take(&mut self.seen);
+        for (cell, _, p) in &mut self.agents {
+            if !p.stop() {
+                out.push(Violation {
+                    invariant: Invariant::TaskResolved,
+                    detail: format!("agent {cell} did not stop cleanly on SIGTERM"),
+                });
+            }
+        }
+        self.coordinator.stop();
+        let agents: Vec<AgentFiles> = self
+            .agents
+            .iter()
+            .map(|(cell, state, p)| AgentFiles {
+                plant: PLANT.into(),
+                cell: cell.clone(),
+                state_dir: state.clone(),
+                logs: p.logs.clone(),
+            })
+            .collect();
+        let h = history(&self.db, &agents, self.forgeries.clone()).expect("the run's history");
+        out.extend(check(&h));
+        let _ = within(STEP, "close", self.client.session.close()).await;
+        let _ = within(STEP, "close", self.rogue.close()).await;
+        if let Some(r) = self.router.take() {
+            let _ = within(STEP, "close", r.close()).await;
+        }
+        out
+    }
+}
+
+/// Tasks still pending or assigned, read from the store read-only.
+fn open_tasks(db: &Path) -> usize {
+    let Ok(c) = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY) else {
+        return usize::MAX;
+    };
+    c.query_row("SELECT count(*) FROM tasks WHERE state IN ('pending', 'assigned')", [], |r| {
+        r.get::<_, i64>(0)
+    })
+    .map(|n| n as usize)
+    .unwrap_or(usize::MAX)
+}
+
+/// Runs one schedule of `faults` faults and attacks over `agents` agents; adds it to `table`.
+async fn run_schedule(seed: u64, faults: usize, agents: usize, table: &mut Table) {
+    let t0 = Instant::now();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let schedule = Schedule::new(seed, faults, agents, &sites());
+    let mut fleet = Fleet::start(dir.path(), agents, seed).await;
+    for step in &schedule.steps {
+        fleet.run(step).await;
+    }
+    let settled = fleet.settle(Duration::from_secs(90)).await;
+    let tasks = fleet.tasks;
+    let mut violations = fleet.finish().await;
+    if !settled {
+        violations.push(Violation {
+            invariant: Invariant::TaskResolved,
+            detail: "the fleet did not settle within 90 s after the schedule".into(),
+        });
+    }
+    if !violations.is_empty() {
+        // Keep the run's files for a look.
+        let kept = dir.keep();
+        eprintln!("jepsen seed {seed}: violations; the run's files are in {}", kept.display());
+    }
+    table.add(&schedule, tasks, t0.elapsed().as_secs_f64(), violations);
+}
+
+fn report(table: &Table) {
+    let text = table.render();
+    let _ = std::io::Write::write_all(&mut std::io::stderr(), format!("\n{text}\n").as_bytes());
+    assert!(table.violations.is_empty(), "violations:\n{text}");
+}
+
+/// The CI schedule: 3 agents, 18 faults and attacks (every kind), one seed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn jepsen_short_schedule_of_faults_and_attacks_breaks_no_invariant() {
+    let mut table = Table::default();
+    within(Duration::from_secs(240), "the short schedule", run_schedule(16, 18, 3, &mut table)).await;
+    report(&table);
+}
+
+/// The long schedule, on demand: `SWAB_JEPSEN_FAULTS` faults and attacks (default 120) over 4 agents,
+/// from `SWAB_JEPSEN_SEED` (default 1).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+#[ignore = "minutes long: run on demand (see the module doc)"]
+async fn jepsen_long_schedule_of_faults_and_attacks_breaks_no_invariant() {
+    let env = |k: &str, d: u64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let (faults, seed) = (env("SWAB_JEPSEN_FAULTS", 120) as usize, env("SWAB_JEPSEN_SEED", 1));
+    let mut table = Table::default();
+    let limit = Duration::from_secs(120 + 10 * faults as u64);
+    within(limit, "the long schedule", run_schedule(seed, faults, 4, &mut table)).await;
+    report(&table);
+}
