@@ -427,42 +427,33 @@ mod tests {
         assert_eq!(check(&h), vec![], "a new run starts unlatched");
     }
 
+    /// A change to a clean history that accepts one kind of forgery.
+    type Forge = fn(&mut History);
+
     #[test]
     fn every_kind_of_accepted_forgery_is_reported() {
-        let cases: Vec<(&str, Box<dyn Fn(&mut History)>)> = vec![
-            ("forged result", Box::new(|h: &mut History| h.results[0].sample_id = "forged".into())),
-            (
-                "forged task",
-                Box::new(|h: &mut History| {
-                    h.agents[0].runs[0].push(AgentEvent::Started {
-                        task_id: "f1".into(),
-                        attempt: 0,
-                        round_id: "forged".into(),
-                        site_id: "s1".into(),
-                    })
-                }),
-            ),
-            (
-                "impostor",
-                Box::new(|h: &mut History| {
-                    h.listed_cells.insert(("p".into(), "ghost".into()));
-                }),
-            ),
-            (
-                "learning",
-                Box::new(|h: &mut History| {
-                    h.learning_seen.insert("forged-learning#0".into());
-                }),
-            ),
-            (
-                "status",
-                Box::new(|h: &mut History| {
-                    h.statuses.insert(
-                        ("p".into(), "c2".into()),
-                        r#"{"state":{"faulted":{"fault":"forged fault"}}}"#.into(),
-                    );
-                }),
-            ),
+        let cases: Vec<(&str, Forge)> = vec![
+            ("forged result", |h: &mut History| h.results[0].sample_id = "forged".into()),
+            ("forged task", |h: &mut History| {
+                h.agents[0].runs[0].push(AgentEvent::Started {
+                    task_id: "f1".into(),
+                    attempt: 0,
+                    round_id: "forged".into(),
+                    site_id: "s1".into(),
+                })
+            }),
+            ("impostor", |h: &mut History| {
+                h.listed_cells.insert(("p".into(), "ghost".into()));
+            }),
+            ("learning", |h: &mut History| {
+                h.learning_seen.insert("forged-learning#0".into());
+            }),
+            ("status", |h: &mut History| {
+                h.statuses.insert(
+                    ("p".into(), "c2".into()),
+                    r#"{"state":{"faulted":{"fault":"forged fault"}}}"#.into(),
+                );
+            }),
         ];
         for (what, forge) in cases {
             let mut h = clean();

@@ -186,7 +186,8 @@ pub fn load_from<S: BinarySettings>(
 }
 
 /// The schema: every leaf key of the serialised defaults (`section.key`), with whether it is a list.
-/// `None` defaults serialise as `null` and stay leaves, so optional settings are known keys too.
+/// `None` defaults serialise as `null` and stay leaves, so optional settings are known keys too; an empty
+/// map default (a table keyed by the user) takes any key.
 #[derive(Debug, Clone)]
 struct Schema {
     root: serde_json::Map<String, serde_json::Value>,
@@ -214,6 +215,11 @@ impl Schema {
                 serde_json::Value::Object(t) => {
                     if i + 1 == parts.len() {
                         return Some(Node::Table(t));
+                    }
+                    // An empty table in the defaults is a map whose keys are the user's (`[sites]`,
+                    // `[http.operator_tokens]`): any key right under it is a value, typed by serde.
+                    if t.is_empty() && i + 2 == parts.len() {
+                        return Some(Node::Leaf { list: false });
                     }
                     table = t;
                 }

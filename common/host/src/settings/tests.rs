@@ -196,3 +196,26 @@ fn command_line_flags_override_file_and_environment_and_are_named() {
         Err(SettingsError::BadValue { .. })
     ));
 }
+
+/// Settings with a map keyed by the user (as the coordinator's `[sites]`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct WithMap {
+    motor: Motor,
+    zones: BTreeMap<String, Vec<String>>,
+}
+
+#[test]
+fn a_map_section_takes_the_users_keys_and_still_refuses_unknown_keys_elsewhere() {
+    let (_d, p) = file("[zones]\nhall-a = [\"s1\", \"s2\"]\nhall-b = [\"s3\"]\n");
+    let l = Layered::<WithMap>::load(Some(&p), env(&[])).unwrap();
+    assert_eq!(l.values.zones.get("hall-a"), Some(&vec!["s1".to_string(), "s2".to_string()]));
+    assert_eq!(l.values.zones.len(), 2);
+    assert_eq!(l.origin("zones.hall-b"), Origin::File { path: p.clone() });
+    let (_d, p) = file("[zones.hall-a]\nnested = 1\n");
+    let e = Layered::<WithMap>::load(Some(&p), env(&[])).unwrap_err();
+    assert!(matches!(&e, SettingsError::BadValue { key, .. } if key == "zones.hall-a"), "{e}");
+    let (_d, p) = file("[motor]\nzones = 1\n");
+    let e = Layered::<WithMap>::load(Some(&p), env(&[])).unwrap_err();
+    assert!(matches!(&e, SettingsError::UnknownKey { key, .. } if key == "motor.zones"), "{e}");
+}
