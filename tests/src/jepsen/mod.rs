@@ -30,13 +30,15 @@ pub enum Fault {
 pub enum Attack {
     /// An assignment for a cell, sealed by a stranger, by another cell, and unsealed.
     Assignment,
-    /// Acknowledgements of results still in the cells' outboxes.
+    /// An auto-acker during a coordinator outage (the coordinator SIGSTOPped): acknowledgements of the
+    /// cell's open attempts, whose results wait in its outbox.
     Acknowledgement,
-    /// A result for a real attempt: a stranger's on the cell's key, another cell's on both keys.
+    /// A result for an attempt still open: a stranger's on the cell's key, another cell's on both keys.
     Result,
     /// A status saying a cell is faulted, by another cell.
     Status,
-    /// Learning statistics under a never-dispatched task, and under another cell's attempt.
+    /// Learning statistics under a never-dispatched task, and under another cell's attempt: each must be
+    /// refused for who sent it.
     Learning,
     /// A liveliness token and a status for a cell never enrolled.
     ImpostorCell,
@@ -178,40 +180,84 @@ impl Schedule {
     }
 
     /// Faults and attacks per kind.
-    pub fn counts(&self) -> (BTreeMap<Fault, usize>, BTreeMap<Attack, usize>) {
-        let (mut f, mut a) = (BTreeMap::new(), BTreeMap::new());
+    pub fn counts(&self) -> Counts {
+        let mut c = Counts::default();
         for s in &self.steps {
-            match s {
-                Step::Fault { fault, .. } => *f.entry(*fault).or_insert(0) += 1,
-                Step::Attack { attack, .. } => *a.entry(*attack).or_insert(0) += 1,
-                _ => {}
-            }
+            c.count(s);
         }
-        (f, a)
+        c
     }
 }
 
-/// What a run prints: the schedules, what they injected, and each invariant's violations.
+/// Faults and attacks per kind: scheduled, or injected (a replay with nothing captured yet, or a forged
+/// result with no open attempt to forge it for, is scheduled but not injected).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Counts {
+    pub faults: BTreeMap<Fault, usize>,
+    pub attacks: BTreeMap<Attack, usize>,
+}
+
+impl Counts {
+    /// Counts `step` when it is a fault or an attack.
+    pub fn count(&mut self, step: &Step) {
+        match step {
+            Step::Fault { fault, .. } => *self.faults.entry(*fault).or_insert(0) += 1,
+            Step::Attack { attack, .. } => *self.attacks.entry(*attack).or_insert(0) += 1,
+            _ => {}
+        }
+    }
+
+    fn add(&mut self, other: &Counts) {
+        for (k, n) in &other.faults {
+            *self.faults.entry(*k).or_insert(0) += n;
+        }
+        for (k, n) in &other.attacks {
+            *self.attacks.entry(*k).or_insert(0) += n;
+        }
+    }
+
+    pub fn total(&self) -> usize {
+        self.faults.values().sum::<usize>() + self.attacks.values().sum::<usize>()
+    }
+}
+
+/// What a run prints: the schedules, what they scheduled and injected, and each invariant's violations.
 #[derive(Debug, Default)]
 pub struct Table {
     /// (seed, steps, tasks dispatched, wall seconds) per schedule run.
     pub schedules: Vec<(u64, usize, usize, f64)>,
-    pub faults: BTreeMap<Fault, usize>,
-    pub attacks: BTreeMap<Attack, usize>,
+    pub scheduled: Counts,
+    pub injected: Counts,
     pub violations: Vec<checker::Violation>,
 }
 
 impl Table {
-    pub fn add(&mut self, s: &Schedule, tasks: usize, wall_s: f64, violations: Vec<checker::Violation>) {
+    pub fn add(
+        &mut self,
+        s: &Schedule,
+        injected: &Counts,
+        tasks: usize,
+        wall_s: f64,
+        violations: Vec<checker::Violation>,
+    ) {
         self.schedules.push((s.seed, s.steps.len(), tasks, wall_s));
-        let (f, a) = s.counts();
-        for (k, n) in f {
-            *self.faults.entry(k).or_insert(0) += n;
-        }
-        for (k, n) in a {
-            *self.attacks.entry(k).or_insert(0) += n;
-        }
+        self.scheduled.add(&s.counts());
+        self.injected.add(injected);
         self.violations.extend(violations);
+    }
+
+    /// The kinds of fault and attack the schedules had but never injected.
+    pub fn never_injected(&self) -> Vec<&'static str> {
+        let (s, i) = (&self.scheduled, &self.injected);
+        let faults = Fault::ALL
+            .into_iter()
+            .filter(|f| s.faults.contains_key(f) && !i.faults.contains_key(f))
+            .map(Fault::name);
+        let attacks = Attack::ALL
+            .into_iter()
+            .filter(|a| s.attacks.contains_key(a) && !i.attacks.contains_key(a))
+            .map(Attack::name);
+        faults.chain(attacks).collect()
     }
 
     pub fn render(&self) -> String {
@@ -220,14 +266,21 @@ impl Table {
         for (seed, steps, tasks, wall) in &self.schedules {
             let _ = writeln!(out, "| {seed} | {steps} | {tasks} | {wall:.0} |");
         }
-        let total: usize = self.faults.values().sum::<usize>() + self.attacks.values().sum::<usize>();
-        let _ = writeln!(out, "\n| injected ({total} in all) | count |\n|---|---|");
+        let (s, i) = (&self.scheduled, &self.injected);
+        let _ = writeln!(
+            out,
+            "\n| fault or attack | scheduled ({}) | injected ({}) |\n|---|---|---|",
+            s.total(),
+            i.total()
+        );
+        fn n<K: Ord>(m: &BTreeMap<K, usize>, k: &K) -> usize {
+            m.get(k).copied().unwrap_or(0)
+        }
         for f in Fault::ALL {
-            let _ = writeln!(out, "| fault: {} | {} |", f.name(), self.faults.get(&f).copied().unwrap_or(0));
+            let _ = writeln!(out, "| fault: {} | {} | {} |", f.name(), n(&s.faults, &f), n(&i.faults, &f));
         }
         for a in Attack::ALL {
-            let _ =
-                writeln!(out, "| attack: {} | {} |", a.name(), self.attacks.get(&a).copied().unwrap_or(0));
+            let _ = writeln!(out, "| attack: {} | {} | {} |", a.name(), n(&s.attacks, &a), n(&i.attacks, &a));
         }
         let _ = writeln!(out, "\n| invariant | violations |\n|---|---|");
         for (inv, n) in checker::tally(&self.violations) {
@@ -250,10 +303,10 @@ mod tests {
         let a = Schedule::new(7, 24, 3, &sites);
         assert_eq!(a.steps, Schedule::new(7, 24, 3, &sites).steps);
         assert_ne!(a.steps, Schedule::new(8, 24, 3, &sites).steps);
-        let (f, k) = a.counts();
-        assert_eq!(f.values().sum::<usize>() + k.values().sum::<usize>(), 24);
-        assert!(Fault::ALL.iter().all(|x| f.contains_key(x)), "{f:?}");
-        assert!(Attack::ALL.iter().all(|x| k.contains_key(x)), "{k:?}");
+        let c = a.counts();
+        assert_eq!(c.total(), 24);
+        assert!(Fault::ALL.iter().all(|x| c.faults.contains_key(x)), "{c:?}");
+        assert!(Attack::ALL.iter().all(|x| c.attacks.contains_key(x)), "{c:?}");
         assert!(a.steps.iter().any(
             |s| matches!(s, Step::Dispatch { sites } if sites.iter().any(|x| x.starts_with("faulty-")))
         ));

@@ -10,6 +10,7 @@
 //! `SWAB_JEPSEN_FAULTS=120 cargo test -p swab-tests --test it jepsen_long -- --ignored --nocapture`
 //! (`SWAB_JEPSEN_SEED` picks the seed). Without the ACL layout: the attackers reach every key.
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
@@ -17,13 +18,13 @@ use std::time::{Duration, Instant};
 
 use ed25519_dalek::SigningKey;
 use swab_common::proto::{
-    self, AgentStatus, AssignRequest, CellState, Channel, LearningStats, ResultAck, ResultReport,
-    SealContext, Sealer, TaskRef, PROTO_VERSION,
+    self, AgentStatus, AssignRequest, CellState, Channel, LearningStats, Outcome, ResultAck, ResultMetrics,
+    ResultReport, SealContext, Sealer, TaskRef, PROTO_VERSION,
 };
 use swab_coordinator::client::ApiClient;
 use swab_tests::jepsen::checker::{check, Forgeries, Invariant, Violation};
 use swab_tests::jepsen::load::{history, AgentFiles};
-use swab_tests::jepsen::{Attack, Fault, Rng, Schedule, Step, Table};
+use swab_tests::jepsen::{Attack, Counts, Fault, Rng, Schedule, Step, Table};
 use swab_tests::{
     bundle, cell_identity, enroll, enroll_operator, forged_task, operator_key, router, router_client,
     sealed_put, signing_key, site, within, Client, STEP,
@@ -31,7 +32,8 @@ use swab_tests::{
 
 const PLANT: &str = "p";
 const NODE: &str = env!("CARGO_BIN_EXE_jepsen-node");
-const SWAB_MS: &str = "300";
+/// How long a simulated swab takes.
+const SWAB_MS: u64 = 300;
 
 /// A `jepsen-node` process and its logs (one per start).
 struct Proc {
@@ -125,6 +127,8 @@ struct Fleet {
     forgeries: Forgeries,
     /// Violations seen by the runner itself (a forged offer answered).
     seen: Vec<Violation>,
+    /// The faults and attacks actually injected.
+    injected: Counts,
     rounds: usize,
     tasks: usize,
     rng: Rng,
@@ -161,7 +165,7 @@ impl Fleet {
                 cell.clone(),
                 all_sites.join(","),
                 state.display().to_string(),
-                SWAB_MS.into(),
+                SWAB_MS.to_string(),
             ];
             procs.push((cell.clone(), state, Proc::start(args, dir.join(&cell).with_extension("agent"))));
         }
@@ -218,6 +222,7 @@ impl Fleet {
                 ..Default::default()
             },
             seen: Vec::new(),
+            injected: Counts::default(),
             rounds: 0,
             tasks: 0,
             rng: Rng::new(seed ^ 0x5eed),
@@ -225,11 +230,20 @@ impl Fleet {
     }
 
     async fn run(&mut self, step: &Step) {
-        match step {
-            Step::Dispatch { sites } => self.dispatch(sites).await,
-            Step::ClearFaults => self.clear_faults().await,
+        let injected = match step {
+            Step::Dispatch { sites } => {
+                self.dispatch(sites).await;
+                false
+            }
+            Step::ClearFaults => {
+                self.clear_faults().await;
+                false
+            }
             Step::Fault { fault, target, hold_ms } => self.fault(*fault, *target, *hold_ms).await,
             Step::Attack { attack, target } => self.attack(*attack, *target).await,
+        };
+        if injected {
+            self.injected.count(step);
         }
         let pause = self.rng.range(200, 700);
         tokio::time::sleep(Duration::from_millis(pause)).await;
@@ -267,7 +281,8 @@ impl Fleet {
         }
     }
 
-    async fn fault(&mut self, fault: Fault, target: usize, hold_ms: u64) {
+    /// Injects `fault`; returns whether it could be (a replay needs a captured message).
+    async fn fault(&mut self, fault: Fault, target: usize, hold_ms: u64) -> bool {
         let hold = Duration::from_millis(hold_ms);
         match fault {
             Fault::KillAgent => {
@@ -306,15 +321,15 @@ impl Fleet {
                         Some(c[self.rng.range(0, c.len().div_ceil(2) as u64) as usize].clone())
                     }
                 };
-                if let Some(m) = pick {
-                    let mut b = self.rogue.put(m.key.as_str(), m.payload.clone());
-                    if let Some(a) = m.attachment {
-                        b = b.attachment(a);
-                    }
-                    within(STEP, "replay", b).await.expect("replay");
+                let Some(m) = pick else { return false };
+                let mut b = self.rogue.put(m.key.as_str(), m.payload.clone());
+                if let Some(a) = m.attachment {
+                    b = b.attachment(a);
                 }
+                within(STEP, "replay", b).await.expect("replay");
             }
         }
+        true
     }
 
     /// The target cell and another one (whose real key the attacker holds).
@@ -334,7 +349,8 @@ impl Fleet {
         all.iter().rev().find(|r| r.cell == cell).or(all.last()).cloned()
     }
 
-    async fn attack(&mut self, attack: Attack, target: usize) {
+    /// Injects `attack` against the target cell; returns whether it found what to forge.
+    async fn attack(&mut self, attack: Attack, target: usize) -> bool {
         let (cell, other) = self.pair(target);
         let mallory = Sealer::new(SigningKey::from_bytes(&[66; 32]));
         let insider = Sealer::new(cell_identity(PLANT, &other));
@@ -361,30 +377,48 @@ impl Fleet {
                         }
                     }
                 }
+                true
             }
-            Attack::Acknowledgement => {
-                let Some(r) = self.captured_result(&cell) else { return };
-                let ack = proto::encode(&ResultAck {
-                    proto: PROTO_VERSION,
-                    idempotency_key: r.idempotency_key.clone(),
-                    newly_stored: true,
-                });
-                let k = key(&r.cell, Channel::ResultAck);
-                for sealer in [Some(&mallory), Some(&insider), None] {
-                    sealed_put(&rogue, &k, ack.clone(), sealer).await;
-                }
-            }
+            Attack::Acknowledgement => self.auto_ack(&cell, [&mallory, &insider]).await,
             Attack::Result => {
-                let Some(mut r) = self.captured_result(&cell) else { return };
-                r.sample_id = "forged".into();
-                let bytes = proto::encode(&r);
-                sealed_put(&rogue, &key(&r.cell, Channel::Result), bytes.clone(), Some(&mallory)).await;
-                for on in [&r.cell, &other] {
+                // For an attempt whose real result is not stored yet: taken, the forgery would also turn the
+                // real result into a discarded duplicate.
+                let Some((i, open)) = self.some_open_attempt(target).await else { return false };
+                let (cell, other) = self.pair(i);
+                let insider = Sealer::new(cell_identity(PLANT, &other));
+                let now = swab_agent::fleet::now_ms();
+                let forged = ResultReport {
+                    proto: PROTO_VERSION,
+                    task_id: open.task_id.clone(),
+                    attempt: open.attempt,
+                    idempotency_key: open.key.clone(),
+                    round_id: open.round_id.clone(),
+                    plant: PLANT.into(),
+                    cell: cell.clone(),
+                    site_id: open.site_id.clone(),
+                    sample_id: "forged".into(),
+                    bundle_version: Some(1),
+                    started_at_ms: Some(now - 1),
+                    finished_at_ms: now,
+                    metrics: Some(ResultMetrics {
+                        coverage_pct: 100.0,
+                        force_rmse_n: 0.0,
+                        centroid_error_mm: 0.0,
+                        fuzzy_en: 0.0,
+                        duration_s: 0.001,
+                    }),
+                    outcome: Outcome::Complete,
+                    canary_guard: None,
+                };
+                let bytes = proto::encode(&forged);
+                sealed_put(&rogue, &key(&cell, Channel::Result), bytes.clone(), Some(&mallory)).await;
+                for on in [&cell, &other] {
                     sealed_put(&rogue, &key(on, Channel::Result), bytes.clone(), Some(&insider)).await;
                 }
                 // The insider claiming the attempt as its own, on its own key.
-                r.cell = other.clone();
-                sealed_put(&rogue, &key(&other, Channel::Result), proto::encode(&r), Some(&insider)).await;
+                let mine = ResultReport { cell: other.clone(), ..forged };
+                sealed_put(&rogue, &key(&other, Channel::Result), proto::encode(&mine), Some(&insider)).await;
+                true
             }
             Attack::Status => {
                 let fault = format!("forged fault {}", self.rounds);
@@ -395,7 +429,12 @@ impl Fleet {
                     cell: cell.clone(),
                     tool_type: swab_tests::TOOL.into(),
                     sites: sites(),
-                    state: CellState::Faulted { fault, since_ms: None, task: None, next_step: None },
+                    state: CellState::Faulted {
+                        fault: fault.clone(),
+                        since_ms: None,
+                        task: None,
+                        next_step: None,
+                    },
                     queue_len: 0,
                     queue_capacity: 64,
                     outbox_len: 0,
@@ -409,8 +448,12 @@ impl Fleet {
                 for on in [&cell, &other] {
                     sealed_put(&rogue, &key(on, Channel::Status), bytes.clone(), Some(&insider)).await;
                 }
+                // The cell's next status overwrites a believed forgery within its status period: look now.
+                self.forged_status_shown(&fault).await;
+                true
             }
             Attack::Learning => {
+                self.coordinator_answering().await;
                 let mut stats = LearningStats {
                     proto: PROTO_VERSION,
                     plant: PLANT.into(),
@@ -422,13 +465,21 @@ impl Fleet {
                 };
                 self.forgeries.learning_keys.insert(proto::idempotency_key("forged-learning", 0));
                 let k = key(&other, Channel::Learning);
-                sealed_put(&rogue, &k, proto::encode(&stats), Some(&insider)).await;
-                // Under the target's real attempt, claimed by the insider.
+                let mut puts = vec![(k.clone(), proto::encode(&stats), &insider)];
+                // Under the target's real attempt, claimed by the insider; and on the target's key by a stranger.
                 if let Some(r) = self.captured_result(&cell).filter(|r| r.cell != other) {
                     stats.task = TaskRef { task_id: r.task_id.clone(), attempt: r.attempt };
                     self.forgeries.learning_keys.insert(r.idempotency_key.clone());
-                    sealed_put(&rogue, &k, proto::encode(&stats), Some(&insider)).await;
+                    puts.push((k.clone(), proto::encode(&stats), &insider));
+                    stats.cell = r.cell.clone();
+                    puts.push((key(&r.cell, Channel::Learning), proto::encode(&stats), &mallory));
                 }
+                for (k, bytes, sealer) in puts {
+                    let before = self.identity_refusals(&k);
+                    sealed_put(&rogue, &k, bytes, Some(sealer)).await;
+                    self.refused_for_who_sent_it(&k, before).await;
+                }
+                true
             }
             Attack::ImpostorCell => {
                 let ghost = format!("ghost-{}", self.tokens.len());
@@ -453,8 +504,123 @@ impl Fleet {
                     let bytes = proto::encode(&*s);
                     sealed_put(&rogue, &key(&ghost, Channel::Status), bytes, Some(&mallory)).await;
                 }
+                true
             }
         }
+    }
+
+    /// An open attempt of the target cell, or else of the next cell that has one; when none has, a round of
+    /// one site is dispatched to make one. `None` when none opens within 10 s.
+    async fn some_open_attempt(&mut self, target: usize) -> Option<(usize, OpenAttempt)> {
+        let until = Instant::now() + Duration::from_secs(10);
+        let mut dispatched = false;
+        while Instant::now() < until {
+            let n = self.agents.len();
+            for i in (0..n).map(|k| (target + k) % n) {
+                if let Some(open) = open_attempts(&self.db, &self.agents[i].0).into_iter().next() {
+                    return Some((i, open));
+                }
+            }
+            if !dispatched {
+                dispatched = true;
+                let site = sites()[self.rng.range(0, sites().len() as u64) as usize].clone();
+                self.dispatch(&[site]).await;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        None
+    }
+
+    /// The auto-acker of a coordinator outage: the coordinator paused (SIGSTOP) while the target cell works
+    /// on, so its results wait in its outbox; acknowledgements of every attempt the store says the cell
+    /// holds, and of its last captured result, sealed by a stranger, by another cell and unsealed; then the
+    /// coordinator goes on. A cell that believed one drops a result the store never got (`NoAckedResultLost`).
+    async fn auto_ack(&mut self, cell: &str, sealers: [&Sealer; 2]) -> bool {
+        self.coordinator.signal(libc::SIGSTOP);
+        tokio::time::sleep(Duration::from_millis(3 * SWAB_MS)).await;
+        let mut keys: BTreeSet<String> = open_attempts(&self.db, cell).into_iter().map(|a| a.key).collect();
+        keys.extend(self.captured_result(cell).map(|r| r.idempotency_key));
+        let k = proto::cell_key(PLANT, cell, Channel::ResultAck);
+        for idempotency_key in &keys {
+            let ack = proto::encode(&ResultAck {
+                proto: PROTO_VERSION,
+                idempotency_key: idempotency_key.clone(),
+                newly_stored: true,
+            });
+            for sealer in [Some(sealers[0]), Some(sealers[1]), None] {
+                sealed_put(&self.rogue, &k, ack.clone(), sealer).await;
+            }
+        }
+        // The acknowledgements reach the cell while the coordinator is silent.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        self.coordinator.signal(libc::SIGCONT);
+        !keys.is_empty()
+    }
+
+    /// Records a violation when the fleet status shows the forged fault `fault` within a status period.
+    async fn forged_status_shown(&mut self, fault: &str) {
+        let until = Instant::now() + Duration::from_millis(600);
+        while Instant::now() < until {
+            let Ok(status) = self.client.status().await else { return };
+            for c in &status.cells {
+                if let Some(CellState::Faulted { fault: f, .. }) = c.last_status.as_ref().map(|s| &s.state) {
+                    if f == fault {
+                        self.seen.push(Violation {
+                            invariant: Invariant::NoForgeryAccepted,
+                            detail: format!(
+                                "the coordinator showed cell {} faulted by a forged status",
+                                c.cell
+                            ),
+                        });
+                        return;
+                    }
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Waits (within 30 s) until the coordinator answers the API: it is up and subscribed.
+    async fn coordinator_answering(&self) {
+        let _ = tokio::time::timeout(Duration::from_secs(30), async {
+            while self.client.status().await.is_err() {
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        })
+        .await;
+    }
+
+    /// How many learning statistics on key expression `k` the current coordinator process refused for who
+    /// sent them (a seal, an enrolment, an impersonation), by its log.
+    fn identity_refusals(&self, k: &str) -> usize {
+        let log = self.coordinator.logs.last().expect("a coordinator log");
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        let head = format!("learning statistics on {k} refused: ");
+        text.lines()
+            .filter_map(|l| l.split_once(head.as_str()).map(|(_, why)| why))
+            .filter(|why| {
+                why.starts_with("seal refused")
+                    || why.starts_with("refused: ")
+                    || why.contains("is not enrolled")
+            })
+            .count()
+    }
+
+    /// Records a violation unless the coordinator refuses one more learning statistics on `k` for who sent
+    /// them (within `STEP`) than the `before` it had: their pooling needs a model with compact statistics,
+    /// which the tests' cells have not, so identity is what must stop them.
+    async fn refused_for_who_sent_it(&mut self, k: &str, before: usize) {
+        let until = Instant::now() + STEP;
+        while Instant::now() < until {
+            if self.identity_refusals(k) > before {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        self.seen.push(Violation {
+            invariant: Invariant::NoForgeryAccepted,
+            detail: format!("forged learning statistics on {k} were not refused for who sent them"),
+        });
     }
 
     /// Lets the fleet finish its work: every task closed, every outbox and queue empty (latched cells
@@ -512,6 +678,37 @@ impl Fleet {
     }
 }
 
+/// An attempt offered to a cell, not refused or closed, whose result is not stored.
+struct OpenAttempt {
+    key: String,
+    task_id: String,
+    attempt: u32,
+    round_id: String,
+    site_id: String,
+}
+
+/// The open attempts of `cell`, read from the store read-only (none when it cannot be read).
+fn open_attempts(db: &Path, cell: &str) -> Vec<OpenAttempt> {
+    let Ok(c) = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY) else {
+        return Vec::new();
+    };
+    let sql = "SELECT a.idempotency_key, a.task_id, a.attempt, t.round_id, t.site_id FROM attempts a
+               JOIN tasks t ON t.id = a.task_id WHERE a.plant = ?1 AND a.cell = ?2
+               AND a.state IN ('offered', 'accepted', 'started')
+               AND a.idempotency_key NOT IN (SELECT idempotency_key FROM results) ORDER BY a.created_ms";
+    let Ok(mut st) = c.prepare(sql) else { return Vec::new() };
+    let rows = st.query_map([PLANT, cell], |r| {
+        Ok(OpenAttempt {
+            key: r.get(0)?,
+            task_id: r.get(1)?,
+            attempt: r.get(2)?,
+            round_id: r.get(3)?,
+            site_id: r.get(4)?,
+        })
+    });
+    rows.map(|rows| rows.filter_map(Result::ok).collect()).unwrap_or_default()
+}
+
 /// Tasks still pending or assigned, read from the store read-only.
 fn open_tasks(db: &Path) -> usize {
     let Ok(c) = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY) else {
@@ -534,7 +731,7 @@ async fn run_schedule(seed: u64, faults: usize, agents: usize, table: &mut Table
         fleet.run(step).await;
     }
     let settled = fleet.settle(Duration::from_secs(90)).await;
-    let tasks = fleet.tasks;
+    let (tasks, injected) = (fleet.tasks, fleet.injected.clone());
     let mut violations = fleet.finish().await;
     if !settled {
         violations.push(Violation {
@@ -547,13 +744,16 @@ async fn run_schedule(seed: u64, faults: usize, agents: usize, table: &mut Table
         let kept = dir.keep();
         eprintln!("jepsen seed {seed}: violations; the run's files are in {}", kept.display());
     }
-    table.add(&schedule, tasks, t0.elapsed().as_secs_f64(), violations);
+    table.add(&schedule, &injected, tasks, t0.elapsed().as_secs_f64(), violations);
 }
 
 fn report(table: &Table) {
     let text = table.render();
     let _ = std::io::Write::write_all(&mut std::io::stderr(), format!("\n{text}\n").as_bytes());
     assert!(table.violations.is_empty(), "violations:\n{text}");
+    // An attack that found nothing to forge proves nothing.
+    let never = table.never_injected();
+    assert!(never.is_empty(), "never injected: {}\n{text}", never.join(", "));
 }
 
 /// The CI schedule: 3 agents, 18 faults and attacks (every kind), one seed.
