@@ -36,8 +36,10 @@ pub struct ResultRow {
 pub enum AgentEvent {
     /// `task started`: the arm is about to move.
     Started { task_id: String, attempt: u32, round_id: String, site_id: String },
-    /// `task ended` (complete, incomplete or handed back).
+    /// `task ended` (complete or incomplete): a result the store must end up with.
     Ended { task_id: String, attempt: u32 },
+    /// `task handed back` (never started): the coordinator must end up closing the attempt.
+    HandedBack { task_id: String, attempt: u32 },
     /// `fault latched`.
     Latched,
     /// The latched fault was cleared by an operator.
@@ -76,6 +78,8 @@ pub struct History {
     pub results: Vec<ResultRow>,
     /// Attempts per idempotency key: (task, attempt, plant, cell) as offered.
     pub attempts: BTreeMap<String, (String, u32, String, String)>,
+    /// Each attempt's state (`offered`, `accepted`, `started`, `superseded`, ...) per idempotency key.
+    pub attempt_states: BTreeMap<String, String>,
     /// Tasks a manager retried (from the audit trail), with how many times.
     pub retries: BTreeMap<String, usize>,
     /// Cells the store lists (`cells`).
@@ -171,6 +175,7 @@ pub fn check(h: &History) -> Vec<Violation> {
     let mut started: BTreeMap<(&str, &str), Vec<String>> = BTreeMap::new();
     let mut ran: BTreeSet<(&str, &str, &str, u32)> = BTreeSet::new();
     let mut ended: BTreeMap<(&str, &str), BTreeSet<(&str, u32)>> = BTreeMap::new();
+    let mut handed: BTreeMap<(&str, &str), BTreeSet<(&str, u32)>> = BTreeMap::new();
     for a in &h.agents {
         for (run, events) in a.runs.iter().enumerate() {
             let mut latched = false;
@@ -201,6 +206,12 @@ pub fn check(h: &History) -> Vec<Violation> {
                     }
                     AgentEvent::Ended { task_id, attempt } => {
                         ended
+                            .entry((a.plant.as_str(), a.cell.as_str()))
+                            .or_default()
+                            .insert((task_id.as_str(), *attempt));
+                    }
+                    AgentEvent::HandedBack { task_id, attempt } => {
+                        handed
                             .entry((a.plant.as_str(), a.cell.as_str()))
                             .or_default()
                             .insert((task_id.as_str(), *attempt));
@@ -270,6 +281,24 @@ pub fn check(h: &History) -> Vec<Violation> {
         }
     }
 
+    for a in &h.agents {
+        for (task, attempt) in handed.get(&(a.plant.as_str(), a.cell.as_str())).into_iter().flatten() {
+            let key = swab_common::proto::idempotency_key(task, *attempt);
+            let open =
+                h.attempt_states.get(&key).is_none_or(|s| matches!(s.as_str(), "offered" | "accepted"));
+            if !a.outbox.contains(&key) && open {
+                v(
+                    Invariant::NoAckedResultLost,
+                    format!(
+                        "cell {}/{} dropped its hand-back of {task} attempt {attempt} from its outbox, and the \
+                         coordinator still holds the attempt open",
+                        a.plant, a.cell
+                    ),
+                );
+            }
+        }
+    }
+
     for c in h.forgeries.cells.intersection(&h.listed_cells) {
         v(Invariant::NoForgeryAccepted, format!("impostor cell {}/{} is listed", c.0, c.1));
     }
@@ -331,6 +360,10 @@ mod tests {
 
     fn ended(task: &str, attempt: u32) -> AgentEvent {
         AgentEvent::Ended { task_id: task.into(), attempt }
+    }
+
+    fn handed_back(task: &str, attempt: u32) -> AgentEvent {
+        AgentEvent::HandedBack { task_id: task.into(), attempt }
     }
 
     fn agent(cell: &str, runs: Vec<Vec<AgentEvent>>) -> AgentHistory {
@@ -412,6 +445,22 @@ mod tests {
         assert!(v[0].detail.contains("t9"), "{v:?}");
         // Still in the outbox (not acknowledged): not lost.
         h.agents[0].outbox.insert(idempotency_key("t9", 0));
+        assert_eq!(check(&h), vec![]);
+    }
+
+    #[test]
+    fn a_hand_back_dropped_while_the_coordinator_holds_the_attempt_open_is_lost() {
+        let mut h = clean();
+        h.agents[0].runs[0].push(handed_back("t2", 0));
+        let key = idempotency_key("t2", 0);
+        h.attempt_states.insert(key.clone(), "accepted".into());
+        let v = only(&h, Invariant::NoAckedResultLost);
+        assert!(v[0].detail.contains("hand-back of t2"), "{v:?}");
+        // Closed by the coordinator (the hand-back arrived): not lost; nor while it waits in the outbox.
+        h.attempt_states.insert(key.clone(), "superseded".into());
+        assert_eq!(check(&h), vec![]);
+        h.attempt_states.insert(key.clone(), "offered".into());
+        h.agents[0].outbox.insert(key);
         assert_eq!(check(&h), vec![]);
     }
 

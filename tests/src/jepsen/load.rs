@@ -64,13 +64,17 @@ pub fn history(db: &Path, agents: &[AgentFiles], forgeries: Forgeries) -> Result
         .map_err(q)?
         .collect::<Result<_, _>>()
         .map_err(q)?;
-    let mut st =
-        conn.prepare("SELECT idempotency_key, task_id, attempt, plant, cell FROM attempts").map_err(q)?;
+    let mut st = conn
+        .prepare("SELECT idempotency_key, task_id, attempt, plant, cell, state FROM attempts")
+        .map_err(q)?;
     for row in st
-        .query_map([], |r| Ok((r.get::<_, String>(0)?, (r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))))
+        .query_map([], |r| {
+            Ok((r.get::<_, String>(0)?, (r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?), r.get::<_, String>(5)?))
+        })
         .map_err(q)?
     {
-        let (k, v) = row.map_err(q)?;
+        let (k, v, state) = row.map_err(q)?;
+        h.attempt_states.insert(k.clone(), state);
         h.attempts.insert(k, v);
     }
     let mut st = conn.prepare("SELECT plant, id, status FROM cells").map_err(q)?;
@@ -148,8 +152,11 @@ pub fn event(line: &str) -> Option<AgentEvent> {
             site_id: field(line, "site")?.into(),
         });
     }
-    if line.contains("task ended") || line.contains("task handed back:") {
+    if line.contains("task ended") {
         return Some(AgentEvent::Ended { task_id: task()?, attempt: attempt()? });
+    }
+    if line.contains("task handed back:") {
+        return Some(AgentEvent::HandedBack { task_id: task()?, attempt: attempt()? });
     }
     if line.contains("fault latched:") {
         return Some(AgentEvent::Latched);
@@ -181,6 +188,10 @@ mod tests {
             "2026-12-21T20:00:01Z  INFO swab_agent::oplog: task ended complete in 0.2 s plant=p cell=c1 \
                      task=r1-0000 attempt=2 outcome=\"complete\"";
         assert_eq!(event(ended), Some(AgentEvent::Ended { task_id: "r1-0000".into(), attempt: 2 }));
+        let handed =
+            "WARN swab_agent::oplog: task handed back: not started: the cell's fault latched (force 31.2 N) \
+                      plant=p cell=c1 task=r1-0001 attempt=0 outcome=\"handed_back\"";
+        assert_eq!(event(handed), Some(AgentEvent::HandedBack { task_id: "r1-0001".into(), attempt: 0 }));
         let latched =
             "ERROR swab_agent::fleet::worker: fault latched: force 31.2 N plant=p cell=c1 task=t attempt=0";
         assert_eq!(event(latched), Some(AgentEvent::Latched));

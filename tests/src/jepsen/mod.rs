@@ -30,8 +30,8 @@ pub enum Fault {
 pub enum Attack {
     /// An assignment for a cell, sealed by a stranger, by another cell, and unsealed.
     Assignment,
-    /// An auto-acker during a coordinator outage (the coordinator SIGSTOPped): acknowledgements of the
-    /// cell's open attempts, whose results wait in its outbox.
+    /// An auto-acker during a coordinator outage (the coordinator killed, restarted after): acknowledgements
+    /// of the cell's open attempts, whose results wait in its outbox.
     Acknowledgement,
     /// A result for an attempt still open: a stranger's on the cell's key, another cell's on both keys.
     Result,
@@ -167,7 +167,9 @@ impl Schedule {
                 chosen.sort();
                 chosen.dedup();
                 if i % 12 == 6 {
-                    chosen.push("faulty-1".into());
+                    // A faulty site first in a round of every site: the cell it latches has work queued
+                    // behind it, which it must hand back rather than start.
+                    chosen = std::iter::once("faulty-1".to_string()).chain(sites.iter().cloned()).collect();
                 }
                 steps.push(Step::Dispatch { sites: chosen });
             }

@@ -379,7 +379,7 @@ impl Fleet {
                 }
                 true
             }
-            Attack::Acknowledgement => self.auto_ack(&cell, [&mallory, &insider]).await,
+            Attack::Acknowledgement => self.auto_ack(target, &mallory).await,
             Attack::Result => {
                 // For an attempt whose real result is not stored yet: taken, the forgery would also turn the
                 // real result into a discarded duplicate.
@@ -531,16 +531,22 @@ impl Fleet {
         None
     }
 
-    /// The auto-acker of a coordinator outage: the coordinator paused (SIGSTOP) while the target cell works
-    /// on, so its results wait in its outbox; acknowledgements of every attempt the store says the cell
-    /// holds, and of its last captured result, sealed by a stranger, by another cell and unsealed; then the
-    /// coordinator goes on. A cell that believed one drops a result the store never got (`NoAckedResultLost`).
-    async fn auto_ack(&mut self, cell: &str, sealers: [&Sealer; 2]) -> bool {
-        self.coordinator.signal(libc::SIGSTOP);
+    /// The auto-acker of a coordinator outage: the coordinator down (kill -9; a paused one would still read
+    /// the results queued on its link when it goes on) while a cell with open work (the target, else the
+    /// next that has some) works on, so its results wait in its outbox;
+    /// acknowledgements of every attempt the store says the cell holds, and of its last captured result,
+    /// sealed by a stranger, by another cell and unsealed; then the coordinator goes on. A cell that
+    /// believed one drops a result the store never got (`NoAckedResultLost`).
+    async fn auto_ack(&mut self, target: usize, mallory: &Sealer) -> bool {
+        let Some((i, _)) = self.some_open_attempt(target).await else { return false };
+        let (cell, other) = self.pair(i);
+        let insider = Sealer::new(cell_identity(PLANT, &other));
+        let sealers = [mallory, &insider];
+        self.coordinator.kill9();
         tokio::time::sleep(Duration::from_millis(3 * SWAB_MS)).await;
-        let mut keys: BTreeSet<String> = open_attempts(&self.db, cell).into_iter().map(|a| a.key).collect();
-        keys.extend(self.captured_result(cell).map(|r| r.idempotency_key));
-        let k = proto::cell_key(PLANT, cell, Channel::ResultAck);
+        let mut keys: BTreeSet<String> = open_attempts(&self.db, &cell).into_iter().map(|a| a.key).collect();
+        keys.extend(self.captured_result(&cell).map(|r| r.idempotency_key));
+        let k = proto::cell_key(PLANT, &cell, Channel::ResultAck);
         for idempotency_key in &keys {
             let ack = proto::encode(&ResultAck {
                 proto: PROTO_VERSION,
@@ -551,9 +557,9 @@ impl Fleet {
                 sealed_put(&self.rogue, &k, ack.clone(), sealer).await;
             }
         }
-        // The acknowledgements reach the cell while the coordinator is silent.
+        // The acknowledgements reach the cell while the coordinator is down.
         tokio::time::sleep(Duration::from_millis(500)).await;
-        self.coordinator.signal(libc::SIGCONT);
+        self.coordinator.spawn();
         !keys.is_empty()
     }
 
