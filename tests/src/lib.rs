@@ -160,20 +160,26 @@ pub struct Coordinator {
 }
 
 impl Coordinator {
-    pub async fn start(port: u16, db: &Path) -> Coordinator {
-        let session =
-            within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
-                .await
-                .expect("coordinator session");
-        enroll_operator(db);
-        let store = Store::open(db).expect("store");
+    /// The tests' coordinator config: dispatch every 200 ms, 1 s liveness grace, [`signing_key`].
+    pub fn config() -> CoordinatorConfig {
         let mut cfg = CoordinatorConfig::default();
         cfg.dispatch_period = Duration::from_millis(200);
         cfg.liveness_grace = Duration::from_secs(1);
         cfg.signing_key = Some(signing_key());
-        let (stop, rx) = watch::channel(false);
-        let handle = tokio::spawn(swab_coordinator::run(session.clone(), store, cfg, rx));
-        Coordinator { session, stop, handle }
+        cfg
+    }
+
+    pub async fn start(port: u16, db: &Path) -> Coordinator {
+        Coordinator::start_with(port, db, Coordinator::config()).await
+    }
+
+    /// Starts a coordinator listening on loopback `port` with `cfg`.
+    pub async fn start_with(port: u16, db: &Path, cfg: CoordinatorConfig) -> Coordinator {
+        let session =
+            within(STEP, "coordinator session", net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]))
+                .await
+                .expect("coordinator session");
+        Coordinator::start_on(session, db, cfg).await
     }
 
     /// Starts a coordinator on a session the caller opened (e.g. a TLS client of a zenohd router), with

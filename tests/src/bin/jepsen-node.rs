@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use swab_agent::fleet::{self, Shutdown};
-use swab_tests::{agent_config, router_client, signing_key, SleepExecutor, TestModel};
+use swab_tests::{agent_config, router_client, SleepExecutor, TestModel};
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -47,10 +47,7 @@ fn main() -> anyhow::Result<()> {
         ["coordinator", port, db] => {
             let port: u16 = port.parse().context("PORT")?;
             let store = swab_coordinator::Store::open(std::path::Path::new(db))?;
-            let mut cfg = swab_coordinator::CoordinatorConfig::default();
-            cfg.dispatch_period = Duration::from_millis(200);
-            cfg.liveness_grace = Duration::from_secs(1);
-            cfg.signing_key = Some(signing_key());
+            let cfg = swab_tests::Coordinator::config();
             rt.block_on(async move {
                 let session = router_client(port).await;
                 let (tx, rx) = tokio::sync::watch::channel(false);

@@ -1,6 +1,7 @@
 //! Builds a [`History`] from what a run left behind: the coordinator's SQLite store, opened read-only, and
 //! each agent's logs (one file per process start, the `tracing` lines of its operator's log) and state
-//! folder (its outbox).
+//! folder (its outbox). Also the runner's read-only looks at the store during a run ([`open_attempts`],
+//! [`open_tasks`]).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -20,10 +21,54 @@ pub struct AgentFiles {
     pub logs: Vec<PathBuf>,
 }
 
+fn read_only(db: &Path) -> Result<Connection, String> {
+    Connection::open_with_flags(db, OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .map_err(|e| format!("open {} read-only: {e}", db.display()))
+}
+
+/// An attempt offered to a cell, not refused or closed, whose result is not stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpenAttempt {
+    pub key: String,
+    pub task_id: String,
+    pub attempt: u32,
+    pub round_id: String,
+    pub site_id: String,
+}
+
+/// The open attempts of `plant/cell`, oldest first (none when the store cannot be read).
+pub fn open_attempts(db: &Path, plant: &str, cell: &str) -> Vec<OpenAttempt> {
+    let Ok(c) = read_only(db) else { return Vec::new() };
+    let sql = "SELECT a.idempotency_key, a.task_id, a.attempt, t.round_id, t.site_id FROM attempts a
+               JOIN tasks t ON t.id = a.task_id WHERE a.plant = ?1 AND a.cell = ?2
+               AND a.state IN ('offered', 'accepted', 'started')
+               AND a.idempotency_key NOT IN (SELECT idempotency_key FROM results) ORDER BY a.created_ms";
+    let Ok(mut st) = c.prepare(sql) else { return Vec::new() };
+    let rows = st.query_map([plant, cell], |r| {
+        Ok(OpenAttempt {
+            key: r.get(0)?,
+            task_id: r.get(1)?,
+            attempt: r.get(2)?,
+            round_id: r.get(3)?,
+            site_id: r.get(4)?,
+        })
+    });
+    rows.map(|rows| rows.filter_map(Result::ok).collect()).unwrap_or_default()
+}
+
+/// Tasks still pending or assigned (`usize::MAX` when the store cannot be read).
+pub fn open_tasks(db: &Path) -> usize {
+    let Ok(c) = read_only(db) else { return usize::MAX };
+    c.query_row("SELECT count(*) FROM tasks WHERE state IN ('pending', 'assigned')", [], |r| {
+        r.get::<_, i64>(0)
+    })
+    .map(|n| n as usize)
+    .unwrap_or(usize::MAX)
+}
+
 /// Reads the store at `db` (read-only) and the agents' files. Fails naming the file it could not read.
 pub fn history(db: &Path, agents: &[AgentFiles], forgeries: Forgeries) -> Result<History, String> {
-    let conn = Connection::open_with_flags(db, OpenFlags::SQLITE_OPEN_READ_ONLY)
-        .map_err(|e| format!("open {} read-only: {e}", db.display()))?;
+    let conn = read_only(db)?;
     let q = |e: rusqlite::Error| format!("read {}: {e}", db.display());
     let mut h = History { forgeries, ..Default::default() };
     let mut st =

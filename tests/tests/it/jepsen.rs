@@ -23,7 +23,7 @@ use swab_common::proto::{
 };
 use swab_coordinator::client::ApiClient;
 use swab_tests::jepsen::checker::{check, Forgeries, Invariant, Violation};
-use swab_tests::jepsen::load::{history, AgentFiles};
+use swab_tests::jepsen::load::{history, open_attempts, open_tasks, AgentFiles, OpenAttempt};
 use swab_tests::jepsen::{Attack, Counts, Fault, Rng, Schedule, Step, Table};
 use swab_tests::{
     bundle, cell_identity, enroll, enroll_operator, forged_task, operator_key, router, router_client,
@@ -517,7 +517,7 @@ impl Fleet {
         while Instant::now() < until {
             let n = self.agents.len();
             for i in (0..n).map(|k| (target + k) % n) {
-                if let Some(open) = open_attempts(&self.db, &self.agents[i].0).into_iter().next() {
+                if let Some(open) = open_attempts(&self.db, PLANT, &self.agents[i].0).into_iter().next() {
                     return Some((i, open));
                 }
             }
@@ -544,7 +544,8 @@ impl Fleet {
         let sealers = [mallory, &insider];
         self.coordinator.kill9();
         tokio::time::sleep(Duration::from_millis(3 * SWAB_MS)).await;
-        let mut keys: BTreeSet<String> = open_attempts(&self.db, &cell).into_iter().map(|a| a.key).collect();
+        let mut keys: BTreeSet<String> =
+            open_attempts(&self.db, PLANT, &cell).into_iter().map(|a| a.key).collect();
         keys.extend(self.captured_result(&cell).map(|r| r.idempotency_key));
         let k = proto::cell_key(PLANT, &cell, Channel::ResultAck);
         for idempotency_key in &keys {
@@ -682,49 +683,6 @@ impl Fleet {
         }
         out
     }
-}
-
-/// An attempt offered to a cell, not refused or closed, whose result is not stored.
-struct OpenAttempt {
-    key: String,
-    task_id: String,
-    attempt: u32,
-    round_id: String,
-    site_id: String,
-}
-
-/// The open attempts of `cell`, read from the store read-only (none when it cannot be read).
-fn open_attempts(db: &Path, cell: &str) -> Vec<OpenAttempt> {
-    let Ok(c) = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY) else {
-        return Vec::new();
-    };
-    let sql = "SELECT a.idempotency_key, a.task_id, a.attempt, t.round_id, t.site_id FROM attempts a
-               JOIN tasks t ON t.id = a.task_id WHERE a.plant = ?1 AND a.cell = ?2
-               AND a.state IN ('offered', 'accepted', 'started')
-               AND a.idempotency_key NOT IN (SELECT idempotency_key FROM results) ORDER BY a.created_ms";
-    let Ok(mut st) = c.prepare(sql) else { return Vec::new() };
-    let rows = st.query_map([PLANT, cell], |r| {
-        Ok(OpenAttempt {
-            key: r.get(0)?,
-            task_id: r.get(1)?,
-            attempt: r.get(2)?,
-            round_id: r.get(3)?,
-            site_id: r.get(4)?,
-        })
-    });
-    rows.map(|rows| rows.filter_map(Result::ok).collect()).unwrap_or_default()
-}
-
-/// Tasks still pending or assigned, read from the store read-only.
-fn open_tasks(db: &Path) -> usize {
-    let Ok(c) = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY) else {
-        return usize::MAX;
-    };
-    c.query_row("SELECT count(*) FROM tasks WHERE state IN ('pending', 'assigned')", [], |r| {
-        r.get::<_, i64>(0)
-    })
-    .map(|n| n as usize)
-    .unwrap_or(usize::MAX)
 }
 
 /// Runs one schedule of `faults` faults and attacks over `agents` agents; adds it to `table`.

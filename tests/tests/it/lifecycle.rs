@@ -347,18 +347,10 @@ async fn a_round_naming_a_site_unknown_to_the_plant_is_refused_whole() {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let db = dir.path().join("c.db");
-    let session = swab_tests::within(
-        STEP,
-        "coordinator session",
-        swab_coordinator::net::open_peer(&[format!("tcp/127.0.0.1:{port}")], &[]),
-    )
-    .await
-    .unwrap();
-    let mut cfg = swab_coordinator::CoordinatorConfig::default();
-    cfg.signing_key = Some(swab_tests::signing_key());
+    let mut cfg = Coordinator::config();
     let map = [("p".to_string(), ["s1", "s2"].into_iter().map(String::from).collect())].into();
     cfg.sites = swab_coordinator::SiteRegistry::new(map);
-    let coord = Coordinator::start_on(session, &db, cfg).await;
+    let coord = Coordinator::start_with(port, &db, cfg).await;
     let client = Client::connect(port).await;
     let typo = client.dispatch("r-typo", vec![("p".into(), vec![site("s1"), site("s3")])]).await;
     assert!(typo.as_ref().is_err_and(|e| e.contains("site s3 is unknown to plant p")), "{typo:?}");
