@@ -533,9 +533,9 @@ impl Fleet {
 
     /// The auto-acker of a coordinator outage: the coordinator down (kill -9; a paused one would still read
     /// the results queued on its link when it goes on) while a cell with open work (the target, else the
-    /// next that has some) works on, so its results wait in its outbox;
-    /// acknowledgements of every attempt the store says the cell holds, and of its last captured result,
-    /// sealed by a stranger, by another cell and unsealed; then the coordinator goes on. A cell that
+    /// next that has some) works on, so its results wait in its outbox; acknowledgements of the results it
+    /// publishes meanwhile and of every attempt the store says it holds, sealed by a stranger, by another
+    /// cell and unsealed; then the coordinator is restarted. A cell that
     /// believed one drops a result the store never got (`NoAckedResultLost`).
     async fn auto_ack(&mut self, target: usize, mallory: &Sealer) -> bool {
         let Some((i, _)) = self.some_open_attempt(target).await else { return false };
@@ -543,10 +543,23 @@ impl Fleet {
         let insider = Sealer::new(cell_identity(PLANT, &other));
         let sealers = [mallory, &insider];
         self.coordinator.kill9();
-        tokio::time::sleep(Duration::from_millis(3 * SWAB_MS)).await;
-        let mut keys: BTreeSet<String> =
-            open_attempts(&self.db, PLANT, &cell).into_iter().map(|a| a.key).collect();
-        keys.extend(self.captured_result(&cell).map(|r| r.idempotency_key));
+        // Until the cell publishes a result nobody stores (it rechecks its offer first, in vain, within
+        // its reconcile timeout), at most 5 s.
+        let seen = self.captured.lock().unwrap().len();
+        let mut keys = BTreeSet::new();
+        let until = Instant::now() + Duration::from_secs(5);
+        while keys.is_empty() && Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(SWAB_MS / 3)).await;
+            let c = self.captured.lock().unwrap();
+            keys.extend(
+                c[seen..]
+                    .iter()
+                    .filter(|m| m.key == proto::cell_key(PLANT, &cell, Channel::Result))
+                    .filter_map(|m| proto::decode::<ResultReport>(&m.payload).ok())
+                    .map(|r| r.idempotency_key),
+            );
+        }
+        keys.extend(open_attempts(&self.db, PLANT, &cell).into_iter().map(|a| a.key));
         let k = proto::cell_key(PLANT, &cell, Channel::ResultAck);
         for idempotency_key in &keys {
             let ack = proto::encode(&ResultAck {
