@@ -66,81 +66,68 @@ pub fn open_tasks(db: &Path) -> usize {
     .unwrap_or(usize::MAX)
 }
 
+/// Every row of `sql` on the store at `db`, mapped by `f`; the error names the store.
+fn rows<T>(
+    conn: &Connection,
+    db: &Path,
+    sql: &str,
+    f: impl FnMut(&rusqlite::Row<'_>) -> rusqlite::Result<T>,
+) -> Result<Vec<T>, String> {
+    let q = |e: rusqlite::Error| format!("read {}: {e}", db.display());
+    let mut st = conn.prepare(sql).map_err(q)?;
+    let all = st.query_map([], f).map_err(q)?.collect::<Result<Vec<T>, _>>().map_err(q);
+    all
+}
+
 /// Reads the store at `db` (read-only) and the agents' files. Fails naming the file it could not read.
 pub fn history(db: &Path, agents: &[AgentFiles], forgeries: Forgeries) -> Result<History, String> {
     let conn = read_only(db)?;
-    let q = |e: rusqlite::Error| format!("read {}: {e}", db.display());
     let mut h = History { forgeries, ..Default::default() };
-    let mut st =
-        conn.prepare("SELECT id, round_id, plant, site_id, state FROM tasks ORDER BY id").map_err(q)?;
-    h.tasks = st
-        .query_map([], |r| {
-            Ok(TaskRow {
-                id: r.get(0)?,
-                round_id: r.get(1)?,
-                plant: r.get(2)?,
-                site_id: r.get(3)?,
-                state: r.get(4)?,
-            })
+    h.tasks = rows(&conn, db, "SELECT id, round_id, plant, site_id, state FROM tasks ORDER BY id", |r| {
+        Ok(TaskRow {
+            id: r.get(0)?,
+            round_id: r.get(1)?,
+            plant: r.get(2)?,
+            site_id: r.get(3)?,
+            state: r.get(4)?,
         })
-        .map_err(q)?
-        .collect::<Result<_, _>>()
-        .map_err(q)?;
-    let mut st = conn
-        .prepare(
-            "SELECT idempotency_key, task_id, attempt, round_id, plant, cell, sample_id, superseded, report FROM results",
-        )
-        .map_err(q)?;
-    h.results = st
-        .query_map([], |r| {
-            let report: String = r.get(8)?;
-            Ok(ResultRow {
-                idempotency_key: r.get(0)?,
-                task_id: r.get(1)?,
-                attempt: r.get(2)?,
-                round_id: r.get(3)?,
-                plant: r.get(4)?,
-                cell: r.get(5)?,
-                sample_id: r.get(6)?,
-                superseded: r.get(7)?,
-                outcome: outcome_of(&report),
-            })
+    })?;
+    let sql =
+        "SELECT idempotency_key, task_id, attempt, round_id, plant, cell, sample_id, superseded, report \
+               FROM results";
+    h.results = rows(&conn, db, sql, |r| {
+        Ok(ResultRow {
+            idempotency_key: r.get(0)?,
+            task_id: r.get(1)?,
+            attempt: r.get(2)?,
+            round_id: r.get(3)?,
+            plant: r.get(4)?,
+            cell: r.get(5)?,
+            sample_id: r.get(6)?,
+            superseded: r.get(7)?,
+            outcome: outcome_of(&r.get::<_, String>(8)?),
         })
-        .map_err(q)?
-        .collect::<Result<_, _>>()
-        .map_err(q)?;
-    let mut st = conn
-        .prepare("SELECT idempotency_key, task_id, attempt, plant, cell, state FROM attempts")
-        .map_err(q)?;
-    for row in st
-        .query_map([], |r| {
-            Ok((r.get::<_, String>(0)?, (r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?), r.get::<_, String>(5)?))
-        })
-        .map_err(q)?
-    {
-        let (k, v, state) = row.map_err(q)?;
+    })?;
+    let sql = "SELECT idempotency_key, task_id, attempt, plant, cell, state FROM attempts";
+    for (k, v, state) in rows(&conn, db, sql, |r| {
+        Ok((r.get::<_, String>(0)?, (r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?), r.get::<_, String>(5)?))
+    })? {
         h.attempt_states.insert(k.clone(), state);
         h.attempts.insert(k, v);
     }
-    let mut st = conn.prepare("SELECT plant, id, status FROM cells").map_err(q)?;
-    for row in st
-        .query_map([], |r| {
-            Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?))
-        })
-        .map_err(q)?
-    {
-        let (plant, cell, status) = row.map_err(q)?;
+    for (plant, cell, status) in rows(&conn, db, "SELECT plant, id, status FROM cells", |r| {
+        Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?))
+    })? {
         if let Some(s) = status {
             h.statuses.insert((plant.clone(), cell.clone()), s);
         }
         h.listed_cells.insert((plant, cell));
     }
-    let mut st = conn.prepare("SELECT idempotency_key FROM learning_seen").map_err(q)?;
-    h.learning_seen = st.query_map([], |r| r.get(0)).map_err(q)?.collect::<Result<_, _>>().map_err(q)?;
-    // A manager's retry names its tasks in the audit trail's detail.
-    let mut st = conn.prepare("SELECT detail FROM audit WHERE action = 'round retry'").map_err(q)?;
+    h.learning_seen =
+        rows(&conn, db, "SELECT idempotency_key FROM learning_seen", |r| r.get(0))?.into_iter().collect();
+    // A manager's retry names its tasks in the audit trail's detail (`tasks ["id", ...]`).
     let details: Vec<String> =
-        st.query_map([], |r| r.get(0)).map_err(q)?.collect::<Result<_, _>>().map_err(q)?;
+        rows(&conn, db, "SELECT detail FROM audit WHERE action = 'round retry'", |r| r.get(0))?;
     for t in &h.tasks {
         let n = details.iter().filter(|d| d.contains(&format!("{:?}", t.id))).count();
         if n > 0 {

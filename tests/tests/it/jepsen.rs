@@ -7,7 +7,7 @@
 //! state folders. The table of schedules, injections and violations is printed; any violation fails.
 //!
 //! The short schedule runs in CI; the long one on demand:
-//! `SWAB_JEPSEN_FAULTS=120 cargo test -p swab-tests --test it jepsen_long -- --ignored --nocapture`
+//! `SWAB_JEPSEN_FAULTS=200 cargo test -p swab-tests --test it jepsen_long -- --ignored --nocapture`
 //! (`SWAB_JEPSEN_SEED` picks the seed). Without the ACL layout: the attackers reach every key.
 
 use std::collections::BTreeSet;
@@ -741,13 +741,13 @@ async fn jepsen_short_schedule_of_faults_and_attacks_breaks_no_invariant() {
     report(&table);
 }
 
-/// The long schedule, on demand: `SWAB_JEPSEN_FAULTS` faults and attacks (default 120) over 4 agents,
-/// from `SWAB_JEPSEN_SEED` (default 1).
+/// The long schedule, on demand: `SWAB_JEPSEN_FAULTS` faults and attacks (default 200: about 100 of each)
+/// over 4 agents, from `SWAB_JEPSEN_SEED` (default 1).
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 #[ignore = "minutes long: run on demand (see the module doc)"]
 async fn jepsen_long_schedule_of_faults_and_attacks_breaks_no_invariant() {
     let env = |k: &str, d: u64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
-    let (faults, seed) = (env("SWAB_JEPSEN_FAULTS", 120) as usize, env("SWAB_JEPSEN_SEED", 1));
+    let (faults, seed) = (env("SWAB_JEPSEN_FAULTS", 200) as usize, env("SWAB_JEPSEN_SEED", 1));
     let mut table = Table::default();
     let limit = Duration::from_secs(120 + 10 * faults as u64);
     within(limit, "the long schedule", run_schedule(seed, faults, 4, &mut table)).await;
