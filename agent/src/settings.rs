@@ -27,6 +27,8 @@ use crate::drivers::rtde::RtdeConfig;
 use crate::drivers::serial::SerialConfig;
 use crate::fleet::AgentConfig;
 
+mod limits;
+
 /// The binary whose settings file this is: `/etc/swabfleet/swab-agent.toml`.
 pub const BINARY: &str = "swab-agent";
 
@@ -201,6 +203,7 @@ pub struct Settings {
 impl BinarySettings for Settings {
     type Values = AgentSettings;
     const BINARY: &'static str = BINARY;
+    const LIMITS: &'static [layered::Limit] = limits::LIMITS;
     fn layered(&self) -> &Layered<AgentSettings> {
         &self.layered
     }
@@ -217,47 +220,34 @@ impl Settings {
         layered::load(explicit, Vec::new())
     }
 
+    /// The checks beyond the schema and the ranges, every problem reported.
     fn validate(&self) -> Result<(), SettingsError> {
         let v = &self.layered.values;
         let l = &self.layered;
+        let mut errors = Vec::new();
         for (key, value) in [
             ("agent.plant", &v.agent.plant),
             ("agent.cell", &v.agent.cell),
             ("agent.tool_type", &v.agent.tool_type),
         ] {
             if value.is_empty() {
-                return Err(l.missing(key));
+                errors.push(l.missing(key));
+            } else if let Err(e) = proto::validate_id("id", value) {
+                errors.push(l.bad(key, e.to_string()));
             }
-            proto::validate_id("id", value).map_err(|e| l.bad(key, e.to_string()))?;
         }
         for (i, s) in v.agent.sites.iter().enumerate() {
-            proto::validate_id("site", s).map_err(|e| l.bad("agent.sites", format!("[{i}]: {e}")))?;
-        }
-        if v.agent.pinned_key.is_none() {
-            return Err(l.missing("agent.pinned_key"));
-        }
-        if v.agent.identity_key.is_none() {
-            return Err(l.missing("agent.identity_key"));
-        }
-        if v.agent.queue_capacity == 0 {
-            return Err(l.bad("agent.queue_capacity", "must be at least 1"));
-        }
-        let t = &v.timings;
-        for (key, ms) in [
-            ("timings.status_period_ms", t.status_period_ms),
-            ("timings.outbox_retry_ms", t.outbox_retry_ms),
-            ("timings.bundle_poll_ms", t.bundle_poll_ms),
-            ("timings.reconcile_timeout_ms", t.reconcile_timeout_ms),
-            ("timings.query_timeout_ms", t.query_timeout_ms),
-            ("timings.stop_timeout_ms", t.stop_timeout_ms),
-            ("timings.stop_flush_ms", t.stop_flush_ms),
-            ("timings.offer_recheck_ms", t.offer_recheck_ms),
-        ] {
-            if ms == 0 {
-                return Err(l.bad(key, "must be at least 1 ms"));
+            if let Err(e) = proto::validate_id("site", s) {
+                errors.push(l.bad("agent.sites", format!("[{i}]: {e}")));
             }
         }
-        v.safety.validate().map_err(|e| {
+        if v.agent.pinned_key.is_none() {
+            errors.push(l.missing("agent.pinned_key"));
+        }
+        if v.agent.identity_key.is_none() {
+            errors.push(l.missing("agent.identity_key"));
+        }
+        if let Err(e) = v.safety.validate() {
             let key = match &e {
                 SafetyConfigError::NotPositive { field, .. } | SafetyConfigError::ZeroCount { field } => {
                     format!("safety.{field}")
@@ -270,11 +260,15 @@ impl Settings {
             } else {
                 key
             };
-            l.bad(&key, e.to_string())
-        })?;
-        self.hardware()?;
-        v.zenoh.entries().map_err(|e| l.bad(e.key, e.detail))?;
-        Ok(())
+            errors.push(l.bad(&key, e.to_string()));
+        }
+        errors.extend(self.hardware().err());
+        // One FSR curve (docs/configuration.md): a real cell's is its characterisation file.
+        if v.hardware.mode == HardwareMode::Rtde && v.hardware.fsr_calibration.is_none() {
+            errors.push(l.missing("hardware.fsr_calibration"));
+        }
+        errors.extend(v.zenoh.entries().err().map(|e| l.bad(e.key, e.detail)));
+        SettingsError::collect(errors)
     }
 
     /// Reads the key file the setting `key` names and parses it with `parse`.
@@ -361,6 +355,24 @@ impl Settings {
         })
     }
 
+    /// Which FSR curve `run`, `identify` and `doctor` use and where it came from, one line (`config check`
+    /// and `doctor` print it): the cell's characterisation file when `[hardware] fsr_calibration` is set
+    /// (required on a real cell), else, on the simulated cell, the bundle's.
+    pub fn fsr_curve_in_use(&self) -> Result<String, SettingsError> {
+        Ok(match self.fsr_calibration()? {
+            Some((path, c)) => format!(
+                "FSR curve in use: {} ({}), hardware.fsr_calibration from {}; a bundle whose curve differs \
+                 is warned about and swabs with this one",
+                path.display(),
+                c.describe(),
+                self.origin("hardware.fsr_calibration")
+            ),
+            None => "FSR curve in use: the bundle's (no hardware.fsr_calibration; the simulated cell's \
+                     sensor is the one identify characterised)"
+                .into(),
+        })
+    }
+
     /// `hardware.pad_calibration`, read and checked (see [`calibrations`](Self::calibrations)).
     pub fn pad_calibration(&self) -> Result<Option<(PathBuf, PadCalibration)>, SettingsError> {
         self.calibration_file("hardware.pad_calibration", &self.values().hardware.pad_calibration, |p| {
@@ -396,10 +408,12 @@ impl Settings {
     /// `swab-agent config check`: every conversion (key and calibration files, Zenoh config), then the
     /// rendering.
     pub fn check(&self) -> Result<String, SettingsError> {
-        self.agent_config()?;
-        self.zenoh_config()?;
-        self.calibrations()?;
-        Ok(self.render())
+        SettingsError::collect(
+            [self.agent_config().err(), self.zenoh_config().err(), self.calibrations().err()]
+                .into_iter()
+                .flatten(),
+        )?;
+        Ok(format!("{}# {}\n", self.render(), self.fsr_curve_in_use()?))
     }
 }
 
@@ -632,6 +646,75 @@ mod tests {
             assert!(matches!(origin, layered::Origin::File { .. }), "{origin:?}");
             assert!(detail.contains("fsr.csv") && detail.contains("force decreases"), "{e}");
         }
+    }
+
+    #[test]
+    fn every_numeric_setting_has_a_range_and_the_docs_list_them() {
+        assert_eq!(layered::limit_gaps(&AgentSettings::default(), limits::LIMITS), Vec::<String>::new());
+        let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/configuration.md"))
+            .unwrap();
+        let table = layered::limits_table(limits::LIMITS);
+        assert!(
+            doc.contains(&format!("#### `swab-agent`\n\n{table}")),
+            "docs/configuration.md lacks:\n{table}"
+        );
+    }
+
+    #[test]
+    fn a_force_limit_past_the_characterised_span_is_refused_with_every_other_problem() {
+        let (_d, key) = with_key();
+        let e = Settings::load_from(None, env(&key, &[("SWAB__SAFETY__MAX_FORCE_N", "250")])).unwrap_err();
+        assert!(e.to_string().contains("250 is outside its range, 1 to 25 N"), "{e}");
+        let e = Settings::load_from(
+            None,
+            env(
+                &key,
+                &[
+                    ("SWAB__SAFETY__MAX_FORCE_N", "250"),
+                    ("SWAB__TIMINGS__STATUS_PERIOD_MS", "0"),
+                    ("SWAB__HARDWARE__MODE", "ur"),
+                    ("SWAB__AGENT__CELL", "_c"),
+                ],
+            ),
+        )
+        .unwrap_err();
+        let keys: Vec<&str> = e.all().into_iter().filter_map(|e| e.key()).collect();
+        assert_eq!(
+            keys,
+            ["hardware.mode", "safety.max_force_n", "timings.status_period_ms", "agent.cell"],
+            "{e}"
+        );
+        assert!(e.to_string().contains("expected `sim` or `rtde`"), "{e}");
+    }
+
+    #[test]
+    fn the_fsr_curve_in_use_and_its_source_are_named_and_a_real_cell_needs_one() {
+        let (d, key) = with_key();
+        let s = Settings::load_from(None, env(&key, &[])).unwrap();
+        assert!(s.fsr_curve_in_use().unwrap().contains("the bundle's"), "the simulated cell without a file");
+        let csv = d.path().join("fsr.csv");
+        std::fs::write(&csv, "adc,newtons\n0,0\n1000,2\n4095,20\n").unwrap();
+        let var = ("SWAB__HARDWARE__FSR_CALIBRATION", csv.to_str().unwrap());
+        let s = Settings::load_from(None, env(&key, &[var])).unwrap();
+        let line = s.fsr_curve_in_use().unwrap();
+        assert!(
+            line.contains(csv.to_str().unwrap())
+                && line.contains("3-point table")
+                && line.contains("environment variable SWAB__HARDWARE__FSR_CALIBRATION"),
+            "{line}"
+        );
+        assert!(s.check().unwrap().ends_with(&format!("# {line}\n")), "config check prints it");
+        let rtde = [
+            ("SWAB__HARDWARE__MODE", "rtde"),
+            ("SWAB__HARDWARE__RTDE_ADDRESS", "192.0.2.10:30004"),
+            ("SWAB__HARDWARE__FSR_DEVICE", "/dev/ttyACM0"),
+            ("SWAB__HARDWARE__PAD_DEVICE", "/dev/ttyACM1"),
+        ];
+        let e = Settings::load_from(None, env(&key, &rtde)).unwrap_err();
+        assert_eq!(e.key(), Some("hardware.fsr_calibration"), "{e}");
+        let mut with_file = rtde.to_vec();
+        with_file.push(var);
+        Settings::load_from(None, env(&key, &with_file)).expect("a real cell with its characterisation");
     }
 
     #[test]

@@ -11,7 +11,9 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use swab_common::bundle::{parse_signing_key, parse_verifying_key};
-use swab_host::settings::{zenoh_config, BinarySettings, Layered, LogSettings, SettingsError, ZenohSettings};
+use swab_host::settings::{
+    zenoh_config, BinarySettings, Layered, Limit, LogSettings, SettingsError, ZenohSettings,
+};
 
 use crate::CoordinatorConfig;
 
@@ -85,6 +87,31 @@ impl Default for DispatchSection {
 
 /// The safety envelope's default force fault limit, N: no round may ask for it or more.
 const ENVELOPE_FORCE_LIMIT_N: f64 = 25.0;
+
+/// The range of every numeric setting of `swab-coordinator`, checked at load (`docs/configuration.md`
+/// lists them). Timings: a dispatch period of at least 10 ms (the store is written each one) and timeouts
+/// within the Zenoh lease's order (10 s) where they wait for a cell; forces below the envelope's 25 N.
+const COORDINATOR_LIMITS: &[Limit] = &[
+    Limit::new("timings.dispatch_period_ms", 10.0, 60_000.0, "ms"),
+    Limit::new("timings.offer_timeout_ms", 100.0, 60_000.0, "ms"),
+    Limit::new("timings.liveness_grace_ms", 100.0, 60_000.0, "ms"),
+    Limit::new("timings.offer_expiry_ms", 1_000.0, 3_600_000.0, "ms"),
+    Limit::new("timings.stuck_after_ms", 1_000.0, 86_400_000.0, "ms"),
+    Limit::new("learning.refit_after_samples", 1.0, 1e9, "transitions"),
+    Limit::new("learning.min_region_samples", 1.0, 1e8, "transitions"),
+    Limit::new("learning.refit_prior_weight", 0.0, 1e3, "weight"),
+    Limit::new("learning.held_out_every", 2.0, 1_000.0, "swabs"),
+    Limit::new("learning.canary_results", 1.0, 1_000.0, "swabs"),
+    Limit::new("learning.regression_tolerance", 0.0, 1.0, "fraction"),
+    Limit::new("learning.baseline_results", 1.0, 10_000.0, "results"),
+    Limit::new("learning.bundle_lifetime_days", 1.0, 365.0, "days"),
+    Limit::new("dispatch.min_target_force_n", 0.5, 24.0, "N"),
+    Limit::new("dispatch.max_target_force_n", 0.5, 24.0, "N"),
+    Limit::new("dispatch.max_round_tasks", 1.0, 100_000.0, "tasks"),
+];
+
+/// The range of every numeric setting of `swabctl`.
+const CTL_LIMITS: &[Limit] = &[Limit::new("ctl.timeout_ms", 100.0, 600_000.0, "ms")];
 
 /// `[learning]`: fleet learning and canary rollout ([`crate::learning`]): when the cells' pooled statistics
 /// have grown enough, refit, sign, send to one canary cell, and promote or roll back from its swabs.
@@ -278,28 +305,16 @@ fn read_key<T, E: std::fmt::Display>(
 impl BinarySettings for Settings {
     type Values = CoordinatorSettings;
     const BINARY: &'static str = COORDINATOR_BINARY;
+    const LIMITS: &'static [Limit] = COORDINATOR_LIMITS;
     fn layered(&self) -> &Layered<CoordinatorSettings> {
         &self.layered
     }
     fn from_layered(layered: Layered<CoordinatorSettings>) -> Result<Self, SettingsError> {
         let v = &layered.values;
-        for (key, ms) in [
-            ("timings.dispatch_period_ms", v.timings.dispatch_period_ms),
-            ("timings.offer_timeout_ms", v.timings.offer_timeout_ms),
-            ("timings.liveness_grace_ms", v.timings.liveness_grace_ms),
-            ("timings.offer_expiry_ms", v.timings.offer_expiry_ms),
-            ("timings.stuck_after_ms", v.timings.stuck_after_ms),
-        ] {
-            if ms == 0 {
-                return Err(layered.bad(key, "must be at least 1 ms"));
-            }
-        }
+        let mut errors = Vec::new();
         let d = &v.dispatch;
-        if !(d.min_target_force_n > 0.0 && d.min_target_force_n.is_finite()) {
-            return Err(layered.bad("dispatch.min_target_force_n", "must be a force above 0 N"));
-        }
         if !(d.max_target_force_n >= d.min_target_force_n && d.max_target_force_n < ENVELOPE_FORCE_LIMIT_N) {
-            return Err(layered.bad(
+            errors.push(layered.bad(
                 "dispatch.max_target_force_n",
                 format!(
                     "must be at least dispatch.min_target_force_n ({} N) and below the safety envelope's \
@@ -308,14 +323,12 @@ impl BinarySettings for Settings {
                 ),
             ));
         }
-        if d.max_round_tasks == 0 || d.max_round_tasks > 100_000 {
-            return Err(layered.bad("dispatch.max_round_tasks", "must be 1..100000"));
-        }
         if v.coordinator.db.as_os_str().is_empty() {
-            return Err(layered.missing("coordinator.db"));
+            errors.push(layered.missing("coordinator.db"));
         }
-        v.learning.check().map_err(|(key, detail)| layered.bad(key, detail))?;
-        v.zenoh.entries().map_err(|e| layered.bad(e.key, e.detail))?;
+        errors.extend(v.learning.check().err().map(|(key, detail)| layered.bad(key, detail)));
+        errors.extend(v.zenoh.entries().err().map(|e| layered.bad(e.key, e.detail)));
+        SettingsError::collect(errors)?;
         Ok(Settings { layered })
     }
 }
@@ -386,8 +399,9 @@ impl Settings {
 
     /// `swabctl config check` / `swab-coordinator config check`: every conversion, then the rendering.
     pub fn check(&self) -> Result<String, SettingsError> {
-        self.coordinator_config()?;
-        self.zenoh_config()?;
+        SettingsError::collect(
+            [self.coordinator_config().err(), self.zenoh_config().err()].into_iter().flatten(),
+        )?;
         Ok(self.render())
     }
 }
@@ -401,13 +415,11 @@ pub struct SwabctlSettings {
 impl BinarySettings for SwabctlSettings {
     type Values = CtlSettings;
     const BINARY: &'static str = CTL_BINARY;
+    const LIMITS: &'static [Limit] = CTL_LIMITS;
     fn layered(&self) -> &Layered<CtlSettings> {
         &self.layered
     }
     fn from_layered(layered: Layered<CtlSettings>) -> Result<Self, SettingsError> {
-        if layered.values.ctl.timeout_ms == 0 {
-            return Err(layered.bad("ctl.timeout_ms", "must be at least 1 ms"));
-        }
         layered.values.zenoh.entries().map_err(|e| layered.bad(e.key, e.detail))?;
         Ok(SwabctlSettings { layered })
     }
@@ -438,8 +450,7 @@ impl SwabctlSettings {
     }
 
     pub fn check(&self) -> Result<String, SettingsError> {
-        self.zenoh_config()?;
-        self.operator_key()?;
+        SettingsError::collect([self.zenoh_config().err(), self.operator_key().err()].into_iter().flatten())?;
         Ok(self.render())
     }
 }
@@ -515,6 +526,24 @@ mod tests {
         .unwrap();
         let c = s.coordinator_config().unwrap().learning;
         assert_eq!((c.canary_results, c.refit.min_region_samples), (5, 800));
+    }
+
+    #[test]
+    fn every_numeric_setting_has_a_range_and_the_docs_list_them() {
+        use swab_host::settings::{limit_gaps, limits_table};
+        assert_eq!(limit_gaps(&CoordinatorSettings::default(), COORDINATOR_LIMITS), Vec::<String>::new());
+        assert_eq!(limit_gaps(&CtlSettings::default(), CTL_LIMITS), Vec::<String>::new());
+        let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/configuration.md"))
+            .unwrap();
+        for (binary, limits) in [("swab-coordinator", COORDINATOR_LIMITS), ("swabctl", CTL_LIMITS)] {
+            let table = limits_table(limits);
+            assert!(
+                doc.contains(&format!("#### `{binary}`\n\n{table}")),
+                "docs/configuration.md lacks:\n{table}"
+            );
+        }
+        let e = SwabctlSettings::load_from(None, env(&[("SWAB__CTL__TIMEOUT_MS", "5")])).unwrap_err();
+        assert!(e.to_string().contains("5 is outside its range, 100 to 600000 ms"), "{e}");
     }
 
     #[test]

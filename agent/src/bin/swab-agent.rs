@@ -223,9 +223,14 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
             Hardware::Sim { config } => {
                 let sim = sim_config(config)?;
                 let period = sim.control_period_s;
-                let exec =
+                let mut exec =
                     CellExecutor::new(SimCellRig::new(sim, &name).map_err(anyhow::Error::msg)?, swab, safety)
-                        .map_err(anyhow::Error::msg)?
+                        .map_err(anyhow::Error::msg)?;
+                if let Some((path, cal)) = settings.fsr_calibration()? {
+                    exec = exec.with_fsr_calibration(cal, path.display().to_string());
+                }
+                tracing::info!(plant = %agent.plant, cell = %agent.cell, "{}", settings.fsr_curve_in_use()?);
+                let exec = exec
                         .with_telemetry_hz(50.0, period)
                         .with_recordings(recordings, true)
                         .map_err(anyhow::Error::msg)?;
@@ -239,6 +244,12 @@ fn run(config: Option<PathBuf>) -> anyhow::Result<()> {
                 let geometry = swab_agent::sim::tool::ToolGeometry::from_config(&d.tool, &d.site);
                 let mut exec = CellExecutor::new(DriverRig::new(hw, geometry, &name), swab, safety)
                     .map_err(anyhow::Error::msg)?;
+                // The cell's FSR curve (required on a real cell, checked at load): one source for run,
+                // identify and doctor.
+                if let Some((path, cal)) = settings.fsr_calibration()? {
+                    tracing::info!(plant = %agent.plant, cell = %agent.cell, "{}", settings.fsr_curve_in_use()?);
+                    exec = exec.with_fsr_calibration(cal, path.display().to_string());
+                }
                 // The cell's pad calibration file, when configured (checked at load, like `config check`).
                 if let Some((path, cal)) = settings.pad_calibration()? {
                     tracing::info!("pad calibration from {}", path.display());
@@ -406,6 +417,11 @@ fn run_cli() -> anyhow::Result<std::process::ExitCode> {
             let overrides = DoctorOverrides { rtde, fsr, pad, fsr_calibration, pad_calibration };
             let observe = std::time::Duration::from_secs_f64(seconds);
             let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
+            match (&overrides.fsr_calibration, &settings) {
+                (Some(file), _) => println!("FSR curve in use: {} (--fsr-calibration)", file.display()),
+                (None, Some(s)) => println!("{}", s.fsr_curve_in_use()?),
+                (None, None) => println!("FSR curve in use: none (no settings file, no --fsr-calibration)"),
+            }
             print!("{}", probe(&cfg));
         }
         Command::Experiments { out, config, sim_config, seed, tracking_only } => {
@@ -453,8 +469,6 @@ mod tests {
     /// Every subcommand and flag says what it is, with its unit and range where it has them.
     #[test]
     fn every_subcommand_and_argument_has_help() {
-        let missing = swab_host::cli::undocumented(&super::Cli::command());
-        assert!(missing.is_empty(), "without help text: {missing:#?}");
-        super::Cli::command().debug_assert();
+        swab_host::cli::assert_documented(&super::Cli::command());
     }
 }

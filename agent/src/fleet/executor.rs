@@ -99,8 +99,23 @@ pub struct CellExecutor<R: CellRig> {
     virtual_time: bool,
     /// The pad's per-cell calibration (`[hardware] pad_calibration`); the loop's uniform gain without it.
     pad_calibration: Option<crate::drivers::calibration::PadCalibration>,
+    /// The cell's own FSR curve (`[hardware] fsr_calibration`) and where it came from: when set, the one
+    /// in use (docs/configuration.md, "One FSR curve"); the bundle's curve otherwise (the simulated cell).
+    fsr_calibration: Option<(ForceCalibration, String)>,
+    /// The bundle version whose differing FSR curve was last warned about (once per bundle).
+    fsr_warned: Option<u64>,
     /// Canary guard state (see [`Trial`]).
     trial: Trial,
+}
+
+/// Two FSR curves closer than this everywhere are the same curve, N: about the FSR's noise at rest.
+pub const FSR_CURVE_TOLERANCE_N: f64 = 0.1;
+
+/// The largest difference between two FSR curves over every ADC count either table covers, N.
+pub fn max_curve_difference_n(a: &ForceCalibration, b: &ForceCalibration) -> f64 {
+    let top = a.points().chain(b.points()).map(|(adc, _)| adc).fold(0.0, f64::max);
+    let top = top.min(f64::from(u16::MAX)) as u16;
+    (0..=top).map(|adc| (a.newtons(adc) - b.newtons(adc)).abs()).fold(0.0, f64::max)
 }
 
 /// The canary guard's state: a new bundle runs its first [`Trial::SWABS`] swabs on this cell under
@@ -143,6 +158,8 @@ impl<R: CellRig> CellExecutor<R> {
             recordings: None,
             virtual_time: false,
             pad_calibration: None,
+            fsr_calibration: None,
+            fsr_warned: None,
             trial: Trial::default(),
         })
     }
@@ -151,6 +168,37 @@ impl<R: CellRig> CellExecutor<R> {
     pub fn with_pad_calibration(mut self, cal: crate::drivers::calibration::PadCalibration) -> Self {
         self.pad_calibration = Some(cal);
         self
+    }
+
+    /// Every swab converts the FSR's counts with this curve (the cell's characterisation, from `source`)
+    /// rather than the bundle's; a bundle whose curve differs is warned about, once.
+    pub fn with_fsr_calibration(mut self, cal: ForceCalibration, source: impl Into<String>) -> Self {
+        self.fsr_calibration = Some((cal, source.into()));
+        self
+    }
+
+    /// The FSR curve a swab with `set` uses: the cell's when configured (warning, once per bundle, when
+    /// the bundle's differs by more than [`FSR_CURVE_TOLERANCE_N`]), else the bundle's.
+    fn fsr_curve(
+        &mut self,
+        task: &TaskAssignment,
+        set: &CellModelSet,
+        bundle_version: u64,
+    ) -> Result<ForceCalibration, ExecutorError> {
+        let bundle = ForceCalibration::new(&set.fsr_calibration).map_err(ExecutorError::Calibration)?;
+        let Some((cell, source)) = &self.fsr_calibration else { return Ok(bundle) };
+        let worst = max_curve_difference_n(cell, &bundle);
+        if worst > FSR_CURVE_TOLERANCE_N && self.fsr_warned != Some(bundle_version) {
+            tracing::warn!(
+                plant = %task.plant, cell = %task.cell, task = %task.task_id, bundle_version,
+                difference_n = worst,
+                "the FSR curve of bundle {bundle_version} differs from this cell's ({source}) by up to \
+                 {worst:.2} N: swabbing with the cell's; if the sensor was replaced, characterise it again and \
+                 re-identify (the bundle's models were fitted through the other curve)"
+            );
+            self.fsr_warned = Some(bundle_version);
+        }
+        Ok(cell.clone())
     }
 
     /// Records every swab as MCAP into `dir` (created). `virtual_time`: the rig outruns the wall clock, so
@@ -206,7 +254,7 @@ impl<R: CellRig> CellExecutor<R> {
         let plan = ZigzagPlan::new(task.plan.clone()).map_err(ExecutorError::Plan)?;
         let plan_s = plan.duration();
         let law = saklqr_law(set).map_err(ExecutorError::Law)?;
-        let calib = ForceCalibration::new(&set.fsr_calibration).map_err(ExecutorError::Calibration)?;
+        let calib = self.fsr_curve(task, set, bundle_version)?;
         let mut cfg = self.swab.clone();
         cfg.target_force_n = task.target_force_n;
         let period: Nanos = secs_to_nanos(set.control_period_s);

@@ -39,6 +39,14 @@ pub fn undocumented(cmd: &clap::Command) -> Vec<String> {
     out
 }
 
+/// The help test of every binary: panics naming each subcommand and argument of `cmd` left without help
+/// text ([`undocumented`]), after clap's own consistency check of the tree.
+pub fn assert_documented(cmd: &clap::Command) {
+    cmd.clone().debug_assert();
+    let missing = undocumented(cmd);
+    assert!(missing.is_empty(), "{} without help text: {missing:#?}", cmd.get_name());
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -58,5 +66,10 @@ mod tests {
             clap::Command::new("go").about("goes").arg(clap::Arg::new("x").long("x").help("x, m")),
         );
         assert!(undocumented(&documented).is_empty(), "{:?}", undocumented(&documented));
+        assert_documented(&documented);
+        let caught =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| assert_documented(&cmd))).unwrap_err();
+        let text = caught.downcast_ref::<String>().cloned().unwrap_or_default();
+        assert!(text.contains("tool go --speed") && text.contains("tool go (subcommand)"), "{text}");
     }
 }

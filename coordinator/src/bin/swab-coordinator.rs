@@ -436,8 +436,6 @@ mod tests {
     /// Every subcommand and flag says what it is, with its unit and range where it has them.
     #[test]
     fn every_subcommand_and_argument_has_help() {
-        let missing = swab_host::cli::undocumented(&super::Cli::command());
-        assert!(missing.is_empty(), "without help text: {missing:#?}");
-        super::Cli::command().debug_assert();
+        swab_host::cli::assert_documented(&super::Cli::command());
     }
 }

@@ -39,7 +39,11 @@ fn the_example_agent_settings_load_and_give_a_tls_zenoh_config() {
     let identity = pki.join("cell-plant-a-cell-1.identity.key").display().to_string();
     env.push(("SWAB__AGENT__IDENTITY_KEY".into(), identity));
     env.push(("SWAB__SAFETY__MAX_FORCE_N".into(), "20".into()));
-    let s = AgentSettings::load_from(Some(&file), env).expect("the example loads");
+    // The example names the cell's FSR characterisation (required on a real cell): one here.
+    let fsr = pki.join("fsr-calibration.csv");
+    std::fs::write(&fsr, "adc,newtons\n0,0\n1200,2\n2600,8\n4095,25\n").unwrap();
+    env.push(("SWAB__HARDWARE__FSR_CALIBRATION".into(), fsr.display().to_string()));
+    let s = AgentSettings::load_from(Some(&file), env.clone()).expect("the example loads");
 
     // default < file < environment, on the real schema.
     assert_eq!(s.values().safety.max_force_n, 20.0);
@@ -75,6 +79,22 @@ fn the_example_agent_settings_load_and_give_a_tls_zenoh_config() {
     assert_eq!(json(&z, "transport/link/tls/listen_certificate"), cert);
 
     let rendered = s.check().expect("config check passes");
+    assert!(
+        rendered.contains(&format!("# FSR curve in use: {}", fsr.display()))
+            && rendered.contains("hardware.fsr_calibration from environment variable"),
+        "{rendered}"
+    );
+    // Without the file, a real cell has no FSR curve: refused, naming the setting.
+    let no_fsr: Vec<_> = env.into_iter().filter(|(k, _)| k != "SWAB__HARDWARE__FSR_CALIBRATION").collect();
+    let text = std::fs::read_to_string(&file).unwrap();
+    let stripped = pki.join("agent-without-fsr.toml");
+    std::fs::write(
+        &stripped,
+        text.lines().filter(|l| !l.starts_with("fsr_calibration")).collect::<Vec<_>>().join("\n"),
+    )
+    .unwrap();
+    let e = AgentSettings::load_from(Some(&stripped), no_fsr).unwrap_err();
+    assert_eq!(e.key(), Some("hardware.fsr_calibration"), "{e}");
     assert!(
         rendered.contains("safety.max_force_n = 20.0") && rendered.contains("SWAB__SAFETY__MAX_FORCE_N"),
         "{rendered}"
@@ -188,4 +208,33 @@ fn the_router_configs_parse_as_zenoh_configs_with_mtls_and_a_deny_by_default_acl
             }
         }
     }
+}
+
+/// Every `SWAB__…` variable an example names (in a comment or not) is a setting of the binary that reads
+/// that file: a comment pointing at a variable the loader refuses would send an operator astray.
+#[test]
+fn every_variable_the_examples_name_is_a_setting_of_their_binary() {
+    use swab_host::settings::env_vars;
+    let known = [
+        ("swab-agent.toml", env_vars::<swab_agent::settings::AgentSettings>()),
+        ("swab-coordinator.toml", env_vars::<swab_coordinator::settings::CoordinatorSettings>()),
+        ("swabctl.toml", env_vars::<swab_coordinator::settings::CtlSettings>()),
+    ];
+    let mut named = 0;
+    for (file, vars) in &known {
+        let text = std::fs::read_to_string(repo().join("deploy/config").join(file)).unwrap();
+        for (i, _) in text.match_indices("SWAB__") {
+            let var: String = text[i..]
+                .chars()
+                .take_while(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || *c == '_')
+                .collect();
+            // The pattern itself (`SWAB__SECTION__KEY`) is not a variable.
+            if var == "SWAB__SECTION__KEY" {
+                continue;
+            }
+            assert!(vars.contains(&var), "{file} names {var}, which is not a setting of its binary");
+            named += 1;
+        }
+    }
+    assert!(named >= 2, "the examples name their override variables: {named} found");
 }

@@ -32,16 +32,13 @@ pub fn payload_len(kind: u8) -> Option<usize> {
     }
 }
 
-/// CRC-16/CCITT-FALSE, bitwise (reference: the CRC RevEng catalogue, check("123456789") = 0x29B1).
+/// CRC-16/CCITT-FALSE: the RevEng catalogue's CRC-16/IBM-3740 (poly 0x1021, init 0xFFFF, no reflection,
+/// no final xor; check("123456789") = 0x29B1), table-driven by the `crc` crate.
+const CRC16: crc::Crc<u16> = crc::Crc::<u16>::new(&crc::CRC_16_IBM_3740);
+
+/// The frame CRC of `data` (CRC-16/CCITT-FALSE, [`CRC16`]).
 pub fn crc16_ccitt_false(data: &[u8]) -> u16 {
-    let mut crc: u16 = 0xFFFF;
-    for &b in data {
-        crc ^= (b as u16) << 8;
-        for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 { (crc << 1) ^ 0x1021 } else { crc << 1 };
-        }
-    }
-    crc
+    CRC16.checksum(data)
 }
 
 /// Writes one frame into `out` (cleared first; capacity reused).

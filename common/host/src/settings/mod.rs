@@ -13,6 +13,7 @@
 //! [`load`] and [`load_from`] are the one loader of every binary: a binary's checked settings type
 //! implements [`BinarySettings`] (its name, its values, its checks beyond the schema).
 
+mod check;
 mod net;
 
 use std::collections::BTreeMap;
@@ -25,6 +26,7 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 pub use crate::logging::{LogError, LogFormat, LogSettings, Progress};
+pub use check::{limit_gaps, limits_table, Limit};
 pub use net::{zenoh_config, TlsSettings, ZenohEntry, ZenohMode, ZenohSettings, ZenohSettingsError};
 
 /// The environment prefix: `SWAB__SECTION__KEY`.
@@ -68,8 +70,15 @@ pub enum SettingsError {
     Read { path: PathBuf, detail: String },
     #[error("settings file {path} is not valid TOML: {detail}")]
     Parse { path: PathBuf, detail: String },
-    #[error("unknown setting `{key}` in {origin} (known keys here: {known})")]
-    UnknownKey { key: String, origin: Origin, known: String },
+    #[error("unknown setting `{key}` in {origin}{} (known keys here: {known})", did_you_mean(.suggestion))]
+    UnknownKey {
+        key: String,
+        origin: Origin,
+        known: String,
+        /// The nearest known setting, in the origin's spelling (`` `safety.max_force_n` `` or
+        /// `SWAB__SAFETY__MAX_FORCE_N`).
+        suggestion: Option<String>,
+    },
     #[error("bad value for `{key}` from {origin}: {detail}")]
     BadValue { key: String, origin: Origin, detail: String },
     #[error("`{key}` is required: set it in the settings file or with {env_var}")]
@@ -78,11 +87,65 @@ pub enum SettingsError {
     NonUnicodeEnv { var: String },
     #[error("logging: {0}")]
     Log(#[from] LogError),
+    /// More than one problem: every one found, in the order of the layers.
+    #[error("{} problems with the settings:\n{}", .0.len(), numbered(.0))]
+    Several(Vec<SettingsError>),
+}
+
+fn did_you_mean(suggestion: &Option<String>) -> String {
+    suggestion.as_ref().map(|s| format!("; did you mean {s}?")).unwrap_or_default()
+}
+
+fn numbered(errors: &[SettingsError]) -> String {
+    let lines: Vec<String> = errors.iter().enumerate().map(|(i, e)| format!("  {}. {e}", i + 1)).collect();
+    lines.join("\n")
+}
+
+impl SettingsError {
+    /// `Ok` for no errors, the error itself for one, [`SettingsError::Several`] (flattened) for more.
+    pub fn collect(errors: impl IntoIterator<Item = SettingsError>) -> Result<(), SettingsError> {
+        let mut all: Vec<SettingsError> = Vec::new();
+        for e in errors {
+            match e {
+                SettingsError::Several(inner) => all.extend(inner),
+                e => all.push(e),
+            }
+        }
+        match all.len() {
+            0 => Ok(()),
+            1 => Err(all.remove(0)),
+            _ => Err(SettingsError::Several(all)),
+        }
+    }
+
+    /// The errors this one holds: itself, or each of [`SettingsError::Several`].
+    pub fn all(&self) -> Vec<&SettingsError> {
+        match self {
+            SettingsError::Several(inner) => inner.iter().collect(),
+            e => vec![e],
+        }
+    }
+
+    /// The setting this error is about, when it names one.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            SettingsError::UnknownKey { key, .. }
+            | SettingsError::BadValue { key, .. }
+            | SettingsError::Missing { key, .. } => Some(key),
+            _ => None,
+        }
+    }
 }
 
 /// The environment variable that sets `key`, e.g. `safety.max_force_n` -> `SWAB__SAFETY__MAX_FORCE_N`.
 pub fn env_var_for(key: &str) -> String {
     format!("{ENV_PREFIX}{}", key.replace('.', ENV_SEPARATOR).to_uppercase())
+}
+
+/// The environment variable of every setting of `T` (its defaults' keys): what a variable named in an
+/// example or a document must be one of.
+pub fn env_vars<T: Serialize + Default>() -> Vec<String> {
+    Schema::of(&T::default()).leaves().iter().map(|k| env_var_for(k)).collect()
 }
 
 /// The settings file of `binary`: `explicit` (`--config`, which must exist), else
@@ -110,12 +173,13 @@ pub fn config_file_in(
     Ok(p.is_file().then_some(p))
 }
 
-/// The process environment's `SWAB__*` variables; a non-UTF-8 one is an error, others are ignored.
+/// The process environment's `SWAB_*` variables (the `SWAB__*` settings, and the single-underscore ones the
+/// loader warns about); a non-UTF-8 one is an error, others are ignored.
 pub fn process_env() -> Result<Vec<(String, String)>, SettingsError> {
     let mut out = Vec::new();
     for (k, v) in std::env::vars_os() {
         let Some(k) = k.to_str().map(str::to_string) else { continue };
-        if !k.to_ascii_uppercase().starts_with(ENV_PREFIX) {
+        if !k.to_ascii_uppercase().starts_with("SWAB_") {
             continue;
         }
         let v = v.into_string().map_err(|_: OsString| SettingsError::NonUnicodeEnv { var: k.clone() })?;
@@ -130,6 +194,9 @@ pub trait BinarySettings: Sized {
     type Values: Serialize + DeserializeOwned + Default;
     /// The binary's name: its settings file is `/etc/swabfleet/<BINARY>.toml`.
     const BINARY: &'static str;
+    /// The physical range of every numeric setting, checked at load (`docs/configuration.md` lists them;
+    /// each binary's test asserts [`limit_gaps`] is empty, which fails on a numeric setting without one).
+    const LIMITS: &'static [Limit] = &[];
     /// The checks beyond the schema (ranges, files, keys), each error naming the key and its source.
     fn from_layered(layered: Layered<Self::Values>) -> Result<Self, SettingsError>;
     /// The layers these settings were built from.
@@ -163,6 +230,11 @@ pub trait BinarySettings: Sized {
     fn render(&self) -> String {
         self.layered().render()
     }
+
+    /// What the loader noticed but did not refuse (ignored single-underscore `SWAB_` variables).
+    fn warnings(&self) -> &[String] {
+        self.layered().warnings()
+    }
 }
 
 /// The process's settings of binary `S`: defaults, the settings file (`explicit`, i.e. `--config`, else
@@ -173,7 +245,12 @@ pub fn load<S: BinarySettings>(
     overrides: Vec<Override>,
 ) -> Result<S, SettingsError> {
     let file = config_file(S::BINARY, explicit)?;
-    load_from(file.as_deref(), process_env()?, overrides)
+    let settings: S = load_from(file.as_deref(), process_env()?, overrides)?;
+    // Before logging is set up (its settings are among these): stderr, which journald keeps.
+    for w in settings.warnings() {
+        eprintln!("warning: {w}");
+    }
+    Ok(settings)
 }
 
 /// [`load`] from a given file and environment (tests, `config check` on another file).
@@ -182,7 +259,28 @@ pub fn load_from<S: BinarySettings>(
     env: impl IntoIterator<Item = (String, String)>,
     overrides: Vec<Override>,
 ) -> Result<S, SettingsError> {
-    S::from_layered(Layered::load_with(file, env, overrides)?)
+    let (layered, mut errors) = Layered::<S::Values>::collect(file, env, overrides);
+    if let Some(l) = &layered {
+        errors.extend(check::check_limits(&l.values, S::LIMITS, |k| l.origin(k)));
+    }
+    let Some(layered) = layered else { return Err(SettingsError::collect(errors).unwrap_err()) };
+    // The binary's own checks run on what loaded (a refused value replaced by its default), so that one
+    // pass reports every problem; a key already refused is not reported again.
+    let checked = S::from_layered(layered);
+    if errors.is_empty() {
+        return checked;
+    }
+    if let Err(e) = checked {
+        let refused: Vec<String> = errors.iter().filter_map(|e| e.key().map(str::to_string)).collect();
+        let fresh: Vec<SettingsError> = e
+            .all()
+            .into_iter()
+            .filter(|e| !e.key().is_some_and(|k| refused.iter().any(|r| r == k)))
+            .cloned()
+            .collect();
+        errors.extend(fresh);
+    }
+    Err(SettingsError::collect(errors).unwrap_err())
 }
 
 /// The schema: every leaf key of the serialised defaults (`section.key`), with whether it is a list.
@@ -241,6 +339,22 @@ impl Schema {
             .map(|k| if parent.is_empty() { k.clone() } else { format!("{parent}.{k}") })
             .collect();
         names.join(", ")
+    }
+
+    /// Every section's path (`zenoh`, `zenoh.tls`).
+    fn tables(&self) -> Vec<String> {
+        fn walk(prefix: &str, t: &serde_json::Map<String, serde_json::Value>, out: &mut Vec<String>) {
+            for (k, v) in t {
+                if let serde_json::Value::Object(inner) = v {
+                    let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                    walk(&key, inner, out);
+                    out.push(key);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk("", &self.root, &mut out);
+        out
     }
 
     fn leaves(&self) -> Vec<String> {
@@ -316,6 +430,7 @@ pub struct Layered<T> {
     pub values: T,
     origins: BTreeMap<String, Origin>,
     file: Option<PathBuf>,
+    warnings: Vec<String>,
 }
 
 impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
@@ -327,33 +442,69 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
         Self::load_with(file, env, Vec::new())
     }
 
-    /// [`Layered::load`], then the command-line `overrides` over everything.
+    /// [`Layered::load`], then the command-line `overrides` over everything; every problem found is in the
+    /// error ([`SettingsError::Several`] when there is more than one).
     pub fn load_with(
         file: Option<&Path>,
         env: impl IntoIterator<Item = (String, String)>,
         overrides: Vec<Override>,
     ) -> Result<Self, SettingsError> {
+        let (layered, errors) = Self::collect(file, env, overrides);
+        SettingsError::collect(errors)?;
+        layered.ok_or_else(|| SettingsError::Several(Vec::new()))
+    }
+
+    /// The layers, loaded as far as they can be: every unknown key and bad value is an error, and a refused
+    /// value is replaced by its default so that the rest can still be checked. `None` when nothing could
+    /// be loaded (an unreadable or malformed file).
+    pub(crate) fn collect(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: Vec<Override>,
+    ) -> (Option<Self>, Vec<SettingsError>) {
         let defaults = T::default();
         let schema = Schema::of(&defaults);
+        let mut errors = Vec::new();
+        let mut warnings = Vec::new();
         let mut origins: BTreeMap<String, Origin> =
             schema.leaves().into_iter().map(|k| (k, Origin::Default)).collect();
-        let default_source = Config::try_from(&defaults).map_err(|e| SettingsError::BadValue {
-            key: "(defaults)".into(),
-            origin: Origin::Default,
-            detail: e.to_string(),
-        })?;
-        let mut builder = Config::builder().add_source(default_source);
+        let default_source = match Config::try_from(&defaults) {
+            Ok(c) => c,
+            Err(e) => {
+                let detail = e.to_string();
+                return (
+                    None,
+                    vec![SettingsError::BadValue {
+                        key: "(defaults)".into(),
+                        origin: Origin::Default,
+                        detail,
+                    }],
+                );
+            }
+        };
+        let mut builder = Config::builder().add_source(default_source.clone());
 
         if let Some(path) = file {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| SettingsError::Read { path: path.to_path_buf(), detail: e.to_string() })?;
-            let source = config::File::from_str(&text, FileFormat::Toml);
-            let table = source
-                .collect()
-                .map_err(|e| SettingsError::Parse { path: path.to_path_buf(), detail: e.to_string() })?;
+            let table = match std::fs::read_to_string(path) {
+                Err(e) => {
+                    return (
+                        None,
+                        vec![SettingsError::Read { path: path.to_path_buf(), detail: e.to_string() }],
+                    )
+                }
+                Ok(text) => match config::File::from_str(&text, FileFormat::Toml).collect() {
+                    Ok(t) => t,
+                    Err(e) => {
+                        return (
+                            None,
+                            vec![SettingsError::Parse { path: path.to_path_buf(), detail: e.to_string() }],
+                        )
+                    }
+                },
+            };
             let origin = Origin::File { path: path.to_path_buf() };
             let mut keys = Vec::new();
-            check_file_table(&schema, "", &table, &origin, &mut keys)?;
+            let table = check::check_file_table(&schema, "", &table, &origin, &mut keys, &mut errors);
             for k in keys {
                 origins.insert(k, origin.clone());
             }
@@ -363,6 +514,9 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
 
         let mut entries = Vec::new();
         for (var, raw) in env {
+            if let Some(w) = check::single_underscore_warning(&schema, &var) {
+                warnings.push(w);
+            }
             if !var.to_ascii_uppercase().starts_with(ENV_PREFIX) {
                 continue;
             }
@@ -370,7 +524,10 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
             let origin = Origin::Env { var: var.clone() };
             let list = match schema.lookup(&key) {
                 Some(Node::Leaf { list }) if !key.is_empty() => list,
-                _ => return Err(SettingsError::UnknownKey { known: schema.known_near(&key), key, origin }),
+                _ => {
+                    errors.push(check::unknown_key(&schema, key, origin));
+                    continue;
+                }
             };
             let kind = if list {
                 let items: Vec<Value> = raw
@@ -393,11 +550,8 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
             let list = match schema.lookup(&o.key) {
                 Some(Node::Leaf { list }) if !o.key.is_empty() => list,
                 _ => {
-                    return Err(SettingsError::UnknownKey {
-                        known: schema.known_near(&o.key),
-                        key: o.key,
-                        origin,
-                    })
+                    errors.push(check::unknown_key(&schema, o.key, origin));
+                    continue;
                 }
             };
             let kind = match (o.value, list) {
@@ -406,11 +560,9 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
                 ),
                 (OverrideValue::Text(t), false) => ValueKind::String(t),
                 (_, list) => {
-                    return Err(SettingsError::BadValue {
-                        key: o.key,
-                        origin,
-                        detail: if list { "expects a list".into() } else { "expects a single value".into() },
-                    })
+                    let detail = if list { "expects a list" } else { "expects a single value" };
+                    errors.push(SettingsError::BadValue { key: o.key, origin, detail: detail.into() });
+                    continue;
                 }
             };
             origins.insert(o.key.clone(), origin);
@@ -418,14 +570,44 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
         }
         builder = builder.add_source(EnvLayer { entries });
 
-        let merged = builder.build().map_err(|e| config_error(e, &origins))?;
-        let values: T = merged.try_deserialize().map_err(|e| config_error(e, &origins))?;
-        Ok(Layered { values, origins, file: file.map(Path::to_path_buf) })
+        // `config` stops at the first bad value: each one is recorded, replaced by its default, and the
+        // conversion tried again, so that one pass names them all.
+        let mut refused: Vec<String> = Vec::new();
+        loop {
+            let merged = match builder.build_cloned() {
+                Ok(m) => m,
+                Err(e) => {
+                    errors.push(config_error::<T>(e, &origins, None));
+                    return (None, errors);
+                }
+            };
+            let e = match merged.clone().try_deserialize::<T>() {
+                Ok(values) => {
+                    let file = file.map(Path::to_path_buf);
+                    return (Some(Layered { values, origins, file, warnings }), errors);
+                }
+                Err(e) => config_error::<T>(e, &origins, Some(&merged)),
+            };
+            let key = e.key().map(str::to_string);
+            errors.push(e);
+            let Some(key) = key.filter(|k| !refused.contains(k)) else { return (None, errors) };
+            let Ok(default) = default_source.get::<Value>(&key) else { return (None, errors) };
+            builder = match builder.set_override(&key, default) {
+                Ok(b) => b,
+                Err(_) => return (None, errors),
+            };
+            refused.push(key);
+        }
     }
 
     /// Where `key` came from (the default for keys outside the schema).
     pub fn origin(&self, key: &str) -> Origin {
         self.origins.get(key).cloned().unwrap_or(Origin::Default)
+    }
+
+    /// What the loader noticed but did not refuse (ignored single-underscore `SWAB_` variables).
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     /// The settings file that was read, if any.
@@ -449,6 +631,9 @@ impl<T: Serialize + DeserializeOwned + Default> Layered<T> {
         match &self.file {
             Some(p) => out.push_str(&format!("# effective settings; file: {}\n", p.display())),
             None => out.push_str("# effective settings; no settings file\n"),
+        }
+        for w in &self.warnings {
+            out.push_str(&format!("# warning: {w}\n"));
         }
         let json = serde_json::to_value(&self.values).unwrap_or_default();
         let mut rows = Vec::new();
@@ -495,51 +680,22 @@ impl Source for FileLayer {
     }
 }
 
-/// Walks a file's table against the schema: unknown keys and tables where a value belongs are refused.
-fn check_file_table(
-    schema: &Schema,
-    prefix: &str,
-    table: &config::Map<String, Value>,
-    origin: &Origin,
-    leaves: &mut Vec<String>,
-) -> Result<(), SettingsError> {
-    for (k, v) in table {
-        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
-        match (schema.lookup(&key), &v.kind) {
-            (None, _) => {
-                return Err(SettingsError::UnknownKey {
-                    known: schema.known_near(&key),
-                    key,
-                    origin: origin.clone(),
-                })
-            }
-            (Some(Node::Table(_)), ValueKind::Table(inner)) => {
-                check_file_table(schema, &key, inner, origin, leaves)?
-            }
-            (Some(Node::Table(_)), _) => {
-                return Err(SettingsError::BadValue {
-                    key,
-                    origin: origin.clone(),
-                    detail: "is a section: expected a table, not a value".into(),
-                })
-            }
-            (Some(Node::Leaf { .. }), ValueKind::Table(_)) => {
-                return Err(SettingsError::BadValue {
-                    key,
-                    origin: origin.clone(),
-                    detail: "expected a value, not a table".into(),
-                })
-            }
-            (Some(Node::Leaf { .. }), _) => leaves.push(key),
-        }
-    }
-    Ok(())
-}
-
-/// Maps a `config` error to ours, naming the key and where its value came from.
-fn config_error(e: config::ConfigError, origins: &BTreeMap<String, Origin>) -> SettingsError {
+/// Maps a `config` error to ours, naming the key and where its value came from; an enum's error names
+/// its valid values (with `merged`, the layers the bad text is read from).
+fn config_error<T: Serialize + DeserializeOwned + Default>(
+    e: config::ConfigError,
+    origins: &BTreeMap<String, Origin>,
+    merged: Option<&Config>,
+) -> SettingsError {
     use config::ConfigError as E;
     let origin_of = |key: &str| origins.get(key).cloned().unwrap_or(Origin::Default);
+    let enum_detail = |key: &str, message: &str| {
+        if !message.contains("does not have variant constructor") {
+            return None;
+        }
+        let bad = merged?.get_string(key).ok()?;
+        check::enum_detail::<T>(key, &bad)
+    };
     match e {
         E::Type { key: Some(key), unexpected, expected, .. } => SettingsError::BadValue {
             origin: origin_of(&key),
@@ -550,6 +706,7 @@ fn config_error(e: config::ConfigError, origins: &BTreeMap<String, Origin>) -> S
             origin: origin_of(&key),
             detail: match *error {
                 E::Type { unexpected, expected, .. } => format!("found {unexpected}, expected {expected}"),
+                E::Message(m) => enum_detail(&key, &m).unwrap_or(m),
                 other => other.to_string(),
             },
             key,

@@ -1,5 +1,7 @@
 //! The layering machinery on a small schema.
 
+mod errors;
+
 use super::*;
 use serde::Deserialize;
 
@@ -79,7 +81,7 @@ fn environment_lists_options_and_booleans_are_parsed() {
 fn unknown_keys_are_refused_naming_key_and_source() {
     let (_d, p) = file("[motor]\nmax_sped = 2.5\n");
     match Layered::<Demo>::load(Some(&p), Vec::new()) {
-        Err(SettingsError::UnknownKey { key, origin, known }) => {
+        Err(SettingsError::UnknownKey { key, origin, known, .. }) => {
             assert_eq!(key, "motor.max_sped");
             assert_eq!(origin, Origin::File { path: p.clone() });
             assert!(known.contains("motor.max_speed"), "{known}");
