@@ -7,12 +7,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::PadConfig;
-use super::fsr::{FsrElectrical, ADC_MAX};
+use super::fsr::{round_counts, FsrElectrical, ADC_MAX};
 use super::tool::Swab;
 use crate::hal::PAD_CELLS;
-
-/// Cell pitch, metres (16 cells over 10 cm).
-pub const PAD_PITCH_M: f64 = 0.1 / PAD_CELLS as f64;
+pub use crate::hal::PAD_PITCH_M;
 
 /// Base-frame (x, y) of the centre of cell (row, col) for a pad whose outer corner is at `origin`.
 pub fn cell_centre(origin: [f64; 2], row: usize, col: usize) -> [f64; 2] {
@@ -103,8 +101,10 @@ impl PadModel {
                     g = self.cell.conductance(f) * self.gain[r][c] * (1.0 + self.repeatability * z).max(0.0);
                 }
                 let z: f64 = rng.sample(StandardNormal);
-                let counts = self.cell.counts(self.cell.voltage(g)) + self.noise_floor * z;
-                out[r][c] = counts.round().clamp(0.0, self.saturation.min(ADC_MAX as f64)) as u16;
+                // An unloaded cell's divider reads exactly 0 V: only its noise floor is left.
+                let noise = self.noise_floor * z;
+                let counts = if g > 0.0 { self.cell.counts(self.cell.voltage(g)) + noise } else { noise };
+                out[r][c] = round_counts(counts, self.saturation.min(ADC_MAX as f64));
             }
         }
     }
