@@ -517,7 +517,7 @@ mod tests {
 
     #[test]
     fn identity_safety_and_hardware_are_checked_naming_key_and_source() {
-        let (_d, key) = with_key();
+        let (d, key) = with_key();
         let e = Settings::load_from(None, env(&key, &[("SWAB__AGENT__CELL", "_coord")])).unwrap_err();
         assert!(
             matches!(&e, SettingsError::BadValue { key, origin: layered::Origin::Env { var }, .. }
@@ -526,8 +526,19 @@ mod tests {
         );
         let e = Settings::load_from(None, env(&key, &[("SWAB__SAFETY__MAX_FORCE_N", "-3")])).unwrap_err();
         assert!(matches!(&e, SettingsError::BadValue { key, .. } if key == "safety.max_force_n"), "{e}");
+        // A real cell without its address nor its FSR curve: both named at once.
         let e = Settings::load_from(None, env(&key, &[("SWAB__HARDWARE__MODE", "rtde")])).unwrap_err();
-        assert!(matches!(&e, SettingsError::Missing { key, .. } if key == "hardware.rtde_address"), "{e}");
+        let missing: Vec<_> = e
+            .all()
+            .into_iter()
+            .map(|e| match e {
+                SettingsError::Missing { key, .. } => key.as_str(),
+                other => panic!("expected missing settings, got {other:?}"),
+            })
+            .collect();
+        assert_eq!(missing, ["hardware.rtde_address", "hardware.fsr_calibration"], "{e}");
+        let csv = d.path().join("fsr.csv");
+        std::fs::write(&csv, "adc,newtons\n0,0\n4095,20\n").unwrap();
         let e = Settings::load_from(
             None,
             env(
@@ -537,6 +548,7 @@ mod tests {
                     ("SWAB__HARDWARE__RTDE_ADDRESS", "robot-7"),
                     ("SWAB__HARDWARE__FSR_DEVICE", "/dev/ttyACM0"),
                     ("SWAB__HARDWARE__PAD_DEVICE", "/dev/ttyACM1"),
+                    ("SWAB__HARDWARE__FSR_CALIBRATION", csv.to_str().unwrap()),
                 ],
             ),
         )
@@ -553,7 +565,9 @@ mod tests {
 
     #[test]
     fn rtde_hardware_gives_the_drivers_configs() {
-        let (_d, key) = with_key();
+        let (d, key) = with_key();
+        let csv = d.path().join("fsr.csv");
+        std::fs::write(&csv, "adc,newtons\n0,0\n4095,20\n").unwrap();
         let s = Settings::load_from(
             None,
             env(
@@ -564,6 +578,7 @@ mod tests {
                     ("SWAB__HARDWARE__FSR_DEVICE", "/dev/ttyACM0"),
                     ("SWAB__HARDWARE__PAD_DEVICE", "/dev/ttyACM1"),
                     ("SWAB__HARDWARE__SERIAL_BAUD", "460800"),
+                    ("SWAB__HARDWARE__FSR_CALIBRATION", csv.to_str().unwrap()),
                 ],
             ),
         )

@@ -418,7 +418,11 @@ fn run_cli() -> anyhow::Result<std::process::ExitCode> {
             let observe = std::time::Duration::from_secs_f64(seconds);
             let cfg = doctor_config(settings.as_ref(), &overrides, observe)?;
             match (&overrides.fsr_calibration, &settings) {
-                (Some(file), _) => println!("FSR curve in use: {} (--fsr-calibration)", file.display()),
+                (Some(file), _) => println!(
+                    "FSR curve in use: {} (--fsr-calibration, for this probe only: `run` uses \
+                     hardware.fsr_calibration)",
+                    file.display()
+                ),
                 (None, Some(s)) => println!("{}", s.fsr_curve_in_use()?),
                 (None, None) => println!("FSR curve in use: none (no settings file, no --fsr-calibration)"),
             }

@@ -179,13 +179,14 @@ impl<R: CellRig> CellExecutor<R> {
 
     /// The FSR curve a swab with `set` uses: the cell's when configured (warning, once per bundle, when
     /// the bundle's differs by more than [`FSR_CURVE_TOLERANCE_N`]), else the bundle's.
+    /// A bundle whose own table is invalid is refused either way: the robot does not move on bad data.
     fn fsr_curve(
         &mut self,
         task: &TaskAssignment,
-        set: &CellModelSet,
+        bundle_table: &[(f64, f64)],
         bundle_version: u64,
     ) -> Result<ForceCalibration, ExecutorError> {
-        let bundle = ForceCalibration::new(&set.fsr_calibration).map_err(ExecutorError::Calibration)?;
+        let bundle = ForceCalibration::new(bundle_table).map_err(ExecutorError::Calibration)?;
         let Some((cell, source)) = &self.fsr_calibration else { return Ok(bundle) };
         let worst = max_curve_difference_n(cell, &bundle);
         if worst > FSR_CURVE_TOLERANCE_N && self.fsr_warned != Some(bundle_version) {
@@ -254,7 +255,7 @@ impl<R: CellRig> CellExecutor<R> {
         let plan = ZigzagPlan::new(task.plan.clone()).map_err(ExecutorError::Plan)?;
         let plan_s = plan.duration();
         let law = saklqr_law(set).map_err(ExecutorError::Law)?;
-        let calib = self.fsr_curve(task, set, bundle_version)?;
+        let calib = self.fsr_curve(task, &set.fsr_calibration, bundle_version)?;
         let mut cfg = self.swab.clone();
         cfg.target_force_n = task.target_force_n;
         let period: Nanos = secs_to_nanos(set.control_period_s);
@@ -617,5 +618,56 @@ impl CellRig for DriverRig {
     }
     fn name(&self) -> &str {
         &self.name
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::{SimCellRig, SimConfig};
+
+    fn curve(points: &[(f64, f64)]) -> ForceCalibration {
+        ForceCalibration::new(points).unwrap()
+    }
+
+    #[test]
+    fn two_curves_differ_by_their_largest_gap_over_every_count_either_covers() {
+        let line = curve(&[(0.0, 0.0), (4095.0, 20.0)]);
+        // The same line through another point: the monotone cubic through collinear points is the line.
+        let same = curve(&[(0.0, 0.0), (1000.0, 1000.0 * 20.0 / 4095.0), (4095.0, 20.0)]);
+        assert!(max_curve_difference_n(&line, &same) < 1e-9);
+        // One and a half times as steep: the gap is largest at the top count, 10 N.
+        let steeper = curve(&[(0.0, 0.0), (4095.0, 30.0)]);
+        assert!((max_curve_difference_n(&line, &steeper) - 10.0).abs() < 1e-9);
+        // A table that stops at 2000 counts saturates there: compared up to the other's 4095.
+        let short = curve(&[(0.0, 0.0), (2000.0, 2000.0 * 20.0 / 4095.0)]);
+        let gap = 20.0 - 2000.0 * 20.0 / 4095.0;
+        assert!((max_curve_difference_n(&short, &line) - gap).abs() < 1e-9, "{gap}");
+    }
+
+    #[test]
+    fn the_cells_curve_is_the_one_in_use_and_a_bundle_that_differs_is_warned_about_once() {
+        let rig = SimCellRig::new(SimConfig::default(), "c1").unwrap();
+        let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
+        let task = crate::fleet::durable::tests::task(1);
+        let bundle = [(0.0, 0.0), (4095.0, 20.0)];
+        // The simulated cell without a file: the bundle's curve.
+        assert_eq!(exec.fsr_curve(&task, &bundle, 1).unwrap(), curve(&bundle));
+        assert_eq!(exec.fsr_warned, None);
+
+        let cell = curve(&[(0.0, 0.0), (4095.0, 25.0)]);
+        let mut exec = exec.with_fsr_calibration(cell.clone(), "fsr.csv");
+        assert_eq!(exec.fsr_curve(&task, &bundle, 1).unwrap(), cell, "the cell's file wins");
+        assert_eq!(exec.fsr_warned, Some(1), "5 N apart: warned");
+        assert_eq!(exec.fsr_curve(&task, &bundle, 1).unwrap(), cell);
+        // Within the tolerance of the cell's curve: the same curve, no warning for bundle 2.
+        let close = [(0.0, 0.0), (4095.0, 25.0 + FSR_CURVE_TOLERANCE_N / 2.0)];
+        assert_eq!(exec.fsr_curve(&task, &close, 2).unwrap(), cell);
+        assert_eq!(exec.fsr_warned, Some(1));
+        assert_eq!(exec.fsr_curve(&task, &bundle, 3).unwrap(), cell);
+        assert_eq!(exec.fsr_warned, Some(3), "a new bundle that differs is warned about");
+        // A bundle whose table is no curve is refused even though the cell's would be used.
+        let e = exec.fsr_curve(&task, &[(0.0, 5.0), (4095.0, 1.0)], 4).unwrap_err();
+        assert!(matches!(e, ExecutorError::Calibration(_)), "{e:?}");
     }
 }

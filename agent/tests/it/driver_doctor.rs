@@ -137,6 +137,11 @@ fn doctor_cli_probes_what_the_agents_settings_name_and_shows_the_calibration_fil
     let line = format!("calibration: {}: 4-point table, ADC 0..4095 -> 0.00..20.00 N", cal.display());
     assert!(stdout.contains(&line), "{line}\n{stdout}");
     assert!(stdout.contains("pad: no calibration configured"), "{stdout}");
+    // The one FSR rule: the curve `run` would swab with, and the setting and file it came from.
+    let rule = stdout.lines().next().unwrap_or_default();
+    let curve = format!("FSR curve in use: {} (4-point table, ADC 0..4095 -> 0.00..20.00 N", cal.display());
+    let source = format!("hardware.fsr_calibration from file {}", file.display());
+    assert!(rule.starts_with(&curve) && rule.contains(&source), "{curve}\n{source}\n{stdout}");
 
     // A flag overrides its setting: another table, and the pad's calibration from the command line.
     let other = dir.path().join("fsr-bench.csv");
@@ -157,6 +162,8 @@ fn doctor_cli_probes_what_the_agents_settings_name_and_shows_the_calibration_fil
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("ADC 1000 = 2.44 N"), "1000 * 10 / 4095 N: {stdout}");
+    let rule = format!("FSR curve in use: {} (--fsr-calibration, for this probe only", other.display());
+    assert!(stdout.starts_with(&rule), "{rule}\n{stdout}");
     assert!(stdout.contains(&format!("calibration: {}: 2-point table", other.display())), "{stdout}");
     assert!(stdout.contains(&format!("calibration: {}: {}", pad_cal.display(), p.describe())), "{stdout}");
 }
