@@ -119,7 +119,8 @@ enum Command {
         /// Serial device of the pad.
         #[arg(long)]
         pad: Option<String>,
-        /// The FSR's characterisation table (`adc,newtons` CSV).
+        /// The FSR's characterisation table (`adc,newtons` CSV), for this probe only: `run` and
+        /// `identify` use `[hardware] fsr_calibration`, the cell's one FSR curve.
         #[arg(long)]
         fsr_calibration: Option<PathBuf>,
         /// The pad's per-cell calibration (JSON gain/offset, 16x16 each).
