@@ -5,7 +5,7 @@
 //! longer than `stale_after`, a backstop for callers that do not look at stamps.
 
 use std::io::Read;
-use std::os::fd::AsRawFd;
+use std::os::fd::AsFd;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -333,7 +333,7 @@ fn read_loop<T: Sample>(
             }
             continue;
         };
-        let lost = match port::wait_readable(f.as_raw_fd(), Duration::from_millis(2)) {
+        let lost = match port::wait_readable(f.as_fd(), Duration::from_millis(2)) {
             Ok(true) => match f.read(dec.spare()) {
                 // Readable yet nothing to read: the line hung up (a tty's end of file).
                 Ok(0) => true,

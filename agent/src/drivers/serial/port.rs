@@ -1,93 +1,66 @@
-//! Raw serial ports and pseudo-terminals (POSIX termios through `libc`).
+//! Raw serial ports and pseudo-terminals: POSIX termios, poll and ptys through `rustix` (no `unsafe`).
 
-use std::ffi::CStr;
 use std::fs::File;
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
-use std::os::unix::fs::OpenOptionsExt;
+use std::os::fd::{AsFd, BorrowedFd};
 use std::time::Duration;
+
+use rustix::event::{PollFd, PollFlags, Timespec};
+use rustix::fs::{Mode, OFlags};
+use rustix::io::Errno;
+use rustix::pty::OpenptFlags;
+use rustix::termios::{self, ControlModes, OptionalActions, SpecialCodeIndex};
 
 use crate::drivers::DriverError;
 
-fn serial_err(path: &str, what: &str) -> DriverError {
-    DriverError::Serial {
-        path: path.to_string(),
-        reason: format!("{what}: {}", std::io::Error::last_os_error()),
-    }
+fn serial_err(path: &str, what: &str, e: Errno) -> DriverError {
+    DriverError::Serial { path: path.to_string(), reason: format!("{what}: {}", std::io::Error::from(e)) }
 }
 
-fn baud_constant(baud: u32) -> Option<libc::speed_t> {
-    Some(match baud {
-        9600 => libc::B9600,
-        19200 => libc::B19200,
-        38400 => libc::B38400,
-        57600 => libc::B57600,
-        115200 => libc::B115200,
-        230400 => libc::B230400,
-        460800 => libc::B460800,
-        921600 => libc::B921600,
-        1000000 => libc::B1000000,
-        2000000 => libc::B2000000,
-        _ => return None,
-    })
-}
+/// The standard rates the sensors' UARTs and USB bridges agree on; anything else is a typo in a setting.
+const STANDARD_BAUDS: [u32; 10] =
+    [9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600, 1_000_000, 2_000_000];
 
 /// Puts a tty in raw mode (no echo, no line editing, no CR/LF translation, 8N1) at `baud`
-/// (pseudo-terminals and USB CDC links ignore the rate).
-pub fn make_raw(fd: RawFd, baud: u32, path: &str) -> Result<(), DriverError> {
-    let speed = baud_constant(baud).ok_or_else(|| DriverError::InvalidConfig {
-        field: "baud",
-        reason: format!("{baud} is not a standard rate (9600 .. 2000000)"),
-    })?;
-    // SAFETY: termios is plain data; tcgetattr fills it for a valid fd and we check the result.
-    let mut t: libc::termios = unsafe { std::mem::zeroed() };
-    if unsafe { libc::tcgetattr(fd, &mut t) } != 0 {
-        return Err(serial_err(path, "not a terminal (tcgetattr)"));
+/// (pseudo-terminals and USB CDC links ignore the rate); reads return at once with what is there.
+pub fn make_raw(fd: BorrowedFd<'_>, baud: u32, path: &str) -> Result<(), DriverError> {
+    if !STANDARD_BAUDS.contains(&baud) {
+        return Err(DriverError::InvalidConfig {
+            field: "baud",
+            reason: format!("{baud} is not a standard rate (9600 .. 2000000)"),
+        });
     }
-    // SAFETY: t is a valid termios obtained above.
-    unsafe {
-        libc::cfmakeraw(&mut t);
-        libc::cfsetispeed(&mut t, speed);
-        libc::cfsetospeed(&mut t, speed);
-    }
-    t.c_cflag |= libc::CLOCAL | libc::CREAD;
-    t.c_cc[libc::VMIN] = 0;
-    t.c_cc[libc::VTIME] = 0;
-    // SAFETY: valid fd and termios.
-    if unsafe { libc::tcsetattr(fd, libc::TCSANOW, &t) } != 0 {
-        return Err(serial_err(path, "cannot set raw mode (tcsetattr)"));
-    }
-    Ok(())
+    let mut t = termios::tcgetattr(fd).map_err(|e| serial_err(path, "not a terminal (tcgetattr)", e))?;
+    t.make_raw();
+    t.set_speed(baud).map_err(|e| serial_err(path, "cannot set the rate", e))?;
+    t.control_modes |= ControlModes::CLOCAL | ControlModes::CREAD;
+    t.special_codes[SpecialCodeIndex::VMIN] = 0;
+    t.special_codes[SpecialCodeIndex::VTIME] = 0;
+    termios::tcsetattr(fd, OptionalActions::Now, &t)
+        .map_err(|e| serial_err(path, "cannot set raw mode (tcsetattr)", e))
 }
 
-/// Opens a serial device read-only-ish (read/write, no controlling tty, non-blocking) in raw mode.
+/// Opens a serial device read/write, without making it the controlling tty, non-blocking, in raw mode.
 pub fn open_raw(path: &str, baud: u32) -> Result<File, DriverError> {
-    let f = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
-        .open(path)
-        .map_err(|e| DriverError::Serial { path: path.to_string(), reason: format!("cannot open: {e}") })?;
-    make_raw(f.as_raw_fd(), baud, path)?;
-    Ok(f)
+    let flags = OFlags::RDWR | OFlags::NOCTTY | OFlags::NONBLOCK | OFlags::CLOEXEC;
+    let fd = rustix::fs::open(path, flags, Mode::empty()).map_err(|e| serial_err(path, "cannot open", e))?;
+    make_raw(fd.as_fd(), baud, path)?;
+    Ok(File::from(fd))
 }
 
 /// Waits up to `timeout` for `fd` to be readable. `Ok(false)` on timeout; `Err` on hang-up or error.
-pub fn wait_readable(fd: RawFd, timeout: Duration) -> std::io::Result<bool> {
-    let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
-    let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
-    // SAFETY: one valid pollfd.
-    let r = unsafe { libc::poll(&mut p, 1, ms) };
-    if r < 0 {
-        let e = std::io::Error::last_os_error();
-        return if e.kind() == std::io::ErrorKind::Interrupted { Ok(false) } else { Err(e) };
+pub fn wait_readable(fd: BorrowedFd<'_>, timeout: Duration) -> std::io::Result<bool> {
+    let mut fds = [PollFd::new(&fd, PollFlags::IN)];
+    let timeout = Timespec::try_from(timeout).unwrap_or(Timespec { tv_sec: i64::MAX, tv_nsec: 0 });
+    match rustix::event::poll(&mut fds, Some(&timeout)) {
+        Err(Errno::INTR) | Ok(0) => return Ok(false),
+        Err(e) => return Err(e.into()),
+        Ok(_) => {}
     }
-    if r == 0 {
-        return Ok(false);
-    }
-    if p.revents & libc::POLLIN != 0 {
+    let revents = fds[0].revents();
+    if revents.contains(PollFlags::IN) {
         return Ok(true);
     }
-    if p.revents & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0 {
+    if revents.intersects(PollFlags::HUP | PollFlags::ERR | PollFlags::NVAL) {
         return Err(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "serial line hung up"));
     }
     Ok(false)
@@ -97,37 +70,27 @@ pub fn wait_readable(fd: RawFd, timeout: Duration) -> std::io::Result<bool> {
 /// The slave stays open here too, so the pair survives drivers closing and reopening it.
 pub struct Pty {
     pub master: File,
-    _slave: OwnedFd,
+    _slave: File,
     path: String,
 }
 
 impl Pty {
     /// Opens a pair with the slave in raw mode and the master non-blocking.
     pub fn open() -> Result<Self, DriverError> {
-        let (mut m, mut s): (libc::c_int, libc::c_int) = (-1, -1);
-        // SAFETY: out-pointers to two ints; null name/termios/winsize are allowed.
-        let r = unsafe {
-            libc::openpty(&mut m, &mut s, std::ptr::null_mut(), std::ptr::null(), std::ptr::null())
-        };
-        if r != 0 {
-            return Err(serial_err("/dev/ptmx", "openpty failed"));
-        }
-        // SAFETY: openpty returned two fresh fds we now own.
-        let (master, slave) = unsafe { (File::from_raw_fd(m), OwnedFd::from_raw_fd(s)) };
-        let mut name = [0 as libc::c_char; 128];
-        // SAFETY: buffer and its length are valid.
-        if unsafe { libc::ttyname_r(slave.as_raw_fd(), name.as_mut_ptr(), name.len()) } != 0 {
-            return Err(serial_err("pty slave", "ttyname_r failed"));
-        }
-        // SAFETY: ttyname_r NUL-terminated the buffer on success.
-        let path = unsafe { CStr::from_ptr(name.as_ptr()) }.to_string_lossy().into_owned();
-        make_raw(slave.as_raw_fd(), 921600, &path)?;
-        // SAFETY: valid fd; F_SETFL with O_NONBLOCK.
-        unsafe {
-            let fl = libc::fcntl(master.as_raw_fd(), libc::F_GETFL);
-            libc::fcntl(master.as_raw_fd(), libc::F_SETFL, fl | libc::O_NONBLOCK);
-        }
-        Ok(Self { master, _slave: slave, path })
+        let ptmx = "/dev/ptmx";
+        let master = rustix::pty::openpt(OpenptFlags::RDWR | OpenptFlags::NOCTTY | OpenptFlags::CLOEXEC)
+            .map_err(|e| serial_err(ptmx, "cannot open a pseudo-terminal", e))?;
+        rustix::pty::grantpt(&master).map_err(|e| serial_err(ptmx, "grantpt", e))?;
+        rustix::pty::unlockpt(&master).map_err(|e| serial_err(ptmx, "unlockpt", e))?;
+        let name = rustix::pty::ptsname(&master, Vec::new()).map_err(|e| serial_err(ptmx, "ptsname", e))?;
+        let path = name.to_string_lossy().into_owned();
+        let flags = OFlags::RDWR | OFlags::NOCTTY | OFlags::CLOEXEC;
+        let slave = rustix::fs::open(name.as_c_str(), flags, Mode::empty())
+            .map_err(|e| serial_err(&path, "cannot open the pty slave", e))?;
+        make_raw(slave.as_fd(), 921600, &path)?;
+        rustix::io::ioctl_fionbio(&master, true)
+            .map_err(|e| serial_err(ptmx, "cannot make it non-blocking", e))?;
+        Ok(Self { master: File::from(master), _slave: File::from(slave), path })
     }
 
     /// The slave device path (e.g. `/dev/pts/7`).
