@@ -20,6 +20,7 @@ use swab_host::settings::{
     self as layered, zenoh_config, BinarySettings, Layered, LogSettings, SettingsError, ZenohSettings,
 };
 
+use crate::cell::estimate::{EstimateError, ForceEstimateConfig, PadForceCalibration};
 use crate::cell::safety::{SafetyConfig, SafetyConfigError};
 use crate::drivers::calibration::{ForceCalibration, PadCalibration};
 use crate::drivers::doctor::{DoctorConfig, DoctorOverrides, DoctorSetupError};
@@ -100,6 +101,10 @@ pub struct HardwareSection {
     pub fsr_calibration: Option<PathBuf>,
     /// The pad's per-cell gain and offset, JSON `{"gain": 16x16, "offset": 16x16}`.
     pub pad_calibration: Option<PathBuf>,
+    /// The pad as a force sensor for the force estimate (`[force_estimate]`), JSON `{"cells": {"gain":
+    /// 16x16, "offset": 16x16}, "curve": [[value, newtons], ...]}`; without it (mode `rtde`) the loop
+    /// tracks the FSR as calibrated. Mode `sim` commissions the simulated pad itself.
+    pub pad_force_calibration: Option<PathBuf>,
 }
 
 impl Default for HardwareSection {
@@ -113,6 +118,7 @@ impl Default for HardwareSection {
             serial_baud: None,
             fsr_calibration: None,
             pad_calibration: None,
+            pad_force_calibration: None,
         }
     }
 }
@@ -161,6 +167,8 @@ pub struct AgentSettings {
     pub log: LogSettings,
     /// `swab-agent identify`'s plan: operating points, excitation, LQR weights (docs/configuration.md).
     pub identify: crate::identify::IdentifyConfig,
+    /// The wetness-aware force estimate the swab's force loop tracks (docs/configuration.md).
+    pub force_estimate: ForceEstimateConfig,
 }
 
 impl Default for AgentSettings {
@@ -174,6 +182,7 @@ impl Default for AgentSettings {
             timings: TimingsSection::default(),
             log: LogSettings::default(),
             identify: crate::identify::IdentifyConfig::default(),
+            force_estimate: ForceEstimateConfig::default(),
         }
     }
 }
@@ -259,6 +268,13 @@ impl Settings {
                 "safety.workspace_max_m".to_string()
             } else {
                 key
+            };
+            errors.push(l.bad(&key, e.to_string()));
+        }
+        if let Err(e) = v.force_estimate.validate() {
+            let key = match &e {
+                EstimateError::Setting { field, .. } => format!("force_estimate.{field}"),
+                EstimateError::Curve { .. } => "hardware.pad_force_calibration".into(),
             };
             errors.push(l.bad(&key, e.to_string()));
         }
@@ -380,6 +396,19 @@ impl Settings {
         })
     }
 
+    /// `hardware.pad_force_calibration`, read and checked: the cells' equilibration as
+    /// [`PadCalibration::new`] checks it, the curve as [`PadForceCalibration::new`] does.
+    pub fn pad_force_calibration(&self) -> Result<Option<(PathBuf, PadForceCalibration)>, SettingsError> {
+        let key = "hardware.pad_force_calibration";
+        let Some(p) = &self.values().hardware.pad_force_calibration else { return Ok(None) };
+        let bad = |e: String| self.layered.bad(key, format!("{}: {e}", p.display()));
+        let text = std::fs::read_to_string(p).map_err(|e| bad(e.to_string()))?;
+        let c: PadForceCalibration = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let cells = PadCalibration::new(c.cells.gain, c.cells.offset).map_err(|e| bad(e.to_string()))?;
+        let c = PadForceCalibration::new(cells, c.curve).map_err(|e| bad(e.to_string()))?;
+        Ok(Some((p.clone(), c)))
+    }
+
     fn calibration_file<T>(
         &self,
         key: &str,
@@ -409,9 +438,14 @@ impl Settings {
     /// rendering.
     pub fn check(&self) -> Result<String, SettingsError> {
         SettingsError::collect(
-            [self.agent_config().err(), self.zenoh_config().err(), self.calibrations().err()]
-                .into_iter()
-                .flatten(),
+            [
+                self.agent_config().err(),
+                self.zenoh_config().err(),
+                self.calibrations().err(),
+                self.pad_force_calibration().err(),
+            ]
+            .into_iter()
+            .flatten(),
         )?;
         Ok(format!("{}# {}\n", self.render(), self.fsr_curve_in_use()?))
     }

@@ -66,4 +66,15 @@ pub(super) const LIMITS: &[Limit] = &[
     // A random seed: any value up to 2^53 (exact in the range check's f64).
     Limit::new("identify.seed", 0.0, 9_007_199_254_740_992.0, "seed"),
     Limit::new("identify.press_xy_m", -1.0, 1.0, "m"),
+    // The force estimate (`cell::estimate`): its own checks (positive, gain_min <= 1 <= gain_max) within
+    // the sensors' rates (a pad frame is 10 ms, an FSR sample 1 ms) and the FSR's 0 to 25 N.
+    Limit::new("force_estimate.forgetting_s", 0.02, 60.0, "s"),
+    Limit::new("force_estimate.prior_frames", 0.01, 1_000.0, "frames"),
+    Limit::new("force_estimate.prior_force_n", 0.5, 25.0, "N"),
+    Limit::new("force_estimate.gain_min", 0.1, 1.0, "gain"),
+    Limit::new("force_estimate.gain_max", 1.0, 10.0, "gain"),
+    Limit::new("force_estimate.max_offset_n", 0.01, 10.0, "N"),
+    Limit::new("force_estimate.min_force_n", 0.1, 25.0, "N"),
+    Limit::new("force_estimate.cell_floor_n", 0.0, 1.0, "N"),
+    Limit::new("force_estimate.max_skew_s", 0.0005, 0.05, "s"),
 ];
