@@ -105,10 +105,25 @@ pub struct CellExecutor<R: CellRig> {
     virtual_time: bool,
     /// The pad's per-cell calibration (`[hardware] pad_calibration`); the loop's uniform gain without it.
     pad_calibration: Option<crate::drivers::calibration::PadCalibration>,
+    /// The cell's own FSR curve (`[hardware] fsr_calibration`) and where it came from: when set, the one
+    /// in use (docs/configuration.md, "One FSR curve"); the bundle's curve otherwise (the simulated cell).
+    fsr_calibration: Option<(ForceCalibration, String)>,
+    /// The bundle version whose differing FSR curve was last warned about (once per bundle).
+    fsr_warned: Option<u64>,
     /// The pad as a force sensor for the force estimate (`[hardware] pad_force_calibration`).
     pad_force_calibration: Option<PadForceCalibration>,
     /// Canary guard state (see [`Trial`]).
     trial: Trial,
+}
+
+/// Two FSR curves closer than this everywhere are the same curve, N: about the FSR's noise at rest.
+pub const FSR_CURVE_TOLERANCE_N: f64 = 0.1;
+
+/// The largest difference between two FSR curves over every ADC count either table covers, N.
+pub fn max_curve_difference_n(a: &ForceCalibration, b: &ForceCalibration) -> f64 {
+    let top = a.points().chain(b.points()).map(|(adc, _)| adc).fold(0.0, f64::max);
+    let top = top.min(f64::from(u16::MAX)) as u16;
+    (0..=top).map(|adc| (a.newtons(adc) - b.newtons(adc)).abs()).fold(0.0, f64::max)
 }
 
 /// The canary guard's state: a new bundle runs its first [`Trial::SWABS`] swabs on this cell under
@@ -151,6 +166,8 @@ impl<R: CellRig> CellExecutor<R> {
             recordings: None,
             virtual_time: false,
             pad_calibration: None,
+            fsr_calibration: None,
+            fsr_warned: None,
             pad_force_calibration: None,
             trial: Trial::default(),
         })
@@ -160,6 +177,38 @@ impl<R: CellRig> CellExecutor<R> {
     pub fn with_pad_calibration(mut self, cal: crate::drivers::calibration::PadCalibration) -> Self {
         self.pad_calibration = Some(cal);
         self
+    }
+
+    /// Every swab converts the FSR's counts with this curve (the cell's characterisation, from `source`)
+    /// rather than the bundle's; a bundle whose curve differs is warned about, once.
+    pub fn with_fsr_calibration(mut self, cal: ForceCalibration, source: impl Into<String>) -> Self {
+        self.fsr_calibration = Some((cal, source.into()));
+        self
+    }
+
+    /// The FSR curve a swab with `set` uses: the cell's when configured (warning, once per bundle, when
+    /// the bundle's differs by more than [`FSR_CURVE_TOLERANCE_N`]), else the bundle's.
+    /// A bundle whose own table is invalid is refused either way: the robot does not move on bad data.
+    fn fsr_curve(
+        &mut self,
+        task: &TaskAssignment,
+        bundle_table: &[(f64, f64)],
+        bundle_version: u64,
+    ) -> Result<ForceCalibration, ExecutorError> {
+        let bundle = ForceCalibration::new(bundle_table).map_err(ExecutorError::Calibration)?;
+        let Some((cell, source)) = &self.fsr_calibration else { return Ok(bundle) };
+        let worst = max_curve_difference_n(cell, &bundle);
+        if worst > FSR_CURVE_TOLERANCE_N && self.fsr_warned != Some(bundle_version) {
+            tracing::warn!(
+                plant = %task.plant, cell = %task.cell, task = %task.task_id, bundle_version,
+                difference_n = worst,
+                "the FSR curve of bundle {bundle_version} differs from this cell's ({source}) by up to \
+                 {worst:.2} N: swabbing with the cell's; if the sensor was replaced, characterise it again and \
+                 re-identify (the bundle's models were fitted through the other curve)"
+            );
+            self.fsr_warned = Some(bundle_version);
+        }
+        Ok(cell.clone())
     }
 
     /// Every swab's force estimate learns the FSR's wetness bias from the pad through this calibration
@@ -222,7 +271,7 @@ impl<R: CellRig> CellExecutor<R> {
         let plan = ZigzagPlan::new(task.plan.clone()).map_err(ExecutorError::Plan)?;
         let plan_s = plan.duration();
         let law = saklqr_law(set).map_err(ExecutorError::Law)?;
-        let calib = ForceCalibration::new(&set.fsr_calibration).map_err(ExecutorError::Calibration)?;
+        let calib = self.fsr_curve(task, &set.fsr_calibration, bundle_version)?;
         let mut cfg = self.swab.clone();
         cfg.target_force_n = task.target_force_n;
         let period: Nanos = secs_to_nanos(set.control_period_s);
@@ -593,5 +642,56 @@ impl CellRig for DriverRig {
     }
     fn name(&self) -> &str {
         &self.name
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::{SimCellRig, SimConfig};
+
+    fn curve(points: &[(f64, f64)]) -> ForceCalibration {
+        ForceCalibration::new(points).unwrap()
+    }
+
+    #[test]
+    fn two_curves_differ_by_their_largest_gap_over_every_count_either_covers() {
+        let line = curve(&[(0.0, 0.0), (4095.0, 20.0)]);
+        // The same line through another point: the monotone cubic through collinear points is the line.
+        let same = curve(&[(0.0, 0.0), (1000.0, 1000.0 * 20.0 / 4095.0), (4095.0, 20.0)]);
+        assert!(max_curve_difference_n(&line, &same) < 1e-9);
+        // One and a half times as steep: the gap is largest at the top count, 10 N.
+        let steeper = curve(&[(0.0, 0.0), (4095.0, 30.0)]);
+        assert!((max_curve_difference_n(&line, &steeper) - 10.0).abs() < 1e-9);
+        // A table that stops at 2000 counts saturates there: compared up to the other's 4095.
+        let short = curve(&[(0.0, 0.0), (2000.0, 2000.0 * 20.0 / 4095.0)]);
+        let gap = 20.0 - 2000.0 * 20.0 / 4095.0;
+        assert!((max_curve_difference_n(&short, &line) - gap).abs() < 1e-9, "{gap}");
+    }
+
+    #[test]
+    fn the_cells_curve_is_the_one_in_use_and_a_bundle_that_differs_is_warned_about_once() {
+        let rig = SimCellRig::new(SimConfig::default(), "c1").unwrap();
+        let mut exec = CellExecutor::new(rig, SwabConfig::default(), SafetyConfig::default()).unwrap();
+        let task = crate::fleet::durable::tests::task(1);
+        let bundle = [(0.0, 0.0), (4095.0, 20.0)];
+        // The simulated cell without a file: the bundle's curve.
+        assert_eq!(exec.fsr_curve(&task, &bundle, 1).unwrap(), curve(&bundle));
+        assert_eq!(exec.fsr_warned, None);
+
+        let cell = curve(&[(0.0, 0.0), (4095.0, 25.0)]);
+        let mut exec = exec.with_fsr_calibration(cell.clone(), "fsr.csv");
+        assert_eq!(exec.fsr_curve(&task, &bundle, 1).unwrap(), cell, "the cell's file wins");
+        assert_eq!(exec.fsr_warned, Some(1), "5 N apart: warned");
+        assert_eq!(exec.fsr_curve(&task, &bundle, 1).unwrap(), cell);
+        // Within the tolerance of the cell's curve: the same curve, no warning for bundle 2.
+        let close = [(0.0, 0.0), (4095.0, 25.0 + FSR_CURVE_TOLERANCE_N / 2.0)];
+        assert_eq!(exec.fsr_curve(&task, &close, 2).unwrap(), cell);
+        assert_eq!(exec.fsr_warned, Some(1));
+        assert_eq!(exec.fsr_curve(&task, &bundle, 3).unwrap(), cell);
+        assert_eq!(exec.fsr_warned, Some(3), "a new bundle that differs is warned about");
+        // A bundle whose table is no curve is refused even though the cell's would be used.
+        let e = exec.fsr_curve(&task, &[(0.0, 5.0), (4095.0, 1.0)], 4).unwrap_err();
+        assert!(matches!(e, ExecutorError::Calibration(_)), "{e:?}");
     }
 }
