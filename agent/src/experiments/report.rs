@@ -227,7 +227,7 @@ pub fn robustness_targets(robustness: &[RobustnessRow], splash: &[SplashRow]) ->
     if let Some(s) = splash.iter().find(|r| r.controller == "sa-klqr") {
         out.push(TargetCheck {
             target: format!(
-                "splash +{}: SA-KLQR's true force within {} N of the reference {} s after it",
+                "splash +{}: SA-KLQR on the force estimate, true force within {} N of the reference {} s after it",
                 super::robustness::SPLASH_DELTA,
                 super::robustness::SPLASH_BAND_N,
                 super::robustness::SPLASH_RECOVERY_S

@@ -89,7 +89,8 @@ const SPLASH_HOLD_S: f64 = 2.5;
 pub const SPLASH_RECOVERY_S: f64 = 0.5;
 pub const SPLASH_BAND_N: f64 = 0.1;
 
-/// One law's response to the splash.
+/// One law's response to the splash, on the force estimate (`[force_estimate] enabled`, the pad commissioned)
+/// and, in the `fsr_only_*` fields, on the FSR as calibrated.
 #[derive(Debug, Clone, Serialize)]
 pub struct SplashRow {
     pub controller: String,
