@@ -2,10 +2,9 @@
 //! mismatched cells (handle stiffness +-30 %, an 8 Hz arm, two cycles of latency, a soaked sponge), and a
 //! splash (+0.4 wetness) while holding 8 N. Scored on the true contact force.
 
-use super::tracking::{law, run_case, run_case_with, CaseRun, TrackingCase, CONTROLLERS};
+use super::tracking::{hold_config, law, run_case, run_case_with, CaseRun, TrackingCase, CONTROLLERS};
 use super::ExperimentError;
-use crate::cell::estimate::ForceEstimateConfig;
-use crate::cell::swab::{ForceReference, Phase, SwabConfig};
+use crate::cell::swab::{ForceReference, Phase};
 use crate::identify::Identified;
 use crate::sim::{FaultEvent, FaultKind, SimConfig};
 use serde::Serialize;
@@ -134,19 +133,17 @@ pub fn splash(sim: &SimConfig, ident: &Identified) -> Result<Vec<SplashRow>, Exp
         let t_splash = t_track + SPLASH_AFTER_S;
         let mut wet = sim.clone();
         wet.faults.push(FaultEvent::new(t_splash, FaultKind::WetnessJump { delta: SPLASH_DELTA }));
-        let estimated = SwabConfig {
-            centroid_regulation: false,
-            force_estimate: ForceEstimateConfig { enabled: true, ..ForceEstimateConfig::default() },
-            ..SwabConfig::default()
-        };
-        let run = run_case_with(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S, estimated)?;
+        let run =
+            run_case_with(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S, hold_config(true))?;
         let (offset_before_n, offset_after_n, max_error_after_n) = splash_errors(&run, t_splash);
-        let fsr_only = SwabConfig {
-            centroid_regulation: false,
-            force_estimate: ForceEstimateConfig { enabled: false, ..ForceEstimateConfig::default() },
-            ..SwabConfig::default()
-        };
-        let raw = run_case_with(&wet, ident, law(ident, controller)?, reference, SPLASH_HOLD_S, fsr_only)?;
+        let raw = run_case_with(
+            &wet,
+            ident,
+            law(ident, controller)?,
+            reference,
+            SPLASH_HOLD_S,
+            hold_config(false),
+        )?;
         let (_, fsr_only_offset_after_n, fsr_only_max_error_after_n) = splash_errors(&raw, t_splash);
         rows.push(SplashRow {
             controller: controller.into(),

@@ -457,8 +457,19 @@ pub fn run_case(
     reference: ForceReference,
     duration_s: f64,
 ) -> Result<CaseRun, ExperimentError> {
-    let cfg = SwabConfig { centroid_regulation: false, ..SwabConfig::default() };
-    run_case_with(sim, ident, law, reference, duration_s, cfg)
+    run_case_with(sim, ident, law, reference, duration_s, hold_config(false))
+}
+
+/// The swab settings of a hold case: centroid regulation off, the force estimate on or off.
+pub fn hold_config(estimate: bool) -> SwabConfig {
+    SwabConfig {
+        centroid_regulation: false,
+        force_estimate: crate::cell::estimate::ForceEstimateConfig {
+            enabled: estimate,
+            ..crate::cell::estimate::ForceEstimateConfig::default()
+        },
+        ..SwabConfig::default()
+    }
 }
 
 /// [`run_case`] with the swab's settings `cfg` (the force estimate off, for one).

@@ -5,10 +5,8 @@
 //! estimate ([`crate::cell::estimate`]) and on the FSR as calibrated, scored on the true contact force.
 
 use super::observables::{fit_combined, pooled_force_metrics, split_runs, ObservablesConfig};
-use super::tracking::{law, run_case_with, TrackingCase, CONTROLLERS};
+use super::tracking::{hold_config, law, run_case_with, TrackingCase, CONTROLLERS};
 use super::ExperimentError;
-use crate::cell::estimate::ForceEstimateConfig;
-use crate::cell::swab::SwabConfig;
 use crate::identify::{excite, Identified, IdentifyConfig};
 use crate::sim::{FaultEvent, FaultKind, SimConfig};
 use serde::Serialize;
@@ -144,11 +142,7 @@ pub fn soaked_sponge(
         for controller in CONTROLLERS {
             let mut runs = Vec::with_capacity(2);
             for enabled in [true, false] {
-                let cfg = SwabConfig {
-                    centroid_regulation: false,
-                    force_estimate: ForceEstimateConfig { enabled, ..ForceEstimateConfig::default() },
-                    ..SwabConfig::default()
-                };
+                let cfg = hold_config(enabled);
                 let run = run_case_with(
                     &soaked,
                     ident,
