@@ -473,7 +473,8 @@ pub fn tables_md(m: &Metrics) -> String {
     if !m.splash.is_empty() {
         let _ = writeln!(
             s,
-            "\n### Splash\n\nHolding {} N, the sponge's wetness jumps by {} one second into tracking. Mean true-force error \
+            "\n### Splash\n\nHolding {} N, the sponge's wetness jumps by {} one second into tracking, the loop on the force \
+             estimate (and, in the last two columns, on the FSR as calibrated). Mean true-force error \
              (true - reference) over the second before, and from {} s after the splash to the end of the hold.\n\n\
              | controller | error before (N) | error after (N) | max error after (N) | within {} N | complete | FSR only: error after (N) | FSR only: max after (N) |\n|---|---|---|---|---|---|---|---|",
             super::robustness::SPLASH_FORCE_N,

@@ -176,14 +176,19 @@ impl<P: BundlePayload> Link<P> {
     /// asks (a canary cell is served the canary) and what it holds.
     pub async fn fetch_bundle(&self) -> Option<Vec<u8>> {
         let cfg = &self.shared.cfg;
-        let have = lock(&self.shared.bundles).newest().map(|b| BundleRef {
-            tool_type: b.manifest.tool_type.clone(),
-            version: b.manifest.version,
-            payload_sha256: b.manifest.payload_sha256.clone(),
-        });
+        let have = self.held_bundle();
         let query =
             BundleQuery { proto: PROTO_VERSION, plant: cfg.plant.clone(), cell: cfg.cell.clone(), have };
         self.get_first(&self.keys.bundle, Some(proto::encode(&query)), cfg.query_timeout).await
+    }
+
+    /// The newest bundle this cell holds (running or waiting to switch in), as a bundle query names it.
+    pub(crate) fn held_bundle(&self) -> Option<BundleRef> {
+        lock(&self.shared.bundles).newest().map(|b| BundleRef {
+            tool_type: b.manifest.tool_type.clone(),
+            version: b.manifest.version,
+            payload_sha256: b.manifest.payload_sha256.clone(),
+        })
     }
 
     pub(super) async fn publish_status_now(&self) {

@@ -60,7 +60,18 @@ impl Announce {
 /// bundle this cell holds is the one to run ([`BundleUnchanged`]), leaves everything as it is.
 pub(crate) async fn poll<P: BundlePayload + Send + Sync + 'static>(link: &mut Link<P>) {
     let Some(reply) = link.fetch_bundle().await else { return };
-    if proto::decode::<BundleUnchanged>(&reply).is_ok() {
+    if let Ok(unchanged) = proto::decode::<BundleUnchanged>(&reply) {
+        // Only an answer about the bundle this cell holds means "keep it"; any other changes nothing either.
+        if !unchanged.confirms(link.held_bundle().as_ref()) {
+            let cfg = &link.shared.cfg;
+            tracing::warn!(
+                plant = %cfg.plant,
+                cell = %cfg.cell,
+                "bundle poll: the reply names {} v{}, not the bundle this cell holds; ignored",
+                unchanged.tool_type,
+                unchanged.version
+            );
+        }
         return;
     }
     link.publish_status |= offer(&link.shared, &reply);
